@@ -1,0 +1,66 @@
+"""koopoc's error type and the input checks every module shares.
+
+Each check names the field, what was expected and what was seen, so a user can fix the call
+without reading koopoc's source.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class KoopocError(ValueError):
+    """Bad input, a corrupt file, or an option koopoc does not know."""
+
+
+def as_array(value, field: str, shape: tuple | None = None, *, finite: bool = True) -> np.ndarray:
+    """Return ``value`` as a float64 array, checking its shape and that it is finite.
+
+    ``shape`` entries of ``None`` match any length.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise KoopocError(f"{field}: expected numbers, got {type(value).__name__} ({exc})") from None
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            want = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+            raise KoopocError(f"{field}: expected shape {want}, got {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise KoopocError(
+            f"{field}: expected finite values, got {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}"
+        )
+    return arr
+
+
+def as_bounds(lower, upper, n: int, field: str) -> tuple[np.ndarray, np.ndarray]:
+    """Return (lower, upper) as length-n arrays; None means unbounded. Checks lower <= upper."""
+    def side(value, name):
+        if value is None:
+            return np.full(n, -np.inf if name == "lower" else np.inf)
+        arr = np.asarray(value, dtype=float)
+        if arr.ndim == 0:
+            arr = np.full(n, float(arr))
+        return as_array(arr, f"{field} {name} bound", (n,), finite=False).copy()
+
+    lo, hi = side(lower, "lower"), side(upper, "upper")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise KoopocError(f"{field} bounds: expected numbers or +-inf, got NaN (lower={lo}, upper={hi})")
+    bad = np.flatnonzero(lo > hi)
+    if bad.size:
+        i = int(bad[0])
+        raise KoopocError(f"{field} bounds: expected lower <= upper, got lower[{i}]={lo[i]} > upper[{i}]={hi[i]}")
+    return lo, hi
+
+
+def check_choice(value, field: str, choices) -> None:
+    """Raise unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise KoopocError(f"{field}: expected one of {sorted(choices)}, got {value!r}")
+
+
+def check_positive(value, field: str, *, integer: bool = False) -> None:
+    ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
+    if not ok or not np.isfinite(value) or value <= 0:
+        kind = "a positive integer" if integer else "a positive number"
+        raise KoopocError(f"{field}: expected {kind}, got {value!r}")
