@@ -2,6 +2,9 @@
 from . import data, plants
 from .data import Trajectories
 from .errors import KoopocError
+from .mpc import NMPC
 from .plant import Plant
+from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
+__all__ = ["ClosedLoopResult", "KoopocError", "NMPC", "Plant", "Trajectories", "data", "plants", "simulate"]

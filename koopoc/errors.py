@@ -61,6 +61,7 @@ def check_choice(value, field: str, choices) -> None:
 
 def check_positive(value, field: str, *, integer: bool = False) -> None:
     ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
+    ok = ok and not isinstance(value, (bool, np.bool_))
     if not ok or not np.isfinite(value) or value <= 0:
         kind = "a positive integer" if integer else "a positive number"
         raise KoopocError(f"{field}: expected {kind}, got {value!r}")

@@ -35,6 +35,24 @@ def _names(given, n: int, prefix: str, field: str) -> tuple[str, ...]:
     return given
 
 
+def _check_symbols(x, u, xdot) -> None:
+    """Raise a KoopocError (not CasADi's RuntimeError) unless x and u are plain symbols of one type
+    and xdot depends on nothing but them."""
+    for sym, field in ((x, "x"), (u, "u")):
+        if not isinstance(sym, (ca.SX, ca.MX)) or not sym.is_valid_input():
+            raise KoopocError(f"dynamics: {field} must be a purely symbolic CasADi SX or MX "
+                              f"(e.g. casadi.SX.sym({field!r}, n)), got {type(sym).__name__} {sym}")
+    if type(x) is not type(u) or not isinstance(xdot, (type(x), ca.DM)):
+        raise KoopocError(f"dynamics: x, u and xdot must be of one CasADi type (SX or MX), got "
+                          f"x {type(x).__name__}, u {type(u).__name__}, xdot {type(xdot).__name__}")
+    if isinstance(xdot, ca.DM):
+        return
+    inputs = ca.symvar(ca.vertcat(x, u))
+    free = [s.name() for s in ca.symvar(xdot) if not any(ca.is_equal(s, i) for i in inputs)]
+    if free:
+        raise KoopocError(f"dynamics: xdot depends on symbols that are neither x nor u: {free}")
+
+
 @dataclass(frozen=True)
 class Linearization:
     """Jacobians of the dynamics at (x, u): continuous (A, B) of f, discrete (Ad, Bd) of F."""
@@ -95,6 +113,7 @@ class Plant:
         if not isinstance(xdot, (ca.SX, ca.MX, ca.DM)) or xdot.size2() != 1 and xdot.numel() != 0:
             raise KoopocError(f"dynamics: expected a column expression xdot, got {type(xdot).__name__} "
                               f"of shape {getattr(xdot, 'shape', None)}")
+        _check_symbols(x, u, xdot)
         nx, nu = x.numel(), u.numel()
         if xdot.numel() != nx:
             raise KoopocError(f"dynamics: expected xdot of dimension nx={nx} (the state's), got {xdot.numel()}")

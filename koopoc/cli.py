@@ -1,0 +1,118 @@
+"""The ``koopoc`` command: data generation and the NMPC baseline runs.
+
+Bad input ends the command with exit code 2 and a one-line reason on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import replace
+
+from .errors import KoopocError
+
+PLANTS = ("dubins", "cartpole", "vanderpol")
+
+
+def _plant(name: str):
+    from . import plants
+
+    return {"dubins": plants.DubinsCar, "cartpole": plants.CartPole, "vanderpol": plants.VanDerPol}[name]()
+
+
+def _cmd_nmpc(args) -> int:
+    from .demo import DEMOS
+    from .report import text_table
+
+    config_type, run = DEMOS[args.problem]
+    config = config_type()
+    changes = {k: v for k, v in (("horizon", args.horizon), ("n_references", args.n_references),
+                                 ("seed", args.seed)) if v is not None}
+    if args.problem == "cartpole":
+        changes.pop("n_references", None)
+        changes.pop("seed", None)
+        if args.targets:
+            changes["targets"] = tuple(args.targets)
+    config = replace(config, **changes)
+    path, rows = run(config, out=args.out, progress=not args.quiet)
+    print(text_table(rows))
+    passed = sum(bool(r.passed) for r in rows)
+    print(f"\n{passed} of {len(rows)} runs pass.")
+    print(f"report: {path}")
+    return 0
+
+
+def _cmd_data(args) -> int:
+    from . import data
+
+    plant = _plant(args.plant) if args.plant else None
+    if args.generator == "dubins-bezier":
+        traj = data.dubins_bezier(plant, n_traj=args.n_traj, n_points=args.n_points, seed=args.seed,
+                                  progress=not args.quiet)
+    elif args.generator == "cartpole-ocp":
+        from .plants import CartPole
+
+        traj = data.ocp_sample(plant or CartPole(), args.n_traj, horizon_time=5.0,
+                               sample_boundary=data.cartpole_swingup_boundary, seed=args.seed,
+                               workers=args.workers, progress=not args.quiet)
+    else:
+        if plant is None:
+            raise KoopocError("--plant: random excitation needs a plant, one of " + ", ".join(PLANTS))
+        if args.x0_low is None or args.x0_high is None:
+            raise KoopocError("--x0-low/--x0-high: random excitation needs the initial-state box")
+        traj = data.random_excitation(plant, args.n_traj, args.n_points - 1, x0_low=args.x0_low,
+                                      x0_high=args.x0_high, u_low=args.u_low, u_high=args.u_high,
+                                      seed=args.seed)
+    path = traj.save(args.out)
+    print(f"{len(traj)} trajectories, {traj.n_samples} transitions, dt = {traj.dt} s")
+    rejected = {k: v for k, v in traj.meta.items() if k in ("rejected", "failed")}
+    if rejected:
+        print(f"excluded: {rejected}")
+    print(f"saved: {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="koopoc", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log solver warnings and progress details")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
+    nmpc.add_argument("problem", choices=("dubins", "cartpole"))
+    nmpc.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
+    nmpc.add_argument("--horizon", type=int, help="prediction horizon N (default: 20 Dubins, 60 cart-pole)")
+    nmpc.add_argument("--n-references", type=int, help="Dubins: held-out trajectories to track (default 5)")
+    nmpc.add_argument("--seed", type=int, help="Dubins: data and split seed (default 0)")
+    nmpc.add_argument("--targets", type=float, nargs="+", help="cart-pole: target cart positions (default 0 1)")
+    nmpc.add_argument("--quiet", action="store_true", help="no progress bars")
+    nmpc.set_defaults(func=_cmd_nmpc)
+
+    gen = sub.add_parser("data", help="generate trajectories and save them (npz + json)")
+    gen.add_argument("generator", choices=("dubins-bezier", "cartpole-ocp", "excitation"))
+    gen.add_argument("--out", required=True, help="path of the data set (without suffix)")
+    gen.add_argument("--plant", choices=PLANTS, help="plant (default: the generator's own)")
+    gen.add_argument("--n-traj", type=int, default=70)
+    gen.add_argument("--n-points", type=int, default=1000, help="samples per trajectory (Bezier, excitation)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=1, help="processes for the OCP sampler")
+    gen.add_argument("--x0-low", type=float, nargs="+", help="excitation: lower corner of the initial states")
+    gen.add_argument("--x0-high", type=float, nargs="+", help="excitation: upper corner of the initial states")
+    gen.add_argument("--u-low", type=float, nargs="+", help="excitation: lower input bound (default: the plant's)")
+    gen.add_argument("--u-high", type=float, nargs="+", help="excitation: upper input bound (default: the plant's)")
+    gen.add_argument("--quiet", action="store_true", help="no progress bars")
+    gen.set_defaults(func=_cmd_data)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except KoopocError as exc:
+        print(f"koopoc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

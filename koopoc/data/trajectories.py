@@ -1,0 +1,450 @@
+"""The Trajectories container: sampled state/input trajectories of a plant, with splitting,
+multi-step windows, scaling statistics, lossless save/load (npz + json, never pickle) and CSV.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KoopocError, as_array, check_positive
+
+FORMAT, FORMAT_VERSION = "koopoc.Trajectories", 1
+
+
+class _IndexError(KoopocError, IndexError):  # also an IndexError, so that iteration protocols work
+    pass
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+def _names(given, n: int, prefix: str | None, field: str) -> tuple[str, ...]:
+    """``n`` names (distinct unless ``prefix`` is None, as for units); None gives defaults."""
+    if given is None:
+        return tuple(f"{prefix}{i}" for i in range(n)) if prefix is not None else ("",) * n
+    if isinstance(given, str):
+        raise KoopocError(f"{field}: expected a sequence of {n} strings, got the string {given!r}")
+    given = tuple(str(g) for g in given)
+    if len(given) != n:
+        raise KoopocError(f"{field}: expected {n} names, got {len(given)}: {given}")
+    if prefix is not None and len(set(given)) != n:
+        raise KoopocError(f"{field}: expected distinct names, got {given}")
+    return given
+
+
+def _as_meta(meta) -> dict:
+    """A normalised copy of ``meta``: numpy scalars/arrays become numbers/lists, tuples lists."""
+    if meta is None:
+        return {}
+    if not isinstance(meta, dict):
+        raise KoopocError(f"meta: expected a JSON-serialisable dict, got {type(meta).__name__}")
+    try:
+        return json.loads(json.dumps(meta, default=lambda obj: obj.tolist()))  # numpy -> lists/numbers
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise KoopocError(f"meta: expected a JSON-serialisable dict, got one that is not ({exc})") from None
+
+
+def _trajectory_list(value, field: str, hint3: str, hint2: str) -> list[np.ndarray]:
+    """``value`` (a 3-D array or a list of 2-D arrays) as a list of float64 2-D copies."""
+    if not isinstance(value, (list, tuple)):
+        value = as_array(value, field, finite=False)
+        if value.ndim != 3:
+            raise KoopocError(f"{field}: expected an array of shape {hint3} or a list of {hint2} arrays, "
+                              f"got shape {value.shape}")
+    out = [np.array(as_array(v, f"{field}[{i}]", finite=False)) for i, v in enumerate(value)]
+    for i, a in enumerate(out):
+        if a.ndim != 2:
+            raise KoopocError(f"{field}[{i}]: expected a 2-D array of shape {hint2}, got shape {a.shape}")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Scaling:
+    """Per-channel statistics over all samples of all trajectories (read-only float arrays).
+
+    ``x_std`` and ``u_std`` are population standard deviations, except that a std of 0 (up to
+    rounding: ``std <= 1e-12 * max|value|`` of the channel) is replaced by 1, so that constant
+    channels stay unscaled rather than dividing by zero.
+    """
+
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    u_mean: np.ndarray
+    u_std: np.ndarray
+    x_min: np.ndarray
+    x_max: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+    def __post_init__(self):
+        for f in fields(self):
+            object.__setattr__(self, f.name, _frozen(np.array(getattr(self, f.name), dtype=float).reshape(-1)))
+
+    def to_dict(self) -> dict:
+        """The statistics as a JSON-serialisable dict of lists."""
+        return {f.name: getattr(self, f.name).tolist() for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Scaling":
+        """Inverse of ``to_dict``."""
+        names = [f.name for f in fields(cls)]
+        if not isinstance(d, dict) or any(n not in d for n in names):
+            raise KoopocError(f"scaling: expected a dict with keys {names}, got {d!r}")
+        return cls(**{n: d[n] for n in names})
+
+
+class Trajectories:
+    """Sampled trajectories x[0..T_i], u[0..T_i-1] of one plant at a fixed sampling time.
+
+    Parameters
+    ----------
+    x : array_like (n_traj, T+1, nx) or list of array_like (T_i+1, nx)
+        States; as a list, trajectories may have unequal lengths.
+    u : array_like (n_traj, T, nu) or list of array_like (T_i, nu), or None (meaning nu = 0)
+    dt : float
+        Sampling time in seconds.
+    state_names, input_names, state_units, input_units : sequence of str, optional
+        Defaults ``x0, x1, ...``, ``u0, ...`` and empty units.
+    angles : sequence of int or str
+        States that are angles, by index or by name.
+    meta : dict, optional
+        JSON-serialisable information (generator, parameters, rejected counts...) kept through
+        save/load; stored normalised (tuples become lists, numpy scalars numbers).
+
+    Trajectories are split, windowed and scaled for learning; their arrays are read-only.
+
+    Examples
+    --------
+    >>> import numpy as np, koopoc as kp
+    >>> data = kp.Trajectories(np.zeros((4, 11, 2)), np.zeros((4, 10, 1)), dt=0.1)
+    >>> data
+    Trajectories(n_traj=4, T=10, nx=2, nu=1, dt=0.1, states=('x0', 'x1'), inputs=('u0',))
+    >>> train, val, test = data.split((0.5, 0.25, 0.25), seed=1)
+    >>> X, U = data.windows(3)
+    >>> X.shape, U.shape
+    ((32, 4, 2), (32, 3, 1))
+    """
+
+    def __init__(self, x, u, dt, *, state_names=None, input_names=None, state_units=None,
+                 input_units=None, angles=(), meta=None):
+        check_positive(dt, "dt")
+        xs = _trajectory_list(x, "x", "(n_traj, T+1, nx)", "(T_i+1, nx)")
+        if not xs:
+            raise KoopocError("x: expected at least one trajectory, got none (empty data)")
+        if u is None:
+            u = [np.zeros((max(len(xi) - 1, 0), 0)) for xi in xs]
+        us = _trajectory_list(u, "u", "(n_traj, T, nu)", "(T_i, nu)")
+        if len(us) != len(xs):
+            raise KoopocError(f"u: expected {len(xs)} trajectories (as in x), got {len(us)}")
+        nx, nu = xs[0].shape[1], us[0].shape[1]
+        if nx == 0:
+            raise KoopocError("x: expected at least one state column (nx >= 1), got nx=0")
+        self._state_names = _names(state_names, nx, "x", "state_names")
+        self._input_names = _names(input_names, nu, "u", "input_names")
+        self._state_units = _names(state_units, nx, None, "state_units")
+        self._input_units = _names(input_units, nu, None, "input_units")
+        for i, (xi, ui) in enumerate(zip(xs, us)):
+            if len(xi) == 0:
+                raise KoopocError(f"x[{i}]: expected at least one sample (the initial state), got 0 (empty data)")
+            if len(ui) != len(xi) - 1:
+                raise KoopocError(f"u[{i}]: expected len(x[{i}]) - 1 = {len(xi) - 1} time steps, got {len(ui)}")
+        for field, arrays, n, names in (("x", xs, nx, self._state_names), ("u", us, nu, self._input_names)):
+            for i, a in enumerate(arrays):
+                if a.shape[1] != n:
+                    raise KoopocError(f"{field}[{i}]: expected n{field}={n} columns (as in {field}[0]), "
+                                      f"got {a.shape[1]}")
+                bad = np.argwhere(~np.isfinite(a))
+                if bad.size:
+                    k, c = (int(j) for j in bad[0])
+                    raise KoopocError(f"{field}[{i}]: expected finite values, got {a[k, c]} in trajectory {i} "
+                                      f"at time index {k}, column {c} ({names[c]!r})")
+        self._x, self._u = [_frozen(xi) for xi in xs], [_frozen(ui) for ui in us]
+        self._dt, self._meta = float(dt), _as_meta(meta)
+        idx = {self._state_names.index(a) if a in self._state_names else a for a in angles}
+        if not all(isinstance(a, (int, np.integer)) and 0 <= a < nx for a in idx):
+            raise KoopocError(f"angles: expected state indices in [0, {nx}) or names in {self._state_names}, "
+                              f"got {tuple(angles)}")
+        self._angles = tuple(sorted(int(a) for a in idx))
+
+    def _like(self, xs, us, meta=None) -> "Trajectories":
+        """New data with this one's dt, names, units, angles (and meta unless given)."""
+        return Trajectories(xs, us, self._dt, state_names=self._state_names, input_names=self._input_names,
+                            state_units=self._state_units, input_units=self._input_units,
+                            angles=self._angles, meta=self._meta if meta is None else meta)
+
+    @classmethod
+    def from_plant(cls, plant, x, u, meta=None) -> "Trajectories":
+        """Data of ``plant``, whose dt, names, units and angles it takes.
+
+        ``meta`` gets ``"plant": plant.name`` unless it has a ``"plant"`` key already.
+        """
+        return cls(x, u, plant.dt, state_names=plant.state_names, input_names=plant.input_names,
+                   state_units=plant.state_units, input_units=plant.input_units, angles=plant.angles,
+                   meta={"plant": getattr(plant, "name", "plant"), **_as_meta(meta)})
+
+    # -- properties ---------------------------------------------------------------------------
+    n_traj = property(lambda self: len(self._x), doc="Number of trajectories.")
+    nx = property(lambda self: self._x[0].shape[1], doc="State dimension.")
+    nu = property(lambda self: self._u[0].shape[1], doc="Input dimension (may be 0).")
+    dt = property(lambda self: self._dt, doc="Sampling time in seconds.")
+    angles = property(lambda self: self._angles, doc="Indices of the states that are angles.")
+    state_names = property(lambda self: self._state_names)
+    input_names = property(lambda self: self._input_names)
+    state_units = property(lambda self: self._state_units)
+    input_units = property(lambda self: self._input_units)
+    x_list = property(lambda self: list(self._x), doc="States: a list of read-only (T_i+1, nx) arrays.")
+    u_list = property(lambda self: list(self._u), doc="Inputs: a list of read-only (T_i, nu) arrays.")
+    meta = property(lambda self: json.loads(json.dumps(self._meta)), doc="A copy of the metadata.")
+    lengths = property(lambda self: np.array([len(ui) for ui in self._u], dtype=int),
+                       doc="Number of transitions T_i of each trajectory.")
+    n_samples = property(lambda self: int(self.lengths.sum()), doc="Total number of transitions.")
+
+    def _stacked(self, field: str, arrays) -> np.ndarray:
+        if np.ptp(self.lengths):
+            raise KoopocError(f"{field}: trajectories have unequal lengths (T from {self.lengths.min()} to "
+                              f"{self.lengths.max()}) and do not stack; use {field}_list instead")
+        return np.stack(arrays)
+
+    x = property(lambda self: self._stacked("x", self._x),
+                 doc="States stacked (n_traj, T+1, nx); only when all lengths are equal.")
+    u = property(lambda self: self._stacked("u", self._u),
+                 doc="Inputs stacked (n_traj, T, nu); only when all lengths are equal.")
+
+    def __len__(self) -> int:
+        return len(self._x)
+
+    def __iter__(self):
+        return iter(zip(self._x, self._u))
+
+    def __getitem__(self, index):
+        """``data[i]`` is ``(x_i, u_i)``; a slice, an index array or a boolean mask gives a subset."""
+        n = self.n_traj
+        if isinstance(index, (int, np.integer)):
+            if not -n <= index < n:
+                raise _IndexError(f"index: expected a trajectory index in [{-n}, {n}), got {index}")
+            return self._x[index], self._u[index]
+        idx = np.arange(n)[index] if isinstance(index, slice) else np.asarray(index)
+        if idx.dtype == bool:
+            if idx.shape != (n,):
+                raise KoopocError(f"index: expected a boolean mask of shape ({n},), got {idx.shape}")
+            idx = np.flatnonzero(idx)
+        if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+            raise KoopocError(f"index: expected an int, a slice, or a 1-D array of ints or bools, got {index!r}")
+        if np.any((idx < -n) | (idx >= n)):
+            bad = idx[(idx < -n) | (idx >= n)][0]
+            raise _IndexError(f"index: expected trajectory indices in [{-n}, {n}), got {bad}")
+        if idx.size == 0:
+            raise KoopocError(f"index: expected a selection of at least one trajectory, got none from {index!r}")
+        return self._like([self._x[i] for i in idx], [self._u[i] for i in idx])
+
+    @staticmethod
+    def concatenate(parts) -> "Trajectories":
+        """Join data sets that agree on dt, nx, nu, names, units and angles.
+
+        The metadata is kept when all parts have the same, else it becomes ``{"parts": [...]}``.
+        """
+        parts = list(parts)
+        if not parts or not all(isinstance(p, Trajectories) for p in parts):
+            raise KoopocError(f"parts: expected a non-empty sequence of Trajectories, got {parts!r}")
+        first = parts[0]
+        for j, p in enumerate(parts[1:], 1):
+            for attr in ("dt", "nx", "nu", "state_names", "input_names", "state_units", "input_units", "angles"):
+                if getattr(p, attr) != getattr(first, attr):
+                    raise KoopocError(f"parts[{j}].{attr}: expected {getattr(first, attr)!r} (as in parts[0]), "
+                                      f"got {getattr(p, attr)!r}")
+        metas = [p._meta for p in parts]
+        meta = metas[0] if all(m == metas[0] for m in metas) else {"parts": metas}
+        return first._like([xi for p in parts for xi in p._x], [ui for p in parts for ui in p._u], meta)
+
+    # -- learning helpers ---------------------------------------------------------------------
+    def split(self, fractions=(0.8, 0.1, 0.1), seed=0) -> tuple["Trajectories", ...]:
+        """Split by trajectory (never within one) with a permutation from ``default_rng(seed)``.
+
+        Part sizes are ``fractions * n_traj`` rounded by largest remainder; each part keeps the
+        original order of its trajectories and must get at least one.
+        """
+        fr = np.asarray(fractions, dtype=float).reshape(-1)
+        if fr.size == 0 or not np.all(np.isfinite(fr)) or np.any(fr <= 0) or abs(fr.sum() - 1) > 1e-9:
+            raise KoopocError(f"fractions: expected positive numbers summing to 1, got {tuple(fractions)}")
+        n = self.n_traj
+        counts = np.floor(fr * n).astype(int)
+        counts[np.argsort(-(fr * n - counts), kind="stable")[: n - counts.sum()]] += 1
+        if np.any(counts == 0):
+            raise KoopocError(f"fractions: {n} trajectories split as {tuple(fractions)} give counts "
+                              f"{tuple(int(c) for c in counts)}; each part needs at least one trajectory")
+        perm = np.random.default_rng(seed).permutation(n)
+        return tuple(self[np.sort(perm[e - c:e])] for c, e in zip(counts, np.cumsum(counts)))
+
+    def windows(self, steps: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """All windows (x_k..x_{k+steps}, u_k..u_{k+steps-1}), k = 0, stride, ... of each trajectory.
+
+        Returns X (m, steps+1, nx) and U (m, steps, nu); shorter trajectories are skipped.
+        """
+        check_positive(steps, "steps", integer=True)
+        check_positive(stride, "stride", integer=True)
+        swv = np.lib.stride_tricks.sliding_window_view
+        Xs, Us = [], []
+        for xi, ui in zip(self._x, self._u):
+            if len(ui) >= steps:
+                Xs.append(swv(xi, steps + 1, axis=0)[::stride].transpose(0, 2, 1))
+                Us.append(swv(ui, steps, axis=0)[::stride].transpose(0, 2, 1))
+        if not Xs:
+            raise KoopocError(f"steps: expected at most the longest trajectory's {self.lengths.max()} "
+                              f"transitions, got steps={steps}; no window fits")
+        return np.concatenate(Xs), np.concatenate(Us)
+
+    def scaling(self) -> Scaling:
+        """Mean, std, min, max per channel over all samples; a std of 0 becomes 1 (see `Scaling`)."""
+        if self.nu and self.n_samples == 0:
+            raise KoopocError("u: expected at least one input sample for scaling, got none (all T_i = 0)")
+
+        def stats(A):
+            mean, std = A.mean(axis=0), A.std(axis=0)
+            std = np.where(std <= 1e-12 * np.abs(A).max(axis=0, initial=0.0), 1.0, std)
+            return mean, std, A.min(axis=0, initial=np.inf), A.max(axis=0, initial=-np.inf)
+
+        (xm, xs, xlo, xhi), (um, us, ulo, uhi) = stats(np.concatenate(self._x)), stats(np.concatenate(self._u))
+        return Scaling(xm, xs, um, us, xlo, xhi, ulo, uhi)
+
+    # -- files --------------------------------------------------------------------------------
+    @staticmethod
+    def _paths(path) -> tuple[Path, Path]:
+        p = str(path)
+        p = p[:-4] if p.endswith(".npz") else p[:-5] if p.endswith(".json") else p
+        return Path(p + ".npz"), Path(p + ".json")
+
+    def save(self, path) -> tuple[Path, Path]:
+        """Write ``<path>.npz`` (concatenated x, u; lengths) and ``<path>.json``; return both paths.
+
+        ``path`` may carry either suffix or none.
+        """
+        from .. import __version__
+
+        npz, js = self._paths(path)
+        header = {"format": FORMAT, "format_version": FORMAT_VERSION, "koopoc_version": __version__,
+                  "dt": self._dt, "nx": self.nx, "nu": self.nu, "n_traj": self.n_traj,
+                  "state_names": self._state_names, "input_names": self._input_names,
+                  "state_units": self._state_units, "input_units": self._input_units,
+                  "angles": self._angles, "meta": self._meta}
+        try:
+            with open(npz, "wb") as fh:
+                np.savez_compressed(fh, x=np.concatenate(self._x), u=np.concatenate(self._u),
+                                    lengths=self.lengths.astype(np.int64))
+            js.write_text(json.dumps(header, indent=1))
+        except OSError as exc:
+            raise KoopocError(f"path: could not write {npz} and {js} ({exc})") from None
+        return npz, js
+
+    @classmethod
+    def load(cls, path) -> "Trajectories":
+        """Read what `save` wrote (never unpickling); errors name the offending file."""
+        npz, js = cls._paths(path)
+        try:
+            h = json.loads(js.read_text())
+        except (OSError, ValueError) as exc:
+            raise KoopocError(f"{js}: could not read the trajectory header ({exc})") from None
+        if not isinstance(h, dict) or h.get("format") != FORMAT or h.get("format_version") != FORMAT_VERSION:
+            got = (h.get("format"), h.get("format_version")) if isinstance(h, dict) else type(h).__name__
+            raise KoopocError(f"{js}: expected format {FORMAT!r} version {FORMAT_VERSION}, got {got}")
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                x, u, lengths = z["x"], z["u"], z["lengths"]
+        except Exception as exc:  # missing file, bad zip, missing key, object arrays (pickle)...
+            raise KoopocError(f"{npz}: could not read the trajectory arrays ({type(exc).__name__}: {exc})") \
+                from None
+        try:
+            nx, nu = int(h["nx"]), int(h["nu"])
+            if (lengths.ndim != 1 or not np.issubdtype(lengths.dtype, np.integer) or np.any(lengths < 0)
+                    or x.shape != (int(np.sum(lengths + 1)), nx) or u.shape != (int(np.sum(lengths)), nu)):
+                raise KoopocError(f"expected lengths (n_traj,) >= 0, x (sum(T_i+1), {nx}), u (sum(T_i), {nu}); "
+                                  f"got lengths {lengths.shape}, x {x.shape}, u {u.shape}")
+            return cls(np.split(x, np.cumsum(lengths + 1)[:-1]), np.split(u, np.cumsum(lengths)[:-1]), h["dt"],
+                       state_names=h["state_names"], input_names=h["input_names"], state_units=h["state_units"],
+                       input_units=h["input_units"], angles=h["angles"], meta=h["meta"])
+        except (KoopocError, KeyError, TypeError, ValueError) as exc:
+            raise KoopocError(f"{npz}: invalid trajectory data ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def from_csv(cls, path, *, trajectory="trajectory", time="t", states, inputs, dt=None,
+                 angles=(), meta=None) -> "Trajectories":
+        """Read long-format CSV: one row per sample with a trajectory id, a time, states, inputs.
+
+        Rows are in time order within each trajectory; each trajectory's last row has no input
+        (empty; ignored if present). dt is inferred from the time column and must be uniform
+        (within 1e-9 relative) across all trajectories; the inferred value is rounded to 12
+        significant digits. A given ``dt`` is checked instead. Rows in messages count data rows
+        from 0 (the header not counted). ``meta`` defaults to the file name and trajectory ids.
+        """
+        import pandas as pd
+
+        states, inputs = ([c] if isinstance(c, str) else list(c) for c in (states, inputs))
+        try:
+            exact = {"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}
+            df = pd.read_csv(path, **exact)  # pandas >= 3 reads floats exactly by default
+        except Exception as exc:
+            raise KoopocError(f"{path}: could not read CSV ({type(exc).__name__}: {exc})") from None
+        for col in [trajectory, time, *states, *inputs]:
+            if col not in df.columns:
+                raise KoopocError(f"{path}: expected column {col!r}, got columns {list(df.columns)}")
+        ids = df[trajectory].isna().to_numpy()
+        if len(df) == 0 or ids.any():
+            raise KoopocError(f"{path}: column {trajectory!r}: expected at least one row, each with an id, got "
+                              + (f"no id on row {np.argmax(ids)}" if len(df) else "no rows (empty data)"))
+        num = {c: pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float) for c in [time, *states, *inputs]}
+        groups = df.groupby(trajectory, sort=False).indices
+        if dt is not None:
+            check_positive(dt, "dt")
+        xs, us, ref = [], [], (None if dt is None else (float(dt), "the given dt"))
+        for key, rows in groups.items():
+            for col, r in [(c, rows) for c in (time, *states)] + [(c, rows[:-1]) for c in inputs]:
+                nan = r[np.isnan(num[col][r])]
+                if nan.size:
+                    why = " (only the last row of a trajectory may have no input)" if col in inputs else ""
+                    raw = df[col].iloc[nan[0]]
+                    raise KoopocError(f"{path}: column {col!r}, row {nan[0]}: expected a number{why}, "
+                                      f"got {'NaN (empty)' if pd.isna(raw) else repr(raw)}")
+            d = np.diff(num[time][rows])
+            if d.size and ref is None:
+                ref = (d[0], f"the first step of trajectory {key!r}")
+            bad = np.flatnonzero(~(np.abs(d - ref[0]) <= 1e-9 * abs(ref[0])) | (d <= 0)) if d.size else []
+            if len(bad):
+                raise KoopocError(f"{path}: column {time!r}, row {rows[bad[0] + 1]} (trajectory {key!r}): "
+                                  f"expected uniform time steps of {ref[0]} as in {ref[1]}, "
+                                  f"got a step of {d[bad[0]]}")
+            xs.append(np.column_stack([num[c][rows] for c in states]))
+            us.append(np.column_stack([num[c][rows[:-1]] for c in inputs] or [np.zeros((len(rows) - 1, 0))]))
+        if ref is None:
+            raise KoopocError(f"{path}: column {time!r}: cannot infer dt, every trajectory has one row; pass dt")
+        if dt is None:
+            dt = float(f"{ref[0]:.12g}")
+        if meta is None:
+            meta = {"source": str(path), "trajectory_ids": [getattr(k, "item", lambda: k)() for k in groups]}
+        return cls(xs, us, dt, state_names=states, input_names=inputs, angles=angles, meta=meta)
+
+    def to_csv(self, path, trajectory="trajectory", time="t") -> None:
+        """Write the long format `from_csv` reads: ids 0..n_traj-1, times k*dt, empty last inputs."""
+        import pandas as pd
+
+        cols = [trajectory, time, *self._state_names, *self._input_names]
+        if len(set(cols)) != len(cols):
+            raise KoopocError(f"trajectory, time: expected names distinct from the channel names, got {cols}")
+        X = np.concatenate(self._x)
+        U = np.concatenate([np.vstack([ui, np.full((1, self.nu), np.nan)]) for ui in self._u])
+        data = {trajectory: np.repeat(np.arange(self.n_traj), self.lengths + 1),
+                time: np.concatenate([np.arange(T + 1) * self._dt for T in self.lengths]),
+                **{n: X[:, j] for j, n in enumerate(self._state_names)},
+                **{n: U[:, j] for j, n in enumerate(self._input_names)}}
+        try:
+            pd.DataFrame(data, columns=cols).to_csv(path, index=False)
+        except OSError as exc:
+            raise KoopocError(f"path: could not write {path} ({exc})") from None
+
+    def __repr__(self) -> str:
+        lo, hi = self.lengths.min(), self.lengths.max()
+        return (f"Trajectories(n_traj={self.n_traj}, T={lo if lo == hi else f'{lo}..{hi}'}, nx={self.nx}, "
+                f"nu={self.nu}, dt={self._dt}, states={self._state_names}, inputs={self._input_names})")

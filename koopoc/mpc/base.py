@@ -1,0 +1,82 @@
+"""What every controller shares: the call protocol, solve statistics, weights, wrapped errors.
+
+The protocol, followed by every koopoc controller and expected by :func:`koopoc.simulate`::
+
+    u = controller(x, reference, u_reference=None)   # reference: (horizon + 1, nx) rows r_0..r_N
+    controller.reset()                               # forget warm starts before a new run
+    controller.stats                                 # SolveStats of the last call
+    controller.horizon                               # N: how many reference rows ahead it reads
+
+Row r_0 of the reference belongs to the current time (the time of x); ``u_reference`` rows
+(horizon, nu) are the inputs known to produce the reference, when there are any.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError, as_array
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """One controller call: wall time in seconds, solver iterations, solver status, and whether the
+    solution was used (``success``) or a fallback was applied instead."""
+
+    time: float
+    iterations: int
+    status: str
+    success: bool
+
+
+def weight_matrix(W, n: int, field: str) -> np.ndarray:
+    """A symmetric positive semidefinite n x n weight from a scalar, a diagonal (n,) or a matrix."""
+    W = as_array(W, field)
+    if W.ndim == 0:
+        W = W * np.eye(n)
+    elif W.ndim == 1:
+        if W.shape != (n,):
+            raise KoopocError(f"{field}: expected a scalar, a diagonal of length {n} or a {n}x{n} matrix, got shape {W.shape}")
+        W = np.diag(W)
+    if W.shape != (n, n):
+        raise KoopocError(f"{field}: expected a {n}x{n} matrix, got shape {W.shape}")
+    if not np.allclose(W, W.T, atol=1e-12):
+        raise KoopocError(f"{field}: expected a symmetric matrix")
+    if n and np.linalg.eigvalsh(W).min() < -1e-10:
+        raise KoopocError(f"{field}: expected a positive semidefinite matrix, smallest eigenvalue "
+                          f"{np.linalg.eigvalsh(W).min():.3g}")
+    return W
+
+
+def wrap_angle(e):
+    """Map an angle difference into (-pi, pi]; works on numpy arrays and CasADi expressions."""
+    if isinstance(e, (ca.SX, ca.MX, ca.DM)):
+        return ca.atan2(ca.sin(e), ca.cos(e))
+    return np.arctan2(np.sin(e), np.cos(e))
+
+
+def tracking_error(x, r, angles=()):
+    """x - r with the angle components wrapped; numpy or CasADi, column or row layout alike."""
+    e = x - r
+    if not angles:
+        return e
+    if isinstance(e, (ca.SX, ca.MX, ca.DM)):
+        rows = [wrap_angle(e[i, :]) if i in angles else e[i, :] for i in range(e.shape[0])]
+        return ca.vertcat(*rows)
+    e = np.array(e, dtype=float)
+    e[..., list(angles)] = wrap_angle(e[..., list(angles)])
+    return e
+
+
+def check_reference(reference, horizon: int, nx: int, field: str = "reference") -> np.ndarray:
+    """A (horizon + 1, nx) reference window; shorter windows are padded with their last row."""
+    ref = as_array(reference, field)
+    if ref.ndim == 1 and ref.shape == (nx,):
+        ref = ref[None, :]
+    if ref.ndim != 2 or ref.shape[1] != nx or ref.shape[0] == 0:
+        raise KoopocError(f"{field}: expected shape (rows, {nx}) with rows <= {horizon + 1}, got {ref.shape}")
+    if ref.shape[0] < horizon + 1:
+        ref = np.vstack([ref, np.repeat(ref[-1:], horizon + 1 - ref.shape[0], axis=0)])
+    return ref[: horizon + 1]
