@@ -21,8 +21,9 @@ from .simulate import simulate
 class DubinsDemo:
     """NMPC on the true Dubins model tracking ``n_references`` trajectories from the held-out
     (test) part of the default Bezier data set (70 trajectories of 1000 points, split 0.8/0.1/0.1
-    by trajectory with ``seed``). The input reference is the flat inputs. Passes when the tracking
-    MAE (mean over states and time) is at most ``mae_target``."""
+    by trajectory with ``seed``). The input reference is the flat inputs. Each run stops N steps
+    before the trajectory's end so that every prediction window is real data. Passes when the
+    tracking MAE (mean over states and time) is at most ``mae_target``."""
 
     n_references: int = 5
     horizon: int = 20
@@ -69,7 +70,9 @@ def run_dubins(config: DubinsDemo = DubinsDemo(), out="runs", progress: bool = F
     rows, figures = [], []
     for i in tqdm(range(n), disable=not progress, desc="Dubins NMPC"):
         x_ref, u_ref = test[i]
-        res = simulate(plant, nmpc, x_ref[0], x_ref, u_reference=u_ref, progress=progress)
+        # the last N samples serve as the final window's preview, not as a padded still pose
+        res = simulate(plant, nmpc, x_ref[0], x_ref, steps=len(u_ref) - config.horizon,
+                       u_reference=u_ref, progress=progress)
         rows.append(Row(f"bezier {i}", "NMPC (true model)", res, res.metrics["mae"] <= config.mae_target))
         if i < 2:
             figures += save_figures({"NMPC": res}, folder / "figures", prefix=f"bezier{i}_", xy=(0, 1))

@@ -38,12 +38,15 @@ def plot_xy(results: dict[str, ClosedLoopResult], x_index: int = 0, y_index: int
 
 
 def plot_states(results: dict[str, ClosedLoopResult]):
-    """Every state over time against its reference (thesis fig. 4.3)."""
+    """Every state over time against its reference (thesis fig. 4.3). An angle's reference is
+    drawn on the branch (multiple of 2 pi) nearest the first run's state, the one its wrapped
+    error measures against."""
     first = _first(results)
     nx = first.x.shape[1]
+    shown = first.x - first.error
     fig, axes = plt.subplots(nx, 1, figsize=(7, 1.8 * nx), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
-        ax.plot(first.t, first.reference[:, i], "k--", lw=2, label="reference")
+        ax.plot(first.t, shown[:, i], "k--", lw=2, label="reference")
         for label, res in results.items():
             ax.plot(res.t, res.x[:, i], lw=1.1, label=label)
         ax.set_ylabel(first.state_names[i])

@@ -20,7 +20,7 @@ class Row:
     passed: bool | None = None
 
 
-COLUMNS = ("case", "controller", "MAE", "RMSE", "max |e|", "solve p50 [ms]", "solve p95 [ms]",
+COLUMNS = ("case", "controller", "MAE", "RMSE", "max abs error", "solve p50 [ms]", "solve p95 [ms]",
            "failed", "pass")
 
 

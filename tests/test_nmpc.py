@@ -50,7 +50,7 @@ def test_dubins_tracking_mae_below_1e3():
     data = kp.data.dubins_bezier(car, n_traj=2, n_points=301, seed=3)
     x_ref, u_ref = data[0]
     nmpc = kp.NMPC(car, 20, Q=[100, 100, 10, 10], R=[1e-2, 1e-2])
-    res = kp.simulate(car, nmpc, x_ref[0], x_ref, u_reference=u_ref)
+    res = kp.simulate(car, nmpc, x_ref[0], x_ref, steps=len(u_ref) - 20, u_reference=u_ref)
     assert res.metrics["failed_solves"] == 0
     assert res.metrics["mae"] <= 1e-3
 

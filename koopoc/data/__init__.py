@@ -1,2 +1,5 @@
 """Data: the Trajectories container and the generators that fill it from a plant."""
 from .trajectories import Trajectories
+from .excitation import random_excitation
+from .flatness import dubins_bezier
+from .ocp import cartpole_swingup_boundary, ocp_sample
