@@ -65,3 +65,30 @@ def check_positive(value, field: str, *, integer: bool = False) -> None:
     if not ok or not np.isfinite(value) or value <= 0:
         kind = "a positive integer" if integer else "a positive number"
         raise KoopocError(f"{field}: expected {kind}, got {value!r}")
+
+
+def as_names(given, n: int, prefix: str | None, field: str) -> tuple[str, ...]:
+    """``n`` names (distinct unless ``prefix`` is None, as for units); None gives defaults."""
+    if given is None:
+        return tuple(f"{prefix}{i}" for i in range(n)) if prefix is not None else ("",) * n
+    if isinstance(given, str):
+        raise KoopocError(f"{field}: expected a sequence of {n} strings, got the string {given!r}")
+    given = tuple(str(g) for g in given)
+    if len(given) != n:
+        raise KoopocError(f"{field}: expected {n} names, got {len(given)}: {given}")
+    if prefix is not None and len(set(given)) != n:
+        raise KoopocError(f"{field}: expected distinct names, got {given}")
+    return given
+
+
+def as_angle_indices(angles, state_names: tuple[str, ...], field: str = "angles") -> tuple[int, ...]:
+    """Sorted unique indices of the angle states, given by index or by name."""
+    nx, out = len(state_names), set()
+    for a in angles:
+        if isinstance(a, str) and a in state_names:
+            a = state_names.index(a)
+        if isinstance(a, (bool, np.bool_)) or not isinstance(a, (int, np.integer)) or not 0 <= a < nx:
+            raise KoopocError(f"{field}: expected state indices in [0, {nx}) or names in {state_names}, "
+                              f"got {a!r}")
+        out.add(int(a))
+    return tuple(sorted(out))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .errors import KoopocError, as_array, as_bounds, check_choice, check_positive
+from .errors import KoopocError, as_angle_indices, as_array, as_bounds, as_names, check_choice, check_positive
 
 INTEGRATORS = ("rk4", "cvodes")
 
@@ -24,15 +24,6 @@ def _symbols_like(f: ca.Function):
     except RuntimeError:
         x, u = ca.MX.sym("x", nx), ca.MX.sym("u", nu)
         return x, u, f(x, u)
-
-
-def _names(given, n: int, prefix: str, field: str) -> tuple[str, ...]:
-    if given is None:
-        return tuple(f"{prefix}{i}" for i in range(n))
-    given = tuple(str(g) for g in given)
-    if len(given) != n:
-        raise KoopocError(f"{field}: expected {n} names, got {len(given)}: {given}")
-    return given
 
 
 def _check_symbols(x, u, xdot) -> None:
@@ -120,31 +111,19 @@ class Plant:
         self.nx, self.nu, self.dt = nx, nu, float(dt)
         self.name = name
         self.integrator, self.substeps = integrator, int(substeps)
-        self.state_names = _names(state_names, nx, "x", "state_names")
-        self.input_names = _names(input_names, nu, "u", "input_names")
-        self.state_units = _names(state_units or [""] * nx, nx, "", "state_units")
-        self.input_units = _names(input_units or [""] * nu, nu, "", "input_units")
+        self.state_names = as_names(state_names, nx, "x", "state_names")
+        self.input_names = as_names(input_names, nu, "u", "input_names")
+        self.state_units = as_names(state_units, nx, None, "state_units")
+        self.input_units = as_names(input_units, nu, None, "input_units")
         self.u_min, self.u_max = as_bounds(u_min, u_max, nu, "input")
         self.x_min, self.x_max = as_bounds(x_min, x_max, nx, "state")
-        self.angles = self._angle_indices(angles)
+        self.angles = as_angle_indices(angles, self.state_names)
         self.f = ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
         self.F = self._discretise(x, u, xdot)
         self._jac = ca.Function("jacobian_f", [x, u], [ca.jacobian(xdot, x), ca.jacobian(xdot, u)])
         xn = self.F(x, u)
         self._jac_d = ca.Function("jacobian_F", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)])
         self._rollouts: dict[tuple[int, int], ca.Function] = {}
-
-    def _angle_indices(self, angles) -> tuple[int, ...]:
-        out = []
-        for a in angles:
-            if isinstance(a, str):
-                if a not in self.state_names:
-                    raise KoopocError(f"angles: {a!r} is not a state name; states are {self.state_names}")
-                a = self.state_names.index(a)
-            if not 0 <= int(a) < self.nx:
-                raise KoopocError(f"angles: expected state indices in [0, {self.nx}), got {a}")
-            out.append(int(a))
-        return tuple(sorted(set(out)))
 
     def _discretise(self, x, u, xdot) -> ca.Function:
         if self.integrator == "cvodes":

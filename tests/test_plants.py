@@ -342,7 +342,7 @@ BAD_CONSTRUCTION = [
     ("state_names", _oscillator_with(state_names=["p"]), r"^state_names: expected 2 names, got 1"),
     ("input_names", _oscillator_with(input_names=["a", "b"]), r"^input_names: expected 1 names, got 2"),
     ("state_units", _oscillator_with(state_units=["m"]), r"^state_units: "),
-    ("angle_name", _oscillator_with(state_names=["p", "q"], angles=["theta"]), r"^angles: 'theta' is not a state"),
+    ("angle_name", _oscillator_with(state_names=["p", "q"], angles=["theta"]), r"^angles: expected state indices .* got 'theta'"),
     ("angle_index", _oscillator_with(angles=[2]), r"^angles: .*\[0, 2\)"),
     ("negative_angle_index", _oscillator_with(angles=[-1]), r"^angles: "),
     ("with_dt", lambda: VanDerPol().with_dt(-1.0), r"^dt: "),

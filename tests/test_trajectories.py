@@ -89,7 +89,7 @@ def test_from_plant():
     (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"state_units": ["m"]}, "state_units: expected 2 names"),
     (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"input_units": []}, "input_units: expected 1 names, got 0"),
     (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"angles": [2]}, r"angles: expected state indices in \[0, 2\)"),
-    (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"angles": ["z"]}, "angles: .*got \\('z',\\)"),
+    (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"angles": ["z"]}, "angles: .*got 'z'"),
     (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"meta": {"f": object()}}, "meta: expected a JSON-serialisable"),
     (np.zeros((1, 3, 2)), np.zeros((1, 2, 1)), {"meta": [1]}, "meta: expected a JSON-serialisable dict, got list"),
     ([], [], {}, "x: expected at least one trajectory, got none"),

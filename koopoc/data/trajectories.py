@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
+from ..errors import KoopocError, as_angle_indices, as_array, as_names, check_positive
 
 FORMAT, FORMAT_VERSION = "koopoc.Trajectories", 1
 
@@ -21,20 +21,6 @@ class _IndexError(KoopocError, IndexError):  # also an IndexError, so that itera
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
-
-
-def _names(given, n: int, prefix: str | None, field: str) -> tuple[str, ...]:
-    """``n`` names (distinct unless ``prefix`` is None, as for units); None gives defaults."""
-    if given is None:
-        return tuple(f"{prefix}{i}" for i in range(n)) if prefix is not None else ("",) * n
-    if isinstance(given, str):
-        raise KoopocError(f"{field}: expected a sequence of {n} strings, got the string {given!r}")
-    given = tuple(str(g) for g in given)
-    if len(given) != n:
-        raise KoopocError(f"{field}: expected {n} names, got {len(given)}: {given}")
-    if prefix is not None and len(set(given)) != n:
-        raise KoopocError(f"{field}: expected distinct names, got {given}")
-    return given
 
 
 def _as_meta(meta) -> dict:
@@ -144,10 +130,10 @@ class Trajectories:
         nx, nu = xs[0].shape[1], us[0].shape[1]
         if nx == 0:
             raise KoopocError("x: expected at least one state column (nx >= 1), got nx=0")
-        self._state_names = _names(state_names, nx, "x", "state_names")
-        self._input_names = _names(input_names, nu, "u", "input_names")
-        self._state_units = _names(state_units, nx, None, "state_units")
-        self._input_units = _names(input_units, nu, None, "input_units")
+        self._state_names = as_names(state_names, nx, "x", "state_names")
+        self._input_names = as_names(input_names, nu, "u", "input_names")
+        self._state_units = as_names(state_units, nx, None, "state_units")
+        self._input_units = as_names(input_units, nu, None, "input_units")
         for i, (xi, ui) in enumerate(zip(xs, us)):
             if len(xi) == 0:
                 raise KoopocError(f"x[{i}]: expected at least one sample (the initial state), got 0 (empty data)")
@@ -165,11 +151,7 @@ class Trajectories:
                                       f"at time index {k}, column {c} ({names[c]!r})")
         self._x, self._u = [_frozen(xi) for xi in xs], [_frozen(ui) for ui in us]
         self._dt, self._meta = float(dt), _as_meta(meta)
-        idx = {self._state_names.index(a) if a in self._state_names else a for a in angles}
-        if not all(isinstance(a, (int, np.integer)) and 0 <= a < nx for a in idx):
-            raise KoopocError(f"angles: expected state indices in [0, {nx}) or names in {self._state_names}, "
-                              f"got {tuple(angles)}")
-        self._angles = tuple(sorted(int(a) for a in idx))
+        self._angles = as_angle_indices(angles, self._state_names)
 
     def _like(self, xs, us, meta=None) -> "Trajectories":
         """New data with this one's dt, names, units, angles (and meta unless given)."""
