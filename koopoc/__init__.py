@@ -2,9 +2,10 @@
 from . import data, plants
 from .data import Trajectories
 from .errors import KoopocError
+from .koopman import LiftedModel, load
 from .mpc import NMPC
 from .plant import Plant
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
-__all__ = ["ClosedLoopResult", "KoopocError", "NMPC", "Plant", "Trajectories", "data", "plants", "simulate"]
+__all__ = ["ClosedLoopResult", "KoopocError", "LiftedModel", "NMPC", "Plant", "Trajectories", "data", "load", "plants", "simulate"]

@@ -1,0 +1,186 @@
+"""The lifted linear model every Koopman learner produces, and the folder it is saved in.
+
+    y = lift(x),   y+ = A y + B u,   x = decode(y)   (x = C y when the decoder is linear)
+
+``lift`` and ``decode`` are CasADi Functions that include the state scaling, so a model serves
+MPC (and is saved and loaded) without torch: learners (EDMD, DeepKoopman) build a
+:class:`LiftedModel`; :func:`load` gives one back from its folder.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError, as_array, as_angle_indices, as_names, check_positive
+
+FORMAT, FORMAT_VERSION = "koopoc.LiftedModel", 1
+MODEL_FILE, MATRICES_FILE = "model.json", "matrices.npz"
+LIFT_FILE, DECODE_FILE = "lift.casadi", "decode.casadi"
+
+
+class LiftedModel:
+    """A linear model in a lifted space, with CasADi lift and decode Functions.
+
+    Parameters
+    ----------
+    lift : casadi.Function
+        x (nx) -> y (k), physical units in.
+    decode : casadi.Function
+        y (k) -> x (nx), physical units out.
+    A, B : array_like (k, k), (k, nu)
+    C : array_like (nx, k), optional
+        A linear read-out x = C y when one exists (exact for state-inclusive lifts); ``None``
+        when only the nonlinear decoder reads the state out.
+    dt : float
+        The sampling time the model was identified at.
+    state_names, input_names : sequence of str, optional
+    angles : sequence of int, optional
+    kind : str
+        Which learner made it ("edmd", "deep_koopman", ...).
+    info : dict, optional
+        JSON-serialisable facts about the model (settings, training metrics).
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, koopoc as kp
+    >>> x = ca.SX.sym("x", 1)
+    >>> lift = ca.Function("lift", [x], [x]); decode = ca.Function("decode", [x], [x])
+    >>> m = kp.LiftedModel(lift, decode, A=[[0.9]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> m.predict([1.0], [[0.0], [1.0]]).ravel().round(3)
+    array([1.  , 0.9 , 0.91])
+    """
+
+    def __init__(self, lift: ca.Function, decode: ca.Function, A, B, C=None, *, dt: float,
+                 state_names=None, input_names=None, angles=(), kind: str = "lifted", info=None):
+        if not isinstance(lift, ca.Function) or not isinstance(decode, ca.Function):
+            raise KoopocError("lift, decode: expected CasADi Functions x -> y and y -> x")
+        nx, k = lift.size1_in(0), lift.size1_out(0)
+        A = as_array(A, "A", (k, k))
+        B = as_array(np.reshape(B, (k, -1)) if np.size(B) == 0 else B, "B", (k, None))
+        if decode.size1_in(0) != k or decode.size1_out(0) != nx:
+            raise KoopocError(f"decode: expected a Function y ({k}) -> x ({nx}), got "
+                              f"{decode.size1_in(0)} -> {decode.size1_out(0)}")
+        if C is not None:
+            C = as_array(C, "C", (nx, k))
+        check_positive(dt, "dt")
+        self.lift_function, self.decode_function = lift, decode
+        self.A, self.B, self.C = A, B, C
+        self.nx, self.nu, self.k, self.dt = nx, B.shape[1], k, float(dt)
+        self.state_names = as_names(state_names, nx, "x", "state_names")
+        self.input_names = as_names(input_names, self.nu, "u", "input_names")
+        self.angles = as_angle_indices(angles, self.state_names)
+        self.kind = kind
+        self.info = dict(info or {})
+        self._lift_map: dict[int, ca.Function] = {}
+
+    # -- evaluation -------------------------------------------------------------------------
+    def _mapped(self, fn: ca.Function, X: np.ndarray) -> np.ndarray:
+        return np.asarray(fn.map(X.shape[0])(X.T)).T
+
+    def lift(self, x) -> np.ndarray:
+        """y = lift(x) for x (nx,) or a batch (n, nx)."""
+        x = np.asarray(x, dtype=float)
+        X = as_array(x.reshape(-1, self.nx) if x.ndim == 1 else x, "x", (None, self.nx))
+        Y = self._mapped(self.lift_function, X)
+        return Y[0] if x.ndim == 1 else Y
+
+    def decode(self, y) -> np.ndarray:
+        """x = decode(y) for y (k,) or a batch (n, k)."""
+        y = np.asarray(y, dtype=float)
+        Y = as_array(y.reshape(-1, self.k) if y.ndim == 1 else y, "y", (None, self.k))
+        X = self._mapped(self.decode_function, Y)
+        return X[0] if y.ndim == 1 else X
+
+    def predict(self, x0, U) -> np.ndarray:
+        """Open-loop prediction: lift x0, roll y+ = A y + B u, decode. Returns (len(U) + 1, nx)
+        with row 0 equal to x0; batched x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx)."""
+        x0 = np.asarray(x0, dtype=float)
+        batched = x0.ndim == 2
+        x0 = as_array(x0, "x0", (None, self.nx) if batched else (self.nx,))
+        U = as_array(U, "U", (x0.shape[0], None, self.nu) if batched else (None, self.nu))
+        X0, UU = (x0, U) if batched else (x0[None], U[None])
+        Y = self.lift(X0)
+        out = [X0]
+        for t in range(UU.shape[1]):
+            Y = Y @ self.A.T + UU[:, t] @ self.B.T
+            out.append(self.decode(Y))
+        X = np.stack(out, axis=1)
+        return X if batched else X[0]
+
+    def to_casadi(self) -> dict:
+        """The model as CasADi objects: ``lift`` and ``decode`` Functions and A, B, C as DM."""
+        return {"lift": self.lift_function, "decode": self.decode_function, "A": ca.DM(self.A),
+                "B": ca.DM(self.B), "C": None if self.C is None else ca.DM(self.C)}
+
+    # -- persistence ------------------------------------------------------------------------
+    def save(self, folder) -> Path:
+        """Write the model folder: model.json, matrices.npz, lift.casadi, decode.casadi."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        arrays = {"A": self.A, "B": self.B}
+        if self.C is not None:
+            arrays["C"] = self.C
+        np.savez(folder / MATRICES_FILE, **arrays)
+        self.lift_function.save(str(folder / LIFT_FILE))
+        self.decode_function.save(str(folder / DECODE_FILE))
+        from .. import __version__
+
+        header = {"format": FORMAT, "format_version": FORMAT_VERSION, "koopoc_version": __version__,
+                  "kind": self.kind, "dt": self.dt, "nx": self.nx, "nu": self.nu, "k": self.k,
+                  "state_names": list(self.state_names), "input_names": list(self.input_names),
+                  "angles": list(self.angles), "info": self.info}
+        try:
+            text = json.dumps(header, indent=2)
+        except TypeError as exc:
+            raise KoopocError(f"info: expected JSON-serialisable values ({exc})") from None
+        (folder / MODEL_FILE).write_text(text)
+        return folder
+
+    def __repr__(self) -> str:
+        return (f"LiftedModel(kind={self.kind!r}, nx={self.nx}, nu={self.nu}, k={self.k}, dt={self.dt}, "
+                f"linear_readout={self.C is not None})")
+
+
+def load(folder) -> LiftedModel:
+    """Load a saved model folder as a :class:`LiftedModel` (numpy and CasADi only, no torch).
+
+    A missing, truncated or incompatible folder raises KoopocError naming the file.
+    """
+    folder = Path(folder)
+    path = folder / MODEL_FILE
+    try:
+        header = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise KoopocError(f"{path}: no model here (expected a koopoc model folder)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise KoopocError(f"{path}: corrupt model header ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise KoopocError(f"{path}: not a koopoc model (format {header.get('format') if isinstance(header, dict) else None!r})")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise KoopocError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+    try:
+        with np.load(folder / MATRICES_FILE, allow_pickle=False) as z:
+            mats = {key: np.array(z[key]) for key in z.files}
+        A, B = mats["A"], mats["B"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise KoopocError(f"{folder / MATRICES_FILE}: missing or corrupt ({exc})") from None
+    fns = []
+    for name in (LIFT_FILE, DECODE_FILE):
+        try:
+            fns.append(ca.Function.load(str(folder / name)))
+        except RuntimeError as exc:
+            raise KoopocError(f"{folder / name}: missing or corrupt CasADi Function ({str(exc).splitlines()[0]})") from None
+    try:
+        model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"],
+                            state_names=header["state_names"], input_names=header["input_names"],
+                            angles=header["angles"], kind=header["kind"], info=header.get("info"))
+    except KeyError as exc:
+        raise KoopocError(f"{path}: missing field {exc}") from None
+    if (model.nx, model.nu, model.k) != (header.get("nx"), header.get("nu"), header.get("k")):
+        raise KoopocError(f"{folder}: the files disagree on the sizes (header nx, nu, k = "
+                          f"{header.get('nx')}, {header.get('nu')}, {header.get('k')}; files "
+                          f"{model.nx}, {model.nu}, {model.k})")
+    return model
