@@ -38,6 +38,10 @@ class LiftedModel:
         The sampling time the model was identified at.
     state_names, input_names : sequence of str, optional
     angles : sequence of int, optional
+    x_mean, x_std : array_like (nx,), optional
+        The state standardisation of the training data, (x - x_mean) / x_std, in which losses
+        are reported (default 0 and 1). The lift and decode Functions already include whatever
+        scaling the learner uses; these are for evaluation.
     kind : str
         Which learner made it ("edmd", "deep_koopman", ...).
     info : dict, optional
@@ -54,7 +58,8 @@ class LiftedModel:
     """
 
     def __init__(self, lift: ca.Function, decode: ca.Function, A, B, C=None, *, dt: float,
-                 state_names=None, input_names=None, angles=(), kind: str = "lifted", info=None):
+                 state_names=None, input_names=None, angles=(), x_mean=None, x_std=None,
+                 kind: str = "lifted", info=None):
         if not isinstance(lift, ca.Function) or not isinstance(decode, ca.Function):
             raise KoopocError("lift, decode: expected CasADi Functions x -> y and y -> x")
         nx, k = lift.size1_in(0), lift.size1_out(0)
@@ -72,6 +77,10 @@ class LiftedModel:
         self.state_names = as_names(state_names, nx, "x", "state_names")
         self.input_names = as_names(input_names, self.nu, "u", "input_names")
         self.angles = as_angle_indices(angles, self.state_names)
+        self.x_mean = np.zeros(nx) if x_mean is None else as_array(x_mean, "x_mean", (nx,))
+        self.x_std = np.ones(nx) if x_std is None else as_array(x_std, "x_std", (nx,))
+        if np.any(self.x_std <= 0):
+            raise KoopocError(f"x_std: expected positive values, got {self.x_std}")
         self.kind = kind
         self.info = dict(info or {})
         self._lift_map: dict[int, ca.Function] = {}
@@ -120,7 +129,7 @@ class LiftedModel:
         """Write the model folder: model.json, matrices.npz, lift.casadi, decode.casadi."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        arrays = {"A": self.A, "B": self.B}
+        arrays = {"A": self.A, "B": self.B, "x_mean": self.x_mean, "x_std": self.x_std}
         if self.C is not None:
             arrays["C"] = self.C
         np.savez(folder / MATRICES_FILE, **arrays)
@@ -176,7 +185,8 @@ def load(folder) -> LiftedModel:
     try:
         model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"],
                             state_names=header["state_names"], input_names=header["input_names"],
-                            angles=header["angles"], kind=header["kind"], info=header.get("info"))
+                            angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
+                            kind=header["kind"], info=header.get("info"))
     except KeyError as exc:
         raise KoopocError(f"{path}: missing field {exc}") from None
     if (model.nx, model.nu, model.k) != (header.get("nx"), header.get("nu"), header.get("k")):
