@@ -9,6 +9,7 @@ MPC (and is saved and loaded) without torch: learners (EDMD, DeepKoopman) build 
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import casadi as ca
@@ -174,7 +175,7 @@ def load(folder) -> LiftedModel:
         with np.load(folder / MATRICES_FILE, allow_pickle=False) as z:
             mats = {key: np.array(z[key]) for key in z.files}
         A, B = mats["A"], mats["B"]
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise KoopocError(f"{folder / MATRICES_FILE}: missing or corrupt ({exc})") from None
     fns = []
     for name in (LIFT_FILE, DECODE_FILE):
