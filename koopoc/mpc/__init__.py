@@ -1,5 +1,6 @@
 """Controllers: NMPC on the true plant; every controller follows the protocol in :mod:`koopoc.mpc.base`."""
 from .base import SolveStats
+from .koopman import KoopmanMPC
 from .nmpc import NMPC
 
-__all__ = ["NMPC", "SolveStats"]
+__all__ = ["KoopmanMPC", "NMPC", "SolveStats"]

@@ -1,0 +1,252 @@
+"""Koopman MPC: a convex QP on a lifted linear model (thesis algorithm 4), compiled to one call.
+
+The problem is written once with ``casadi.Opti('conic')`` in the form of thesis eq. 2.7, with the
+lifted states eliminated (y_{k+1} = A y_k + B u_k are expressions, not variables: the QP is
+condensed). Its Hessian and constraint matrix do not depend on the parameters, so they are
+evaluated once; each step then lifts x, forms the gradient and bounds and solves the QP inside a
+single compiled CasADi Function.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
+from .base import SolveStats, check_reference, weight_matrix
+
+log = logging.getLogger(__name__)
+
+SOLVERS = {
+    "daqp": {},
+    "qpoases": {"printLevel": "none"},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000,
+                      "polish": True}},
+}
+COSTS = ("state", "lifted")
+STATE_CONSTRAINTS = ("soft", "hard")
+
+
+def _as_lifted(model):
+    """Accept a LiftedModel or a learner that exports one (``to_lifted()``)."""
+    if hasattr(model, "to_lifted"):
+        model = model.to_lifted()
+    for attr in ("lift_function", "A", "B", "nx", "nu", "k"):
+        if not hasattr(model, attr):
+            raise KoopocError(f"model: expected a koopoc LiftedModel (lift, A, B, C), got {type(model).__name__}")
+    return model
+
+
+class KoopmanMPC:
+    """Tracking MPC on a lifted linear model: one convex QP per step.
+
+    Solves, at each call, with y_0 = lift(x) and y_{k+1} = A y_k + B u_k, ::
+
+        min  sum_{k=1..N} ||C y_k - r_k||^2_Q  (Q_terminal at k = N)            cost="state"
+             or ||y_k - lift(r_k)||^2_Q_lifted                                  cost="lifted"
+           + sum_{k=0..N-1} ||u_k - u_ref,k||^2_R + ||u_k - u_{k-1}||^2_R_delta + slack penalty
+        s.t. u_min <= u_k <= u_max,  |u_k - u_{k-1}| <= du_max,
+             x_min <= C y_k <= x_max  (soft by default: violations cost slack_weight (s^2 + s))
+
+    Q and R weigh physical states and inputs, as in :class:`koopoc.NMPC`, so both are compared on
+    one cost. Angle references are moved to the branch (multiple of 2 pi) nearest the current
+    state, so angle errors are wrapped. Bounds left out mean unbounded.
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+    horizon : int
+    Q, R : array_like
+        Scalar, diagonal or matrix weights on states (nx) and inputs (nu).
+    u_min, u_max, du_max, x_min, x_max : array_like, optional
+    cost : {"state", "lifted"}
+        "state" (default) tracks r_k through x = C y (exact for state-inclusive lifts; needs C);
+        "lifted" is the thesis's form, tracking lift(r_k) with ``Q_lifted`` (default identity).
+    Q_terminal, R_delta, Q_lifted : array_like, optional
+    state_constraints : {"soft", "hard"}
+    slack_weight : float
+        Weight of the quadratic and linear slack penalties of soft state constraints.
+    solver : {"daqp", "qpoases", "osqp"}
+        The QP solver behind ``casadi.conic``.
+    solver_options : dict, optional
+        Options passed to the solver plugin (merged over koopoc's defaults).
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, koopoc as kp
+    >>> x = ca.SX.sym("x", 1)
+    >>> identity = ca.Function("lift", [x], [x])
+    >>> model = kp.LiftedModel(identity, identity, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> mpc = kp.KoopmanMPC(model, horizon=10, Q=1.0, R=1e-3, u_min=-1, u_max=1)
+    >>> float(mpc([0.0], np.ones((11, 1)))[0])
+    1.0
+    """
+
+    def __init__(self, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None,
+                 x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
+                 state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
+                 solver_options: dict | None = None):
+        model = _as_lifted(model)
+        check_positive(horizon, "horizon", integer=True)
+        check_choice(cost, "cost", COSTS)
+        check_choice(state_constraints, "state_constraints", STATE_CONSTRAINTS)
+        check_choice(solver, "solver", SOLVERS)
+        check_positive(slack_weight, "slack_weight")
+        nx, nu, N = model.nx, model.nu, int(horizon)
+        self.model, self.horizon, self.nx, self.nu, self.angles = model, N, nx, nu, model.angles
+        self.cost, self.solver = cost, solver
+        self.Q = weight_matrix(Q, nx, "Q")
+        self.R = weight_matrix(R, nu, "R")
+        self.Q_terminal = self.Q if Q_terminal is None else weight_matrix(Q_terminal, nx, "Q_terminal")
+        self.R_delta = None if R_delta is None else weight_matrix(R_delta, nu, "R_delta")
+        self.Q_lifted = np.eye(model.k) if Q_lifted is None else weight_matrix(Q_lifted, model.k, "Q_lifted")
+        self.u_min, self.u_max = as_bounds(u_min, u_max, nu, "input")
+        self.du_max = None if du_max is None else as_bounds(None, du_max, nu, "input rate")[1]
+        if self.du_max is not None and np.any(self.du_max < 0):
+            raise KoopocError(f"du_max: expected values >= 0, got {self.du_max}")
+        self.x_min, self.x_max = as_bounds(x_min, x_max, nx, "state")
+        self._constrained = np.flatnonzero(np.isfinite(self.x_min) | np.isfinite(self.x_max))
+        if model.C is None and (cost == "state" or self._constrained.size):
+            raise KoopocError("model: cost='state' and state constraints need a linear read-out C; "
+                              "this model has none (use cost='lifted', or a state-inclusive model)")
+        self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
+        self._build_opti()
+        self._solver_options = dict(SOLVERS[solver], **(solver_options or {}))
+        self._compile(self._solver_options)
+        self.reset()
+
+    # -- the problem, as it reads in the thesis -------------------------------------------------
+    def _build_opti(self) -> None:
+        m, N, nx, nu = self.model, self.horizon, self.nx, self.nu
+        A, B = ca.DM(m.A), ca.DM(m.B)
+        C = None if m.C is None else ca.DM(m.C)
+        opti = ca.Opti("conic")
+        U = opti.variable(nu, N)
+        y0, ref = opti.parameter(m.k), opti.parameter(nx, N + 1)
+        ref_lifted, u_ref, u_prev = opti.parameter(m.k, N + 1), opti.parameter(nu, N), opti.parameter(nu)
+        S = opti.variable(self._constrained.size, N) if self.state_constraints == "soft" else None
+        cost, y = 0, y0
+        for k in range(N):
+            y = A @ y + B @ U[:, k]
+            if self.cost == "state":
+                e = C @ y - ref[:, k + 1]
+                cost += ca.bilin(self.Q_terminal if k == N - 1 else self.Q, e, e)
+            else:
+                e = y - ref_lifted[:, k + 1]
+                cost += ca.bilin(self.Q_lifted, e, e)
+            du = U[:, k] - u_ref[:, k]
+            cost += ca.bilin(self.R, du, du)
+            rate = U[:, k] - (u_prev if k == 0 else U[:, k - 1])
+            if self.R_delta is not None:
+                cost += ca.bilin(self.R_delta, rate, rate)
+            if self.du_max is not None:
+                opti.subject_to(opti.bounded(-self.du_max, rate, self.du_max))
+            for j, i in enumerate(self._constrained):
+                xi = (C @ y)[i]
+                if S is None:
+                    opti.subject_to(opti.bounded(self.x_min[i], xi, self.x_max[i]))
+                    continue
+                if np.isfinite(self.x_max[i]):
+                    opti.subject_to(xi - S[j, k] <= self.x_max[i])
+                if np.isfinite(self.x_min[i]):
+                    opti.subject_to(xi + S[j, k] >= self.x_min[i])
+        if S is not None and S.numel():
+            opti.subject_to(ca.vec(S) >= 0)
+            cost += self.slack_weight * (ca.sumsqr(S) + ca.sum1(ca.vec(S)))
+        for i in range(nu):
+            if np.isfinite(self.u_min[i]) or np.isfinite(self.u_max[i]):
+                opti.subject_to(opti.bounded(self.u_min[i], U[i, :], self.u_max[i]))
+        opti.minimize(cost)
+        self._opti, self._U, self._S = opti, U, S
+        self._params = (y0, ref, ref_lifted, u_ref, u_prev)
+
+    # -- compiled once: fixed Hessian and constraint matrix, one Function per step ---------------
+    def _compile(self, solver_options: dict) -> None:
+        opti, z, p = self._opti, self._opti.x, self._opti.p
+        H = ca.hessian(opti.f, z)[0]
+        G = ca.jacobian(opti.g, z)
+        if ca.depends_on(H, p) or (opti.ng and ca.depends_on(G, p)):
+            raise KoopocError("internal: the Koopman MPC QP is not parametric in the gradient only")
+        evaluate = ca.Function("qp_matrices", list(self._params), [H, G])
+        H_num, G_num = (ca.sparsify(M) for M in evaluate(*[0] * len(self._params)))
+        zero = ca.DM.zeros(z.numel())
+        gradient = ca.substitute(ca.gradient(opti.f, z), z, zero)
+        offset = ca.substitute(opti.g, z, zero)
+        qp = ca.conic("koopman_qp", self.solver, {"h": H_num.sparsity(), "a": G_num.sparsity()},
+                      dict(error_on_fail=False, **solver_options))
+        nx, nu, N = self.nx, self.nu, self.horizon
+        x = ca.MX.sym("x", nx)
+        ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
+        z_guess = ca.MX.sym("z_guess", z.numel())
+        rows = [x[i] + ca.atan2(ca.sin(ref[i, :] - x[i]), ca.cos(ref[i, :] - x[i])) if i in self.angles
+                else ref[i, :] for i in range(nx)]
+        ref_near = ca.vertcat(*rows)
+        y0 = self.model.lift_function(x)
+        ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(self.model.k, N + 1)
+        g_fn = ca.Function("gradient", list(self._params), [gradient, offset])
+        g_val, off_val = g_fn(y0, ref_near, ref_lifted, u_ref, u_prev)
+        lbg, ubg = ca.evalf(opti.lbg), ca.evalf(opti.ubg)
+        sol = qp(h=H_num, g=g_val, a=G_num, lba=lbg - off_val, uba=ubg - off_val, x0=z_guess)
+        self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess], [sol["x"], sol["cost"]],
+                                 ["x", "ref", "u_ref", "u_prev", "z_guess"], ["z", "cost"])
+        self._n_z = z.numel()
+        self.qp_size = {"variables": z.numel(), "constraints": opti.ng}
+
+    # -- the controller protocol ---------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the warm start and the previous input."""
+        self._z = np.zeros(self._n_z)
+        self._plan = None
+        self._u_prev = np.zeros(self.nu)
+        self.stats = None
+
+    def _inputs(self, x, reference, u_reference):
+        x = as_array(x, "x", (self.nx,))
+        ref = check_reference(reference, self.horizon, self.nx)
+        u_ref = np.zeros((self.horizon, self.nu)) if u_reference is None else \
+            check_reference(u_reference, self.horizon - 1, self.nu, "u_reference")
+        return x, ref, u_ref
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        x, ref, u_ref = self._inputs(x, reference, u_reference)
+        start = time.perf_counter()
+        z, _ = self._step(x, ref.T, u_ref.T, self._u_prev, self._z)
+        elapsed = time.perf_counter() - start
+        st = self._step.stats()
+        z = np.asarray(z).reshape(-1)
+        ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
+        if ok:
+            self._plan = z[: self.nu * self.horizon].reshape(self.horizon, self.nu)
+            self._z = z
+            u = self._plan[0]
+        else:
+            log.info("Koopman MPC QP failed (%s); applying the shifted previous plan", st.get("return_status"))
+            u = self._fallback()
+        self._u_prev = u
+        self.stats = SolveStats(elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), ok)
+        return u.copy()
+
+    def _fallback(self) -> np.ndarray:
+        if self._plan is not None and self.horizon > 1:
+            self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
+            return self._plan[0]
+        return np.clip(np.zeros(self.nu), self.u_min, self.u_max)
+
+    def solve_with_opti(self, x, reference, u_reference=None) -> np.ndarray:
+        """The same QP solved through the plain ``Opti`` path (no compilation): the reference the
+        compiled step is tested against, and the baseline its speed is measured against."""
+        x, ref, u_ref = self._inputs(x, reference, u_reference)
+        ref_near = ref.copy()
+        for i in self.angles:
+            ref_near[:, i] = x[i] + np.arctan2(np.sin(ref[:, i] - x[i]), np.cos(ref[:, i] - x[i]))
+        y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p = self._params
+        opti = self._opti
+        opti.set_value(y0, self.model.lift(x))
+        opti.set_value(ref_p, ref_near.T)
+        opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
+        opti.set_value(u_ref_p, u_ref.T)
+        opti.set_value(u_prev_p, self._u_prev)
+        opti.solver(self.solver, dict(self._solver_options, error_on_fail=True))
+        return np.asarray(opti.solve().value(self._U)).reshape(self.nu, self.horizon)[:, 0]

@@ -1,0 +1,94 @@
+"""Koopman MPC: the compiled QP against the plain Opti path, constraints, failures, bad input."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopoc as kp
+
+
+def lifted_oscillator(include_c=True):
+    """A damped oscillator lifted by y = [x1, x2, x1^2] (the last feature evolves on its own)."""
+    x = ca.SX.sym("x", 2)
+    y = ca.SX.sym("y", 3)
+    lift = ca.Function("lift", [x], [ca.vertcat(x, x[0] ** 2)])
+    decode = ca.Function("decode", [y], [y[:2]])
+    A = np.array([[0.99, 0.1, 0.0], [-0.1, 0.98, 0.01], [0.0, 0.0, 0.95]])
+    B = np.array([[0.0], [0.1], [0.0]])
+    return kp.LiftedModel(lift, decode, A, B, C=np.hstack([np.eye(2), np.zeros((2, 1))]) if include_c else None,
+                          dt=0.1, angles=[0])
+
+
+REF = np.column_stack([np.sin(0.3 * np.arange(21)), np.zeros(21)])
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "qpoases"])
+@pytest.mark.parametrize("options", [
+    {},
+    {"u_min": -0.3, "u_max": 0.3, "R_delta": 0.1, "du_max": 0.2},
+    {"u_min": -1.0, "u_max": 1.0, "x_min": [-0.5, -0.2], "x_max": [0.5, 0.2]},
+    {"u_min": -1.0, "u_max": 1.0, "x_min": [-0.5, -0.2], "x_max": [0.5, 0.2], "state_constraints": "hard"},
+    {"cost": "lifted", "Q_lifted": np.diag([1.0, 1.0, 0.1])},
+])
+def test_compiled_step_matches_the_plain_opti_path(solver, options):
+    mpc = kp.KoopmanMPC(lifted_oscillator(), 20, Q=[10.0, 1.0], R=0.1, solver=solver, **options)
+    x0, u_ref = np.array([0.2, -0.1]), 0.05 * np.ones((20, 1))
+    expected = mpc.solve_with_opti(x0, REF, u_ref)
+    u = mpc(x0, REF, u_ref)
+    assert mpc.stats.success
+    np.testing.assert_allclose(u, expected, atol=1e-6)
+
+
+def test_bounds_hold_and_angle_references_are_wrapped():
+    mpc = kp.KoopmanMPC(lifted_oscillator(), 10, Q=[10.0, 1.0], R=0.01, u_min=-0.1, u_max=0.1)
+    u = mpc(np.zeros(2), np.tile([1.0, 0.0], (11, 1)))
+    assert abs(u[0]) == pytest.approx(0.1, abs=1e-9)
+    mpc.reset()
+    np.testing.assert_allclose(mpc(np.zeros(2), np.tile([1.0 + 2 * np.pi, 0.0], (11, 1))), u, atol=1e-9)
+
+
+def test_infeasible_qp_is_counted_and_the_shifted_plan_applied():
+    mpc = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=0.1, u_min=-0.01, u_max=0.01,
+                        x_min=[-0.05, -np.inf], x_max=[0.05, np.inf], state_constraints="hard")
+    mpc(np.zeros(2), np.zeros((6, 2)))
+    assert mpc.stats.success
+    plan = mpc._plan.copy()
+    u = mpc(np.array([0.5, 0.5]), np.zeros((6, 2)))     # no input this small keeps |x1| <= 0.05
+    assert not mpc.stats.success
+    np.testing.assert_allclose(u, plan[1])
+    soft = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=0.1, u_min=-0.01, u_max=0.01,
+                         x_min=[-0.05, -np.inf], x_max=[0.05, np.inf])
+    soft(np.array([0.5, 0.5]), np.zeros((6, 2)))
+    assert soft.stats.success                            # slack absorbs the violation
+
+
+def test_closed_loop_on_the_true_system_tracks():
+    model = lifted_oscillator()
+
+    class TrueSystem:                                    # the model's own dynamics, as a plant
+        dt = 0.1
+
+        def step(self, x, u):
+            y = model.A @ model.lift(x) + model.B @ u
+            return y[:2]
+
+    mpc = kp.KoopmanMPC(model, 15, Q=[10.0, 1.0], R=1e-3)
+    ref = np.tile([0.3, 0.0], (60, 1))
+    res = kp.simulate(TrueSystem(), mpc, np.zeros(2), ref)
+    assert res.metrics["failed_solves"] == 0
+    assert abs(res.error[-1, 0]) < 1e-2
+
+
+def test_bad_input():
+    with pytest.raises(kp.KoopocError, match="solver"):
+        kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, solver="gurobi")
+    with pytest.raises(kp.KoopocError, match="cost"):
+        kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, cost="nonsense")
+    with pytest.raises(kp.KoopocError, match="linear read-out"):
+        kp.KoopmanMPC(lifted_oscillator(include_c=False), 5, Q=1.0, R=1.0)
+    with pytest.raises(kp.KoopocError, match="model"):
+        kp.KoopmanMPC(object(), 5, Q=1.0, R=1.0)
+    with pytest.raises(kp.KoopocError, match="input bounds"):
+        kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, u_min=1.0, u_max=0.0)
+    mpc = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0)
+    with pytest.raises(kp.KoopocError, match="reference"):
+        mpc(np.zeros(2), np.zeros((6, 3)))
