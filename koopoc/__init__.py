@@ -3,9 +3,9 @@ from . import data, plants
 from .data import Trajectories
 from .errors import KoopocError
 from .koopman import LiftedModel, load
-from .mpc import NMPC
+from .mpc import KoopmanMPC, NMPC
 from .plant import Plant
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
-__all__ = ["ClosedLoopResult", "KoopocError", "LiftedModel", "NMPC", "Plant", "Trajectories", "data", "load", "plants", "simulate"]
+__all__ = ["ClosedLoopResult", "KoopmanMPC", "KoopocError", "LiftedModel", "NMPC", "Plant", "Trajectories", "data", "load", "plants", "simulate"]
