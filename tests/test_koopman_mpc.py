@@ -92,3 +92,21 @@ def test_bad_input():
     mpc = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0)
     with pytest.raises(kp.KoopocError, match="reference"):
         mpc(np.zeros(2), np.zeros((6, 3)))
+
+
+def test_lifted_lqr_gain_matches_the_riccati_solution_and_regulates():
+    import scipy.linalg
+
+    from koopoc.mpc import LiftedLQR
+
+    model = lifted_oscillator()
+    lqr = LiftedLQR(model, Q=[10.0, 1.0], R=0.1, eps=1e-3)
+    Ql = model.C.T @ np.diag([10.0, 1.0]) @ model.C + 1e-3 * np.eye(3)
+    P = scipy.linalg.solve_discrete_are(model.A, model.B, Ql, 0.1 * np.eye(1))
+    K = np.linalg.solve(0.1 + model.B.T @ P @ model.B, model.B.T @ P @ model.A)
+    np.testing.assert_allclose(lqr.K, K, rtol=1e-8)
+    y = model.lift([0.3, 0.0])
+    for _ in range(200):
+        u = lqr(model.C @ y, np.zeros((2, 2)))
+        y = model.A @ model.lift(model.C @ y) + model.B @ u
+    assert np.linalg.norm(model.C @ y) < 1e-3

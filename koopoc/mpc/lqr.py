@@ -1,0 +1,64 @@
+"""LQR on a lifted linear model: the simplest baseline controller the lift allows."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import KoopocError, as_bounds
+from .base import SolveStats, check_reference, weight_matrix
+from .koopman import _as_lifted
+
+
+class LiftedLQR:
+    """Infinite-horizon LQR on y+ = A y + B u, tracking the lifted reference.
+
+    The gain comes from python-control's ``dlqr(A, B, Q_lifted, R)`` with
+    Q_lifted = C^T Q C + eps I (eps keeps it positive definite on the features C does not read),
+    or a given ``Q_lifted``. The law is ``u = u_ref,0 - K (lift(x) - lift(r_1))``, saturated at the
+    input bounds when given (``stats.status`` says "saturated" on those steps).
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, koopoc as kp
+    >>> x = ca.SX.sym("x", 1); lift = ca.Function("lift", [x], [x])
+    >>> model = kp.LiftedModel(lift, lift, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> lqr = kp.mpc.LiftedLQR(model, Q=1.0, R=0.1)
+    >>> float(lqr.K[0, 0]) > 0
+    True
+    """
+
+    horizon = 1
+
+    def __init__(self, model, Q, R, *, Q_lifted=None, eps: float = 1e-6, u_min=None, u_max=None):
+        import control
+
+        model = _as_lifted(model)
+        self.model, self.nx, self.nu = model, model.nx, model.nu
+        R = weight_matrix(R, model.nu, "R")
+        if Q_lifted is None:
+            if model.C is None:
+                raise KoopocError("model: LiftedLQR needs a linear read-out C, or pass Q_lifted")
+            Q_lifted = model.C.T @ weight_matrix(Q, model.nx, "Q") @ model.C + eps * np.eye(model.k)
+        Q_lifted = weight_matrix(Q_lifted, model.k, "Q_lifted")
+        try:
+            K, _, _ = control.dlqr(model.A, model.B, Q_lifted, R)
+        except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as exc:
+            raise KoopocError(f"model: no stabilising LQR gain for (A, B) ({exc})") from None
+        self.K = np.asarray(K)
+        self.u_min, self.u_max = as_bounds(u_min, u_max, model.nu, "input")
+        self.stats = None
+
+    def reset(self) -> None:
+        self.stats = None
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        ref = check_reference(reference, 1, self.nx)
+        start = time.perf_counter()
+        y, y_ref = self.model.lift(x), self.model.lift(ref[1])
+        u_ref = np.zeros(self.nu) if u_reference is None else check_reference(u_reference, 0, self.nu, "u_reference")[0]
+        u = u_ref - self.K @ (y - y_ref)
+        saturated = np.any(u < self.u_min) or np.any(u > self.u_max)
+        u = np.clip(u, self.u_min, self.u_max)
+        self.stats = SolveStats(time.perf_counter() - start, 0, "saturated" if saturated else "ok", True)
+        return u
