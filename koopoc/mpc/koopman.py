@@ -113,8 +113,9 @@ class KoopmanMPC:
                               "this model has none (use cost='lifted', or a state-inclusive model)")
         self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
         self._build_opti()
-        self._solver_options = dict(SOLVERS[solver], **(solver_options or {}))
-        self._compile(self._solver_options)
+        options = dict(SOLVERS[solver], **(solver_options or {}))
+        self._opti.solver(solver, dict(options, error_on_fail=True))
+        self._compile(options)
         self.reset()
 
     # -- the problem, as it reads in the thesis -------------------------------------------------
@@ -171,9 +172,13 @@ class KoopmanMPC:
             raise KoopocError("internal: the Koopman MPC QP is not parametric in the gradient only")
         evaluate = ca.Function("qp_matrices", list(self._params), [H, G])
         H_num, G_num = (ca.sparsify(M) for M in evaluate(*[0] * len(self._params)))
+        # gradient and constraint offset are affine in the parameters: keep them as constant
+        # (sparse) matrices, so a step costs O(N nu (k + N nx)), not N products with a dense A
         zero = ca.DM.zeros(z.numel())
-        gradient = ca.substitute(ca.gradient(opti.f, z), z, zero)
-        offset = ca.substitute(opti.g, z, zero)
+        P = ca.vertcat(*[ca.vec(v) for v in self._params])
+        affine = ca.vertcat(ca.substitute(ca.gradient(opti.f, z), z, zero), ca.substitute(opti.g, z, zero))
+        linear_maps = ca.Function("linear_maps", list(self._params), [ca.jacobian(affine, P), affine])
+        J_num, c_num = (ca.sparsify(M) for M in linear_maps(*[0] * len(self._params)))
         qp = ca.conic("koopman_qp", self.solver, {"h": H_num.sparsity(), "a": G_num.sparsity()},
                       dict(error_on_fail=False, **solver_options))
         nx, nu, N = self.nx, self.nu, self.horizon
@@ -185,14 +190,23 @@ class KoopmanMPC:
         ref_near = ca.vertcat(*rows)
         y0 = self.model.lift_function(x)
         ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(self.model.k, N + 1)
-        g_fn = ca.Function("gradient", list(self._params), [gradient, offset])
-        g_val, off_val = g_fn(y0, ref_near, ref_lifted, u_ref, u_prev)
+        p_value = ca.vertcat(*[ca.vec(v) for v in (y0, ref_near, ref_lifted, u_ref, u_prev)])
+        affine_value = ca.mtimes(J_num, p_value) + c_num
+        g_val, off_val = affine_value[: z.numel()], affine_value[z.numel():]
         lbg, ubg = ca.evalf(opti.lbg), ca.evalf(opti.ubg)
         sol = qp(h=H_num, g=g_val, a=G_num, lba=lbg - off_val, uba=ubg - off_val, x0=z_guess)
         self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess], [sol["x"], sol["cost"]],
                                  ["x", "ref", "u_ref", "u_prev", "z_guess"], ["z", "cost"])
         self._n_z = z.numel()
         self.qp_size = {"variables": z.numel(), "constraints": opti.ng}
+        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
+        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, z.numel())]
+        self._res = [np.zeros(z.numel()), np.zeros(1)]
+        self._buffer, self._evaluate = self._step.buffer()
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
 
     # -- the controller protocol ---------------------------------------------------------------
     def reset(self) -> None:
@@ -212,10 +226,16 @@ class KoopmanMPC:
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         x, ref, u_ref = self._inputs(x, reference, u_reference)
         start = time.perf_counter()
-        z, _ = self._step(x, ref.T, u_ref.T, self._u_prev, self._z)
+        # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
+        for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z)):
+            arg[:] = value
+        try:
+            self._evaluate()
+            st = self._buffer.stats()
+        except RuntimeError as exc:    # an ill-posed QP (e.g. crossed bounds) is a failed solve
+            st = {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
         elapsed = time.perf_counter() - start
-        st = self._step.stats()
-        z = np.asarray(z).reshape(-1)
+        z = self._res[0].copy()
         ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
         if ok:
             self._plan = z[: self.nu * self.horizon].reshape(self.horizon, self.nu)
@@ -248,5 +268,4 @@ class KoopmanMPC:
         opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
-        opti.solver(self.solver, dict(self._solver_options, error_on_fail=True))
         return np.asarray(opti.solve().value(self._U)).reshape(self.nu, self.horizon)[:, 0]
