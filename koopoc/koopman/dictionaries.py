@@ -1,0 +1,324 @@
+"""Lifting dictionaries for EDMD, written as CasADi expressions.
+
+A dictionary maps the state x (nx) to features y (k). Because ``expression`` builds a CasADi
+expression, the fitted lift is a CasADi Function: MPC and a loaded model need neither torch nor
+any regression library. Every dictionary has
+
+- ``fit(X) -> self``: choose whatever depends on the training states X (n, nx) (RBF centres);
+- ``n_features(nx)``: k;
+- ``expression(x)``: the features of a CasADi column symbol x, as a CasADi column;
+- ``includes_state``: True when the first nx features are exactly x, so C = [I 0] reads the
+  state out exactly;
+- ``config()``: a JSON-serialisable description (with fitted values), which
+  :func:`from_config` turns back into the dictionary (all but `Custom`).
+
+Example
+-------
+>>> import casadi as ca, koopoc as kp
+>>> poly = kp.dictionaries.Polynomial(degree=3)
+>>> poly.n_features(4)
+34
+>>> x = ca.SX.sym("x", 2)
+>>> kp.dictionaries.Polynomial(degree=2).expression(x).T
+SX([[x_0, x_1, sq(x_0), (x_0*x_1), sq(x_1)]])
+"""
+from __future__ import annotations
+
+from itertools import combinations_with_replacement
+from math import comb
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError, as_array, check_choice, check_positive
+
+__all__ = ["Custom", "Dictionary", "Identity", "Polynomial", "ThinPlateRBF", "from_config"]
+
+_TINY = np.finfo(float).tiny  # log(max(r^2, tiny)) keeps r^2 log r finite (= 0) at a centre
+
+
+def _check_symbol(x, field: str = "x") -> int:
+    """The length of the CasADi column symbol ``x``, or a KoopocError."""
+    if not isinstance(x, (ca.SX, ca.MX)) or x.size2() != 1 or x.size1() < 1:
+        got = f"{type(x).__name__} of shape {getattr(x, 'shape', None)}"
+        raise KoopocError(f"{field}: expected a CasADi SX or MX column (nx, 1) with nx >= 1, got {got}")
+    return x.size1()
+
+
+def _training_states(X) -> np.ndarray:
+    X = as_array(X, "X", (None, None))
+    if X.shape[0] == 0 or X.shape[1] == 0:
+        raise KoopocError(f"X: expected training states (n, nx) with n >= 1 and nx >= 1, got shape {X.shape}")
+    return X
+
+
+class Dictionary:
+    """The interface every lifting dictionary follows (see the module docstring)."""
+
+    includes_state: bool = False
+
+    def fit(self, X) -> "Dictionary":
+        """Nothing to choose from the data: check X (n, nx) and return self."""
+        _training_states(X)
+        return self
+
+    def n_features(self, nx: int) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def expression(self, x):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def config(self) -> dict:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def function(self, nx: int, name: str = "lift") -> ca.Function:
+        """The lift as a CasADi Function x (nx) -> y (k) on an SX symbol."""
+        check_positive(nx, "nx", integer=True)
+        x = ca.SX.sym("x", nx)
+        return ca.Function(name, [x], [self.expression(x)], ["x"], ["y"])
+
+    def __repr__(self) -> str:
+        cfg = {k: v for k, v in self.config().items() if k not in ("type", "centers", "scale")}
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in cfg.items())})"
+
+
+class Identity(Dictionary):
+    """y = x: EDMD with this dictionary is DMD with control (DMDc).
+
+    Example
+    -------
+    >>> import koopoc as kp
+    >>> kp.dictionaries.Identity().n_features(4)
+    4
+    """
+
+    includes_state = True
+
+    def n_features(self, nx: int) -> int:
+        check_positive(nx, "nx", integer=True)
+        return int(nx)
+
+    def expression(self, x):
+        _check_symbol(x)
+        return x
+
+    def config(self) -> dict:
+        return {"type": "identity"}
+
+
+class Polynomial(Dictionary):
+    """All monomials of the state up to ``degree`` (thesis section 4.1.3).
+
+    Features, in order: the state x (degree 1), then the constant 1 if ``include_constant``,
+    then the monomials of degree 2, 3, ... in lexicographic order of their variable indices
+    (x0^2, x0 x1, ..., x1^2, ...). There are C(nx + degree, degree) - 1 of them without the
+    constant: 34 for nx = 4, degree = 3. The state comes first, so ``includes_state`` is True.
+
+    Parameters
+    ----------
+    degree : int, >= 1
+    include_constant : bool
+        Add the feature 1 (an intercept in the lifted dynamics). The thesis fits without one, so
+        that the zero state with zero input stays at zero.
+
+    Example
+    -------
+    >>> import koopoc as kp
+    >>> kp.dictionaries.Polynomial(degree=2, include_constant=True).n_features(3)
+    10
+    """
+
+    includes_state = True
+
+    def __init__(self, degree: int = 3, include_constant: bool = False):
+        check_positive(degree, "degree", integer=True)
+        if not isinstance(include_constant, (bool, np.bool_)):
+            raise KoopocError(f"include_constant: expected True or False, got {include_constant!r}")
+        self.degree, self.include_constant = int(degree), bool(include_constant)
+
+    def exponent_tuples(self, nx: int) -> list[tuple[int, ...]]:
+        """The variable indices of each non-constant monomial, in feature order."""
+        check_positive(nx, "nx", integer=True)
+        return [c for d in range(1, self.degree + 1) for c in combinations_with_replacement(range(nx), d)]
+
+    def n_features(self, nx: int) -> int:
+        check_positive(nx, "nx", integer=True)
+        return comb(int(nx) + self.degree, self.degree) - 1 + int(self.include_constant)
+
+    def expression(self, x):
+        nx = _check_symbol(x)
+        monomial = {(): 1}
+        for c in self.exponent_tuples(nx):  # each product reuses the one of lower degree
+            monomial[c] = monomial[c[:-1]] * x[c[-1]]
+        terms = [monomial[c] for c in self.exponent_tuples(nx)]
+        if self.include_constant:
+            terms.insert(nx, ca.DM(1.0) if isinstance(x, ca.MX) else ca.SX(1.0))
+        return ca.vertcat(*terms)
+
+    def config(self) -> dict:
+        return {"type": "polynomial", "degree": self.degree, "include_constant": self.include_constant}
+
+
+class ThinPlateRBF(Dictionary):
+    """Thin-plate spline radial basis functions phi_j(x) = r_j^2 log r_j (Korda & Mezic 2018).
+
+    r_j = ||(x - c_j) / scale|| is the distance to centre c_j, measured in units of the
+    per-state standard deviation of the training states when ``standardize`` (so metres and
+    radians weigh alike; 1 otherwise). phi_j is 0 at the centre. Features: x first when
+    ``include_state`` (then ``includes_state`` is True), then the ``n_centers`` RBFs.
+
+    Parameters
+    ----------
+    n_centers : int, >= 1
+    seed : int
+        Seeds ``numpy.random.default_rng`` for the centres.
+    include_state : bool
+    centers : {"box", "data"}
+        "box": drawn uniformly in the bounding box of the training states (Korda & Mezic);
+        "data": drawn without replacement from the training states.
+    standardize : bool
+
+    Example
+    -------
+    >>> import numpy as np, koopoc as kp
+    >>> rbf = kp.dictionaries.ThinPlateRBF(5, seed=1).fit(np.random.default_rng(0).normal(size=(50, 2)))
+    >>> rbf.n_features(2), rbf.centers.shape
+    (7, (5, 2))
+    """
+
+    def __init__(self, n_centers: int, seed: int = 0, include_state: bool = True, *, centers: str = "box",
+                 standardize: bool = True):
+        check_positive(n_centers, "n_centers", integer=True)
+        check_choice(centers, "centers", {"box", "data"})
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+            raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+        self.n_centers, self.seed, self.center_sampling = int(n_centers), int(seed), centers
+        self.include_state, self.standardize = bool(include_state), bool(standardize)
+        self.centers: np.ndarray | None = None
+        self.scale: np.ndarray | None = None
+
+    @property
+    def includes_state(self) -> bool:
+        return self.include_state
+
+    def fit(self, X) -> "ThinPlateRBF":
+        """Draw the centres from X (n, nx) with the seed, and the distance scale."""
+        X = _training_states(X)
+        rng = np.random.default_rng(self.seed)
+        if self.center_sampling == "box":
+            self.centers = rng.uniform(X.min(axis=0), X.max(axis=0), size=(self.n_centers, X.shape[1]))
+        else:
+            if X.shape[0] < self.n_centers:
+                raise KoopocError(f"X: centers='data' needs at least n_centers={self.n_centers} training "
+                                  f"states, got {X.shape[0]}")
+            self.centers = X[np.sort(rng.choice(X.shape[0], self.n_centers, replace=False))].copy()
+        std = X.std(axis=0)
+        self.scale = np.where(std > 1e-12 * np.abs(X).max(axis=0, initial=0.0), std, 1.0) \
+            if self.standardize else np.ones(X.shape[1])
+        return self
+
+    def n_features(self, nx: int) -> int:
+        check_positive(nx, "nx", integer=True)
+        return self.n_centers + (int(nx) if self.include_state else 0)
+
+    def expression(self, x):
+        nx = _check_symbol(x)
+        if self.centers is None:
+            raise KoopocError("ThinPlateRBF: expected fit(X) before expression (the centres come from the data)")
+        if nx != self.centers.shape[1]:
+            raise KoopocError(f"x: expected {self.centers.shape[1]} states (as in the fitted data), got {nx}")
+        xs = x / ca.DM(self.scale)
+        terms = [x] if self.include_state else []
+        for c in self.centers / self.scale:
+            r2 = ca.sumsqr(xs - ca.DM(c))
+            terms.append(0.5 * r2 * ca.log(ca.fmax(r2, _TINY)))  # r^2 log r = r^2 log(r^2) / 2
+        return ca.vertcat(*terms)
+
+    def config(self) -> dict:
+        cfg = {"type": "thin_plate_rbf", "n_centers": self.n_centers, "seed": self.seed,
+               "include_state": self.include_state, "centers_from": self.center_sampling,
+               "standardize": self.standardize}
+        if self.centers is not None:
+            cfg.update(centers=self.centers.tolist(), scale=self.scale.tolist())
+        return cfg
+
+
+class Custom(Dictionary):
+    """A user's features: ``fn`` maps a CasADi column symbol x to a CasADi expression (or a list
+    of scalar expressions) of ``n_features`` entries.
+
+    Set ``includes_state=True`` only when the first nx features are exactly x. A Custom
+    dictionary cannot be rebuilt from its config (that would mean storing code); a saved model
+    keeps its lift as a CasADi Function all the same.
+
+    Example
+    -------
+    >>> import casadi as ca, koopoc as kp
+    >>> trig = kp.dictionaries.Custom(lambda x: ca.vertcat(x, ca.sin(x), ca.cos(x)), n_features=3,
+    ...                               includes_state=True, name="trig")
+    >>> trig.expression(ca.SX.sym("x")).shape
+    (3, 1)
+    """
+
+    def __init__(self, fn, n_features: int, includes_state: bool = False, name: str = "custom"):
+        if not callable(fn):
+            raise KoopocError(f"fn: expected a callable x -> CasADi expression, got {type(fn).__name__}")
+        check_positive(n_features, "n_features", integer=True)
+        self.fn, self._n_features, self.name = fn, int(n_features), str(name)
+        self._includes_state = bool(includes_state)
+
+    @property
+    def includes_state(self) -> bool:
+        return self._includes_state
+
+    def n_features(self, nx: int) -> int:
+        check_positive(nx, "nx", integer=True)
+        if self._includes_state and self._n_features < nx:
+            raise KoopocError(f"n_features: includes_state needs at least nx={nx} features, got {self._n_features}")
+        return self._n_features
+
+    def expression(self, x):
+        _check_symbol(x)
+        try:
+            out = self.fn(x)
+            out = ca.vertcat(*out) if isinstance(out, (list, tuple)) else out
+            out = ca.vec(out)
+        except Exception as exc:
+            raise KoopocError(f"fn ({self.name}): failed on a CasADi symbol ({type(exc).__name__}: {exc})") from None
+        if out.numel() != self._n_features:
+            raise KoopocError(f"fn ({self.name}): expected {self._n_features} features (n_features), "
+                              f"got {out.numel()}")
+        return out
+
+    def config(self) -> dict:
+        return {"type": "custom", "name": self.name, "n_features": self._n_features,
+                "includes_state": self._includes_state}
+
+
+def from_config(config: dict) -> Dictionary:
+    """The dictionary ``config()`` describes (fitted values included); `Custom` cannot be rebuilt.
+
+    Example
+    -------
+    >>> import koopoc as kp
+    >>> kp.dictionaries.from_config({"type": "polynomial", "degree": 2, "include_constant": False})
+    Polynomial(degree=2, include_constant=False)
+    """
+    kind = config.get("type") if isinstance(config, dict) else None
+    check_choice(kind, "config['type']", {"identity", "polynomial", "thin_plate_rbf", "custom"})
+    try:
+        if kind == "identity":
+            return Identity()
+        if kind == "polynomial":
+            return Polynomial(config["degree"], config["include_constant"])
+        if kind == "custom":
+            raise KoopocError(f"config: a Custom dictionary ({config.get('name')!r}) cannot be rebuilt from JSON; "
+                              "pass the callable again, or load the saved model, whose lift is a CasADi Function")
+        rbf = ThinPlateRBF(config["n_centers"], config["seed"], config["include_state"],
+                           centers=config["centers_from"], standardize=config["standardize"])
+    except KeyError as exc:
+        raise KoopocError(f"config: missing key {exc} for a {kind!r} dictionary") from None
+    if "centers" in config:
+        rbf.centers = as_array(config["centers"], "config['centers']", (rbf.n_centers, None))
+        rbf.scale = as_array(config["scale"], "config['scale']", (rbf.centers.shape[1],))
+    return rbf

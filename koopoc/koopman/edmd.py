@@ -1,0 +1,160 @@
+"""Extended dynamic mode decomposition with control (EDMD): a dictionary lift and least squares.
+
+Given a dictionary y = phi(x) and the transitions (x_t, u_t, x_{t+1}) of a Trajectories,
+
+    [A B] = argmin  sum_t ||phi(x_{t+1}) - A phi(x_t) - B u_t||^2  +  regularization ||[A B]||_F^2
+
+and the read-out x = C y is exact, C = [I 0], when the dictionary includes the state, or the
+least-squares fit of x on y. The result is a :class:`~koopoc.koopman.base.LiftedModel` (kind
+"edmd"), the same interface the deep model produces, with the dictionary as its CasADi lift.
+"""
+from __future__ import annotations
+
+import logging
+
+import casadi as ca
+import numpy as np
+
+from ..data.trajectories import Trajectories
+from ..errors import KoopocError, check_choice
+from .base import LiftedModel
+from .dictionaries import Dictionary
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["EDMD", "least_squares"]
+
+
+def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
+    """W = argmin ||Z W - T||_F^2 + regularization ||W||_F^2, and the numerical rank of Z.
+
+    The columns of Z are scaled to unit norm before an SVD-based ``numpy.linalg.lstsq`` (the
+    penalty stays on the unscaled W: the regularised problem is solved as the stacked system
+    [Z; sqrt(regularization) I] W = [T; 0], never through the squared normal equations). A
+    rank-deficient unregularised problem gets the minimum-norm solution in the scaled
+    coordinates, and a warning in the log.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from koopoc.koopman.edmd import least_squares
+    >>> Z = np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
+    >>> least_squares(Z, Z @ [[2.0], [3.0]])[0].ravel().round(12)
+    array([2., 3.])
+    """
+    Z, T = np.asarray(Z, dtype=float), np.asarray(T, dtype=float)
+    norms = np.linalg.norm(Z, axis=0)
+    norms = np.where(norms > 0, norms, 1.0)
+    Zs = Z / norms
+    if regularization > 0:
+        Zs = np.vstack([Zs, np.diag(np.sqrt(regularization) / norms)])
+        T = np.vstack([T, np.zeros((Z.shape[1], T.shape[1]))])
+    Ws, _, rank, _ = np.linalg.lstsq(Zs, T, rcond=None)
+    if rank < Z.shape[1] and regularization == 0:
+        logger.warning("least squares: rank %d of %d regressors (too few or collinear samples); "
+                       "taking the minimum-norm solution - consider regularization > 0", rank, Z.shape[1])
+    return Ws / norms[:, None], int(rank)
+
+
+class EDMD:
+    """EDMD with control: a dictionary lift and a least-squares fit of A, B and C.
+
+    Parameters
+    ----------
+    dictionary : koopoc.dictionaries.Dictionary
+        The lift (Polynomial, ThinPlateRBF, Identity for DMDc, or Custom); fitted on the
+        training states by :meth:`fit`, in physical units.
+    regularization : float, >= 0
+        Tikhonov weight on ||[A B]||_F^2, added to the *sum* (not the mean) of the squared
+        one-step errors over all training transitions, in the dictionary's own coordinates.
+    readout : {"auto", "exact", "regression"}
+        "exact": C = [I 0] (the dictionary must include the state); "regression": C from least
+        squares of x on y over all training states; "auto": exact when the dictionary includes
+        the state, otherwise the regression.
+
+    Example
+    -------
+    >>> import numpy as np, koopoc as kp
+    >>> rng = np.random.default_rng(0)
+    >>> U = rng.normal(size=(3, 40, 1)); X = np.zeros((3, 41, 1))
+    >>> for t in range(40):
+    ...     X[:, t + 1] = 0.9 * X[:, t] + 0.5 * U[:, t]
+    >>> model = kp.EDMD(kp.dictionaries.Identity()).fit(kp.Trajectories(X, U, dt=0.1))
+    >>> model.A.round(10), model.B.round(10)
+    (array([[0.9]]), array([[0.5]]))
+    """
+
+    def __init__(self, dictionary: Dictionary, *, regularization: float = 0.0, readout: str = "auto"):
+        if not isinstance(dictionary, Dictionary):
+            raise KoopocError(f"dictionary: expected a koopoc.dictionaries dictionary (Polynomial, ThinPlateRBF, "
+                              f"Identity, Custom), got {type(dictionary).__name__}")
+        ok = isinstance(regularization, (int, float, np.number)) and not isinstance(regularization, bool)
+        if not ok or not np.isfinite(regularization) or regularization < 0:
+            raise KoopocError(f"regularization: expected a finite number >= 0, got {regularization!r}")
+        check_choice(readout, "readout", {"auto", "exact", "regression"})
+        if readout == "exact" and not dictionary.includes_state:
+            raise KoopocError(f"readout: 'exact' needs a dictionary whose first features are the state, "
+                              f"got {dictionary!r} (includes_state=False); use 'regression' or 'auto'")
+        self.dictionary, self.regularization, self.readout = dictionary, float(regularization), readout
+
+    def lift_function(self, nx: int) -> ca.Function:
+        """The (fitted) dictionary as the CasADi Function lift: x (nx) -> y (k)."""
+        lift = self.dictionary.function(nx, "lift")
+        k = self.dictionary.n_features(nx)
+        if lift.size1_out(0) != k:
+            raise KoopocError(f"dictionary: expression gives {lift.size1_out(0)} features, n_features says {k}")
+        return lift
+
+    def fit(self, train: Trajectories, val: Trajectories | None = None) -> LiftedModel:
+        """Fit the dictionary, A, B and C on ``train``; return the LiftedModel.
+
+        ``info`` records the dictionary config (with its fitted centres), the regularization,
+        the read-out used, the number of transitions, the rank of the regression and
+        ``train_one_step_mse`` (mean over transitions and lifted components of the squared
+        one-step error in the lifted space, thesis eq. 4.3 as an element mean); with ``val``
+        also ``val_one_step_mse``. x_mean and x_std are ``train.scaling()``.
+        """
+        for name, data in (("train", train), ("val", val)):
+            if data is not None and not isinstance(data, Trajectories):
+                raise KoopocError(f"{name}: expected koopoc Trajectories, got {type(data).__name__}")
+        if train.n_samples == 0:
+            raise KoopocError("train: expected at least one transition (x_t, u_t, x_t+1), got none")
+        if val is not None and (val.nx, val.nu) != (train.nx, train.nu):
+            raise KoopocError(f"val: expected nx={train.nx}, nu={train.nu} (as in train), got nx={val.nx}, nu={val.nu}")
+        nx, nu = train.nx, train.nu
+        X_all = np.concatenate(train.x_list)
+        self.dictionary.fit(X_all)
+        lift = self.lift_function(nx)
+        k = lift.size1_out(0)
+        Y_all = np.asarray(lift.map(X_all.shape[0])(X_all.T)).T
+        starts = np.cumsum(np.r_[0, train.lengths[:-1] + 1])
+        now = np.concatenate([np.arange(s, s + T) for s, T in zip(starts, train.lengths)])
+        Z = np.hstack([Y_all[now], np.concatenate(train.u_list)])
+        if not np.all(np.isfinite(Z)):
+            raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
+        W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
+        A, B = W[:k].T, W[k:].T
+        residual = Y_all[now + 1] - Z @ W
+        if self.readout == "regression" or (self.readout == "auto" and not self.dictionary.includes_state):
+            readout, C = "regression", least_squares(Y_all, X_all)[0].T
+        else:
+            readout, C = "exact", np.hstack([np.eye(nx), np.zeros((nx, k - nx))])
+        y = ca.SX.sym("y", k)
+        decode = ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"])
+        scaling = train.scaling()
+        info = {"dictionary": self.dictionary.config(), "regularization": self.regularization,
+                "readout": readout, "n_transitions": int(Z.shape[0]), "regression_rank": rank,
+                "n_regressors": int(Z.shape[1]), "train_one_step_mse": float(np.mean(residual**2))}
+        model = LiftedModel(lift, decode, A, B, C, dt=train.dt, state_names=train.state_names,
+                            input_names=train.input_names, angles=train.angles, x_mean=scaling.x_mean,
+                            x_std=scaling.x_std, kind="edmd", info=info)
+        if val is not None:
+            from .evaluate import one_step_mse
+
+            model.info["val_one_step_mse"] = one_step_mse(model, val)
+        logger.info("EDMD %r: k=%d, %d transitions, rank %d/%d, train one-step MSE %.3g", self.dictionary, k,
+                    Z.shape[0], rank, Z.shape[1], info["train_one_step_mse"])
+        return model
+
+    def __repr__(self) -> str:
+        return f"EDMD({self.dictionary!r}, regularization={self.regularization}, readout={self.readout!r})"

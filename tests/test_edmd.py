@@ -1,0 +1,290 @@
+"""EDMD and its dictionaries: exact recovery of linear (and Koopman-closed) systems, RBF seeding,
+read-outs, Tikhonov shrinkage, save/load, evaluation metrics checked by hand, bad input."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopoc as kp
+from koopoc.koopman.edmd import least_squares
+from koopoc.koopman.evaluate import errors_table, koopman_loss, one_step_mse, prediction_errors
+
+D = kp.dictionaries
+
+
+def random_stable_system(nx=3, nu=2, seed=0, radius=0.9):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(nx, nx))
+    A *= radius / np.max(np.abs(np.linalg.eigvals(A)))
+    return A, rng.normal(size=(nx, nu))
+
+
+def linear_data(A, B, n_traj=6, T=50, seed=1, dt=0.1):
+    """Noise-free trajectories of x+ = A x + B u from random states with random (exciting) inputs."""
+    rng = np.random.default_rng(seed)
+    U = rng.normal(size=(n_traj, T, B.shape[1]))
+    X = np.zeros((n_traj, T + 1, A.shape[0]))
+    X[:, 0] = rng.normal(size=(n_traj, A.shape[0]))
+    for t in range(T):
+        X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T
+    return kp.Trajectories(X, U, dt)
+
+
+@pytest.fixture(scope="module")
+def system():
+    A, B = random_stable_system()
+    return A, B, linear_data(A, B)
+
+
+# -- dictionaries ------------------------------------------------------------------------------
+def test_polynomial_counts_order_and_values():
+    assert D.Polynomial(3).n_features(4) == 34  # thesis section 4.1.3 without the intercept
+    assert D.Polynomial(3, include_constant=True).n_features(4) == 35
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [D.Polynomial(3, include_constant=True).expression(x)])
+    a, b = 2.0, -3.0
+    expected = [a, b, 1, a * a, a * b, b * b, a**3, a * a * b, a * b * b, b**3]
+    np.testing.assert_allclose(f([a, b]).full().ravel(), expected)
+    assert D.Polynomial(3).includes_state and D.Identity().includes_state
+    mx = D.Polynomial(2).expression(ca.MX.sym("x", 3))  # MX works as well
+    assert mx.shape == (9, 1)
+
+
+def test_rbf_shape_seed_reproducibility_and_centres():
+    X = np.random.default_rng(3).uniform([-1, 0, 5], [1, 2, 6], size=(200, 3))
+    a, b = D.ThinPlateRBF(20, seed=4).fit(X), D.ThinPlateRBF(20, seed=4).fit(X)
+    c = D.ThinPlateRBF(20, seed=5).fit(X)
+    assert a.centers.shape == (20, 3) and a.n_features(3) == 23 and a.includes_state
+    np.testing.assert_array_equal(a.centers, b.centers)
+    assert not np.allclose(a.centers, c.centers)
+    assert np.all(a.centers >= X.min(0)) and np.all(a.centers <= X.max(0))
+    d = D.ThinPlateRBF(10, seed=0, centers="data").fit(X)
+    assert all(np.any(np.all(X == ci, axis=1)) for ci in d.centers)
+    lift = d.function(3)
+    at_centre = lift(d.centers[0]).full().ravel()
+    assert np.all(np.isfinite(at_centre)) and at_centre[3] == 0.0  # r^2 log r = 0 at r = 0
+    # r^2 log r with r measured in units of the data's std
+    x = X[7]
+    r = np.linalg.norm((x - d.centers[1]) / X.std(0))
+    np.testing.assert_allclose(lift(x).full()[4, 0], r**2 * np.log(r), rtol=1e-12)
+    no_state = D.ThinPlateRBF(5, include_state=False).fit(X)
+    assert no_state.n_features(3) == 5 and not no_state.includes_state
+    again = D.from_config(d.config())
+    np.testing.assert_array_equal(again.function(3)(x).full(), lift(x).full())
+
+
+def test_custom_dictionary_and_configs():
+    trig = D.Custom(lambda x: [x[0], ca.sin(x[0])], n_features=2, includes_state=True, name="trig")
+    assert trig.expression(ca.SX.sym("x", 1)).shape == (2, 1)
+    assert trig.config() == {"type": "custom", "name": "trig", "n_features": 2, "includes_state": True}
+    for dic in (D.Identity(), D.Polynomial(2, include_constant=True)):
+        assert D.from_config(dic.config()).config() == dic.config()
+    with pytest.raises(kp.KoopocError, match="cannot be rebuilt"):
+        D.from_config(trig.config())
+
+
+# -- EDMD on systems where the lift is exact ----------------------------------------------------
+def test_identity_edmd_is_dmdc_and_recovers_a_linear_system(system):
+    A, B, data = system
+    model = kp.EDMD(D.Identity()).fit(data)
+    assert isinstance(model, kp.LiftedModel) and model.kind == "edmd"
+    np.testing.assert_allclose(model.A, A, atol=1e-8)
+    np.testing.assert_allclose(model.B, B, atol=1e-8)
+    np.testing.assert_array_equal(model.C, np.eye(3))
+    assert model.info["readout"] == "exact" and model.info["dictionary"] == {"type": "identity"}
+    assert model.info["train_one_step_mse"] < 1e-20 and model.info["regression_rank"] == 5
+    np.testing.assert_allclose(model.x_mean, data.scaling().x_mean)
+    np.testing.assert_allclose(model.x_std, data.scaling().x_std)
+    X, U = data.windows(20)
+    np.testing.assert_allclose(model.predict(X[:, 0], U), X, atol=1e-9)
+
+
+def test_polynomial_edmd_recovers_the_state_block(system):
+    A, B, data = system
+    model = kp.EDMD(D.Polynomial(3)).fit(data)
+    assert model.k == 19 and model.info["readout"] == "exact"
+    np.testing.assert_allclose(model.A[:3, :3], A, atol=1e-8)
+    np.testing.assert_allclose(model.A[:3, 3:], 0.0, atol=1e-8)
+    np.testing.assert_allclose(model.B[:3], B, atol=1e-8)
+    X, U = data.windows(10)
+    np.testing.assert_allclose(model.predict(X[:, 0], U), X, atol=1e-7)
+
+
+def test_koopman_closed_nonlinear_system_without_input():
+    """x1+ = a x1, x2+ = b x2 + c x1^2: the lift (x1, x2, x1^2) is exactly linear (nu = 0)."""
+    a, b, c = 0.9, 0.5, 0.3
+    rng = np.random.default_rng(2)
+    X = np.zeros((4, 31, 2))
+    X[:, 0] = rng.uniform(-1, 1, size=(4, 2))
+    for t in range(30):
+        X[:, t + 1] = np.c_[a * X[:, t, 0], b * X[:, t, 1] + c * X[:, t, 0] ** 2]
+    data = kp.Trajectories(X, None, 0.1)
+    lift = D.Custom(lambda x: ca.vertcat(x, x[0] ** 2), 3, includes_state=True, name="x1^2")
+    model = kp.EDMD(lift).fit(data)
+    np.testing.assert_allclose(model.A, [[a, 0, 0], [0, b, c], [0, 0, a * a]], atol=1e-10)
+    assert model.B.shape == (3, 0)
+    np.testing.assert_allclose(model.predict(X[:, 0], np.zeros((4, 30, 0))), X, atol=1e-10)
+
+
+def test_exact_versus_regression_readout(system):
+    A, B, data = system
+    exact = kp.EDMD(D.Polynomial(2)).fit(data)
+    fitted = kp.EDMD(D.Polynomial(2), readout="regression").fit(data)
+    assert exact.info["readout"] == "exact" and fitted.info["readout"] == "regression"
+    np.testing.assert_allclose(fitted.C, exact.C, atol=1e-10)  # x is in the span: the fit finds [I 0]
+    rbf = kp.EDMD(D.ThinPlateRBF(30, include_state=False)).fit(data)  # auto: no state, so regression
+    assert rbf.info["readout"] == "regression" and rbf.C.shape == (3, 30)
+    y = rbf.lift(data.x_list[0])
+    np.testing.assert_allclose(rbf.decode(y), y @ rbf.C.T, rtol=1e-12)
+    with pytest.raises(kp.KoopocError, match="readout: 'exact' needs"):
+        kp.EDMD(D.ThinPlateRBF(5, include_state=False), readout="exact")
+
+
+def test_tikhonov_shrinks_and_matches_the_ridge_formula(system):
+    A, B, data = system
+    norms = []
+    for lam in (0.0, 1.0, 100.0, 1e4):
+        m = kp.EDMD(D.Identity(), regularization=lam).fit(data)
+        norms.append(np.linalg.norm(np.hstack([m.A, m.B])))
+    assert all(n1 > n2 for n1, n2 in zip(norms, norms[1:]))
+    rng = np.random.default_rng(0)
+    Z, T = rng.normal(size=(40, 4)) * [1, 10, 0.1, 3], rng.normal(size=(40, 2))
+    ridge = np.linalg.solve(Z.T @ Z + 2.5 * np.eye(4), Z.T @ T)
+    np.testing.assert_allclose(least_squares(Z, T, 2.5)[0], ridge, rtol=1e-10)
+    np.testing.assert_allclose(least_squares(Z, T)[0], np.linalg.lstsq(Z, T, rcond=None)[0], rtol=1e-10)
+
+
+def test_rank_deficient_regression_is_logged(caplog):
+    Z = np.random.default_rng(1).normal(size=(30, 2))
+    Z = np.c_[Z, Z[:, 0]]  # a repeated regressor
+    with caplog.at_level("WARNING", logger="koopoc.koopman.edmd"):
+        W, rank = least_squares(Z, Z[:, :1])
+    assert rank == 2 and "rank 2 of 3" in caplog.text
+    np.testing.assert_allclose(Z @ W, Z[:, :1], atol=1e-12)  # still a least-squares solution
+
+
+def test_save_load_round_trip_gives_the_same_predictions(system, tmp_path):
+    A, B, data = system
+    model = kp.EDMD(D.ThinPlateRBF(12, seed=3), regularization=1e-6).fit(data, val=data[:2])
+    assert "val_one_step_mse" in model.info
+    model.save(tmp_path / "edmd")
+    back = kp.load(tmp_path / "edmd")
+    X, U = data.windows(15)
+    np.testing.assert_array_equal(back.predict(X[:, 0], U), model.predict(X[:, 0], U))
+    assert back.kind == "edmd" and back.info == model.info
+    rbf = D.from_config(back.info["dictionary"])  # the model card rebuilds the same lift
+    np.testing.assert_allclose(rbf.function(3)(X[0, 0]).full().ravel(), back.lift(X[0, 0]), rtol=1e-14)
+
+
+# -- evaluation metrics, by hand ----------------------------------------------------------------
+def scalar_model(a=0.5, b=1.0, c=2.0, mean=1.0, std=2.0):
+    """x in R, y = c x, y+ = a y + b u, x = y / c: every loss term is analytic."""
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    return kp.LiftedModel(ca.Function("lift", [x], [c * x]), ca.Function("decode", [y], [y / c]),
+                          [[a]], [[b]], [[1 / c]], dt=1.0, x_mean=[mean], x_std=[std])
+
+
+def test_koopman_loss_matches_a_hand_computation():
+    a, b, c, std = 0.5, 1.0, 2.0, 2.0
+    model = scalar_model(a, b, c, std=std)
+    x = np.array([1.0, 3.0, 2.0, 0.0, -1.0])  # not the model's own dynamics: nonzero errors
+    u = np.array([0.5, -1.0, 2.0, 1.0])
+    data = kp.Trajectories(x[None, :, None], u[None, :, None], 1.0)
+    Sp, T = 2, 2  # windows of max(Sp, T) = 2 transitions: starts 0, 1, 2
+    recon, pred, lin, inf1, inf2 = [], [], [], [], []
+    for k in range(3):
+        y1 = a * c * x[k] + b * u[k]
+        y2 = a * y1 + b * u[k + 1]
+        recon.append(0.0)  # decode(lift(x)) = x exactly
+        e1, e2 = (x[k + 1] - y1 / c) / std, (x[k + 2] - y2 / c) / std
+        pred.append((e1**2 + e2**2) / Sp)
+        lin.append(((c * x[k + 1] - y1) ** 2 + (c * x[k + 2] - y2) ** 2) / T)
+        inf2.append(abs(e1))
+    got = koopman_loss(model, data, num_shifts=Sp, num_shifts_middle=T, a1=0.7, a2=0.2)
+    assert got["n_windows"] == 3
+    np.testing.assert_allclose([got["recon"], got["pred"], got["lin"], got["inf"]],
+                               [0.0, np.mean(pred), np.mean(lin), max(inf2)], rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(got["total"], 0.7 * np.mean(pred) + np.mean(lin) + 0.2 * max(inf2), rtol=1e-13)
+    # a lossy read-out: the reconstruction terms are (x - 0.9 x)^2 / std^2
+    x_, y_ = ca.SX.sym("x"), ca.SX.sym("y")
+    lossy = kp.LiftedModel(ca.Function("l", [x_], [x_]), ca.Function("d", [y_], [0.9 * y_]), [[a]], [[b]],
+                           dt=1.0, x_std=[std])
+    got = koopman_loss(lossy, data, 1, 1)  # windows of one transition: starts 0..3
+    np.testing.assert_allclose(got["recon"], np.mean((0.1 * x[:4] / std) ** 2), rtol=1e-13)
+    # T shifts of linearity, Sp of prediction: only the first T (Sp) rollout steps count
+    one = koopman_loss(model, data, num_shifts=1, num_shifts_middle=1)
+    lin1 = np.mean([(c * x[k + 1] - (a * c * x[k] + b * u[k])) ** 2 for k in range(4)])
+    np.testing.assert_allclose(one["lin"], lin1, rtol=1e-13)
+
+
+def test_one_step_mse_and_prediction_errors_by_hand():
+    a, b, c = 0.5, 1.0, 2.0
+    model = scalar_model(a, b, c)
+    x, u = np.array([1.0, 3.0, 2.0, 0.0]), np.array([0.5, -1.0, 2.0])
+    data = kp.Trajectories(x[None, :, None], u[None, :, None], 1.0)
+    e = c * x[1:] - (a * c * x[:-1] + b * u)
+    assert one_step_mse(model, data) == pytest.approx(np.mean(e**2), rel=1e-14)
+    assert one_step_mse(model, data, reduction="samples") == pytest.approx(np.mean(e**2), rel=1e-14)
+    errs = prediction_errors(model, data, horizons=(1, 2))
+    assert errs["horizon"] == [1, 2] and errs["n_windows"] == 2  # windows of 2 steps: starts 0 and 1
+    one = np.array([(a * c * x[k] + b * u[k]) / c - x[k + 1] for k in (0, 1)])
+    two = np.array([(a * (a * c * x[k] + b * u[k]) + b * u[k + 1]) / c - x[k + 2] for k in (0, 1)])
+    for i, err in enumerate((one, two)):
+        truth = x[[1 + i, 2 + i]]
+        assert errs["mae"][i] == pytest.approx(np.mean(np.abs(err)), rel=1e-14)
+        assert errs["rmse"][i] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-14)
+        assert errs["relative"][i] == pytest.approx(np.linalg.norm(err) / np.linalg.norm(truth), rel=1e-14)
+        assert errs["rmse_standardized"][i] == pytest.approx(errs["rmse"][i] / 2.0, rel=1e-14)
+    assert "| 1 |" in errors_table(errs)
+
+
+def test_prediction_errors_wrap_angle_errors():
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    f = ca.Function("f", [x], [x])
+    model = kp.LiftedModel(f, ca.Function("g", [y], [y]), [[1.0]], [[1.0]], dt=1.0, angles=[0])
+    data = kp.Trajectories(np.array([[[0.0], [0.1]]]), np.array([[[0.1 + 2 * np.pi]]]), 1.0)
+    assert prediction_errors(model, data, horizons=[1])["mae"][0] == pytest.approx(0.0, abs=1e-12)
+    assert prediction_errors(model, data, horizons=[1], wrap_angles=False)["mae"][0] == pytest.approx(2 * np.pi)
+
+
+# -- bad input -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("make, match", [
+    (lambda: D.Polynomial(0), "degree"),
+    (lambda: D.Polynomial(2.5), "degree"),
+    (lambda: D.Polynomial(2, include_constant="yes"), "include_constant"),
+    (lambda: D.ThinPlateRBF(0), "n_centers"),
+    (lambda: D.ThinPlateRBF(5, seed=-1), "seed"),
+    (lambda: D.ThinPlateRBF(5, centers="grid"), "centers"),
+    (lambda: D.ThinPlateRBF(5).expression(ca.SX.sym("x", 2)), "fit"),
+    (lambda: D.ThinPlateRBF(5, centers="data").fit(np.zeros((3, 2))), "n_centers=5"),
+    (lambda: D.ThinPlateRBF(5).fit(np.array([[np.nan, 1.0]])), "X"),
+    (lambda: D.Polynomial(2).expression(np.zeros(2)), "CasADi"),
+    (lambda: D.Custom(lambda x: x, n_features=2).expression(ca.SX.sym("x", 3)), "expected 2 features"),
+    (lambda: D.Custom(lambda x: x.undefined, n_features=1).expression(ca.SX.sym("x")), "failed"),
+    (lambda: D.Custom("not callable", n_features=1), "fn"),
+    (lambda: D.from_config({"type": "fourier"}), "type"),
+    (lambda: kp.EDMD("poly"), "dictionary"),
+    (lambda: kp.EDMD(D.Identity(), regularization=-1.0), "regularization"),
+    (lambda: kp.EDMD(D.Identity(), regularization=float("nan")), "regularization"),
+    (lambda: kp.EDMD(D.Identity(), readout="linear"), "readout"),
+    (lambda: kp.EDMD(D.Identity()).fit(np.zeros((2, 3, 1))), "train"),
+])
+def test_bad_input_names_the_field(make, match):
+    with pytest.raises(kp.KoopocError, match=match):
+        make()
+
+
+def test_bad_evaluation_input(system):
+    A, B, data = system
+    model = kp.EDMD(D.Identity()).fit(data)
+    other = kp.Trajectories(np.zeros((1, 5, 2)), np.zeros((1, 4, 2)), 0.1)
+    for call, match in [(lambda: prediction_errors(model, other), "nx=3"),
+                        (lambda: prediction_errors(model, data, horizons=(0, 5)), "horizons"),
+                        (lambda: prediction_errors(model, data, horizons=(1.5,)), "horizons"),
+                        (lambda: prediction_errors(model, data, horizons=(100,)), "steps"),
+                        (lambda: koopman_loss(model, data, 7, 0), "num_shifts_middle"),
+                        (lambda: koopman_loss(model, data, 0, 7), "num_shifts"),
+                        (lambda: koopman_loss(model, data, 7, 7, a1=-1), "a1"),
+                        (lambda: one_step_mse(model, data, reduction="sum"), "reduction"),
+                        (lambda: one_step_mse("model", data), "model")]:
+        with pytest.raises(kp.KoopocError, match=match):
+            call()
