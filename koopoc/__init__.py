@@ -7,11 +7,13 @@ from .koopman import EDMD, dictionaries
 from . import analysis
 from .mpc import KoopmanMPC, NMPC
 from .plant import Plant
+from .problem import DataSpec, ModelSpec, MPCSpec, Problem, SetpointTask, TrackingTask
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "KoopmanMPC", "KoopocError", "LiftedModel", "NMPC", "Plant", "Trajectories", "data", "load", "plants", "simulate"]
 __all__ += ["EDMD", "analysis", "dictionaries"]
+__all__ += ["DataSpec", "ModelSpec", "MPCSpec", "Problem", "SetpointTask", "TrackingTask"]
 __all__ += ["DeepKoopman"]
 
 

@@ -42,6 +42,19 @@ def _cmd_nmpc(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from .problem import load_problem
+    from .report import text_table
+    from .run import run
+
+    problem = load_problem(args.problem)
+    path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
+    print(text_table(rows))
+    print(f"\n{sum(bool(r.passed) for r in rows)} of {len(rows)} runs pass.")
+    print(f"report: {path}")
+    return 0
+
+
 def _cmd_data(args) -> int:
     from . import data
 
@@ -76,6 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="koopoc", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log solver warnings and progress details")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="the main job: Koopman MPC against NMPC and EDMD on a problem")
+    run.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
+    run.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
+    run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
+    run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.set_defaults(func=_cmd_run)
 
     nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
     nmpc.add_argument("problem", choices=("dubins", "cartpole"))

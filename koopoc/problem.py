@@ -1,0 +1,127 @@
+"""A Problem: everything ``koopoc run`` needs, as frozen configs a problem file fills in.
+
+A problem file (``problems/dubins.py``) is a short Python file that defines ``problem``::
+
+    problem = kp.Problem(name="dubins", plant=kp.plants.DubinsCar, data=kp.DataSpec(...), ...)
+
+``koopoc run dubins`` finds the shipped file by name; ``koopoc run path/to/mine.py`` runs yours.
+"""
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+from .errors import KoopocError
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """How to make the data: ``generator(plant, seed=seed, **params)`` -> Trajectories, split by
+    trajectory. ``points_param`` names the parameter holding samples per trajectory, so that a
+    coarser control interval keeps the trajectories' duration."""
+
+    generator: Callable
+    params: Mapping = field(default_factory=dict)
+    seed: int = 0
+    split: tuple = (0.8, 0.1, 0.1)
+    points_param: str | None = None
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """The Deep Koopman model (constructor and ``fit`` settings, the shipped folder per control
+    interval multiple) and the EDMD baselines as (label, dictionary factory) pairs."""
+
+    deep: Mapping = field(default_factory=dict)
+    training: Mapping = field(default_factory=dict)
+    shipped: Mapping = field(default_factory=dict)     # {interval multiple: "models/<name>"}
+    baselines: tuple = ()
+
+
+@dataclass(frozen=True)
+class MPCSpec:
+    """Controller settings shared by Koopman MPC and NMPC, so both are judged on one cost."""
+
+    horizon: int
+    Q: tuple
+    R: tuple
+    u_min: tuple | None = None
+    u_max: tuple | None = None
+    x_min: tuple | None = None
+    x_max: tuple | None = None
+    R_delta: tuple | None = None
+    solver: str = "daqp"
+    use_input_reference: bool = False
+    nmpc_initial_guess: object = "rollout"
+
+
+@dataclass(frozen=True)
+class TrackingTask:
+    """Track ``n_references`` held-out trajectories at each control interval multiple of the
+    data's dt; passes when the tracking MAE is at most ``mae_max`` with no failed solve."""
+
+    n_references: int = 5
+    intervals: tuple = (1,)
+    mae_max: float = 1e-3
+
+
+@dataclass(frozen=True)
+class SetpointTask:
+    """Reach and hold set points from given starts within ``duration`` seconds; passes when every
+    judged error stays below ``tolerance`` over the final ``hold_seconds`` with no failed solve
+    in that time. ``cases`` are (label, x0, target state)."""
+
+    cases: tuple
+    duration: float
+    tolerance: tuple
+    hold_seconds: float = 1.0
+    intervals: tuple = (1,)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A plant factory ``plant(dt)``, its data, model, controller settings, task and the ranges a
+    sweep may search (``search_space``: {parameter: (low, high) or list of choices})."""
+
+    name: str
+    plant: Callable
+    dt: float
+    data: DataSpec
+    model: ModelSpec
+    mpc: MPCSpec
+    task: TrackingTask | SetpointTask
+    search_space: Mapping = field(default_factory=dict)
+    description: str = ""
+
+    def plant_at(self, multiple: int):
+        return self.plant(dt=self.dt * multiple)
+
+    def data_params(self, multiple: int) -> dict:
+        params = dict(self.data.params)
+        if self.data.points_param and multiple != 1:
+            n = params[self.data.points_param]
+            params[self.data.points_param] = (n - 1) // multiple + 1
+        return params
+
+
+PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
+
+
+def load_problem(name_or_path) -> Problem:
+    """A shipped problem by name (``dubins``) or a problem file by path; its ``problem`` variable."""
+    path = Path(name_or_path)
+    if path.suffix != ".py":
+        path = PROBLEMS_DIR / f"{name_or_path}.py"
+    if not path.is_file():
+        shipped = sorted(p.stem for p in PROBLEMS_DIR.glob("*.py")) if PROBLEMS_DIR.is_dir() else []
+        raise KoopocError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
+    spec = importlib.util.spec_from_file_location(f"koopoc_problem_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    problem = getattr(module, "problem", None)
+    if not isinstance(problem, Problem):
+        raise KoopocError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
+    return problem
+

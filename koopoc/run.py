@@ -1,0 +1,149 @@
+"""``koopoc run``: data (cached), models (shipped or trained), Koopman MPC against NMPC and the
+EDMD baselines in closed loop on the true plant, and one report."""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import analysis
+from .data import Trajectories
+from .koopman import EDMD, load
+from .mpc import KoopmanMPC, NMPC
+from .plotting import save_figures
+from .problem import Problem, SetpointTask, TrackingTask
+from .report import Row, write_report
+from .simulate import simulate
+
+log = logging.getLogger(__name__)
+DEEP = "Deep Koopman"
+CACHE = Path(".cache") / "data"
+
+
+def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = False) -> Trajectories:
+    """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``."""
+    params = problem.data_params(multiple)
+    key = json.dumps([problem.name, problem.data.generator.__name__, problem.dt * multiple, problem.data.seed,
+                      sorted(params.items())], default=str)
+    path = Path(cache) / f"{problem.name}-x{multiple}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
+    if path.with_suffix(".json").exists():
+        return Trajectories.load(path)
+    data = problem.data.generator(problem.plant_at(multiple), seed=problem.data.seed, progress=progress, **params)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data.save(path)
+    return data
+
+
+def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool) -> dict:
+    """The Deep Koopman model (shipped, or trained now and saved under ``folder``) and the EDMD
+    baselines, as LiftedModels keyed by label."""
+    models = {}
+    shipped = problem.model.shipped.get(multiple)
+    if problem.model.deep:
+        if shipped and not retrain and Path(shipped, "model.json").exists():
+            models[DEEP] = load(shipped)
+        else:
+            from .koopman.deep import DeepKoopman
+
+            plant = problem.plant_at(multiple)
+            deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
+            deep.fit(train, val, progress=progress, **problem.model.training)
+            models[DEEP] = load(deep.save(folder / "models" / f"{problem.name}-x{multiple}"))
+    for label, dictionary in problem.model.baselines:
+        models[label] = EDMD(dictionary()).fit(train)
+    return models
+
+
+def _controllers(problem: Problem, plant, models: dict) -> dict:
+    m = problem.mpc
+    bounds = dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)
+    out = {f"KoopmanMPC ({label})": KoopmanMPC(model, m.horizon, np.diag(m.Q), np.diag(m.R),
+                                                R_delta=None if m.R_delta is None else np.diag(m.R_delta),
+                                                solver=m.solver, **bounds)
+           for label, model in models.items()}
+    nmpc_bounds = {k: (v if v is not None else getattr(plant, k)) for k, v in bounds.items()}
+    out["NMPC (true model)"] = NMPC(plant, m.horizon, np.diag(m.Q), np.diag(m.R), initial_guess=m.nmpc_initial_guess,
+                                    R_delta=None if m.R_delta is None else np.diag(m.R_delta), **nmpc_bounds)
+    return out
+
+
+def _cases(problem: Problem, test, plant, multiple: int):
+    """(label, x0, reference, u_reference, steps) for each closed-loop run of the task."""
+    task, N = problem.task, problem.mpc.horizon
+    if isinstance(task, TrackingTask):
+        for i in range(min(task.n_references, len(test))):
+            x_ref, u_ref = test[i]
+            yield (f"ref {i}", x_ref[0], x_ref, u_ref if problem.mpc.use_input_reference else None,
+                   len(u_ref) - N)
+    else:
+        steps = int(round(task.duration / plant.dt))
+        for label, x0, target in task.cases:
+            yield label, np.asarray(x0, float), np.tile(np.asarray(target, float), (steps + 1, 1)), None, steps
+
+
+def _passed(problem: Problem, result) -> bool:
+    task = problem.task
+    if isinstance(task, TrackingTask):
+        return result.metrics["mae"] <= task.mae_max and result.metrics["failed_solves"] == 0
+    last = int(round(task.hold_seconds / result.dt))
+    return result.holds_over_last(task.tolerance, task.hold_seconds) and \
+        not any(not s.success for s in result.stats[-last:])
+
+
+def summary_table(rows: list[Row]) -> str:
+    """Markdown: per control interval and controller, mean MAE over the cases and runs passed."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r.case.split(", ")[0], r.controller), []).append(r)
+    lines = ["| interval | controller | mean MAE | worst MAE | solve p50 [ms] | failed solves | passed |",
+             "|---|---|---|---|---|---|---|"]
+    for (interval, controller), rs in groups.items():
+        maes = [r.result.metrics["mae"] for r in rs]
+        p50 = np.median([s.time for r in rs for s in r.result.stats]) * 1e3
+        failed = sum(r.result.metrics["failed_solves"] for r in rs)
+        lines.append(f"| {interval} | {controller} | {np.mean(maes):.3e} | {max(maes):.3e} | {p50:.3f} | "
+                     f"{failed} | {sum(bool(r.passed) for r in rs)} of {len(rs)} |")
+    return "\n".join(lines)
+
+
+def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True):
+    """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows)."""
+    folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    (folder / "figures").mkdir(parents=True, exist_ok=True)
+    rows, figures = [], []
+    for multiple in problem.task.intervals:
+        plant = problem.plant_at(multiple)
+        data = cached_data(problem, multiple, progress=progress)
+        train, val, test = data.split(problem.data.split, seed=problem.data.seed)
+        models = fit_models(problem, multiple, train, val, folder, retrain, progress)
+        tag = f"dt={plant.dt:g}"
+        for label, model in models.items():
+            fig = analysis.plot_eigenvalues(model)
+            path = folder / "figures" / f"{tag}_eigenvalues_{label.split()[0].lower()}.png"
+            fig.savefig(path, dpi=110)
+            figures.append(path)
+        controllers = _controllers(problem, plant, models)
+        cases = list(_cases(problem, test, plant, multiple))
+        for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
+            results = {}
+            for label, controller in controllers.items():
+                res = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
+                results[label] = res
+                rows.append(Row(f"{tag}, {case}", label, res, _passed(problem, res)))
+            if ci == 0 or isinstance(problem.task, SetpointTask):
+                xy = (0, 1) if plant.state_names[:2] == ("x", "y") else None
+                figures += save_figures(results, folder / "figures", prefix=f"{tag}_{case.replace(' ', '_')}_", xy=xy)
+    settings = {"problem": problem.name, "description": problem.description, "mpc": asdict(problem.mpc),
+                "task": asdict(problem.task), "data": {"generator": problem.data.generator.__name__,
+                                                       "params": dict(problem.data.params), "seed": problem.data.seed}}
+    summary = f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}"
+    path = write_report(folder, f"{problem.name}: Koopman MPC against NMPC and EDMD", rows, settings=settings,
+                        figures=figures, summary=summary)
+    return path, rows
+

@@ -1,0 +1,47 @@
+"""The cart-pole (thesis section 4.2): Koopman MPC on a Deep Koopman model against NMPC on the true
+model. Balancing upright at x* = 0 and x* = 1 from tilted starts at rest (|theta - pi| = 0.3), and
+the swing-up from rest, whatever its outcome (a constant-B lift cannot represent the sign flip of
+the input's effect between hanging and upright; the bilinear form is the answer to that).
+
+Data: the thesis's eq. 3.20 swing-up OCPs (T = 5 s, |F| <= 2, |x| <= 1) plus short random-input
+runs started near upright, so that the model has seen the region it must balance in."""
+import numpy as np
+
+import koopoc as kp
+
+
+def swingups_and_upright(plant, seed=0, progress=False, n_ocp=60, n_upright=60, upright_steps=40):
+    """OCP swing-ups (thesis algorithm 2) joined with random excitation around upright."""
+    swingups = kp.data.ocp_sample(plant, n_ocp, horizon_time=5.0, sample_boundary=kp.data.cartpole_swingup_boundary,
+                                  seed=seed, progress=progress, workers=2)
+    upright = kp.data.random_excitation(plant, n_upright, upright_steps, x0_low=[-0.8, -0.5, np.pi - 0.4, -0.5],
+                                        x0_high=[0.8, 0.5, np.pi + 0.4, 0.5], hold=5, seed=seed + 1)
+    return kp.Trajectories.concatenate([swingups, upright])
+
+
+
+problem = kp.Problem(
+    name="cartpole",
+    plant=kp.plants.CartPole,
+    dt=0.05,
+    description=__doc__,
+    data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 60, "n_upright": 60}, seed=0),
+    model=kp.ModelSpec(
+        deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True},
+        training={"num_shifts": 10, "num_shifts_middle": 10, "time_limit": 600},
+        shipped={1: "models/cartpole"},
+        baselines=(("DMDc", kp.dictionaries.Identity),),
+    ),
+    mpc=kp.MPCSpec(horizon=60, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
+                   x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf)),
+    task=kp.SetpointTask(cases=(
+        ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),
+        ("balance x*=0 from theta=pi+0.3", [0.0, 0.0, np.pi + 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),
+        ("balance x*=1 from theta=pi-0.3", [1.0, 0.0, np.pi - 0.3, 0.0], [1.0, 0.0, np.pi, 0.0]),
+        ("balance x*=1 from theta=pi+0.3", [1.0, 0.0, np.pi + 0.3, 0.0], [1.0, 0.0, np.pi, 0.0]),
+        ("swing-up x*=0 from rest", [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, np.pi, 0.0]),
+        ("swing-up x*=1 from rest", [0.0, 0.0, 0.0, 0.0], [1.0, 0.0, np.pi, 0.0]),
+    ), duration=8.0, tolerance=(0.05, np.inf, 0.05, np.inf)),
+    search_space={"num_shifts": (1, 30), "num_shifts_middle": (1, 30), "num_real": (2, 40),
+                  "num_complex_pairs": (0, 40), "lr": (1e-4, 3e-3)},
+)

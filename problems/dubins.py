@@ -1,0 +1,28 @@
+"""The Dubins car (thesis section 4.1): track held-out Bezier trajectories with Koopman MPC on the
+Deep Koopman model, beside Polynomial(3) EDMD, RBF EDMD, DMDc and NMPC on the true model, at the
+data's dt and five times it."""
+import koopoc as kp
+
+D = kp.dictionaries
+
+problem = kp.Problem(
+    name="dubins",
+    plant=kp.plants.DubinsCar,
+    dt=0.01,
+    description=__doc__,
+    data=kp.DataSpec(kp.data.dubins_bezier, params={"n_traj": 70, "n_points": 1000}, seed=0,
+                     points_param="n_points"),
+    model=kp.ModelSpec(
+        deep={"num_real": 10, "num_complex_pairs": 10, "widths": (80, 80), "include_state": True},
+        training={"num_shifts": 7, "num_shifts_middle": 7, "time_limit": 600},
+        shipped={1: "models/dubins", 5: "models/dubins-x5"},
+        baselines=(("Polynomial(3) EDMD", lambda: D.Polynomial(3)),
+                   ("RBF EDMD", lambda: D.ThinPlateRBF(50, seed=0)),
+                   ("DMDc", D.Identity)),
+    ),
+    mpc=kp.MPCSpec(horizon=20, Q=(100.0, 100.0, 10.0, 10.0), R=(1e-2, 1e-2), use_input_reference=True),
+    task=kp.TrackingTask(n_references=5, intervals=(1, 5), mae_max=1.32e-3),
+    search_space={"num_shifts": (1, 30), "num_shifts_middle": (1, 30), "num_real": (2, 30),
+                  "num_complex_pairs": (0, 30), "widths": [(40, 40), (80, 80), (128, 128)],
+                  "lr": (1e-4, 3e-3)},
+)
