@@ -8,7 +8,10 @@ single compiled CasADi Function.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
 import time
 
 import casadi as ca
@@ -27,6 +30,20 @@ SOLVERS = {
 }
 COSTS = ("state", "lifted")
 STATE_CONSTRAINTS = ("soft", "hard")
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """qpOASES prints its licence banner from C when a solver is created; send it to /dev/null."""
+    sys.stdout.flush()
+    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def _as_lifted(model):
@@ -114,8 +131,9 @@ class KoopmanMPC:
         self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
         self._build_opti()
         options = dict(SOLVERS[solver], **(solver_options or {}))
-        self._opti.solver(solver, dict(options, error_on_fail=True))
-        self._compile(options)
+        with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
+            self._opti.solver(solver, dict(options, error_on_fail=True))
+            self._compile(options)
         self.reset()
 
     # -- the problem, as it reads in the thesis -------------------------------------------------
@@ -207,6 +225,10 @@ class KoopmanMPC:
             self._buffer.set_arg(i, memoryview(a))
         for i, r in enumerate(self._res):
             self._buffer.set_res(i, memoryview(r))
+        try:    # the solver allocates its memory on the first evaluation; do it here, quietly
+            self._evaluate()
+        except RuntimeError:
+            pass
 
     # -- the controller protocol ---------------------------------------------------------------
     def reset(self) -> None:
@@ -268,4 +290,6 @@ class KoopmanMPC:
         opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
-        return np.asarray(opti.solve().value(self._U)).reshape(self.nu, self.horizon)[:, 0]
+        with _quiet_c_stdout():
+            solution = opti.solve()
+        return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]
