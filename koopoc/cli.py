@@ -1,4 +1,4 @@
-"""The ``koopoc`` command: data generation and the NMPC baseline runs.
+"""The ``koopoc`` command: the main job (run), model training, NMPC baselines, data generation.
 
 Bad input ends the command with exit code 2 and a one-line reason on stderr.
 """
@@ -55,6 +55,21 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .problem import load_problem
+    from .shipping import train_and_ship
+
+    problem = load_problem(args.problem)
+    out = args.out or problem.model.shipped.get(args.interval) or f"models/{problem.name}-x{args.interval}"
+    command = f"koopoc train {args.problem} --interval {args.interval} --out {out}"
+    card = train_and_ship(problem, args.interval, out, progress=not args.quiet, command=command)
+    m = card["metrics"]
+    print(f"test loss {m['test_loss']:.3e}; prediction MAE " +
+          ", ".join(f"h={h}: {v:.2e}" for h, v in m["prediction_mae"].items()))
+    print(f"saved: {out} (model card: {out}/CARD.md)")
+    return 0
+
+
 def _cmd_data(args) -> int:
     from . import data
 
@@ -96,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_cmd_run)
+
+    train = sub.add_parser("train", help="train a problem's Deep Koopman model and save it with its model card")
+    train.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
+    train.add_argument("--interval", type=int, default=1, help="control interval as a multiple of the data's dt")
+    train.add_argument("--out", help="model folder (default: the problem's shipped folder for that interval)")
+    train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.set_defaults(func=_cmd_train)
 
     nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
     nmpc.add_argument("problem", choices=("dubins", "cartpole"))

@@ -1,0 +1,72 @@
+"""Train a problem's Deep Koopman model and ship it: the model folder plus a model card (data,
+settings, seed, metrics, training time and the command that rebuilds it)."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from .koopman import load
+from .koopman.evaluate import koopman_loss, prediction_errors
+from .problem import Problem
+
+CARD_JSON, CARD_MD = "card.json", "CARD.md"
+HORIZONS = (1, 10, 50)
+
+
+def model_metrics(model, test, num_shifts: int, num_shifts_middle: int) -> dict:
+    """The figures a card states: the eq. 3.26 test loss without the weight penalty, its terms,
+    and open-loop prediction errors at a few horizons, all on the held-out test split."""
+    loss = koopman_loss(model, test, num_shifts, num_shifts_middle)
+    errors = prediction_errors(model, test, horizons=HORIZONS)
+    return {"test_loss": loss["total"], "test_loss_terms": {k: loss[k] for k in ("recon", "pred", "lin", "inf")},
+            "prediction_mae": dict(zip(map(str, errors["horizon"]), errors["mae"])),
+            "prediction_rmse": dict(zip(map(str, errors["horizon"]), errors["rmse"]))}
+
+
+def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = True, command: str = "") -> dict:
+    """Train the Deep Koopman model of ``problem`` at ``multiple`` times its dt, save it to
+    ``folder`` with its card, and return the card."""
+    from .koopman.deep import DeepKoopman
+    from .run import cached_data
+
+    plant = problem.plant_at(multiple)
+    data = cached_data(problem, multiple, progress=progress)
+    train, val, test = data.split(problem.data.split, seed=problem.data.seed)
+    training = dict(problem.model.training)
+    start = time.perf_counter()
+    deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep).fit(train, val, progress=progress, **training)
+    wall = time.perf_counter() - start
+    folder = Path(deep.save(folder))
+    model = load(folder)
+    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
+    card = {
+        "problem": problem.name, "dt": plant.dt, "interval_multiple": multiple,
+        "data": {"generator": problem.data.generator.__name__, "params": problem.data_params(multiple),
+                 "seed": problem.data.seed, "split": list(problem.data.split),
+                 "n_train": len(train), "n_val": len(val), "n_test": len(test)},
+        "settings": {"model": dict(problem.model.deep), "training": training},
+        "training": {"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items() if isinstance(v, (int, float, str))}},
+        "metrics": model_metrics(model, test, Sp, T),
+        "rebuild": command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",
+    }
+    (folder / CARD_JSON).write_text(json.dumps(card, indent=2, default=str))
+    (folder / CARD_MD).write_text(card_markdown(card))
+    return card
+
+
+def card_markdown(card: dict) -> str:
+    m = card["metrics"]
+    lines = [f"# Model card: {card['problem']} Deep Koopman, dt = {card['dt']:g} s", "",
+             f"Rebuild: `{card['rebuild']}`", "",
+             "## Data", "", f"`{card['data']['generator']}` with {card['data']['params']}, seed {card['data']['seed']}, "
+             f"split {card['data']['split']} by trajectory: {card['data']['n_train']} train, "
+             f"{card['data']['n_val']} validation, {card['data']['n_test']} test trajectories.", "",
+             "## Settings", "", f"model: `{card['settings']['model']}`", "", f"training: `{card['settings']['training']}`", "",
+             "## Metrics (held-out test split)", "",
+             f"- test loss (eq. 3.26 without the weight penalty, standardised states): {m['test_loss']:.3e}",
+             f"- its terms: " + ", ".join(f"{k} {v:.2e}" for k, v in m["test_loss_terms"].items()),
+             "- open-loop prediction MAE by horizon (steps): " + ", ".join(f"{h}: {v:.2e}" for h, v in m["prediction_mae"].items()),
+             f"- training: {card['training']['wall_time_s']:.0f} s wall time on this machine, stopped by "
+             f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""]
+    return "\n".join(lines)
