@@ -1,0 +1,360 @@
+"""Deep Koopman autoencoder with control inputs (thesis eqs. 3.21-3.25), in torch.
+
+The network lifts x to y, advances y+ = A y + B u with constant matrices, and reads x back out.
+Training lives in ``train.py``, the losses in ``losses.py``, the torch -> CasADi export and the
+model folder in ``export.py``. Importing this module imports torch; ``import koopoc`` does not
+(``kp.DeepKoopman`` is resolved lazily), so saved models serve MPC without torch.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import KoopocError, as_angle_indices, as_array, check_choice, check_positive
+from . import export as _export, losses as _losses, train as _train
+
+logger = logging.getLogger(__name__)
+
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
+
+
+def _mlp(sizes, activation: str) -> nn.Sequential:
+    """Linear layers between ``sizes`` with ``activation`` after all but the last (a linear output)."""
+    layers = [nn.Linear(n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:])]
+    between = [[layer, ACTIVATIONS[activation]()] for layer in layers[:-1]]
+    return nn.Sequential(*[m for pair in between for m in pair], layers[-1])
+
+
+def _atanh(v):  # inverse of tanh and of sigmoid, for starting values of bounded parameters
+    return np.arctanh(np.clip(v, -1 + 1e-6, 1 - 1e-6))
+
+
+def _logit(v):
+    return np.log(np.clip(v, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(v, 1e-6, 1 - 1e-6))
+
+
+class KoopmanNet(nn.Module):
+    """The torch module: features -> encoder -> y, y+ = A y + B (u / u_std), decoder or C.
+
+    Buffers ``x_mean``, ``x_std``, ``u_std`` hold the scaling (see DeepKoopman's Notes).
+    """
+
+    def __init__(self, nx, nu, angles, num_real, num_complex_pairs, widths, activation,
+                 include_state, stable, rho_max):
+        super().__init__()
+        self.nx, self.nu, self.angles = nx, nu, tuple(angles)
+        self.num_real, self.num_complex_pairs = num_real, num_complex_pairs
+        self.include_state, self.stable, self.rho_max = include_state, stable, rho_max
+        self.m = num_real + 2 * num_complex_pairs
+        self.k = self.m + (nx if include_state else 0)
+        for name, n in (("x_mean", nx), ("x_std", nx), ("u_std", nu)):
+            self.register_buffer(name, torch.zeros(n) if name == "x_mean" else torch.ones(n))
+        n_features = nx + 2 * len(self.angles)
+        self.encoder = _mlp([n_features, *widths, self.m], activation)
+        # A state-inclusive lift reads x out exactly through C; a decoder network would only make
+        # the model's prediction differ from what the MPC's linear read-out sees.
+        self.decoder = None if include_state else _mlp([self.m, *reversed(widths), nx], activation)
+        # Eigenvalue parameters; under stable=True they pass through bounded maps (see `eigen_parts`).
+        lam = np.linspace(0.8, 0.99, num_real) * (rho_max if stable else 1.0)
+        mu = np.linspace(0.9, 0.99, num_complex_pairs) * (rho_max if stable else 1.0)
+        omega = np.linspace(0.05, 0.5, num_complex_pairs)
+        self.real_param = nn.Parameter(torch.tensor(_atanh(lam / rho_max) if stable else lam))
+        self.radius_param = nn.Parameter(torch.tensor(_logit(mu / rho_max) if stable else mu))
+        self.angle_param = nn.Parameter(torch.tensor(omega))
+        if include_state:
+            self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable else torch.eye(nx))
+            self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
+        self.B = nn.Parameter((torch.rand(self.k, nu) * 2 - 1) * 0.1)
+        self.register_parameter("A_dense", None)  # set by a dense least-squares refit; replaces the structured A
+        self.register_buffer("C_readout", None)  # least-squares read-out x = C y of a phi-only lift, on request
+        self.float()
+
+    # -- dynamics -----------------------------------------------------------------------------
+    def eigen_parts(self):
+        """(real eigenvalues, complex radii mu, complex angles omega) as tensors."""
+        if self.stable:
+            return (self.rho_max * torch.tanh(self.real_param), self.rho_max * torch.sigmoid(self.radius_param),
+                    self.angle_param)
+        return self.real_param, self.radius_param, self.angle_param
+
+    def K(self) -> torch.Tensor:
+        """The block-diagonal K(lambda) (m, m): real blocks lambda_i, then mu [[cos, sin], [-sin, cos]]."""
+        lam, mu, om = self.eigen_parts()
+        K = torch.zeros(self.m, self.m, dtype=lam.dtype, device=lam.device)
+        r = self.num_real
+        idx = torch.arange(r, device=lam.device)
+        K[idx, idx] = lam
+        i = r + 2 * torch.arange(self.num_complex_pairs, device=lam.device)
+        c, s = mu * torch.cos(om), mu * torch.sin(om)
+        K[i, i], K[i, i + 1], K[i + 1, i], K[i + 1, i + 1] = c, s, -s, c
+        return K
+
+    def A_xx(self) -> torch.Tensor:
+        if self.stable:
+            return torch.diag(self.rho_max * torch.tanh(self.state_param))
+        return self.state_param
+
+    def A(self) -> torch.Tensor:
+        """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
+        if self.A_dense is not None:
+            return self.A_dense
+        if not self.include_state:
+            return self.K()
+        zeros = torch.zeros(self.m, self.nx, dtype=self.A_xz.dtype, device=self.A_xz.device)
+        return torch.cat([torch.cat([self.A_xx(), self.A_xz], 1), torch.cat([zeros, self.K()], 1)], 0)
+
+    def step(self, y, u, A=None):
+        """y+ = A y + B (u / u_std) for batches y (n, k), u (n, nu) in physical units."""
+        A = self.A() if A is None else A
+        return y @ A.T + (u / self.u_std) @ self.B.T
+
+    # -- lift and read-out --------------------------------------------------------------------
+    def standardise(self, x):
+        return (x - self.x_mean) / self.x_std
+
+    def features(self, x):
+        """Encoder input: standardised x, then sin and cos of the (physical) angle states."""
+        parts = [self.standardise(x)]
+        if self.angles:
+            a = x[..., list(self.angles)]
+            parts += [torch.sin(a), torch.cos(a)]
+        return torch.cat(parts, -1)
+
+    def encode(self, x):
+        """y = [x / x_std; phi(x)] (state-inclusive) or y = phi(x)."""
+        phi = self.encoder(self.features(x))
+        # The state rows are x / x_std, not centred: x = C y must stay linear (no offset).
+        return torch.cat([x / self.x_std, phi], -1) if self.include_state else phi
+
+    def decode_standardised(self, y):
+        """The standardised state (x - x_mean) / x_std read out of y (the losses compare these)."""
+        if self.include_state:
+            return y[..., :self.nx] - self.x_mean / self.x_std
+        return self.decoder(y)
+
+    def decode(self, y):
+        return self.x_mean + self.x_std * self.decode_standardised(y)
+
+    def weight_penalty(self):
+        """||W||^2: the sum of squared weight matrices (not biases) of encoder and decoder."""
+        mods = list(self.encoder) + (list(self.decoder) if self.decoder is not None else [])
+        return sum((m.weight ** 2).sum() for m in mods if isinstance(m, nn.Linear))
+
+    def set_scaling(self, x_mean, x_std, u_std):
+        for name, v in (("x_mean", x_mean), ("x_std", x_std), ("u_std", u_std)):
+            getattr(self, name).copy_(torch.tensor(np.array(v, dtype=float), dtype=getattr(self, name).dtype))
+
+
+class DeepKoopman:
+    """Deep Koopman model with inputs: y = lift(x), y+ = A y + B u, x = C y or decode(y).
+
+    Parameters
+    ----------
+    nx, nu : int
+        State and input dimensions (nu = 0 is allowed: an autonomous system).
+    num_real, num_complex_pairs : int
+        Real eigenvalues and complex-conjugate pairs of K(lambda); the learned lift has
+        m = num_real + 2 * num_complex_pairs features.
+    widths : sequence of int
+        Hidden widths of the encoder (the decoder uses them reversed).
+    activation : {"relu", "elu", "tanh"}
+    include_state : bool
+        True (default; koopoc goes past the thesis here): y = [x / x_std; phi(x)], so the
+        constant C = [diag(x_std) 0] reads x out exactly, state costs and constraints stay
+        linear in y, and no decoder network is used (it would only let the model's prediction
+        drift from what the MPC's linear read-out sees). A is then block upper-triangular
+        [[A_xx, A_xz], [0, K(lambda)]]: the state rows are predicted from the state and the
+        features, and the eigenvalues are eig(A_xx) and those of K. False: the thesis form,
+        y = phi(x), A = K(lambda), a decoder network, and C only on request (``refit``).
+    angles : sequence of int or str, optional
+        States given to the encoder as (sin, cos) beside the angle itself; None takes the
+        training data's angles at fit time.
+    stable : bool
+        Keep every eigenvalue below ``rho_max`` in modulus by construction: real eigenvalues
+        rho_max tanh(p), complex radii rho_max sigmoid(p), A_xx = diag(rho_max tanh(p))
+        (diagonal, so its eigenvalues are its entries; the coupling between states goes through
+        A_xz and the features). Without it A_xx is a free matrix starting at I.
+    rho_max : float
+        Spectral-radius bound in (0, 1] under ``stable``.
+    seed : int
+        Seeds the weight initialisation (and is the default training seed).
+
+    Notes
+    -----
+    Users pass physical units: the training data's scaling (``Trajectories.scaling()``) lives in
+    the network and its export. States enter the encoder as (x - x_mean) / x_std; inputs are
+    divided by u_std but not centred, and the state rows of y are x / x_std, not centred, since
+    an offset would need a constant term in y+ = A y + B u or x = C y, which have none.
+    The eigenvalues are learned constants (parameters), not outputs of Lusch et al.'s auxiliary
+    network: a state-dependent K(lambda(y)) makes the prediction nonlinear in y, so the MPC
+    would no longer be a QP. Learned values start at 0.8-0.99 (real) and radius 0.9-0.99 with
+    angles 0.05-0.5 rad (complex), suited to sampling times that are short for the dynamics.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> data = kp.data.dubins_bezier(n_traj=4, n_points=60, seed=0)
+    >>> train, val = data.split((0.75, 0.25))
+    >>> model = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(16,))
+    >>> model = model.fit(train, val, epochs=3, batch_size=64)
+    >>> model.predict(data.x[0, 0], data.u[0, :5]).shape
+    (6, 4)
+    """
+
+    def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
+                 activation: str = "relu", include_state: bool = True, angles=None, stable: bool = False,
+                 rho_max: float = 1.0, seed: int = 0):
+        check_positive(nx, "nx", integer=True)
+        for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise KoopocError(f"{field}: expected an integer >= 0, got {v!r}")
+        if num_real + num_complex_pairs == 0:
+            raise KoopocError("num_real, num_complex_pairs: expected at least one eigenvalue, got 0 and 0")
+        widths = tuple(widths)
+        for w in widths:
+            check_positive(w, "widths", integer=True)
+        check_choice(activation, "activation", ACTIVATIONS)
+        check_positive(rho_max, "rho_max")
+        if rho_max > 1 or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise KoopocError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
+        self.config = {"nx": int(nx), "nu": int(nu), "num_real": int(num_real),
+                       "num_complex_pairs": int(num_complex_pairs), "widths": [int(w) for w in widths],
+                       "activation": activation, "include_state": bool(include_state),
+                       "angles": None if angles is None else list(angles), "stable": bool(stable),
+                       "rho_max": float(rho_max), "seed": int(seed)}
+        self.net: KoopmanNet | None = None
+        self.dt = None
+        self.state_names = self.input_names = None
+        self.data_angles: tuple[int, ...] = ()
+        self.scaling = None
+        self.history: list[dict] = []
+        self.fit_info: dict = {}
+        if angles is not None and all(isinstance(a, (int, np.integer)) for a in angles):
+            self._build(self._angle_indices(angles, None))  # names wait for the data's state names
+
+    nx = property(lambda self: self.config["nx"])
+    nu = property(lambda self: self.config["nu"])
+    include_state = property(lambda self: self.config["include_state"])
+
+    def _angle_indices(self, angles, names) -> tuple[int, ...]:
+        return as_angle_indices(angles, tuple(names or (f"x{i}" for i in range(self.nx))))
+
+    def _build(self, angles) -> None:
+        c = self.config
+        with torch.random.fork_rng(devices=[]):  # seed the init without touching the caller's RNG
+            torch.manual_seed(c["seed"])
+            self.net = KoopmanNet(c["nx"], c["nu"], angles, c["num_real"], c["num_complex_pairs"],
+                                  c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"])
+
+    def _require_net(self, fitted: bool = False) -> KoopmanNet:
+        if self.net is None or (fitted and self.dt is None):
+            raise KoopocError("model: expected a fitted DeepKoopman (call fit(train, val) first), got an unfitted one")
+        return self.net
+
+    @property
+    def k(self) -> int:
+        """Lifted dimension."""
+        return self.config["num_real"] + 2 * self.config["num_complex_pairs"] + (self.nx if self.include_state else 0)
+
+    # -- learning (implementations in train.py) ------------------------------------------------
+    def fit(self, train, val=None, **options) -> "DeepKoopman":
+        """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options."""
+        return _train.fit(self, train, val, **options)
+
+    def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8) -> "DeepKoopman":
+        """A new model with A and B refitted by least squares on the learned lift (this one unchanged);
+        see :func:`koopoc.koopman.train.refit`."""
+        return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge)
+
+    def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
+                   a3=1e-5) -> dict:
+        """The eq. 3.26 loss terms on all windows of ``data``, in float64, as floats."""
+        net = self.torch_module()
+        X, U = data.windows(max(num_shifts, num_shifts_middle))
+        terms = _losses.evaluate_losses(net, torch.tensor(X), torch.tensor(U), num_shifts=num_shifts,
+                                num_shifts_middle=num_shifts_middle, a1=a1, a2=a2, a3=a3)
+        return terms.as_floats()
+
+    # -- numeric use ---------------------------------------------------------------------------
+    def torch_module(self, dtype=torch.float64) -> KoopmanNet:
+        """A copy of the network in ``dtype`` on the CPU, in eval mode (float64 for exact comparisons)."""
+        return copy.deepcopy(self._require_net()).to("cpu", dtype).eval()
+
+    def lift(self, x) -> np.ndarray:
+        """y = lift(x) for x (nx,) or (n, nx), in float64."""
+        x = np.asarray(x, dtype=float)
+        X = as_array(x.reshape(-1, self.nx), "x", (None, self.nx))
+        with torch.no_grad():
+            Y = self.torch_module().encode(torch.tensor(X)).numpy()
+        return Y[0] if x.ndim == 1 else Y
+
+    def predict(self, x0, U) -> np.ndarray:
+        """Open-loop prediction as :meth:`LiftedModel.predict`: (len(U) + 1, nx), row 0 is x0;
+        x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx). Float64."""
+        net = self.torch_module()
+        x0 = np.asarray(x0, dtype=float)
+        batched = x0.ndim == 2
+        x0 = as_array(x0, "x0", (None, self.nx) if batched else (self.nx,))
+        U = as_array(U, "U", (x0.shape[0], None, self.nu) if batched else (None, self.nu))
+        X0, UU = (x0, U) if batched else (x0[None], U[None])
+        with torch.no_grad():
+            A, UU, out = net.A(), torch.tensor(UU), [torch.tensor(X0)]
+            y = net.encode(out[0])
+            for t in range(UU.shape[1]):
+                y = net.step(y, UU[:, t], A)
+                out.append(net.decode(y))
+        X = torch.stack(out, 1).numpy()
+        return X if batched else X[0]
+
+    @property
+    def A(self) -> np.ndarray:
+        """Lifted dynamics (k, k), float64."""
+        with torch.no_grad():
+            return self.torch_module().A().numpy()
+
+    @property
+    def B(self) -> np.ndarray:
+        """Input matrix (k, nu) for physical inputs (B / u_std), float64."""
+        net = self.torch_module()
+        return (net.B / net.u_std).detach().numpy()
+
+    @property
+    def C(self) -> np.ndarray | None:
+        """Linear read-out x = C y: [diag(x_std) 0] when state-inclusive, else the least-squares C
+        of ``refit(..., readout=True)`` or None."""
+        net = self.torch_module()
+        if self.include_state:
+            return np.hstack([np.diag(net.x_std.numpy()), np.zeros((self.nx, net.m))])
+        return None if net.C_readout is None else net.C_readout.numpy().copy()
+
+    def eigenvalues(self) -> np.ndarray:
+        """Discrete-time eigenvalues of A (complex); log(eig) / dt gives continuous-time ones."""
+        return np.linalg.eigvals(self.A)
+
+    # -- export and files (implementations in export.py) -------------------------------------------
+    def to_lifted(self, symbolic: str = "MX"):
+        """The torch-free :class:`~koopoc.LiftedModel` (kind "deep_koopman"); see export.to_lifted."""
+        return _export.to_lifted(self, symbolic=symbolic)
+
+    def to_casadi(self, symbolic: str = "MX") -> dict:
+        """``to_lifted().to_casadi()``: lift and decode Functions, A, B, C as DM."""
+        return self.to_lifted(symbolic=symbolic).to_casadi()
+
+    def save(self, folder):
+        """Write the LiftedModel folder plus config.json, weights.pt, scaling.json, history.json."""
+        return _export.save(self, folder)
+
+    @classmethod
+    def load(cls, folder) -> "DeepKoopman":
+        """Restore a saved model with its torch network; errors name the offending file."""
+        return _export.load(cls, folder)
+
+    def __repr__(self) -> str:
+        c = self.config
+        state = "unfitted" if self.dt is None else f"dt={self.dt}, epochs={len(self.history)}"
+        return (f"DeepKoopman(nx={c['nx']}, nu={c['nu']}, num_real={c['num_real']}, "
+                f"num_complex_pairs={c['num_complex_pairs']}, include_state={c['include_state']}, {state})")

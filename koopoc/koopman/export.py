@@ -1,0 +1,190 @@
+"""DeepKoopman -> CasADi export, and the DeepKoopman model folder.
+
+The encoder (with the state scaling and the (sin, cos) angle features) and the decoder are rebuilt
+layer by layer as CasADi Functions from the float64 values of the trained weights, so a saved
+model lifts, predicts and drives MPC without torch. The folder is the LiftedModel's (model.json,
+matrices.npz, lift.casadi, decode.casadi: what ``kp.load`` reads) plus what restores the torch
+model: config.json, weights.pt, scaling.json, history.json.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import KoopocError, check_choice
+from .base import LiftedModel
+
+logger = logging.getLogger(__name__)
+
+CONFIG_FILE, WEIGHTS_FILE, SCALING_FILE, HISTORY_FILE = "config.json", "weights.pt", "scaling.json", "history.json"
+FORMAT, FORMAT_VERSION = "koopoc.DeepKoopman", 1
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().to(torch.float64).numpy()
+
+
+def _activation(module: nn.Module, h):
+    """The CasADi form of a torch activation module (elementwise)."""
+    if isinstance(module, nn.ReLU):
+        return ca.fmax(h, 0)
+    if isinstance(module, nn.ELU):  # x for x > 0 else exp(x) - 1, without a branch
+        return ca.fmax(h, 0) + ca.fmin(ca.expm1(h), 0)
+    if isinstance(module, nn.Tanh):
+        return ca.tanh(h)
+    raise KoopocError(f"activation: expected ReLU, ELU or Tanh layers, got {type(module).__name__}")
+
+
+def mlp_expression(sequential: nn.Sequential, h):
+    """Apply a torch Sequential of Linear and activation layers to the CasADi column ``h``."""
+    for module in sequential:
+        if isinstance(module, nn.Linear):
+            h = ca.mtimes(ca.DM(_numpy(module.weight)), h) + ca.DM(_numpy(module.bias))
+        else:
+            h = _activation(module, h)
+    return h
+
+
+def lift_function(net, symbolic: str = "MX") -> ca.Function:
+    """CasADi ``lift``: x (physical) -> y, as ``net.encode`` computes it in float64."""
+    check_choice(symbolic, "symbolic", ("MX", "SX"))
+    sym = ca.MX if symbolic == "MX" else ca.SX
+    x = sym.sym("x", net.nx)
+    mean, std = ca.DM(_numpy(net.x_mean)), ca.DM(_numpy(net.x_std))
+    parts = [(x - mean) / std]
+    if net.angles:
+        a = ca.vertcat(*[x[i] for i in net.angles])
+        parts += [ca.sin(a), ca.cos(a)]
+    phi = mlp_expression(net.encoder, ca.vertcat(*parts))
+    y = ca.vertcat(x / std, phi) if net.include_state else phi
+    return ca.Function("lift", [x], [y], ["x"], ["y"])
+
+
+def decode_function(net, symbolic: str = "MX") -> ca.Function:
+    """CasADi ``decode``: y -> x (physical): the read-out C y, or the decoder network."""
+    check_choice(symbolic, "symbolic", ("MX", "SX"))
+    sym = ca.MX if symbolic == "MX" else ca.SX
+    y = sym.sym("y", net.k)
+    mean, std = ca.DM(_numpy(net.x_mean)), ca.DM(_numpy(net.x_std))
+    if net.include_state:
+        x = std * y[:net.nx]
+    else:
+        x = mean + std * mlp_expression(net.decoder, y)
+    return ca.Function("decode", [y], [x], ["y"], ["x"])
+
+
+def to_lifted(model, symbolic: str = "MX") -> LiftedModel:
+    """The :class:`~koopoc.LiftedModel` of a fitted DeepKoopman (kind "deep_koopman").
+
+    ``lift`` and ``decode`` are CasADi Functions (MX graphs by default; SX on request, which
+    makes larger C code) with the scaling and angle features inside, so they take and give
+    physical units. A, B (for physical inputs) and C are float64 numpy arrays; C is
+    [diag(x_std) 0] for a state-inclusive lift, the least-squares read-out of
+    ``refit(..., readout=True)``, or None.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
+    >>> model = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=1)
+    >>> model.to_lifted()
+    LiftedModel(kind='deep_koopman', nx=4, nu=2, k=8, dt=0.01, linear_readout=True)
+    """
+    model._require_net(fitted=True)
+    net = model.torch_module(torch.float64)
+    info = {"config": model.config, "training": model.fit_info,
+            "k": net.k, "encoder_angles": list(net.angles), "dense_A": net.A_dense is not None}
+    return LiftedModel(lift_function(net, symbolic), decode_function(net, symbolic), model.A, model.B, model.C,
+                       dt=model.dt, state_names=model.state_names, input_names=model.input_names,
+                       angles=model.data_angles, x_mean=_numpy(net.x_mean), x_std=_numpy(net.x_std),
+                       kind="deep_koopman", info=_json_safe(info))
+
+
+def _json_safe(obj):
+    return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+def save(model, folder) -> Path:
+    """Write the LiftedModel files plus config.json, weights.pt, scaling.json, history.json."""
+    net = model._require_net(fitted=True)
+    folder = Path(folder)
+    model.to_lifted().save(folder)
+    config = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": model.config, "dt": model.dt,
+              "state_names": list(model.state_names), "input_names": list(model.input_names),
+              "data_angles": list(model.data_angles), "encoder_angles": list(net.angles),
+              "fit_info": _json_safe(model.fit_info)}
+    (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2))
+    torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, folder / WEIGHTS_FILE)
+    (folder / SCALING_FILE).write_text(json.dumps(model.scaling.to_dict(), indent=1))
+    (folder / HISTORY_FILE).write_text(json.dumps(_json_safe(model.history), indent=1))
+    return folder
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise KoopocError(f"{path}: missing (expected a DeepKoopman model folder written by save)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise KoopocError(f"{path}: corrupt ({exc})") from None
+
+
+def load(cls, folder):
+    """Restore a DeepKoopman saved by :func:`save` (weights through ``torch.load(weights_only=True)``)."""
+    from ..data.trajectories import Scaling
+
+    folder = Path(folder)
+    path = folder / CONFIG_FILE
+    config = _read_json(path)
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise KoopocError(f"{path}: not a DeepKoopman config (format "
+                          f"{config.get('format') if isinstance(config, dict) else None!r})")
+    if config.get("format_version") != FORMAT_VERSION:
+        raise KoopocError(f"{path}: format version {config.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+    try:
+        settings = dict(config["settings"])
+        model = cls(**{**settings, "angles": None})
+        model.config["angles"] = settings["angles"]
+        model._build(tuple(config["encoder_angles"]))
+        model.dt, model.data_angles = float(config["dt"]), tuple(config["data_angles"])
+        model.state_names, model.input_names = tuple(config["state_names"]), tuple(config["input_names"])
+        model.fit_info = dict(config.get("fit_info") or {})
+    except (KeyError, TypeError, ValueError) as exc:  # KoopocError is a ValueError
+        raise KoopocError(f"{path}: invalid or incompatible settings ({type(exc).__name__}: {exc})") from None
+    wpath = folder / WEIGHTS_FILE
+    try:
+        state = torch.load(wpath, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise KoopocError(f"{wpath}: missing (expected the network weights)") from None
+    except Exception as exc:  # truncated zip, foreign pickle content refused by weights_only, ...
+        raise KoopocError(f"{wpath}: corrupt or not a weights file ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if not isinstance(state, dict):
+        raise KoopocError(f"{wpath}: expected a state_dict, got {type(state).__name__}")
+    try:
+        dtype = next(iter(state.values())).dtype
+        model.net.to(dtype)
+        if "A_dense" in state:   # a dense refit replaced the block form: make room for it
+            model.net.A_dense = nn.Parameter(torch.zeros_like(state["A_dense"], dtype=dtype))
+        if "C_readout" in state:
+            model.net.C_readout = torch.zeros_like(state["C_readout"], dtype=dtype)
+        model.net.load_state_dict(state)
+    except (RuntimeError, StopIteration, AttributeError) as exc:
+        raise KoopocError(f"{wpath}: incompatible with {CONFIG_FILE} ({str(exc).splitlines()[0]})") from None
+    model.net.eval()
+    spath = folder / SCALING_FILE
+    try:
+        model.scaling = Scaling.from_dict(_read_json(spath))
+    except (KoopocError, TypeError, ValueError) as exc:
+        raise KoopocError(f"{spath}: {exc}" if str(spath) not in str(exc) else str(exc)) from None
+    hpath = folder / HISTORY_FILE
+    model.history = _read_json(hpath) if hpath.exists() else []
+    if not isinstance(model.history, list):
+        raise KoopocError(f"{hpath}: expected a list of epochs, got {type(model.history).__name__}")
+    return model

@@ -1,0 +1,359 @@
+"""Training a DeepKoopman (thesis Algorithm 3) and the least-squares refit of its A and B.
+
+Adam on batches of windows; the first ``recon_epochs`` epochs minimise L_recon only, then the full
+eq. 3.26 loss. Validation after every epoch drives early stopping (the best state is restored),
+the learning-rate schedule and the NaN/inf guard. Training runs in float32; torch keeps its own
+thread count (on a 2-core machine an epoch of the Dubins table 4.1 network is CPU-bound either way).
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..errors import KoopocError, check_choice, check_positive
+from .losses import TERMS, evaluate_losses, koopman_losses
+
+logger = logging.getLogger(__name__)
+
+LR_SCHEDULES = ("plateau", "cosine", "constant")
+
+
+def _check_data(model, data, field):
+    from ..data import Trajectories
+
+    if not isinstance(data, Trajectories):
+        raise KoopocError(f"{field}: expected koopoc Trajectories, got {type(data).__name__}")
+    if (data.nx, data.nu) != (model.nx, model.nu):
+        raise KoopocError(f"{field}: expected data with nx={model.nx}, nu={model.nu} (the model's), "
+                          f"got nx={data.nx}, nu={data.nu}")
+    if model.dt is not None and abs(data.dt - model.dt) > 1e-12 * model.dt:
+        raise KoopocError(f"{field}: expected dt={model.dt} (the model's), got {data.dt}")
+
+
+def _prepare(model, train) -> None:
+    """Build the network for the training data (angles, names) and set its scaling, once."""
+    if model.dt is not None:
+        return  # an already fitted model continues from its weights and keeps its scaling
+    wanted = model.config["angles"]
+    angles = model._angle_indices(train.angles if wanted is None else wanted, train.state_names)
+    if model.net is None or model.net.angles != angles:
+        model._build(angles)
+    s = train.scaling()
+    model.net.set_scaling(s.x_mean, s.x_std, s.u_std)
+    model.scaling, model.dt = s, train.dt
+    model.state_names, model.input_names = train.state_names, train.input_names
+    model.data_angles = train.angles
+
+
+def _device(device: str) -> torch.device:
+    check_choice(device, "device", ("cpu", "cuda"))
+    if device == "cuda" and not torch.cuda.is_available():
+        raise KoopocError("device: expected 'cpu' or an available 'cuda', got 'cuda' but torch sees no CUDA device")
+    return torch.device(device)
+
+
+def _state(net) -> dict:
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr: float = 1e-3,
+        num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0, a2: float = 0.0,
+        a3: float = 1e-5, recon_epochs: int = 2, patience: int = 20, lr_schedule: str = "plateau",
+        grad_clip: float | None = 1.0, time_limit: float | None = None, device: str = "cpu",
+        seed: int | None = None, progress: bool = False):
+    """Train ``model`` (a :class:`~koopoc.DeepKoopman`) in place and return it.
+
+    Parameters
+    ----------
+    train, val : Trajectories
+        Training and validation data; without ``val`` the training loss drives early stopping.
+        The first fit takes the scaling, names, angles and dt from ``train``; a later fit
+        continues from the current weights (pass ``recon_epochs=0`` to skip the warm-up).
+    epochs, batch_size : int
+    lr : float
+        Adam's learning rate.
+    num_shifts, num_shifts_middle : int
+        Sp and T of eqs. 3.28-3.29; batches are windows of max(Sp, T) steps.
+    a1, a2, a3 : float
+        Loss weights of eq. 3.26.
+    recon_epochs : int
+        Epochs on L_recon alone before the full loss (Algorithm 3: 2). Skipped for state-inclusive
+        models, whose L_recon is zero by construction.
+    patience : int
+        Stop after this many full-loss epochs without a better validation loss (the total without
+        the a3 term) and restore the best state.
+    lr_schedule : {"plateau", "cosine", "constant"}
+        ReduceLROnPlateau (halve after 5 epochs without improvement, down to lr / 1000), cosine
+        annealing over the full-loss epochs, or a fixed rate.
+    grad_clip : float or None
+        Clip the gradient's global norm.
+    time_limit : float, optional
+        Seconds of training; checked between batches, the epoch is then validated and training stops.
+    device : {"cpu", "cuda"}
+    seed : int, optional
+        Seeds the batch order (numpy) and torch; default the model's seed.
+    progress : bool
+        A tqdm bar over epochs with the loss terms.
+
+    Raises
+    ------
+    KoopocError
+        Bad options or data; a loss or gradient that is not finite (the best state so far is
+        restored first and the history kept).
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
+    >>> model = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,))
+    >>> model.fit(data, epochs=2).history[-1]["epoch"]
+    2
+    """
+    _check_data(model, train, "train")
+    if val is not None:
+        _check_data(model, val, "val")
+        if abs(val.dt - train.dt) > 1e-12 * train.dt:
+            raise KoopocError(f"val: expected dt={train.dt} (as in train), got {val.dt}")
+    for field, v in (("epochs", epochs), ("batch_size", batch_size), ("patience", patience),
+                     ("num_shifts", num_shifts), ("num_shifts_middle", num_shifts_middle)):
+        check_positive(v, field, integer=True)
+    for field, v in (("a1", a1), ("a2", a2), ("a3", a3)):
+        if not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v < 0:
+            raise KoopocError(f"{field}: expected a finite weight >= 0, got {v!r}")
+    check_positive(lr, "lr")
+    if not isinstance(recon_epochs, (int, np.integer)) or recon_epochs < 0:
+        raise KoopocError(f"recon_epochs: expected an integer >= 0, got {recon_epochs!r}")
+    check_choice(lr_schedule, "lr_schedule", LR_SCHEDULES)
+    if grad_clip is not None:
+        check_positive(grad_clip, "grad_clip")
+    if time_limit is not None:
+        check_positive(time_limit, "time_limit")
+    dev = _device(device)
+    seed = model.config["seed"] if seed is None else seed
+    steps = max(num_shifts, num_shifts_middle)
+    _prepare(model, train)
+    weights = dict(num_shifts=num_shifts, num_shifts_middle=num_shifts_middle, a1=a1, a2=a2, a3=a3)
+
+    def windows(data, field):
+        try:
+            X, U = data.windows(steps)
+        except KoopocError as exc:
+            raise KoopocError(f"{field}: {exc}") from None
+        return (torch.tensor(X, dtype=torch.float32, device=dev),
+                torch.tensor(U, dtype=torch.float32, device=dev))
+
+    Xt, Ut = windows(train, "train")
+    Xv, Uv = windows(val, "val") if val is not None else (Xt, Ut)
+    net = model.net.to(dev, torch.float32).train()
+    if model.include_state and recon_epochs:
+        logger.info("state-inclusive lift: L_recon is zero by construction, skipping %d recon epochs", recon_epochs)
+        recon_epochs = 0
+    rng = np.random.default_rng(seed)
+    history, best, best_state = [], math.inf, _state(net)
+    since_best, reason, t0 = 0, "epochs", time.perf_counter()
+    bar = tqdm(range(1, epochs + 1), desc="DeepKoopman", disable=not progress, leave=False)
+
+    def fail(what, epoch, batch=None):
+        net.load_state_dict(best_state)
+        model.history, model.fit_info = history, {"stopped": "non-finite", "best_epoch": best_epoch}
+        where = f"epoch {epoch}" + ("" if batch is None else f", batch {batch}")
+        raise KoopocError(f"training: {what} at {where} (lr {opt.param_groups[0]['lr']:.3g}); restored the "
+                          f"best state (epoch {best_epoch}); lower lr or set grad_clip")
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        opt = torch.optim.Adam(net.parameters(), lr=lr)
+        full_epochs = max(epochs - recon_epochs, 1)
+        sched = (torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=5, min_lr=lr * 1e-3)
+                 if lr_schedule == "plateau" else
+                 torch.optim.lr_scheduler.CosineAnnealingLR(opt, full_epochs) if lr_schedule == "cosine" else None)
+        best_epoch = 0
+        try:
+            for epoch in bar:
+                phase = "recon" if epoch <= recon_epochs else "total"
+                if phase == "total" and epoch == recon_epochs + 1:
+                    best, best_state, since_best = math.inf, _state(net), 0  # compare full-loss epochs only
+                net.train()
+                t_epoch, sums, n_seen = time.perf_counter(), None, 0
+                perm = torch.as_tensor(rng.permutation(Xt.shape[0]), device=dev)
+                for batch, start in enumerate(range(0, len(perm), batch_size)):
+                    idx = perm[start:start + batch_size]
+                    terms = koopman_losses(net, Xt[idx], Ut[idx], **weights)
+                    loss = terms.recon if phase == "recon" else terms.total
+                    if not torch.isfinite(loss):
+                        fail(f"the {phase} loss became {float(loss.detach())}", epoch, batch)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    norm = torch.nn.utils.clip_grad_norm_(net.parameters(), grad_clip or math.inf)
+                    if not torch.isfinite(norm):
+                        fail(f"the gradient norm became {float(norm)}", epoch, batch)
+                    opt.step()
+                    vals = torch.stack([getattr(terms, k).detach() for k in TERMS])
+                    sums = vals * len(idx) if sums is None else sums + vals * len(idx)
+                    n_seen += len(idx)
+                    if time_limit is not None and time.perf_counter() - t0 > time_limit:
+                        reason = "time_limit"
+                        break
+                net.eval()
+                v = evaluate_losses(net, Xv, Uv, **weights).as_floats()
+                monitored = v["recon"] if phase == "recon" else v["unregularised"]
+                if not math.isfinite(monitored):
+                    fail(f"the validation loss became {monitored}", epoch)
+                train_terms = dict(zip(TERMS, (sums / n_seen).tolist()))
+                lr_now = opt.param_groups[0]["lr"]
+                history.append({"epoch": epoch, "phase": phase, "lr": lr_now, "train": train_terms, "val": v,
+                                "epoch_time": time.perf_counter() - t_epoch, "time": time.perf_counter() - t0})
+                if monitored < best:
+                    best, best_state, best_epoch, since_best = monitored, _state(net), epoch, 0
+                elif phase == "total":
+                    since_best += 1
+                bar.set_postfix(recon=f"{v['recon']:.2e}", pred=f"{v['pred']:.2e}", lin=f"{v['lin']:.2e}",
+                                val=f"{v['unregularised']:.2e}", lr=f"{lr_now:.1e}")
+                logger.debug("epoch %d %s: val %s", epoch, phase, v)
+                if phase == "total" and sched is not None:
+                    sched.step(monitored) if lr_schedule == "plateau" else sched.step()
+                if reason == "time_limit":
+                    break
+                if since_best >= patience:
+                    reason = "early_stopping"
+                    break
+        finally:
+            bar.close()
+            net.to("cpu")
+    net.load_state_dict(best_state)
+    net.eval()
+    model.history = history
+    model.fit_info = {"stopped": reason, "best_epoch": best_epoch, "best_val": best, "epochs_run": len(history),
+                      "train_time": time.perf_counter() - t0, "validated_on": "val" if val is not None else "train",
+                      **weights, "batch_size": batch_size, "lr": lr, "lr_schedule": lr_schedule,
+                      "recon_epochs": recon_epochs, "grad_clip": grad_clip, "seed": seed, "device": device}
+    logger.info("DeepKoopman: %d epochs (%s), best epoch %d, val loss %.3e", len(history), reason, best_epoch, best)
+    return model
+
+
+def _lstsq_rows(regressors: np.ndarray, targets: np.ndarray, ridge: float = 0.0) -> np.ndarray:
+    """Theta with targets ~ regressors @ Theta: minimum-norm least squares, or ridge regression
+    with weight ``ridge`` times the mean squared regressor column."""
+    if ridge == 0:
+        return np.linalg.lstsq(regressors, targets, rcond=None)[0]
+    G = regressors.T @ regressors
+    return np.linalg.solve(G + ridge * np.trace(G) / len(G) * np.eye(len(G)), regressors.T @ targets)
+
+
+def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8):
+    """A copy of ``model`` with A and B refitted by least squares on its learned lift.
+
+    The lift (encoder and scaling) is kept; each row of y+ = A y + B u is fitted to the one-step
+    transitions of ``data`` (y = lift(x_k), y+ = lift(x_{k+1})), minimising the squared one-step
+    error of the lifted state, which for a state-inclusive lift contains the (scaled) state
+    itself: with ``ridge=0`` the refit cannot make the one-step state error on ``data`` worse.
+
+    Parameters
+    ----------
+    data : Trajectories
+    keep_eigen_form : bool
+        True: keep the model's form, so that it stays a DeepKoopman that can be trained further:
+        each real block is fitted as lambda_i, each complex pair as mu [[cos w, sin w], [-sin w,
+        cos w]] (a joint fit of mu cos w and mu sin w over both rows), the state rows as [A_xx
+        A_xz] (A_xx diagonal when ``stable``), and B in full. Under ``stable`` eigenvalues the fit
+        puts at or above rho_max are clipped just inside (logged). False: a dense A (k, k) and B,
+        replacing the block form (eigenvalues then unconstrained).
+    readout : bool
+        Also fit a linear read-out x = C y for a phi-only (``include_state=False``) model; the
+        exported LiftedModel then carries C. State-inclusive models read x out exactly already.
+    ridge : float
+        Ridge weight, relative to the mean squared regressor (0: plain least squares). Learned
+        features are often nearly collinear, and plain least squares then puts huge weights on
+        their differences (|A_xz| ~ 4e4 on a Dubins model): the one-step fit improves while the
+        multi-step rollout, which feeds those weights predicted rather than true features, can
+        get far worse (7-step error 4000x worse in the eigen form there). The default 1e-8 kept
+        |A_xz| below 1 and improved the 1-, 7- and 100-step errors on that model; check on
+        validation data.
+
+    Returns
+    -------
+    DeepKoopman
+        A new model (float64 network); ``model`` is not changed.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
+    >>> model = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=1)
+    >>> model.refit(data).A.shape
+    (8, 8)
+    """
+    model._require_net(fitted=True)
+    _check_data(model, data, "data")
+    if not isinstance(ridge, (int, float, np.number)) or not np.isfinite(ridge) or ridge < 0:
+        raise KoopocError(f"ridge: expected a finite number >= 0, got {ridge!r}")
+    new = copy.copy(model)
+    new.net = model.torch_module(torch.float64)
+    new.history, new.fit_info = list(model.history), {**model.fit_info, "refit": {
+        "keep_eigen_form": keep_eigen_form, "readout": readout, "ridge": ridge, "n_samples": data.n_samples}}
+    net = new.net
+    X = np.concatenate([x[:-1] for x in data.x_list])
+    Xn = np.concatenate([x[1:] for x in data.x_list])
+    U = np.concatenate(data.u_list) / net.u_std.numpy()
+    with torch.no_grad():
+        Y, Yn = (net.encode(torch.tensor(a)).numpy() for a in (X, Xn))
+    nx, r, m, k = net.nx, net.num_real, net.m, net.k
+    off = nx if net.include_state else 0   # where K's rows start in y
+    A = np.zeros((k, k))
+    Bs = np.zeros((k, net.nu))
+    if not keep_eigen_form:
+        theta = _lstsq_rows(np.hstack([Y, U]), Yn, ridge)
+        A, Bs = theta[:k].T, theta[k:].T
+    else:
+        if net.include_state:   # state rows: x+ from (x or x_i), z and u
+            for i in range(nx):
+                cols = [i] if net.stable else list(range(nx))
+                theta = _lstsq_rows(np.hstack([Y[:, cols], Y[:, nx:], U]), Yn[:, i], ridge)
+                A[i, cols], A[i, nx:], Bs[i] = theta[:len(cols)], theta[len(cols):len(cols) + m], theta[len(cols) + m:]
+        for j in range(r):      # real blocks: y_j+ = lambda y_j + B_j u
+            row = off + j
+            theta = _lstsq_rows(np.hstack([Y[:, [row]], U]), Yn[:, row], ridge)
+            A[row, row], Bs[row] = theta[0], theta[1:]
+        for p in range(net.num_complex_pairs):
+            i = off + r + 2 * p  # [y_i+; y_i+1+] = [[c, s], [-s, c]] [y_i; y_i+1] + B u, stacked
+            y1, y2, z = Y[:, i], Y[:, i + 1], np.zeros_like(U)
+            reg = np.vstack([np.column_stack([y1, y2, U, z]), np.column_stack([y2, -y1, z, U])])
+            theta = _lstsq_rows(reg, np.concatenate([Yn[:, i], Yn[:, i + 1]]), ridge)
+            c, s = theta[:2]
+            A[i, i], A[i, i + 1], A[i + 1, i], A[i + 1, i + 1] = c, s, -s, c
+            Bs[i], Bs[i + 1] = theta[2:2 + net.nu], theta[2 + net.nu:]
+    with torch.no_grad():
+        net.B.copy_(torch.tensor(Bs))
+        if not keep_eigen_form:
+            net.A_dense = torch.nn.Parameter(torch.tensor(A))
+        else:
+            _set_structured(net, A, off)
+        if readout and not net.include_state:
+            net.C_readout = torch.tensor(_lstsq_rows(Y, np.concatenate([x[:-1] for x in data.x_list])).T)
+    return new
+
+
+def _set_structured(net, A, off) -> None:
+    """Write a block-form A into the eigenvalue (and state-row) parameters of ``net``."""
+    from .deep import _atanh, _logit   # the inverses of the bounded maps of `stable`
+
+    r, rho, nx = net.num_real, net.rho_max, net.nx
+    lam, d = np.diag(A)[off:off + r], np.diag(A)[:off]
+    i = off + r + 2 * np.arange(net.num_complex_pairs)
+    mu, omega = np.hypot(A[i, i], A[i, i + 1]), np.arctan2(A[i, i + 1], A[i, i])
+    if net.stable:
+        clipped = int(np.sum(np.abs(np.concatenate([lam, mu, d])) >= rho * (1 - 1e-6)))
+        if clipped:
+            logger.warning("refit: %d eigenvalue(s) at or above rho_max=%g clipped just inside", clipped, rho)
+        lam, mu, d = _atanh(lam / rho), _logit(mu / rho), _atanh(d / rho)
+    for param, value in ((net.real_param, lam), (net.radius_param, mu), (net.angle_param, omega)):
+        param.copy_(torch.tensor(value))
+    if net.include_state:
+        net.state_param.copy_(torch.tensor(d if net.stable else A[:nx, :nx]))
+        net.A_xz.copy_(torch.tensor(A[:nx, nx:]))
