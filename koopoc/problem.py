@@ -31,11 +31,13 @@ class DataSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """The Deep Koopman model (constructor and ``fit`` settings, the shipped folder per control
-    interval multiple) and the EDMD baselines as (label, dictionary factory) pairs."""
+    """The Deep Koopman model (constructor and ``fit`` settings, whether A and B are refitted by
+    least squares on the learned lift after training, the shipped folder per control interval
+    multiple) and the EDMD baselines as (label, dictionary factory) pairs."""
 
     deep: Mapping = field(default_factory=dict)
     training: Mapping = field(default_factory=dict)
+    refit: bool = False
     shipped: Mapping = field(default_factory=dict)     # {interval multiple: "models/<name>"}
     baselines: tuple = ()
 

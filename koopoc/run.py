@@ -54,6 +54,8 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
             plant = problem.plant_at(multiple)
             deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
             deep.fit(train, val, progress=progress, **problem.model.training)
+            if problem.model.refit:
+                deep = deep.refit(train)
             models[DEEP] = load(deep.save(folder / "models" / f"{problem.name}-x{multiple}"))
     for label, dictionary in problem.model.baselines:
         models[label] = EDMD(dictionary()).fit(train)
@@ -112,6 +114,28 @@ def summary_table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def verdicts(rows: list[Row]) -> str:
+    """Plain sentences: where each controller succeeds or fails, against the Deep Koopman model."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(r.case.split(", ")[0], {}).setdefault(r.controller, []).append(r)
+    lines = []
+    for interval, by_controller in groups.items():
+        deep = by_controller.get(f"KoopmanMPC ({DEEP})")
+        deep_mae = np.mean([r.result.metrics["mae"] for r in deep]) if deep else None
+        for controller, rs in by_controller.items():
+            n_pass, mae = sum(bool(r.passed) for r in rs), np.mean([r.result.metrics["mae"] for r in rs])
+            failed = sum(r.result.metrics["failed_solves"] for r in rs)
+            verdict = "passes" if n_pass == len(rs) else ("fails" if n_pass == 0 else "passes only partly:")
+            text = f"- {interval}: {controller} {verdict} {n_pass} of {len(rs)} cases, mean MAE {mae:.2e}"
+            if failed:
+                text += f", {failed} failed solves"
+            if deep_mae is not None and controller != f"KoopmanMPC ({DEEP})":
+                text += f" ({mae / deep_mae:.2g} times the Deep Koopman model's)"
+            lines.append(text + ".")
+    return "\n".join(lines)
+
+
 def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True):
     """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows)."""
     folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -142,7 +166,8 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     settings = {"problem": problem.name, "description": problem.description, "mpc": asdict(problem.mpc),
                 "task": asdict(problem.task), "data": {"generator": problem.data.generator.__name__,
                                                        "params": dict(problem.data.params), "seed": problem.data.seed}}
-    summary = f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}"
+    summary = (f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}\n\n## Where each controller "
+               f"succeeds or fails\n\n{verdicts(rows)}")
     path = write_report(folder, f"{problem.name}: Koopman MPC against NMPC and EDMD", rows, settings=settings,
                         figures=figures, summary=summary)
     return path, rows

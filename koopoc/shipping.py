@@ -37,17 +37,22 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = 
     start = time.perf_counter()
     deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start
+    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
+    before_refit = None
+    if problem.model.refit:
+        before_refit = model_metrics(deep.to_lifted(), test, Sp, T)
+        deep = deep.refit(train)
     folder = Path(deep.save(folder))
     model = load(folder)
-    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
     card = {
         "problem": problem.name, "dt": plant.dt, "interval_multiple": multiple,
         "data": {"generator": problem.data.generator.__name__, "params": problem.data_params(multiple),
                  "seed": problem.data.seed, "split": list(problem.data.split),
                  "n_train": len(train), "n_val": len(val), "n_test": len(test)},
-        "settings": {"model": dict(problem.model.deep), "training": training},
+        "settings": {"model": dict(problem.model.deep), "training": training, "refit": problem.model.refit},
         "training": {"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items() if isinstance(v, (int, float, str))}},
         "metrics": model_metrics(model, test, Sp, T),
+        "metrics_before_refit": before_refit,
         "rebuild": command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",
     }
     (folder / CARD_JSON).write_text(json.dumps(card, indent=2, default=str))
@@ -68,5 +73,10 @@ def card_markdown(card: dict) -> str:
              f"- its terms: " + ", ".join(f"{k} {v:.2e}" for k, v in m["test_loss_terms"].items()),
              "- open-loop prediction MAE by horizon (steps): " + ", ".join(f"{h}: {v:.2e}" for h, v in m["prediction_mae"].items()),
              f"- training: {card['training']['wall_time_s']:.0f} s wall time on this machine, stopped by "
-             f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""]
+             f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}"]
+    before = card.get("metrics_before_refit")
+    if before:
+        lines += [f"- before the least-squares refit of A and B on the learned lift: test loss {before['test_loss']:.3e}, "
+                  "prediction MAE " + ", ".join(f"{h}: {v:.2e}" for h, v in before["prediction_mae"].items())]
+    lines.append("")
     return "\n".join(lines)

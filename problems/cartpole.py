@@ -28,7 +28,8 @@ problem = kp.Problem(
     data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 60, "n_upright": 60}, seed=0),
     model=kp.ModelSpec(
         deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True},
-        training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 1000, "time_limit": 600},
+        training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 300},
+        refit=True,
         shipped={1: "models/cartpole"},
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),

@@ -26,6 +26,7 @@ def test_run_writes_a_report_with_every_controller(tmp_path, monkeypatch):
     assert all(r.passed for r in nmpc)       # the true model tracks its own flat trajectories
     text = path.read_text()
     assert "## Summary" in text and "KoopmanMPC (DMDc)" in text
+    assert "- dt=0.01: NMPC (true model) passes 1 of 1 cases" in text
     assert (path.parent / "figures").is_dir()
 
 
