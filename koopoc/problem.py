@@ -100,6 +100,15 @@ class Problem:
     def plant_at(self, multiple: int):
         return self.plant(dt=self.dt * multiple)
 
+    def training_at(self, multiple: int) -> dict:
+        """The fit settings at ``multiple`` times dt: trajectories keep their duration, so there
+        are ``multiple`` times fewer windows, and ``multiple`` times the epochs keep the number of
+        optimiser steps."""
+        training = dict(self.model.training)
+        if "epochs" in training:
+            training["epochs"] = int(training["epochs"]) * multiple
+        return training
+
     def data_params(self, multiple: int) -> dict:
         params = dict(self.data.params)
         if self.data.points_param and multiple != 1:

@@ -53,7 +53,7 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
 
             plant = problem.plant_at(multiple)
             deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
-            deep.fit(train, val, progress=progress, **problem.model.training)
+            deep.fit(train, val, progress=progress, **problem.training_at(multiple))
             if problem.model.refit:
                 deep = deep.refit(train)
             models[DEEP] = load(deep.save(folder / "models" / f"{problem.name}-x{multiple}"))
@@ -126,8 +126,8 @@ def verdicts(rows: list[Row]) -> str:
         for controller, rs in by_controller.items():
             n_pass, mae = sum(bool(r.passed) for r in rs), np.mean([r.result.metrics["mae"] for r in rs])
             failed = sum(r.result.metrics["failed_solves"] for r in rs)
-            verdict = "passes" if n_pass == len(rs) else ("fails" if n_pass == 0 else "passes only partly:")
-            text = f"- {interval}: {controller} {verdict} {n_pass} of {len(rs)} cases, mean MAE {mae:.2e}"
+            verdict = f"fails all {len(rs)} cases" if n_pass == 0 else f"passes {n_pass} of {len(rs)} cases"
+            text = f"- {interval}: {controller} {verdict}, mean MAE {mae:.2e}"
             if failed:
                 text += f", {failed} failed solves"
             if deep_mae is not None and controller != f"KoopmanMPC ({DEEP})":

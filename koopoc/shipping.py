@@ -33,7 +33,7 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = 
     plant = problem.plant_at(multiple)
     data = cached_data(problem, multiple, progress=progress)
     train, val, test = data.split(problem.data.split, seed=problem.data.seed)
-    training = dict(problem.model.training)
+    training = problem.training_at(multiple)
     start = time.perf_counter()
     deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start
