@@ -10,7 +10,7 @@ import numpy as np
 import koopoc as kp
 
 
-def swingups_and_upright(plant, seed=0, progress=False, n_ocp=60, n_upright=60, upright_steps=40):
+def swingups_and_upright(plant, seed=0, progress=False, n_ocp=150, n_upright=50, upright_steps=40):
     """OCP swing-ups (thesis algorithm 2) joined with random excitation around upright."""
     swingups = kp.data.ocp_sample(plant, n_ocp, horizon_time=5.0, sample_boundary=kp.data.cartpole_swingup_boundary,
                                   seed=seed, progress=progress, workers=2)
@@ -25,11 +25,10 @@ problem = kp.Problem(
     plant=kp.plants.CartPole,
     dt=0.05,
     description=__doc__,
-    data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 60, "n_upright": 60}, seed=0),
+    data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 150, "n_upright": 50}, seed=0),
     model=kp.ModelSpec(
         deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True},
-        training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 300},
-        refit=True,
+        training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 400, "patience": 40},
         shipped={1: "models/cartpole"},
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
