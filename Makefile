@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/koopoc nmpc dubins
+	$(BIN)/koopoc run dubins
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

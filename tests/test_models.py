@@ -1,0 +1,34 @@
+"""Every shipped model loads without torch's help and its card's metrics hold on the problem's own
+held-out data, regenerated from the card's seed."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import koopoc as kp
+from koopoc.problem import load_problem
+from koopoc.run import cached_data
+from koopoc.shipping import model_metrics
+
+MODELS = sorted(p.parent for p in (Path(__file__).resolve().parent.parent / "models").glob("*/card.json"))
+
+
+def test_the_main_problems_ship_models():
+    assert {p.name for p in MODELS} >= {"dubins", "cartpole"}
+
+
+@pytest.mark.parametrize("folder", MODELS, ids=[p.name for p in MODELS])
+def test_card_metrics_hold(folder, tmp_path):
+    card = json.loads((folder / "card.json").read_text())
+    problem = load_problem(card["problem"])
+    model = kp.load(folder)
+    assert model.dt == pytest.approx(card["dt"])
+    data = cached_data(problem, card["interval_multiple"], cache=tmp_path)
+    test = data.split(problem.data.split, seed=problem.data.seed)[2]
+    assert len(test) == card["data"]["n_test"]
+    training = card["settings"]["training"]
+    metrics = model_metrics(model, test, training["num_shifts"], training["num_shifts_middle"])
+    np.testing.assert_allclose(metrics["test_loss"], card["metrics"]["test_loss"], rtol=1e-6)
+    for h, mae in card["metrics"]["prediction_mae"].items():
+        np.testing.assert_allclose(metrics["prediction_mae"][h], mae, rtol=1e-6)
