@@ -25,8 +25,7 @@ log = logging.getLogger(__name__)
 SOLVERS = {
     "daqp": {},
     "qpoases": {"printLevel": "none"},
-    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000,
-                      "polish": True}},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}},
 }
 COSTS = ("state", "lifted")
 STATE_CONSTRAINTS = ("soft", "hard")
