@@ -3,6 +3,7 @@ EDMD baselines in closed loop on the true plant, and one report."""
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import logging
 import time
@@ -34,7 +35,9 @@ def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = F
     path = Path(cache) / f"{problem.name}-x{multiple}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
     if path.with_suffix(".json").exists():
         return Trajectories.load(path)
-    data = problem.data.generator(problem.plant_at(multiple), seed=problem.data.seed, progress=progress, **params)
+    if "progress" in inspect.signature(problem.data.generator).parameters:
+        params["progress"] = progress
+    data = problem.data.generator(problem.plant_at(multiple), seed=problem.data.seed, **params)
     path.parent.mkdir(parents=True, exist_ok=True)
     data.save(path)
     return data
