@@ -18,6 +18,7 @@ import numpy as np
 import koopoc as kp
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
 from koopoc.koopman.edmd import EDMD
+from koopoc.report import plain_table
 
 Q, R = [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2]
 
@@ -92,7 +93,7 @@ def main():
     head = ("controller", "median [ms]", "p95 [ms]", "failed", "MAE", "median / fastest KoopmanMPC")
     table = [head] + [(r[0], f"{r[1]:.3f}", f"{r[2]:.3f}", str(r[3]), f"{r[4]:.2e}", f"{r[1] / fastest:.1f}x")
                       for r in rows]
-    print_table(table)
+    print(plain_table(table))
 
     print("\nKoopmanMPC (daqp) median call [ms] at the reference's states, by lifted dimension "
           "(RBF EDMD, state included) and horizon:")
@@ -101,15 +102,7 @@ def main():
         lifted = EDMD(ThinPlateRBF(k - car.nx, seed=0)).fit(train)
         cells = [f"{latency_along(kp.KoopmanMPC(lifted, n, Q, R), x_ref, u_ref, steps):.3f}" for n in (10, 20, 50)]
         grid.append((str(lifted.k), *cells))
-    print_table(grid)
-
-
-def print_table(rows):
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    for i, r in enumerate(rows):
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
-        if i == 0:
-            print("  ".join("-" * w for w in widths))
+    print(plain_table(grid))
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 import koopoc as kp
+from koopoc.report import plain_table
 
 
 def nmpc_step_times(plant, nmpc, x0, ref, u_ref=None, repeats=3):
@@ -62,10 +63,7 @@ def main():
             workers=workers), 8, args.repeats)
         rows.append((f"ocp_sample cart-pole T=5 s, workers={workers}", f"{rate:.2f} traj/s", "", f"{got} of {want} solved"))
 
-    head = ("benchmark", "median", "p95", "notes")
-    widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
-    for r in [head, tuple("-" * w for w in widths)] + rows:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
+    print(plain_table([("benchmark", "median", "p95", "notes")] + rows))
 
 
 if __name__ == "__main__":

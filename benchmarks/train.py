@@ -17,6 +17,7 @@ from pathlib import Path
 import koopoc as kp
 from koopoc.koopman.evaluate import koopman_loss, prediction_errors
 from koopoc.problem import load_problem
+from koopoc.report import plain_table
 from koopoc.run import cached_data
 
 HORIZONS = (1, 10, 50)
@@ -67,11 +68,7 @@ def main():
             rows.append((name, label, str(edmd.k), f"{fit_time:.1f}", "-", f"{loss:.2e}", "-",
                          *[f"{v:.2e}" for v in mae]))
 
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    for i, r in enumerate(rows):
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
-        if i == 0:
-            print("  ".join("-" * w for w in widths))
+    print(plain_table(rows))
 
 
 if __name__ == "__main__":

@@ -45,6 +45,13 @@ def text_table(rows: list[Row]) -> str:
     return "\n".join([fmt(cells[0]), "  ".join("-" * w for w in widths)] + [fmt(c) for c in cells[1:]])
 
 
+def plain_table(rows) -> str:
+    """Left-aligned text columns, a rule under the first row: for tables of strings."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    return "\n".join(lines[:1] + ["  ".join("-" * w for w in widths)] + lines[1:])
+
+
 def per_state_table(rows: list[Row]) -> str:
     """Markdown: tracking MAE and RMSE of each state, per row."""
     names = list(rows[0].result.state_names)
