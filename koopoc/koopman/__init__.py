@@ -1,16 +1,13 @@
 """Lifted linear models: the common LiftedModel, and the learners that produce it."""
-from .base import LiftedModel, load
 from . import dictionaries, evaluate
+from .base import LiftedModel, load
 from .edmd import EDMD
 
-__all__ = ["LiftedModel", "load"]
-__all__ += ["EDMD", "dictionaries", "evaluate"]
-__all__ += ["DeepKoopman"]
+__all__ = ["DeepKoopman", "EDMD", "LiftedModel", "dictionaries", "evaluate", "load"]
 
 
 def __getattr__(name):
-    # DeepKoopman imports torch; resolve it on first use so that `import koopoc` (and serving a
-    # saved model through `kp.load`) never needs torch.
+    # DeepKoopman imports torch; resolved on first use so that serving a saved model never needs it.
     if name == "DeepKoopman":
         from .deep import DeepKoopman
 
