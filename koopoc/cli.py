@@ -27,12 +27,12 @@ def _cmd_nmpc(args) -> int:
     config_type, run = DEMOS[args.problem]
     config = config_type()
     changes = {k: v for k, v in (("horizon", args.horizon), ("n_references", args.n_references),
-                                 ("seed", args.seed)) if v is not None}
-    if args.problem == "cartpole":
-        changes.pop("n_references", None)
-        changes.pop("seed", None)
-        if args.targets:
-            changes["targets"] = tuple(args.targets)
+                                 ("seed", args.seed), ("targets", args.targets)) if v is not None}
+    allowed = {"dubins": {"horizon", "n_references", "seed"}, "cartpole": {"horizon", "targets"}}[args.problem]
+    for option in set(changes) - allowed:
+        raise KoopocError(f"--{option.replace('_', '-')}: not an option of `koopoc nmpc {args.problem}`")
+    if "targets" in changes:
+        changes["targets"] = tuple(changes["targets"])
     config = replace(config, **changes)
     path, rows = run(config, out=args.out, progress=not args.quiet)
     print(text_table(rows))
@@ -74,8 +74,16 @@ def _cmd_data(args) -> int:
     from . import data
 
     plant = _plant(args.plant) if args.plant else None
+    only_excitation = {"x0_low": args.x0_low, "x0_high": args.x0_high, "u_low": args.u_low, "u_high": args.u_high}
+    if args.generator != "excitation":
+        for option, value in only_excitation.items():
+            if value is not None:
+                raise KoopocError(f"--{option.replace('_', '-')}: only the excitation generator takes it")
+    if args.generator == "cartpole-ocp" and args.n_points is not None:
+        raise KoopocError("--n-points: the OCP sampler's trajectories have T / dt + 1 points (T = 5 s)")
+    n_points = 1000 if args.n_points is None else args.n_points
     if args.generator == "dubins-bezier":
-        traj = data.dubins_bezier(plant, n_traj=args.n_traj, n_points=args.n_points, seed=args.seed,
+        traj = data.dubins_bezier(plant, n_traj=args.n_traj, n_points=n_points, seed=args.seed,
                                   progress=not args.quiet)
     elif args.generator == "cartpole-ocp":
         from .plants import CartPole
@@ -88,7 +96,7 @@ def _cmd_data(args) -> int:
             raise KoopocError("--plant: random excitation needs a plant, one of " + ", ".join(PLANTS))
         if args.x0_low is None or args.x0_high is None:
             raise KoopocError("--x0-low/--x0-high: random excitation needs the initial-state box")
-        traj = data.random_excitation(plant, args.n_traj, args.n_points - 1, x0_low=args.x0_low,
+        traj = data.random_excitation(plant, args.n_traj, n_points - 1, x0_low=args.x0_low,
                                       x0_high=args.x0_high, u_low=args.u_low, u_high=args.u_high,
                                       seed=args.seed)
     path = traj.save(args.out)
@@ -134,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="path of the data set (without suffix)")
     gen.add_argument("--plant", choices=PLANTS, help="plant (default: the generator's own)")
     gen.add_argument("--n-traj", type=int, default=70)
-    gen.add_argument("--n-points", type=int, default=1000, help="samples per trajectory (Bezier, excitation)")
+    gen.add_argument("--n-points", type=int, help="samples per trajectory (Bezier, excitation; default 1000)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--workers", type=int, default=1, help="processes for the OCP sampler")
     gen.add_argument("--x0-low", type=float, nargs="+", help="excitation: lower corner of the initial states")

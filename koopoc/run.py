@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import analysis
+from . import __version__, analysis
 from .data import Trajectories
 from .koopman import EDMD, load
 from .mpc import KoopmanMPC, NMPC
@@ -30,14 +30,16 @@ CACHE = Path(".cache") / "data"
 def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = False) -> Trajectories:
     """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``."""
     params = problem.data_params(multiple)
+    plant = problem.plant_at(multiple)
     key = json.dumps([problem.name, problem.data.generator.__name__, problem.dt * multiple, problem.data.seed,
-                      sorted(params.items())], default=str)
+                      sorted(params.items()), repr(plant), plant.u_min, plant.u_max, plant.x_min, plant.x_max,
+                      __version__], default=str)
     path = Path(cache) / f"{problem.name}-x{multiple}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
     if path.with_suffix(".json").exists():
         return Trajectories.load(path)
     if "progress" in inspect.signature(problem.data.generator).parameters:
         params["progress"] = progress
-    data = problem.data.generator(problem.plant_at(multiple), seed=problem.data.seed, **params)
+    data = problem.data.generator(plant, seed=problem.data.seed, **params)
     path.parent.mkdir(parents=True, exist_ok=True)
     data.save(path)
     return data
@@ -67,14 +69,15 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:
     m = problem.mpc
-    bounds = dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)
+    # one set of bounds for every controller: the problem's, else the plant's own
+    bounds = {k: (v if v is not None else getattr(plant, k)) for k, v in
+              dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max).items()}
     out = {f"KoopmanMPC ({label})": KoopmanMPC(model, m.horizon, np.diag(m.Q), np.diag(m.R),
                                                 R_delta=None if m.R_delta is None else np.diag(m.R_delta),
                                                 solver=m.solver, **bounds)
            for label, model in models.items()}
-    nmpc_bounds = {k: (v if v is not None else getattr(plant, k)) for k, v in bounds.items()}
     out["NMPC (true model)"] = NMPC(plant, m.horizon, np.diag(m.Q), np.diag(m.R), initial_guess=m.nmpc_initial_guess,
-                                    R_delta=None if m.R_delta is None else np.diag(m.R_delta), **nmpc_bounds)
+                                    R_delta=None if m.R_delta is None else np.diag(m.R_delta), **bounds)
     return out
 
 
@@ -96,9 +99,9 @@ def _passed(problem: Problem, result) -> bool:
     task = problem.task
     if isinstance(task, TrackingTask):
         return result.metrics["mae"] <= task.mae_max and result.metrics["failed_solves"] == 0
-    last = int(round(task.hold_seconds / result.dt))
+    last = int(round(task.hold_seconds / result.dt))     # the steps whose states holds_over_last judges
     return result.holds_over_last(task.tolerance, task.hold_seconds) and \
-        not any(not s.success for s in result.stats[-last:])
+        all(s.success for s in result.stats[len(result.stats) - last:])
 
 
 def summary_table(rows: list[Row]) -> str:
@@ -152,7 +155,8 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
         tag = f"dt={plant.dt:g}"
         for label, model in models.items():
             fig = analysis.plot_eigenvalues(model)
-            path = folder / "figures" / f"{tag}_eigenvalues_{label.split()[0].lower()}.png"
+            slug = "".join(c if c.isalnum() else "_" for c in label.lower())
+            path = folder / "figures" / f"{tag}_eigenvalues_{slug}.png"
             fig.savefig(path, dpi=110)
             figures.append(path)
         controllers = _controllers(problem, plant, models)

@@ -44,3 +44,10 @@ def test_nmpc_dubins_writes_a_report(tmp_path, capsys):
     assert "1 of 1 runs pass" in out
     report = next(tmp_path.glob("dubins-nmpc-*/report.md"))
     assert "NMPC (true model)" in report.read_text()
+
+
+def test_options_that_do_not_apply_are_refused(tmp_path):
+    out = run("nmpc", "cartpole", "--seed", "3")
+    assert out.returncode == 2 and "--seed" in out.stderr
+    out = run("data", "dubins-bezier", "--u-low", "-1", "--out", str(tmp_path / "d"))
+    assert out.returncode == 2 and "--u-low" in out.stderr

@@ -176,7 +176,7 @@ def test_training_reduces_the_validation_loss_and_restores_the_best_epoch(dubins
     h = model.history
     assert [e["phase"] for e in h[:3]] == ["recon", "recon", "total"]   # Algorithm 3
     total = [e["val"]["unregularised"] for e in h if e["phase"] == "total"]
-    assert total[-1] < total[0] or min(total) < total[0]
+    assert min(total) < 0.8 * total[0]                    # measured: 0.64 of the first full-loss epoch
     best = min(range(len(h)), key=lambda i: h[i]["val"]["unregularised"] if h[i]["phase"] == "total" else math.inf)
     assert model.fit_info["best_epoch"] == h[best]["epoch"]
     now = model.loss_terms(val)["unregularised"]          # float64 evaluation of the restored weights

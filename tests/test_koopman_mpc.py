@@ -110,3 +110,17 @@ def test_lifted_lqr_gain_matches_the_riccati_solution_and_regulates():
         u = lqr(model.C @ y, np.zeros((2, 2)))
         y = model.A @ model.lift(model.C @ y) + model.B @ u
     assert np.linalg.norm(model.C @ y) < 1e-3
+
+
+def test_a_turning_angle_window_stays_continuous():
+    from koopoc.mpc.base import angle_window_near
+
+    ramp = np.linspace(0.0, 4.0, 11)                     # turns more than pi within the window
+    np.testing.assert_allclose(angle_window_near(0.0, ramp + 2 * np.pi), ramp, atol=1e-12)
+    x = ca.SX.sym("x", 1)
+    lift = ca.Function("lift", [x], [x])
+    heading = kp.LiftedModel(lift, lift, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1, angles=[0])
+    mpc = kp.KoopmanMPC(heading, 10, Q=1.0, R=1e-4)
+    u = mpc([0.0], (ramp + 2 * np.pi)[:, None])
+    np.testing.assert_allclose(u, mpc.solve_with_opti([0.0], (ramp + 2 * np.pi)[:, None]), atol=1e-6)
+    assert u[0] == pytest.approx(4.0, rel=1e-2)           # follows the turn at 0.4 rad per step

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..data.trajectories import Trajectories
 from ..errors import KoopocError, check_choice, check_positive
+from ..mpc.base import wrap_angle
 from .base import LiftedModel
 
 __all__ = ["errors_table", "koopman_loss", "one_step_mse", "prediction_errors"]
@@ -73,7 +74,7 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
         e = X_hat[:, h] - X[:, h]
         if wrap_angles and model.angles:
             idx = list(model.angles)
-            e[:, idx] = (e[:, idx] + np.pi) % (2 * np.pi) - np.pi
+            e[:, idx] = wrap_angle(e[:, idx])
         out["mae"].append(float(np.mean(np.abs(e))))
         out["rmse"].append(float(np.sqrt(np.mean(e**2))))
         out["relative"].append(float(np.linalg.norm(e) / max(np.linalg.norm(X[:, h]), np.finfo(float).tiny)))

@@ -57,6 +57,18 @@ def wrap_angle(e):
     return np.arctan2(np.sin(e), np.cos(e))
 
 
+def angle_window_near(x_angle, window_angles):
+    """An angle reference window (r_0..r_N) made continuous along time and moved, as a whole, to
+    the branch whose r_0 is nearest the state's angle: x + wrap(r_0 - x), then the wrapped steps
+    r_k - r_{k-1}. Row by row wrapping would put 2 pi jumps inside a window that turns more than
+    pi. Works on numpy rows and CasADi row expressions."""
+    first = x_angle + wrap_angle(window_angles[0] - x_angle)
+    steps = wrap_angle(window_angles[1:] - window_angles[:-1])
+    if isinstance(window_angles, (ca.SX, ca.MX, ca.DM)):
+        return ca.horzcat(first, first + ca.cumsum(steps)) if window_angles.numel() > 1 else first
+    return np.concatenate([[first], first + np.cumsum(steps)])
+
+
 def tracking_error(x, r, angles=()):
     """x - r with the angle components wrapped; numpy or CasADi, column or row layout alike."""
     e = x - r

@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
-from .base import SolveStats, check_reference, weight_matrix
+from .base import SolveStats, angle_window_near, check_reference, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -202,9 +202,8 @@ class KoopmanMPC:
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
         z_guess = ca.MX.sym("z_guess", z.numel())
-        rows = [x[i] + ca.atan2(ca.sin(ref[i, :] - x[i]), ca.cos(ref[i, :] - x[i])) if i in self.angles
-                else ref[i, :] for i in range(nx)]
-        ref_near = ca.vertcat(*rows)
+        ref_near = ca.vertcat(*[angle_window_near(x[i], ref[i, :]) if i in self.angles else ref[i, :]
+                                for i in range(nx)])
         y0 = self.model.lift_function(x)
         ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(self.model.k, N + 1)
         p_value = ca.vertcat(*[ca.vec(v) for v in (y0, ref_near, ref_lifted, u_ref, u_prev)])
@@ -260,7 +259,7 @@ class KoopmanMPC:
         ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
         if ok:
             self._plan = z[: self.nu * self.horizon].reshape(self.horizon, self.nu)
-            self._z = z
+            self._z = self._shifted(z)
             u = self._plan[0]
         else:
             log.info("Koopman MPC QP failed (%s); applying the shifted previous plan", st.get("return_status"))
@@ -268,6 +267,15 @@ class KoopmanMPC:
         self._u_prev = u
         self.stats = SolveStats(elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), ok)
         return u.copy()
+
+    def _shifted(self, z: np.ndarray) -> np.ndarray:
+        """The solution moved one step ahead (last step repeated): the next call's starting point."""
+        blocks, start = [], 0
+        for rows in (self.nu, self._n_z // self.horizon - self.nu):
+            block = z[start: start + rows * self.horizon].reshape(self.horizon, rows)
+            blocks.append(np.vstack([block[1:], block[-1:]]).ravel())
+            start += rows * self.horizon
+        return np.concatenate(blocks)
 
     def _fallback(self) -> np.ndarray:
         if self._plan is not None and self.horizon > 1:
@@ -281,7 +289,7 @@ class KoopmanMPC:
         x, ref, u_ref = self._inputs(x, reference, u_reference)
         ref_near = ref.copy()
         for i in self.angles:
-            ref_near[:, i] = x[i] + np.arctan2(np.sin(ref[:, i] - x[i]), np.cos(ref[:, i] - x[i]))
+            ref_near[:, i] = angle_window_near(x[i], ref[:, i])
         y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p = self._params
         opti = self._opti
         opti.set_value(y0, self.model.lift(x))

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
-from .base import SolveStats, check_reference, tracking_error, weight_matrix, wrap_angle
+from .base import SolveStats, angle_window_near, check_reference, tracking_error, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -168,8 +168,8 @@ class NMPC:
             return np.tile(x[:, None], (1, self.horizon + 1)), np.zeros((self.nu, self.horizon))
         elif self.initial_guess == "reference":
             X = ref.T.copy()
-            for i in self.angles:   # put the reference's angles on the branch nearest the state
-                X[i] = x[i] + wrap_angle(X[i] - x[i])
+            for i in self.angles:
+                X[i] = angle_window_near(x[i], X[i])
             X[:, 0] = x
             return X, U
         return self.plant.simulate(x, U.T).T, U
