@@ -13,7 +13,7 @@ from . import plants
 from .data import dubins_bezier
 from .mpc import NMPC
 from .plotting import save_figures
-from .report import Row, text_table, write_report
+from .report import Row, write_report
 from .simulate import simulate
 
 

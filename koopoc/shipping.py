@@ -70,7 +70,7 @@ def card_markdown(card: dict) -> str:
              "## Settings", "", f"model: `{card['settings']['model']}`", "", f"training: `{card['settings']['training']}`", "",
              "## Metrics (held-out test split)", "",
              f"- test loss (eq. 3.26 without the weight penalty, standardised states): {m['test_loss']:.3e}",
-             f"- its terms: " + ", ".join(f"{k} {v:.2e}" for k, v in m["test_loss_terms"].items()),
+             "- its terms: " + ", ".join(f"{k} {v:.2e}" for k, v in m["test_loss_terms"].items()),
              "- open-loop prediction MAE by horizon (steps): " + ", ".join(f"{h}: {v:.2e}" for h, v in m["prediction_mae"].items()),
              f"- training: {card['training']['wall_time_s']:.0f} s wall time on this machine, stopped by "
              f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}"]

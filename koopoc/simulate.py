@@ -7,7 +7,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .errors import KoopocError, as_array, check_positive
-from .mpc.base import SolveStats, tracking_error
+from .mpc.base import SolveStats, pad_rows, tracking_error
 
 
 @dataclass(frozen=True)
@@ -124,13 +124,13 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     steps = ref.shape[0] - 1 if steps is None else steps
     check_positive(steps, "steps", integer=True)
     horizon = int(getattr(controller, "horizon", 0))
-    ref = _pad(ref, steps + horizon + 1)
+    ref = pad_rows(ref, steps + horizon + 1)
     nu = getattr(plant, "nu", None)
     if u_reference is not None:
         u_reference = as_array(u_reference, "u_reference")
         if u_reference.ndim != 2 or (nu is not None and u_reference.shape[1] != nu):
             raise KoopocError(f"u_reference: expected shape (T, {nu}), got {u_reference.shape}")
-        u_reference = _pad(u_reference, steps + horizon)
+        u_reference = pad_rows(u_reference, steps + horizon)
     if hasattr(controller, "reset"):
         controller.reset()
     xs, us, stats = [x], [], []
@@ -155,8 +155,3 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         angles=tuple(getattr(plant, "angles", ())),
         u_reference=None if u_reference is None else u_reference[:steps])
 
-
-def _pad(a: np.ndarray, rows: int) -> np.ndarray:
-    if a.shape[0] >= rows:
-        return a
-    return np.vstack([a, np.repeat(a[-1:], rows - a.shape[0], axis=0)])

@@ -1,6 +1,4 @@
 """The main job on a tiny problem: data cache, EDMD baseline, NMPC, report; problem loading."""
-import dataclasses
-
 import pytest
 
 import koopoc as kp

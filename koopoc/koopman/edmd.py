@@ -121,7 +121,7 @@ class EDMD:
             raise KoopocError("train: expected at least one transition (x_t, u_t, x_t+1), got none")
         if val is not None and (val.nx, val.nu) != (train.nx, train.nu):
             raise KoopocError(f"val: expected nx={train.nx}, nu={train.nu} (as in train), got nx={val.nx}, nu={val.nu}")
-        nx, nu = train.nx, train.nu
+        nx = train.nx
         X_all = np.concatenate(train.x_list)
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)

@@ -82,6 +82,29 @@ def tracking_error(x, r, angles=()):
     return e
 
 
+def pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
+    """``a`` with its last row repeated until it has at least ``rows`` rows."""
+    if a.shape[0] >= rows:
+        return a
+    return np.vstack([a, np.repeat(a[-1:], rows - a.shape[0], axis=0)])
+
+
+def shift_one_step(a: np.ndarray, axis: int = 0) -> np.ndarray:
+    """A plan moved one step ahead along ``axis``: the first step dropped, the last repeated."""
+    a = np.moveaxis(a, axis, 0)
+    return np.moveaxis(np.concatenate([a[1:], a[-1:]]), 0, axis)
+
+
+def check_call(x, reference, u_reference, nx: int, nu: int, horizon: int):
+    """The checked arguments of a controller call: x (nx,), the reference window (horizon + 1, nx)
+    and the input reference (horizon, nu), zeros when none is given."""
+    x = as_array(x, "x", (nx,))
+    ref = check_reference(reference, horizon, nx)
+    u_ref = np.zeros((horizon, nu)) if u_reference is None else \
+        check_reference(u_reference, horizon - 1, nu, "u_reference")
+    return x, ref, u_ref
+
+
 def check_reference(reference, horizon: int, nx: int, field: str = "reference") -> np.ndarray:
     """A (horizon + 1, nx) reference window; shorter windows are padded with their last row."""
     ref = as_array(reference, field)
@@ -89,6 +112,4 @@ def check_reference(reference, horizon: int, nx: int, field: str = "reference") 
         ref = ref[None, :]
     if ref.ndim != 2 or ref.shape[1] != nx or ref.shape[0] == 0:
         raise KoopocError(f"{field}: expected shape (rows, {nx}) with rows <= {horizon + 1}, got {ref.shape}")
-    if ref.shape[0] < horizon + 1:
-        ref = np.vstack([ref, np.repeat(ref[-1:], horizon + 1 - ref.shape[0], axis=0)])
-    return ref[: horizon + 1]
+    return pad_rows(ref, horizon + 1)[: horizon + 1]

@@ -17,8 +17,8 @@ import time
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
-from .base import SolveStats, angle_window_near, check_reference, weight_matrix
+from ..errors import KoopocError, as_bounds, check_choice, check_positive
+from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -236,15 +236,8 @@ class KoopmanMPC:
         self._u_prev = np.zeros(self.nu)
         self.stats = None
 
-    def _inputs(self, x, reference, u_reference):
-        x = as_array(x, "x", (self.nx,))
-        ref = check_reference(reference, self.horizon, self.nx)
-        u_ref = np.zeros((self.horizon, self.nu)) if u_reference is None else \
-            check_reference(u_reference, self.horizon - 1, self.nu, "u_reference")
-        return x, ref, u_ref
-
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
-        x, ref, u_ref = self._inputs(x, reference, u_reference)
+        x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         start = time.perf_counter()
         # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
         for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z)):
@@ -273,20 +266,20 @@ class KoopmanMPC:
         blocks, start = [], 0
         for rows in (self.nu, self._n_z // self.horizon - self.nu):
             block = z[start: start + rows * self.horizon].reshape(self.horizon, rows)
-            blocks.append(np.vstack([block[1:], block[-1:]]).ravel())
+            blocks.append(shift_one_step(block).ravel())
             start += rows * self.horizon
         return np.concatenate(blocks)
 
     def _fallback(self) -> np.ndarray:
         if self._plan is not None and self.horizon > 1:
-            self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
+            self._plan = shift_one_step(self._plan)
             return self._plan[0]
         return np.clip(np.zeros(self.nu), self.u_min, self.u_max)
 
     def solve_with_opti(self, x, reference, u_reference=None) -> np.ndarray:
         """The same QP solved through the plain ``Opti`` path (no compilation): the reference the
         compiled step is tested against, and the baseline its speed is measured against."""
-        x, ref, u_ref = self._inputs(x, reference, u_reference)
+        x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         ref_near = ref.copy()
         for i in self.angles:
             ref_near[:, i] = angle_window_near(x[i], ref[:, i])

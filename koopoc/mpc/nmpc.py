@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
-from .base import SolveStats, angle_window_near, check_reference, tracking_error, weight_matrix
+from .base import SolveStats, angle_window_near, check_call, shift_one_step, tracking_error, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -157,8 +157,7 @@ class NMPC:
 
     def _guess(self, x, ref, u_ref):
         if self._X is not None:
-            X = np.hstack([self._X[:, 1:], self._X[:, -1:]])
-            U = np.hstack([self._U[:, 1:], self._U[:, -1:]])
+            X, U = shift_one_step(self._X, axis=1), shift_one_step(self._U, axis=1)
             X[:, 0] = x
             return X, U
         U = np.clip(u_ref.T, self.u_min[:, None], self.u_max[:, None])
@@ -175,10 +174,7 @@ class NMPC:
         return self.plant.simulate(x, U.T).T, U
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
-        x = as_array(x, "x", (self.nx,))
-        ref = check_reference(reference, self.horizon, self.nx)
-        u_ref = np.zeros((self.horizon, self.nu)) if u_reference is None else \
-            check_reference(u_reference, self.horizon - 1, self.nu, "u_reference")
+        x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         X0, U0 = self._guess(x, ref, u_ref)
         start = time.perf_counter()
         X, U = self._solve(x, ref.T, u_ref.T, self._u_prev, X0, U0)
@@ -200,7 +196,6 @@ class NMPC:
     def _fallback(self) -> np.ndarray:
         """The previous plan shifted by one step, or the input nearest zero within bounds."""
         if self._U is not None and self._U.shape[1] > 1:
-            self._U = np.hstack([self._U[:, 1:], self._U[:, -1:]])
-            self._X = np.hstack([self._X[:, 1:], self._X[:, -1:]])
+            self._U, self._X = shift_one_step(self._U, axis=1), shift_one_step(self._X, axis=1)
             return self._U[:, 0]
         return np.clip(np.zeros(self.nu), self.u_min, self.u_max)
