@@ -91,8 +91,9 @@ def pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
 
 def shift_one_step(a: np.ndarray, axis: int = 0) -> np.ndarray:
     """A plan moved one step ahead along ``axis``: the first step dropped, the last repeated."""
-    a = np.moveaxis(a, axis, 0)
-    return np.moveaxis(np.concatenate([a[1:], a[-1:]]), 0, axis)
+    rest, last = [slice(None)] * a.ndim, [slice(None)] * a.ndim
+    rest[axis], last[axis] = slice(1, None), slice(-1, None)
+    return np.concatenate([a[tuple(rest)], a[tuple(last)]], axis=axis)
 
 
 def check_call(x, reference, u_reference, nx: int, nu: int, horizon: int):
