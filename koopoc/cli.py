@@ -70,6 +70,26 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from .sweep import SweepConfig, sweep
+
+    objectives = tuple(o.strip() for o in args.objectives.split(","))
+    config = SweepConfig(problem=args.problem, trials=args.trials, storage=args.storage, study=args.study,
+                         workers=args.workers, objectives=objectives, seed=args.seed, out=args.out,
+                         export=args.export, heartbeat=args.heartbeat, progress=not args.quiet)
+    path, results = sweep(config)
+    sp, best = results["spearman"], results["best"]
+    states = [r["state"] for r in results["trials"]]
+    print(f"{len(states)} trials: " + ", ".join(f"{states.count(s)} {s.lower()}" for s in sorted(set(states))))
+    print(f"Spearman rank correlation (training error vs closed-loop error): rho = {sp['rho']:.3f} over {sp['n']} trials")
+    if best is not None:
+        card = results["card"]["sweep"]
+        print(f"best: trial {best['number']} {best['params']}, validation closed-loop error {best['control_error']:.3e}, "
+              f"test: {card['test_cases_passed']} cases pass; model: {results['exported']}")
+    print(f"report: {path}")
+    return 0
+
+
 def _cmd_data(args) -> int:
     from . import data
 
@@ -126,6 +146,22 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--out", help="model folder (default: the problem's shipped folder for that interval)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)
+
+    sw = sub.add_parser("sweep", help="hyperparameter search judged by closed-loop control (Optuna)")
+    sw.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
+    sw.add_argument("--trials", type=int, default=40, help="finished trials the study should have (default 40)")
+    sw.add_argument("--storage", help="database URL (sqlite:///..., postgresql://user@host/db); "
+                    "default: SQLite in the sweep folder")
+    sw.add_argument("--study", help="study name (default: <problem>-sweep); same name and storage resume it")
+    sw.add_argument("--workers", type=int, default=1, help="local worker processes on the study (default 1)")
+    sw.add_argument("--objectives", default="control", help="control (default) or control,training")
+    sw.add_argument("--seed", type=int, default=0, help="sampler seed")
+    sw.add_argument("--out", default="runs", help="folder under which sweep-<study>/ is kept (default: runs)")
+    sw.add_argument("--export", help="folder for the best model (default: models/<problem>-sweep)")
+    sw.add_argument("--heartbeat", type=int, default=10, help="seconds between worker heartbeats; a trial "
+                    "silent for twice that is marked failed")
+    sw.add_argument("--quiet", action="store_true", help="no progress bars")
+    sw.set_defaults(func=_cmd_sweep)
 
     nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
     nmpc.add_argument("problem", choices=("dubins", "cartpole"))

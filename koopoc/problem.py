@@ -84,8 +84,10 @@ class SetpointTask:
 
 @dataclass(frozen=True)
 class Problem:
-    """A plant factory ``plant(dt)``, its data, model, controller settings, task and the ranges a
-    sweep may search (``search_space``: {parameter: (low, high) or list of choices})."""
+    """A plant factory ``plant(dt)``, its data, model, controller settings, task, the ranges a
+    sweep may search (``search_space``: {parameter: (low, high) or list of choices}; a parameter
+    of ``kp.DeepKoopman`` or of its ``fit``) and the training settings a sweep trial changes
+    (``sweep_training``, over ``model.training``: a shorter budget per trial)."""
 
     name: str
     plant: Callable
@@ -95,6 +97,7 @@ class Problem:
     mpc: MPCSpec
     task: TrackingTask | SetpointTask
     search_space: Mapping = field(default_factory=dict)
+    sweep_training: Mapping = field(default_factory=dict)
     description: str = ""
 
     def plant_at(self, multiple: int):

@@ -67,21 +67,29 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
     return models
 
 
-def _controllers(problem: Problem, plant, models: dict) -> dict:
+def _bounds(problem: Problem, plant) -> dict:
+    """One set of bounds for every controller: the problem's, else the plant's own."""
     m = problem.mpc
-    # one set of bounds for every controller: the problem's, else the plant's own
-    bounds = {k: (v if v is not None else getattr(plant, k)) for k, v in
-              dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max).items()}
-    out = {f"KoopmanMPC ({label})": KoopmanMPC(model, m.horizon, np.diag(m.Q), np.diag(m.R),
-                                                R_delta=None if m.R_delta is None else np.diag(m.R_delta),
-                                                solver=m.solver, **bounds)
-           for label, model in models.items()}
+    return {k: (v if v is not None else getattr(plant, k)) for k, v in
+            dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max).items()}
+
+
+def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
+    """The problem's Koopman MPC on ``model``."""
+    m = problem.mpc
+    return KoopmanMPC(model, m.horizon, np.diag(m.Q), np.diag(m.R), solver=m.solver,
+                      R_delta=None if m.R_delta is None else np.diag(m.R_delta), **_bounds(problem, plant))
+
+
+def _controllers(problem: Problem, plant, models: dict) -> dict:
+    m, bounds = problem.mpc, _bounds(problem, plant)
+    out = {f"KoopmanMPC ({label})": koopman_mpc(problem, plant, model) for label, model in models.items()}
     out["NMPC (true model)"] = NMPC(plant, m.horizon, np.diag(m.Q), np.diag(m.R), initial_guess=m.nmpc_initial_guess,
                                     R_delta=None if m.R_delta is None else np.diag(m.R_delta), **bounds)
     return out
 
 
-def _cases(problem: Problem, test, plant, multiple: int):
+def task_cases(problem: Problem, test, plant, multiple: int):
     """(label, x0, reference, u_reference, steps) for each closed-loop run of the task."""
     task, N = problem.task, problem.mpc.horizon
     if isinstance(task, TrackingTask):
@@ -95,7 +103,7 @@ def _cases(problem: Problem, test, plant, multiple: int):
             yield label, np.asarray(x0, float), np.tile(np.asarray(target, float), (steps + 1, 1)), None, steps
 
 
-def _passed(problem: Problem, result) -> bool:
+def task_passed(problem: Problem, result) -> bool:
     task = problem.task
     if isinstance(task, TrackingTask):
         return result.metrics["mae"] <= task.mae_max and result.metrics["failed_solves"] == 0
@@ -160,13 +168,13 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
             fig.savefig(path, dpi=110)
             figures.append(path)
         controllers = _controllers(problem, plant, models)
-        cases = list(_cases(problem, test, plant, multiple))
+        cases = list(task_cases(problem, test, plant, multiple))
         for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
             results = {}
             for label, controller in controllers.items():
                 res = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
                 results[label] = res
-                rows.append(Row(f"{tag}, {case}", label, res, _passed(problem, res)))
+                rows.append(Row(f"{tag}, {case}", label, res, task_passed(problem, res)))
             if ci == 0 or isinstance(problem.task, SetpointTask):
                 xy = (0, 1) if plant.state_names[:2] == ("x", "y") else None
                 figures += save_figures(results, folder / "figures", prefix=f"{tag}_{case.replace(' ', '_')}_", xy=xy)

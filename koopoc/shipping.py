@@ -37,23 +37,38 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = 
     start = time.perf_counter()
     deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start
-    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
     before_refit = None
     if problem.model.refit:
-        before_refit = model_metrics(deep.to_lifted(), test, Sp, T)
+        before_refit = model_metrics(deep.to_lifted(), test, training.get("num_shifts", 7),
+                                     training.get("num_shifts_middle", 7))
         deep = deep.refit(train)
     folder = Path(deep.save(folder))
-    model = load(folder)
+    return write_card(folder, problem, multiple, (train, val, test),
+                      settings={"model": dict(problem.model.deep), "training": training, "refit": problem.model.refit},
+                      training_info={"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items()
+                                                             if isinstance(v, (int, float, str))}},
+                      command=command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",
+                      before_refit=before_refit)
+
+
+def write_card(folder, problem: Problem, multiple: int, splits, *, settings: dict, training_info: dict,
+               command: str, before_refit: dict | None = None, extra: dict | None = None) -> dict:
+    """Write card.json and CARD.md for the model saved in ``folder``; return the card. The
+    metrics are recomputed here on the test split of ``splits`` (train, val, test)."""
+    folder = Path(folder)
+    train, val, test = splits
+    Sp, T = settings["training"].get("num_shifts", 7), settings["training"].get("num_shifts_middle", 7)
     card = {
-        "problem": problem.name, "dt": plant.dt, "interval_multiple": multiple,
+        "problem": problem.name, "dt": problem.dt * multiple, "interval_multiple": multiple,
         "data": {"generator": problem.data.generator.__name__, "params": problem.data_params(multiple),
                  "seed": problem.data.seed, "split": list(problem.data.split),
                  "n_train": len(train), "n_val": len(val), "n_test": len(test)},
-        "settings": {"model": dict(problem.model.deep), "training": training, "refit": problem.model.refit},
-        "training": {"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items() if isinstance(v, (int, float, str))}},
-        "metrics": model_metrics(model, test, Sp, T),
+        "settings": settings,
+        "training": training_info,
+        "metrics": model_metrics(load(folder), test, Sp, T),
         "metrics_before_refit": before_refit,
-        "rebuild": command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",
+        "rebuild": command,
+        **(extra or {}),
     }
     (folder / CARD_JSON).write_text(json.dumps(card, indent=2, default=str))
     (folder / CARD_MD).write_text(card_markdown(card))

@@ -66,7 +66,7 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
         num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0, a2: float = 0.0,
         a3: float = 1e-5, recon_epochs: int = 2, patience: int = 20, lr_schedule: str = "plateau",
         grad_clip: float | None = 1.0, time_limit: float | None = None, device: str = "cpu",
-        seed: int | None = None, progress: bool = False):
+        seed: int | None = None, progress: bool = False, callback=None):
     """Train ``model`` (a :class:`~koopoc.DeepKoopman`) in place and return it.
 
     Parameters
@@ -100,6 +100,10 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
         Seeds the batch order (numpy) and torch; default the model's seed.
     progress : bool
         A tqdm bar over epochs with the loss terms.
+    callback : callable, optional
+        ``callback(record)`` after each epoch with that epoch's history record (``epoch``,
+        ``phase``, ``val`` loss terms, ...): a sweep reports the curve to its pruner this way. An
+        exception it raises stops training and propagates (the network keeps its last weights).
 
     Raises
     ------
@@ -216,6 +220,8 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
                 bar.set_postfix(recon=f"{v['recon']:.2e}", pred=f"{v['pred']:.2e}", lin=f"{v['lin']:.2e}",
                                 val=f"{v['unregularised']:.2e}", lr=f"{lr_now:.1e}")
                 logger.debug("epoch %d %s: val %s", epoch, phase, v)
+                if callback is not None:
+                    callback(history[-1])
                 if phase == "total" and sched is not None:
                     sched.step(monitored) if lr_schedule == "plateau" else sched.step()
                 if reason == "time_limit":

@@ -1,0 +1,302 @@
+"""``koopoc sweep``: a hyperparameter search judged by closed-loop control (thesis sections 4.1.4
+and 4.2.1: a low training error does not predict good control), on an Optuna study.
+
+Each trial draws network and training settings from the problem's ``search_space``, trains the
+Deep Koopman model (the problem's ``sweep_training`` budget), runs the problem's closed-loop task
+on the *validation* references and records both errors. The study lives in a storage that many
+processes can share: SQLite in the sweep folder by default, or any database URL Optuna takes
+(PostgreSQL, MySQL), so workers on many machines join one study by giving the same URL and study
+name. Workers keep a heartbeat: a trial whose worker died is marked failed by the next worker (or
+run) that opens the study, and running the same command again resumes the study until the
+requested number of trials has finished. The results (tables, Pareto set, rank correlation,
+figures, the best model exported with its card) are in :mod:`koopoc.sweep_results`.
+"""
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import multiprocessing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import KoopocError, check_positive
+from .problem import Problem, load_problem
+
+log = logging.getLogger(__name__)
+OBJECTIVES = ("control", "training")
+FINISHED = ("COMPLETE", "PRUNED")
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """What ``koopoc sweep`` was asked for. ``problem`` is a shipped name or a path (workers load
+    it again in their own process); ``trials`` counts finished (complete or pruned) trials of
+    the whole study, across runs and machines."""
+
+    problem: str
+    trials: int
+    storage: str | None = None
+    study: str | None = None
+    workers: int = 1
+    objectives: tuple = ("control",)
+    seed: int = 0
+    out: str = "runs"
+    export: str | None = None
+    heartbeat: int = 10
+    progress: bool = True
+
+    def __post_init__(self):
+        check_positive(self.trials, "trials", integer=True)
+        check_positive(self.workers, "workers", integer=True)
+        check_positive(self.heartbeat, "heartbeat", integer=True)
+        objectives = tuple(self.objectives)
+        if not objectives or objectives[0] != "control" or len(set(objectives)) != len(objectives) \
+                or not set(objectives) <= set(OBJECTIVES):
+            raise KoopocError(f"objectives: expected ('control',) or ('control', 'training'), got {objectives}")
+        object.__setattr__(self, "objectives", objectives)
+
+
+def study_name(config: SweepConfig, problem: Problem) -> str:
+    return config.study or f"{problem.name}-sweep"
+
+
+def sweep_folder(config: SweepConfig, problem: Problem) -> Path:
+    """runs/sweep-<study>: a fixed folder, so that the same command finds its study again."""
+    return Path(config.out) / f"sweep-{study_name(config, problem)}"
+
+
+def open_study(config: SweepConfig, problem: Problem, sampler_seed: int | None = None):
+    """Create or load the study (same name, same storage: same study)."""
+    import warnings
+
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # heartbeats are "experimental" in Optuna; they are what makes a killed worker's trial fail cleanly
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    url = config.storage or f"sqlite:///{sweep_folder(config, problem).resolve() / 'study.db'}"
+    engine = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None
+    try:
+        storage = _rdb_storage(url, config.heartbeat, engine)
+    except (ImportError, ModuleNotFoundError) as exc:
+        raise KoopocError(f"--storage: {url!r} needs a database driver that is not installed ({exc}); "
+                          "for PostgreSQL: pip install 'psycopg[binary]'") from None
+    except Exception as exc:    # SQLAlchemy's errors for bad URLs, refused connections, ...
+        raise KoopocError(f"--storage: cannot open {url!r} ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+    single = len(config.objectives) == 1
+    sampler = optuna.samplers.TPESampler(seed=config.seed if sampler_seed is None else sampler_seed)
+    pruner = optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=3) if single else None
+    study = optuna.create_study(storage=storage, study_name=study_name(config, problem), load_if_exists=True,
+                                directions=["minimize"] * len(config.objectives), sampler=sampler, pruner=pruner)
+    stored = study.user_attrs.get("objectives")
+    if stored is None:
+        study.set_user_attr("objectives", list(config.objectives))
+        study.set_user_attr("problem", problem.name)
+    elif tuple(stored) != config.objectives:
+        raise KoopocError(f"--objectives: study {study.study_name!r} optimises {tuple(stored)}, asked for {config.objectives}")
+    return study
+
+
+def _rdb_storage(url: str, heartbeat: int, engine, attempts: int = 5):
+    """Optuna's RDBStorage; a few tries, since processes that open a new database at the same
+    moment race to create its tables (one gets an IntegrityError and finds them made on retry)."""
+    import time
+
+    import optuna
+    import sqlalchemy.exc
+
+    for attempt in range(attempts):
+        try:
+            return optuna.storages.RDBStorage(url, heartbeat_interval=heartbeat, engine_kwargs=engine)
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+
+
+def n_finished(study) -> int:
+    import optuna
+
+    states = tuple(getattr(optuna.trial.TrialState, s) for s in FINISHED)
+    return len(study.get_trials(deepcopy=False, states=states))
+
+
+# -- one trial -----------------------------------------------------------------------------
+def suggest(trial, space) -> dict:
+    """Draw one setting per ``space`` entry: (low, high) of ints -> an int, of floats -> a float
+    (log-uniform when 0 < low and high / low >= 10), a list -> one of its items."""
+    params = {}
+    for name, spec in space.items():
+        if isinstance(spec, list):
+            labels = [str(c) for c in spec]
+            if len(set(labels)) != len(labels):
+                raise KoopocError(f"search_space[{name!r}]: choices must differ, got {spec}")
+            params[name] = spec[labels.index(trial.suggest_categorical(name, labels))]
+            continue
+        if not (isinstance(spec, tuple) and len(spec) == 2) or not spec[0] < spec[1]:
+            raise KoopocError(f"search_space[{name!r}]: expected (low, high) with low < high or a list of "
+                              f"choices, got {spec!r}")
+        low, high = spec
+        if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in spec):
+            params[name] = trial.suggest_int(name, int(low), int(high))
+        else:
+            params[name] = trial.suggest_float(name, float(low), float(high), log=0 < low and high / low >= 10)
+    return params
+
+
+def trial_settings(problem: Problem, params: dict) -> tuple[dict, dict]:
+    """(DeepKoopman settings, fit settings) of a trial: the problem's, then the sweep's training
+    budget, then the drawn parameters, each sent where its name belongs."""
+    from .koopman.train import fit
+
+    deep_names = set(inspect.signature(_deep_class().__init__).parameters) - {"self", "nx", "nu"}
+    fit_names = set(inspect.signature(fit).parameters) - {"model", "train", "val"}
+    deep, training = dict(problem.model.deep), {**problem.model.training, **problem.sweep_training}
+    for name, value in params.items():
+        if name in deep_names:
+            deep[name] = value
+        elif name in fit_names:
+            training[name] = value
+        else:
+            raise KoopocError(f"search_space: {name!r} is neither a DeepKoopman nor a fit setting")
+    return deep, training
+
+
+def _deep_class():
+    from .koopman.deep import DeepKoopman
+
+    return DeepKoopman
+
+
+class TrialObjective:
+    """Train, refit (if the problem does), save under ``folder/trials/<n>`` and run the task on the
+    validation references; record both errors, pass/fail and timings as trial attributes."""
+
+    def __init__(self, problem: Problem, folder: Path, objectives: tuple):
+        from .run import cached_data
+
+        self.problem, self.folder, self.objectives = problem, Path(folder), objectives
+        self.plant = problem.plant_at(1)
+        data = cached_data(problem, 1)
+        self.train, self.val, self.test = data.split(problem.data.split, seed=problem.data.seed)
+
+    def __call__(self, trial):
+        import time
+
+        import optuna
+
+        from .koopman import load
+        from .koopman.evaluate import koopman_loss
+
+        start = time.perf_counter()
+        deep, training = trial_settings(self.problem, suggest(trial, self.problem.search_space))
+        trial.set_user_attr("settings", {"model": _jsonable(deep), "training": _jsonable(training)})
+        prune = len(self.objectives) == 1
+
+        def report(record):
+            if prune and record["phase"] == "total":
+                trial.report(record["val"]["unregularised"], record["epoch"])
+                if trial.should_prune():
+                    raise optuna.TrialPruned(f"pruned at epoch {record['epoch']}")
+
+        model = _deep_class()(self.plant.nx, self.plant.nu, **deep)
+        model.fit(self.train, self.val, callback=report, **training)
+        if self.problem.model.refit:
+            model = model.refit(self.train)
+        trial.set_user_attr("training_time_s", time.perf_counter() - start)
+        lifted = load(model.save(self.folder / "trials" / f"{trial.number:04d}"))
+        Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
+        training_error = koopman_loss(lifted, self.val, Sp, T)["total"]
+        control_error, n_passed, n_cases = closed_loop_error(self.problem, lifted, self.val)
+        trial.set_user_attr("training_error", training_error)
+        trial.set_user_attr("control_error", control_error)
+        trial.set_user_attr("passed", n_passed == n_cases)
+        trial.set_user_attr("cases_passed", f"{n_passed} of {n_cases}")
+        trial.set_user_attr("latent_size", lifted.k - (self.plant.nx if deep.get("include_state", True) else 0))
+        trial.set_user_attr("wall_time_s", time.perf_counter() - start)
+        if not (math.isfinite(control_error) and math.isfinite(training_error)):
+            raise KoopocError(f"trial {trial.number}: non-finite error (control {control_error}, training {training_error})")
+        return control_error if prune else (control_error, training_error)
+
+
+def closed_loop_error(problem: Problem, model, references) -> tuple[float, int, int]:
+    """(mean MAE over the task's cases, cases passed, cases) of the problem's Koopman MPC on
+    ``model``, on the true plant at the data's dt; tracking tasks take ``references``."""
+    from .run import koopman_mpc, task_cases, task_passed
+    from .simulate import simulate
+
+    plant = problem.plant_at(1)
+    controller = koopman_mpc(problem, plant, model)
+    maes, n_passed, n = [], 0, 0
+    for _, x0, ref, u_ref, steps in task_cases(problem, references, plant, 1):
+        result = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
+        maes.append(result.metrics["mae"])
+        n_passed += bool(task_passed(problem, result))
+        n += 1
+    if not n:
+        raise KoopocError("task: no closed-loop case to run (too few references?)")
+    return float(np.mean(maes)), n_passed, n
+
+
+def _jsonable(settings: dict) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
+
+
+# -- workers -----------------------------------------------------------------------------------
+def _work(config: SweepConfig, index: int, n_trials: int) -> None:
+    """One worker: ``n_trials`` trials on the shared study, stopping early once the study has
+    ``config.trials`` finished ones (other workers or machines count too)."""
+    import optuna
+
+    if config.workers > 1:
+        import torch
+
+        torch.set_num_threads(1)     # one core a worker
+    problem = load_problem(config.problem)
+    # a seed of its own per worker and per resumption, so that no two draw the same sequence
+    n_before = len(open_study(config, problem).get_trials(deepcopy=False))
+    study = open_study(config, problem, sampler_seed=config.seed + 1000 * index + n_before)
+    objective = TrialObjective(problem, sweep_folder(config, problem), config.objectives)
+    states = tuple(getattr(optuna.trial.TrialState, s) for s in FINISHED)
+    stop = optuna.study.MaxTrialsCallback(config.trials, states=states)
+    study.optimize(objective, n_trials=n_trials, callbacks=[stop], catch=(KoopocError, RuntimeError, ValueError),
+                   show_progress_bar=config.progress and config.workers == 1)
+
+
+def sweep(config: SweepConfig):
+    """Run (or resume) the sweep; return (report path, results) from :mod:`koopoc.sweep_results`."""
+    import optuna
+
+    from . import sweep_results
+    from .run import cached_data
+
+    problem = load_problem(config.problem)
+    if not problem.search_space:
+        raise KoopocError(f"{problem.name}: the problem has no search_space to sweep")
+    trial_settings(problem, {name: None for name in problem.search_space})   # names checked before any work
+    folder = sweep_folder(config, problem)
+    folder.mkdir(parents=True, exist_ok=True)
+    study = open_study(config, problem)
+    optuna.storages.fail_stale_trials(study)     # trials of dead workers (heartbeat lost) -> failed
+    cached_data(problem, 1, progress=config.progress)     # once, before workers race for the cache
+    remaining = max(config.trials - n_finished(study), 0)
+    quotas = [remaining // config.workers + (i < remaining % config.workers) for i in range(config.workers)]
+    quotas = [q for q in quotas if q]
+    log.info("study %s: %d finished, %d to run on %d workers", study.study_name, n_finished(study), remaining, len(quotas))
+    if len(quotas) == 1:
+        _work(config, 0, quotas[0])
+    elif quotas:
+        context = multiprocessing.get_context("spawn")
+        processes = [context.Process(target=_work, args=(config, i, q), name=f"koopoc-sweep-{i}")
+                     for i, q in enumerate(quotas)]
+        for p in processes:
+            p.start()
+        for p in processes:
+            p.join()
+        bad = [p.exitcode for p in processes if p.exitcode != 0]
+        if bad:
+            log.warning("%d sweep workers exited with codes %s", len(bad), bad)
+    return sweep_results.write(config, problem, open_study(config, problem), folder)

@@ -1,0 +1,156 @@
+"""koopoc sweep: parameter draws, results (Pareto set, rank correlation), shared storage with two
+workers, kill and resume, and a real PostgreSQL server when CI provides one."""
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import optuna
+import pytest
+
+from koopoc.cli import main
+from koopoc.errors import KoopocError
+from koopoc.problem import load_problem
+from koopoc.sweep import SweepConfig, open_study, suggest, sweep, trial_settings
+from koopoc.sweep_results import best_trial, pareto_set, rank_correlation
+
+TINY = '''
+import koopoc as kp
+problem = kp.Problem(
+    name="tiny", plant=kp.plants.DubinsCar, dt=0.01,
+    data=kp.DataSpec(kp.data.dubins_bezier, params={{"n_traj": 10, "n_points": 60}}, seed=0),
+    model=kp.ModelSpec(deep={{"num_real": 2, "num_complex_pairs": 1, "widths": (8,)}},
+                       training={{"epochs": {epochs}, "batch_size": 64, "patience": 100}}, refit=True),
+    mpc=kp.MPCSpec(horizon=5, Q=(100.0, 100.0, 10.0, 10.0), R=(1e-2, 1e-2), use_input_reference=True),
+    task=kp.TrackingTask(n_references=1, mae_max=0.05),
+    search_space={{"num_shifts": (1, 4), "num_shifts_middle": (1, 4), "num_real": (1, 3),
+                   "widths": [(4,), (8,)], "lr": (1e-3, 1e-2)}},
+)
+'''
+
+
+@pytest.fixture
+def tiny(tmp_path, monkeypatch):
+    """A tiny problem file in a fresh working folder (its data cache and runs/ land there)."""
+    monkeypatch.chdir(tmp_path)
+
+    def write(epochs=2):
+        path = tmp_path / f"tiny{epochs}.py"
+        path.write_text(TINY.format(epochs=epochs))
+        return str(path)
+    return write
+
+
+def _states(config):
+    study = open_study(config, load_problem(config.problem))
+    return study, [t.state.name for t in study.get_trials(deepcopy=False)]
+
+
+def test_suggest_draws_each_kind_and_restores_choices():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    space = {"n": (1, 4), "lr": (1e-4, 1e-2), "a": (0.0, 1.0), "widths": [(4,), (8, 8)]}
+    for _ in range(10):
+        trial = study.ask()
+        p = suggest(trial, space)
+        assert isinstance(p["n"], int) and 1 <= p["n"] <= 4
+        assert 1e-4 <= p["lr"] <= 1e-2 and 0.0 <= p["a"] <= 1.0
+        assert p["widths"] in [(4,), (8, 8)]
+        study.tell(trial, 0.0)
+    lr_dist = study.trials[0].distributions["lr"]
+    assert lr_dist.log and not study.trials[0].distributions["a"].log
+    with pytest.raises(KoopocError, match=r"search_space\['bad'\]"):
+        suggest(study.ask(), {"bad": (3, 1)})
+
+
+def test_trial_settings_sends_each_name_to_model_or_fit(tiny):
+    problem = load_problem(tiny())
+    deep, training = trial_settings(problem, {"num_real": 3, "widths": (4,), "lr": 5e-3, "num_shifts": 2})
+    assert deep["num_real"] == 3 and deep["widths"] == (4,) and deep["num_complex_pairs"] == 1
+    assert training == {"epochs": 2, "batch_size": 64, "patience": 100, "lr": 5e-3, "num_shifts": 2}
+    with pytest.raises(KoopocError, match="'colour' is neither"):
+        trial_settings(problem, {"colour": 1})
+
+
+def test_pareto_set_correlation_and_best_on_known_rows():
+    def row(n, c, t, passed=True):
+        return {"number": n, "state": "COMPLETE", "control_error": c, "training_error": t, "passed": passed}
+    rows = [row(0, 1.0, 4.0), row(1, 2.0, 3.0), row(2, 3.0, 5.0), row(3, 0.5, 6.0, passed=False),
+            {**row(4, math.nan, math.nan), "state": "FAIL"}]
+    assert [r["number"] for r in pareto_set(rows)] == [3, 0, 1]      # trial 2 is beaten by 0 on both
+    rho, _, n = rank_correlation(rows)
+    assert n == 4 and rho == pytest.approx(-0.4)                    # ranks (2,3,4,1) vs (2,1,3,4)
+    assert best_trial(rows)["number"] == 0                          # 3 is lower but fails the task
+    monotone = [row(i, float(i), float(i) ** 2) for i in range(5)]
+    assert rank_correlation(monotone)[0] == pytest.approx(1.0)
+
+
+def test_two_workers_share_one_study_and_a_rerun_resumes(tiny):
+    config = SweepConfig(problem=tiny(), trials=4, workers=2, export="best", progress=False)
+    path, results = sweep(config)
+    study, states = _states(config)
+    assert states == ["COMPLETE"] * 4                                 # none lost, none left running
+    assert sorted(t.number for t in study.trials) == [0, 1, 2, 3]      # none duplicated
+    assert all((path.parent / "trials" / f"{n:04d}" / "model.json").exists() for n in range(4))
+    assert results["spearman"]["n"] == 4 and "Spearman" in path.read_text()
+    assert (path.parent / "control_error_3d.png").stat().st_size > 0
+    card = results["card"]
+    assert card["sweep"]["trial"] == results["best"]["number"] and os.path.exists("best/CARD.md")
+    # the card's settings are the drawn ones of that trial
+    assert card["settings"]["training"]["lr"] == study.trials[card["sweep"]["trial"]].params["lr"]
+    sweep(config)                                                      # same command: nothing more to do
+    assert _states(config)[1] == ["COMPLETE"] * 4
+    sweep(SweepConfig(problem=config.problem, trials=5, export="best", progress=False))
+    assert _states(config)[1] == ["COMPLETE"] * 5
+
+
+def test_a_killed_worker_leaves_a_failed_trial_and_the_rerun_completes(tiny):
+    problem_file = tiny(epochs=400)
+    config = SweepConfig(problem=problem_file, trials=2, heartbeat=1, export="best", progress=False)
+    cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "2", "--heartbeat", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            time.sleep(0.5)
+            if os.path.exists("runs/sweep-tiny-sweep/study.db") and "RUNNING" in _states(config)[1]:
+                break
+        else:
+            pytest.fail("the worker never started a trial")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    time.sleep(2.5)                                     # past the grace period (2 heartbeats)
+    fast = tiny(epochs=2)
+    # the same study, now with a short training so the test stays quick
+    sweep(SweepConfig(problem=fast, trials=2, study="tiny-sweep", heartbeat=1, export="best", progress=False))
+    _, states = _states(config)
+    assert states.count("FAIL") == 1 and states.count("COMPLETE") == 2 and "RUNNING" not in states
+    assert states[0] == "FAIL"                          # the killed one, kept in the study
+
+
+def test_sweep_refuses_bad_objectives_and_empty_space(tiny, capsys):
+    assert main(["sweep", tiny(), "--objectives", "training"]) == 2
+    assert "objectives" in capsys.readouterr().err
+    path = tiny().replace("tiny2", "nospace")
+    open(path, "w").write(TINY.format(epochs=2).split("    search_space")[0] + ")\n")
+    assert main(["sweep", path, "--trials", "1"]) == 2
+    assert "no search_space" in capsys.readouterr().err
+
+
+POSTGRES = os.environ.get("KOOPOC_TEST_POSTGRES_URL")
+
+
+@pytest.mark.skipif(not POSTGRES and not os.environ.get("KOOPOC_REQUIRE_POSTGRES"),
+                    reason="no PostgreSQL server (.ci/run starts one and sets KOOPOC_TEST_POSTGRES_URL)")
+def test_two_workers_on_a_real_postgresql_server(tiny):
+    assert POSTGRES, "KOOPOC_REQUIRE_POSTGRES is set but KOOPOC_TEST_POSTGRES_URL is not"
+    config = SweepConfig(problem=tiny(), trials=4, workers=2, storage=POSTGRES, study=f"ci-{uuid.uuid4().hex[:8]}",
+                         export="best", progress=False, objectives=("control", "training"))
+    _, results = sweep(config)
+    study, states = _states(config)
+    assert states == ["COMPLETE"] * 4 and sorted(t.number for t in study.trials) == [0, 1, 2, 3]
+    assert all(len(t.values) == 2 for t in study.trials)
+    assert results["spearman"]["n"] == 4 and len(results["pareto"]) >= 1
