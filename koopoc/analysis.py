@@ -29,14 +29,32 @@ def _model(model) -> LiftedModel:
     return model
 
 
-def eigenvalues(model) -> np.ndarray:
-    """Eigenvalues of the lifted A (complex, k of them), largest modulus first.
+def _linear(model, what: str) -> LiftedModel:
+    model = _model(model)
+    if model.N is not None:
+        raise KoopocError(f"model: {what} needs a linear model y+ = A y + B u; this one is bilinear "
+                          "(its input matrix depends on y); use eigenvalues(model, u=...) for its spectrum")
+    return model
+
+
+def eigenvalues(model, u=None) -> np.ndarray:
+    """Eigenvalues of the lifted A (complex, k of them), largest modulus first; for a bilinear
+    model and an input ``u`` (nu,), of A + sum_i u_i N_i, the dynamics under that constant input.
 
     Example
     -------
     >>> kp.analysis.eigenvalues(model)                                   # doctest: +SKIP
+    >>> kp.analysis.eigenvalues(bilinear_model, u=[2.0])                 # doctest: +SKIP
     """
-    lam = np.linalg.eigvals(_model(model).A).astype(complex)
+    model = _model(model)
+    A = model.A
+    if u is not None:
+        u = np.asarray(u, dtype=float)
+        if u.shape != (model.nu,) or not np.all(np.isfinite(u)):
+            raise KoopocError(f"u: expected {model.nu} finite input values, got {u.tolist()}")
+        if model.N is not None:
+            A = A + np.tensordot(u, model.N, 1)
+    lam = np.linalg.eigvals(A).astype(complex)
     return lam[np.lexsort((lam.imag, -np.abs(lam)))]
 
 
@@ -95,6 +113,7 @@ def to_statespace(model):
     >>> sys.dt                                                           # doctest: +SKIP
     0.01
     """
+    model = _linear(model, "to_statespace")
     import control
 
     model = _model(model)
@@ -125,7 +144,7 @@ def controllability_rank(model, tol: float | None = None) -> int:
     -------
     >>> kp.analysis.controllability_rank(model)                          # doctest: +SKIP
     """
-    model = _model(model)
+    model = _linear(model, "controllability_rank")
     A, B, k = model.A, model.B, model.k
     if tol is None:
         tol = 10 * k * np.finfo(float).eps * max(np.linalg.norm(A, 1), np.linalg.norm(B, 1) if B.size else 0.0)

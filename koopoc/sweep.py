@@ -173,7 +173,11 @@ def _deep_class():
 
 class TrialObjective:
     """Train, refit (if the problem does), save under ``folder/trials/<n>`` and run the task on the
-    validation references; record both errors, pass/fail and timings as trial attributes."""
+    validation references; record both errors, pass/fail and timings as trial attributes.
+
+    The training error (reported to the pruner each epoch, and the second objective) is the
+    eq. 3.26 loss without the weight penalty on the validation split at the problem's own
+    num_shifts and num_shifts_middle, so that trials drawing other values stay comparable."""
 
     def __init__(self, problem: Problem, folder: Path, objectives: tuple):
         from .run import cached_data
@@ -182,33 +186,44 @@ class TrialObjective:
         self.plant = problem.plant_at(1)
         data = cached_data(problem, 1)
         self.train, self.val, self.test = data.split(problem.data.split, seed=problem.data.seed)
+        reference = problem.model.training
+        self.reference_shifts = (reference.get("num_shifts", 7), reference.get("num_shifts_middle", 7))
 
     def __call__(self, trial):
         import time
 
         import optuna
+        import torch
 
         from .koopman import load
         from .koopman.evaluate import koopman_loss
+        from .koopman.losses import evaluate_losses
 
         start = time.perf_counter()
         deep, training = trial_settings(self.problem, suggest(trial, self.problem.search_space))
         trial.set_user_attr("settings", {"model": _jsonable(deep), "training": _jsonable(training)})
         prune = len(self.objectives) == 1
+        # one yardstick for every trial: the loss at the problem's own Sp and T, whatever this
+        # trial trains with (a longer Sp or T alone makes a trial's own loss larger)
+        Sp, T = self.reference_shifts
+        Xv, Uv = (torch.tensor(a, dtype=torch.float32) for a in self.val.windows(max(Sp, T)))
+        model = _deep_class()(self.plant.nx, self.plant.nu, **deep)
 
         def report(record):
             if prune and record["phase"] == "total":
-                trial.report(record["val"]["unregularised"], record["epoch"])
+                device = next(model.net.parameters()).device
+                with torch.no_grad():
+                    value = evaluate_losses(model.net, Xv.to(device), Uv.to(device), num_shifts=Sp,
+                                            num_shifts_middle=T).as_floats()["unregularised"]
+                trial.report(value, record["epoch"])
                 if trial.should_prune():
                     raise optuna.TrialPruned(f"pruned at epoch {record['epoch']}")
 
-        model = _deep_class()(self.plant.nx, self.plant.nu, **deep)
         model.fit(self.train, self.val, callback=report, **training)
         if self.problem.model.refit:
             model = model.refit(self.train)
         trial.set_user_attr("training_time_s", time.perf_counter() - start)
         lifted = load(model.save(self.folder / "trials" / f"{trial.number:04d}"))
-        Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
         training_error = koopman_loss(lifted, self.val, Sp, T)["total"]
         control_error, n_passed, n_cases = closed_loop_error(self.problem, lifted, self.val)
         trial.set_user_attr("training_error", training_error)

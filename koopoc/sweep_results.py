@@ -169,7 +169,8 @@ def write(config, problem, study, folder: Path):
              ", ".join(f"{v} {k.lower()}" for k, v in counts.items()) + ".", "",
              "Closed-loop error: mean tracking MAE of the problem's Koopman MPC over the task's cases on the "
              "validation references; training error: the eq. 3.26 loss without the weight penalty on the "
-             "validation split.", "",
+             "validation split at the problem's own num_shifts and num_shifts_middle (one yardstick for "
+             "every trial).", "",
              f"Spearman rank correlation between training and closed-loop error: rho = {rho:.3f} "
              f"(p = {p:.3g}, {n} complete trials)." if n >= 3 else
              f"Spearman rank correlation: needs at least 3 complete trials, got {n}.", "",

@@ -26,5 +26,5 @@ problem = kp.Problem(
     search_space={"num_shifts": (1, 30), "num_shifts_middle": (1, 30), "num_real": (2, 30),
                   "num_complex_pairs": (0, 30), "widths": [(40, 40), (80, 80), (128, 128)],
                   "lr": (1e-4, 3e-3)},
-    sweep_training={"epochs": 15, "time_limit": 60.0},
+    sweep_training={"epochs": 40},
 )

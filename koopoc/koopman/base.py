@@ -1,6 +1,10 @@
-"""The lifted linear model every Koopman learner produces, and the folder it is saved in.
+"""The lifted model every Koopman learner produces, and the folder it is saved in.
 
-    y = lift(x),   y+ = A y + B u,   x = decode(y)   (x = C y when the decoder is linear)
+    y = lift(x),   y+ = A y + B u  [+ sum_i u_i N_i y],   x = decode(y)   (x = C y when linear)
+
+The bracketed term is the bilinear input form (``N`` given): the effect of the input may depend
+on the lifted state, as it does for control-affine plants (the cart-pole's force pushes the pole
+one way hanging and the other way upright).
 
 ``lift`` and ``decode`` are CasADi Functions that include the state scaling, so a model serves
 MPC (and is saved and loaded) without torch: learners (EDMD, DeepKoopman) build a
@@ -23,7 +27,7 @@ LIFT_FILE, DECODE_FILE = "lift.casadi", "decode.casadi"
 
 
 class LiftedModel:
-    """A linear model in a lifted space, with CasADi lift and decode Functions.
+    """A linear (or input-bilinear) model in a lifted space, with CasADi lift and decode Functions.
 
     Parameters
     ----------
@@ -37,6 +41,8 @@ class LiftedModel:
         when only the nonlinear decoder reads the state out.
     dt : float
         The sampling time the model was identified at.
+    N : array_like (nu, k, k), optional
+        Bilinear input matrices: y+ = A y + B u + sum_i u_i N_i y. None (default): linear.
     state_names, input_names : sequence of str, optional
     angles : sequence of int, optional
     x_mean, x_std : array_like (nx,), optional
@@ -58,7 +64,7 @@ class LiftedModel:
     array([1.  , 0.9 , 0.91])
     """
 
-    def __init__(self, lift: ca.Function, decode: ca.Function, A, B, C=None, *, dt: float,
+    def __init__(self, lift: ca.Function, decode: ca.Function, A, B, C=None, *, dt: float, N=None,
                  state_names=None, input_names=None, angles=(), x_mean=None, x_std=None,
                  kind: str = "lifted", info=None):
         if not isinstance(lift, ca.Function) or not isinstance(decode, ca.Function):
@@ -72,8 +78,10 @@ class LiftedModel:
         if C is not None:
             C = as_array(C, "C", (nx, k))
         check_positive(dt, "dt")
+        if N is not None:
+            N = as_array(N, "N", (B.shape[1], k, k))
         self.lift_function, self.decode_function = lift, decode
-        self.A, self.B, self.C = A, B, C
+        self.A, self.B, self.C, self.N = A, B, C, N
         self.nx, self.nu, self.k, self.dt = nx, B.shape[1], k, float(dt)
         self.state_names = as_names(state_names, nx, "x", "state_names")
         self.input_names = as_names(input_names, self.nu, "u", "input_names")
@@ -86,7 +94,26 @@ class LiftedModel:
         self.info = dict(info or {})
         self._lift_map: dict[int, ca.Function] = {}
 
+    @property
+    def bilinear(self) -> bool:
+        """True for the bilinear input form (N given)."""
+        return self.N is not None
+
     # -- evaluation -------------------------------------------------------------------------
+    def advance(self, Y, U) -> np.ndarray:
+        """One step y+ = A y + B u (+ sum_i u_i N_i y) for batches Y (n, k), U (n, nu)."""
+        Yn = Y @ self.A.T + U @ self.B.T
+        if self.N is not None:
+            Yn = Yn + np.einsum("ni,ikl,nl->nk", U, self.N, Y)
+        return Yn
+
+    def jacobians(self, y, u) -> tuple[np.ndarray, np.ndarray]:
+        """d y+ / d y (k, k) and d y+ / d u (k, nu) at one (y, u): A + sum_i u_i N_i and
+        B + [N_1 y ... N_nu y] (A and B for a linear model)."""
+        if self.N is None:
+            return self.A, self.B
+        return self.A + np.tensordot(u, self.N, 1), self.B + np.einsum("ikl,l->ki", self.N, y)
+
     def _mapped(self, fn: ca.Function, X: np.ndarray) -> np.ndarray:
         return np.asarray(fn.map(X.shape[0])(X.T)).T
 
@@ -105,7 +132,7 @@ class LiftedModel:
         return X[0] if y.ndim == 1 else X
 
     def predict(self, x0, U) -> np.ndarray:
-        """Open-loop prediction: lift x0, roll y+ = A y + B u, decode. Returns (len(U) + 1, nx)
+        """Open-loop prediction: lift x0, roll the lifted dynamics, decode. Returns (len(U) + 1, nx)
         with row 0 equal to x0; batched x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx)."""
         x0 = np.asarray(x0, dtype=float)
         batched = x0.ndim == 2
@@ -115,15 +142,17 @@ class LiftedModel:
         Y = self.lift(X0)
         out = [X0]
         for t in range(UU.shape[1]):
-            Y = Y @ self.A.T + UU[:, t] @ self.B.T
+            Y = self.advance(Y, UU[:, t])
             out.append(self.decode(Y))
         X = np.stack(out, axis=1)
         return X if batched else X[0]
 
     def to_casadi(self) -> dict:
-        """The model as CasADi objects: ``lift`` and ``decode`` Functions and A, B, C as DM."""
+        """The model as CasADi objects: ``lift`` and ``decode`` Functions, A, B, C as DM and N as a
+        list of nu DM (None for a linear model)."""
         return {"lift": self.lift_function, "decode": self.decode_function, "A": ca.DM(self.A),
-                "B": ca.DM(self.B), "C": None if self.C is None else ca.DM(self.C)}
+                "B": ca.DM(self.B), "C": None if self.C is None else ca.DM(self.C),
+                "N": None if self.N is None else [ca.DM(n) for n in self.N]}
 
     # -- persistence ------------------------------------------------------------------------
     def save(self, folder) -> Path:
@@ -133,6 +162,8 @@ class LiftedModel:
         arrays = {"A": self.A, "B": self.B, "x_mean": self.x_mean, "x_std": self.x_std}
         if self.C is not None:
             arrays["C"] = self.C
+        if self.N is not None:
+            arrays["N"] = self.N
         np.savez(folder / MATRICES_FILE, **arrays)
         self.lift_function.save(str(folder / LIFT_FILE))
         self.decode_function.save(str(folder / DECODE_FILE))
@@ -150,8 +181,9 @@ class LiftedModel:
         return folder
 
     def __repr__(self) -> str:
+        form = ", bilinear=True" if self.N is not None else ""
         return (f"LiftedModel(kind={self.kind!r}, nx={self.nx}, nu={self.nu}, k={self.k}, dt={self.dt}, "
-                f"linear_readout={self.C is not None})")
+                f"linear_readout={self.C is not None}{form})")
 
 
 def load(folder) -> LiftedModel:
@@ -184,7 +216,7 @@ def load(folder) -> LiftedModel:
         except RuntimeError as exc:
             raise KoopocError(f"{folder / name}: missing or corrupt CasADi Function ({str(exc).splitlines()[0]})") from None
     try:
-        model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"],
+        model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"], N=mats.get("N"),
                             state_names=header["state_names"], input_names=header["input_names"],
                             angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
                             kind=header["kind"], info=header.get("info"))

@@ -1,6 +1,7 @@
 """Deep Koopman autoencoder with control inputs (thesis eqs. 3.21-3.25), in torch.
 
-The network lifts x to y, advances y+ = A y + B u with constant matrices, and reads x back out.
+The network lifts x to y, advances y+ = A y + B u with constant matrices (or, in the bilinear
+input form, y+ = A y + B u + sum_i u_i N_i y), and reads x back out.
 Training lives in ``train.py``, the losses in ``losses.py``, the torch -> CasADi export and the
 model folder in ``export.py``. Importing this module imports torch; ``import koopoc`` does not
 (``kp.DeepKoopman`` is resolved lazily), so saved models serve MPC without torch.
@@ -44,7 +45,7 @@ class KoopmanNet(nn.Module):
     """
 
     def __init__(self, nx, nu, angles, num_real, num_complex_pairs, widths, activation,
-                 include_state, stable, rho_max):
+                 include_state, stable, rho_max, input_form="linear"):
         super().__init__()
         self.nx, self.nu, self.angles = nx, nu, tuple(angles)
         self.num_real, self.num_complex_pairs = num_real, num_complex_pairs
@@ -69,6 +70,8 @@ class KoopmanNet(nn.Module):
             self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable else torch.eye(nx))
             self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
         self.B = nn.Parameter((torch.rand(self.k, nu) * 2 - 1) * 0.1)
+        # bilinear: full N_i, starting at zero (the linear model), so training adds what the data asks for
+        self.N = nn.Parameter(torch.zeros(nu, self.k, self.k)) if input_form == "bilinear" else None
         self.register_parameter("A_dense", None)  # set by a dense least-squares refit; replaces the structured A
         self.register_buffer("C_readout", None)  # least-squares read-out x = C y of a phi-only lift, on request
         self.float()
@@ -108,9 +111,14 @@ class KoopmanNet(nn.Module):
         return torch.cat([torch.cat([self.A_xx(), self.A_xz], 1), torch.cat([zeros, self.K()], 1)], 0)
 
     def step(self, y, u, A=None):
-        """y+ = A y + B (u / u_std) for batches y (n, k), u (n, nu) in physical units."""
+        """y+ = A y + B (u / u_std) (+ sum_i (u_i / u_std_i) N_i y) for batches y (n, k), u (n, nu)
+        in physical units."""
         A = self.A() if A is None else A
-        return y @ A.T + (u / self.u_std) @ self.B.T
+        v = u / self.u_std
+        out = y @ A.T + v @ self.B.T
+        if self.N is not None:
+            out = out + torch.einsum("ni,ikl,nl->nk", v, self.N, y)
+        return out
 
     # -- lift and read-out --------------------------------------------------------------------
     def standardise(self, x):
@@ -180,6 +188,13 @@ class DeepKoopman:
         A_xz and the features). Without it A_xx is a free matrix starting at I.
     rho_max : float
         Spectral-radius bound in (0, 1] under ``stable``.
+    input_form : {"linear", "bilinear"}
+        "linear" (default, the thesis): y+ = A y + B u. "bilinear": y+ = A y + B u + sum_i u_i
+        N_i y with full matrices N_i (k x k each, starting at zero), the form a control-affine
+        plant's Koopman lift takes in general: the input's effect may change with the state (the
+        cart-pole's force tips the pole one way hanging, the other way upright). Full rather than
+        low-rank N_i: k is a few tens here, so nu k^2 parameters are cheap, and a low rank would
+        be one more setting to tune. Koopman MPC solves a short sequence of QPs on this form.
     seed : int
         Seeds the weight initialisation (and is the default training seed).
 
@@ -207,7 +222,7 @@ class DeepKoopman:
 
     def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
                  activation: str = "relu", include_state: bool = True, angles=None, stable: bool = False,
-                 rho_max: float = 1.0, seed: int = 0):
+                 rho_max: float = 1.0, input_form: str = "linear", seed: int = 0):
         check_positive(nx, "nx", integer=True)
         for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
@@ -218,6 +233,7 @@ class DeepKoopman:
         for w in widths:
             check_positive(w, "widths", integer=True)
         check_choice(activation, "activation", ACTIVATIONS)
+        check_choice(input_form, "input_form", ("linear", "bilinear"))
         check_positive(rho_max, "rho_max")
         if rho_max > 1 or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise KoopocError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
@@ -225,7 +241,7 @@ class DeepKoopman:
                        "num_complex_pairs": int(num_complex_pairs), "widths": [int(w) for w in widths],
                        "activation": activation, "include_state": bool(include_state),
                        "angles": None if angles is None else list(angles), "stable": bool(stable),
-                       "rho_max": float(rho_max), "seed": int(seed)}
+                       "rho_max": float(rho_max), "input_form": input_form, "seed": int(seed)}
         self.net: KoopmanNet | None = None
         self.dt = None
         self.state_names = self.input_names = None
@@ -248,7 +264,8 @@ class DeepKoopman:
         with torch.random.fork_rng(devices=[]):  # seed the init without touching the caller's RNG
             torch.manual_seed(c["seed"])
             self.net = KoopmanNet(c["nx"], c["nu"], angles, c["num_real"], c["num_complex_pairs"],
-                                  c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"])
+                                  c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"],
+                                  c.get("input_form", "linear"))
 
     def _require_net(self, fitted: bool = False) -> KoopmanNet:
         if self.net is None or (fitted and self.dt is None):
@@ -265,10 +282,13 @@ class DeepKoopman:
         """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options."""
         return _train.fit(self, train, val, **options)
 
-    def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8) -> "DeepKoopman":
-        """A new model with A and B refitted by least squares on the learned lift (this one unchanged);
-        see :func:`koopoc.koopman.train.refit`."""
-        return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge)
+    def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
+              input_form: str | None = None) -> "DeepKoopman":
+        """A new model with A and B (and N) refitted by least squares on the learned lift (this one
+        unchanged); ``input_form="bilinear"`` turns a linear model bilinear. See
+        :func:`koopoc.koopman.train.refit`."""
+        return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
+                            input_form=input_form)
 
     def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:
@@ -321,6 +341,13 @@ class DeepKoopman:
         """Input matrix (k, nu) for physical inputs (B / u_std), float64."""
         net = self.torch_module()
         return (net.B / net.u_std).detach().numpy()
+
+    @property
+    def N(self) -> np.ndarray | None:
+        """Bilinear input matrices (nu, k, k) for physical inputs (N_i / u_std_i), float64; None
+        for the linear form."""
+        net = self.torch_module()
+        return None if net.N is None else (net.N / net.u_std[:, None, None]).detach().numpy()
 
     @property
     def C(self) -> np.ndarray | None:

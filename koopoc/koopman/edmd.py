@@ -5,7 +5,8 @@ Given a dictionary y = phi(x) and the transitions (x_t, u_t, x_{t+1}) of a Traje
     [A B] = argmin  sum_t ||phi(x_{t+1}) - A phi(x_t) - B u_t||^2  +  regularization ||[A B]||_F^2
 
 and the read-out x = C y is exact, C = [I 0], when the dictionary includes the state, or the
-least-squares fit of x on y. The result is a :class:`~koopoc.koopman.base.LiftedModel` (kind
+least-squares fit of x on y. With ``input_form="bilinear"`` the regression also fits N_i in
+y+ = A y + B u + sum_i u_i N_i y (regressors [phi(x_t), u_t, u_t,i phi(x_t)]). The result is a :class:`~koopoc.koopman.base.LiftedModel` (kind
 "edmd"), the same interface the deep model produces, with the dictionary as its CasADi lift.
 """
 from __future__ import annotations
@@ -22,7 +23,14 @@ from .dictionaries import Dictionary
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EDMD", "least_squares"]
+__all__ = ["EDMD", "bilinear_regressors", "least_squares"]
+INPUT_FORMS = ("linear", "bilinear")
+
+
+def bilinear_regressors(Y, U) -> np.ndarray:
+    """[Y, U, U_1 Y, ..., U_nu Y] (n, k + nu + nu k): the regressors of y+ = A y + B u + sum u_i N_i y,
+    so that the solution's rows are [A^T; B^T; N_1^T; ...; N_nu^T]."""
+    return np.hstack([Y, U, *(U[:, [i]] * Y for i in range(U.shape[1]))])
 
 
 def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
@@ -71,6 +79,9 @@ class EDMD:
         "exact": C = [I 0] (the dictionary must include the state); "regression": C from least
         squares of x on y over all training states; "auto": exact when the dictionary includes
         the state, otherwise the regression.
+    input_form : {"linear", "bilinear"}
+        "bilinear" adds full matrices N_i (k x k each): nu k^2 more unknowns, so it needs many
+        more transitions than the linear form; the rank of the regression is in ``info``.
 
     Example
     -------
@@ -84,7 +95,8 @@ class EDMD:
     (array([[0.9]]), array([[0.5]]))
     """
 
-    def __init__(self, dictionary: Dictionary, *, regularization: float = 0.0, readout: str = "auto"):
+    def __init__(self, dictionary: Dictionary, *, regularization: float = 0.0, readout: str = "auto",
+                 input_form: str = "linear"):
         if not isinstance(dictionary, Dictionary):
             raise KoopocError(f"dictionary: expected a koopoc.dictionaries dictionary (Polynomial, ThinPlateRBF, "
                               f"Identity, Custom), got {type(dictionary).__name__}")
@@ -92,10 +104,12 @@ class EDMD:
         if not ok or not np.isfinite(regularization) or regularization < 0:
             raise KoopocError(f"regularization: expected a finite number >= 0, got {regularization!r}")
         check_choice(readout, "readout", {"auto", "exact", "regression"})
+        check_choice(input_form, "input_form", INPUT_FORMS)
         if readout == "exact" and not dictionary.includes_state:
             raise KoopocError(f"readout: 'exact' needs a dictionary whose first features are the state, "
                               f"got {dictionary!r} (includes_state=False); use 'regression' or 'auto'")
         self.dictionary, self.regularization, self.readout = dictionary, float(regularization), readout
+        self.input_form = input_form
 
     def lift_function(self, nx: int) -> ca.Function:
         """The (fitted) dictionary as the CasADi Function lift: x (nx) -> y (k)."""
@@ -129,11 +143,14 @@ class EDMD:
         Y_all = np.asarray(lift.map(X_all.shape[0])(X_all.T)).T
         starts = np.cumsum(np.r_[0, train.lengths[:-1] + 1])
         now = np.concatenate([np.arange(s, s + T) for s, T in zip(starts, train.lengths)])
-        Z = np.hstack([Y_all[now], np.concatenate(train.u_list)])
+        U_all = np.concatenate(train.u_list)
+        Z = bilinear_regressors(Y_all[now], U_all) if self.input_form == "bilinear" else np.hstack([Y_all[now], U_all])
         if not np.all(np.isfinite(Z)):
             raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
-        A, B = W[:k].T, W[k:].T
+        nu = U_all.shape[1]
+        A, B = W[:k].T, W[k:k + nu].T
+        N = W[k + nu:].T.reshape(k, nu, k).transpose(1, 0, 2) if self.input_form == "bilinear" else None
         residual = Y_all[now + 1] - Z @ W
         if self.readout == "regression" or (self.readout == "auto" and not self.dictionary.includes_state):
             readout, C = "regression", least_squares(Y_all, X_all)[0].T
@@ -143,9 +160,10 @@ class EDMD:
         decode = ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"])
         scaling = train.scaling()
         info = {"dictionary": self.dictionary.config(), "regularization": self.regularization,
+                "input_form": self.input_form,
                 "readout": readout, "n_transitions": int(Z.shape[0]), "regression_rank": rank,
                 "n_regressors": int(Z.shape[1]), "train_one_step_mse": float(np.mean(residual**2))}
-        model = LiftedModel(lift, decode, A, B, C, dt=train.dt, state_names=train.state_names,
+        model = LiftedModel(lift, decode, A, B, C, dt=train.dt, N=N, state_names=train.state_names,
                             input_names=train.input_names, angles=train.angles, x_mean=scaling.x_mean,
                             x_std=scaling.x_std, kind="edmd", info=info)
         if val is not None:
@@ -157,4 +175,5 @@ class EDMD:
         return model
 
     def __repr__(self) -> str:
-        return f"EDMD({self.dictionary!r}, regularization={self.regularization}, readout={self.readout!r})"
+        form = "" if self.input_form == "linear" else f", input_form={self.input_form!r}"
+        return f"EDMD({self.dictionary!r}, regularization={self.regularization}, readout={self.readout!r}{form})"

@@ -144,7 +144,7 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     recon_err = s(X[:, 0]) - s(model.decode(lifted[:, 0]))
     y, pred_terms, lin_terms, first_pred_err = lifted[:, 0], [], [], None
     for m in range(1, max(Sp, T) + 1):
-        y = y @ model.A.T + U[:, m - 1] @ model.B.T
+        y = model.advance(y, U[:, m - 1])
         if m <= Sp:
             err = s(X[:, m]) - s(model.decode(y))
             pred_terms.append(np.mean(err**2))
@@ -158,7 +158,8 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
 
 
 def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "elements") -> float:
-    """Squared one-step error in the lifted space, ||lift(x_{t+1}) - A lift(x_t) - B u_t||^2.
+    """Squared one-step error in the lifted space, ||lift(x_{t+1}) - A lift(x_t) - B u_t||^2
+    (with the bilinear term for a bilinear model).
 
     Over all transitions of ``data``: ``reduction="elements"`` averages over transitions and
     the k lifted components (the "mean squared error" of a regression library);
@@ -179,6 +180,6 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
         if len(u) == 0:
             continue
         Y = model.lift(x)
-        e = Y[1:] - Y[:-1] @ model.A.T - u @ model.B.T
+        e = Y[1:] - model.advance(Y[:-1], u)
         total, count = total + float(np.sum(e**2)), count + len(u)
     return total / count / (model.k if reduction == "elements" else 1)

@@ -101,7 +101,7 @@ def to_lifted(model, symbolic: str = "MX") -> LiftedModel:
     info = {"config": model.config, "training": model.fit_info,
             "k": net.k, "encoder_angles": list(net.angles), "dense_A": net.A_dense is not None}
     return LiftedModel(lift_function(net, symbolic), decode_function(net, symbolic), model.A, model.B, model.C,
-                       dt=model.dt, state_names=model.state_names, input_names=model.input_names,
+                       dt=model.dt, N=model.N, state_names=model.state_names, input_names=model.input_names,
                        angles=model.data_angles, x_mean=_numpy(net.x_mean), x_std=_numpy(net.x_std),
                        kind="deep_koopman", info=_json_safe(info))
 

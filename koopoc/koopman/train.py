@@ -252,8 +252,10 @@ def _lstsq_rows(regressors: np.ndarray, targets: np.ndarray, ridge: float = 0.0)
     return np.linalg.solve(G + ridge * np.trace(G) / len(G) * np.eye(len(G)), regressors.T @ targets)
 
 
-def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8):
-    """A copy of ``model`` with A and B refitted by least squares on its learned lift.
+def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
+          input_form: str | None = None):
+    """A copy of ``model`` with A and B (and N, for the bilinear form) refitted by least squares
+    on its learned lift.
 
     The lift (encoder and scaling) is kept; each row of y+ = A y + B u is fitted to the one-step
     transitions of ``data`` (y = lift(x_k), y+ = lift(x_{k+1})), minimising the squared one-step
@@ -273,6 +275,10 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     readout : bool
         Also fit a linear read-out x = C y for a phi-only (``include_state=False``) model; the
         exported LiftedModel then carries C. State-inclusive models read x out exactly already.
+    input_form : {None, "linear", "bilinear"}
+        None keeps the model's form. "bilinear" on a linear model adds full N_i, fitted with A and
+        B (y+ = A y + B u + sum_i u_i N_i y on the same learned lift): the cheap way to a bilinear
+        model from a trained linear one. "linear" drops a bilinear model's N_i.
     ridge : float
         Ridge weight, relative to the mean squared regressor (0: plain least squares). Learned
         features are often nearly collinear, and plain least squares then puts huge weights on
@@ -299,43 +305,62 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     _check_data(model, data, "data")
     if not isinstance(ridge, (int, float, np.number)) or not np.isfinite(ridge) or ridge < 0:
         raise KoopocError(f"ridge: expected a finite number >= 0, got {ridge!r}")
+    check_choice(input_form, "input_form", (None, "linear", "bilinear"))
     new = copy.copy(model)
     new.net = model.torch_module(torch.float64)
+    if input_form is not None:
+        new.config = {**model.config, "input_form": input_form}
+        net0 = new.net
+        net0.N = torch.nn.Parameter(torch.zeros(net0.nu, net0.k, net0.k, dtype=torch.float64)) \
+            if input_form == "bilinear" else None
     new.history, new.fit_info = list(model.history), {**model.fit_info, "refit": {
-        "keep_eigen_form": keep_eigen_form, "readout": readout, "ridge": ridge, "n_samples": data.n_samples}}
+        "keep_eigen_form": keep_eigen_form, "readout": readout, "ridge": ridge, "n_samples": data.n_samples,
+        "input_form": new.config.get("input_form", "linear") if input_form is None else input_form}}
     net = new.net
     X = np.concatenate([x[:-1] for x in data.x_list])
     Xn = np.concatenate([x[1:] for x in data.x_list])
     U = np.concatenate(data.u_list) / net.u_std.numpy()
     with torch.no_grad():
         Y, Yn = (net.encode(torch.tensor(a)).numpy() for a in (X, Xn))
-    nx, r, m, k = net.nx, net.num_real, net.m, net.k
+    nx, r, m, k, nu = net.nx, net.num_real, net.m, net.k, net.nu
     off = nx if net.include_state else 0   # where K's rows start in y
     A = np.zeros((k, k))
-    Bs = np.zeros((k, net.nu))
+    Bs = np.zeros((k, nu))
+    # bilinear form: every row also regresses on u_i y (its row of each N_i), in full
+    BY = np.hstack([U[:, [i]] * Y for i in range(nu)]) if net.N is not None else np.zeros((len(Y), 0))
+    Ns = np.zeros((nu, k, k))
     if not keep_eigen_form:
-        theta = _lstsq_rows(np.hstack([Y, U]), Yn, ridge)
-        A, Bs = theta[:k].T, theta[k:].T
+        theta = _lstsq_rows(np.hstack([Y, U, BY]), Yn, ridge)
+        A, Bs = theta[:k].T, theta[k:k + nu].T
+        Ns = theta[k + nu:].T.reshape(k, -1, k).transpose(1, 0, 2) if BY.size else Ns
     else:
         if net.include_state:   # state rows: x+ from (x or x_i), z and u
             for i in range(nx):
                 cols = [i] if net.stable else list(range(nx))
-                theta = _lstsq_rows(np.hstack([Y[:, cols], Y[:, nx:], U]), Yn[:, i], ridge)
-                A[i, cols], A[i, nx:], Bs[i] = theta[:len(cols)], theta[len(cols):len(cols) + m], theta[len(cols) + m:]
+                theta = _lstsq_rows(np.hstack([Y[:, cols], Y[:, nx:], U, BY]), Yn[:, i], ridge)
+                c = len(cols) + m
+                A[i, cols], A[i, nx:], Bs[i] = theta[:len(cols)], theta[len(cols):c], theta[c:c + nu]
+                Ns[:, i] = theta[c + nu:].reshape(-1, k) if BY.size else 0
         for j in range(r):      # real blocks: y_j+ = lambda y_j + B_j u
             row = off + j
-            theta = _lstsq_rows(np.hstack([Y[:, [row]], U]), Yn[:, row], ridge)
-            A[row, row], Bs[row] = theta[0], theta[1:]
+            theta = _lstsq_rows(np.hstack([Y[:, [row]], U, BY]), Yn[:, row], ridge)
+            A[row, row], Bs[row] = theta[0], theta[1:1 + nu]
+            Ns[:, row] = theta[1 + nu:].reshape(-1, k) if BY.size else 0
         for p in range(net.num_complex_pairs):
             i = off + r + 2 * p  # [y_i+; y_i+1+] = [[c, s], [-s, c]] [y_i; y_i+1] + B u, stacked
-            y1, y2, z = Y[:, i], Y[:, i + 1], np.zeros_like(U)
-            reg = np.vstack([np.column_stack([y1, y2, U, z]), np.column_stack([y2, -y1, z, U])])
+            y1, y2, z, zb = Y[:, i], Y[:, i + 1], np.zeros_like(U), np.zeros_like(BY)
+            reg = np.vstack([np.column_stack([y1, y2, U, z, BY, zb]), np.column_stack([y2, -y1, z, U, zb, BY])])
             theta = _lstsq_rows(reg, np.concatenate([Yn[:, i], Yn[:, i + 1]]), ridge)
             c, s = theta[:2]
             A[i, i], A[i, i + 1], A[i + 1, i], A[i + 1, i + 1] = c, s, -s, c
-            Bs[i], Bs[i + 1] = theta[2:2 + net.nu], theta[2 + net.nu:]
+            Bs[i], Bs[i + 1] = theta[2:2 + nu], theta[2 + nu:2 + 2 * nu]
+            if BY.size:
+                rest = theta[2 + 2 * nu:]
+                Ns[:, i], Ns[:, i + 1] = rest[:nu * k].reshape(nu, k), rest[nu * k:].reshape(nu, k)
     with torch.no_grad():
         net.B.copy_(torch.tensor(Bs))
+        if net.N is not None:
+            net.N.copy_(torch.tensor(Ns))
         if not keep_eigen_form:
             net.A_dense = torch.nn.Parameter(torch.tensor(A))
         else:

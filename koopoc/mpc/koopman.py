@@ -1,4 +1,5 @@
-"""Koopman MPC: a convex QP on a lifted linear model (thesis algorithm 4), compiled to one call.
+"""Koopman MPC: a convex QP on a lifted linear model (thesis algorithm 4), compiled to one call;
+on a bilinear model, a short sequence of such QPs (``sqp.py``).
 
 The problem is written once with ``casadi.Opti('conic')`` in the form of thesis eq. 2.7, with the
 lifted states eliminated (y_{k+1} = A y_k + B u_k are expressions, not variables: the QP is
@@ -19,6 +20,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_bounds, check_choice, check_positive
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
+from .sqp import SequentialQP
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +90,11 @@ class KoopmanMPC:
         The QP solver behind ``casadi.conic``.
     solver_options : dict, optional
         Options passed to the solver plugin (merged over koopoc's defaults).
+    sqp_iterations : int
+        On a bilinear model (y+ = A y + B u + sum_i u_i N_i y): Gauss-Newton QPs per step, each
+        condensed about the current plan, the first about the previous step's plan shifted by one
+        step (default 1: the real-time iteration). ``stats.iterations`` counts the QPs solved.
+        Ignored for a linear model, whose one QP is exact.
 
     Examples
     --------
@@ -103,7 +110,7 @@ class KoopmanMPC:
     def __init__(self, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None,
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
-                 solver_options: dict | None = None):
+                 solver_options: dict | None = None, sqp_iterations: int = 1):
         model = _as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -128,26 +135,37 @@ class KoopmanMPC:
             raise KoopocError("model: cost='state' and state constraints need a linear read-out C; "
                               "this model has none (use cost='lifted', or a state-inclusive model)")
         self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
-        self._build_opti()
+        check_positive(sqp_iterations, "sqp_iterations", integer=True)
+        self.sqp_iterations = int(sqp_iterations)
         options = dict(SOLVERS[solver], **(solver_options or {}))
+        self._sqp = None
+        if getattr(model, "N", None) is not None:
+            with _quiet_c_stdout():
+                self._sqp = self._build_sqp(options)
+            self.reset()
+            return
+        self._build_opti()
         with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
             self._opti.solver(solver, dict(options, error_on_fail=True))
             self._compile(options)
         self.reset()
 
     # -- the problem, as it reads in the thesis -------------------------------------------------
-    def _build_opti(self) -> None:
+    def _build_opti(self, bilinear: bool = False) -> None:
+        """The problem as thesis eq. 2.7: a QP (``Opti('conic')``) on a linear model; on a
+        bilinear one the same problem is an NLP (plain ``Opti``), the reference of the SQP."""
         m, N, nx, nu = self.model, self.horizon, self.nx, self.nu
         A, B = ca.DM(m.A), ca.DM(m.B)
+        Ns = [ca.DM(n) for n in m.N] if bilinear else []
         C = None if m.C is None else ca.DM(m.C)
-        opti = ca.Opti("conic")
+        opti = ca.Opti() if bilinear else ca.Opti("conic")
         U = opti.variable(nu, N)
         y0, ref = opti.parameter(m.k), opti.parameter(nx, N + 1)
         ref_lifted, u_ref, u_prev = opti.parameter(m.k, N + 1), opti.parameter(nu, N), opti.parameter(nu)
         S = opti.variable(self._constrained.size, N) if self.state_constraints == "soft" else None
         cost, y = 0, y0
         for k in range(N):
-            y = A @ y + B @ U[:, k]
+            y = A @ y + B @ U[:, k] + sum(U[i, k] * (Ns[i] @ y) for i in range(len(Ns)))
             if self.cost == "state":
                 e = C @ y - ref[:, k + 1]
                 cost += ca.bilin(self.Q_terminal if k == N - 1 else self.Q, e, e)
@@ -228,16 +246,65 @@ class KoopmanMPC:
         except RuntimeError:
             pass
 
+    # -- bilinear models: a sequence of condensed QPs ------------------------------------------
+    def _build_sqp(self, solver_options: dict) -> SequentialQP:
+        m, N = self.model, self.horizon
+        if self.cost == "state":
+            output, stage, terminal = m.C, self.Q, self.Q_terminal
+        else:
+            output, stage, terminal = np.eye(m.k), self.Q_lifted, self.Q_lifted
+        weights = np.stack([terminal if t == N - 1 else stage for t in range(N)])
+        sqp = SequentialQP(m, N, output, weights, self.R, self.R_delta, self.u_min, self.u_max, self.du_max,
+                           self._constrained, self.x_min, self.x_max, self.state_constraints == "soft",
+                           self.slack_weight, self.solver, solver_options)
+        self.qp_size = {"variables": sqp.H.shape[0], "constraints": sqp.n_con}
+        return sqp
+
+    def _reference_near(self, x, ref) -> np.ndarray:
+        ref_near = ref.copy()
+        for i in self.angles:
+            ref_near[:, i] = angle_window_near(x[i], ref[:, i])
+        return ref_near
+
+    def _call_sqp(self, x, ref, u_ref) -> np.ndarray:
+        start = time.perf_counter()
+        ref_near = self._reference_near(x, ref)[1:]
+        target = ref_near if self.cost == "state" else self.model.lift(ref_near)
+        y0 = self.model.lift(x)
+        U = np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
+        done, status = 0, "not solved"
+        for _ in range(self.sqp_iterations):
+            new, st = self._sqp.iterate(y0, U, target, u_ref, self._u_prev)
+            status = str(st.get("return_status", "unknown"))
+            if new is None:
+                break
+            converged = np.max(np.abs(new - U)) < 1e-10
+            U, done = new, done + 1
+            if converged:
+                break
+        ok = done > 0
+        if ok:
+            self._plan = U
+            u = U[0]
+        else:
+            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", status)
+            u = self._fallback()
+        self._u_prev = u
+        self.stats = SolveStats(time.perf_counter() - start, done, status, ok)
+        return u.copy()
+
     # -- the controller protocol ---------------------------------------------------------------
     def reset(self) -> None:
         """Forget the warm start and the previous input."""
-        self._z = np.zeros(self._n_z)
+        self._z = np.zeros(self._n_z) if self._sqp is None else None
         self._plan = None
         self._u_prev = np.zeros(self.nu)
         self.stats = None
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
+        if self._sqp is not None:
+            return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()
         # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
         for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z)):
@@ -277,12 +344,16 @@ class KoopmanMPC:
         return np.clip(np.zeros(self.nu), self.u_min, self.u_max)
 
     def solve_with_opti(self, x, reference, u_reference=None) -> np.ndarray:
-        """The same QP solved through the plain ``Opti`` path (no compilation): the reference the
-        compiled step is tested against, and the baseline its speed is measured against."""
+        """The same problem solved through the plain ``Opti`` path (no compilation): the reference
+        the compiled step is tested against, and the baseline its speed is measured against. On a
+        bilinear model it is the nonlinear problem solved by IPOPT from the plan the SQP would
+        start from, the local solution that ``sqp_iterations`` Gauss-Newton QPs converge to."""
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
-        ref_near = ref.copy()
-        for i in self.angles:
-            ref_near[:, i] = angle_window_near(x[i], ref[:, i])
+        ref_near = self._reference_near(x, ref)
+        if self._sqp is not None and not hasattr(self, "_opti"):
+            self._build_opti(bilinear=True)
+            self._opti.solver("ipopt", {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
+                                        "ipopt.sb": "yes"})
         y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p = self._params
         opti = self._opti
         opti.set_value(y0, self.model.lift(x))
@@ -290,6 +361,9 @@ class KoopmanMPC:
         opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
+        if self._sqp is not None:
+            start = np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
+            opti.set_initial(self._U, start.T)
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]

@@ -34,6 +34,8 @@ class LiftedLQR:
         import control
 
         model = _as_lifted(model)
+        if getattr(model, "N", None) is not None:
+            raise KoopocError("model: LiftedLQR needs a linear model y+ = A y + B u; this one is bilinear")
         self.model, self.nx, self.nu = model, model.nx, model.nu
         R = weight_matrix(R, model.nu, "R")
         if Q_lifted is None:

@@ -1,0 +1,114 @@
+"""Koopman MPC on a bilinear lifted model: a short sequence of condensed QPs per step.
+
+On y+ = A y + B u + sum_i u_i N_i y the predicted states are no longer affine in the inputs, so
+the problem of :class:`koopoc.KoopmanMPC` becomes a (small) nonlinear least-squares problem. Each
+iteration linearises the lifted rollout about the current plan U (Gauss-Newton),
+
+    y_{t+1} + dy_{t+1} = f(y_t, u_t) + (A + sum_i u_t,i N_i) dy_t + (B + [N_1 y_t ... N_nu y_t]) du_t,
+
+eliminates the dy (condensing: dY = M dU, M built forward in time), and solves the resulting QP in
+dU with the same cost, bounds and soft state constraints as the linear case; U + dU is the next
+plan. One iteration per step, warm-started from the shifted plan of the previous step, is the
+real-time iteration; more iterations converge to a local solution of the nonlinear problem.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+
+class SequentialQP:
+    """The condensed Gauss-Newton QP of a bilinear lifted model, rebuilt about each plan.
+
+    ``output`` (n_z, k) maps y to what the cost tracks (C for ``cost="state"``, I for
+    ``"lifted"``); ``weights`` are the (N, n_z, n_z) stage weights on it; ``constrained`` rows of
+    C carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
+    """
+
+    def __init__(self, model, horizon: int, output: np.ndarray, weights: np.ndarray, R: np.ndarray,
+                 R_delta, u_min, u_max, du_max, constrained, x_min, x_max, soft: bool, slack_weight: float,
+                 solver: str, solver_options: dict):
+        self.model, self.N, self.nu, self.k = model, horizon, model.nu, model.k
+        self.output, self.weights, self.R, self.R_delta = output, weights, R, R_delta
+        self.u_min, self.u_max, self.du_max = u_min, u_max, du_max
+        self.constrained, self.soft, self.slack_weight = constrained, soft, slack_weight
+        self.C_con = model.C[constrained] if len(constrained) else np.zeros((0, model.k))
+        self.x_lo, self.x_hi = x_min[constrained], x_max[constrained]
+        N, nu, nc = horizon, self.nu, len(constrained)
+        self.n_du, self.n_s = N * nu, (N * nc if soft else 0)
+        nv = self.n_du + self.n_s
+        # input-rate rows: D U - [u_prev; 0 ...] (D: first differences, block lower bidiagonal)
+        self.D = np.eye(N * nu) - np.eye(N * nu, k=-nu)
+        n_rate = N * nu if du_max is not None else 0
+        n_state = N * nc * (2 if soft else 1)
+        self.n_rate, self.n_con = n_rate, n_rate + n_state
+        self.qp = ca.conic("koopman_sqp_qp", solver, {"h": ca.Sparsity.dense(nv, nv),
+                                                       "a": ca.Sparsity.dense(self.n_con, nv)},
+                           dict(error_on_fail=False, **solver_options))
+        self.H = np.zeros((nv, nv))
+        self.Acon = np.zeros((self.n_con, nv))
+        if self.n_s:
+            self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
+        if n_rate:
+            self.Acon[:n_rate, :self.n_du] = self.D
+
+    def rollout(self, y0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The lifted rollout Y (N + 1, k) along the plan U (N, nu) and its sensitivities
+        M (N, k, N nu): M[t] = d y_{t+1} / d U (forward in time, zero for inputs after t)."""
+        N, nu, k = self.N, self.nu, self.k
+        Y = np.empty((N + 1, k))
+        Y[0] = y0
+        M = np.zeros((N, k, N * nu))
+        for t in range(N):
+            A_t, B_t = self.model.jacobians(Y[t], U[t])
+            Y[t + 1] = self.model.advance(Y[t][None], U[t][None])[0]
+            if t:
+                M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
+            M[t, :, t * nu:(t + 1) * nu] = B_t
+        return Y, M
+
+    def iterate(self, y0, U, reference, u_reference, u_prev) -> tuple[np.ndarray | None, dict]:
+        """One Gauss-Newton QP about the plan U; returns (the new plan or None, solver stats)."""
+        N, nu, n_du = self.N, self.nu, self.n_du
+        Y, M = self.rollout(y0, U)
+        Z = Y[1:] @ self.output.T                                     # (N, n_z)
+        G = np.einsum("zk,tkv->tzv", self.output, M)                  # (N, n_z, N nu)
+        WG = np.einsum("tzw,twv->tzv", self.weights, G)
+        e = Z - reference
+        u = U.ravel()
+        du_ref = u - u_reference.ravel()
+        H, g = self.H, np.zeros(self.H.shape[0])
+        H[:n_du, :n_du] = 2 * (np.einsum("tzv,tzw->vw", G, WG) + np.kron(np.eye(N), self.R))
+        g[:n_du] = 2 * (np.einsum("tzv,tz->v", WG, e) + (du_ref.reshape(N, nu) @ self.R).ravel())
+        rate = self.D @ u
+        rate[:nu] -= u_prev
+        if self.R_delta is not None:
+            Rd = np.kron(np.eye(N), self.R_delta)
+            H[:n_du, :n_du] += 2 * self.D.T @ Rd @ self.D
+            g[:n_du] += 2 * self.D.T @ Rd @ rate
+        if self.n_s:
+            g[n_du:] = self.slack_weight
+        lba, uba = np.full(self.n_con, -np.inf), np.full(self.n_con, np.inf)
+        if self.n_rate:
+            lba[:self.n_rate], uba[:self.n_rate] = -np.tile(self.du_max, N) - rate, np.tile(self.du_max, N) - rate
+        if len(self.constrained):
+            Xc = Y[1:] @ self.C_con.T                                    # (N, nc)
+            Gc = np.einsum("ck,tkv->tcv", self.C_con, M).reshape(-1, n_du)
+            lo, hi = (np.tile(b, N) - Xc.ravel() for b in (self.x_lo, self.x_hi))
+            r0, n = self.n_rate, Gc.shape[0]
+            if self.soft:
+                S = np.eye(n)
+                self.Acon[r0:r0 + n, :n_du], self.Acon[r0:r0 + n, n_du:] = Gc, -S
+                self.Acon[r0 + n:, :n_du], self.Acon[r0 + n:, n_du:] = Gc, S
+                uba[r0:r0 + n], lba[r0 + n:] = hi, lo
+            else:
+                self.Acon[r0:, :n_du] = Gc
+                lba[r0:], uba[r0:] = lo, hi
+        lbx = np.concatenate([np.tile(self.u_min, N) - u, np.zeros(self.n_s)])
+        ubx = np.concatenate([np.tile(self.u_max, N) - u, np.full(self.n_s, np.inf)])
+        sol = self.qp(h=H, g=g, a=self.Acon, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        stats = self.qp.stats()
+        step = np.asarray(sol["x"]).ravel()[:n_du]
+        if not stats.get("success", False) or not np.all(np.isfinite(step)):
+            return None, stats
+        return U + step.reshape(N, nu), stats

@@ -1,0 +1,130 @@
+"""The bilinear input form y+ = A y + B u + sum_i u_i N_i y: models (LiftedModel, EDMD, DeepKoopman,
+refit), their files and analysis, and Koopman MPC's sequence of QPs on them."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopoc as kp
+from koopoc.errors import KoopocError
+from koopoc.koopman.evaluate import one_step_mse
+
+A = np.array([[1.0, 0.1], [0.0, 0.98]])
+B = np.array([[0.0], [0.1]])
+N = np.array([[[0.0, 0.0], [0.3, -0.2]]])
+
+
+def _identity_model(N=N, **kw):
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    return kp.LiftedModel(f, f, A, B, np.eye(2), dt=0.1, N=N, **kw)
+
+
+def _bilinear_data(n=6, T=60, seed=0):
+    rng = np.random.default_rng(seed)
+    U = rng.uniform(-1, 1, size=(n, T, 1))
+    X = np.zeros((n, T + 1, 2))
+    X[:, 0] = rng.normal(size=(n, 2))
+    for t in range(T):
+        X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T + U[:, t, :1] * (X[:, t] @ N[0].T)
+    return kp.Trajectories(X, U, dt=0.1)
+
+
+def test_lifted_model_rolls_the_bilinear_term_and_keeps_it_in_its_folder(tmp_path):
+    model = _identity_model()
+    x0, U = np.array([0.5, -0.2]), np.array([[1.0], [-0.5], [0.3]])
+    x, expected = x0.copy(), [x0]
+    for u in U:
+        x = A @ x + B @ u + u[0] * (N[0] @ x)
+        expected.append(x)
+    assert np.allclose(model.predict(x0, U), expected, atol=1e-14)
+    Jy, Ju = model.jacobians(x0, U[0])
+    assert np.allclose(Jy, A + N[0]) and np.allclose(Ju[:, 0], B[:, 0] + N[0] @ x0)
+    loaded = kp.load(model.save(tmp_path / "m"))
+    assert loaded.bilinear and np.array_equal(loaded.N, N) and "bilinear=True" in repr(loaded)
+    assert not kp.load(_identity_model(N=None).save(tmp_path / "lin")).bilinear
+    with pytest.raises(KoopocError, match="N: expected shape"):
+        _identity_model(N=np.zeros((1, 3, 3)))
+
+
+def test_analysis_gives_the_spectrum_under_a_constant_input_and_refuses_single_ab_tools():
+    model = _identity_model()
+    assert np.allclose(np.sort(kp.analysis.eigenvalues(model, u=[1.0]).real), np.sort(np.linalg.eigvals(A + N[0]).real))
+    assert np.allclose(np.sort(kp.analysis.eigenvalues(model).real), np.sort(np.linalg.eigvals(A).real))
+    for tool in (kp.analysis.to_statespace, kp.analysis.controllability_rank):
+        with pytest.raises(KoopocError, match="bilinear"):
+            tool(model)
+    with pytest.raises(KoopocError, match="bilinear"):
+        kp.mpc.LiftedLQR(model, Q=1.0, R=1.0)
+
+
+def test_bilinear_edmd_recovers_the_system_exactly():
+    model = kp.EDMD(kp.dictionaries.Identity(), input_form="bilinear").fit(_bilinear_data())
+    assert np.allclose(model.A, A, atol=1e-12) and np.allclose(model.B, B, atol=1e-12)
+    assert np.allclose(model.N, N, atol=1e-12)
+    linear = kp.EDMD(kp.dictionaries.Identity()).fit(_bilinear_data())
+    assert linear.N is None and one_step_mse(linear, _bilinear_data(seed=1)) > 1e-4
+    assert one_step_mse(model, _bilinear_data(seed=1)) < 1e-24
+
+
+def test_deep_bilinear_model_exports_exactly_and_its_refit_fits_at_least_as_well():
+    data = kp.data.dubins_bezier(n_traj=4, n_points=60, seed=0)
+    deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,), input_form="bilinear").fit(data, epochs=2)
+    x0, U = data.x[0, 0], data.u[0, :30]
+    assert np.abs(deep.predict(x0, U) - deep.to_lifted().predict(x0, U)).max() < 1e-12
+    linear = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=2)
+    for eigen_form in (True, False):
+        lin = linear.refit(data, keep_eigen_form=eigen_form, ridge=0)
+        bil = linear.refit(data, keep_eigen_form=eigen_form, ridge=0, input_form="bilinear")
+        assert bil.N is not None and lin.N is None and bil.config["input_form"] == "bilinear"
+        # a superset of regressors on the same lift: the one-step fit cannot get worse
+        assert one_step_mse(bil.to_lifted(), data) <= one_step_mse(lin.to_lifted(), data) * (1 + 1e-9)
+        assert np.abs(bil.predict(x0, U) - bil.to_lifted().predict(x0, U)).max() < 1e-10
+    assert linear.N is None                                                  # refit leaves the original alone
+
+
+def test_deep_bilinear_model_round_trips_through_its_folder(tmp_path):
+    data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
+    deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,), input_form="bilinear").fit(data, epochs=1)
+    deep = deep.refit(data)
+    folder = deep.save(tmp_path / "deep")
+    again = kp.DeepKoopman.load(folder)
+    assert again.config["input_form"] == "bilinear" and np.array_equal(again.N, deep.N)
+    assert np.allclose(kp.load(folder).N, deep.N)
+
+
+def _mpc(model, **kw):
+    return kp.KoopmanMPC(model, 15, Q=[1.0, 0.1], R=0.01, u_min=-1, u_max=1, x_min=[-0.5, -np.inf],
+                         x_max=[0.5, np.inf], **kw)
+
+
+def test_sqp_on_a_bilinear_model_with_zero_n_is_the_linear_qp():
+    x0, ref = np.array([-0.3, 0.2]), np.tile([0.4, 0.0], (16, 1))
+    linear, zero_n = _mpc(_identity_model(N=None)), _mpc(_identity_model(N=np.zeros_like(N)))
+    for _ in range(5):                       # a few closed-loop steps: warm starts and u_prev too
+        u_lin, u_zero = linear(x0, ref), zero_n(x0, ref)
+        assert np.allclose(u_lin, u_zero, atol=1e-6)
+        assert zero_n.stats.iterations == 1 and zero_n.stats.success
+        x0 = A @ x0 + B @ u_lin
+
+
+@pytest.mark.parametrize("options", [{}, {"R_delta": 0.5, "du_max": 0.4}, {"state_constraints": "hard"},
+                                     {"cost": "lifted"}])
+def test_converged_sqp_matches_ipopt_on_the_nonlinear_problem(options):
+    mpc = _mpc(_identity_model(), sqp_iterations=50, **options)
+    x0, ref = np.array([-0.3, 0.2]), np.tile([0.4, 0.0], (16, 1))
+    u_ipopt = mpc.solve_with_opti(x0, ref)
+    u_sqp = mpc(x0, ref)
+    assert mpc.stats.success and 1 < mpc.stats.iterations < 50          # stopped on convergence
+    assert np.allclose(u_sqp, u_ipopt, atol=1e-6)
+    x1 = A @ x0 + B @ u_sqp + u_sqp[0] * (N[0] @ x0)
+    assert np.allclose(mpc.solve_with_opti(x1, ref), mpc(x1, ref), atol=1e-6)   # and from the warm start
+
+
+def test_a_failed_sqp_step_is_counted_and_the_shifted_plan_applied():
+    mpc = _mpc(_identity_model(), state_constraints="hard")
+    ref = np.tile([0.4, 0.0], (16, 1))
+    first = mpc(np.array([-0.3, 0.2]), ref)
+    plan = mpc._plan.copy()
+    u = mpc(np.array([5.0, 3.0]), ref)              # x far outside |x1| <= 0.5: hard bounds infeasible
+    assert not mpc.stats.success and mpc.stats.iterations == 0
+    assert np.allclose(u, plan[1]) and np.all(np.abs(first) <= 1)
