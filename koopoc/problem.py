@@ -33,12 +33,15 @@ class DataSpec:
 class ModelSpec:
     """The Deep Koopman model (constructor and ``fit`` settings, whether A and B are refitted by
     least squares on the learned lift after training, the shipped folder per control interval
-    multiple) and the EDMD baselines as (label, dictionary factory) pairs."""
+    multiple), whether a bilinear refit of it runs beside it (``bilinear_refit``: A, B and N_i
+    fitted on its learned lift, ``DeepKoopman.refit(input_form="bilinear")``), and the EDMD
+    baselines as (label, dictionary factory) or (label, dictionary factory, EDMD options)."""
 
     deep: Mapping = field(default_factory=dict)
     training: Mapping = field(default_factory=dict)
     refit: bool = False
     shipped: Mapping = field(default_factory=dict)     # {interval multiple: "models/<name>"}
+    bilinear_refit: bool = False
     baselines: tuple = ()
 
 

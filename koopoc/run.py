@@ -46,24 +46,32 @@ def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = F
 
 
 def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool) -> dict:
-    """The Deep Koopman model (shipped, or trained now and saved under ``folder``) and the EDMD
-    baselines, as LiftedModels keyed by label."""
+    """The Deep Koopman model (shipped, or trained now and saved under ``folder``), its bilinear
+    refit when the problem asks for one, and the EDMD baselines, as LiftedModels keyed by label."""
     models = {}
     shipped = problem.model.shipped.get(multiple)
     if problem.model.deep:
         if shipped and not retrain and Path(shipped, "model.json").exists():
-            models[DEEP] = load(shipped)
+            folder_deep = Path(shipped)
         else:
-            from .koopman.deep import DeepKoopman
+            from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
 
             plant = problem.plant_at(multiple)
             deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
             deep.fit(train, val, progress=progress, **problem.training_at(multiple))
             if problem.model.refit:
                 deep = deep.refit(train)
-            models[DEEP] = load(deep.save(folder / "models" / f"{problem.name}-x{multiple}"))
-    for label, dictionary in problem.model.baselines:
-        models[label] = EDMD(dictionary()).fit(train)
+            folder_deep = deep.save(folder / "models" / f"{problem.name}-x{multiple}")
+        models[DEEP] = load(folder_deep)
+        if problem.model.bilinear_refit:
+            from .koopman.deep import DeepKoopman
+
+            # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
+            # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
+            bilinear = DeepKoopman.load(folder_deep).refit(train, input_form="bilinear", keep_eigen_form=False)
+            models[f"{DEEP}, bilinear refit"] = bilinear.to_lifted()
+    for label, dictionary, *options in problem.model.baselines:
+        models[label] = EDMD(dictionary(), **(options[0] if options else {})).fit(train)
     return models
 
 

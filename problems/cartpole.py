@@ -1,7 +1,10 @@
-"""The cart-pole (thesis section 4.2): Koopman MPC on a Deep Koopman model against NMPC on the true
-model. Balancing upright at x* = 0 and x* = 1 from tilted starts at rest (|theta - pi| = 0.3), and
-the swing-up from rest, whatever its outcome (a constant-B lift cannot represent the sign flip of
-the input's effect between hanging and upright; the bilinear form is the answer to that).
+"""The cart-pole (thesis section 4.2): Koopman MPC on a Deep Koopman model, and on its bilinear
+refit, against NMPC on the true model. Balancing upright at x* = 0 and x* = 1 from tilted starts at
+rest (|theta - pi| = 0.3), and the swing-up from rest, whatever its outcome (a constant-B lift
+cannot represent the sign flip of the input's effect between hanging and upright; the bilinear
+form can). With |F| <= 2 a pole at rest tilted more than 0.283 rad cannot be caught directly (the
+best push does not reverse its fall), so from 0.3 rad every controller must let it swing down and
+bring it back up: the balancing cases are partial swing-ups.
 
 Data: the thesis's eq. 3.20 swing-up OCPs (T = 5 s, |F| <= 2, |x| <= 1) plus short random-input
 runs started near upright, so that the model has seen the region it must balance in."""
@@ -30,6 +33,7 @@ problem = kp.Problem(
         deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True},
         training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 400, "patience": 40},
         shipped={1: "models/cartpole"},
+        bilinear_refit=True,
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
     mpc=kp.MPCSpec(horizon=60, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),

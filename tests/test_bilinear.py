@@ -128,3 +128,12 @@ def test_a_failed_sqp_step_is_counted_and_the_shifted_plan_applied():
     u = mpc(np.array([5.0, 3.0]), ref)              # x far outside |x1| <= 0.5: hard bounds infeasible
     assert not mpc.stats.success and mpc.stats.iterations == 0
     assert np.allclose(u, plan[1]) and np.all(np.abs(first) <= 1)
+
+
+def test_a_plan_along_which_the_model_overflows_is_a_failed_solve_not_a_nan_input():
+    model = _identity_model(N=np.array([[[60.0, 0.0], [0.0, 60.0]]]))
+    mpc = kp.KoopmanMPC(model, 200, Q=[1.0, 0.1], R=0.01, u_min=-1, u_max=1)
+    mpc._plan = np.ones((200, 1))                     # 61^200 overflows along this plan
+    u = mpc(np.array([0.3, 0.2]), np.zeros(2))
+    assert not mpc.stats.success and "non-finite" in mpc.stats.status
+    assert np.allclose(u, 1.0)                        # the shifted previous plan, applied

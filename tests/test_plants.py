@@ -6,6 +6,8 @@ bad-input path against a KoopocError whose message names the problem.
 """
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -466,3 +468,22 @@ def test_autonomous_plant():
 def test_repr_names_the_plant():
     r = repr(CartPole())
     assert "cartpole" in r and "nx=4" in r and "nu=1" in r
+
+
+def test_cartpole_cannot_catch_a_pole_tilted_past_the_force_limit():
+    """From rest at phi = theta - pi, the best push (|F| = f_max toward the lean) reverses the
+    pole's angular acceleration only while tan|phi| < f_max m l / ((M + m) m g l): 0.2834 rad with
+    the thesis's parameters and |F| <= 2. Past it (the issue's 0.3 rad) no controller can stop the
+    fall directly; the pole must swing through the bottom and back up."""
+    pole = kp.plants.CartPole()
+    p = pole.params
+    limit = math.atan(2.0 * p["m"] * p["l"] / ((p["M"] + p["m"]) * p["m"] * p["g"] * p["l"]))
+    assert limit == pytest.approx(0.2834, abs=1e-4)
+
+    def best_recovery(phi):   # the angular acceleration back toward upright, best push of +-2 N
+        return max(-np.sign(phi) * pole.xdot([0.0, 0.0, math.pi + phi, 0.0], [F])[3] for F in (-2.0, 2.0))
+
+    for phi in (0.3, -0.3, limit + 1e-3, -(limit + 1e-3)):
+        assert best_recovery(phi) < 0          # still falling away
+    for phi in (0.25, -0.25, limit - 1e-3):
+        assert best_recovery(phi) > 0

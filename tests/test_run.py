@@ -42,3 +42,23 @@ def test_shipped_problems_load_and_bad_names_fail():
     assert load_problem("cartpole").task.duration == 8.0
     with pytest.raises(kp.KoopocError, match="problem"):
         load_problem("no_such_problem")
+
+
+def test_fit_models_adds_the_bilinear_refit_and_passes_edmd_options(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from koopoc.run import fit_models
+
+    monkeypatch.chdir(tmp_path)
+    problem = tiny(tmp_path)
+    problem = replace(problem, model=kp.ModelSpec(
+        deep={"num_real": 2, "num_complex_pairs": 1, "widths": (8,)}, training={"epochs": 1}, bilinear_refit=True,
+        baselines=(("DMDc", kp.dictionaries.Identity), ("bilinear DMDc", kp.dictionaries.Identity, {"input_form": "bilinear"}))))
+    train, val, _ = cached_data(problem, 1, cache=tmp_path).split(problem.data.split, seed=1)
+    models = fit_models(problem, 1, train, val, tmp_path, retrain=False, progress=False)
+    assert list(models) == ["Deep Koopman", "Deep Koopman, bilinear refit", "DMDc", "bilinear DMDc"]
+    assert not models["Deep Koopman"].bilinear and models["Deep Koopman, bilinear refit"].bilinear
+    assert models["bilinear DMDc"].N.shape == (2, 4, 4) and models["DMDc"].N is None
+    # the refit keeps the trained lift: same features for the same state
+    x = train.x[0, 0]
+    assert (models["Deep Koopman"].lift(x) == models["Deep Koopman, bilinear refit"].lift(x)).all()

@@ -70,7 +70,10 @@ class SequentialQP:
     def iterate(self, y0, U, reference, u_reference, u_prev) -> tuple[np.ndarray | None, dict]:
         """One Gauss-Newton QP about the plan U; returns (the new plan or None, solver stats)."""
         N, nu, n_du = self.N, self.nu, self.n_du
-        Y, M = self.rollout(y0, U)
+        with np.errstate(over="ignore", invalid="ignore"):
+            Y, M = self.rollout(y0, U)
+        if not (np.all(np.isfinite(Y)) and np.all(np.isfinite(M))):     # the model blew up along the plan
+            return None, {"success": False, "return_status": "non-finite prediction along the plan"}
         Z = Y[1:] @ self.output.T                                     # (N, n_z)
         G = np.einsum("zk,tkv->tzv", self.output, M)                  # (N, n_z, N nu)
         WG = np.einsum("tzw,twv->tzv", self.weights, G)
