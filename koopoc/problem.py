@@ -57,6 +57,8 @@ class MPCSpec:
     x_min: tuple | None = None
     x_max: tuple | None = None
     R_delta: tuple | None = None
+    Q_terminal: tuple | None = None      # the weight at k = N (default Q)
+    sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
     solver: str = "daqp"
     use_input_reference: bool = False
     nmpc_initial_guess: object = "rollout"

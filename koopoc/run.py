@@ -82,18 +82,24 @@ def _bounds(problem: Problem, plant) -> dict:
             dict(u_min=m.u_min, u_max=m.u_max, x_min=m.x_min, x_max=m.x_max).items()}
 
 
+def _weights(problem: Problem) -> dict:
+    """Q, R and the optional terminal and rate weights of the problem, as matrices."""
+    m = problem.mpc
+    return {"Q": np.diag(m.Q), "R": np.diag(m.R), "Q_terminal": None if m.Q_terminal is None else np.diag(m.Q_terminal),
+            "R_delta": None if m.R_delta is None else np.diag(m.R_delta)}
+
+
 def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
     """The problem's Koopman MPC on ``model``."""
     m = problem.mpc
-    return KoopmanMPC(model, m.horizon, np.diag(m.Q), np.diag(m.R), solver=m.solver,
-                      R_delta=None if m.R_delta is None else np.diag(m.R_delta), **_bounds(problem, plant))
+    return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, **_weights(problem),
+                      **_bounds(problem, plant))
 
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:
     m, bounds = problem.mpc, _bounds(problem, plant)
     out = {f"KoopmanMPC ({label})": koopman_mpc(problem, plant, model) for label, model in models.items()}
-    out["NMPC (true model)"] = NMPC(plant, m.horizon, np.diag(m.Q), np.diag(m.R), initial_guess=m.nmpc_initial_guess,
-                                    R_delta=None if m.R_delta is None else np.diag(m.R_delta), **bounds)
+    out["NMPC (true model)"] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem), **bounds)
     return out
 
 

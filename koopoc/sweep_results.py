@@ -135,11 +135,13 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
     error, n_passed, n = closed_loop_error(problem, load(target), splits[2])
     trial = study.trials[row["number"]]
     settings = trial.user_attrs["settings"]
-    command = (f"koopoc sweep {config.problem} --trials {config.trials} --study {study.study_name} "
-               f"--seed {config.seed} (trial {row['number']})")
+    command = (f"koopoc sweep {config.problem} --trials {config.trials} --workers {config.workers} "
+               f"--study {study.study_name} --seed {config.seed}, trial {row['number']}")
+    fit_info = json.loads((target / "config.json").read_text()).get("fit_info", {})
     card = write_card(target, problem, 1, splits, command=command,
                       settings={**settings, "refit": problem.model.refit},
-                      training_info={"wall_time_s": trial.user_attrs.get("training_time_s")},
+                      training_info={"wall_time_s": trial.user_attrs.get("training_time_s"),
+                                     **{k: v for k, v in fit_info.items() if isinstance(v, (int, float, str))}},
                       extra={"sweep": {"study": study.study_name, "trial": row["number"],
                                        "validation_closed_loop_error": row["control_error"],
                                        "test_closed_loop_error": error, "test_cases_passed": f"{n_passed} of {n}"}})
