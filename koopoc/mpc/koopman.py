@@ -250,11 +250,11 @@ class KoopmanMPC:
     def _build_sqp(self, solver_options: dict) -> SequentialQP:
         m, N = self.model, self.horizon
         if self.cost == "state":
-            output, stage, terminal = m.C, self.Q, self.Q_terminal
+            output, stage, terminal, angles = m.C, self.Q, self.Q_terminal, self.angles
         else:
-            output, stage, terminal = np.eye(m.k), self.Q_lifted, self.Q_lifted
+            output, stage, terminal, angles = np.eye(m.k), self.Q_lifted, self.Q_lifted, ()
         weights = np.stack([terminal if t == N - 1 else stage for t in range(N)])
-        sqp = SequentialQP(m, N, output, weights, self.R, self.R_delta, self.u_min, self.u_max, self.du_max,
+        sqp = SequentialQP(m, N, output, weights, angles, self.R, self.R_delta, self.u_min, self.u_max, self.du_max,
                            self._constrained, self.x_min, self.x_max, self.state_constraints == "soft",
                            self.slack_weight, self.solver, solver_options)
         self.qp_size = {"variables": sqp.H.shape[0], "constraints": sqp.n_con}

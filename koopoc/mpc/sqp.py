@@ -16,20 +16,25 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .base import wrap_angle
+
 
 class SequentialQP:
     """The condensed Gauss-Newton QP of a bilinear lifted model, rebuilt about each plan.
 
     ``output`` (n_z, k) maps y to what the cost tracks (C for ``cost="state"``, I for
-    ``"lifted"``); ``weights`` are the (N, n_z, n_z) stage weights on it; ``constrained`` rows of
-    C carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
+    ``"lifted"``); ``weights`` are the (N, n_z, n_z) stage weights on it; ``angles`` are the
+    output components whose errors are wrapped to (-pi, pi] at every predicted step, as NMPC does
+    (the linear QP can only move the reference branch; here the residual is nonlinear anyway, and
+    the wrap lets the prediction reach the target from either side); ``constrained`` rows of C
+    carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
     """
 
-    def __init__(self, model, horizon: int, output: np.ndarray, weights: np.ndarray, R: np.ndarray,
+    def __init__(self, model, horizon: int, output: np.ndarray, weights: np.ndarray, angles, R: np.ndarray,
                  R_delta, u_min, u_max, du_max, constrained, x_min, x_max, soft: bool, slack_weight: float,
                  solver: str, solver_options: dict):
         self.model, self.N, self.nu, self.k = model, horizon, model.nu, model.k
-        self.output, self.weights, self.R, self.R_delta = output, weights, R, R_delta
+        self.output, self.weights, self.angles, self.R, self.R_delta = output, weights, list(angles), R, R_delta
         self.u_min, self.u_max, self.du_max = u_min, u_max, du_max
         self.constrained, self.soft, self.slack_weight = constrained, soft, slack_weight
         self.C_con = model.C[constrained] if len(constrained) else np.zeros((0, model.k))
@@ -78,6 +83,8 @@ class SequentialQP:
         G = np.einsum("zk,tkv->tzv", self.output, M)                  # (N, n_z, N nu)
         WG = np.einsum("tzw,twv->tzv", self.weights, G)
         e = Z - reference
+        if self.angles:
+            e[:, self.angles] = wrap_angle(e[:, self.angles])
         u = U.ravel()
         du_ref = u - u_reference.ravel()
         H, g = self.H, np.zeros(self.H.shape[0])

@@ -1,0 +1,74 @@
+"""Koopman MPC's sequence of QPs, given the *true* cart-pole instead of a learned model: does the
+method swing up when the model is exact? Separates the algorithm from the model's accuracy.
+
+    .venv/bin/python benchmarks/sqp_true_model.py [--stage 0.1] [--terminal 10] [--iterations 1]
+
+The plant is wrapped as a "lifted model" whose lift is the identity and whose step and Jacobians
+are the plant's own (RK4), so ``kp.KoopmanMPC`` runs its bilinear path (condensed Gauss-Newton QPs,
+real-time iteration) on exact dynamics. The weights are the cart-pole problem's Q scaled by
+``--stage`` on steps 1..N-1 and by ``--terminal`` at step N; NMPC (IPOPT) on the same cost beside
+it. Each case of problems/cartpole.py runs 8 s on the true plant.
+"""
+from __future__ import annotations
+
+import argparse
+
+import casadi as ca
+import numpy as np
+
+import koopoc as kp
+from koopoc.problem import load_problem
+from koopoc.report import plain_table
+from koopoc.run import task_passed
+
+
+class TruePlantModel(kp.LiftedModel):
+    """The plant in LiftedModel's clothes: y = x, y+ = F(x, u), exact discrete Jacobians. N is a
+    zero placeholder so that Koopman MPC takes its sequential-QP path, which uses only
+    ``advance`` and ``jacobians``."""
+
+    def __init__(self, plant):
+        x = ca.SX.sym("x", plant.nx)
+        identity = ca.Function("lift", [x], [x])
+        super().__init__(identity, identity, np.eye(plant.nx), np.zeros((plant.nx, plant.nu)), np.eye(plant.nx),
+                         dt=plant.dt, N=np.zeros((plant.nu, plant.nx, plant.nx)), state_names=plant.state_names,
+                         input_names=plant.input_names, angles=plant.angles, kind="true plant")
+        self.plant = plant
+
+    def advance(self, Y, U):
+        return np.stack([self.plant.step(y, u) for y, u in zip(Y, U)])
+
+    def jacobians(self, y, u):
+        lin = self.plant.linearize(y, u)
+        return lin.Ad, lin.Bd
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--stage", type=float, default=0.1, help="scale of Q on steps 1..N-1 (default 0.1)")
+    parser.add_argument("--terminal", type=float, default=10.0, help="scale of Q at step N (default 10)")
+    parser.add_argument("--iterations", type=int, default=1, help="QPs per step (default 1: real-time iteration)")
+    args = parser.parse_args()
+    problem = load_problem("cartpole")
+    plant, m = problem.plant_at(1), problem.mpc
+    Q0 = np.diag([10.0, 1.0, 10.0, 1.0])        # the cart-pole's state weights before scaling
+    weights = dict(Q=args.stage * Q0, Q_terminal=args.terminal * Q0, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max,
+                   x_min=m.x_min, x_max=m.x_max)
+    controllers = {"SQP on the true model": kp.KoopmanMPC(TruePlantModel(plant), m.horizon, sqp_iterations=args.iterations,
+                                                          **weights),
+                   "NMPC (IPOPT)": kp.NMPC(plant, m.horizon, **weights)}
+    steps = int(round(problem.task.duration / plant.dt))
+    rows = []
+    for label, x0, target in problem.task.cases:
+        for name, controller in controllers.items():
+            res = kp.simulate(plant, controller, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
+            settled = res.settling_time(problem.task.tolerance)
+            rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
+                         "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
+                         str(res.metrics["failed_solves"])])
+    print(f"N = {m.horizon}, Q x {args.stage} on steps 1..N-1, Q x {args.terminal} at N, {args.iterations} QP(s) a step")
+    print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
+
+
+if __name__ == "__main__":
+    main()
