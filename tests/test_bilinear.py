@@ -137,3 +137,13 @@ def test_a_plan_along_which_the_model_overflows_is_a_failed_solve_not_a_nan_inpu
     u = mpc(np.array([0.3, 0.2]), np.zeros(2))
     assert not mpc.stats.success and "non-finite" in mpc.stats.status
     assert np.allclose(u, 1.0)                        # the shifted previous plan, applied
+
+
+def test_sqp_wraps_angle_errors_like_nmpc():
+    x = ca.SX.sym("x", 1)
+    f = ca.Function("f", [x], [x])
+    model = kp.LiftedModel(f, f, [[1.0]], [[0.1]], [[1.0]], dt=0.1, N=np.zeros((1, 1, 1)), angles=(0,))
+    mpc = kp.KoopmanMPC(model, 10, Q=1.0, R=1e-3, sqp_iterations=5)
+    assert abs(mpc([0.0], np.full((11, 1), 2 * np.pi))[0]) < 1e-9         # 2 pi away is on target
+    assert mpc([0.0], np.full((11, 1), 2 * np.pi + 0.5))[0] > 0            # the short way round
+    assert mpc([0.0], np.full((11, 1), 2 * np.pi - 0.5))[0] < 0
