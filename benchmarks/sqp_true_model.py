@@ -1,13 +1,13 @@
 """Koopman MPC's sequence of QPs, given the *true* cart-pole instead of a learned model: does the
 method swing up when the model is exact? Separates the algorithm from the model's accuracy.
 
-    .venv/bin/python benchmarks/sqp_true_model.py [--stage 0.1] [--terminal 10] [--iterations 1]
+    .venv/bin/python benchmarks/sqp_true_model.py [--terminal-heavy] [--iterations 1]
 
 The plant is wrapped as a "lifted model" whose lift is the identity and whose step and Jacobians
 are the plant's own (RK4), so ``kp.KoopmanMPC`` runs its bilinear path (condensed Gauss-Newton QPs,
-real-time iteration) on exact dynamics. The weights are the cart-pole problem's Q scaled by
-``--stage`` on steps 1..N-1 and by ``--terminal`` at step N; NMPC (IPOPT) on the same cost beside
-it. Each case of problems/cartpole.py runs 8 s on the true plant.
+real-time iteration) on exact dynamics, with the cart-pole problem's weights (Q on every step);
+``--terminal-heavy`` weighs steps 1..N-1 with Q / 10 and step N with 10 Q instead. NMPC (IPOPT) on
+the same cost beside it. Each case of problems/cartpole.py runs 8 s on the true plant.
 """
 from __future__ import annotations
 
@@ -45,15 +45,16 @@ class TruePlantModel(kp.LiftedModel):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--stage", type=float, default=0.1, help="scale of Q on steps 1..N-1 (default 0.1)")
-    parser.add_argument("--terminal", type=float, default=10.0, help="scale of Q at step N (default 10)")
+    parser.add_argument("--terminal-heavy", action="store_true", help="Q / 10 on steps 1..N-1, 10 Q at N")
     parser.add_argument("--iterations", type=int, default=1, help="QPs per step (default 1: real-time iteration)")
     args = parser.parse_args()
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
-    Q0 = np.diag([10.0, 1.0, 10.0, 1.0])        # the cart-pole's state weights before scaling
-    weights = dict(Q=args.stage * Q0, Q_terminal=args.terminal * Q0, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max,
-                   x_min=m.x_min, x_max=m.x_max)
+    Q = Q_terminal = np.diag(m.Q)
+    if args.terminal_heavy:
+        Q, Q_terminal = Q / 10, 10 * Q
+    weights = dict(Q=Q, Q_terminal=Q_terminal, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
+                   x_max=m.x_max)
     controllers = {"SQP on the true model": kp.KoopmanMPC(TruePlantModel(plant), m.horizon, sqp_iterations=args.iterations,
                                                           **weights),
                    "NMPC (IPOPT)": kp.NMPC(plant, m.horizon, **weights)}
@@ -66,7 +67,8 @@ def main() -> None:
             rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
                          "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
                          str(res.metrics["failed_solves"])])
-    print(f"N = {m.horizon}, Q x {args.stage} on steps 1..N-1, Q x {args.terminal} at N, {args.iterations} QP(s) a step")
+    print(f"N = {m.horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
+          f"{args.iterations} QP(s) a step")
     print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
 
 

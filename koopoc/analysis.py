@@ -116,7 +116,6 @@ def to_statespace(model):
     model = _linear(model, "to_statespace")
     import control
 
-    model = _model(model)
     if model.C is None:
         raise KoopocError(f"model: expected a linear read-out C (x = C y) for a state-space system, got none "
                           f"({model.kind} model decoded only through its nonlinear decoder)")

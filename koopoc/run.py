@@ -51,11 +51,12 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
     models = {}
     shipped = problem.model.shipped.get(multiple)
     if problem.model.deep:
-        if shipped and not retrain and Path(shipped, "model.json").exists():
+        use_shipped = bool(shipped) and not retrain and Path(shipped, "model.json").exists()
+        if problem.model.bilinear_refit or not use_shipped:
+            from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
+        if use_shipped:
             folder_deep = Path(shipped)
         else:
-            from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
-
             plant = problem.plant_at(multiple)
             deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
             deep.fit(train, val, progress=progress, **problem.training_at(multiple))
@@ -64,8 +65,6 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
             folder_deep = deep.save(folder / "models" / f"{problem.name}-x{multiple}")
         models[DEEP] = load(folder_deep)
         if problem.model.bilinear_refit:
-            from .koopman.deep import DeepKoopman
-
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
             bilinear = DeepKoopman.load(folder_deep).refit(train, input_form="bilinear", keep_eigen_form=False)

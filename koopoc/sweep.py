@@ -81,7 +81,7 @@ def open_study(config: SweepConfig, problem: Problem, sampler_seed: int | None =
     engine = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None
     try:
         storage = _rdb_storage(url, config.heartbeat, engine)
-    except (ImportError, ModuleNotFoundError) as exc:
+    except ImportError as exc:
         raise KoopocError(f"--storage: {url!r} needs a database driver that is not installed ({exc}); "
                           "for PostgreSQL: pip install 'psycopg[binary]'") from None
     except Exception as exc:    # SQLAlchemy's errors for bad URLs, refused connections, ...
@@ -117,11 +117,15 @@ def _rdb_storage(url: str, heartbeat: int, engine, attempts: int = 5):
             time.sleep(0.2 * (attempt + 1))
 
 
-def n_finished(study) -> int:
+def finished_states() -> tuple:
+    """The trial states that count toward ``--trials``: complete and pruned."""
     import optuna
 
-    states = tuple(getattr(optuna.trial.TrialState, s) for s in FINISHED)
-    return len(study.get_trials(deepcopy=False, states=states))
+    return tuple(getattr(optuna.trial.TrialState, s) for s in FINISHED)
+
+
+def n_finished(study) -> int:
+    return len(study.get_trials(deepcopy=False, states=finished_states()))
 
 
 # -- one trial -----------------------------------------------------------------------------
@@ -185,7 +189,7 @@ class TrialObjective:
         self.problem, self.folder, self.objectives = problem, Path(folder), objectives
         self.plant = problem.plant_at(1)
         data = cached_data(problem, 1)
-        self.train, self.val, self.test = data.split(problem.data.split, seed=problem.data.seed)
+        self.train, self.val, _ = data.split(problem.data.split, seed=problem.data.seed)
         reference = problem.model.training
         self.reference_shifts = (reference.get("num_shifts", 7), reference.get("num_shifts_middle", 7))
 
@@ -261,22 +265,21 @@ def _jsonable(settings: dict) -> dict:
 
 
 # -- workers -----------------------------------------------------------------------------------
-def _work(config: SweepConfig, index: int, n_trials: int) -> None:
+def _work(config: SweepConfig, index: int, n_trials: int, spawned: bool = False) -> None:
     """One worker: ``n_trials`` trials on the shared study, stopping early once the study has
     ``config.trials`` finished ones (other workers or machines count too)."""
     import optuna
 
-    if config.workers > 1:
+    if spawned:
         import torch
 
-        torch.set_num_threads(1)     # one core a worker
+        torch.set_num_threads(1)     # one core a worker process
     problem = load_problem(config.problem)
     # a seed of its own per worker and per resumption, so that no two draw the same sequence
     n_before = len(open_study(config, problem).get_trials(deepcopy=False))
     study = open_study(config, problem, sampler_seed=config.seed + 1000 * index + n_before)
     objective = TrialObjective(problem, sweep_folder(config, problem), config.objectives)
-    states = tuple(getattr(optuna.trial.TrialState, s) for s in FINISHED)
-    stop = optuna.study.MaxTrialsCallback(config.trials, states=states)
+    stop = optuna.study.MaxTrialsCallback(config.trials, states=finished_states())
     study.optimize(objective, n_trials=n_trials, callbacks=[stop], catch=(KoopocError, RuntimeError, ValueError),
                    show_progress_bar=config.progress and config.workers == 1)
 
@@ -305,7 +308,7 @@ def sweep(config: SweepConfig):
         _work(config, 0, quotas[0])
     elif quotas:
         context = multiprocessing.get_context("spawn")
-        processes = [context.Process(target=_work, args=(config, i, q), name=f"koopoc-sweep-{i}")
+        processes = [context.Process(target=_work, args=(config, i, q, True), name=f"koopoc-sweep-{i}")
                      for i, q in enumerate(quotas)]
         for p in processes:
             p.start()

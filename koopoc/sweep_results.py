@@ -15,6 +15,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
+from .errors import KoopocError  # noqa: E402
+
 AXES = ("num_shifts", "num_shifts_middle", "latent_size")
 
 
@@ -128,6 +130,8 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
 
     target = Path(config.export or f"models/{problem.name}-sweep")
     if target.exists():
+        if not (target / "model.json").exists() and any(target.iterdir()):
+            raise KoopocError(f"--export: {target} exists and is not a koopoc model folder; not overwriting it")
         shutil.rmtree(target)
     shutil.copytree(folder / "trials" / f"{row['number']:04d}", target)
     data = cached_data(problem, 1)
@@ -135,8 +139,10 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
     error, n_passed, n = closed_loop_error(problem, load(target), splits[2])
     trial = study.trials[row["number"]]
     settings = trial.user_attrs["settings"]
+    options = "".join(f" --{flag} {value}" for flag, value in (("storage", config.storage),
+                      ("objectives", ",".join(config.objectives) if len(config.objectives) > 1 else None)) if value)
     command = (f"koopoc sweep {config.problem} --trials {config.trials} --workers {config.workers} "
-               f"--study {study.study_name} --seed {config.seed}, trial {row['number']}")
+               f"--study {study.study_name} --seed {config.seed}{options}, trial {row['number']}")
     fit_info = json.loads((target / "config.json").read_text()).get("fit_info", {})
     card = write_card(target, problem, 1, splits, command=command,
                       settings={**settings, "refit": problem.model.refit},

@@ -36,11 +36,7 @@ problem = kp.Problem(
         bilinear_refit=True,
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
-    # terminal-heavy weights: with Q on every step, hanging still is a local minimum that a
-    # Gauss-Newton QP sequence does not leave; weighing mostly the state at the horizon's end lets it
-    # pump (on the true model's Jacobians it then swings up from every start; benchmarks/sqp_true_model.py)
-    mpc=kp.MPCSpec(horizon=60, Q=(1.0, 0.1, 1.0, 0.1), Q_terminal=(100.0, 10.0, 100.0, 10.0), R=(1e-2,),
-                   u_min=(-2.0,), u_max=(2.0,),
+    mpc=kp.MPCSpec(horizon=60, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
                    x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf)),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),

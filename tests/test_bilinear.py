@@ -147,3 +147,49 @@ def test_sqp_wraps_angle_errors_like_nmpc():
     assert abs(mpc([0.0], np.full((11, 1), 2 * np.pi))[0]) < 1e-9         # 2 pi away is on target
     assert mpc([0.0], np.full((11, 1), 2 * np.pi + 0.5))[0] > 0            # the short way round
     assert mpc([0.0], np.full((11, 1), 2 * np.pi - 0.5))[0] < 0
+
+
+A2 = np.array([[0.95, 0.1, 0.0], [0.0, 0.9, 0.1], [0.05, 0.0, 0.97]])
+B2 = np.array([[0.1, 0.0], [0.0, 0.1], [0.05, 0.05]])
+N2 = np.array([[[0.0, 0.2, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, -0.1]],
+               [[0.0, 0.0, 0.1], [0.0, -0.2, 0.0], [0.1, 0.0, 0.0]]])
+
+
+def _two_input_model():
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("f", [x], [x])
+    return kp.LiftedModel(f, f, A2, B2, np.eye(3), dt=0.1, N=N2)
+
+
+def test_two_inputs_edmd_recovers_each_n_and_the_prediction_agrees():
+    model = _two_input_model()
+    rng = np.random.default_rng(3)
+    X0, U = rng.normal(size=(8, 3)), rng.uniform(-1, 1, size=(8, 40, 2))
+    X = model.predict(X0, U)
+    fit = kp.EDMD(kp.dictionaries.Identity(), input_form="bilinear").fit(kp.Trajectories(X, U, dt=0.1))
+    assert np.allclose(fit.N, N2, atol=1e-10) and np.allclose(fit.B, B2, atol=1e-10)
+
+
+@pytest.mark.parametrize("options", [{}, {"cost": "lifted"}, {"R_delta": 0.2}])
+def test_two_inputs_converged_sqp_matches_ipopt(options):
+    mpc = kp.KoopmanMPC(_two_input_model(), 12, Q=[1.0, 1.0, 0.1], R=0.01, u_min=-1, u_max=1,
+                        sqp_iterations=300, **options)
+    x0, ref = np.array([0.5, -0.4, 0.3]), np.tile([-0.3, 0.4, 0.0], (13, 1))
+    u_ipopt = mpc.solve_with_opti(x0, ref)
+    u_sqp = mpc(x0, ref)
+    assert mpc.stats.success and np.allclose(u_sqp, u_ipopt, atol=1e-5)
+
+
+def test_dense_bilinear_refit_is_the_least_squares_fit_on_the_learned_lift():
+    from koopoc.koopman.edmd import bilinear_terms, least_squares
+
+    data = kp.data.dubins_bezier(n_traj=4, n_points=60, seed=0)
+    deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=1)
+    model = deep.refit(data, keep_eigen_form=False, ridge=0, input_form="bilinear").to_lifted()
+    Y = np.concatenate([model.lift(x[:-1]) for x in data.x_list])
+    Yn = np.concatenate([model.lift(x[1:]) for x in data.x_list])
+    U = np.concatenate(data.u_list)
+    W, _ = least_squares(np.hstack([Y, U, bilinear_terms(Y, U)]), Yn)    # physical units
+    k = model.k
+    assert np.allclose(model.A, W[:k].T, atol=1e-6) and np.allclose(model.B, W[k:k + 2].T, atol=1e-6)
+    assert np.allclose(model.N[1], W[k + 2 + k:].T, atol=1e-6)

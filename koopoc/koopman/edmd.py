@@ -23,14 +23,20 @@ from .dictionaries import Dictionary
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EDMD", "bilinear_regressors", "least_squares"]
+__all__ = ["EDMD", "bilinear_terms", "least_squares", "split_bilinear"]
 INPUT_FORMS = ("linear", "bilinear")
 
 
-def bilinear_regressors(Y, U) -> np.ndarray:
-    """[Y, U, U_1 Y, ..., U_nu Y] (n, k + nu + nu k): the regressors of y+ = A y + B u + sum u_i N_i y,
-    so that the solution's rows are [A^T; B^T; N_1^T; ...; N_nu^T]."""
-    return np.hstack([Y, U, *(U[:, [i]] * Y for i in range(U.shape[1]))])
+def bilinear_terms(Y, U) -> np.ndarray:
+    """[U_1 Y, ..., U_nu Y] (n, nu k): the regressors of the N_i in y+ = A y + B u + sum u_i N_i y."""
+    return np.hstack([U[:, [i]] * Y for i in range(U.shape[1])]) if U.shape[1] else np.zeros((len(Y), 0))
+
+
+def split_bilinear(W, k: int, nu: int):
+    """(A, B, N) from the solution W of [Y, U, bilinear_terms(Y, U)] W = Y+, whose rows are
+    [A^T; B^T; N_1^T; ...; N_nu^T]; N is None when W has no bilinear rows (the linear form)."""
+    N = W[k + nu:].T.reshape(k, nu, k).transpose(1, 0, 2) if len(W) > k + nu else None
+    return W[:k].T, W[k:k + nu].T, N
 
 
 def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
@@ -144,13 +150,12 @@ class EDMD:
         starts = np.cumsum(np.r_[0, train.lengths[:-1] + 1])
         now = np.concatenate([np.arange(s, s + T) for s, T in zip(starts, train.lengths)])
         U_all = np.concatenate(train.u_list)
-        Z = bilinear_regressors(Y_all[now], U_all) if self.input_form == "bilinear" else np.hstack([Y_all[now], U_all])
+        bilinear = self.input_form == "bilinear"
+        Z = np.hstack([Y_all[now], U_all, bilinear_terms(Y_all[now], U_all) if bilinear else np.zeros((len(now), 0))])
         if not np.all(np.isfinite(Z)):
             raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
-        nu = U_all.shape[1]
-        A, B = W[:k].T, W[k:k + nu].T
-        N = W[k + nu:].T.reshape(k, nu, k).transpose(1, 0, 2) if self.input_form == "bilinear" else None
+        A, B, N = split_bilinear(W, k, U_all.shape[1])
         residual = Y_all[now + 1] - Z @ W
         if self.readout == "regression" or (self.readout == "auto" and not self.dictionary.includes_state):
             readout, C = "regression", least_squares(Y_all, X_all)[0].T

@@ -17,6 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..errors import KoopocError, check_choice, check_positive
+from .edmd import bilinear_terms, split_bilinear
 from .losses import TERMS, evaluate_losses, koopman_losses
 
 logger = logging.getLogger(__name__)
@@ -327,12 +328,11 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     A = np.zeros((k, k))
     Bs = np.zeros((k, nu))
     # bilinear form: every row also regresses on u_i y (its row of each N_i), in full
-    BY = np.hstack([U[:, [i]] * Y for i in range(nu)]) if net.N is not None else np.zeros((len(Y), 0))
+    BY = bilinear_terms(Y, U) if net.N is not None else np.zeros((len(Y), 0))
     Ns = np.zeros((nu, k, k))
     if not keep_eigen_form:
-        theta = _lstsq_rows(np.hstack([Y, U, BY]), Yn, ridge)
-        A, Bs = theta[:k].T, theta[k:k + nu].T
-        Ns = theta[k + nu:].T.reshape(k, -1, k).transpose(1, 0, 2) if BY.size else Ns
+        A, Bs, Nd = split_bilinear(_lstsq_rows(np.hstack([Y, U, BY]), Yn, ridge), k, nu)
+        Ns = Ns if Nd is None else Nd
     else:
         if net.include_state:   # state rows: x+ from (x or x_i), z and u
             for i in range(nx):

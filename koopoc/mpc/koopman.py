@@ -266,20 +266,29 @@ class KoopmanMPC:
             ref_near[:, i] = angle_window_near(x[i], ref[:, i])
         return ref_near
 
+    def _initial_plan(self, u_ref) -> np.ndarray:
+        """Where the SQP starts: the previous plan shifted by one step, or the (clipped) input reference."""
+        return np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
+
     def _call_sqp(self, x, ref, u_ref) -> np.ndarray:
         start = time.perf_counter()
         ref_near = self._reference_near(x, ref)[1:]
         target = ref_near if self.cost == "state" else self.model.lift(ref_near)
         y0 = self.model.lift(x)
-        U = np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
-        done, status = 0, "not solved"
+        U = self._initial_plan(u_ref)
+        done, status, failure = 0, "not solved", None
         for _ in range(self.sqp_iterations):
             new, st = self._sqp.iterate(y0, U, target, u_ref, self._u_prev)
-            status = str(st.get("return_status", "unknown"))
             if new is None:
+                failure = str(st.get("return_status", "unknown"))
+                break
+            status = str(st.get("return_status", "unknown"))
+            done += 1
+            new = self._sqp.line_search(y0, U, new - U, target, u_ref, self._u_prev)
+            if new is None:     # no step lowers the cost: the plan is (locally) optimal
                 break
             converged = np.max(np.abs(new - U)) < 1e-10
-            U, done = new, done + 1
+            U = new
             if converged:
                 break
         ok = done > 0
@@ -287,8 +296,9 @@ class KoopmanMPC:
             self._plan = U
             u = U[0]
         else:
-            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", status)
+            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", failure)
             u = self._fallback()
+            status = failure
         self._u_prev = u
         self.stats = SolveStats(time.perf_counter() - start, done, status, ok)
         return u.copy()
@@ -362,8 +372,7 @@ class KoopmanMPC:
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
         if self._sqp is not None:
-            start = np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
-            opti.set_initial(self._U, start.T)
+            opti.set_initial(self._U, self._initial_plan(u_ref).T)
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]

@@ -7,9 +7,10 @@ iteration linearises the lifted rollout about the current plan U (Gauss-Newton),
     y_{t+1} + dy_{t+1} = f(y_t, u_t) + (A + sum_i u_t,i N_i) dy_t + (B + [N_1 y_t ... N_nu y_t]) du_t,
 
 eliminates the dy (condensing: dY = M dU, M built forward in time), and solves the resulting QP in
-dU with the same cost, bounds and soft state constraints as the linear case; U + dU is the next
-plan. One iteration per step, warm-started from the shifted plan of the previous step, is the
-real-time iteration; more iterations converge to a local solution of the nonlinear problem.
+dU with the same cost, bounds and soft state constraints as the linear case; the next plan is
+U + a dU with the longest a in 1, 1/2, ... that lowers the nonlinear cost. One iteration per step,
+warm-started from the shifted plan of the previous step, is the real-time iteration; more
+iterations converge to a local solution of the nonlinear problem.
 """
 from __future__ import annotations
 
@@ -72,8 +73,46 @@ class SequentialQP:
             M[t, :, t * nu:(t + 1) * nu] = B_t
         return Y, M
 
+    def cost(self, y0, U, reference, u_reference, u_prev) -> float:
+        """The nonlinear cost of plan U, the one each QP models: tracking, input and rate terms,
+        and the soft state-constraint penalty on the violations (inf when the rollout overflows)."""
+        Y = np.empty((self.N + 1, self.k))
+        Y[0] = y0
+        with np.errstate(over="ignore", invalid="ignore"):
+            for t in range(self.N):
+                Y[t + 1] = self.model.advance(Y[t][None], U[t][None])[0]
+            if not np.all(np.isfinite(Y)):
+                return np.inf
+            e = Y[1:] @ self.output.T - reference
+        if self.angles:
+            e[:, self.angles] = wrap_angle(e[:, self.angles])
+        du = U - u_reference
+        J = np.einsum("tz,tzw,tw->", e, self.weights, e) + np.einsum("ti,ij,tj->", du, self.R, du)
+        if self.R_delta is not None:
+            rate = np.diff(np.vstack([u_prev, U]), axis=0)
+            J += np.einsum("ti,ij,tj->", rate, self.R_delta, rate)
+        if self.soft and len(self.constrained):
+            Xc = Y[1:] @ self.C_con.T
+            v = np.maximum(Xc - self.x_hi, 0) + np.maximum(self.x_lo - Xc, 0)
+            J += self.slack_weight * np.sum(v**2 + v)
+        return float(J)
+
+    def line_search(self, y0, U, step, reference, u_reference, u_prev, halvings: int = 10):
+        """The longest of step, step / 2, ... that lowers the nonlinear cost (full Gauss-Newton
+        steps can cycle between two plans on a strongly nonlinear model); None when none does.
+        Every trial plan is a convex combination of feasible ones, so bounds and rate limits hold."""
+        base = self.cost(y0, U, reference, u_reference, u_prev)
+        alpha = 1.0
+        for _ in range(halvings + 1):
+            trial = U + alpha * step
+            if self.cost(y0, trial, reference, u_reference, u_prev) < base or not np.isfinite(base):
+                return trial
+            alpha /= 2
+        return None
+
     def iterate(self, y0, U, reference, u_reference, u_prev) -> tuple[np.ndarray | None, dict]:
-        """One Gauss-Newton QP about the plan U; returns (the new plan or None, solver stats)."""
+        """One Gauss-Newton QP about the plan U; returns (U + its step, solver stats), or None
+        for the plan when the QP failed."""
         N, nu, n_du = self.N, self.nu, self.n_du
         with np.errstate(over="ignore", invalid="ignore"):
             Y, M = self.rollout(y0, U)
@@ -116,7 +155,10 @@ class SequentialQP:
                 lba[r0:], uba[r0:] = lo, hi
         lbx = np.concatenate([np.tile(self.u_min, N) - u, np.zeros(self.n_s)])
         ubx = np.concatenate([np.tile(self.u_max, N) - u, np.full(self.n_s, np.inf)])
-        sol = self.qp(h=H, g=g, a=self.Acon, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        try:
+            sol = self.qp(h=H, g=g, a=self.Acon, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
+            return None, {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
         stats = self.qp.stats()
         step = np.asarray(sol["x"]).ravel()[:n_du]
         if not stats.get("success", False) or not np.all(np.isfinite(step)):
