@@ -87,6 +87,17 @@ def test_pareto_set_correlation_and_best_on_known_rows():
     assert rank_correlation(monotone)[0] == pytest.approx(1.0)
 
 
+def test_the_training_curve_reaches_the_pruner(tiny, tmp_path):
+    from koopoc.sweep import TrialObjective
+
+    objective = TrialObjective(load_problem(tiny(epochs=5)), tmp_path / "sweep", ("control",))
+    study = optuna.create_study(pruner=optuna.pruners.ThresholdPruner(upper=1e-12))   # prunes any loss
+    study.optimize(objective, n_trials=1)
+    trial = study.trials[0]
+    assert trial.state == optuna.trial.TrialState.PRUNED and trial.last_step == 1
+    assert trial.intermediate_values[1] > 0 and not (tmp_path / "sweep" / "trials").exists()
+
+
 def test_two_workers_share_one_study_and_a_rerun_resumes(tiny):
     config = SweepConfig(problem=tiny(), trials=4, workers=2, export="best", progress=False)
     path, results = sweep(config)
