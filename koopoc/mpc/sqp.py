@@ -58,35 +58,42 @@ class SequentialQP:
         if n_rate:
             self.Acon[:n_rate, :self.n_du] = self.D
 
-    def rollout(self, y0: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The lifted rollout Y (N + 1, k) along the plan U (N, nu) and its sensitivities
-        M (N, k, N nu): M[t] = d y_{t+1} / d U (forward in time, zero for inputs after t)."""
-        N, nu, k = self.N, self.nu, self.k
-        Y = np.empty((N + 1, k))
-        Y[0] = y0
-        M = np.zeros((N, k, N * nu))
-        for t in range(N):
-            A_t, B_t = self.model.jacobians(Y[t], U[t])
-            Y[t + 1] = self.model.advance(Y[t][None], U[t][None])[0]
-            if t:
-                M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
-            M[t, :, t * nu:(t + 1) * nu] = B_t
-        return Y, M
-
-    def cost(self, y0, U, reference, u_reference, u_prev) -> float:
-        """The nonlinear cost of plan U, the one each QP models: tracking, input and rate terms,
-        and the soft state-constraint penalty on the violations (inf when the rollout overflows)."""
+    def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The lifted rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows."""
         Y = np.empty((self.N + 1, self.k))
         Y[0] = y0
         with np.errstate(over="ignore", invalid="ignore"):
             for t in range(self.N):
                 Y[t + 1] = self.model.advance(Y[t][None], U[t][None])[0]
-            if not np.all(np.isfinite(Y)):
-                return np.inf
-            e = Y[1:] @ self.output.T - reference
+        return Y
+
+    def sensitivities(self, Y: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """M (N, k, N nu): M[t] = d y_{t+1} / d U along the rollout Y (forward in time, zero for
+        inputs after t)."""
+        N, nu = self.N, self.nu
+        M = np.zeros((N, self.k, N * nu))
+        with np.errstate(over="ignore", invalid="ignore"):
+            for t in range(N):
+                A_t, B_t = self.model.jacobians(Y[t], U[t])
+                if t:
+                    M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
+                M[t, :, t * nu:(t + 1) * nu] = B_t
+        return M
+
+    def tracking_error(self, Y: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """output y_t - r_t for t = 1..N, angle components wrapped."""
+        e = Y[1:] @ self.output.T - reference
         if self.angles:
             e[:, self.angles] = wrap_angle(e[:, self.angles])
-        du = U - u_reference
+        return e
+
+    def cost(self, y0, U, reference, u_reference, u_prev) -> float:
+        """The nonlinear cost of plan U, the one each QP models: tracking, input and rate terms,
+        and the soft state-constraint penalty on the violations (inf when the rollout overflows)."""
+        Y = self.predict(y0, U)
+        if not np.all(np.isfinite(Y)):
+            return np.inf
+        e, du = self.tracking_error(Y, reference), U - u_reference
         J = np.einsum("tz,tzw,tw->", e, self.weights, e) + np.einsum("ti,ij,tj->", du, self.R, du)
         if self.R_delta is not None:
             rate = np.diff(np.vstack([u_prev, U]), axis=0)
@@ -114,16 +121,13 @@ class SequentialQP:
         """One Gauss-Newton QP about the plan U; returns (U + its step, solver stats), or None
         for the plan when the QP failed."""
         N, nu, n_du = self.N, self.nu, self.n_du
-        with np.errstate(over="ignore", invalid="ignore"):
-            Y, M = self.rollout(y0, U)
+        Y = self.predict(y0, U)
+        M = self.sensitivities(Y, U) if np.all(np.isfinite(Y)) else Y
         if not (np.all(np.isfinite(Y)) and np.all(np.isfinite(M))):     # the model blew up along the plan
             return None, {"success": False, "return_status": "non-finite prediction along the plan"}
-        Z = Y[1:] @ self.output.T                                     # (N, n_z)
         G = np.einsum("zk,tkv->tzv", self.output, M)                  # (N, n_z, N nu)
         WG = np.einsum("tzw,twv->tzv", self.weights, G)
-        e = Z - reference
-        if self.angles:
-            e[:, self.angles] = wrap_angle(e[:, self.angles])
+        e = self.tracking_error(Y, reference)
         u = U.ravel()
         du_ref = u - u_reference.ravel()
         H, g = self.H, np.zeros(self.H.shape[0])
