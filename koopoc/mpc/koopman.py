@@ -232,6 +232,7 @@ class KoopmanMPC:
         self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess], [sol["x"], sol["cost"]],
                                  ["x", "ref", "u_ref", "u_prev", "z_guess"], ["z", "cost"])
         self._n_z = z.numel()
+        self._shift = self._shifted(np.arange(self._n_z))    # the warm start's permutation, once
         self.qp_size = {"variables": z.numel(), "constraints": opti.ng}
         # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
         self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, z.numel())]
@@ -329,7 +330,7 @@ class KoopmanMPC:
         ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
         if ok:
             self._plan = z[: self.nu * self.horizon].reshape(self.horizon, self.nu)
-            self._z = self._shifted(z)
+            self._z = z[self._shift]
             u = self._plan[0]
         else:
             log.info("Koopman MPC QP failed (%s); applying the shifted previous plan", st.get("return_status"))
