@@ -68,7 +68,7 @@ def sweep_folder(config: SweepConfig, problem: Problem) -> Path:
     return Path(config.out) / f"sweep-{study_name(config, problem)}"
 
 
-def open_study(config: SweepConfig, problem: Problem, sampler_seed: int | None = None):
+def open_study(config: SweepConfig, problem: Problem):
     """Create or load the study (same name, same storage: same study)."""
     import warnings
 
@@ -87,7 +87,7 @@ def open_study(config: SweepConfig, problem: Problem, sampler_seed: int | None =
     except Exception as exc:    # SQLAlchemy's errors for bad URLs, refused connections, ...
         raise KoopocError(f"--storage: cannot open {url!r} ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
     single = len(config.objectives) == 1
-    sampler = optuna.samplers.TPESampler(seed=config.seed if sampler_seed is None else sampler_seed)
+    sampler = optuna.samplers.TPESampler(seed=config.seed)
     pruner = optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=3) if single else None
     study = optuna.create_study(storage=storage, study_name=study_name(config, problem), load_if_exists=True,
                                 directions=["minimize"] * len(config.objectives), sampler=sampler, pruner=pruner)
@@ -275,9 +275,10 @@ def _work(config: SweepConfig, index: int, n_trials: int, spawned: bool = False)
 
         torch.set_num_threads(1)     # one core a worker process
     problem = load_problem(config.problem)
+    study = open_study(config, problem)
     # a seed of its own per worker and per resumption, so that no two draw the same sequence
-    n_before = len(open_study(config, problem).get_trials(deepcopy=False))
-    study = open_study(config, problem, sampler_seed=config.seed + 1000 * index + n_before)
+    seed = config.seed + 1000 * index + len(study.get_trials(deepcopy=False))
+    study.sampler = optuna.samplers.TPESampler(seed=seed)
     objective = TrialObjective(problem, sweep_folder(config, problem), config.objectives)
     stop = optuna.study.MaxTrialsCallback(config.trials, states=finished_states())
     study.optimize(objective, n_trials=n_trials, callbacks=[stop], catch=(KoopocError, RuntimeError, ValueError),
