@@ -1,5 +1,5 @@
 """koopoc: learn linear models of controlled nonlinear plants in a lifted space, control with convex MPC."""
-from . import analysis, data, plants
+from . import analysis, data, dispatch, plants
 from .data import Trajectories
 from .errors import KoopocError
 from .koopman import EDMD, LiftedModel, dictionaries, load
@@ -11,7 +11,7 @@ from .simulate import ClosedLoopResult, simulate
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", "KoopocError", "LiftedModel",
            "MPCSpec", "ModelSpec", "NMPC", "Plant", "Problem", "SetpointTask", "TrackingTask", "Trajectories",
-           "analysis", "data", "dictionaries", "load", "plants", "simulate"]
+           "analysis", "data", "dispatch", "dictionaries", "load", "plants", "simulate"]
 
 
 def __getattr__(name):

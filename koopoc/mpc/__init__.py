@@ -1,7 +1,8 @@
-"""Controllers: NMPC on the true plant; every controller follows the protocol in :mod:`koopoc.mpc.base`."""
+"""Controllers: NMPC on the true plant, Koopman MPC, LQR, the pipeline operator's PI rule; every controller follows the protocol in :mod:`koopoc.mpc.base`."""
 from .base import SolveStats
 from .koopman import KoopmanMPC
 from .lqr import LiftedLQR
 from .nmpc import NMPC
+from .rule import CommonFrequencyPI
 
-__all__ = ["KoopmanMPC", "LiftedLQR", "NMPC", "SolveStats"]
+__all__ = ["CommonFrequencyPI", "KoopmanMPC", "LiftedLQR", "NMPC", "SolveStats"]

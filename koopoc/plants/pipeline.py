@@ -1,0 +1,304 @@
+"""A liquid pipeline with pump stations in series, each driven by a variable-frequency drive.
+
+The thesis's industrial case (section 3.3): a 16-inch (0.406 m outside, 0.387 m inside diameter)
+crude/NGL line of about 1060 m^3/h capacity with five stations HS, WR, GL, NB and SF. The real SCADA
+data is not public; this lumped model stands in for the line. Its parts and their sources:
+
+- **Pump head** from the affinity laws (Karassik et al., *Pump Handbook*, 4th ed., ch. 2):
+  ``H = H0 (n/n0)^2 - k Q^2``, with the shut-off head ``H0`` and ``k`` from the data-sheet rated
+  point (rated flow and head at the rated frequency n0).
+- **Pump efficiency** a parabola through the best-efficiency point, which moves with speed as the
+  affinity laws say (``Q_bep(n) = Q_bep n/n0``): ``eta = eta_bep r (2 - r)``, ``r = Q/Q_bep(n)``;
+  shaft power ``rho g Q H / (eta eta_drive)``, which with this curve stays finite at zero flow.
+- **A stopped station** (speed below half its minimum) is bypassed through its check-valve line,
+  with a small loss ``k_bypass Q^2``; it draws no power.
+- **Drives**: each VFD follows its speed set point as a first-order lag (``drive_time_constant``).
+- **Pipe friction** by Darcy-Weisbach with the Swamee-Jain friction factor (Swamee & Jain, J. Hydraul.
+  Div. ASCE 102, 1976), ``hf = f(Re) L/D v|v|/(2g)``.
+- **Line pack**: each segment's flow has inertia ``L / (g A)`` (the rigid-column momentum equation);
+  each intermediate station's suction node stores ``g A L / a^2`` per metre of head for half of each
+  adjacent segment (the lumped form of the water-hammer continuity equation; Wylie & Streeter, *Fluid
+  Transients in Systems*, 1993, ch. 2), with ``a`` the pressure-wave speed (about 1000 m/s for
+  crude in a steel line). A step of an upstream station's speed reaches the delivery flow over tens
+  of minutes (the line pack between fills or drains) while each segment's own flow settles within
+  seconds; a step of the last station reaches it at once.
+- **Boundaries**: the origin tank holds HS's suction pressure, the delivery terminal holds its back
+  pressure.
+
+State (14): the five segment flows (m^3/h; the last one is the delivery flow), the suction pressures
+of WR, GL, NB and SF (kPa gauge), and the five drive speeds (Hz). Input (5): the speed set points
+(Hz), 0 for a stopped station, else within [f_min, f_max] of the station. :meth:`Pipeline.outputs`
+gives what a historian records: delivery flow, every station's suction and discharge pressure, each
+station's power and the total (kW).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError, as_array, check_positive
+from ..plant import Plant
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class Station:
+    """One pump station: its pump's data-sheet curve at the rated frequency, its drive's range, and
+    its elevation (m above datum).
+
+    ``rated_flow`` (m^3/h) and ``rated_head`` (m) are the best-efficiency point at ``rated_frequency``;
+    ``shutoff_head`` (m) the head at zero flow there.
+    """
+
+    name: str
+    shutoff_head: float
+    rated_flow: float
+    rated_head: float
+    best_efficiency: float
+    elevation: float
+    f_min: float = 36.0
+    f_max: float = 60.0
+    rated_frequency: float = 60.0
+
+    def __post_init__(self):
+        for field in ("shutoff_head", "rated_flow", "rated_head", "best_efficiency", "f_min", "f_max",
+                      "rated_frequency"):
+            check_positive(getattr(self, field), f"Station {self.name}: {field}")
+        if not self.rated_head < self.shutoff_head:
+            raise KoopocError(f"Station {self.name}: rated_head must be below shutoff_head "
+                              f"({self.shutoff_head} m), got {self.rated_head} m")
+        if not self.best_efficiency <= 1:
+            raise KoopocError(f"Station {self.name}: best_efficiency must be <= 1, got {self.best_efficiency}")
+        if not self.f_min < self.f_max:
+            raise KoopocError(f"Station {self.name}: f_min must be below f_max ({self.f_max} Hz), got {self.f_min}")
+
+    @property
+    def k(self) -> float:
+        """The curve's flow coefficient in m / (m^3/s)^2."""
+        return (self.shutoff_head - self.rated_head) / (self.rated_flow / 3600.0) ** 2
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A pipe segment downstream of a station: its length (m) and the elevation (m) of its end."""
+
+    length: float
+    end_elevation: float
+
+    def __post_init__(self):
+        check_positive(self.length, "Segment: length")
+
+
+# A plausible line for the thesis's description: stations sized for the segment each one drives.
+STATIONS = (
+    Station("HS", shutoff_head=1270.0, rated_flow=1000.0, rated_head=970.0, best_efficiency=0.84, elevation=650.0),
+    Station("WR", shutoff_head=1040.0, rated_flow=950.0, rated_head=810.0, best_efficiency=0.82, elevation=672.0),
+    Station("GL", shutoff_head=1360.0, rated_flow=1050.0, rated_head=1010.0, best_efficiency=0.86, elevation=655.0),
+    Station("NB", shutoff_head=960.0, rated_flow=900.0, rated_head=750.0, best_efficiency=0.80, elevation=690.0),
+    Station("SF", shutoff_head=1070.0, rated_flow=1000.0, rated_head=820.0, best_efficiency=0.83, elevation=668.0),
+)
+SEGMENTS = (Segment(62e3, 672.0), Segment(55e3, 655.0), Segment(68e3, 690.0), Segment(50e3, 668.0),
+            Segment(60e3, 660.0))
+
+
+class Pipeline(Plant):
+    """Pump stations in series on one line (see the module docstring for the model).
+
+    Parameters
+    ----------
+    dt : float
+        Sampling time in seconds (the historian's 1 s by default).
+    stations, segments : sequences of Station and Segment, same length
+        Segment i runs from station i's discharge to station i+1's suction (the last one to the
+        delivery terminal).
+    diameter, roughness : float
+        Inside diameter and absolute roughness, m.
+    density, viscosity : float
+        kg/m^3 and kinematic m^2/s.
+    wave_speed : float
+        Pressure-wave speed, m/s (line pack).
+    origin_pressure, delivery_pressure : float
+        The origin tank's pressure at the first suction and the terminal's back pressure, kPa.
+    drive_time_constant : float
+        Seconds for a drive to cover 63 % of a speed set-point step.
+    bypass_loss : float
+        Head lost through a stopped station's bypass at 1000 m^3/h, m.
+    maop, min_suction : float
+        Maximum allowable operating pressure at every discharge and the lowest allowed suction, kPa.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> line = kp.plants.Pipeline()
+    >>> x = line.steady_state([55.0] * 5)
+    >>> round(float(line.outputs(x)["delivery_flow"]))
+    967
+    """
+
+    def __init__(self, dt: float = 1.0, *, stations=STATIONS, segments=SEGMENTS, diameter: float = 0.387,
+                 roughness: float = 4.5e-5, density: float = 850.0, viscosity: float = 6e-6,
+                 wave_speed: float = 1000.0, origin_pressure: float = 500.0, delivery_pressure: float = 300.0,
+                 drive_time_constant: float = 4.0, bypass_loss: float = 4.0, maop: float = 9930.0,
+                 min_suction: float = 300.0, integrator: str = "rk4", substeps: int = 2, name: str = "pipeline"):
+        stations, segments = tuple(stations), tuple(segments)
+        if not stations or len(stations) != len(segments):
+            raise KoopocError(f"segments: expected one segment downstream of each of the {len(stations)} "
+                              f"stations, got {len(segments)}")
+        for value, field in ((diameter, "diameter"), (roughness, "roughness"), (density, "density"),
+                             (viscosity, "viscosity"), (wave_speed, "wave_speed"),
+                             (drive_time_constant, "drive_time_constant"), (bypass_loss, "bypass_loss"),
+                             (maop, "maop")):
+            check_positive(value, field)
+        self.stations, self.segments = stations, segments
+        self.params = dict(diameter=diameter, roughness=roughness, density=density, viscosity=viscosity,
+                           wave_speed=wave_speed, origin_pressure=origin_pressure,
+                           delivery_pressure=delivery_pressure, drive_time_constant=drive_time_constant,
+                           bypass_loss=bypass_loss, maop=maop, min_suction=min_suction)
+        self.maop, self.min_suction = float(maop), float(min_suction)
+        self.area = math.pi * diameter**2 / 4
+        self._kpa_per_m = density * G / 1e3
+        n = len(stations)
+        self.n_stations = n
+        x, u = ca.SX.sym("x", 3 * n - 1), ca.SX.sym("u", n)
+        flows = x[:n] / 3600.0
+        speeds = x[2 * n - 1:]
+        heads = self._node_heads(x)
+        area, ns = self.area, [s.name for s in stations]
+        qdot, hdot = [], []
+        for i, (seg, st) in enumerate(zip(segments, stations)):
+            gain = self.pump_head(st, speeds[i], flows[i])
+            drop = heads[i] + gain - heads[i + 1] - self.friction_head(seg.length, flows[i])
+            qdot.append(G * area / seg.length * drop * 3600.0)
+        for j in range(1, n):
+            capacitance = G * area * (segments[j - 1].length + segments[j].length) / 2 / wave_speed**2
+            hdot.append((flows[j - 1] - flows[j]) / capacitance * self._kpa_per_m)
+        sdot = [(u[i] - speeds[i]) / drive_time_constant for i in range(n)]
+        xdot = ca.vertcat(*qdot, *hdot, *sdot)
+        flow_names = [f"Q_{a}_{b}" for a, b in zip(ns, ns[1:] + ["delivery"])]
+        flow_names[-1] = "Q_delivery"
+        state_names = flow_names + [f"Ps_{s}" for s in ns[1:]] + [f"n_{s}" for s in ns]
+        inf = [math.inf] * (2 * n - 1)
+        super().__init__(xdot, dt, x=x, u=u, state_names=state_names, input_names=[f"f_{s}" for s in ns],
+                         state_units=["m3/h"] * n + ["kPa"] * (n - 1) + ["Hz"] * n,
+                         input_units=["Hz"] * n, u_min=[0.0] * n, u_max=[s.f_max for s in stations],
+                         x_min=[-m for m in inf] + [0.0] * n, x_max=inf + [s.f_max for s in stations],
+                         integrator=integrator, substeps=substeps, name=name)
+        self.output_names = (("delivery_flow",) + tuple(f"Ps_{s}" for s in ns) + tuple(f"Pd_{s}" for s in ns)
+                             + tuple(f"power_{s}" for s in ns) + ("power",))
+        self.output_units = ("m3/h",) + ("kPa",) * (2 * n) + ("kW",) * (n + 1)
+        self.h = ca.Function("h", [x], [self._outputs(x)], ["x"], ["y"])
+        self.flow_index = n - 1  # the delivery flow in the state
+        self.speed_slice = slice(2 * n - 1, 3 * n - 1)  # the drive speeds in the state
+
+    # -- the hydraulics, usable on numbers and CasADi expressions alike ----------------------------
+    def friction_head(self, length, flow):
+        """Darcy-Weisbach head loss (m) over ``length`` at ``flow`` (m^3/s), signed with the flow."""
+        p = self.params
+        speed = flow / self.area
+        magnitude = ca.sqrt(speed**2 + 1e-8)  # |v| kept smooth at zero flow
+        reynolds = magnitude * p["diameter"] / p["viscosity"]
+        factor = 0.25 / ca.log10(p["roughness"] / (3.7 * p["diameter"]) + 5.74 / reynolds**0.9) ** 2
+        return factor * length / p["diameter"] * speed * magnitude / (2 * G)
+
+    def pump_head(self, station: Station, speed, flow):
+        """Head (m) across a station at drive ``speed`` (Hz) and ``flow`` (m^3/s): the pump's
+        affinity-law curve while it runs, the bypass loss once stopped."""
+        ratio = speed / station.rated_frequency
+        running = station.shutoff_head * ratio**2 - station.k * flow**2
+        bypass = -self.params["bypass_loss"] * flow * ca.fabs(flow) / (1000 / 3600) ** 2
+        return ca.if_else(speed >= station.f_min / 2, running, bypass)
+
+    def pump_power(self, station: Station, speed, flow):
+        """Shaft power (kW) drawn at drive ``speed`` and ``flow`` (m^3/s); 0 for a stopped station.
+        ``rho g Q H / eta`` with ``eta = eta_bep r (2 - r)`` simplifies to the expression below, finite
+        at zero flow; a 0.95 drive-and-motor efficiency on top."""
+        running = speed >= station.f_min / 2
+        ratio = ca.fmax(speed, station.f_min / 2) / station.rated_frequency  # the stopped branch stays finite
+        bep_flow = station.rated_flow / 3600.0 * ratio
+        head = station.shutoff_head * ratio**2 - station.k * flow**2
+        power = self.params["density"] * G * head * bep_flow**2 / (station.best_efficiency * (2 * bep_flow - flow))
+        power = power / 0.95 / 1e3
+        return ca.if_else(running, power, 0.0)
+
+    def _node_heads(self, x):
+        """Piezometric heads (m) at every suction node and at the delivery terminal."""
+        n, st, seg = self.n_stations, self.stations, self.segments
+        origin = st[0].elevation + self.params["origin_pressure"] / self._kpa_per_m
+        inner = [st[j].elevation + x[n + j - 1] / self._kpa_per_m for j in range(1, n)]
+        delivery = seg[-1].end_elevation + self.params["delivery_pressure"] / self._kpa_per_m
+        return [origin, *inner, delivery]
+
+    def _outputs(self, x):
+        n = self.n_stations
+        flows, speeds = x[:n] / 3600.0, x[2 * n - 1:]
+        suction = ca.vertcat(self.params["origin_pressure"], x[n:2 * n - 1])
+        gains = ca.vertcat(*[self.pump_head(st, speeds[i], flows[i]) for i, st in enumerate(self.stations)])
+        power = ca.vertcat(*[self.pump_power(st, speeds[i], flows[i]) for i, st in enumerate(self.stations)])
+        return ca.vertcat(x[n - 1], suction, suction + gains * self._kpa_per_m, power, ca.sum1(power))
+
+    # -- numeric interface ---------------------------------------------------------------------
+    def outputs(self, x) -> dict:
+        """What the historian records at state ``x`` (nx,) or states (T, nx): a dict of the
+        :attr:`output_names` to floats or (T,) arrays."""
+        X = np.atleast_2d(as_array(x, "x"))
+        if X.shape[1] != self.nx:
+            raise KoopocError(f"x: expected {self.nx} states per row, got shape {X.shape}")
+        Y = np.asarray(self.h.map(X.shape[0])(X.T)).T
+        single = np.ndim(x) == 1
+        return {name: float(Y[0, i]) if single else Y[:, i] for i, name in enumerate(self.output_names)}
+
+    def check_speeds(self, f, field: str = "f") -> np.ndarray:
+        """``f`` (n_stations,) checked: each 0 (stopped) or within its station's [f_min, f_max]."""
+        f = as_array(f, field, (self.n_stations,))
+        for st, value in zip(self.stations, f):
+            if value != 0 and not st.f_min <= value <= st.f_max:
+                raise KoopocError(f"{field}: station {st.name} must run within [{st.f_min}, {st.f_max}] Hz "
+                                  f"or be stopped (0), got {value} Hz")
+        return f
+
+    def steady_heads(self, f, flow):
+        """Piezometric heads (m) at every suction node and the terminal, and every station's head
+        gain, when each segment carries ``flow`` (m^3/h) at speeds ``f``: numbers or CasADi
+        expressions. The terminal's head from this recursion equals its held head only at the
+        equilibrium flow (see :meth:`steady_state`)."""
+        q = flow / 3600.0
+        heads, gains = [self._node_heads(ca.DM.zeros(self.nx))[0]], []
+        for st, seg, speed in zip(self.stations, self.segments, [f[i] for i in range(self.n_stations)]):
+            gains.append(self.pump_head(st, speed, q))
+            heads.append(heads[-1] + gains[-1] - self.friction_head(seg.length, q))
+        return heads, gains
+
+    def head_imbalance(self, f, flow):
+        """The terminal's head from :meth:`steady_heads` minus its held head (m); zero at equilibrium,
+        decreasing in ``flow``."""
+        heads, _ = self.steady_heads(f, flow)
+        return heads[-1] - self._node_heads(ca.DM.zeros(self.nx))[-1]
+
+    def steady_state(self, f) -> np.ndarray:
+        """The equilibrium state at speed set points ``f`` (Hz; 0 = stopped): every segment carries
+        the same flow, the one at which the stations' heads balance friction and elevation."""
+        from scipy.optimize import brentq
+
+        f = self.check_speeds(f)
+        imbalance = lambda q: float(self.head_imbalance(f, q))
+        if imbalance(0.0) <= 0:
+            raise KoopocError(f"f: at speeds {f.tolist()} Hz the stations cannot lift the line against its "
+                              "elevation and terminal pressure: no forward flow")
+        upper = 1000.0
+        while imbalance(upper) > 0:
+            upper *= 2
+        flow = brentq(imbalance, 0.0, upper, xtol=1e-10)
+        heads, _ = self.steady_heads(f, flow)
+        n = self.n_stations
+        suction = [(float(heads[j]) - self.stations[j].elevation) * self._kpa_per_m for j in range(1, n)]
+        return np.concatenate([np.full(n, flow), suction, f])
+
+    def with_dt(self, dt: float) -> "Pipeline":
+        """The same line sampled at another interval."""
+        return Pipeline(dt, stations=self.stations, segments=self.segments, integrator=self.integrator,
+                        substeps=self.substeps, name=self.name, diameter=self.params["diameter"],
+                        **{k: v for k, v in self.params.items() if k != "diameter"})
