@@ -1,5 +1,6 @@
 """Data: the Trajectories container and the generators that fill it from a plant."""
 from .trajectories import Trajectories
+from . import historian
 from .excitation import random_excitation
 from .flatness import dubins_bezier
 from .ocp import cartpole_swingup_boundary, ocp_sample

@@ -1,0 +1,163 @@
+"""The synthesized pipeline historian and the reader: every fault kind repaired or refused."""
+import numpy as np
+import pandas as pd
+import pytest
+
+import koopoc as kp
+from koopoc.data import historian
+
+STATES = ["delivery_flow", "Pd_GL", "Ps_NB", "power"]
+INPUTS = ["f_HS", "f_GL"]
+
+
+@pytest.fixture(scope="module")
+def record():
+    return historian.synthesize(hours=2.0, seed=3)
+
+
+def tags_for(record, names):
+    return {tag: name for tag, name in record.tags.items() if name in names}
+
+
+def clean_frame(rows=600, start="2026-01-01T00:00:00Z"):
+    """A small noise-free record with known values: a ramp state and a stepped set point."""
+    t = pd.Timestamp(start) + pd.to_timedelta(np.arange(rows), unit="s")
+    return pd.DataFrame({"time": t.strftime("%Y-%m-%dT%H:%M:%SZ"), "Q": 100.0 + 0.5 * np.arange(rows),
+                         "P": 2000.0 + np.sin(np.arange(rows) / 30.0), "F": np.repeat([40.0, 45.0], rows // 2)})
+
+
+def read_clean(frame, **kw):
+    return historian.read(frame, states=["Q", "P"], inputs=["F"], stuck_after=None, **kw)
+
+
+def test_synthesized_record_is_the_simulated_line_and_is_reproducible(record):
+    again = historian.synthesize(hours=2.0, seed=3)
+    pd.testing.assert_frame_equal(record.frame, again.frame)
+    assert len(record.clean) == 7200
+    # the clean record is the plant's own output: power equals the sum of the stations'
+    stations = [c for c in record.clean.columns if c.endswith("_KW") and c != "LINE_KW"]
+    assert np.allclose(record.clean[stations].sum(axis=1), record.clean["LINE_KW"])
+    kinds = {f["kind"] for f in record.faults}
+    assert {"dropout", "stuck", "outage", "duplicate", "out_of_order"} <= kinds
+    assert len(historian.synthesize(hours=2.0, seed=4).frame) != len(record.frame) or \
+        not historian.synthesize(hours=2.0, seed=4).frame.equals(record.frame)
+
+
+def test_read_repairs_the_synthesized_faults_and_recovers_the_clean_record(record):
+    data = historian.read(record.frame, states=STATES, inputs=INPUTS, tags=tags_for(record, STATES + INPUTS))
+    report = data.meta["historian"]
+    faults = {k: [f for f in record.faults if f["kind"] == k] for k in ("duplicate", "out_of_order", "stuck", "outage")}
+    assert report["duplicates"] == faults["duplicate"][0]["rows"]
+    assert report["out_of_order"] == faults["out_of_order"][0]["rows"]
+    stuck_tags = {f["tag"] for f in faults["stuck"] if tags_for(record, STATES).get(f["tag"])}
+    assert {s["tag"] for s in report["stuck"]} == stuck_tags
+    # the outage and every stuck run split the record: no piece spans one
+    for fault in faults["outage"] + [f for f in faults["stuck"] if f["tag"] in stuck_tags]:
+        start, end = pd.Timestamp(fault["start"]), pd.Timestamp(fault["end"])
+        for piece in report["pieces"]:
+            assert pd.Timestamp(piece["end"]) < start or pd.Timestamp(piece["start"]) > end
+    # away from the faults every sample equals the clean record up to the sensor noise
+    clean = record.clean.set_index(pd.to_datetime(record.clean["time"], utc=True))
+    sigma = {"delivery_flow": 1.5, "Pd_GL": 6.0, "Ps_NB": 4.0, "power": 8.0}
+    column = {name: tag for tag, name in record.tags.items()}
+    for piece, x, u in zip(report["pieces"], data.x_list, data.u_list):
+        times = pd.date_range(piece["start"], periods=len(x), freq="1s")
+        for j, name in enumerate(STATES):
+            error = x[:, j] - clean.loc[times, column[name]].to_numpy()
+            assert np.abs(error).max() < 6 * sigma[name]
+        for j, name in enumerate(INPUTS):
+            assert np.allclose(u[:, j], clean.loc[times[:-1], column[name]].to_numpy())
+
+
+def test_out_of_order_rows_are_sorted():
+    frame = clean_frame()
+    shuffled = frame.sample(frac=1.0, random_state=0)
+    a, b = read_clean(frame), read_clean(shuffled)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+    assert b.meta["historian"]["out_of_order"] > 0 and a.meta["historian"]["out_of_order"] == 0
+
+
+def test_repeated_timestamps_keep_the_row_written_last():
+    frame = clean_frame()
+    resent = frame.iloc[[10]].copy()
+    conflicting = frame.iloc[[20]].copy()
+    conflicting["Q"] = -1.0
+    data = read_clean(pd.concat([frame, resent, conflicting]))
+    assert data.x[0, 10, 0] == frame["Q"][10]
+    assert data.x[0, 20, 0] == -1.0
+    report = data.meta["historian"]
+    assert report["duplicates"] == 2 and report["conflicting_duplicates"] == 1
+
+
+def test_short_dropouts_are_filled_and_long_gaps_split_without_interpolation():
+    frame = clean_frame()
+    frame.loc[100:102, "Q"] = np.nan       # 3 s: filled linearly (exact on a ramp)
+    frame["F"] = frame["F"].astype(object)
+    frame.loc[150:151, "F"] = ""           # a set point missing for 2 s: held
+    frame.loc[300:359, "P"] = np.nan       # 60 s: a gap
+    data = read_clean(frame)
+    assert data.n_traj == 2
+    assert np.allclose(data.x_list[0][100:103, 0], frame["Q"][100:103].index * 0.5 + 100.0)
+    assert np.all(data.u_list[0][150:152, 0] == 40.0)
+    report = data.meta["historian"]
+    assert report["filled"] == {"Q": 3, "F": 2}
+    assert report["gaps"] == [{"start": "2026-01-01T00:05:00Z", "end": "2026-01-01T00:05:59Z", "seconds": 60.0}]
+    # nothing crosses the gap: the first piece ends before it, the second starts after it
+    assert len(data.x_list[0]) == 300 and np.isclose(data.x_list[1][0, 0], frame["Q"][360])
+    # missing rows (an outage) split the same way
+    data = read_clean(frame.drop(index=range(300, 360)).assign(P=clean_frame()["P"].drop(index=range(300, 360))))
+    assert data.n_traj == 2 and data.meta["historian"]["gaps"][0]["seconds"] == 60.0
+
+
+def test_stuck_sensors_are_flagged_and_left_out():
+    frame = clean_frame()
+    frame["P"] = frame["P"] + np.random.default_rng(0).normal(0, 1.0, len(frame))
+    frame.loc[200:399, "P"] = frame["P"][199]
+    data = historian.read(frame, states=["Q", "P"], inputs=["F"], stuck_after=60)
+    assert data.meta["historian"]["stuck"] == [{"tag": "P", "start": "2026-01-01T00:03:19Z",
+                                                "end": "2026-01-01T00:06:39Z"}]
+    assert data.n_traj == 2 and sum(len(x) for x in data.x_list) == 600 - 201
+
+
+def test_resampling_takes_states_at_the_grid_and_averages_inputs():
+    frame = clean_frame()
+    frame.loc[295:299, "F"] = 50.0  # a set point that changes inside a 10 s step
+    data = read_clean(frame, dt=10)
+    assert data.dt == 10.0 and data.x.shape == (1, 60, 2)
+    assert np.array_equal(data.x[0, :, 0], frame["Q"][::10].to_numpy())
+    assert data.u[0, 29, 0] == pytest.approx((5 * 40.0 + 5 * 50.0) / 10)
+    with pytest.raises(kp.KoopocError, match="dt: expected a whole multiple of the historian's period 1 s, got 2.5"):
+        read_clean(frame, dt=2.5)
+
+
+def test_bad_input_is_refused_naming_column_row_and_value(tmp_path):
+    frame = clean_frame()
+    bad = frame.astype(object)
+    bad.loc[7, "P"] = "12,5 kPa"
+    with pytest.raises(kp.KoopocError, match=r"column 'P', row 7: expected a number or an empty cell, got '12,5 kPa'"):
+        read_clean(bad)
+    bad = frame.copy()
+    bad.loc[3, "time"] = "yesterday"
+    with pytest.raises(kp.KoopocError, match=r"column 'time', row 3: expected an ISO 8601 timestamp, got 'yesterday'"):
+        read_clean(bad)
+    with pytest.raises(kp.KoopocError, match=r"tag 'XX_FLOW' \(for 'Q'\) is not in the historian"):
+        historian.read(frame, states=["Q"], inputs=["F"], tags={"XX_FLOW": "Q"})
+    with pytest.raises(kp.KoopocError, match=r"state 'Z': expected a column 'Z'"):
+        historian.read(frame, states=["Z"], inputs=["F"])
+    with pytest.raises(kp.KoopocError, match="no historian file"):
+        historian.read(tmp_path / "missing.csv", states=["Q"], inputs=["F"])
+    short = frame.astype(object)
+    short.loc[5::6, "Q"] = np.nan
+    short.loc[5::12, "Q"] = ""
+    with pytest.raises(kp.KoopocError, match="no piece of the record between gaps has 10 steps"):
+        read_clean(short, max_fill=0.5)
+
+
+def test_csv_and_parquet_read_alike(record, tmp_path):
+    names = STATES + INPUTS
+    a = historian.read(record.write(tmp_path / "h.csv"), states=STATES, inputs=INPUTS, tags=tags_for(record, names))
+    b = historian.read(record.write(tmp_path / "h.parquet"), states=STATES, inputs=INPUTS, tags=tags_for(record, names))
+    for xa, xb in zip(a.x_list + a.u_list, b.x_list + b.u_list):
+        assert np.allclose(xa, xb, rtol=1e-12, atol=1e-9)
+    with pytest.raises(kp.KoopocError, match="expected a .csv or .parquet"):
+        record.write(tmp_path / "h.xlsx")
