@@ -161,3 +161,17 @@ def test_csv_and_parquet_read_alike(record, tmp_path):
         assert np.allclose(xa, xb, rtol=1e-12, atol=1e-9)
     with pytest.raises(kp.KoopocError, match="expected a .csv or .parquet"):
         record.write(tmp_path / "h.xlsx")
+
+
+def test_by_lineup_splits_where_a_station_stops_or_starts():
+    u = np.full((2, 60, 3), 50.0)
+    u[0, 20:35, 1] = 0.0      # station 1 down for 15 steps, then back
+    u[1, 50:, 2] = 0.0        # station 2 stops for the last 10 steps
+    x = np.arange(2 * 61 * 1, dtype=float).reshape(2, 61, 1)
+    data = kp.Trajectories(x, u, dt=60.0, input_names=["f_A", "f_B", "f_C"])
+    parts = historian.by_lineup(data)
+    assert {k: list(v.lengths) for k, v in parts.items()} == {
+        ("f_A", "f_B", "f_C"): [20, 25, 50], ("f_A", "f_C"): [15], ("f_A", "f_B"): [10]}
+    # each piece keeps its own states: x[a..b] with the inputs u[a..b-1]
+    assert np.array_equal(parts[("f_A", "f_C")].x_list[0][:, 0], x[0, 20:36, 0])
+    assert list(historian.by_lineup(data, min_steps=16)) == [("f_A", "f_B", "f_C")]

@@ -1,6 +1,6 @@
 """Historian data: a synthesized pipeline historian and the reader that turns any historian export
 (timestamped CSV or Parquet) into Trajectories."""
-from .reading import read
+from .reading import by_lineup, read
 from .synthesis import Historian, pipeline_tags, synthesize
 
-__all__ = ["Historian", "pipeline_tags", "read", "synthesize"]
+__all__ = ["Historian", "by_lineup", "pipeline_tags", "read", "synthesize"]

@@ -147,7 +147,7 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
     >>> record = kp.data.historian.synthesize(hours=0.5, seed=1)
     >>> data = kp.data.historian.read(record.frame, states=["delivery_flow"], inputs=["f_HS"],
     ...                               tags={"DLV_FLOW": "delivery_flow", "HS_FREQ_SP": "f_HS"}, dt=10)
-    >>> data.dt, data.meta["historian"]["stuck"][0]["tag"] != ""
+    >>> data.dt, data.meta["historian"]["duplicates"] == record.faults[-2]["rows"]
     (10.0, True)
     """
     states, inputs = ([c] if isinstance(c, str) else list(c) for c in (states, inputs))
@@ -240,3 +240,36 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
                           f"with every state and input present")
     return Trajectories(xs, us, float(dt), state_names=states, input_names=inputs,
                         meta={"historian": report, "tags": dict(tags or {})})
+
+
+def by_lineup(data: Trajectories, *, min_steps: int = 10) -> dict:
+    """``data`` split wherever the line-up changes: a dict from each line-up (the tuple of the
+    inputs that are not 0 over a step, i.e. the running stations' set points) to the Trajectories
+    that ran it. Pieces with fewer than ``min_steps`` steps are left out. A model learned for one
+    line-up is trained and judged on that line-up's data: a stopped station is bypassed, a change
+    the inputs' values alone do not describe.
+
+    Examples
+    --------
+    >>> import numpy as np, koopoc as kp
+    >>> u = np.ones((1, 30, 2)); u[0, 20:, 1] = 0.0
+    >>> parts = kp.data.historian.by_lineup(kp.Trajectories(np.zeros((1, 31, 1)), u, dt=1.0))
+    >>> {k: v.n_samples for k, v in parts.items()}
+    {('u0', 'u1'): 20, ('u0',): 10}
+    """
+    check_positive(min_steps, "min_steps", integer=True)
+    pieces: dict = {}
+    for x, u in zip(data.x_list, data.u_list):
+        running = u != 0
+        change = np.flatnonzero(np.any(running[1:] != running[:-1], axis=1)) + 1
+        for a, b in zip(np.concatenate([[0], change]), np.concatenate([change, [len(u)]])):
+            if b - a >= min_steps:
+                key = tuple(n for n, on in zip(data.input_names, running[a]) if on)
+                pieces.setdefault(key, ([], []))
+                pieces[key][0].append(x[a:b + 1])
+                pieces[key][1].append(u[a:b])
+    meta = data.meta
+    return {key: Trajectories(xs, us, data.dt, state_names=data.state_names, input_names=data.input_names,
+                              state_units=data.state_units, input_units=data.input_units,
+                              meta=dict(meta, lineup=list(key)))
+            for key, (xs, us) in pieces.items()}

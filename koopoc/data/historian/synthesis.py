@@ -88,7 +88,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     >>> import koopoc as kp
     >>> record = kp.data.historian.synthesize(hours=0.5, seed=1)
     >>> record.frame.shape[1], sorted({f["kind"] for f in record.faults})[:2]
-    (23, ['dropout', 'duplicate'])
+    (24, ['dropout', 'duplicate'])
     """
     import pandas as pd
 
