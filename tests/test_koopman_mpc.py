@@ -28,14 +28,40 @@ REF = np.column_stack([np.sin(0.3 * np.arange(21)), np.zeros(21)])
     {"u_min": -1.0, "u_max": 1.0, "x_min": [-0.5, -0.2], "x_max": [0.5, 0.2]},
     {"u_min": -1.0, "u_max": 1.0, "x_min": [-0.5, -0.2], "x_max": [0.5, 0.2], "state_constraints": "hard"},
     {"cost": "lifted", "Q_lifted": np.diag([1.0, 1.0, 0.1])},
+    {"u_min": -1.0, "u_max": 1.0, "x_min": [-0.5, -0.2], "x_max": [0.5, 0.2], "move_blocks": 4, "slack": "per_bound",
+     "R_delta": 0.1},
+    {"u_min": -0.3, "u_max": 0.3, "move_blocks": [2, 3, 5, 10], "du_max": 0.2},
 ])
 def test_compiled_step_matches_the_plain_opti_path(solver, options):
+    if solver == "osqp" and options.get("slack") == "per_bound":
+        pytest.skip("OSQP (ADMM) does not reach its 1e-10 tolerance on this problem in 200k iterations; "
+                    "it reports the failure, which the controller counts")
     mpc = kp.KoopmanMPC(lifted_oscillator(), 20, Q=[10.0, 1.0], R=0.1, solver=solver, **options)
     x0, u_ref = np.array([0.2, -0.1]), 0.05 * np.ones((20, 1))
     expected = mpc.solve_with_opti(x0, REF, u_ref)
     u = mpc(x0, REF, u_ref)
     assert mpc.stats.success
     np.testing.assert_allclose(u, expected, atol=1e-6)
+
+
+def test_move_blocks_hold_the_inputs_and_one_block_per_step_is_the_plain_problem():
+    kw = dict(Q=[10.0, 1.0], R=0.1, u_min=-1.0, u_max=1.0, x_min=[-0.5, -0.2], x_max=[0.5, 0.2], R_delta=0.1)
+    x0 = np.array([0.2, -0.1])
+    blocked = kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=[5, 5, 10], **kw)
+    blocked(x0, REF)
+    plan = blocked._plan[:, 0]
+    assert np.ptp(plan[:5]) == 0 and np.ptp(plan[5:10]) == 0 and np.ptp(plan[10:]) == 0 and np.ptp(plan) > 0
+    plain = kp.KoopmanMPC(lifted_oscillator(), 20, **kw)
+    np.testing.assert_allclose(kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=20, **kw)(x0, REF), plain(x0, REF),
+                               atol=1e-9)
+    # where no bound is reached the slacks stay at zero: per-bound and per-step slacks agree
+    wide = dict(kw, x_min=[-5.0, -5.0], x_max=[5.0, 5.0])
+    np.testing.assert_allclose(kp.KoopmanMPC(lifted_oscillator(), 20, slack="per_bound", **wide)(x0, REF),
+                               kp.KoopmanMPC(lifted_oscillator(), 20, **wide)(x0, REF), atol=1e-8)
+    with pytest.raises(kp.KoopocError, match="move_blocks: expected positive block lengths summing to horizon=20"):
+        kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=[5, 5], **kw)
+    with pytest.raises(kp.KoopocError, match=r"move_blocks: expected a number of blocks in \[1, horizon=20\]"):
+        kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=0, **kw)
 
 
 def test_bounds_hold_and_angle_references_are_wrapped():

@@ -18,7 +18,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_bounds, check_choice, check_positive
+from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
 from .sqp import SequentialQP
 
@@ -90,6 +90,13 @@ class KoopmanMPC:
         The QP solver behind ``casadi.conic``.
     solver_options : dict, optional
         Options passed to the solver plugin (merged over koopoc's defaults).
+    move_blocks : int or sequence of int, optional
+        Move blocking: the horizon's inputs in blocks held constant, as a number of equal blocks
+        (the last takes the remainder) or the block lengths (summing to ``horizon``). Fewer
+        decisions for a long horizon; linear models only.
+    slack : {"per_step", "per_bound"}
+        Soft state constraints with one slack per bound and predicted step (default), or one per
+        bound over the whole horizon (its largest violation): far fewer QP variables.
     sqp_iterations : int
         On a bilinear model (y+ = A y + B u + sum_i u_i N_i y): Gauss-Newton QPs per step, each
         condensed about the current plan, the first about the previous step's plan shifted by one
@@ -110,7 +117,8 @@ class KoopmanMPC:
     def __init__(self, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None,
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
-                 solver_options: dict | None = None, sqp_iterations: int = 1):
+                 solver_options: dict | None = None, sqp_iterations: int = 1, move_blocks=None,
+                 slack: str = "per_step"):
         model = _as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -137,6 +145,11 @@ class KoopmanMPC:
         self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
         check_positive(sqp_iterations, "sqp_iterations", integer=True)
         self.sqp_iterations = int(sqp_iterations)
+        check_choice(slack, "slack", ("per_step", "per_bound"))
+        self.slack = slack
+        self.block_of = _block_index(move_blocks, N)
+        if (move_blocks is not None or slack != "per_step") and getattr(model, "N", None) is not None:
+            raise KoopocError("move_blocks, slack: available on linear models only; this one is bilinear")
         options = dict(SOLVERS[solver], **(solver_options or {}))
         self._sqp = None
         if getattr(model, "N", None) is not None:
@@ -159,10 +172,12 @@ class KoopmanMPC:
         Ns = [ca.DM(n) for n in m.N] if bilinear else []
         C = None if m.C is None else ca.DM(m.C)
         opti = ca.Opti() if bilinear else ca.Opti("conic")
-        U = opti.variable(nu, N)
+        blocks = opti.variable(nu, int(self.block_of[-1]) + 1)
+        U = blocks if blocks.shape[1] == N else ca.horzcat(*[blocks[:, b] for b in self.block_of])
         y0, ref = opti.parameter(m.k), opti.parameter(nx, N + 1)
         ref_lifted, u_ref, u_prev = opti.parameter(m.k, N + 1), opti.parameter(nu, N), opti.parameter(nu)
-        S = opti.variable(self._constrained.size, N) if self.state_constraints == "soft" else None
+        S = None if self.state_constraints == "hard" else \
+            opti.variable(self._constrained.size, N if self.slack == "per_step" else 1)
         cost, y = 0, y0
         for k in range(N):
             y = A @ y + B @ U[:, k] + sum(U[i, k] * (Ns[i] @ y) for i in range(len(Ns)))
@@ -175,25 +190,27 @@ class KoopmanMPC:
             du = U[:, k] - u_ref[:, k]
             cost += ca.bilin(self.R, du, du)
             rate = U[:, k] - (u_prev if k == 0 else U[:, k - 1])
-            if self.R_delta is not None:
+            moves = k == 0 or self.block_of[k] != self.block_of[k - 1]  # inside a block u holds
+            if self.R_delta is not None and moves:
                 cost += ca.bilin(self.R_delta, rate, rate)
-            if self.du_max is not None:
+            if self.du_max is not None and moves:
                 opti.subject_to(opti.bounded(-self.du_max, rate, self.du_max))
             for j, i in enumerate(self._constrained):
                 xi = (C @ y)[i]
                 if S is None:
                     opti.subject_to(opti.bounded(self.x_min[i], xi, self.x_max[i]))
                     continue
+                s_jk = S[j, k if self.slack == "per_step" else 0]
                 if np.isfinite(self.x_max[i]):
-                    opti.subject_to(xi - S[j, k] <= self.x_max[i])
+                    opti.subject_to(xi - s_jk <= self.x_max[i])
                 if np.isfinite(self.x_min[i]):
-                    opti.subject_to(xi + S[j, k] >= self.x_min[i])
+                    opti.subject_to(xi + s_jk >= self.x_min[i])
         if S is not None and S.numel():
             opti.subject_to(ca.vec(S) >= 0)
             cost += self.slack_weight * (ca.sumsqr(S) + ca.sum1(ca.vec(S)))
         for i in range(nu):
             if np.isfinite(self.u_min[i]) or np.isfinite(self.u_max[i]):
-                opti.subject_to(opti.bounded(self.u_min[i], U[i, :], self.u_max[i]))
+                opti.subject_to(opti.bounded(self.u_min[i], blocks[i, :], self.u_max[i]))
         opti.minimize(cost)
         self._opti, self._U, self._S = opti, U, S
         self._params = (y0, ref, ref_lifted, u_ref, u_prev)
@@ -305,11 +322,12 @@ class KoopmanMPC:
         return u.copy()
 
     # -- the controller protocol ---------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget the warm start and the previous input."""
+    def reset(self, u_previous=None) -> None:
+        """Forget the warm start; the previous input (what the rate terms start from) becomes
+        ``u_previous``, default zeros: pass the set points in force when taking over a running plant."""
         self._z = np.zeros(self._n_z) if self._sqp is None else None
         self._plan = None
-        self._u_prev = np.zeros(self.nu)
+        self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
         self.stats = None
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
@@ -329,7 +347,8 @@ class KoopmanMPC:
         z = self._res[0].copy()
         ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
         if ok:
-            self._plan = z[: self.nu * self.horizon].reshape(self.horizon, self.nu)
+            n_blocks = int(self.block_of[-1]) + 1
+            self._plan = z[: self.nu * n_blocks].reshape(n_blocks, self.nu)[self.block_of]
             self._z = z[self._shift]
             u = self._plan[0]
         else:
@@ -340,13 +359,17 @@ class KoopmanMPC:
         return u.copy()
 
     def _shifted(self, z: np.ndarray) -> np.ndarray:
-        """The solution moved one step ahead (last step repeated): the next call's starting point."""
-        blocks, start = [], 0
-        for rows in (self.nu, self._n_z // self.horizon - self.nu):
-            block = z[start: start + rows * self.horizon].reshape(self.horizon, rows)
-            blocks.append(shift_one_step(block).ravel())
-            start += rows * self.horizon
-        return np.concatenate(blocks)
+        """The solution moved one step ahead (last step repeated): the next call's starting point.
+        Blocked inputs and per-bound slacks have no steps to move and stay as they are."""
+        n_blocks = int(self.block_of[-1]) + 1
+        n_slack = 0 if self._S is None else self._S.numel()
+        parts = [(self.nu, n_blocks), (self._S.shape[0] if n_slack else 0, self._S.shape[1] if n_slack else 0)]
+        out, start = [], 0
+        for rows, count in parts:
+            block = z[start: start + rows * count].reshape(count, rows)
+            out.append((shift_one_step(block) if count == self.horizon else block).ravel())
+            start += rows * count
+        return np.concatenate(out + [z[start:]])
 
     def _fallback(self) -> np.ndarray:
         if self._plan is not None and self.horizon > 1:
@@ -377,3 +400,19 @@ class KoopmanMPC:
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]
+
+
+def _block_index(move_blocks, horizon: int) -> np.ndarray:
+    """For each predicted step, the index of the input block it uses."""
+    if move_blocks is None:
+        return np.arange(horizon)
+    if isinstance(move_blocks, (int, np.integer)) and not isinstance(move_blocks, bool):
+        if not 1 <= move_blocks <= horizon:
+            raise KoopocError(f"move_blocks: expected a number of blocks in [1, horizon={horizon}], got {move_blocks}")
+        size = horizon // int(move_blocks)
+        lengths = [size] * (int(move_blocks) - 1) + [horizon - size * (int(move_blocks) - 1)]
+    else:
+        lengths = list(move_blocks)
+        if not lengths or any(not isinstance(n, (int, np.integer)) or n < 1 for n in lengths) or sum(lengths) != horizon:
+            raise KoopocError(f"move_blocks: expected positive block lengths summing to horizon={horizon}, got {lengths}")
+    return np.repeat(np.arange(len(lengths)), lengths)

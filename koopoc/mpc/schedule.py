@@ -1,0 +1,140 @@
+"""Koopman MPC for a pipeline's delivery schedule, on a model learned from the historian.
+
+The model's state is what the historian measures (delivery flow, suction and discharge pressures,
+power), so the schedule, the MAOP and the minimum suction are a quadratic cost and linear bounds
+on x = C y: one QP per control step (:class:`koopoc.KoopmanMPC`). Stopped stations are held at 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import KoopocError, as_array, check_positive
+from .koopman import KoopmanMPC, _as_lifted
+
+
+class ScheduleMPC:
+    """Track the delivery-flow schedule within the pressure limits on a learned model.
+
+    Solves the :class:`~koopoc.KoopmanMPC` QP with ``Q`` on the delivery flow only (per
+    (m^3/h)^2), ``R_delta`` on set-point moves and ``R`` on the speeds' spread (per Hz^2); the running stations' set points
+    within [f_min, f_max], stopped ones at 0; ``Pd <= maop`` and ``Ps >= min_suction`` as soft
+    bounds on the model's pressure states.
+
+    Parameters
+    ----------
+    model : LiftedModel or learner
+        States named ``delivery_flow``, ``Ps_<station>``, ``Pd_<station>`` (any subset of the
+        pressures) and optionally ``power``; inputs ``f_<station>``.
+    horizon : int
+        Control intervals ahead (the model's dt each).
+    f_min, f_max : array_like (nu,)
+        Speed ranges of the stations; ``running`` says which run (default all).
+    maop, min_suction : float
+        kPa.
+    flow_weight, move_weight, spread_weight : float
+        Q on the flow error, R_delta on set-point moves, and R on the running stations' spread about
+        their mean speed: the operators' common frequency is where the split starts from, and the
+        MPC leaves it where the schedule or a pressure limit gains from it (a linear model's power
+        is linear in the speeds, so it cannot itself say which split is cheaper).
+    du_max : float, optional
+        Largest set-point move per control interval, Hz.
+    measure : callable, optional
+        x -> (model state, set points in force); default: ``x`` is the model state itself and the
+        set points in force are those applied at the previous call.
+    flow_column : int, optional
+        The reference column holding the flow target; default the model's delivery flow index.
+    bias_gain : float
+        Offset-free tracking: the flow the model mispredicts is estimated as a constant output
+        disturbance, updated each call by this fraction of the latest one-step residual, and the
+        flow target is shifted by it (0 turns it off; then a model error leaves a steady offset).
+    move_blocks : int or sequence of int, optional
+        Move blocking over the horizon (see :class:`~koopoc.KoopmanMPC`); the pressure bounds take
+        one slack each over the horizon.
+    """
+
+    def __init__(self, model, horizon: int, *, f_min, f_max, maop: float, min_suction: float, running=None,
+                 flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, du_max=None, measure=None,
+                 flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3, solver: str = "daqp"):
+        model = _as_lifted(model)
+        names = list(model.state_names)
+        if "delivery_flow" not in names:
+            raise KoopocError(f"model: expected a state named 'delivery_flow', got states {names}")
+        check_positive(flow_weight, "flow_weight")
+        check_positive(move_weight, "move_weight")
+        self.model, self.names, self.measure = model, names, measure
+        self.flow = names.index("delivery_flow")
+        self.flow_column = self.flow if flow_column is None else int(flow_column)
+        nu = model.nu
+        f_min, f_max = as_array(f_min, "f_min", (nu,)), as_array(f_max, "f_max", (nu,))
+        stations = [n[2:] for n in model.input_names]
+        running = stations if running is None else list(running)
+        unknown = [r for r in running if r not in stations]
+        if unknown or not running:
+            raise KoopocError(f"running: expected station names from {stations}, got {running}")
+        on = np.array([s in running for s in stations])
+        x_min = np.full(model.nx, -np.inf)
+        x_max = np.full(model.nx, np.inf)
+        for i, n in enumerate(names):
+            if n.startswith("Pd_"):
+                x_max[i] = maop
+            elif n.startswith("Ps_"):
+                x_min[i] = min_suction
+        Q = np.zeros(model.nx)
+        Q[self.flow] = flow_weight
+        # spread: sum over running stations of (f_i - their mean)^2, a PSD form in u
+        share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
+        self.mpc = KoopmanMPC(model, horizon, Q=Q, R=spread_weight * share, R_delta=move_weight * np.eye(nu),
+                              u_min=np.where(on, f_min, 0.0), u_max=np.where(on, f_max, 0.0),
+                              du_max=du_max, x_min=x_min, x_max=x_max, move_blocks=move_blocks,
+                              slack="per_bound", solver=solver)
+        if not 0 <= bias_gain <= 1:
+            raise KoopocError(f"bias_gain: expected a value in [0, 1], got {bias_gain}")
+        self.horizon, self.nu, self.running, self.bias_gain = int(horizon), nu, on, float(bias_gain)
+        self.reset()
+
+    @classmethod
+    def for_line(cls, model, line, horizon: int, **options) -> "ScheduleMPC":
+        """The controller for a simulated ``line``: its stations' speed ranges, its MAOP and minimum
+        suction, measurements taken from its state (:func:`line_measurement`), and the flow target
+        read from the delivery flow's column of the line's state-shaped reference rows."""
+        return cls(model, horizon, f_min=[s.f_min for s in line.stations], f_max=[s.f_max for s in line.stations],
+                   maop=line.maop, min_suction=line.min_suction, measure=line_measurement(line, model.state_names),
+                   flow_column=line.flow_index, **options)
+
+    def reset(self) -> None:
+        self.mpc.reset()
+        self.stats, self._started, self.bias, self._predicted = None, False, 0.0, None
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        ref = np.asarray(reference, dtype=float)
+        if self.measure is not None:
+            z, setpoints = self.measure(x)
+            if not self._started:
+                self.mpc.reset(u_previous=np.where(self.running, setpoints, 0.0))
+        else:
+            z = np.asarray(x, dtype=float)
+        self._started = True
+        if self._predicted is not None:
+            self.bias += self.bias_gain * (z[self.flow] - self._predicted - self.bias)
+        window = np.zeros((ref.shape[0], self.model.nx))
+        window[:, self.flow] = ref[:, self.flow_column] - self.bias
+        u = np.where(self.running, self.mpc(z, window), 0.0)  # stopped: exactly 0, not the QP's 1e-15
+        self._predicted = float(self.model.predict(z, u[None, :])[1, self.flow])
+        self.stats = self.mpc.stats
+        return u
+
+    @property
+    def plan(self):
+        """The set points planned at the last call, (horizon, nu)."""
+        return self.mpc._plan
+
+
+def line_measurement(line, state_names):
+    """For :class:`ScheduleMPC` on a simulated line: x -> (the named outputs, the drive speeds)."""
+    names = list(state_names)
+
+    def measure(x):
+        y = line.outputs(np.asarray(x, dtype=float))
+        return np.array([y[n] for n in names]), np.asarray(x)[line.speed_slice]
+
+    return measure

@@ -1,0 +1,192 @@
+"""A pipeline against its delivery schedule: the schedule, the closed loop at 1 s, and its metrics.
+
+Any controller that follows koopoc's protocol runs here; it is called every ``control_interval``
+seconds with the line's state and a window of its reference rows (the flow target in the delivery
+flow's column), and its set points are held while the line is simulated second by second, so that
+energy, pressures and settling are judged on the true line at the historian's own resolution.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import KoopocError, as_array, check_positive
+from .mpc.base import SolveStats
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Piecewise-constant delivery flow targets: ``flows[i]`` (m^3/h) from ``times[i]`` (s, the first
+    0, increasing) until the next time.
+
+    Examples
+    --------
+    >>> s = Schedule([0, 3600], [800.0, 950.0])
+    >>> float(s.at(10.0)), float(s.at(3600.0))
+    (800.0, 950.0)
+    """
+
+    times: np.ndarray
+    flows: np.ndarray
+
+    def __post_init__(self):
+        times = as_array(self.times, "times", (None,))
+        flows = as_array(self.flows, "flows", (len(times),))
+        if len(times) == 0 or times[0] != 0 or np.any(np.diff(times) <= 0):
+            raise KoopocError(f"times: expected increasing change times starting at 0, got {times.tolist()}")
+        if np.any(flows <= 0):
+            raise KoopocError(f"flows: expected positive flows (m3/h), got {flows.tolist()}")
+        object.__setattr__(self, "times", times)
+        object.__setattr__(self, "flows", flows)
+
+    def at(self, t):
+        """The target at time(s) ``t`` in seconds."""
+        return self.flows[np.searchsorted(self.times, np.asarray(t, dtype=float), side="right") - 1]
+
+    @classmethod
+    def from_csv(cls, path, *, time="time", flow="flow") -> "Schedule":
+        """Read a schedule: a time column (ISO 8601 timestamps or seconds from the first row) and a
+        flow column (m^3/h), one row per change."""
+        import pandas as pd
+
+        try:
+            df = pd.read_csv(path)
+        except Exception as exc:
+            raise KoopocError(f"{path}: could not read the schedule ({type(exc).__name__}: {exc})") from None
+        for col in (time, flow):
+            if col not in df.columns:
+                raise KoopocError(f"{path}: expected a column {col!r}, got columns {list(df.columns)}")
+        raw = df[time]
+        seconds = pd.to_numeric(raw, errors="coerce")
+        if seconds.isna().any():
+            stamps = pd.to_datetime(raw, utc=True, errors="coerce", format="ISO8601")
+            if stamps.isna().any():
+                row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
+                raise KoopocError(f"{path}: column {time!r}, row {row}: expected seconds or an ISO 8601 "
+                                  f"timestamp, got {raw.iloc[row]!r}")
+            seconds = (stamps - stamps.iloc[0]).dt.total_seconds()
+        flows = pd.to_numeric(df[flow], errors="coerce")
+        if flows.isna().any():
+            row = int(np.flatnonzero(flows.isna().to_numpy())[0])
+            raise KoopocError(f"{path}: column {flow!r}, row {row}: expected a flow in m3/h, got {df[flow].iloc[row]!r}")
+        return cls(seconds.to_numpy(dtype=float) - float(seconds.iloc[0]), flows.to_numpy(dtype=float))
+
+
+@dataclass(frozen=True)
+class ScheduleRun:
+    """One run at 1 s: ``t`` (s), ``outputs`` (dict of the line's outputs over t), ``target``, the
+    set points ``u`` (one row per control step), ``stats`` per control step, and :attr:`metrics`."""
+
+    t: np.ndarray
+    outputs: dict
+    target: np.ndarray
+    u: np.ndarray
+    stats: tuple
+    schedule: Schedule
+    control_interval: float
+    maop: float
+    min_suction: float
+    tolerance: float
+    lead_s: float
+    metrics: dict = field(init=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "metrics", schedule_metrics(self))
+
+
+def schedule_metrics(run: ScheduleRun) -> dict:
+    """Per schedule period: the hold (the longest stretch with the delivery flow inside the band of
+    ``tolerance`` about the target), its start after the change (the settling time), whether it
+    lasts until at most ``lead_s`` before the next change (a controller that sees the schedule
+    ahead starts the next change early: that lead is reported, not counted against it; the last
+    period's hold must reach the end), the largest error, mean flow and mean power while held
+    (the figure compared with the steady dispatch at the target), and the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
+    below the minimum at any suction but the origin's), solve times and failed solves."""
+    flow, t = run.outputs["delivery_flow"], run.t
+    ends = np.append(run.schedule.times[1:], t[-1] + 1)
+    periods = []
+    for start, end, goal in zip(run.schedule.times, ends, run.schedule.flows):
+        inside = (t >= start) & (t < end)
+        if not inside.any():
+            continue
+        ok = np.abs(flow[inside] - goal) <= run.tolerance * goal
+        times = t[inside]
+        entered = np.flatnonzero(ok)
+        if entered.size == 0:
+            periods.append({"start": float(start), "flow": float(goal), "settling_s": float("inf"), "settled": False,
+                            "lead_s": None, "error_held_pct": None, "power_held_kw": None, "flow_held": None,
+                            "energy_kwh": float(run.outputs["power"][inside].sum() / 3600)})
+            continue
+        edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+        runs = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+        a, b = max(runs, key=lambda r: r[1] - r[0])  # the hold; brief crossings in passing are not it
+        held_until = float(end) if b == len(times) else float(times[b])
+        lead = float(end - held_until)
+        last_period = end > t[-1]
+        periods.append({"start": float(start), "flow": float(goal), "settling_s": float(times[a] - start),
+                        "settled": bool(lead == 0 if last_period else lead <= run.lead_s),
+                        "lead_s": lead,
+                        "error_held_pct": float(100 * np.max(np.abs(flow[inside][a:b] - goal)) / goal),
+                        "power_held_kw": float(np.mean(run.outputs["power"][inside][a:b])),
+                        "flow_held": float(np.mean(flow[inside][a:b])),
+                        "energy_kwh": float(run.outputs["power"][inside].sum() / 3600)})
+    names = [k for k in run.outputs if k.startswith("Pd_")]
+    discharge = np.stack([run.outputs[k] for k in names], axis=1)
+    suction = np.stack([run.outputs[k] for k in run.outputs if k.startswith("Ps_")][1:], axis=1)
+    over, under = discharge - run.maop, run.min_suction - suction
+    times = np.array([s.time for s in run.stats]) * 1e3 if run.stats else np.zeros(1)
+    return {
+        "periods": periods,
+        "all_settled": all(p["settled"] for p in periods),
+        "mean_abs_error_pct": float(100 * np.mean(np.abs(flow - run.target) / run.target)),
+        "energy_kwh": float(run.outputs["power"].sum() / 3600),
+        "maop_violation_s": int(np.sum(np.any(over > 0, axis=1))),
+        "maop_worst_kpa": float(max(over.max(), 0.0)),
+        "suction_violation_s": int(np.sum(np.any(under > 0, axis=1))),
+        "suction_worst_kpa": float(max(under.max(), 0.0)),
+        "solve_ms_p50": float(np.percentile(times, 50)),
+        "solve_ms_p95": float(np.percentile(times, 95)),
+        "failed_solves": int(sum(not s.success for s in run.stats)),
+    }
+
+
+def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, control_interval: int = 60,
+                 tolerance: float = 0.01, lead_s: float = 600.0, progress: bool = False) -> ScheduleRun:
+    """Run ``controller`` on ``line`` (simulated at 1 s) over ``duration`` seconds of ``schedule``.
+
+    The controller is called every ``control_interval`` seconds with the state and its reference
+    window: ``controller.horizon + 1`` rows, one per control interval ahead, each the state ``x0``
+    with the target flow in the delivery flow's column (a controller reads only that column).
+    ``tolerance`` (relative) and ``lead_s`` are the settling band and the early start allowed
+    before a change (see :func:`schedule_metrics`).
+    """
+    from tqdm.auto import tqdm
+
+    check_positive(duration, "duration")
+    check_positive(control_interval, "control_interval", integer=True)
+    fine = line.with_dt(1.0)
+    x = as_array(x0, "x0", (line.nx,))
+    steps = int(round(control_interval))
+    calls = int(np.ceil(duration / steps))
+    horizon = int(getattr(controller, "horizon", 0))
+    if hasattr(controller, "reset"):
+        controller.reset()
+    X, U, stats = [x[None, :]], [], []
+    for c in tqdm(range(calls), disable=not progress, desc="schedule", leave=False):
+        ahead = schedule.at(c * steps + steps * np.arange(horizon + 1))
+        window = np.tile(x0, (horizon + 1, 1))
+        window[:, line.flow_index] = ahead
+        u = np.asarray(controller(x, window), dtype=float).reshape(-1)
+        stats.append(getattr(controller, "stats", None) or SolveStats(0.0, 0, "ok", True))
+        chunk = fine.simulate(x, np.tile(u, (steps, 1)))
+        if not np.all(np.isfinite(chunk)):
+            raise KoopocError(f"line: non-finite state at control step {c} under set points {u}")
+        X.append(chunk[1:])
+        U.append(u)
+        x = chunk[-1]
+    X = np.concatenate(X)[: int(duration) + 1]
+    t = np.arange(len(X), dtype=float)
+    return ScheduleRun(t=t, outputs=line.outputs(X), target=schedule.at(t), u=np.array(U), stats=tuple(stats),
+                       schedule=schedule, control_interval=float(steps), maop=line.maop,
+                       min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s))

@@ -1,0 +1,119 @@
+"""Delivery schedules, their metrics, and the schedule MPC on a learned (here: known) model."""
+import casadi as ca
+import numpy as np
+import pytest
+
+import koopoc as kp
+from koopoc.mpc.schedule import ScheduleMPC
+from koopoc.schedule import Schedule, ScheduleRun, run_schedule
+
+
+def test_schedule_reads_seconds_and_timestamps_and_refuses_bad_rows(tmp_path):
+    s = Schedule([0, 600, 1200], [800.0, 900.0, 700.0])
+    assert s.at([0, 599, 600, 5000]).tolist() == [800.0, 800.0, 900.0, 700.0]
+    (tmp_path / "a.csv").write_text("time,flow\n0,800\n600,900\n")
+    (tmp_path / "b.csv").write_text("time,flow\n2026-03-01T06:00:00Z,800\n2026-03-01T06:10:00Z,900\n")
+    for name in ("a.csv", "b.csv"):
+        read = Schedule.from_csv(tmp_path / name)
+        assert read.times.tolist() == [0.0, 600.0] and read.flows.tolist() == [800.0, 900.0]
+    (tmp_path / "c.csv").write_text("time,flow\n0,800\n600,lots\n")
+    with pytest.raises(kp.KoopocError, match=r"column 'flow', row 1: expected a flow in m3/h, got 'lots'"):
+        Schedule.from_csv(tmp_path / "c.csv")
+    with pytest.raises(kp.KoopocError, match="times: expected increasing change times starting at 0"):
+        Schedule([0, 600, 600], [1.0, 2.0, 3.0])
+
+
+def synthetic_run(flow, schedule, power=None):
+    t = np.arange(len(flow), dtype=float)
+    outputs = {"delivery_flow": flow, "Ps_A": np.full_like(flow, 500.0), "Ps_B": np.full_like(flow, 400.0),
+               "Pd_A": np.full_like(flow, 5000.0), "Pd_B": np.full_like(flow, 5000.0),
+               "power": np.full_like(flow, 3600.0) if power is None else power}
+    return ScheduleRun(t=t, outputs=outputs, target=schedule.at(t), u=np.zeros((1, 2)), stats=(), schedule=schedule,
+                       control_interval=60.0, maop=6000.0, min_suction=300.0, tolerance=0.01, lead_s=100.0)
+
+
+def test_metrics_of_a_known_trace():
+    schedule = Schedule([0, 1000], [800.0, 900.0])
+    flow = np.full(2001, 800.0)
+    flow[:50] = 700.0                 # settles after 50 s
+    flow[950:1000] = 850.0            # leaves 50 s early: anticipation within the 100 s allowed
+    flow[1000:1100] = np.linspace(850.0, 900.0, 100)
+    flow[1100:] = 900.0
+    flow[1500] = 880.0                # a blip out of the band while held: the hold ends there
+    metrics = synthetic_run(flow, schedule).metrics
+    first, second = metrics["periods"]
+    assert first["settling_s"] == 50.0 and first["lead_s"] == 50.0 and first["settled"]
+    assert second["settled"] and second["lead_s"] == 0.0
+    assert second["settling_s"] == pytest.approx(1501 - 1000)  # the longest hold starts after the blip
+    assert metrics["energy_kwh"] == pytest.approx(2001.0)      # 3600 kW for 2001 s
+    assert metrics["maop_violation_s"] == 0 and metrics["suction_violation_s"] == 0
+    flow[900:1000] = 850.0            # leaves 100 s early, then 1 s more: beyond the allowance
+    flow[899] = 850.0
+    assert not synthetic_run(flow, schedule).metrics["periods"][0]["settled"]
+
+
+def toy_model():
+    """A two-station 'line' whose measured state is (delivery_flow, Pd_A, Ps_B), linear in the
+    speeds: flow lags 10 f_A + 8 f_B with time constant 2 steps; Pd_A = 80 f_A; Ps_B = 40 f_A - 10 f_B."""
+    x = ca.SX.sym("x", 3)
+    lift = ca.Function("lift", [x], [x])
+    A = np.diag([0.6, 0.0, 0.0])
+    B = np.array([[4.0, 3.2], [80.0, 0.0], [40.0, -10.0]])
+    return A, B, kp.LiftedModel(lift, lift, A, B, C=np.eye(3), dt=60.0, state_names=["delivery_flow", "Pd_A", "Ps_B"],
+                                input_names=["f_A", "f_B"])
+
+
+class ToyLine:
+    """The toy model with its flow gain off by ``gain``: the plant a schedule MPC meets."""
+
+    def __init__(self, gain=1.0):
+        self.A, self.B, _ = toy_model()
+        self.B = self.B * np.array([[gain], [1.0], [1.0]])
+        self.nx, self.nu, self.dt = 3, 2, 60.0
+
+    def step(self, x, u):
+        return self.A @ x + self.B @ u
+
+
+@pytest.mark.parametrize("gain, bias_gain, offset_free", [(1.0, 0.3, True), (1.1, 0.3, True), (1.1, 0.0, False)])
+def test_schedule_mpc_tracks_offset_free_within_the_pressure_limits(gain, bias_gain, offset_free):
+    _, _, model = toy_model()
+    mpc = ScheduleMPC(model, 20, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=4400.0, min_suction=1500.0,
+                      bias_gain=bias_gain, flow_weight=1.0, move_weight=1e-3, spread_weight=1e-3)
+    line = ToyLine(gain)
+    x = np.array([0.0, 0.0, 0.0])
+    reference = np.zeros((21, 3))
+    reference[:, 0] = 900.0
+    for _ in range(60):
+        u = mpc(x, reference)
+        x = line.step(x, u)
+    assert np.all(u >= 30.0 - 1e-9) and np.all(u <= 60.0 + 1e-9)
+    assert x[1] <= 4400.0 * (1 + 1e-6)     # Pd_A = 80 f_A <= MAOP: f_A <= 55 Hz
+    assert x[2] >= 1500.0 * (1 - 1e-6)     # Ps_B = 40 f_A - 10 f_B >= the minimum suction
+    if offset_free:
+        assert x[0] == pytest.approx(900.0, rel=1e-4)
+    else:
+        assert abs(x[0] - 900.0) > 5.0      # the gain error shows as a steady offset
+
+
+def test_schedule_mpc_holds_stopped_stations_at_zero():
+    _, _, model = toy_model()
+    mpc = ScheduleMPC(model, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, running=["A"])
+    u = mpc(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1)))
+    assert u[1] == 0.0 and 30.0 <= u[0] <= 60.0
+    with pytest.raises(kp.KoopocError, match=r"running: expected station names from \['A', 'B'\]"):
+        ScheduleMPC(model, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=0.0, running=["C"])
+
+
+def test_rule_on_the_line_keeps_the_schedule():
+    line = kp.plants.Pipeline()
+    schedule = Schedule([0, 1800], [800.0, 900.0])
+    x0 = line.steady_state(kp.dispatch.common_frequency(line, 800.0).f)
+    rule = kp.mpc.CommonFrequencyPI(line.with_dt(60.0), dt=60.0)
+    run = run_schedule(line, rule, schedule, x0, 3600)
+    assert len(run.t) == 3601 and run.u.shape == (60, 5)
+    first, second = run.metrics["periods"]
+    assert first["settling_s"] == 0.0 and second["settled"]
+    # the energy is the integral of the line's own power over the run, second by second
+    assert run.metrics["energy_kwh"] == pytest.approx(run.outputs["power"].sum() / 3600)
+    assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)
