@@ -5,12 +5,13 @@ from .errors import KoopocError
 from .koopman import EDMD, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
 from .plant import Plant
-from .problem import DataSpec, ModelSpec, MPCSpec, Problem, SetpointTask, TrackingTask
+from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProblem, Problem, ScheduleScenario,
+                      SetpointTask, TrackingTask)
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", "KoopocError", "LiftedModel",
-           "MPCSpec", "ModelSpec", "NMPC", "Plant", "Problem", "SetpointTask", "TrackingTask", "Trajectories",
+           "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
            "analysis", "data", "dispatch", "dictionaries", "load", "plants", "simulate"]
 
 

@@ -42,12 +42,28 @@ def _cmd_nmpc(args) -> int:
     return 0
 
 
+def _run_pipeline(problem, args) -> int:
+    from .pipeline_job import run
+
+    path, results = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
+    for label, runs in results.items():
+        for name, result in runs.items():
+            m = result.metrics
+            print(f"{label:>16} | {name:<36} | settled {str(m['all_settled']):<5} | error {m['mean_abs_error_pct']:.3f} % | "
+                  f"{m['energy_kwh']:.0f} kWh | MAOP {m['maop_violation_s']} s | suction {m['suction_violation_s']} s | "
+                  f"solve p50 {m['solve_ms_p50']:.2f} ms")
+    print(f"report: {path}")
+    return 0
+
+
 def _cmd_run(args) -> int:
-    from .problem import load_problem
+    from .problem import PipelineProblem, load_problem
     from .report import text_table
     from .run import run
 
     problem = load_problem(args.problem)
+    if isinstance(problem, PipelineProblem):
+        return _run_pipeline(problem, args)
     path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
     print(text_table(rows))
     print(f"\n{sum(bool(r.passed) for r in rows)} of {len(rows)} runs pass.")
@@ -56,11 +72,18 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from .problem import load_problem
+    from .problem import PipelineProblem, load_problem
     from .shipping import train_and_ship
 
     problem = load_problem(args.problem)
     out = args.out or problem.model.shipped.get(args.interval) or f"models/{problem.name}-x{args.interval}"
+    if isinstance(problem, PipelineProblem):
+        from .pipeline_job import train_model
+
+        card = train_model(problem, out, progress=not args.quiet, command=f"koopoc train {args.problem} --out {out}")
+        print("eq. 3.26 on held-out days: " + ", ".join(f"{k} {v['total']:.4f}" for k, v in card["metrics"].items()))
+        print(f"saved: {out} (model card: {out}/CARD.md)")
+        return 0
     command = f"koopoc train {args.problem} --interval {args.interval} --out {out}"
     card = train_and_ship(problem, args.interval, out, progress=not args.quiet, command=command)
     m = card["metrics"]
@@ -128,20 +151,32 @@ def _cmd_data(args) -> int:
     return 0
 
 
+def _cmd_advise(args) -> int:
+    from .advise import advise
+
+    advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
+                    horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None)
+    print(f"Advisory set points from {advice.as_of} (model {args.model}); nothing is sent to any control system.")
+    print(advice.table())
+    paths = advice.save(args.out)
+    print("written: " + ", ".join(str(p) for p in paths))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="koopoc", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log solver warnings and progress details")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="the main job: Koopman MPC against NMPC and EDMD on a problem")
-    run.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
+    run.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
     run.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_cmd_run)
 
     train = sub.add_parser("train", help="train a problem's Deep Koopman model and save it with its model card")
-    train.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
+    train.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
     train.add_argument("--interval", type=int, default=1, help="control interval as a multiple of the data's dt")
     train.add_argument("--out", help="model folder (default: the problem's shipped folder for that interval)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -172,6 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
     nmpc.add_argument("--targets", type=float, nargs="+", help="cart-pole: target cart positions (default 0 1)")
     nmpc.add_argument("--quiet", action="store_true", help="no progress bars")
     nmpc.set_defaults(func=_cmd_nmpc)
+
+    adv = sub.add_parser("advise", help="pipeline: recommended speed set points for the next horizon (advisory only)")
+    adv.add_argument("--model", required=True, help="model folder learned from the historian (e.g. models/pipeline)")
+    adv.add_argument("--historian", required=True, help="recent historian, CSV or Parquet")
+    adv.add_argument("--schedule", required=True, help="schedule CSV: columns time (ISO 8601 or seconds from now), flow")
+    adv.add_argument("--now", help="the time the advice is for, ISO 8601 (default: the historian's last sample)")
+    adv.add_argument("--max-age", type=float, default=300.0, help="seconds the newest clean sample may be old")
+    adv.add_argument("--horizon", type=int, help="control intervals planned (default 60)")
+    adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
+    adv.add_argument("--out", default="advice", help="folder for advice.csv, advice.json, advice.png")
+    adv.set_defaults(func=_cmd_advise)
 
     gen = sub.add_parser("data", help="generate trajectories and save them (npz + json)")
     gen.add_argument("generator", choices=("dubins-bezier", "cartpole-ocp", "excitation"))

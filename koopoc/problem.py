@@ -125,10 +125,59 @@ class Problem:
         return params
 
 
+@dataclass(frozen=True)
+class HistorianSpec:
+    """The historian a pipeline model learns from: synthesized over ``hours`` with ``seed`` (and
+    ``synthesize`` options), or read from ``path`` (CSV or Parquet, with ``tags``); resampled to
+    ``dt``; its whole days split in time order into ``days`` = (train, validation, test), so the
+    judged days are held out; ``lineup`` (running stations' inputs) selects the data the model is for,
+    default every input running."""
+
+    states: tuple
+    inputs: tuple
+    dt: float = 60.0
+    hours: float = 14 * 24.0
+    seed: int = 0
+    synthesize: Mapping = field(default_factory=dict)
+    path: str | None = None
+    tags: Mapping | None = None
+    days: tuple = (10, 2, 2)
+    lineup: tuple | None = None
+
+
+@dataclass(frozen=True)
+class ScheduleScenario:
+    """A delivery schedule to run from the steady state at ``start_flow`` (the operators' common
+    frequency) for ``duration`` seconds: ``flows`` (m^3/h) from ``times`` (s)."""
+
+    label: str
+    times: tuple
+    flows: tuple
+    start_flow: float
+    duration: float
+
+
+@dataclass(frozen=True)
+class PipelineProblem:
+    """A pipeline: the line factory ``line(dt)``, its historian, the Deep Koopman model learned
+    from it (``ModelSpec``: settings, training, refit, ``shipped`` folder under key 1), the schedule
+    MPC's options (:class:`koopoc.mpc.ScheduleMPC`, with ``horizon``), the operator rule's PI
+    settings, and the schedules the controllers are compared on."""
+
+    name: str
+    line: Callable
+    historian: HistorianSpec
+    model: ModelSpec
+    mpc: Mapping
+    scenarios: tuple
+    rule: Mapping = field(default_factory=dict)
+    description: str = ""
+
+
 PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
 
 
-def load_problem(name_or_path) -> Problem:
+def load_problem(name_or_path) -> "Problem | PipelineProblem":
     """A shipped problem by name (``dubins``) or a problem file by path; its ``problem`` variable."""
     path = Path(name_or_path)
     if path.suffix != ".py":
@@ -140,7 +189,7 @@ def load_problem(name_or_path) -> Problem:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     problem = getattr(module, "problem", None)
-    if not isinstance(problem, Problem):
+    if not isinstance(problem, (Problem, PipelineProblem)):
         raise KoopocError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
     return problem
 

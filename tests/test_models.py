@@ -24,6 +24,16 @@ def test_card_metrics_hold(folder, tmp_path):
     problem = load_problem(card["problem"])
     model = kp.load(folder)
     assert model.dt == pytest.approx(card["dt"])
+    if isinstance(problem, kp.PipelineProblem):   # learned from a historian, judged on its held-out days
+        from koopoc.koopman.evaluate import koopman_loss
+        from koopoc.pipeline_job import historian_splits
+
+        _, val, test = historian_splits(problem, cache=tmp_path)
+        training = card["settings"]["training"]
+        for name, data in (("val", val), ("test", test)):
+            loss = koopman_loss(model, data, training["num_shifts"], training["num_shifts_middle"])
+            np.testing.assert_allclose(loss["total"], card["metrics"][name]["total"], rtol=1e-6)
+        return
     data = cached_data(problem, card["interval_multiple"], cache=tmp_path)
     test = data.split(problem.data.split, seed=problem.data.seed)[2]
     assert len(test) == card["data"]["n_test"]

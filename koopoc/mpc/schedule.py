@@ -101,9 +101,16 @@ class ScheduleMPC:
                    maop=line.maop, min_suction=line.min_suction, measure=line_measurement(line, model.state_names),
                    flow_column=line.flow_index, **options)
 
-    def reset(self) -> None:
-        self.mpc.reset()
-        self.stats, self._started, self.bias, self._predicted = None, False, 0.0, None
+    def reset(self, setpoints=None) -> None:
+        """Forget the warm start and the flow bias; ``setpoints`` (nu,) are those in force when
+        taking over (else read through ``measure`` at the first call, or zeros)."""
+        self.stats, self.bias, self._predicted = None, 0.0, None
+        if setpoints is None:
+            self.mpc.reset()
+            self._started = False
+        else:
+            self.mpc.reset(u_previous=np.where(self.running, as_array(setpoints, "setpoints", (self.nu,)), 0.0))
+            self._started = True
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         ref = np.asarray(reference, dtype=float)

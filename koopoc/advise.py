@@ -1,0 +1,226 @@
+"""``koopoc advise``: recommended speed set points for the next horizon, from a model learned from
+the historian, the recent historian and the delivery schedule. Advisory only: it writes files and
+prints a table, and talks to no control system.
+
+The latest clean stretch of the historian gives the line's state and the set points in force; the
+schedule MPC (:class:`koopoc.mpc.ScheduleMPC`) plans the running stations' set points over its
+horizon within the speed ranges, the MAOP and the minimum suction, and the model predicts the
+flow, pressures and power that plan gives. A schedule above what the model says the line can
+carry, a historian too stale or too short, a tag the model needs that the historian lacks, or a
+line-up the model was not learned for, each stops it with a message saying what to do.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import KoopocError, check_positive
+from .koopman import load
+from .mpc.schedule import ScheduleMPC
+from .schedule import Schedule
+
+
+@dataclass(frozen=True)
+class Advice:
+    """The plan: ``times`` (ISO 8601, the start of each control interval), ``setpoints``
+    (horizon, nu) in Hz, ``predicted`` {state name: (horizon + 1,) from now}, the flow targets, the
+    highest flow the model says the running line-up carries, and the time of the state it starts from."""
+
+    times: list
+    setpoints: np.ndarray
+    predicted: dict
+    targets: np.ndarray
+    input_names: tuple
+    capacity: float
+    as_of: str
+
+    def table(self) -> str:
+        """A plain-text table, one row per control interval."""
+        names = [n for n in self.predicted if n in ("delivery_flow", "power")]
+        head = ["time", "target"] + [n for n in self.input_names] + [f"pred {n}" for n in names] + ["max Pd", "min Ps"]
+        rows = [head]
+        discharge = [k for k in self.predicted if k.startswith("Pd_")]
+        suction = [k for k in self.predicted if k.startswith("Ps_")]
+        for k, t in enumerate(self.times):
+            row = [t, f"{self.targets[k]:.0f}"] + [f"{v:.2f}" for v in self.setpoints[k]]
+            row += [f"{self.predicted[n][k + 1]:.1f}" for n in names]
+            row += [f"{max(self.predicted[n][k + 1] for n in discharge):.0f}" if discharge else "-",
+                    f"{min(self.predicted[n][k + 1] for n in suction):.0f}" if suction else "-"]
+            rows.append(row)
+        widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
+        return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
+
+    def save(self, folder) -> list[Path]:
+        """advice.csv, advice.json and advice.png in ``folder``."""
+        import pandas as pd
+
+        from .plotting import plot_advice
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        frame = pd.DataFrame({"time": self.times, "target_flow": self.targets,
+                              **{n: self.setpoints[:, j] for j, n in enumerate(self.input_names)},
+                              **{f"predicted_{n}": v[1:] for n, v in self.predicted.items()}})
+        paths = [folder / "advice.csv", folder / "advice.json", folder / "advice.png"]
+        frame.to_csv(paths[0], index=False)
+        paths[1].write_text(json.dumps({"as_of": self.as_of, "capacity_m3h": self.capacity, "advisory_only": True,
+                                        "rows": frame.to_dict(orient="records")}, indent=2))
+        fig = plot_advice(self)
+        fig.savefig(paths[2], dpi=110)
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+        return paths
+
+
+def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: int) -> float:
+    """The highest delivery flow the model predicts ``steps`` intervals ahead from ``z0`` under
+    constant set points within the speed ranges whose predicted pressures stay within the MAOP and
+    the minimum suction all along: a linear programme on the lifted model."""
+    from scipy.optimize import linprog
+
+    names = list(model.state_names)
+    A, B, C = model.A, model.B, model.C
+    y = np.asarray(model.lift(z0), dtype=float)
+    free, gain = [], np.zeros((model.k, model.nu))
+    rows_ub, rhs_ub = [], []
+    for _ in range(steps):
+        y = A @ y
+        gain = A @ gain + B
+        free.append(C @ y)
+        for i, n in enumerate(names):
+            row = C[i] @ gain
+            if n.startswith("Pd_"):
+                rows_ub.append(row)
+                rhs_ub.append(maop - (C[i] @ y))
+            elif n.startswith("Ps_"):
+                rows_ub.append(-row)
+                rhs_ub.append((C[i] @ y) - min_suction)
+    flow = names.index("delivery_flow")
+    objective = -(C[flow] @ gain)
+    bounds = [(lo, hi) if on else (0.0, 0.0) for lo, hi, on in zip(f_min, f_max, running)]
+    result = linprog(objective, A_ub=np.array(rows_ub) if rows_ub else None, b_ub=np.array(rhs_ub) if rhs_ub else None,
+                     bounds=bounds, method="highs")
+    if not result.success:
+        return float("nan")
+    return float(C[flow] @ y - result.fun)
+
+
+def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=None, lineup=None, max_age: float = 300.0,
+           min_history: int = 10, horizon: int | None = None, options: dict | None = None) -> Advice:
+    """Recommended set points for the next horizon (see the module docstring).
+
+    Parameters
+    ----------
+    model_folder : str or Path
+        A model learned from the historian, with its card (``koopoc train pipeline``): the card gives
+        the historian tags and the operating limits unless ``tags`` / ``limits`` are passed.
+    historian : str, Path or DataFrame
+        The recent historian (CSV or Parquet), at least ``min_history`` clean control intervals.
+    schedule : Schedule, str or Path
+        Delivery flow targets; a file's times are ISO 8601 timestamps (or seconds from ``now``).
+    now : str, optional
+        The time the advice is for (ISO 8601); default the historian's last timestamp. The
+        historian's newest clean sample must be at most ``max_age`` seconds older.
+    lineup : sequence of str, optional
+        Running stations; default those whose latest set point is not 0.
+    horizon, options : optional
+        The MPC's horizon (default 60) and further :class:`~koopoc.mpc.ScheduleMPC` options.
+    """
+    import pandas as pd
+
+    from .data.historian import read
+
+    folder = Path(model_folder)
+    model = load(folder)
+    card_path = folder / "card.json"
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    tags = tags if tags is not None else card.get("tags")
+    limits = limits if limits is not None else card.get("limits")
+    if tags is None or limits is None:
+        raise KoopocError(f"model: {folder} has no card with the historian tags and operating limits; pass tags= and limits=")
+    check_positive(max_age, "max_age")
+    check_positive(min_history, "min_history", integer=True)
+    needed = set(model.state_names) | set(model.input_names)
+    tags = {t: n for t, n in tags.items() if n in needed}
+    missing = sorted(needed - set(tags.values()))
+    if missing:
+        raise KoopocError(f"tags: no historian tag is mapped to {missing}, which the model needs")
+    data = read(historian, states=list(model.state_names), inputs=list(model.input_names), tags=tags, dt=model.dt,
+                min_steps=1)
+    pieces = data.meta["historian"]["pieces"]
+    last_piece = pieces[-1]
+    steps = last_piece["steps"]
+    if steps < min_history:
+        raise KoopocError(f"historian: its latest clean stretch has {steps} intervals of {model.dt:g} s (from "
+                          f"{last_piece['start']} to {last_piece['end']}); the advisor needs at least {min_history}")
+    as_of = pd.Timestamp(last_piece["end"])
+    now_ts = as_of if now is None else pd.Timestamp(now)
+    if now_ts.tzinfo is None:
+        now_ts = now_ts.tz_localize("UTC")
+    age = (now_ts - as_of).total_seconds()
+    if age > max_age:
+        raise KoopocError(f"historian: its newest clean sample is from {as_of.isoformat()}, {age:.0f} s before "
+                          f"{now_ts.isoformat()}; the advisor needs one at most {max_age:.0f} s old")
+    z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]
+    stations = [n[2:] for n in model.input_names]
+    running = [s for s, f in zip(stations, last_u) if f != 0] if lineup is None else list(lineup)
+    trained_for = card.get("data", {}).get("historian", {}).get("lineup") or list(model.input_names)
+    if sorted(f"f_{s}" for s in running) != sorted(trained_for):
+        raise KoopocError(f"lineup: the model was learned for running {sorted(trained_for)}; the line runs "
+                          f"{sorted(f'f_{s}' for s in running)}")
+    if not isinstance(schedule, Schedule):
+        schedule = _schedule_from(schedule, now_ts)
+    N = 60 if horizon is None else int(horizon)
+    on = np.array([s in running for s in stations])
+    capacity = model_capacity(model, z0, limits["f_min"], limits["f_max"], on, limits["maop"], limits["min_suction"], N)
+    targets = schedule.at(np.arange(N + 1) * model.dt)
+    if np.max(targets) > capacity * 1.001:
+        raise KoopocError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
+                          f"limits with stations {running} running: at most {capacity:.0f} m3/h (the model's estimate)")
+    mpc = ScheduleMPC(model, N, f_min=limits["f_min"], f_max=limits["f_max"], maop=limits["maop"],
+                      min_suction=limits["min_suction"], running=running, **(options or {}))
+    mpc.reset(setpoints=last_u)
+    window = np.zeros((N + 1, model.nx))
+    window[:, mpc.flow] = targets
+    mpc(z0, window)
+    if not mpc.stats.success:
+        raise KoopocError(f"advice: the MPC's QP failed ({mpc.stats.status}); no advice")
+    plan = np.where(on, mpc.plan, 0.0)
+    Z = model.predict(z0, plan)
+    times = [(now_ts + pd.Timedelta(seconds=float(k * model.dt))).strftime("%Y-%m-%dT%H:%M:%SZ") for k in range(N)]
+    return Advice(times=times, setpoints=plan, predicted={n: Z[:, i] for i, n in enumerate(model.state_names)},
+                  targets=targets[:N], input_names=tuple(model.input_names), capacity=capacity,
+                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"))
+
+
+def _schedule_from(path, now_ts) -> Schedule:
+    """A schedule file whose times are timestamps (made relative to ``now``) or seconds from now."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    if "time" not in df.columns or "flow" not in df.columns:
+        raise KoopocError(f"{path}: expected columns 'time' and 'flow', got {list(df.columns)}")
+    seconds = pd.to_numeric(df["time"], errors="coerce")
+    if seconds.isna().any():
+        stamps = pd.to_datetime(df["time"], utc=True, errors="coerce", format="ISO8601")
+        if stamps.isna().any():
+            row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
+            raise KoopocError(f"{path}: column 'time', row {row}: expected an ISO 8601 timestamp or seconds, got "
+                              f"{df['time'].iloc[row]!r}")
+        seconds = (stamps - now_ts).dt.total_seconds()
+    seconds = seconds.to_numpy(dtype=float)
+    flows = pd.to_numeric(df["flow"], errors="coerce").to_numpy(dtype=float)
+    if np.isnan(flows).any():
+        row = int(np.flatnonzero(np.isnan(flows))[0])
+        raise KoopocError(f"{path}: column 'flow', row {row}: expected a flow in m3/h, got {df['flow'].iloc[row]!r}")
+    current = seconds <= 0
+    if not current.any():
+        raise KoopocError(f"{path}: the schedule starts at {df['time'].iloc[0]}, after now ({now_ts.isoformat()}); "
+                          "it must say what flow holds now")
+    first = int(np.flatnonzero(current)[-1])
+    times = np.concatenate([[0.0], seconds[first + 1:]])
+    return Schedule(times, flows[first:])

@@ -1,0 +1,227 @@
+"""``koopoc run pipeline`` and ``koopoc train pipeline``: the historian (cached), its held-out days,
+the model learned from it (shipped or trained), and the operator rule against Koopman MPC on the
+true line for each schedule, beside the steady dispatch optimum, in one report."""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .data.historian import by_lineup, read, synthesize
+from .dispatch import common_frequency, optimal
+from .errors import KoopocError
+from .koopman import load
+from .koopman.evaluate import koopman_loss
+from .mpc.rule import CommonFrequencyPI
+from .mpc.schedule import ScheduleMPC
+from .problem import PipelineProblem
+from .schedule import Schedule, run_schedule
+
+CACHE = Path(".cache") / "data"
+
+
+def historian_frame(problem: PipelineProblem, cache=CACHE):
+    """The problem's historian as a frame: read from its path, or synthesized once and cached."""
+    import pandas as pd
+
+    spec = problem.historian
+    if spec.path is not None:
+        path = Path(spec.path)
+        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, dtype=str, keep_default_na=False)
+    line = problem.line(1.0)
+    key = json.dumps([problem.name, spec.hours, spec.seed, sorted(spec.synthesize.items()), repr(line),
+                      [repr(s) for s in line.stations], line.params, __version__], default=str)
+    path = Path(cache) / f"{problem.name}-historian-{hashlib.sha1(key.encode()).hexdigest()[:12]}.parquet"
+    if path.exists():
+        return pd.read_parquet(path)
+    record = synthesize(line, hours=spec.hours, seed=spec.seed, **spec.synthesize)
+    record.write(path)
+    return record.frame
+
+
+def historian_splits(problem: PipelineProblem, cache=CACHE):
+    """(train, validation, test) Trajectories of the problem's line-up: whole days of the
+    historian in time order, each read (validated, repaired, resampled) on its own."""
+    import pandas as pd
+
+    spec = problem.historian
+    frame = historian_frame(problem, cache)
+    tags = historian_tags(problem)
+    day = pd.to_datetime(frame["time"], utc=True, errors="coerce", format="ISO8601").dt.floor("D")
+    days = sorted(day.dropna().unique())
+    needed = sum(spec.days)
+    if len(days) < needed:
+        raise KoopocError(f"historian: expected at least {needed} days for the split {spec.days}, got {len(days)}")
+    bounds = np.cumsum([0, *spec.days])
+    lineup = tuple(spec.lineup or spec.inputs)
+    splits = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        data = read(frame[day.isin(days[a:b])], states=list(spec.states), inputs=list(spec.inputs), tags=tags, dt=spec.dt)
+        parts = by_lineup(data)
+        if lineup not in parts:
+            raise KoopocError(f"historian: no stretch of days {a}..{b - 1} runs the line-up {lineup}; "
+                              f"found {sorted(parts)}")
+        splits.append(parts[lineup])
+    return tuple(splits)
+
+
+def historian_tags(problem: PipelineProblem) -> dict:
+    """The historian tag of each model state and input: the problem's, else the synthesizer's."""
+    from .data.historian import pipeline_tags
+
+    if problem.historian.tags is not None:
+        return dict(problem.historian.tags)
+    wanted = set(problem.historian.states) | set(problem.historian.inputs)
+    return {tag: name for tag, name in pipeline_tags(problem.line(1.0)).items() if name in wanted}
+
+
+def operating_limits(line) -> dict:
+    """What operators know of their line and an advisor needs beside the model: each station's
+    speed range, the MAOP and the minimum suction pressure."""
+    return {"f_min": [s.f_min for s in line.stations], "f_max": [s.f_max for s in line.stations],
+            "maop": line.maop, "min_suction": line.min_suction, "stations": [s.name for s in line.stations]}
+
+
+def train_model(problem: PipelineProblem, folder, *, progress: bool = True, command: str = "") -> dict:
+    """Train the problem's Deep Koopman model on the historian's training days, refit it if the
+    problem says so, save it to ``folder`` with a model card; return the card."""
+    from .koopman.deep import DeepKoopman
+
+    train, val, test = historian_splits(problem)
+    spec = problem.model
+    training = dict(spec.training)
+    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
+    start = time.perf_counter()
+    deep = DeepKoopman(train.nx, train.nu, **spec.deep).fit(train, val, progress=progress, **training)
+    wall = time.perf_counter() - start
+    as_trained = {name: koopman_loss(deep.to_lifted(), d, Sp, T) for name, d in (("val", val), ("test", test))}
+    if spec.refit:
+        deep = deep.refit(train, keep_eigen_form=False)
+    folder = Path(deep.save(folder))
+    model = load(folder)
+    card = {
+        "problem": problem.name, "dt": problem.historian.dt,
+        "data": {"historian": {k: v for k, v in vars(problem.historian).items()},
+                 "samples": {"train": train.n_samples, "val": val.n_samples, "test": test.n_samples}},
+        "settings": {"model": dict(spec.deep), "training": training, "refit": spec.refit},
+        "training": {"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items() if isinstance(v, (int, float, str))}},
+        "metrics": {name: koopman_loss(model, d, Sp, T) for name, d in (("val", val), ("test", test))},
+        "metrics_as_trained": as_trained,
+        "scaling": "states standardised by the training days' mean and standard deviation, as in training",
+        "limits": operating_limits(problem.line(1.0)),
+        "tags": historian_tags(problem),
+        "rebuild": command or f"koopoc train {problem.name} --out {folder}",
+    }
+    (folder / "card.json").write_text(json.dumps(card, indent=2, default=str))
+    (folder / "CARD.md").write_text(_card_markdown(card))
+    return card
+
+
+def _card_markdown(card: dict) -> str:
+    m, t = card["metrics"], card["metrics_as_trained"]
+    h = card["data"]["historian"]
+    fmt = lambda d: f"{d['total']:.4f} (pred {d['pred']:.4f}, lin {d['lin']:.4f})"  # noqa: E731
+    return "\n".join([
+        f"# Model card: {card['problem']} Deep Koopman from the historian, dt = {card['dt']:g} s", "",
+        f"Rebuild: `{card['rebuild']}`", "",
+        "## Data", "",
+        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.data.historian.synthesize`), read with "
+        f"`kp.data.historian.read` at {h['dt']:g} s; whole days in time order: {h['days'][0]} train, {h['days'][1]} "
+        f"validation, {h['days'][2]} test; only the stretches running line-up {h['lineup'] or h['inputs']}. "
+        f"Samples: {card['data']['samples']}.", "",
+        f"States: {h['states']}; inputs: {h['inputs']}.", "",
+        "## Settings", "", f"model: `{card['settings']['model']}`", "", f"training: `{card['settings']['training']}`",
+        f"; least-squares refit of A and B (dense) on the learned lift: {card['settings']['refit']}", "",
+        "## Metrics (eq. 3.26 without the weight penalty; " + card["scaling"] + ")", "",
+        f"- validation days: {fmt(m['val'])}; test days: {fmt(m['test'])}",
+        f"- the network as trained, before the refit: validation {fmt(t['val'])}, test {fmt(t['test'])}",
+        f"- training: {card['training']['wall_time_s']:.0f} s wall time on this machine, stopped by "
+        f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""])
+
+
+def controllers(problem: PipelineProblem, model, line) -> dict:
+    """The operator rule and the Koopman schedule MPC on ``model``, both at the model's dt."""
+    dt = int(round(problem.historian.dt))
+    options = dict(problem.mpc)
+    horizon = options.pop("horizon")
+    return {"operator rule (common-frequency PI)": CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule),
+            "Koopman MPC": ScheduleMPC.for_line(model, line, horizon, **options)}
+
+
+def steady_references(line, flow: float) -> dict:
+    """The dispatch optimum and the operator rule at steady state for ``flow``: power (kW) of each."""
+    out = {"optimum_kw": optimal(line, flow).power}
+    try:
+        out["rule_kw"] = common_frequency(line, flow).power
+    except KoopocError:
+        out["rule_kw"] = None
+    return out
+
+
+def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, progress: bool = True):
+    """The whole job; returns (report path, results {scenario: {controller: ScheduleRun}})."""
+    from .plotting import schedule_figures
+
+    folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    folder.mkdir(parents=True, exist_ok=True)
+    shipped = problem.model.shipped.get(1)
+    if retrain or not shipped or not Path(shipped, "model.json").exists():
+        train_model(problem, folder / "model", progress=progress)
+        model_folder = folder / "model"
+    else:
+        model_folder = Path(shipped)
+    model = load(model_folder)
+    card = json.loads(Path(model_folder, "card.json").read_text()) if Path(model_folder, "card.json").exists() else {}
+    line = problem.line(1.0)
+    results, figures = {}, []
+    for scenario in problem.scenarios:
+        schedule = Schedule(scenario.times, scenario.flows)
+        x0 = line.steady_state(common_frequency(line, scenario.start_flow).f)
+        results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
+                                                      control_interval=int(round(problem.historian.dt)), progress=progress)
+                                   for name, c in controllers(problem, model, line).items()}
+        figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
+    report = _report(problem, model_folder, card, line, results, figures)
+    (folder / "report.md").write_text(report)
+    (folder / "metrics.json").write_text(json.dumps(
+        {s: {c: r.metrics for c, r in runs.items()} for s, runs in results.items()}, indent=2, default=str))
+    return folder / "report.md", results
+
+
+def _report(problem, model_folder, card, line, results, figures) -> str:
+    lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, "",
+             f"Model: `{model_folder}`"]
+    if card:
+        m = card["metrics"]
+        lines += [f" (eq. 3.26 on held-out historian days: validation {m['val']['total']:.4f}, test {m['test']['total']:.4f})"]
+    lines += ["", "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
+              "MAOP s | suction s | solve p50 / p95 ms | failed |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for label, runs in results.items():
+        for name, run in runs.items():
+            m = run.metrics
+            settle = ", ".join(f"{p['settling_s']:.0f}" for p in m["periods"])
+            lines.append(f"| {label} | {name} | {m['all_settled']} | {settle} | {m['mean_abs_error_pct']:.3f} | "
+                         f"{m['energy_kwh']:.0f} | {m['maop_violation_s']} | {m['suction_violation_s']} | "
+                         f"{m['solve_ms_p50']:.2f} / {m['solve_ms_p95']:.2f} | {m['failed_solves']} |")
+    lines += ["", "Power while each target was held, against the steady dispatch at the held flow (kW; the "
+              "optimum may stop stations, the rule runs them all at one speed):", "",
+              "| schedule | controller | target | held flow | held power | optimum | rule | above optimum % | below rule % |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for label, runs in results.items():
+        for name, run in runs.items():
+            for p in run.metrics["periods"]:
+                if p["flow_held"] is None:
+                    continue
+                ref = steady_references(line, p["flow_held"])
+                rule, held = ref["rule_kw"], p["power_held_kw"]
+                rule_cell = "-" if rule is None else f"{rule:.0f}"
+                below_rule = "-" if rule is None else f"{100 * (1 - held / rule):.2f}"
+                lines.append(f"| {label} | {name} | {p['flow']:.0f} | {p['flow_held']:.1f} | {held:.0f} | "
+                             f"{ref['optimum_kw']:.0f} | {rule_cell} | {100 * (held / ref['optimum_kw'] - 1):.2f} | "
+                             f"{below_rule} |")
+    lines += [""] + [f"![{f.stem}]({f.name})" for f in figures] + [""]
+    return "\n".join(lines)

@@ -1,0 +1,35 @@
+"""The thesis's pipeline (section 3.3): five pump stations on a 16-inch crude/NGL line.
+
+The model never sees the simulator's equations: it learns from a synthesized historian (14 days at
+1 Hz, read at 60 s), ten days to train, two to validate, two held out to judge. The Koopman MPC then
+runs the true line against delivery schedules beside the operators' common-frequency PI rule, and
+both beside the steady dispatch optimum at the flows they held.
+"""
+import koopoc as kp
+
+STATIONS = ("HS", "WR", "GL", "NB", "SF")
+
+problem = kp.PipelineProblem(
+    name="pipeline",
+    line=kp.plants.Pipeline,
+    historian=kp.HistorianSpec(
+        states=("delivery_flow",) + tuple(f"Ps_{s}" for s in STATIONS[1:]) + tuple(f"Pd_{s}" for s in STATIONS)
+        + ("power",),
+        inputs=tuple(f"f_{s}" for s in STATIONS),
+        dt=60.0, hours=14 * 24.0, seed=0, days=(10, 2, 2)),
+    model=kp.ModelSpec(
+        deep=dict(num_real=10, num_complex_pairs=5, widths=(64, 64), seed=0),
+        training=dict(epochs=300, num_shifts=30, num_shifts_middle=30, batch_size=128, lr=1e-3, patience=30),
+        refit=True,
+        shipped={1: "models/pipeline"}),
+    mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3),
+    scenarios=(
+        kp.ScheduleScenario("up, up, down", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
+                            start_flow=760.0, duration=9 * 3600),
+        kp.ScheduleScenario("low and high", times=(0, 2 * 3600, 5 * 3600), flows=(660.0, 1020.0, 850.0),
+                            start_flow=900.0, duration=8 * 3600),
+    ),
+    description="Delivery schedules on the true line: the operators' common-frequency PI rule against Koopman MPC "
+                "(60 s control interval, 60-step horizon in 12 move blocks) on a Deep Koopman model learned from "
+                "the historian alone.",
+)

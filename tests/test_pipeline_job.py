@@ -1,0 +1,106 @@
+"""`koopoc run pipeline` and `koopoc advise` end to end at toy sizes: historian, model and card,
+schedules, report, advice and its refusals."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import koopoc as kp
+from koopoc import pipeline_job
+from koopoc.advise import advise
+from koopoc.data import historian
+
+STATIONS = ("HS", "WR", "GL", "NB", "SF")
+
+
+def tiny_problem(folder):
+    return kp.PipelineProblem(
+        name="pipeline-tiny",
+        line=kp.plants.Pipeline,
+        historian=kp.HistorianSpec(states=("delivery_flow", "Pd_GL", "Ps_NB"), inputs=tuple(f"f_{s}" for s in STATIONS),
+                                   dt=60.0, hours=72.0, seed=1, days=(1, 1, 1)),
+        model=kp.ModelSpec(deep=dict(num_real=3, num_complex_pairs=1, widths=(8,), seed=0),
+                           training=dict(epochs=2, num_shifts=5, num_shifts_middle=5, batch_size=64), refit=True,
+                           shipped={1: str(folder / "none")}),
+        mpc=dict(horizon=10, move_blocks=5),
+        scenarios=(kp.ScheduleScenario("step", times=(0, 1200), flows=(800.0, 900.0), start_flow=800.0, duration=2400),),
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("pipeline")
+    pipeline_job.CACHE, saved = folder / "cache", pipeline_job.CACHE
+    try:
+        problem = tiny_problem(folder)
+        report, results = pipeline_job.run(problem, out=folder / "runs", progress=False)
+    finally:
+        pipeline_job.CACHE = saved
+    return folder, problem, report, results
+
+
+def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
+    folder, problem, report, results = tiny_run
+    text = report.read_text()
+    assert "| step | Koopman MPC |" in text and "| step | operator rule (common-frequency PI) |" in text
+    assert "above optimum %" in text and (report.parent / "schedule-step.png").exists()
+    card = json.loads((report.parent / "model" / "card.json").read_text())
+    assert set(card["metrics"]) == {"val", "test"} and card["metrics"]["test"]["n_windows"] > 0
+    assert card["limits"]["maop"] == kp.plants.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
+    for run in results["step"].values():
+        assert len(run.t) == 2401 and run.metrics["failed_solves"] == 0
+    # the cached historian is reused: the same splits come back
+    splits = pipeline_job.historian_splits(problem, cache=folder / "cache")
+    assert [d.n_samples for d in splits] == [card["data"]["samples"][k] for k in ("train", "val", "test")]
+
+
+@pytest.fixture(scope="module")
+def recent(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("recent")
+    record = historian.synthesize(hours=1.0, seed=5, trips_per_day=0.0)
+    path = record.write(folder / "recent.csv")
+    last = pd.Timestamp(record.clean["time"].iloc[-1])
+    schedule = folder / "schedule.csv"
+    schedule.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},800\n"
+                        f"{(last + pd.Timedelta('20min')).isoformat()},850\n")
+    return folder, record, path, schedule, last
+
+
+def test_advice_plans_within_the_ranges_and_writes_its_files(tiny_run, recent):
+    model = tiny_run[2].parent / "model"
+    folder, record, path, schedule, last = recent
+    advice = advise(model, path, schedule, horizon=10)
+    limits = json.loads((model / "card.json").read_text())["limits"]
+    assert advice.setpoints.shape == (10, 5)
+    assert np.all(advice.setpoints >= np.array(limits["f_min"]) - 1e-6)
+    assert np.all(advice.setpoints <= np.array(limits["f_max"]) + 1e-6)
+    assert advice.targets.tolist() == [800.0] * 10  # 20 min ahead is the 850 row's time: 10 minutes are planned
+    paths = advice.save(folder / "out")
+    assert all(p.exists() for p in paths)
+    assert json.loads(paths[1].read_text())["advisory_only"] is True
+    assert "target" in advice.table().splitlines()[0]
+
+
+def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
+    model = tiny_run[2].parent / "model"
+    folder, record, path, schedule, last = recent
+    with pytest.raises(kp.KoopocError, match="historian: its newest clean sample is from .* the advisor needs one at most 300 s old"):
+        advise(model, path, schedule, now=(last + pd.Timedelta("1h")).isoformat(), horizon=10)
+    short = record.frame.iloc[-300:]
+    with pytest.raises(kp.KoopocError, match="historian: its latest clean stretch has 4 intervals"):
+        advise(model, short, schedule, horizon=10)
+    high = tmp_path / "high.csv"
+    high.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},5000\n")
+    with pytest.raises(kp.KoopocError, match=r"schedule: a target of 5000 m3/h is above what the line carries .* at most \d+ m3/h"):
+        advise(model, path, high, horizon=10)
+    with pytest.raises(kp.KoopocError, match=r"tag 'GL_PDIS' \(for 'Pd_GL'\) is not in the historian"):
+        advise(model, record.frame.drop(columns=["GL_PDIS"]), schedule, horizon=10)
+    stopped = record.frame.copy()
+    stopped.loc[stopped.index[-1200:], "NB_FREQ_SP"] = 0.0
+    with pytest.raises(kp.KoopocError, match="lineup: the model was learned for running"):
+        advise(model, stopped, schedule, horizon=10)
+    late = tmp_path / "late.csv"
+    late.write_text(f"time,flow\n{(last + pd.Timedelta('1h')).isoformat()},800\n")
+    with pytest.raises(kp.KoopocError, match="it must say what flow holds now"):
+        advise(model, path, late, horizon=10)
