@@ -45,7 +45,7 @@ def _cmd_nmpc(args) -> int:
 def _run_pipeline(problem, args) -> int:
     from .pipeline_job import run
 
-    path, results = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
+    path, results = run(problem, out=args.out, retrain=args.train, nmpc=args.nmpc, progress=not args.quiet)
     for label, runs in results.items():
         for name, result in runs.items():
             m = result.metrics
@@ -64,6 +64,8 @@ def _cmd_run(args) -> int:
     problem = load_problem(args.problem)
     if isinstance(problem, PipelineProblem):
         return _run_pipeline(problem, args)
+    if args.nmpc:
+        raise KoopocError(f"--nmpc: only the pipeline problems take it; `koopoc run {args.problem}` always runs NMPC")
     path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
     print(text_table(rows))
     print(f"\n{sum(bool(r.passed) for r in rows)} of {len(rows)} runs pass.")
@@ -172,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
     run.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
+    run.add_argument("--nmpc", action="store_true", help="pipeline: also NMPC on the line's equations (slow: ~1 s a step)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_cmd_run)
 

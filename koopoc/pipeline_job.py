@@ -17,7 +17,7 @@ from .errors import KoopocError
 from .koopman import load
 from .koopman.evaluate import koopman_loss
 from .mpc.rule import CommonFrequencyPI
-from .mpc.schedule import ScheduleMPC
+from .mpc.schedule import ScheduleMPC, ScheduleNMPC
 from .problem import PipelineProblem
 from .schedule import Schedule, run_schedule
 
@@ -143,13 +143,18 @@ def _card_markdown(card: dict) -> str:
         f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""])
 
 
-def controllers(problem: PipelineProblem, model, line) -> dict:
-    """The operator rule and the Koopman schedule MPC on ``model``, both at the model's dt."""
+def controllers(problem: PipelineProblem, model, line, *, nmpc: bool = False) -> dict:
+    """The operator rule and the Koopman schedule MPC on ``model``, both at the model's dt; with
+    ``nmpc``, also NMPC on the line's own equations at the same interval, horizon and weights."""
     dt = int(round(problem.historian.dt))
     options = dict(problem.mpc)
     horizon = options.pop("horizon")
-    return {"operator rule (common-frequency PI)": CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule),
-            "Koopman MPC": ScheduleMPC.for_line(model, line, horizon, **options)}
+    out = {"operator rule (common-frequency PI)": CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule),
+           "Koopman MPC": ScheduleMPC.for_line(model, line, horizon, **options)}
+    if nmpc:
+        weights = {k: options[k] for k in ("flow_weight", "move_weight", "spread_weight") if k in options}
+        out["NMPC (the line's equations)"] = ScheduleNMPC(line, horizon, dt=float(dt), **weights)
+    return out
 
 
 def steady_references(line, flow: float) -> dict:
@@ -162,8 +167,9 @@ def steady_references(line, flow: float) -> dict:
     return out
 
 
-def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, progress: bool = True):
-    """The whole job; returns (report path, results {scenario: {controller: ScheduleRun}})."""
+def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bool = False, progress: bool = True):
+    """The whole job; returns (report path, results {scenario: {controller: ScheduleRun}}).
+    ``nmpc`` adds NMPC on the line's equations (about a second per step at a 60-step horizon)."""
     from .plotting import schedule_figures
 
     folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -183,7 +189,7 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, progress
         x0 = line.steady_state(common_frequency(line, scenario.start_flow).f)
         results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
                                                       control_interval=int(round(problem.historian.dt)), progress=progress)
-                                   for name, c in controllers(problem, model, line).items()}
+                                   for name, c in controllers(problem, model, line, nmpc=nmpc).items()}
         figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
     report = _report(problem, model_folder, card, line, results, figures)
     (folder / "report.md").write_text(report)

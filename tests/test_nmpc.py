@@ -115,3 +115,21 @@ def test_bad_input_raises_koopoc_errors():
         nmpc(np.zeros(4), np.zeros((6, 3)))
     with pytest.raises(kp.KoopocError, match="x"):
         nmpc(np.array([0.0, np.nan, 0.0, 0.0]), np.zeros((6, 4)))
+
+
+def test_output_bounds_hold_along_the_closed_loop():
+    """A double integrator asked to reach x1 = 1 while the output y = x1 + 2 x2 stays <= 0.8: it
+    must stop short: at rest y = x1, so x1 creeps up to 0.8, its speed held to (0.8 - x1) / 2."""
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    plant = kp.Plant(ca.vertcat(x[1], u), x=x, u=u, dt=0.1, u_min=-1, u_max=1)
+    h = ca.Function("h", [x], [x[0] + 2 * x[1]])
+    nmpc = kp.NMPC(plant, 20, Q=[10.0, 0.1], R=0.01, output_bounds=(h, -np.inf, 0.8))
+    res = kp.simulate(plant, nmpc, np.zeros(2), np.tile([1.0, 0.0], (161, 1)))
+    y = res.x[:, 0] + 2 * res.x[:, 1]
+    assert res.metrics["failed_solves"] == 0
+    assert y.max() <= 0.8 + 1e-6
+    assert res.x[-1, 0] == pytest.approx(0.8, abs=1e-3)
+    with pytest.raises(kp.KoopocError, match="output_bounds: expected"):
+        kp.NMPC(plant, 5, Q=1.0, R=1.0, output_bounds=(lambda z: z, 0, 1))

@@ -34,7 +34,7 @@ def tiny_run(tmp_path_factory):
     pipeline_job.CACHE, saved = folder / "cache", pipeline_job.CACHE
     try:
         problem = tiny_problem(folder)
-        report, results = pipeline_job.run(problem, out=folder / "runs", progress=False)
+        report, results = pipeline_job.run(problem, out=folder / "runs", nmpc=True, progress=False)
     finally:
         pipeline_job.CACHE = saved
     return folder, problem, report, results
@@ -44,12 +44,16 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
     folder, problem, report, results = tiny_run
     text = report.read_text()
     assert "| step | Koopman MPC |" in text and "| step | operator rule (common-frequency PI) |" in text
+    assert "| step | NMPC (the line's equations) |" in text
     assert "above optimum %" in text and (report.parent / "schedule-step.png").exists()
     card = json.loads((report.parent / "model" / "card.json").read_text())
     assert set(card["metrics"]) == {"val", "test"} and card["metrics"]["test"]["n_windows"] > 0
     assert card["limits"]["maop"] == kp.plants.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
     for run in results["step"].values():
         assert len(run.t) == 2401 and run.metrics["failed_solves"] == 0
+    # NMPC on the line's own equations keeps its hard pressure bounds and meets the schedule
+    nmpc = results["step"]["NMPC (the line's equations)"].metrics
+    assert nmpc["all_settled"] and nmpc["maop_violation_s"] == 0 and nmpc["suction_violation_s"] == 0
     # the cached historian is reused: the same splits come back
     splits = pipeline_job.historian_splits(problem, cache=folder / "cache")
     assert [d.n_samples for d in splits] == [card["data"]["samples"][k] for k in ("train", "val", "test")]

@@ -41,6 +41,9 @@ class NMPC:
         Terminal state weight (default Q) and input-rate weight (default none).
     u_min, u_max, x_min, x_max : array_like, optional
         Bounds; left out, the plant's own bounds apply. State bounds are hard constraints.
+    output_bounds : (casadi.Function, array_like, array_like), optional
+        ``(h, y_min, y_max)``: hard bounds on outputs y = h(x) at every predicted state (k >= 1),
+        e.g. pressures that are functions of the state; infinite entries are left free.
     initial_guess : {"rollout", "reference", "zeros"} or array_like (N, nu)
         The guess for the first solve after ``reset``. "rollout" (default) simulates the plant from
         x under the input reference (zeros when none is given), so the guess satisfies the
@@ -66,8 +69,8 @@ class NMPC:
     """
 
     def __init__(self, plant: Plant, horizon: int, Q, R, *, Q_terminal=None, R_delta=None, u_min=None,
-                 u_max=None, x_min=None, x_max=None, initial_guess="rollout", max_iter: int = 200,
-                 ipopt_options: dict | None = None, verbose: bool = False):
+                 u_max=None, x_min=None, x_max=None, output_bounds=None, initial_guess="rollout",
+                 max_iter: int = 200, ipopt_options: dict | None = None, verbose: bool = False):
         if not isinstance(plant, Plant):
             raise KoopocError(f"plant: NMPC needs a koopoc Plant (its CasADi dynamics), got {type(plant).__name__}")
         check_positive(horizon, "horizon", integer=True)
@@ -87,6 +90,12 @@ class NMPC:
                                            plant.u_max if u_max is None else u_max, nu, "input")
         self.x_min, self.x_max = as_bounds(plant.x_min if x_min is None else x_min,
                                            plant.x_max if x_max is None else x_max, nx, "state")
+        self.output_bounds = None
+        if output_bounds is not None:
+            h, y_min, y_max = output_bounds
+            if not isinstance(h, ca.Function) or h.n_in() != 1 or h.size1_in(0) != nx:
+                raise KoopocError(f"output_bounds: expected (Function h(x) of the {nx} states, y_min, y_max), got {h!r}")
+            self.output_bounds = (h, *as_bounds(y_min, y_max, h.size1_out(0), "output"))
         self._solve = self._build(max_iter, dict(ipopt_options or {}), verbose)
         self.reset()
 
@@ -117,6 +126,14 @@ class NMPC:
                 opti.subject_to(X[i, 1:] >= self.x_min[i])
             if np.isfinite(self.x_max[i]):
                 opti.subject_to(X[i, 1:] <= self.x_max[i])
+        if self.output_bounds is not None:
+            h, y_min, y_max = self.output_bounds
+            Y = h.map(N)(X[:, 1:])
+            for i in range(Y.shape[0]):
+                if np.isfinite(y_min[i]):
+                    opti.subject_to(Y[i, :] >= y_min[i])
+                if np.isfinite(y_max[i]):
+                    opti.subject_to(Y[i, :] <= y_max[i])
         opti.minimize(cost)
         ipopt = {"max_iter": max_iter, "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
         ipopt.update(ipopt_options)
@@ -142,11 +159,12 @@ class NMPC:
             raise KoopocError(f"ipopt_options: IPOPT rejected one of {sorted(ipopt_options)} "
                               "(unknown name or invalid value)")
 
-    def reset(self) -> None:
-        """Forget the warm start and the previous input."""
+    def reset(self, u_previous=None) -> None:
+        """Forget the warm start; the previous input (what ``R_delta`` starts from) becomes
+        ``u_previous``, default zeros."""
         self._X = None
         self._U = None
-        self._u_prev = np.zeros(self.nu)
+        self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
         self.stats = None
 
     @property

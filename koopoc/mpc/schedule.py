@@ -145,3 +145,50 @@ def line_measurement(line, state_names):
         return np.array([y[n] for n in names]), np.asarray(x)[line.speed_slice]
 
     return measure
+
+
+class ScheduleNMPC:
+    """NMPC on the line's own model (the simulator's equations) for the same schedule task as
+    :class:`ScheduleMPC`: ``Q`` on the delivery flow, ``R_delta`` on moves, ``R`` on the running
+    stations' speed spread, the speed ranges, and the MAOP and minimum suction as hard bounds on
+    the line's pressures; it takes over from the drive speeds in force at its first call."""
+
+    def __init__(self, line, horizon: int, *, dt: float = 60.0, substeps: int = 10, running=None,
+                 flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, max_iter: int = 100):
+        from .nmpc import NMPC
+
+        model = type(line)(float(dt), stations=line.stations, segments=line.segments, substeps=substeps,
+                           **{k: v for k, v in line.params.items()})
+        names = [s.name for s in line.stations]
+        running = names if running is None else list(running)
+        on = np.array([n in running for n in names])
+        Q = np.zeros(line.nx)
+        Q[line.flow_index] = flow_weight
+        share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
+        y_min = np.full(len(line.output_names), -np.inf)
+        y_max = np.full(len(line.output_names), np.inf)
+        for i, n in enumerate(line.output_names):
+            if n.startswith("Pd_"):
+                y_max[i] = line.maop
+            elif n.startswith("Ps_") and n != f"Ps_{names[0]}":  # the origin's suction is held by its tank
+                y_min[i] = line.min_suction
+        f_min = np.array([s.f_min for s in line.stations])
+        f_max = np.array([s.f_max for s in line.stations])
+        self.nmpc = NMPC(model, horizon, Q=Q, R=spread_weight * share, R_delta=move_weight * np.eye(line.nu),
+                         u_min=np.where(on, f_min, 0.0), u_max=np.where(on, f_max, 0.0), x_min=np.full(line.nx, -np.inf),
+                         x_max=np.full(line.nx, np.inf), output_bounds=(line.h, y_min, y_max), max_iter=max_iter)
+        self.line, self.horizon, self.running = line, int(horizon), on
+        self.reset()
+
+    def reset(self) -> None:
+        self.nmpc.reset()
+        self.stats, self._started = None, False
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if not self._started:
+            self.nmpc.reset(u_previous=np.where(self.running, x[self.line.speed_slice], 0.0))
+            self._started = True
+        u = np.where(self.running, self.nmpc(x, reference), 0.0)
+        self.stats = self.nmpc.stats
+        return u
