@@ -188,7 +188,8 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
         schedule = Schedule(scenario.times, scenario.flows)
         x0 = line.steady_state(common_frequency(line, scenario.start_flow).f)
         results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
-                                                      control_interval=int(round(problem.historian.dt)), progress=progress)
+                                                      control_interval=int(round(problem.historian.dt)),
+                                                      preview=scenario.preview, progress=progress)
                                    for name, c in controllers(problem, model, line, nmpc=nmpc).items()}
         figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
     report = _report(problem, model_folder, card, line, results, figures)
@@ -213,8 +214,8 @@ def _report(problem, model_folder, card, line, results, figures) -> str:
             lines.append(f"| {label} | {name} | {m['all_settled']} | {settle} | {m['mean_abs_error_pct']:.3f} | "
                          f"{m['energy_kwh']:.0f} | {m['maop_violation_s']} | {m['suction_violation_s']} | "
                          f"{m['solve_ms_p50']:.2f} / {m['solve_ms_p95']:.2f} | {m['failed_solves']} |")
-    lines += ["", "Power while each target was held, against the steady dispatch at the held flow (kW; the "
-              "optimum may stop stations, the rule runs them all at one speed):", "",
+    lines += ["", "Power over the last 30 minutes of each target's hold, against the steady dispatch at the flow held "
+              "then (kW; the optimum may stop stations, the rule runs them all at one speed):", "",
               "| schedule | controller | target | held flow | held power | optimum | rule | above optimum % | below rule % |",
               "|---|---|---|---|---|---|---|---|---|"]
     for label, runs in results.items():

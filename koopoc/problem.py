@@ -148,13 +148,15 @@ class HistorianSpec:
 @dataclass(frozen=True)
 class ScheduleScenario:
     """A delivery schedule to run from the steady state at ``start_flow`` (the operators' common
-    frequency) for ``duration`` seconds: ``flows`` (m^3/h) from ``times`` (s)."""
+    frequency) for ``duration`` seconds: ``flows`` (m^3/h) from ``times`` (s); with ``preview`` the
+    controllers see the schedule ahead, else only the target in force."""
 
     label: str
     times: tuple
     flows: tuple
     start_flow: float
     duration: float
+    preview: bool = False
 
 
 @dataclass(frozen=True)

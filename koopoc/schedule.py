@@ -100,8 +100,9 @@ def schedule_metrics(run: ScheduleRun) -> dict:
     ``tolerance`` about the target), its start after the change (the settling time), whether it
     lasts until at most ``lead_s`` before the next change (a controller that sees the schedule
     ahead starts the next change early: that lead is reported, not counted against it; the last
-    period's hold must reach the end), the largest error, mean flow and mean power while held
-    (the figure compared with the steady dispatch at the target), and the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
+    period's hold must reach the end), the largest error while held, the mean flow and power over
+    the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
+    the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
     below the minimum at any suction but the origin's), solve times and failed solves."""
     flow, t = run.outputs["delivery_flow"], run.t
     ends = np.append(run.schedule.times[1:], t[-1] + 1)
@@ -128,8 +129,8 @@ def schedule_metrics(run: ScheduleRun) -> dict:
                         "settled": bool(lead == 0 if last_period else lead <= run.lead_s),
                         "lead_s": lead,
                         "error_held_pct": float(100 * np.max(np.abs(flow[inside][a:b] - goal)) / goal),
-                        "power_held_kw": float(np.mean(run.outputs["power"][inside][a:b])),
-                        "flow_held": float(np.mean(flow[inside][a:b])),
+                        "power_held_kw": float(np.mean(run.outputs["power"][inside][max(a, b - 1800):b])),
+                        "flow_held": float(np.mean(flow[inside][max(a, b - 1800):b])),
                         "energy_kwh": float(run.outputs["power"][inside].sum() / 3600)})
     names = [k for k in run.outputs if k.startswith("Pd_")]
     discharge = np.stack([run.outputs[k] for k in names], axis=1)
@@ -152,14 +153,17 @@ def schedule_metrics(run: ScheduleRun) -> dict:
 
 
 def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, control_interval: int = 60,
-                 tolerance: float = 0.01, lead_s: float = 600.0, progress: bool = False) -> ScheduleRun:
+                 tolerance: float = 0.01, lead_s: float = 600.0, preview: bool = False,
+                 progress: bool = False) -> ScheduleRun:
     """Run ``controller`` on ``line`` (simulated at 1 s) over ``duration`` seconds of ``schedule``.
 
     The controller is called every ``control_interval`` seconds with the state and its reference
     window: ``controller.horizon + 1`` rows, one per control interval ahead, each the state ``x0``
     with the target flow in the delivery flow's column (a controller reads only that column).
-    ``tolerance`` (relative) and ``lead_s`` are the settling band and the early start allowed
-    before a change (see :func:`schedule_metrics`).
+    Without ``preview`` (the default) every row holds the current target: the controller learns of
+    a change when it comes, as the operators' PI loop does; with it, the rows follow the schedule
+    ahead and a controller may start a change early (its lead is reported). ``tolerance`` (relative) and ``lead_s`` are the
+    settling band and the early start allowed before a change (see :func:`schedule_metrics`).
     """
     from tqdm.auto import tqdm
 
@@ -174,7 +178,7 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
         controller.reset()
     X, U, stats = [x[None, :]], [], []
     for c in tqdm(range(calls), disable=not progress, desc="schedule", leave=False):
-        ahead = schedule.at(c * steps + steps * np.arange(horizon + 1))
+        ahead = schedule.at(c * steps + steps * np.arange(horizon + 1) * preview)
         window = np.tile(x0, (horizon + 1, 1))
         window[:, line.flow_index] = ahead
         u = np.asarray(controller(x, window), dtype=float).reshape(-1)

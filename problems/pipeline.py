@@ -28,6 +28,8 @@ problem = kp.PipelineProblem(
                             start_flow=760.0, duration=9 * 3600),
         kp.ScheduleScenario("low and high", times=(0, 2 * 3600, 5 * 3600), flows=(660.0, 1020.0, 850.0),
                             start_flow=900.0, duration=8 * 3600),
+        kp.ScheduleScenario("up, up, down, seen ahead", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
+                            start_flow=760.0, duration=9 * 3600, preview=True),
     ),
     description="Delivery schedules on the true line: the operators' common-frequency PI rule against Koopman MPC "
                 "(60 s control interval, 60-step horizon in 12 move blocks) on a Deep Koopman model learned from "
