@@ -182,9 +182,9 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
         model_folder = Path(shipped)
     model = load(model_folder)
     card = json.loads(Path(model_folder, "card.json").read_text()) if Path(model_folder, "card.json").exists() else {}
-    line = problem.line(1.0)
     results, figures = {}, []
     for scenario in problem.scenarios:
+        line = problem.line(1.0) if scenario.maop is None else problem.line(1.0, maop=scenario.maop)
         schedule = Schedule(scenario.times, scenario.flows)
         x0 = line.steady_state(common_frequency(line, scenario.start_flow).f)
         results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
@@ -192,19 +192,22 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
                                                       preview=scenario.preview, progress=progress)
                                    for name, c in controllers(problem, model, line, nmpc=nmpc).items()}
         figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
-    report = _report(problem, model_folder, card, line, results, figures)
+    report = _report(problem, model_folder, card, results, figures)
     (folder / "report.md").write_text(report)
     (folder / "metrics.json").write_text(json.dumps(
         {s: {c: r.metrics for c, r in runs.items()} for s, runs in results.items()}, indent=2, default=str))
     return folder / "report.md", results
 
 
-def _report(problem, model_folder, card, line, results, figures) -> str:
+def _report(problem, model_folder, card, results, figures) -> str:
     lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, "",
              f"Model: `{model_folder}`"]
     if card:
         m = card["metrics"]
         lines += [f" (eq. 3.26 on held-out historian days: validation {m['val']['total']:.4f}, test {m['test']['total']:.4f})"]
+    restricted = [f"{s.label}: MAOP {s.maop:g} kPa" for s in problem.scenarios if s.maop is not None]
+    if restricted:
+        lines += ["", "Pressure restrictions: " + "; ".join(restricted) + "."]
     lines += ["", "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
               "MAOP s | suction s | solve p50 / p95 ms | failed |", "|---|---|---|---|---|---|---|---|---|---|"]
     for label, runs in results.items():
@@ -219,6 +222,7 @@ def _report(problem, model_folder, card, line, results, figures) -> str:
               "| schedule | controller | target | held flow | held power | optimum | rule | above optimum % | below rule % |",
               "|---|---|---|---|---|---|---|---|---|"]
     for label, runs in results.items():
+        line = problem.line(1.0, maop=next(iter(runs.values())).maop)
         for name, run in runs.items():
             for p in run.metrics["periods"]:
                 if p["flow_held"] is None:

@@ -149,7 +149,8 @@ class HistorianSpec:
 class ScheduleScenario:
     """A delivery schedule to run from the steady state at ``start_flow`` (the operators' common
     frequency) for ``duration`` seconds: ``flows`` (m^3/h) from ``times`` (s); with ``preview`` the
-    controllers see the schedule ahead, else only the target in force."""
+    controllers see the schedule ahead, else only the target in force; ``maop`` (kPa) a pressure
+    restriction on the whole line for this schedule (default the line's own MAOP)."""
 
     label: str
     times: tuple
@@ -157,6 +158,7 @@ class ScheduleScenario:
     start_flow: float
     duration: float
     preview: bool = False
+    maop: float | None = None
 
 
 @dataclass(frozen=True)

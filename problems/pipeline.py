@@ -22,12 +22,17 @@ problem = kp.PipelineProblem(
         training=dict(epochs=300, num_shifts=30, num_shifts_middle=30, batch_size=128, lr=1e-3, patience=30),
         refit=True,
         shipped={1: "models/pipeline"}),
-    mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3),
+    # pressure_margin: about 1.5 times the model's one-step RMS error on the GL discharge (103 kPa on
+    # the validation days): the model's pressures are right to about that
+    mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3,
+             pressure_margin=150.0),
     scenarios=(
         kp.ScheduleScenario("up, up, down", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
                             start_flow=760.0, duration=9 * 3600),
         kp.ScheduleScenario("low and high", times=(0, 2 * 3600, 5 * 3600), flows=(660.0, 1020.0, 850.0),
                             start_flow=900.0, duration=8 * 3600),
+        kp.ScheduleScenario("high flow under a pressure restriction", times=(0, 3600), flows=(850.0, 1000.0),
+                            start_flow=850.0, duration=3 * 3600, maop=8000.0),
         kp.ScheduleScenario("up, up, down, seen ahead", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
                             start_flow=760.0, duration=9 * 3600, preview=True),
     ),

@@ -44,6 +44,19 @@ def test_compiled_step_matches_the_plain_opti_path(solver, options):
     np.testing.assert_allclose(u, expected, atol=1e-6)
 
 
+def test_an_output_offset_shifts_cost_and_bounds_alike():
+    """With y = x (an identity lift), predicting C y + d against r and bounds b is predicting C y
+    against r - d and bounds b - d: the same input, compiled and through Opti."""
+    kw = dict(Q=[10.0, 1.0], R=0.1, u_min=-1.0, u_max=1.0, R_delta=0.1)
+    d = np.array([0.05, -0.02])
+    shifted = kp.KoopmanMPC(lifted_oscillator(), 20, x_min=[-0.5 - d[0], -0.2 - d[1]], x_max=[0.3 - d[0], 0.2 - d[1]], **kw)
+    with_offset = kp.KoopmanMPC(lifted_oscillator(), 20, x_min=[-0.5, -0.2], x_max=[0.3, 0.2], **kw)
+    x0 = np.array([0.2, -0.1])
+    expected = shifted(x0, REF - d)
+    np.testing.assert_allclose(with_offset.solve_with_opti(x0, REF, offset=d), expected, atol=1e-6)
+    np.testing.assert_allclose(with_offset(x0, REF, offset=d), expected, atol=1e-8)  # after: it moves u_prev
+
+
 def test_move_blocks_hold_the_inputs_and_one_block_per_step_is_the_plain_problem():
     kw = dict(Q=[10.0, 1.0], R=0.1, u_min=-1.0, u_max=1.0, x_min=[-0.5, -0.2], x_max=[0.5, 0.2], R_delta=0.1)
     x0 = np.array([0.2, -0.1])

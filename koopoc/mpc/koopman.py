@@ -176,13 +176,14 @@ class KoopmanMPC:
         U = blocks if blocks.shape[1] == N else ca.horzcat(*[blocks[:, b] for b in self.block_of])
         y0, ref = opti.parameter(m.k), opti.parameter(nx, N + 1)
         ref_lifted, u_ref, u_prev = opti.parameter(m.k, N + 1), opti.parameter(nu, N), opti.parameter(nu)
+        offset = opti.parameter(nx)  # an output disturbance: the states predicted are C y_k + offset
         S = None if self.state_constraints == "hard" else \
             opti.variable(self._constrained.size, N if self.slack == "per_step" else 1)
         cost, y = 0, y0
         for k in range(N):
             y = A @ y + B @ U[:, k] + sum(U[i, k] * (Ns[i] @ y) for i in range(len(Ns)))
             if self.cost == "state":
-                e = C @ y - ref[:, k + 1]
+                e = C @ y + offset - ref[:, k + 1]
                 cost += ca.bilin(self.Q_terminal if k == N - 1 else self.Q, e, e)
             else:
                 e = y - ref_lifted[:, k + 1]
@@ -196,7 +197,7 @@ class KoopmanMPC:
             if self.du_max is not None and moves:
                 opti.subject_to(opti.bounded(-self.du_max, rate, self.du_max))
             for j, i in enumerate(self._constrained):
-                xi = (C @ y)[i]
+                xi = (C @ y)[i] + offset[i]
                 if S is None:
                     opti.subject_to(opti.bounded(self.x_min[i], xi, self.x_max[i]))
                     continue
@@ -213,7 +214,7 @@ class KoopmanMPC:
                 opti.subject_to(opti.bounded(self.u_min[i], blocks[i, :], self.u_max[i]))
         opti.minimize(cost)
         self._opti, self._U, self._S = opti, U, S
-        self._params = (y0, ref, ref_lifted, u_ref, u_prev)
+        self._params = (y0, ref, ref_lifted, u_ref, u_prev, offset)
 
     # -- compiled once: fixed Hessian and constraint matrix, one Function per step ---------------
     def _compile(self, solver_options: dict) -> None:
@@ -236,23 +237,24 @@ class KoopmanMPC:
         nx, nu, N = self.nx, self.nu, self.horizon
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
+        offset = ca.MX.sym("offset", nx)
         z_guess = ca.MX.sym("z_guess", z.numel())
         ref_near = ca.vertcat(*[angle_window_near(x[i], ref[i, :]) if i in self.angles else ref[i, :]
                                 for i in range(nx)])
         y0 = self.model.lift_function(x)
         ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(self.model.k, N + 1)
-        p_value = ca.vertcat(*[ca.vec(v) for v in (y0, ref_near, ref_lifted, u_ref, u_prev)])
+        p_value = ca.vertcat(*[ca.vec(v) for v in (y0, ref_near, ref_lifted, u_ref, u_prev, offset)])
         affine_value = ca.mtimes(J_num, p_value) + c_num
         g_val, off_val = affine_value[: z.numel()], affine_value[z.numel():]
         lbg, ubg = ca.evalf(opti.lbg), ca.evalf(opti.ubg)
         sol = qp(h=H_num, g=g_val, a=G_num, lba=lbg - off_val, uba=ubg - off_val, x0=z_guess)
-        self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess], [sol["x"], sol["cost"]],
-                                 ["x", "ref", "u_ref", "u_prev", "z_guess"], ["z", "cost"])
+        self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess, offset], [sol["x"], sol["cost"]],
+                                 ["x", "ref", "u_ref", "u_prev", "z_guess", "offset"], ["z", "cost"])
         self._n_z = z.numel()
         self._shift = self._shifted(np.arange(self._n_z))    # the warm start's permutation, once
         self.qp_size = {"variables": z.numel(), "constraints": opti.ng}
         # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
-        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, z.numel())]
+        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, z.numel(), nx)]
         self._res = [np.zeros(z.numel()), np.zeros(1)]
         self._buffer, self._evaluate = self._step.buffer()
         for i, a in enumerate(self._args):
@@ -330,13 +332,19 @@ class KoopmanMPC:
         self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
         self.stats = None
 
-    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+    def __call__(self, x, reference, u_reference=None, *, offset=None) -> np.ndarray:
+        """The input to apply at state ``x``. ``offset`` (nx,), optional: a constant output
+        disturbance added to every predicted state (C y_k + offset), in cost and constraints alike:
+        the estimate an offset-free controller keeps of what the model mispredicts (linear models)."""
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
+        offset = np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,))
+        if self._sqp is not None and np.any(offset != 0):
+            raise KoopocError("offset: available on linear models only; this one is bilinear")
         if self._sqp is not None:
             return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()
         # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
-        for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z)):
+        for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z, offset)):
             arg[:] = value
         try:
             self._evaluate()
@@ -377,7 +385,7 @@ class KoopmanMPC:
             return self._plan[0]
         return np.clip(np.zeros(self.nu), self.u_min, self.u_max)
 
-    def solve_with_opti(self, x, reference, u_reference=None) -> np.ndarray:
+    def solve_with_opti(self, x, reference, u_reference=None, *, offset=None) -> np.ndarray:
         """The same problem solved through the plain ``Opti`` path (no compilation): the reference
         the compiled step is tested against, and the baseline its speed is measured against. On a
         bilinear model it is the nonlinear problem solved by IPOPT from the plan the SQP would
@@ -388,13 +396,14 @@ class KoopmanMPC:
             self._build_opti(bilinear=True)
             self._opti.solver("ipopt", {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
                                         "ipopt.sb": "yes"})
-        y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p = self._params
+        y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p, offset_p = self._params
         opti = self._opti
         opti.set_value(y0, self.model.lift(x))
         opti.set_value(ref_p, ref_near.T)
         opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
+        opti.set_value(offset_p, np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,)))
         if self._sqp is not None:
             opti.set_initial(self._U, self._initial_plan(u_ref).T)
         with _quiet_c_stdout():

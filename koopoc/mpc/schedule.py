@@ -44,17 +44,23 @@ class ScheduleMPC:
     flow_column : int, optional
         The reference column holding the flow target; default the model's delivery flow index.
     bias_gain : float
-        Offset-free tracking: the flow the model mispredicts is estimated as a constant output
-        disturbance, updated each call by this fraction of the latest one-step residual, and the
-        flow target is shifted by it (0 turns it off; then a model error leaves a steady offset).
+        Offset-free control: what the model mispredicts in each state is estimated as a constant
+        output disturbance, updated each call by this fraction of the latest one-step residual, and
+        added to every predicted state (:class:`~koopoc.KoopmanMPC` ``offset``), so the flow settles
+        on its target and the pressure bounds hold on the line, not only in the model (0 turns it
+        off; then a model error leaves a steady offset and the bounds hold in the model only).
     move_blocks : int or sequence of int, optional
         Move blocking over the horizon (see :class:`~koopoc.KoopmanMPC`); the pressure bounds take
         one slack each over the horizon.
+    pressure_margin : float
+        kPa kept inside the MAOP and the minimum suction: the back-off a model's pressure error
+        asks for (its discharge RMS error on held-out days says how much).
     """
 
     def __init__(self, model, horizon: int, *, f_min, f_max, maop: float, min_suction: float, running=None,
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, du_max=None, measure=None,
-                 flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3, solver: str = "daqp"):
+                 flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3,
+                 pressure_margin: float = 0.0, solver: str = "daqp"):
         model = _as_lifted(model)
         names = list(model.state_names)
         if "delivery_flow" not in names:
@@ -74,11 +80,13 @@ class ScheduleMPC:
         on = np.array([s in running for s in stations])
         x_min = np.full(model.nx, -np.inf)
         x_max = np.full(model.nx, np.inf)
+        if pressure_margin < 0:
+            raise KoopocError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
         for i, n in enumerate(names):
             if n.startswith("Pd_"):
-                x_max[i] = maop
+                x_max[i] = maop - pressure_margin
             elif n.startswith("Ps_"):
-                x_min[i] = min_suction
+                x_min[i] = min_suction + pressure_margin
         Q = np.zeros(model.nx)
         Q[self.flow] = flow_weight
         # spread: sum over running stations of (f_i - their mean)^2, a PSD form in u
@@ -104,7 +112,7 @@ class ScheduleMPC:
     def reset(self, setpoints=None) -> None:
         """Forget the warm start and the flow bias; ``setpoints`` (nu,) are those in force when
         taking over (else read through ``measure`` at the first call, or zeros)."""
-        self.stats, self.bias, self._predicted = None, 0.0, None
+        self.stats, self.bias, self._predicted = None, np.zeros(self.model.nx), None
         if setpoints is None:
             self.mpc.reset()
             self._started = False
@@ -122,11 +130,11 @@ class ScheduleMPC:
             z = np.asarray(x, dtype=float)
         self._started = True
         if self._predicted is not None:
-            self.bias += self.bias_gain * (z[self.flow] - self._predicted - self.bias)
+            self.bias += self.bias_gain * (z - self._predicted - self.bias)
         window = np.zeros((ref.shape[0], self.model.nx))
-        window[:, self.flow] = ref[:, self.flow_column] - self.bias
-        u = np.where(self.running, self.mpc(z, window), 0.0)  # stopped: exactly 0, not the QP's 1e-15
-        self._predicted = float(self.model.predict(z, u[None, :])[1, self.flow])
+        window[:, self.flow] = ref[:, self.flow_column]
+        u = np.where(self.running, self.mpc(z, window, offset=self.bias), 0.0)  # stopped: exactly 0, not 1e-15
+        self._predicted = self.model.predict(z, u[None, :])[1]
         self.stats = self.mpc.stats
         return u
 

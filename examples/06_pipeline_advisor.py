@@ -1,0 +1,41 @@
+"""The pipeline advisor: recommended station speeds for the next hour from the recent historian and
+the delivery schedule, and the steady dispatch an operator checks them against.
+
+    .venv/bin/python examples/06_pipeline_advisor.py
+
+Uses the shipped model learned from the historian (models/pipeline; `koopoc train pipeline`
+rebuilds it). The "recent historian" here is synthesized; point `historian` at your own export.
+Advisory only: nothing is sent to any control system.
+"""
+from pathlib import Path
+
+import pandas as pd
+from _common import size
+
+import koopoc as kp
+from koopoc.advise import advise
+
+MODEL = Path(__file__).resolve().parent.parent / "models" / "pipeline"
+out = Path("runs") / "advice"
+out.mkdir(parents=True, exist_ok=True)
+
+# the last hours of the line as its historian recorded them (noise, dropouts, repeated rows...)
+record = kp.data.historian.synthesize(hours=size(3.0, 1.0), seed=7, trips_per_day=0.0)
+historian = record.write(out / "recent.csv")
+now = pd.Timestamp(record.clean["time"].iloc[-1])
+
+# the schedule: what holds now, and a change in 20 minutes
+schedule = out / "schedule.csv"
+schedule.write_text(f"time,flow\n{(now - pd.Timedelta('2h')).isoformat()},850\n"
+                    f"{(now + pd.Timedelta('20min')).isoformat()},950\n")
+
+advice = advise(MODEL, historian, schedule, horizon=size(60, 20))
+print(f"advice as of {advice.as_of}; the model says the line carries at most {advice.capacity:.0f} m3/h now")
+print("\n".join(advice.table().splitlines()[:8]))
+print("written:", ", ".join(str(p) for p in advice.save(out)))
+
+# what the steady dispatch says about the new target, beside the operators' common frequency
+line = kp.plants.Pipeline()
+best, rule = kp.dispatch.optimal(line, 950.0), kp.dispatch.common_frequency(line, 950.0)
+print(f"950 m3/h: cheapest line-up {dict(zip([s.name for s in line.stations], best.f.round(1).tolist()))} at "
+      f"{best.power:.0f} kW; one common speed {rule.f[0]:.2f} Hz at {rule.power:.0f} kW")
