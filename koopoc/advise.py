@@ -173,7 +173,7 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         raise KoopocError(f"lineup: the model was learned for running {sorted(trained_for)}; the line runs "
                           f"{sorted(f'f_{s}' for s in running)}")
     if not isinstance(schedule, Schedule):
-        schedule = _schedule_from(schedule, now_ts)
+        schedule = Schedule.from_csv(schedule, now=now_ts)
     N = 60 if horizon is None else int(horizon)
     on = np.array([s in running for s in stations])
     capacity = model_capacity(model, z0, limits["f_min"], limits["f_max"], on, limits["maop"], limits["min_suction"], N)
@@ -195,32 +195,3 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     return Advice(times=times, setpoints=plan, predicted={n: Z[:, i] for i, n in enumerate(model.state_names)},
                   targets=targets[:N], input_names=tuple(model.input_names), capacity=capacity,
                   as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"))
-
-
-def _schedule_from(path, now_ts) -> Schedule:
-    """A schedule file whose times are timestamps (made relative to ``now``) or seconds from now."""
-    import pandas as pd
-
-    df = pd.read_csv(path)
-    if "time" not in df.columns or "flow" not in df.columns:
-        raise KoopocError(f"{path}: expected columns 'time' and 'flow', got {list(df.columns)}")
-    seconds = pd.to_numeric(df["time"], errors="coerce")
-    if seconds.isna().any():
-        stamps = pd.to_datetime(df["time"], utc=True, errors="coerce", format="ISO8601")
-        if stamps.isna().any():
-            row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
-            raise KoopocError(f"{path}: column 'time', row {row}: expected an ISO 8601 timestamp or seconds, got "
-                              f"{df['time'].iloc[row]!r}")
-        seconds = (stamps - now_ts).dt.total_seconds()
-    seconds = seconds.to_numpy(dtype=float)
-    flows = pd.to_numeric(df["flow"], errors="coerce").to_numpy(dtype=float)
-    if np.isnan(flows).any():
-        row = int(np.flatnonzero(np.isnan(flows))[0])
-        raise KoopocError(f"{path}: column 'flow', row {row}: expected a flow in m3/h, got {df['flow'].iloc[row]!r}")
-    current = seconds <= 0
-    if not current.any():
-        raise KoopocError(f"{path}: the schedule starts at {df['time'].iloc[0]}, after now ({now_ts.isoformat()}); "
-                          "it must say what flow holds now")
-    first = int(np.flatnonzero(current)[-1])
-    times = np.concatenate([[0.0], seconds[first + 1:]])
-    return Schedule(times, flows[first:])

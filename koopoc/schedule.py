@@ -45,9 +45,10 @@ class Schedule:
         return self.flows[np.searchsorted(self.times, np.asarray(t, dtype=float), side="right") - 1]
 
     @classmethod
-    def from_csv(cls, path, *, time="time", flow="flow") -> "Schedule":
-        """Read a schedule: a time column (ISO 8601 timestamps or seconds from the first row) and a
-        flow column (m^3/h), one row per change."""
+    def from_csv(cls, path, *, time="time", flow="flow", now=None) -> "Schedule":
+        """Read a schedule: a time column (ISO 8601 timestamps, or seconds) and a flow column
+        (m^3/h), one row per change. Times count from the first row, or, given ``now`` (a
+        timestamp), from ``now``: the schedule then starts with the row in force at ``now``."""
         import pandas as pd
 
         try:
@@ -65,12 +66,22 @@ class Schedule:
                 row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
                 raise KoopocError(f"{path}: column {time!r}, row {row}: expected seconds or an ISO 8601 "
                                   f"timestamp, got {raw.iloc[row]!r}")
-            seconds = (stamps - stamps.iloc[0]).dt.total_seconds()
+            seconds = (stamps - (stamps.iloc[0] if now is None else pd.Timestamp(now))).dt.total_seconds()
+        elif now is None:
+            seconds = seconds - float(seconds.iloc[0])
         flows = pd.to_numeric(df[flow], errors="coerce")
         if flows.isna().any():
             row = int(np.flatnonzero(flows.isna().to_numpy())[0])
             raise KoopocError(f"{path}: column {flow!r}, row {row}: expected a flow in m3/h, got {df[flow].iloc[row]!r}")
-        return cls(seconds.to_numpy(dtype=float) - float(seconds.iloc[0]), flows.to_numpy(dtype=float))
+        seconds, flows = seconds.to_numpy(dtype=float), flows.to_numpy(dtype=float)
+        if now is None:
+            return cls(seconds, flows)
+        current = np.flatnonzero(seconds <= 0)
+        if current.size == 0:
+            raise KoopocError(f"{path}: the schedule starts at {raw.iloc[0]}, after now ({now}); it must say "
+                              "what flow holds now")
+        first = int(current[-1])
+        return cls(np.concatenate([[0.0], seconds[first + 1:]]), flows[first:])
 
 
 @dataclass(frozen=True)
