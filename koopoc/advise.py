@@ -83,6 +83,7 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
     from scipy.optimize import linprog
 
     names = list(model.state_names)
+    origin = f"Ps_{model.input_names[0][2:]}"  # the first station's suction is its origin tank's
     A, B, C = model.A, model.B, model.C
     y = np.asarray(model.lift(z0), dtype=float)
     free, gain = [], np.zeros((model.k, model.nu))
@@ -96,7 +97,7 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
             if n.startswith("Pd_"):
                 rows_ub.append(row)
                 rhs_ub.append(maop - (C[i] @ y))
-            elif n.startswith("Ps_"):
+            elif n.startswith("Ps_") and n != origin:
                 rows_ub.append(-row)
                 rhs_ub.append((C[i] @ y) - min_suction)
     flow = names.index("delivery_flow")
@@ -105,7 +106,9 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
     result = linprog(objective, A_ub=np.array(rows_ub) if rows_ub else None, b_ub=np.array(rhs_ub) if rhs_ub else None,
                      bounds=bounds, method="highs")
     if not result.success:
-        return float("nan")
+        raise KoopocError(f"advice: no constant set points keep the model's predicted pressures within the MAOP "
+                          f"({maop} kPa) and the minimum suction ({min_suction} kPa) over {steps} intervals "
+                          f"({result.message}); the line is at or past a limit now")
     return float(C[flow] @ y - result.fun)
 
 
@@ -162,10 +165,13 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     if now_ts.tzinfo is None:
         now_ts = now_ts.tz_localize("UTC")
     age = (now_ts - as_of).total_seconds()
+    if age < 0:
+        raise KoopocError(f"now: {now_ts.isoformat()} is before the historian's newest clean sample "
+                          f"({as_of.isoformat()}); expected a time at or after it")
     if age > max_age:
         raise KoopocError(f"historian: its newest clean sample is from {as_of.isoformat()}, {age:.0f} s before "
                           f"{now_ts.isoformat()}; the advisor needs one at most {max_age:.0f} s old")
-    z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]
+    z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]  # set points in force: the last step's
     stations = [n[2:] for n in model.input_names]
     running = [s for s, f in zip(stations, last_u) if f != 0] if lineup is None else list(lineup)
     trained_for = card.get("data", {}).get("historian", {}).get("lineup") or list(model.input_names)

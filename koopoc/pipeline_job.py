@@ -12,6 +12,8 @@ import numpy as np
 
 from . import __version__
 from .data.historian import by_lineup, read, synthesize
+from .data.historian.reading import _timestamps
+from .data.historian.synthesis import SYNTHESIS_VERSION
 from .dispatch import common_frequency, optimal
 from .errors import KoopocError
 from .koopman import load
@@ -34,7 +36,7 @@ def historian_frame(problem: PipelineProblem, cache=CACHE):
         return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, dtype=str, keep_default_na=False)
     line = problem.line(1.0)
     key = json.dumps([problem.name, spec.hours, spec.seed, sorted(spec.synthesize.items()), repr(line),
-                      [repr(s) for s in line.stations], line.params, __version__], default=str)
+                      [repr(s) for s in line.stations], line.params, __version__, SYNTHESIS_VERSION], default=str)
     path = Path(cache) / f"{problem.name}-historian-{hashlib.sha1(key.encode()).hexdigest()[:12]}.parquet"
     if path.exists():
         return pd.read_parquet(path)
@@ -46,12 +48,10 @@ def historian_frame(problem: PipelineProblem, cache=CACHE):
 def historian_splits(problem: PipelineProblem, cache=CACHE):
     """(train, validation, test) Trajectories of the problem's line-up: whole days of the
     historian in time order, each read (validated, repaired, resampled) on its own."""
-    import pandas as pd
-
     spec = problem.historian
     frame = historian_frame(problem, cache)
     tags = historian_tags(problem)
-    day = pd.to_datetime(frame["time"], utc=True, errors="coerce", format="ISO8601").dt.floor("D")
+    day = _timestamps(frame, spec.path or "historian", "time").dt.floor("D")  # refuses a bad timestamp
     days = sorted(day.dropna().unique())
     needed = sum(spec.days)
     if len(days) < needed:

@@ -66,7 +66,10 @@ class Schedule:
                 row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
                 raise KoopocError(f"{path}: column {time!r}, row {row}: expected seconds or an ISO 8601 "
                                   f"timestamp, got {raw.iloc[row]!r}")
-            seconds = (stamps - (stamps.iloc[0] if now is None else pd.Timestamp(now))).dt.total_seconds()
+            origin = stamps.iloc[0] if now is None else pd.Timestamp(now)
+            if origin.tzinfo is None:
+                origin = origin.tz_localize("UTC")
+            seconds = (stamps - origin).dt.total_seconds()
         elif now is None:
             seconds = seconds - float(seconds.iloc[0])
         flows = pd.to_numeric(df[flow], errors="coerce")
@@ -100,6 +103,7 @@ class ScheduleRun:
     min_suction: float
     tolerance: float
     lead_s: float
+    preview: bool = False
     metrics: dict = field(init=False)
 
     def __post_init__(self):
@@ -110,8 +114,8 @@ def schedule_metrics(run: ScheduleRun) -> dict:
     """Per schedule period: the hold (the longest stretch with the delivery flow inside the band of
     ``tolerance`` about the target), its start after the change (the settling time), whether it
     lasts until at most ``lead_s`` before the next change (a controller that sees the schedule
-    ahead starts the next change early: that lead is reported, not counted against it; the last
-    period's hold must reach the end), the largest error while held, the mean flow and power over
+    ahead starts the next change early: that lead is reported, and not counted against it when the
+    run had ``preview``; without it, and for the last period, the hold must reach the change or the end), the largest error while held, the mean flow and power over
     the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
     the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
     below the minimum at any suction but the origin's), solve times and failed solves."""
@@ -137,7 +141,7 @@ def schedule_metrics(run: ScheduleRun) -> dict:
         lead = float(end - held_until)
         last_period = end > t[-1]
         periods.append({"start": float(start), "flow": float(goal), "settling_s": float(times[a] - start),
-                        "settled": bool(lead == 0 if last_period else lead <= run.lead_s),
+                        "settled": bool(lead == 0 if last_period else lead <= (run.lead_s if run.preview else 0.0)),
                         "lead_s": lead,
                         "error_held_pct": float(100 * np.max(np.abs(flow[inside][a:b] - goal)) / goal),
                         "power_held_kw": float(np.mean(run.outputs["power"][inside][max(a, b - 1800):b])),
@@ -152,7 +156,7 @@ def schedule_metrics(run: ScheduleRun) -> dict:
         "periods": periods,
         "all_settled": all(p["settled"] for p in periods),
         "mean_abs_error_pct": float(100 * np.mean(np.abs(flow - run.target) / run.target)),
-        "energy_kwh": float(run.outputs["power"].sum() / 3600),
+        "energy_kwh": float(run.outputs["power"][:-1].sum() / 3600),  # each 1 s sample for the second after it
         "maop_violation_s": int(np.sum(np.any(over > 0, axis=1))),
         "maop_worst_kpa": float(max(over.max(), 0.0)),
         "suction_violation_s": int(np.sum(np.any(under > 0, axis=1))),
@@ -180,6 +184,9 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
 
     check_positive(duration, "duration")
     check_positive(control_interval, "control_interval", integer=True)
+    dt = getattr(controller, "dt", None)
+    if dt is not None and abs(float(dt) - control_interval) > 1e-9:
+        raise KoopocError(f"control_interval: the controller works at {dt:g} s (its model's dt), got {control_interval} s")
     fine = line.with_dt(1.0)
     x = as_array(x0, "x0", (line.nx,))
     steps = int(round(control_interval))
@@ -204,4 +211,4 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
     t = np.arange(len(X), dtype=float)
     return ScheduleRun(t=t, outputs=line.outputs(X), target=schedule.at(t), u=np.array(U), stats=tuple(stats),
                        schedule=schedule, control_interval=float(steps), maop=line.maop,
-                       min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s))
+                       min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s), preview=bool(preview))

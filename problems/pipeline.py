@@ -22,8 +22,8 @@ problem = kp.PipelineProblem(
         training=dict(epochs=300, num_shifts=30, num_shifts_middle=30, batch_size=128, lr=1e-3, patience=30),
         refit=True,
         shipped={1: "models/pipeline"}),
-    # pressure_margin: about 1.5 times the model's one-step RMS error on the GL discharge (103 kPa on
-    # the validation days): the model's pressures are right to about that
+    # pressure_margin: three times the shipped model's largest one-step RMS discharge error on the
+    # validation days (50 kPa, GL): the model's pressures are right to about that
     mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3,
              pressure_margin=150.0),
     scenarios=(

@@ -109,6 +109,28 @@ def test_short_dropouts_are_filled_and_long_gaps_split_without_interpolation():
     assert data.n_traj == 2 and data.meta["historian"]["gaps"][0]["seconds"] == 60.0
 
 
+def test_samples_off_the_grid_are_moved_to_the_nearest_instant():
+    frame = clean_frame()
+    t = pd.to_datetime(frame["time"], utc=True)
+    jitter = pd.to_timedelta(np.where(np.arange(len(frame)) % 7 == 3, 0.3, 0.0), unit="s")
+    frame["time"] = (t + jitter).dt.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    data = read_clean(frame)
+    report = data.meta["historian"]
+    assert report["snapped"] == int(np.sum(np.arange(len(frame)) % 7 == 3))
+    assert data.n_traj == 1 and np.array_equal(data.x[0, :, 0], clean_frame()["Q"].to_numpy())
+
+
+def test_a_unit_starting_inside_a_step_splits_the_record_there():
+    frame = clean_frame()
+    frame["F"] = 40.0
+    frame.loc[295:304, "F"] = 0.0       # stopped for 10 s: steps 29 and 30 of 10 s hold both states
+    data = read_clean(frame, dt=10)
+    report = data.meta["historian"]
+    assert report["switching_steps_left_out"] == 2
+    assert list(data.lengths) == [29, 28]   # 59 steps in 600 s, steps 29 and 30 left out
+    assert np.all(np.concatenate(data.u_list) == 40.0)
+
+
 def test_stuck_sensors_are_flagged_and_left_out():
     frame = clean_frame()
     frame["P"] = frame["P"] + np.random.default_rng(0).normal(0, 1.0, len(frame))

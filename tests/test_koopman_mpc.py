@@ -55,6 +55,9 @@ def test_an_output_offset_shifts_cost_and_bounds_alike():
     expected = shifted(x0, REF - d)
     np.testing.assert_allclose(with_offset.solve_with_opti(x0, REF, offset=d), expected, atol=1e-6)
     np.testing.assert_allclose(with_offset(x0, REF, offset=d), expected, atol=1e-8)  # after: it moves u_prev
+    lifted = kp.KoopmanMPC(lifted_oscillator(), 20, Q=[10.0, 1.0], R=0.1, cost="lifted")
+    with pytest.raises(kp.KoopocError, match="offset: available with cost='state' on linear models only"):
+        lifted(x0, REF, offset=d)
 
 
 def test_move_blocks_hold_the_inputs_and_one_block_per_step_is_the_plain_problem():

@@ -182,3 +182,15 @@ def test_pi_rule_settles_on_the_target_and_never_leaves_the_speed_range():
     assert res.u[91, 0] < 60.0  # leaves the limit on the first step the error changes sign
     with pytest.raises(kp.KoopocError, match="running: expected a non-empty list of station names"):
         kp.mpc.CommonFrequencyPI(line, running=["XX"])
+
+
+def test_pi_rule_restarts_from_a_given_frequency():
+    line = kp.plants.Pipeline(dt=10.0, substeps=10)
+    rule = kp.mpc.CommonFrequencyPI(line)
+    x = line.steady_state([50.0] * 5)
+    x[line.speed_slice][3] = 0.0   # a station just restarted: its drive still near 0 Hz
+    at_target = x.copy()            # no flow error: the first step stays where it starts
+    rule.reset(frequency=47.5)
+    assert np.allclose(rule(x, at_target)[0], 47.5)
+    with pytest.raises(kp.KoopocError, match=r"frequency: expected within \[36.0, 60.0\] Hz, got 70"):
+        rule.reset(frequency=70)

@@ -24,7 +24,9 @@ def tiny_problem(folder):
                            training=dict(epochs=2, num_shifts=5, num_shifts_middle=5, batch_size=64), refit=True,
                            shipped={1: str(folder / "none")}),
         mpc=dict(horizon=10, move_blocks=5),
-        scenarios=(kp.ScheduleScenario("step", times=(0, 1200), flows=(800.0, 900.0), start_flow=800.0, duration=2400),),
+        # a pressure restriction below the rule's discharge at 900 m3/h (6849 kPa at GL): the bound binds
+        scenarios=(kp.ScheduleScenario("step", times=(0, 1200), flows=(800.0, 900.0), start_flow=800.0, duration=2400,
+                                       maop=6700.0),),
     )
 
 
@@ -51,9 +53,12 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
     assert card["limits"]["maop"] == kp.plants.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
     for run in results["step"].values():
         assert len(run.t) == 2401 and run.metrics["failed_solves"] == 0
-    # NMPC on the line's own equations keeps its hard pressure bounds and meets the schedule
+    # NMPC on the line's own equations rides its hard pressure bound where the rule breaks it: on the
+    # line it is off by no more than its RK4 discretisation (6 s steps against the line's 1 s): < 0.1 %
     nmpc = results["step"]["NMPC (the line's equations)"].metrics
-    assert nmpc["all_settled"] and nmpc["maop_violation_s"] == 0 and nmpc["suction_violation_s"] == 0
+    rule = results["step"]["operator rule (common-frequency PI)"].metrics
+    assert nmpc["maop_worst_kpa"] < 1e-3 * 6700.0 < 0.1 * rule["maop_worst_kpa"]
+    assert nmpc["suction_violation_s"] == 0 and nmpc["failed_solves"] == 0
     # the cached historian is reused: the same splits come back
     splits = pipeline_job.historian_splits(problem, cache=folder / "cache")
     assert [d.n_samples for d in splits] == [card["data"]["samples"][k] for k in ("train", "val", "test")]

@@ -19,17 +19,24 @@ def test_schedule_reads_seconds_and_timestamps_and_refuses_bad_rows(tmp_path):
     (tmp_path / "c.csv").write_text("time,flow\n0,800\n600,lots\n")
     with pytest.raises(kp.KoopocError, match=r"column 'flow', row 1: expected a flow in m3/h, got 'lots'"):
         Schedule.from_csv(tmp_path / "c.csv")
+    now = "2026-03-01T06:05:00Z"   # the 800 row is in force; the change comes 300 s later
+    relative = Schedule.from_csv(tmp_path / "b.csv", now=now)
+    assert relative.times.tolist() == [0.0, 300.0] and relative.flows.tolist() == [800.0, 900.0]
+    assert Schedule.from_csv(tmp_path / "b.csv", now="2026-03-01T06:05:00").times.tolist() == [0.0, 300.0]  # naive: UTC
+    with pytest.raises(kp.KoopocError, match="it must say what flow holds now"):
+        Schedule.from_csv(tmp_path / "b.csv", now="2026-03-01T05:00:00Z")
     with pytest.raises(kp.KoopocError, match="times: expected increasing change times starting at 0"):
         Schedule([0, 600, 600], [1.0, 2.0, 3.0])
 
 
-def synthetic_run(flow, schedule, power=None):
+def synthetic_run(flow, schedule, power=None, preview=True):
     t = np.arange(len(flow), dtype=float)
     outputs = {"delivery_flow": flow, "Ps_A": np.full_like(flow, 500.0), "Ps_B": np.full_like(flow, 400.0),
                "Pd_A": np.full_like(flow, 5000.0), "Pd_B": np.full_like(flow, 5000.0),
                "power": np.full_like(flow, 3600.0) if power is None else power}
     return ScheduleRun(t=t, outputs=outputs, target=schedule.at(t), u=np.zeros((1, 2)), stats=(), schedule=schedule,
-                       control_interval=60.0, maop=6000.0, min_suction=300.0, tolerance=0.01, lead_s=100.0)
+                       control_interval=60.0, maop=6000.0, min_suction=300.0, tolerance=0.01, lead_s=100.0,
+                       preview=preview)
 
 
 def test_metrics_of_a_known_trace():
@@ -45,7 +52,9 @@ def test_metrics_of_a_known_trace():
     assert first["settling_s"] == 50.0 and first["lead_s"] == 50.0 and first["settled"]
     assert second["settled"] and second["lead_s"] == 0.0
     assert second["settling_s"] == pytest.approx(1501 - 1000)  # the longest hold starts after the blip
-    assert metrics["energy_kwh"] == pytest.approx(2001.0)      # 3600 kW for 2001 s
+    assert metrics["energy_kwh"] == pytest.approx(2000.0)      # 3600 kW for 2000 s
+    # without preview a controller has no reason to leave early: the same trace is not settled
+    assert not synthetic_run(flow, schedule, preview=False).metrics["periods"][0]["settled"]
     assert metrics["maop_violation_s"] == 0 and metrics["suction_violation_s"] == 0
     flow[900:1000] = 850.0            # leaves 100 s early, then 1 s more: beyond the allowance
     flow[899] = 850.0
@@ -114,6 +123,9 @@ def test_rule_on_the_line_keeps_the_schedule():
     assert len(run.t) == 3601 and run.u.shape == (60, 5)
     first, second = run.metrics["periods"]
     assert first["settling_s"] == 0.0 and second["settled"]
-    # the energy is the integral of the line's own power over the run, second by second
-    assert run.metrics["energy_kwh"] == pytest.approx(run.outputs["power"].sum() / 3600)
+    # the energy is the integral of the line's own power over the run (trapezoid rule as reference)
+    p = run.outputs["power"]
+    assert run.metrics["energy_kwh"] == pytest.approx(np.sum((p[1:] + p[:-1]) / 2) / 3600, rel=1e-4)
+    with pytest.raises(kp.KoopocError, match="control_interval: the controller works at 60 s"):
+        run_schedule(line, rule, schedule, x0, 600, control_interval=30)
     assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)

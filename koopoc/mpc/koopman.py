@@ -338,8 +338,9 @@ class KoopmanMPC:
         the estimate an offset-free controller keeps of what the model mispredicts (linear models)."""
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         offset = np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,))
-        if self._sqp is not None and np.any(offset != 0):
-            raise KoopocError("offset: available on linear models only; this one is bilinear")
+        if np.any(offset != 0) and (self._sqp is not None or self.cost != "state"):
+            raise KoopocError("offset: available with cost='state' on linear models only; this controller has "
+                              f"cost={self.cost!r} on a {'bilinear' if self._sqp is not None else 'linear'} model")
         if self._sqp is not None:
             return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()

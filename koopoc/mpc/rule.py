@@ -65,8 +65,13 @@ class CommonFrequencyPI:
         self.gain, self.integral_time, self.initial_frequency = gain, integral_time, initial_frequency
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, frequency: float | None = None) -> None:
+        """Forget the loop's memory; the next call starts from ``frequency`` (Hz) when given, else
+        as after construction."""
+        if frequency is not None and not self.f_low <= frequency <= self.f_high:
+            raise KoopocError(f"frequency: expected within [{self.f_low}, {self.f_high}] Hz, got {frequency}")
         self.stats, self._f, self._error = None, None, None
+        self._restart = frequency
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         ref = check_reference(reference, self.horizon, self.nx)
@@ -75,8 +80,8 @@ class CommonFrequencyPI:
         error = ref[0, self.line.flow_index] - x[self.line.flow_index]
         if self._f is None:
             speeds = x[self.line.speed_slice][self.mask]
-            self._f = self.initial_frequency if self.initial_frequency is not None else \
-                float(np.clip(speeds.mean(), self.f_low, self.f_high))
+            first = self._restart if self._restart is not None else self.initial_frequency
+            self._f = first if first is not None else float(np.clip(speeds.mean(), self.f_low, self.f_high))
             self._error = error
         step = self.gain * (error - self._error + self.dt / self.integral_time * error)
         wanted = self._f + step

@@ -67,17 +67,17 @@ class ScheduleMPC:
             raise KoopocError(f"model: expected a state named 'delivery_flow', got states {names}")
         check_positive(flow_weight, "flow_weight")
         check_positive(move_weight, "move_weight")
+        if spread_weight < 0:
+            raise KoopocError(f"spread_weight: expected a weight >= 0, got {spread_weight}")
+        if not all(n.startswith("f_") for n in model.input_names):
+            raise KoopocError(f"model: expected inputs named f_<station>, got {list(model.input_names)}")
         self.model, self.names, self.measure = model, names, measure
         self.flow = names.index("delivery_flow")
         self.flow_column = self.flow if flow_column is None else int(flow_column)
         nu = model.nu
         f_min, f_max = as_array(f_min, "f_min", (nu,)), as_array(f_max, "f_max", (nu,))
         stations = [n[2:] for n in model.input_names]
-        running = stations if running is None else list(running)
-        unknown = [r for r in running if r not in stations]
-        if unknown or not running:
-            raise KoopocError(f"running: expected station names from {stations}, got {running}")
-        on = np.array([s in running for s in stations])
+        on = running_mask(stations, running)
         x_min = np.full(model.nx, -np.inf)
         x_max = np.full(model.nx, np.inf)
         if pressure_margin < 0:
@@ -85,7 +85,7 @@ class ScheduleMPC:
         for i, n in enumerate(names):
             if n.startswith("Pd_"):
                 x_max[i] = maop - pressure_margin
-            elif n.startswith("Ps_"):
+            elif n.startswith("Ps_") and n != f"Ps_{stations[0]}":  # the origin's suction is its tank's
                 x_min[i] = min_suction + pressure_margin
         Q = np.zeros(model.nx)
         Q[self.flow] = flow_weight
@@ -98,6 +98,7 @@ class ScheduleMPC:
         if not 0 <= bias_gain <= 1:
             raise KoopocError(f"bias_gain: expected a value in [0, 1], got {bias_gain}")
         self.horizon, self.nu, self.running, self.bias_gain = int(horizon), nu, on, float(bias_gain)
+        self.dt = model.dt
         self.reset()
 
     @classmethod
@@ -144,6 +145,15 @@ class ScheduleMPC:
         return self.mpc._plan
 
 
+def running_mask(stations, running) -> np.ndarray:
+    """Which of ``stations`` run: all by default, else those named in ``running`` (checked)."""
+    running = list(stations) if running is None else list(running)
+    unknown = [r for r in running if r not in stations]
+    if unknown or not running:
+        raise KoopocError(f"running: expected station names from {list(stations)}, got {running}")
+    return np.array([s in running for s in stations])
+
+
 def line_measurement(line, state_names):
     """For :class:`ScheduleMPC` on a simulated line: x -> (the named outputs, the drive speeds)."""
     names = list(state_names)
@@ -168,8 +178,7 @@ class ScheduleNMPC:
         model = type(line)(float(dt), stations=line.stations, segments=line.segments, substeps=substeps,
                            **{k: v for k, v in line.params.items()})
         names = [s.name for s in line.stations]
-        running = names if running is None else list(running)
-        on = np.array([n in running for n in names])
+        on = running_mask(names, running)
         Q = np.zeros(line.nx)
         Q[line.flow_index] = flow_weight
         share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
@@ -185,7 +194,7 @@ class ScheduleNMPC:
         self.nmpc = NMPC(model, horizon, Q=Q, R=spread_weight * share, R_delta=move_weight * np.eye(line.nu),
                          u_min=np.where(on, f_min, 0.0), u_max=np.where(on, f_max, 0.0), x_min=np.full(line.nx, -np.inf),
                          x_max=np.full(line.nx, np.inf), output_bounds=(line.h, y_min, y_max), max_iter=max_iter)
-        self.line, self.horizon, self.running = line, int(horizon), on
+        self.line, self.horizon, self.running, self.dt = line, int(horizon), on, float(dt)
         self.reset()
 
     def reset(self) -> None:

@@ -12,6 +12,8 @@ short dropouts (NaN, empty)   filled when at most ``max_fill`` seconds long and 
 stuck sensors                 a state repeating one exact value for ``stuck_after`` seconds or more
                               is treated as missing over that run; flagged in the report
 longer gaps, outages          the record is split there; nothing is ever interpolated across them
+an input switching 0 <-> not  within one step of ``dt`` (a unit stopping or starting): the record is
+                              split there and that step left out (its mean is neither state)
 non-numbers, bad timestamps   refused: a KoopocError naming the column, the row and the value
 a tag missing from the file   refused, naming the tag and the model name it was mapped to
 ============================  ===================================================================
@@ -129,7 +131,8 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
     max_fill : float
         Longest dropout (seconds) filled; longer gaps split the record.
     stuck_after : float or None
-        A state holding one exact value this many seconds or more is treated as missing there
+        A state repeating one exact value over this many seconds of samples (120 s: 120 samples
+        at 1 s) or more is treated as missing there
         (a noisy sensor never repeats itself that long); None turns the check off, for noise-free
         records.
     min_steps : int
@@ -224,17 +227,24 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
     complete = ~np.isnan(grid).any(axis=1)
     report["gaps"] = [{"start": stamp(a), "end": stamp(b - 1), "seconds": float((b - a) * period)}
                       for a, b in _runs(~complete)]
-    xs, us, pieces, short = [], [], [], 0
+    xs, us, pieces, short, switches = [], [], [], 0, 0
     for a, b in _runs(complete):
         steps = (b - a - 1) // stride
-        if steps < min_steps:
-            short += 1
-            continue
-        block = grid[a:a + steps * stride + 1]
-        xs.append(block[::stride, :n_states])
-        us.append(block[:-1, n_states:].reshape(steps, stride, len(inputs)).mean(axis=1))
-        pieces.append({"start": stamp(a), "end": stamp(a + steps * stride), "steps": int(steps)})
-    report.update(pieces=pieces, short_pieces_left_out=short)
+        blocks = grid[a:a + steps * stride, n_states:].reshape(steps, stride, len(inputs))
+        # a step in which an input switches between 0 and non-zero (a unit stopping or starting)
+        # has a mean that is neither: the record is split there and that step left out
+        on = blocks != 0
+        mixed = np.any(on.any(axis=1) & ~on.all(axis=1), axis=1)
+        switches += int(mixed.sum())
+        for c, d in _runs(~mixed):
+            if d - c < min_steps:
+                short += 1
+                continue
+            start = a + c * stride
+            xs.append(grid[start:a + d * stride + 1:stride, :n_states])
+            us.append(blocks[c:d].mean(axis=1))
+            pieces.append({"start": stamp(start), "end": stamp(a + d * stride), "steps": int(d - c)})
+    report.update(pieces=pieces, short_pieces_left_out=short, switching_steps_left_out=switches)
     if not xs:
         raise KoopocError(f"{src}: no piece of the record between gaps has {min_steps} steps of {dt} s "
                           f"with every state and input present")

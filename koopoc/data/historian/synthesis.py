@@ -17,6 +17,9 @@ import numpy as np
 
 from ...errors import KoopocError, check_positive
 
+SYNTHESIS_VERSION = 2  # bumped whenever the same seed would give another record (cache keys use it)
+
+
 def pipeline_tags(line) -> dict:
     """The tags the synthesizer writes for ``line`` and the model names they map to."""
     tags = {"DLV_FLOW": "delivery_flow", "LINE_KW": "power"}
@@ -135,8 +138,10 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
             trip_plan = optimal(line, safe, lineups=[others]).f
             events.append({"kind": "trip", "station": names[tripped], "start": t, "end": trip_end})
         if tripped is not None and t >= trip_end:
+            running = np.flatnonzero(trip_plan)
             tripped = None
-            rule.reset()  # the restarted station comes back on the rule, bumplessly
+            # back on the rule from where the other stations run: the restarted one joins them
+            rule.reset(frequency=float(np.clip(trip_plan[running].mean(), rule.f_low, rule.f_high)))
         if tripped is None and t >= trim_end and rng.random() < trims_per_hour * steps / 3600:
             trim = np.zeros(n)
             trim[rng.integers(n)] = rng.choice([-3, -2, -1, 1, 2, 3])
