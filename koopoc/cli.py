@@ -79,12 +79,16 @@ def _cmd_train(args) -> int:
 
     problem = load_problem(args.problem)
     out = args.out or problem.model.shipped.get(args.interval) or f"models/{problem.name}-x{args.interval}"
-    if isinstance(problem, PipelineProblem):
+    if isinstance(problem, PipelineProblem):   # the main model, then one per extra line-up
         from .pipeline_job import train_model
 
-        card = train_model(problem, out, progress=not args.quiet, command=f"koopoc train {args.problem} --out {out}")
-        print("eq. 3.26 on held-out days: " + ", ".join(f"{k} {v['total']:.4f}" for k, v in card["metrics"].items()))
-        print(f"saved: {out} (model card: {out}/CARD.md)")
+        for i, (lineup_problem, shipped) in enumerate(problem.models()):
+            running = lineup_problem.historian.lineup or lineup_problem.historian.inputs
+            folder = out if i == 0 else shipped or f"models/{problem.name}-{'-'.join(n[2:] for n in running)}"
+            card = train_model(lineup_problem, folder, progress=not args.quiet,
+                               command=f"koopoc train {args.problem}" + (f" --out {out}" if args.out else ""))
+            print(f"{folder}: eq. 3.26 on held-out days: " +
+                  ", ".join(f"{k} {v['total']:.4f}" for k, v in card["metrics"].items()))
         return 0
     command = f"koopoc train {args.problem} --interval {args.interval} --out {out}"
     card = train_and_ship(problem, args.interval, out, progress=not args.quiet, command=command)

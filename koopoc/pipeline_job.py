@@ -19,7 +19,7 @@ from .errors import KoopocError
 from .koopman import load
 from .koopman.evaluate import koopman_loss
 from .mpc.rule import CommonFrequencyPI
-from .mpc.schedule import ScheduleMPC, ScheduleNMPC
+from .mpc.schedule import LineupScheduleMPC, ScheduleMPC, ScheduleNMPC, dispatch_lineups
 from .problem import PipelineProblem
 from .schedule import Schedule, run_schedule
 
@@ -143,14 +143,21 @@ def _card_markdown(card: dict) -> str:
         f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""])
 
 
-def controllers(problem: PipelineProblem, model, line, *, nmpc: bool = False) -> dict:
-    """The operator rule and the Koopman schedule MPC on ``model``, both at the model's dt; with
-    ``nmpc``, also NMPC on the line's own equations at the same interval, horizon and weights."""
+def controllers(problem: PipelineProblem, models: dict, line, *, nmpc: bool = False) -> dict:
+    """The operator rule and the Koopman schedule MPC, both at the model's dt: on the one model, or,
+    with models for several line-ups ({running stations: model}), across line-ups from the
+    dispatch table; with ``nmpc``, also NMPC on the line's own equations at the same interval,
+    horizon and weights (every station running)."""
     dt = int(round(problem.historian.dt))
     options = dict(problem.mpc)
     horizon = options.pop("horizon")
+    if len(models) == 1:
+        koopman = ScheduleMPC.for_line(next(iter(models.values())), line, horizon, **options)
+    else:
+        table = dispatch_lineups(line, margin=options.get("pressure_margin", 0.0))
+        koopman = LineupScheduleMPC.for_line(models, line, horizon, table, **options)
     out = {"operator rule (common-frequency PI)": CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule),
-           "Koopman MPC": ScheduleMPC.for_line(model, line, horizon, **options)}
+           "Koopman MPC": koopman}
     if nmpc:
         weights = {k: options[k] for k in ("flow_weight", "move_weight", "spread_weight") if k in options}
         out["NMPC (the line's equations)"] = ScheduleNMPC(line, horizon, dt=float(dt), **weights)
@@ -174,14 +181,17 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
 
     folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     folder.mkdir(parents=True, exist_ok=True)
-    shipped = problem.model.shipped.get(1)
-    if retrain or not shipped or not Path(shipped, "model.json").exists():
-        train_model(problem, folder / "model", progress=progress)
-        model_folder = folder / "model"
-    else:
-        model_folder = Path(shipped)
-    model = load(model_folder)
-    card = json.loads(Path(model_folder, "card.json").read_text()) if Path(model_folder, "card.json").exists() else {}
+    models, cards = {}, {}
+    for i, (lineup_problem, shipped) in enumerate(problem.models()):
+        if retrain or not shipped or not Path(shipped, "model.json").exists():
+            model_folder = folder / ("model" if i == 0 else f"model-{i}")
+            train_model(lineup_problem, model_folder, progress=progress)
+        else:
+            model_folder = Path(shipped)
+        running = tuple(n[2:] for n in (lineup_problem.historian.lineup or lineup_problem.historian.inputs))
+        models[running] = load(model_folder)
+        card_path = Path(model_folder, "card.json")
+        cards[model_folder] = json.loads(card_path.read_text()) if card_path.exists() else {}
     results, figures = {}, []
     for scenario in problem.scenarios:
         line = problem.line(1.0) if scenario.maop is None else problem.line(1.0, maop=scenario.maop)
@@ -190,21 +200,24 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
         results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
                                                       control_interval=int(round(problem.historian.dt)),
                                                       preview=scenario.preview, progress=progress)
-                                   for name, c in controllers(problem, model, line, nmpc=nmpc).items()}
+                                   for name, c in controllers(problem, models, line, nmpc=nmpc).items()}
         figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
-    report = _report(problem, model_folder, card, results, figures)
+    report = _report(problem, cards, results, figures)
     (folder / "report.md").write_text(report)
     (folder / "metrics.json").write_text(json.dumps(
         {s: {c: r.metrics for c, r in runs.items()} for s, runs in results.items()}, indent=2, default=str))
     return folder / "report.md", results
 
 
-def _report(problem, model_folder, card, results, figures) -> str:
-    lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, "",
-             f"Model: `{model_folder}`"]
-    if card:
-        m = card["metrics"]
-        lines += [f" (eq. 3.26 on held-out historian days: validation {m['val']['total']:.4f}, test {m['test']['total']:.4f})"]
+def _report(problem, cards, results, figures) -> str:
+    lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, ""]
+    for model_folder, card in cards.items():
+        lineup = card.get("data", {}).get("historian", {}).get("lineup") or problem.historian.inputs
+        entry = f"- model `{model_folder}`, line-up {', '.join(n[2:] for n in lineup)}"
+        if card:
+            m = card["metrics"]
+            entry += f": eq. 3.26 on held-out historian days, validation {m['val']['total']:.4f}, test {m['test']['total']:.4f}"
+        lines.append(entry)
     restricted = [f"{s.label}: MAOP {s.maop:g} kPa" for s in problem.scenarios if s.maop is not None]
     if restricted:
         lines += ["", "Pressure restrictions: " + "; ".join(restricted) + "."]

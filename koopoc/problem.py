@@ -166,7 +166,10 @@ class PipelineProblem:
     """A pipeline: the line factory ``line(dt)``, its historian, the Deep Koopman model learned
     from it (``ModelSpec``: settings, training, refit, ``shipped`` folder under key 1), the schedule
     MPC's options (:class:`koopoc.mpc.ScheduleMPC`, with ``horizon``), the operator rule's PI
-    settings, and the schedules the controllers are compared on."""
+    settings, and the schedules the controllers are compared on. ``lineups``: more line-ups to
+    learn a model for, each (running station names, shipped folder), trained with the same
+    settings on the historian's stretches that ran it; with them Koopman MPC takes each target's
+    line-up from the dispatch table (:func:`koopoc.mpc.schedule.dispatch_lineups`)."""
 
     name: str
     line: Callable
@@ -175,7 +178,24 @@ class PipelineProblem:
     mpc: Mapping
     scenarios: tuple
     rule: Mapping = field(default_factory=dict)
+    lineups: tuple = ()
     description: str = ""
+
+    def for_lineup(self, running) -> "PipelineProblem":
+        """This problem with its historian (and so its model) for the line-up ``running``."""
+        from dataclasses import replace
+
+        inputs = tuple(f"f_{s}" for s in running)
+        unknown = [i for i in inputs if i not in self.historian.inputs]
+        if unknown or not inputs:
+            raise KoopocError(f"running: expected station names of inputs {self.historian.inputs}, got {list(running)}")
+        ordered = tuple(i for i in self.historian.inputs if i in inputs)
+        return replace(self, historian=replace(self.historian, lineup=ordered))
+
+    def models(self) -> list:
+        """(line-up problem, shipped folder) of every model: the main one, then ``lineups``."""
+        main = [(self, self.model.shipped.get(1))]
+        return main + [(self.for_lineup(running), folder) for running, folder in self.lineups]
 
 
 PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"

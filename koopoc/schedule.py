@@ -104,6 +104,7 @@ class ScheduleRun:
     tolerance: float
     lead_s: float
     preview: bool = False
+    min_hold_s: float = 600.0
     metrics: dict = field(init=False)
 
     def __post_init__(self):
@@ -112,11 +113,12 @@ class ScheduleRun:
 
 def schedule_metrics(run: ScheduleRun) -> dict:
     """Per schedule period: the hold (the longest stretch with the delivery flow inside the band of
-    ``tolerance`` about the target), its start after the change (the settling time), whether it
+    ``tolerance`` about the target; shorter than ``min_hold_s`` it is a pass through the band and
+    the period is not settled), its start after the change (the settling time), whether it
     lasts until at most ``lead_s`` before the next change (a controller that sees the schedule
     ahead starts the next change early: that lead is reported, and not counted against it when the
-    run had ``preview``; without it, and for the last period, the hold must reach the change or the end), the largest error while held, the mean flow and power over
-    the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
+    run had ``preview``; without it, and for the last period, the hold must reach the change or the
+    end), the largest error while held, the mean flow and power over the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
     the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
     below the minimum at any suction but the origin's), solve times and failed solves."""
     flow, t = run.outputs["delivery_flow"], run.t
@@ -129,6 +131,11 @@ def schedule_metrics(run: ScheduleRun) -> dict:
         ok = np.abs(flow[inside] - goal) <= run.tolerance * goal
         times = t[inside]
         entered = np.flatnonzero(ok)
+        if entered.size:
+            edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+            longest = max(np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1))
+            if longest < min(run.min_hold_s, len(times)):   # passing through the band is not holding it
+                entered = np.array([], dtype=int)
         if entered.size == 0:
             periods.append({"start": float(start), "flow": float(goal), "settling_s": float("inf"), "settled": False,
                             "lead_s": None, "error_held_pct": None, "power_held_kw": None, "flow_held": None,

@@ -197,3 +197,20 @@ def test_by_lineup_splits_where_a_station_stops_or_starts():
     # each piece keeps its own states: x[a..b] with the inputs u[a..b-1]
     assert np.array_equal(parts[("f_A", "f_C")].x_list[0][:, 0], x[0, 20:36, 0])
     assert list(historian.by_lineup(data, min_steps=16)) == [("f_A", "f_B", "f_C")]
+
+
+def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
+    record = historian.synthesize(hours=6.0, seed=2, schedule_hours=(1.0, 1.5), lineup_table=True, faults=False)
+    changes = [f for f in record.faults if f["kind"] == "lineup"]
+    assert changes
+    inputs = [f"f_{s}" for s in ("HS", "WR", "GL", "NB", "SF")]
+    data = historian.read(record.clean, states=["delivery_flow"], inputs=inputs, stuck_after=None,
+                          tags=tags_for(record, ["delivery_flow"] + inputs), dt=60)
+    parts = historian.by_lineup(data, min_steps=1)
+    assert len(parts) >= 2 and tuple(inputs) in parts
+    line = kp.plants.Pipeline()
+    clean = record.clean
+    for change in changes:   # the line-up chosen is the dispatch optimum's for the target then
+        row = clean[clean["time"] == change["start"]].iloc[0]
+        best = kp.dispatch.optimal(line, row["SCHEDULE_FLOW"]).f
+        assert change["running"] == [s.name for s, f in zip(line.stations, best) if f > 0]

@@ -18,8 +18,14 @@ def test_the_main_problems_ship_models():
     assert {p.name for p in MODELS} >= {"dubins", "cartpole"}
 
 
+@pytest.fixture(scope="module")
+def historian_cache(tmp_path_factory):
+    """One cache for the pipeline models: their historian is regenerated once, not per model."""
+    return tmp_path_factory.mktemp("historian")
+
+
 @pytest.mark.parametrize("folder", MODELS, ids=[p.name for p in MODELS])
-def test_card_metrics_hold(folder, tmp_path):
+def test_card_metrics_hold(folder, tmp_path, historian_cache):
     card = json.loads((folder / "card.json").read_text())
     problem = load_problem(card["problem"])
     model = kp.load(folder)
@@ -28,7 +34,10 @@ def test_card_metrics_hold(folder, tmp_path):
         from koopoc.koopman.evaluate import koopman_loss
         from koopoc.pipeline_job import historian_splits
 
-        _, val, test = historian_splits(problem, cache=tmp_path)
+        lineup = card["data"]["historian"]["lineup"]
+        if lineup:
+            problem = problem.for_lineup([n[2:] for n in lineup])
+        _, val, test = historian_splits(problem, cache=historian_cache)
         training = card["settings"]["training"]
         for name, data in (("val", val), ("test", test)):
             loss = koopman_loss(model, data, training["num_shifts"], training["num_shifts_middle"])

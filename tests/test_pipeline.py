@@ -194,3 +194,12 @@ def test_pi_rule_restarts_from_a_given_frequency():
     assert np.allclose(rule(x, at_target)[0], 47.5)
     with pytest.raises(kp.KoopocError, match=r"frequency: expected within \[36.0, 60.0\] Hz, got 70"):
         rule.reset(frequency=70)
+
+
+def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
+    from koopoc.mpc.schedule import dispatch_lineups
+
+    table = dispatch_lineups(line, resolution=10.0)
+    assert table(700.0) == ("HS", "WR", "GL", "SF")          # NB stopped at low flow
+    assert table(1000.0) == ("HS", "WR", "GL", "NB", "SF")
+    assert table(702.0) == table(700.0)                        # the same grid point: looked up once

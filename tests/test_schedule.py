@@ -46,12 +46,15 @@ def test_metrics_of_a_known_trace():
     flow[950:1000] = 850.0            # leaves 50 s early: anticipation within the 100 s allowed
     flow[1000:1100] = np.linspace(850.0, 900.0, 100)
     flow[1100:] = 900.0
-    flow[1500] = 880.0                # a blip out of the band while held: the hold ends there
+    flow[1300] = 880.0                # a blip out of the band while held: the hold ends there
     metrics = synthetic_run(flow, schedule).metrics
     first, second = metrics["periods"]
     assert first["settling_s"] == 50.0 and first["lead_s"] == 50.0 and first["settled"]
     assert second["settled"] and second["lead_s"] == 0.0
-    assert second["settling_s"] == pytest.approx(1501 - 1000)  # the longest hold starts after the blip
+    assert second["settling_s"] == pytest.approx(1301 - 1000)  # the longest hold starts after the blip
+    flow[1600] = 880.0                # two blips: no stretch of 10 min inside the band is left
+    assert not synthetic_run(flow, schedule).metrics["periods"][1]["settled"]
+    flow[1600] = 900.0
     assert metrics["energy_kwh"] == pytest.approx(2000.0)      # 3600 kW for 2000 s
     # without preview a controller has no reason to leave early: the same trace is not settled
     assert not synthetic_run(flow, schedule, preview=False).metrics["periods"][0]["settled"]
@@ -129,3 +132,24 @@ def test_rule_on_the_line_keeps_the_schedule():
     with pytest.raises(kp.KoopocError, match="control_interval: the controller works at 60 s"):
         run_schedule(line, rule, schedule, x0, 600, control_interval=30)
     assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)
+
+
+def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
+    _, _, model = toy_model()
+    table = lambda flow: ("A",) if flow < 600 else ("A", "B")  # noqa: E731
+    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+                                            f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
+    line, x = ToyLine(), np.zeros(3)
+    targets = [500.0] * 15 + [900.0] * 15
+    for target in targets:
+        u = mpc(x, np.tile([target, 0.0, 0.0], (11, 1)))
+        if target < 600:
+            assert u[1] == 0.0
+        x = line.step(x, u)
+    assert mpc.lineups == [("A",)] * 15 + [("A", "B")] * 15
+    assert x[0] == pytest.approx(900.0, rel=1e-3)
+    # a line-up without a model keeps the one in force
+    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
+                                            maop=1e5, min_suction=-1e5)
+    mpc(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1)))
+    assert mpc.lineups == [("A", "B")]

@@ -209,3 +209,82 @@ class ScheduleNMPC:
         u = np.where(self.running, self.nmpc(x, reference), 0.0)
         self.stats = self.nmpc.stats
         return u
+
+
+class LineupScheduleMPC:
+    """The schedule MPC across line-ups: for each flow target the line-up ``lineup_for(flow)``
+    gives runs, on the model learned for that line-up (:class:`ScheduleMPC` each).
+
+    ``models`` maps line-ups (tuples of running station names) to learned models; a target whose
+    line-up has no model keeps the line-up in force. A switch takes over from the set points in
+    force (a stopping station goes to 0, a starting one to its range), with a fresh bias estimate.
+    ``lineups`` records the line-up of every call.
+    """
+
+    def __init__(self, models: dict, lineup_for, horizon: int, **options):
+        if not models:
+            raise KoopocError("models: expected at least one line-up with its model, got none")
+        self.controllers = {tuple(k): ScheduleMPC(m, horizon, running=list(k), **options) for k, m in models.items()}
+        dts = {c.dt for c in self.controllers.values()}
+        if len(dts) != 1:
+            raise KoopocError(f"models: expected one sampling time for every line-up's model, got {sorted(dts)}")
+        self.dt, self.horizon, self.lineup_for = dts.pop(), int(horizon), lineup_for
+        first = next(iter(self.controllers.values()))
+        self.flow_column, self.measure = first.flow_column, options.get("measure")
+        self.reset()
+
+    @classmethod
+    def for_line(cls, models: dict, line, horizon: int, lineup_for, **options) -> "LineupScheduleMPC":
+        """On a simulated ``line``: its limits and measurements, as :meth:`ScheduleMPC.for_line`."""
+        any_model = next(iter(models.values()))
+        return cls(models, lineup_for, horizon, f_min=[s.f_min for s in line.stations],
+                   f_max=[s.f_max for s in line.stations], maop=line.maop, min_suction=line.min_suction,
+                   measure=line_measurement(line, any_model.state_names), flow_column=line.flow_index, **options)
+
+    def reset(self) -> None:
+        for c in self.controllers.values():
+            c.reset()
+        self.active, self.stats, self.lineups = None, None, []
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        target = float(np.asarray(reference, dtype=float)[0, self.flow_column])
+        wanted = tuple(self.lineup_for(target))
+        if wanted not in self.controllers:
+            wanted = self.active if self.active is not None else next(iter(self.controllers))
+        if wanted != self.active:
+            controller = self.controllers[wanted]
+            if self.active is not None and self.measure is not None:
+                controller.reset(setpoints=self.measure(x)[1])
+            else:
+                controller.reset()
+            self.active = wanted
+        controller = self.controllers[self.active]
+        u = controller(x, reference)
+        self.stats = controller.stats
+        self.lineups.append(self.active)
+        return u
+
+
+def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
+    """``flow -> running station names`` of the dispatch optimum on ``line``'s own model (the line-up
+    table a pipeline's hydraulic study gives), looked up on a grid of ``resolution`` m^3/h, with the
+    MAOP and minimum suction tightened by ``margin`` kPa (the MPC's own pressure margin: a line-up
+    that meets the limits only without it is one the MPC cannot run at that flow)."""
+    from ..dispatch import optimal
+
+    check_positive(resolution, "resolution")
+    if margin < 0:
+        raise KoopocError(f"margin: expected kPa >= 0, got {margin}")
+    if margin:
+        line = type(line)(line.dt, stations=line.stations, segments=line.segments, substeps=line.substeps,
+                          **dict(line.params, maop=line.maop - margin, min_suction=line.min_suction + margin))
+    table: dict = {}
+
+    def lineup_for(flow: float) -> tuple:
+        key = round(flow / resolution) * resolution
+        if key not in table:
+            best = optimal(line, key).f
+            table[key] = tuple(s.name for s, f in zip(line.stations, best) if f > 0)
+        return table[key]
+
+    return lineup_for

@@ -58,8 +58,8 @@ class Historian:
 
 def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-01T00:00:00Z",
                schedule_hours=(2.0, 6.0), flow_range=None, decision_interval: int = 10,
-               trims_per_hour: float = 1.0, trips_per_day: float = 1.5, faults: bool = True,
-               path=None) -> Historian:
+               trims_per_hour: float = 1.0, trips_per_day: float = 1.5, lineup_table: bool = False,
+               faults: bool = True, path=None) -> Historian:
     """Run the line under operators for ``hours`` and record it at 1 Hz.
 
     Parameters
@@ -81,6 +81,11 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     trims_per_hour, trips_per_day : float
         Poisson rates of single-station trims (+-1..3 Hz about the common frequency, for 10-60 min)
         and of trips (10-40 min down). Only stations whose outage leaves a safe flow trip.
+    lineup_table : bool
+        Operators who, at each schedule change, look up the cheapest line-up for the new target
+        (:func:`koopoc.dispatch.optimal`) and, when it stops stations, run its speeds with one PI
+        correction on all running stations (no trims or trips then); with every station in the
+        line-up they run the rule. Without it (default) every station always runs.
     faults : bool
         Add noise, dropouts, stuck sensors, an outage, repeated and out-of-order rows.
     path : str or Path, optional
@@ -117,18 +122,28 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
 
     rule = CommonFrequencyPI(line, dt=decision_interval)
     target = rng.uniform(*flow_range)
-    x = line.steady_state(common_frequency(line, target).f)
+    plan, plan_rule = None, None  # a partial line-up's speeds from the table, and its PI correction
+
+    def look_up(flow):
+        """The table's line-up for ``flow``: (speeds, PI) when it stops stations, else (None, None)."""
+        best = optimal(line, flow).f
+        if np.all(best > 0):
+            return None, None
+        running = [m for m, f in zip(names, best) if f > 0]
+        return best, CommonFrequencyPI(line, dt=decision_interval, running=running,
+                                       initial_frequency=float(np.mean(best[best > 0])))
+
+    if lineup_table:
+        plan, plan_rule = look_up(target)
+    x = line.steady_state(common_frequency(line, target).f if plan is None else plan)
     next_change = rng.uniform(*schedule_hours) * 3600
     trim = np.zeros(n)
     trim_end = trip_end = -1.0
     tripped, trip_plan = None, None
     events = []
-    X, U, targets = [], [], []
-    for c in range(chunks):
-        t = c * steps
-        if t >= next_change:
-            target = rng.uniform(*flow_range)
-            next_change = t + rng.uniform(*schedule_hours) * 3600
+    def operators(t, x):
+        """Every station in the line-up: trips, trims and the common-frequency rule."""
+        nonlocal tripped, trip_end, trip_plan, trim, trim_end
         if tripped is None and outage_ranges and rng.random() < trips_per_day * steps / 86400:
             tripped = int(rng.choice(list(outage_ranges)))
             trip_end = t + rng.uniform(600, 2400)
@@ -155,6 +170,31 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
             reference[line.flow_index] = target
             common = rule(x, reference)
             u = np.clip(common + trim, [s.f_min for s in line.stations], [s.f_max for s in line.stations])
+        return u
+
+    X, U, targets = [], [], []
+    for c in range(chunks):
+        t = c * steps
+        if t >= next_change:
+            target = rng.uniform(*flow_range)
+            next_change = t + rng.uniform(*schedule_hours) * 3600
+            if lineup_table and tripped is None:
+                was = plan
+                plan, plan_rule = look_up(target)
+                if plan is None and was is not None:   # back to every station: the rule, bumplessly
+                    rule.reset(frequency=float(np.clip(np.mean(was[was > 0]), rule.f_low, rule.f_high)))
+                if (plan is None) != (was is None) or (plan is not None and np.any((plan > 0) != (was > 0))):
+                    events.append({"kind": "lineup", "running": [m for m, f in zip(names, plan if plan is not None
+                                                                                   else np.ones(n)) if f > 0],
+                                   "start": t, "end": t})
+        if plan is not None:
+            reference = x.copy()
+            reference[line.flow_index] = target
+            correction = plan_rule(x, reference) - plan_rule.initial_frequency
+            u = np.where(plan > 0, np.clip(plan + correction, [s.f_min for s in line.stations],
+                                           [s.f_max for s in line.stations]), 0.0)
+        else:
+            u = operators(t, x)
         U_chunk = np.tile(u, (steps, 1))
         X_chunk = line.simulate(x, U_chunk)
         X.append(X_chunk[:-1])
