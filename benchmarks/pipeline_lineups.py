@@ -22,17 +22,22 @@ from koopoc.problem import load_problem
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs")
+    parser.add_argument("--reuse", help="a folder this script wrote before: take its three models instead of training")
     args = parser.parse_args()
     base = load_problem("pipeline")
     historian = replace(base.historian, synthesize={**base.historian.synthesize, "lineup_table": True})
-    problem = replace(base, name="pipeline-lineups", historian=historian, model=replace(base.model, shipped={}),
-                      lineups=((("HS", "WR", "GL", "SF"), None), (("HS", "WR", "GL", "NB"), None)),
+    folders = [None, None, None] if args.reuse is None else [f"{args.reuse}/model", f"{args.reuse}/model-1",
+                                                             f"{args.reuse}/model-2"]
+    problem = replace(base, name="pipeline-lineups", historian=historian,
+                      model=replace(base.model, shipped={1: folders[0]} if folders[0] else {}),
+                      lineups=((("HS", "WR", "GL", "SF"), folders[1]), (("HS", "WR", "GL", "NB"), folders[2])),
                       scenarios=tuple(s for s in base.scenarios if not s.preview))
     report, results = pipeline_job.run(problem, out=args.out, progress=True)
     for label, runs in results.items():
         for name, run in runs.items():
             m = run.metrics
-            print(f"{label:>40} | {name:<36} | settling {', '.join(f"{p['settling_s']:.0f}" for p in m['periods'])} | "
+            settling = ", ".join(f"{p['settling_s']:.0f}" for p in m["periods"])
+            print(f"{label:>40} | {name:<36} | settling {settling} | "
                   f"{m['energy_kwh']:.0f} kWh | beyond MAOP {m['maop_violation_s']} s (worst {m['maop_worst_kpa']:.0f} kPa)"
                   f" | below min suction {m['suction_violation_s']} s (worst {m['suction_worst_kpa']:.0f} kPa)")
     print(f"report: {report}")

@@ -203,3 +203,9 @@ def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
     assert table(700.0) == ("HS", "WR", "GL", "SF")          # NB stopped at low flow
     assert table(1000.0) == ("HS", "WR", "GL", "NB", "SF")
     assert table(702.0) == table(700.0)                        # the same grid point: looked up once
+
+
+def test_dispatch_lineups_runs_every_station_beyond_what_the_limits_allow(line):
+    from koopoc.mpc.schedule import dispatch_lineups
+
+    assert dispatch_lineups(line, margin=150.0)(1100.0) == ("HS", "WR", "GL", "NB", "SF")

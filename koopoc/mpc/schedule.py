@@ -283,7 +283,10 @@ def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
     def lineup_for(flow: float) -> tuple:
         key = round(flow / resolution) * resolution
         if key not in table:
-            best = optimal(line, key).f
+            try:
+                best = optimal(line, key).f
+            except KoopocError:   # beyond what any line-up carries within the limits: run them all
+                best = np.ones(line.n_stations)
             table[key] = tuple(s.name for s, f in zip(line.stations, best) if f > 0)
         return table[key]
 
