@@ -230,7 +230,7 @@ def _running_mask(line, running) -> np.ndarray:
     running = [running] if isinstance(running, str) else list(running)
     unknown = [r for r in running if r not in names]
     if unknown or not running:
-        raise KoopocError(f"running: expected a non-empty set of station names from {names}, got {running}")
+        raise KoopocError(f"running: expected a non-empty list of station names from {names}, got {running}")
     return np.array([n in running for n in names])
 
 

@@ -130,20 +130,15 @@ def schedule_metrics(run: ScheduleRun) -> dict:
             continue
         ok = np.abs(flow[inside] - goal) <= run.tolerance * goal
         times = t[inside]
-        entered = np.flatnonzero(ok)
-        if entered.size:
-            edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
-            longest = max(np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1))
-            if longest < min(run.min_hold_s, len(times)):   # passing through the band is not holding it
-                entered = np.array([], dtype=int)
-        if entered.size == 0:
+        edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+        runs = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+        # the hold is the longest stretch; passing through the band is not holding it
+        a, b = max(runs, key=lambda r: r[1] - r[0]) if runs else (0, 0)
+        if b - a == 0 or b - a < min(run.min_hold_s, len(times)):
             periods.append({"start": float(start), "flow": float(goal), "settling_s": float("inf"), "settled": False,
                             "lead_s": None, "error_held_pct": None, "power_held_kw": None, "flow_held": None,
                             "energy_kwh": float(run.outputs["power"][inside].sum() / 3600)})
             continue
-        edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
-        runs = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
-        a, b = max(runs, key=lambda r: r[1] - r[0])  # the hold; brief crossings in passing are not it
         held_until = float(end) if b == len(times) else float(times[b])
         lead = float(end - held_until)
         last_period = end > t[-1]

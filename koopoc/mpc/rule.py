@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from ..dispatch import _running_mask
 from ..errors import KoopocError, check_positive
 from .base import SolveStats, check_reference
 
@@ -51,12 +52,7 @@ class CommonFrequencyPI:
         self.line, self.nx, self.nu = line, line.nx, line.nu
         self.dt = float(line.dt if dt is None else dt)
         check_positive(self.dt, "dt")
-        names = [s.name for s in line.stations]
-        running = names if running is None else list(running)
-        unknown = [r for r in running if r not in names]
-        if unknown or not running:
-            raise KoopocError(f"running: expected a non-empty list of station names from {names}, got {running}")
-        self.mask = np.array([n in running for n in names])
+        self.mask = _running_mask(line, running)
         self.f_low = max(s.f_min for s, on in zip(line.stations, self.mask) if on)
         self.f_high = min(s.f_max for s, on in zip(line.stations, self.mask) if on)
         if initial_frequency is not None and not self.f_low <= initial_frequency <= self.f_high:

@@ -175,8 +175,7 @@ class ScheduleNMPC:
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, max_iter: int = 100):
         from .nmpc import NMPC
 
-        model = type(line)(float(dt), stations=line.stations, segments=line.segments, substeps=substeps,
-                           **{k: v for k, v in line.params.items()})
+        model = line.replaced(dt=float(dt), substeps=substeps)
         names = [s.name for s in line.stations]
         on = running_mask(names, running)
         Q = np.zeros(line.nx)
@@ -276,8 +275,7 @@ def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
     if margin < 0:
         raise KoopocError(f"margin: expected kPa >= 0, got {margin}")
     if margin:
-        line = type(line)(line.dt, stations=line.stations, segments=line.segments, substeps=line.substeps,
-                          **dict(line.params, maop=line.maop - margin, min_suction=line.min_suction + margin))
+        line = line.replaced(maop=line.maop - margin, min_suction=line.min_suction + margin)
     table: dict = {}
 
     def lineup_for(flow: float) -> tuple:

@@ -299,6 +299,10 @@ class Pipeline(Plant):
 
     def with_dt(self, dt: float) -> "Pipeline":
         """The same line sampled at another interval."""
-        return Pipeline(dt, stations=self.stations, segments=self.segments, integrator=self.integrator,
-                        substeps=self.substeps, name=self.name, diameter=self.params["diameter"],
-                        **{k: v for k, v in self.params.items() if k != "diameter"})
+        return self.replaced(dt=dt)
+
+    def replaced(self, *, dt: float | None = None, substeps: int | None = None, **params) -> "Pipeline":
+        """The same line with another sampling time, RK4 substeps, or parameters (``maop=...``)."""
+        return Pipeline(self.dt if dt is None else dt, stations=self.stations, segments=self.segments,
+                        integrator=self.integrator, substeps=self.substeps if substeps is None else substeps,
+                        name=self.name, **dict(self.params, **params))
