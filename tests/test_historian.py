@@ -214,3 +214,11 @@ def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
         row = clean[clean["time"] == change["start"]].iloc[0]
         best = kp.dispatch.optimal(line, row["SCHEDULE_FLOW"]).f
         assert change["running"] == [s.name for s, f in zip(line.stations, best) if f > 0]
+    # under a partial line-up the operators still trim single stations: steps where one running
+    # station moves by a trim (>= 1 Hz) and the others hardly move (a model needs that to tell them apart)
+    f = clean[[f"{s}_FREQ_SP" for s in ("HS", "WR", "GL", "NB", "SF")]].to_numpy()
+    partial = (f == 0).any(axis=1)
+    same = partial[1:] & partial[:-1] & ((f[1:] > 0) == (f[:-1] > 0)).all(axis=1)
+    moves = np.abs(np.diff(f, axis=0))
+    single = same & ((moves >= 0.9).sum(axis=1) == 1) & ((moves < 0.5).sum(axis=1) == 4)
+    assert single.sum() >= 2

@@ -17,7 +17,7 @@ import numpy as np
 
 from ...errors import KoopocError, check_positive
 
-SYNTHESIS_VERSION = 2  # bumped whenever the same seed would give another record (cache keys use it)
+SYNTHESIS_VERSION = 3  # bumped whenever the same seed would give another record (cache keys use it)
 
 
 def pipeline_tags(line) -> dict:
@@ -84,8 +84,8 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     lineup_table : bool
         Operators who, at each schedule change, look up the cheapest line-up for the new target
         (:func:`koopoc.dispatch.optimal`) and, when it stops stations, run its speeds with one PI
-        correction on all running stations (no trims or trips then); with every station in the
-        line-up they run the rule. Without it (default) every station always runs.
+        correction on all running stations and the same single-station trims (no trips then); with
+        every station in the line-up they run the rule. Without it (default) every station always runs.
     faults : bool
         Add noise, dropouts, stuck sensors, an outage, repeated and out-of-order rows.
     path : str or Path, optional
@@ -141,6 +141,17 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     trim_end = trip_end = -1.0
     tripped, trip_plan = None, None
     events = []
+    def trims(t, running):
+        """Single-station trims: Poisson starts on one of ``running`` (indices), +-1..3 Hz for 10-60 min."""
+        nonlocal trim, trim_end
+        if t >= trim_end and rng.random() < trims_per_hour * steps / 3600:
+            trim = np.zeros(n)
+            trim[rng.integers(n) if len(running) == n else rng.choice(running)] = rng.choice([-3, -2, -1, 1, 2, 3])
+            trim_end = t + rng.uniform(600, 3600)
+        if t >= trim_end:
+            trim = np.zeros(n)
+        return trim
+
     def operators(t, x):
         """Every station in the line-up: trips, trims and the common-frequency rule."""
         nonlocal tripped, trip_end, trip_plan, trim, trim_end
@@ -157,11 +168,9 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
             tripped = None
             # back on the rule from where the other stations run: the restarted one joins them
             rule.reset(frequency=float(np.clip(trip_plan[running].mean(), rule.f_low, rule.f_high)))
-        if tripped is None and t >= trim_end and rng.random() < trims_per_hour * steps / 3600:
-            trim = np.zeros(n)
-            trim[rng.integers(n)] = rng.choice([-3, -2, -1, 1, 2, 3])
-            trim_end = t + rng.uniform(600, 3600)
-        if t >= trim_end:
+        if tripped is None:
+            trims(t, range(n))
+        elif t >= trim_end:
             trim = np.zeros(n)
         if tripped is not None:
             u = trip_plan
@@ -190,7 +199,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
         if plan is not None:
             reference = x.copy()
             reference[line.flow_index] = target
-            correction = plan_rule(x, reference) - plan_rule.initial_frequency
+            correction = plan_rule(x, reference) - plan_rule.initial_frequency + trims(t, np.flatnonzero(plan > 0))
             u = np.where(plan > 0, np.clip(plan + correction, [s.f_min for s in line.stations],
                                            [s.f_max for s in line.stations]), 0.0)
         else:
