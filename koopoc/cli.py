@@ -50,7 +50,7 @@ def _run_pipeline(problem, args) -> int:
         for name, result in runs.items():
             m = result.metrics
             print(f"{label:>16} | {name:<36} | settled {str(m['all_settled']):<5} | error {m['mean_abs_error_pct']:.3f} % | "
-                  f"{m['energy_kwh']:.0f} kWh | MAOP {m['maop_violation_s']} s | suction {m['suction_violation_s']} s | "
+                  f"{m['energy_kwh']:.0f} kWh, {m['energy_kwh'] / m['volume_m3']:.4f} kWh/m3 | MAOP {m['maop_violation_s']} s | suction {m['suction_violation_s']} s | "
                   f"solve p50 {m['solve_ms_p50']:.2f} ms")
     print(f"report: {path}")
     return 0

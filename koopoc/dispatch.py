@@ -124,6 +124,37 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
     return _operating_point(line, best[0], flow, tried)
 
 
+def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, cache: dict | None = None) -> float:
+    """The energy (kWh) the line would use at its steady optimum for a flow record: the sum over the
+    samples ``flows`` (m^3/h, one every ``dt`` seconds) of :func:`optimal`'s power at each flow,
+    interpolated linearly between optima on a grid of ``resolution`` m^3/h over the record's range.
+    A controller's energy over the same record, against this, counts its transients too.
+    ``cache``, a dict {flow: power}, keeps the optima solved for other records of the same line.
+    Raises a KoopocError (from :func:`optimal`) when the record holds a flow no line-up delivers.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> line = kp.plants.Pipeline()
+    >>> kwh = kp.dispatch.optimal_energy(line, [800.0] * 3600)
+    >>> round(kwh) == round(kp.dispatch.optimal(line, 800.0).power)
+    True
+    """
+    check_positive(dt, "dt")
+    check_positive(resolution, "resolution")
+    flows = np.asarray(flows, dtype=float).reshape(-1)
+    if flows.size == 0 or not np.all(np.isfinite(flows)) or np.any(flows <= 0):
+        raise KoopocError(f"flows: expected positive finite flows (m3/h), got {flows.size} values with "
+                          f"minimum {flows.min() if flows.size else None}")
+    grid = np.arange(np.floor(flows.min() / resolution), np.ceil(flows.max() / resolution) + 1) * resolution
+    cache = {} if cache is None else cache
+    for q in grid:
+        if float(q) not in cache:
+            cache[float(q)] = optimal(line, float(q)).power
+    power = np.array([cache[float(q)] for q in grid])
+    return float(np.interp(flows, grid, power).sum() * dt / 3600)
+
+
 def deliverable_range(line, running=None) -> tuple[float, float]:
     """The lowest and highest steady flows (m^3/h) that the line-up ``running`` (default: the best
     line-up for each end) delivers within the MAOP and minimum suction, each station free to take

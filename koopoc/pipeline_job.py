@@ -14,7 +14,7 @@ from . import __version__
 from .data.historian import by_lineup, read, synthesize
 from .data.historian.reading import _timestamps
 from .data.historian.synthesis import SYNTHESIS_VERSION
-from .dispatch import common_frequency, optimal
+from .dispatch import common_frequency, optimal, optimal_energy
 from .errors import KoopocError
 from .koopman import load
 from .koopman.evaluate import koopman_loss
@@ -129,7 +129,8 @@ def _card_markdown(card: dict) -> str:
         f"# Model card: {card['problem']} Deep Koopman from the historian, dt = {card['dt']:g} s", "",
         f"Rebuild: `{card['rebuild']}`", "",
         "## Data", "",
-        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.data.historian.synthesize`), read with "
+        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.data.historian.synthesize`"
+        + "".join(f", {k}={v!r}" for k, v in sorted((h.get("synthesize") or {}).items())) + "), read with "
         f"`kp.data.historian.read` at {h['dt']:g} s; whole days in time order: {h['days'][0]} train, {h['days'][1]} "
         f"validation, {h['days'][2]} test; only the stretches running line-up {h['lineup'] or h['inputs']}. "
         f"Samples: {card['data']['samples']}.", "",
@@ -221,14 +222,24 @@ def _report(problem, cards, results, figures) -> str:
     restricted = [f"{s.label}: MAOP {s.maop:g} kPa" for s in problem.scenarios if s.maop is not None]
     if restricted:
         lines += ["", "Pressure restrictions: " + "; ".join(restricted) + "."]
-    lines += ["", "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
-              "MAOP s | suction s | solve p50 / p95 ms | failed |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "Energy against the optimum at the same flows: the run's energy over what the steady dispatch "
+              "optimum uses for the flow the run delivered, second by second (`kp.dispatch.optimal_energy`: "
+              "transients count).", "",
+              "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
+              "delivered m3 | above optimum at the same flows % | MAOP s | suction s | solve p50 / p95 ms | failed |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, runs in results.items():
+        line, optima = problem.line(1.0, maop=next(iter(runs.values())).maop), {}
         for name, run in runs.items():
             m = run.metrics
             settle = ", ".join(f"{p['settling_s']:.0f}" for p in m["periods"])
+            try:
+                above = f"{100 * (m['energy_kwh'] / optimal_energy(line, run.outputs['delivery_flow'][:-1], cache=optima) - 1):.2f}"
+            except KoopocError:     # the run delivered a flow no line-up carries within the limits
+                above = "-"
             lines.append(f"| {label} | {name} | {m['all_settled']} | {settle} | {m['mean_abs_error_pct']:.3f} | "
-                         f"{m['energy_kwh']:.0f} | {m['maop_violation_s']} | {m['suction_violation_s']} | "
+                         f"{m['energy_kwh']:.0f} | {m['volume_m3']:.0f} | {above} | "
+                         f"{m['maop_violation_s']} | {m['suction_violation_s']} | "
                          f"{m['solve_ms_p50']:.2f} / {m['solve_ms_p95']:.2f} | {m['failed_solves']} |")
     lines += ["", "Power over the last 30 minutes of each target's hold, against the steady dispatch at the flow held "
               "then (kW; the optimum may stop stations, the rule runs them all at one speed):", "",

@@ -169,7 +169,9 @@ class PipelineProblem:
     settings, and the schedules the controllers are compared on. ``lineups``: more line-ups to
     learn a model for, each (running station names, shipped folder), trained with the same
     settings on the historian's stretches that ran it; with them Koopman MPC takes each target's
-    line-up from the dispatch table (:func:`koopoc.mpc.schedule.dispatch_lineups`)."""
+    line-up from the dispatch table (:func:`koopoc.mpc.schedule.dispatch_lineups`).
+    ``lineup_historian``: fields of :class:`HistorianSpec` the line-ups' models learn from instead
+    (another record, e.g. of operators who stop stations by a line-up table)."""
 
     name: str
     line: Callable
@@ -179,6 +181,7 @@ class PipelineProblem:
     scenarios: tuple
     rule: Mapping = field(default_factory=dict)
     lineups: tuple = ()
+    lineup_historian: Mapping = field(default_factory=dict)
     description: str = ""
 
     def for_lineup(self, running) -> "PipelineProblem":
@@ -190,7 +193,9 @@ class PipelineProblem:
         if unknown or not inputs:
             raise KoopocError(f"running: expected station names of inputs {self.historian.inputs}, got {list(running)}")
         ordered = tuple(i for i in self.historian.inputs if i in inputs)
-        return replace(self, historian=replace(self.historian, lineup=ordered))
+        historian = replace(self.historian, **self.lineup_historian) if ordered != self.historian.inputs \
+            else self.historian
+        return replace(self, historian=replace(historian, lineup=ordered))
 
     def models(self) -> list:
         """(line-up problem, shipped folder) of every model: the main one, then ``lineups``."""

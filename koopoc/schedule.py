@@ -119,7 +119,7 @@ def schedule_metrics(run: ScheduleRun) -> dict:
     ahead starts the next change early: that lead is reported, and not counted against it when the
     run had ``preview``; without it, and for the last period, the hold must reach the change or the
     end), the largest error while held, the mean flow and power over the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
-    the period's energy. Over the run: energy, pressure violations (beyond MAOP at any discharge,
+    the period's energy. Over the run: energy, the volume delivered, pressure violations (beyond MAOP at any discharge,
     below the minimum at any suction but the origin's), solve times and failed solves."""
     flow, t = run.outputs["delivery_flow"], run.t
     ends = np.append(run.schedule.times[1:], t[-1] + 1)
@@ -159,6 +159,7 @@ def schedule_metrics(run: ScheduleRun) -> dict:
         "all_settled": all(p["settled"] for p in periods),
         "mean_abs_error_pct": float(100 * np.mean(np.abs(flow - run.target) / run.target)),
         "energy_kwh": float(run.outputs["power"][:-1].sum() / 3600),  # each 1 s sample for the second after it
+        "volume_m3": float(flow[:-1].sum() / 3600),
         "maop_violation_s": int(np.sum(np.any(over > 0, axis=1))),
         "maop_worst_kpa": float(max(over.max(), 0.0)),
         "suction_violation_s": int(np.sum(np.any(under > 0, axis=1))),

@@ -1,7 +1,9 @@
 """The thesis's pipeline (section 3.3): five pump stations on a 16-inch crude/NGL line.
 
-The model never sees the simulator's equations: it learns from a synthesized historian (14 days at
-1 Hz, read at 60 s), ten days to train, two to validate, two held out to judge. The Koopman MPC then
+The models never see the simulator's equations: they learn from synthesized historians (14 days at
+1 Hz, read at 60 s), ten days to train, two to validate, two held out to judge: the main one, with
+every station running, from operators who run the common-frequency rule, and one per partial
+line-up from operators who stop stations by the dispatch table. The Koopman MPC then
 runs the true line against delivery schedules beside the operators' common-frequency PI rule, and
 both beside the steady dispatch optimum at the flows they held.
 """
@@ -24,8 +26,14 @@ problem = kp.PipelineProblem(
         shipped={1: "models/pipeline"}),
     # pressure_margin: three times the shipped model's largest one-step RMS discharge error on the
     # validation days (50 kPa, GL): the model's pressures are right to about that
+    # integral_time: the flow integral that removes what the offset estimate leaves (5 control intervals)
     mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3,
-             pressure_margin=150.0),
+             pressure_margin=150.0, integral_time=300.0),
+    # the dispatch optimum stops NB at 650-850 m3/h and SF near 900: a model for each of those
+    # line-ups, learned from a fortnight of operators who follow a line-up table
+    lineups=((("HS", "WR", "GL", "SF"), "models/pipeline-without-NB"),
+             (("HS", "WR", "GL", "NB"), "models/pipeline-without-SF")),
+    lineup_historian=dict(synthesize={"lineup_table": True}),
     scenarios=(
         kp.ScheduleScenario("up, up, down", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
                             start_flow=760.0, duration=9 * 3600),
@@ -37,6 +45,6 @@ problem = kp.PipelineProblem(
                             start_flow=760.0, duration=9 * 3600, preview=True),
     ),
     description="Delivery schedules on the true line: the operators' common-frequency PI rule against Koopman MPC "
-                "(60 s control interval, 60-step horizon in 12 move blocks) on a Deep Koopman model learned from "
-                "the historian alone.",
+                "(60 s control interval, 60-step horizon in 12 move blocks) on Deep Koopman models learned from "
+                "historians alone, one per line-up, the line-up taken from the dispatch table.",
 )

@@ -163,6 +163,20 @@ def test_optimal_dispatch_beats_the_rule_and_keeps_the_limits(line):
     assert kp.dispatch.max_flow(line) == pytest.approx(1060, rel=0.01)
 
 
+def test_optimal_energy_sums_the_optimum_over_the_record(line):
+    # on the grid the sum is exact: 30 min at 800 and 30 min at 900 m3/h
+    flows = np.r_[np.full(1800, 800.0), np.full(1800, 900.0)]
+    exact = (kp.dispatch.optimal(line, 800.0).power + kp.dispatch.optimal(line, 900.0).power) / 2
+    assert kp.dispatch.optimal_energy(line, flows, resolution=100.0) == pytest.approx(exact, rel=1e-9)
+    # off the grid the interpolation is close: 853 m3/h between the optima at 850 and 860
+    cache = {}
+    assert kp.dispatch.optimal_energy(line, np.full(60, 853.0), dt=60.0, cache=cache) == pytest.approx(
+        kp.dispatch.optimal(line, 853.0).power, rel=5e-3)
+    assert sorted(cache) == [850.0, 860.0]   # the optima it solved, for the next record to reuse
+    with pytest.raises(kp.KoopocError, match="flows: expected positive finite flows"):
+        kp.dispatch.optimal_energy(line, [800.0, float("nan")])
+
+
 def test_pi_rule_settles_on_the_target_and_never_leaves_the_speed_range():
     line = kp.plants.Pipeline(dt=10.0, substeps=10)
     rule = kp.mpc.CommonFrequencyPI(line)

@@ -30,6 +30,20 @@ def tiny_problem(folder):
     )
 
 
+def test_lineup_models_learn_from_their_own_historian(tmp_path):
+    from dataclasses import replace
+
+    problem = replace(tiny_problem(tmp_path), lineups=((("HS", "WR", "GL", "SF"), None),),
+                      lineup_historian={"synthesize": {"lineup_table": True}, "seed": 7})
+    (main, _), (lineup, folder) = problem.models()
+    assert main.historian == problem.historian and folder is None
+    assert lineup.historian.lineup == ("f_HS", "f_WR", "f_GL", "f_SF")
+    assert lineup.historian.synthesize == {"lineup_table": True} and lineup.historian.seed == 7
+    assert problem.for_lineup(STATIONS).historian == replace(problem.historian, lineup=problem.historian.inputs)
+    with pytest.raises(kp.KoopocError, match="running: expected station names"):
+        problem.for_lineup(["XX"])
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("pipeline")

@@ -56,6 +56,8 @@ def test_metrics_of_a_known_trace():
     assert not synthetic_run(flow, schedule).metrics["periods"][1]["settled"]
     flow[1600] = 900.0
     assert metrics["energy_kwh"] == pytest.approx(2000.0)      # 3600 kW for 2000 s
+    # 50 s at 700, 900 at 800, 50 at 850, the ramp's mean 875 for 100 s, 900 s at 900 less the blip's 20
+    assert metrics["volume_m3"] == pytest.approx((50 * 700 + 900 * 800 + 50 * 850 + 100 * 875 + 900 * 900 - 20) / 3600)
     # without preview a controller has no reason to leave early: the same trace is not settled
     assert not synthetic_run(flow, schedule, preview=False).metrics["periods"][0]["settled"]
     assert metrics["maop_violation_s"] == 0 and metrics["suction_violation_s"] == 0
@@ -108,6 +110,27 @@ def test_schedule_mpc_tracks_offset_free_within_the_pressure_limits(gain, bias_g
         assert abs(x[0] - 900.0) > 5.0      # the gain error shows as a steady offset
 
 
+def test_flow_integral_removes_the_offset_a_binding_limit_leaves():
+    # the suction limit binds (Ps_B = 40 f_A - 10 f_B >= 1500) and the spread term then pulls against
+    # the flow: the one-step bias alone settles 2.7 % off; the integral on the flow error removes it
+    _, _, model = toy_model()
+    settled = {}
+    for integral_time in (None, 120.0):
+        mpc = ScheduleMPC(model, 20, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=4400.0, min_suction=1500.0,
+                          flow_weight=1e-2, move_weight=1e-3, spread_weight=1.0, integral_time=integral_time,
+                          integral_band=0.05)
+        line, x = ToyLine(1.1), np.zeros(3)
+        reference = np.tile([900.0, 0.0, 0.0], (21, 1))
+        for _ in range(80):
+            x = line.step(x, mpc(x, reference))
+        assert x[2] >= 1500.0 * (1 - 1e-6)
+        settled[integral_time] = x[0]
+    assert abs(settled[None] - 900.0) > 0.02 * 900.0
+    assert settled[120.0] == pytest.approx(900.0, rel=1e-5)
+    with pytest.raises(kp.KoopocError, match="integral_time: expected a positive number"):
+        ScheduleMPC(model, 5, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=0.0, integral_time=-1.0)
+
+
 def test_schedule_mpc_holds_stopped_stations_at_zero():
     _, _, model = toy_model()
     mpc = ScheduleMPC(model, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, running=["A"])
@@ -148,6 +171,35 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
         x = line.step(x, u)
     assert mpc.lineups == [("A",)] * 15 + [("A", "B")] * 15
     assert x[0] == pytest.approx(900.0, rel=1e-3)
+    # stopping B: first it goes to its minimum speed on the line-up in force and stays there
+    # shed_hold calls, then the line-up without it takes over and B stops
+    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+                                            f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, shed_hold=3)
+    x, applied = np.zeros(3), []
+    for target in [900.0] * 10 + [500.0] * 20:
+        u = mpc(x, np.tile([target, 0.0, 0.0], (11, 1)))
+        applied.append(u[1])
+        x = line.step(x, u)
+    first = 10 + mpc.shedding[10:].index(False)
+    assert mpc.shedding[:10] == [False] * 10 and all(mpc.shedding[10:first])
+    assert applied[first - 3:first] == pytest.approx([30.0] * 3) and first - 10 >= 3
+    assert all(a == 0.0 for a in applied[first:]) and mpc.lineups[first:] == [("A",)] * (30 - first)
+    assert mpc.lineups[:first] == [("A", "B")] * first
+    assert x[0] == pytest.approx(500.0, rel=1e-3)
+    # seen ahead, a change within the line-up is started early; one that stops a station is not
+    def first_move(flows):
+        mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+                                                f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
+        x = np.zeros(3)
+        for _ in range(15):
+            x = line.step(x, mpc(x, np.tile([900.0, 0.0, 0.0], (11, 1))))
+        window = np.zeros((11, 3))
+        window[:, 0] = flows
+        return mpc(x, window)
+
+    steady = first_move([900.0] * 11)
+    np.testing.assert_array_equal(first_move([900.0] * 5 + [500.0] * 6), steady)
+    assert np.abs(first_move([900.0] * 5 + [990.0] * 6) - steady).max() > 0.1
     # a line-up without a model keeps the one in force
     mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
                                             maop=1e5, min_suction=-1e5)

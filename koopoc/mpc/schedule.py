@@ -44,23 +44,32 @@ class ScheduleMPC:
     flow_column : int, optional
         The reference column holding the flow target; default the model's delivery flow index.
     bias_gain : float
-        Offset-free control: what the model mispredicts in each state is estimated as a constant
-        output disturbance, updated each call by this fraction of the latest one-step residual, and
-        added to every predicted state (:class:`~koopoc.KoopmanMPC` ``offset``), so the flow settles
-        on its target and the pressure bounds hold on the line, not only in the model (0 turns it
-        off; then a model error leaves a steady offset and the bounds hold in the model only).
+        What the model mispredicts in each state is estimated as a constant output disturbance,
+        updated each call by this fraction of the latest one-step residual, and added to every
+        predicted state (:class:`~koopoc.KoopmanMPC` ``offset``), so the pressure bounds hold on
+        the line, not only in the model (0 turns it off), and the flow comes near its target
+        (``integral_time`` takes it the rest of the way).
     move_blocks : int or sequence of int, optional
         Move blocking over the horizon (see :class:`~koopoc.KoopmanMPC`); the pressure bounds take
         one slack each over the horizon.
     pressure_margin : float
         kPa kept inside the MAOP and the minimum suction: the back-off a model's pressure error
         asks for (its discharge RMS error on held-out days says how much).
+    integral_time, integral_band : float, optional
+        Integral action on the flow: while the delivery flow is within ``integral_band`` (relative)
+        of its target, the target the QP sees moves by the flow error times ``dt / integral_time``
+        each call (None: off). The offset above corrects the next step, but a lifted model
+        re-lifted each step drifts from it over the horizon, and where a pressure limit or the
+        spread term binds the QP trades the flow against them: the flow then settles off its
+        target (1.5 % on a learned line-up model) unless the integral takes it there. Outside the
+        band it holds (no wind-up through a transient).
     """
 
     def __init__(self, model, horizon: int, *, f_min, f_max, maop: float, min_suction: float, running=None,
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, du_max=None, measure=None,
                  flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3,
-                 pressure_margin: float = 0.0, solver: str = "daqp"):
+                 pressure_margin: float = 0.0, integral_time: float | None = None, integral_band: float = 0.05,
+                 solver: str = "daqp"):
         model = _as_lifted(model)
         names = list(model.state_names)
         if "delivery_flow" not in names:
@@ -98,6 +107,10 @@ class ScheduleMPC:
         if not 0 <= bias_gain <= 1:
             raise KoopocError(f"bias_gain: expected a value in [0, 1], got {bias_gain}")
         self.horizon, self.nu, self.running, self.bias_gain = int(horizon), nu, on, float(bias_gain)
+        if integral_time is not None:
+            check_positive(integral_time, "integral_time")
+        check_positive(integral_band, "integral_band")
+        self.integral_time, self.integral_band = integral_time, float(integral_band)
         self.dt = model.dt
         self.reset()
 
@@ -114,12 +127,31 @@ class ScheduleMPC:
         """Forget the warm start and the flow bias; ``setpoints`` (nu,) are those in force when
         taking over (else read through ``measure`` at the first call, or zeros)."""
         self.stats, self.bias, self._predicted = None, np.zeros(self.model.nx), None
+        self.correction = 0.0
         if setpoints is None:
             self.mpc.reset()
             self._started = False
         else:
             self.mpc.reset(u_previous=np.where(self.running, as_array(setpoints, "setpoints", (self.nu,)), 0.0))
             self._started = True
+
+    def measured(self, x) -> np.ndarray:
+        """The model state read from ``x`` (through ``measure``, else ``x`` itself)."""
+        return np.asarray(x, dtype=float) if self.measure is None else self.measure(x)[0]
+
+    def within_limits(self, x, tolerance: float = 1.0) -> bool:
+        """Whether the pressures measured at ``x`` lie inside the MAOP and the minimum suction less
+        the margin (to ``tolerance`` kPa)."""
+        z = self.measured(x)
+        return bool(np.all(z >= self.mpc.x_min - tolerance) and np.all(z <= self.mpc.x_max + tolerance))
+
+    def carry_over(self, other: "ScheduleMPC") -> None:
+        """Take over from ``other``, a controller on the same model (another line-up's limits, say):
+        its offset estimate, its flow correction and the set points it applied last."""
+        if other.model is not self.model:
+            raise KoopocError("other: expected a controller on the same model")
+        self.reset(setpoints=other.mpc._u_prev)
+        self.bias, self.correction, self._predicted = other.bias.copy(), other.correction, other._predicted
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         ref = np.asarray(reference, dtype=float)
@@ -132,8 +164,12 @@ class ScheduleMPC:
         self._started = True
         if self._predicted is not None:
             self.bias += self.bias_gain * (z - self._predicted - self.bias)
+        target = ref[:, self.flow_column]
+        error = target[0] - z[self.flow]
+        if self.integral_time is not None and abs(error) <= self.integral_band * target[0]:
+            self.correction += error * self.dt / self.integral_time
         window = np.zeros((ref.shape[0], self.model.nx))
-        window[:, self.flow] = ref[:, self.flow_column]
+        window[:, self.flow] = target + self.correction
         u = np.where(self.running, self.mpc(z, window, offset=self.bias), 0.0)  # stopped: exactly 0, not 1e-15
         self._predicted = self.model.predict(z, u[None, :])[1]
         self.stats = self.mpc.stats
@@ -215,21 +251,40 @@ class LineupScheduleMPC:
     gives runs, on the model learned for that line-up (:class:`ScheduleMPC` each).
 
     ``models`` maps line-ups (tuples of running station names) to learned models; a target whose
-    line-up has no model keeps the line-up in force. A switch takes over from the set points in
-    force (a stopping station goes to 0, a starting one to its range), with a fresh bias estimate.
-    ``lineups`` records the line-up of every call.
+    line-up has no model keeps the line-up in force. Starting a station switches at once (the new
+    station from its minimum speed). Stopping one is planned, because a stop takes the station's
+    boost off the line at once and the suction downstream falls until the line pack refills:
+
+    1. Shedding: the line-up in force, on its own model and offset estimate, brings the stations
+       to stop down to their minimum speed while the others take over their share, and holds the
+       higher of the new target and the flow when the change came: the stations downstream then
+       still run fast enough to slow down and keep their suction when the stop comes.
+    2. After ``shed_hold`` control intervals with those stations at their minimum and the pressures
+       inside the limits less the margin, the new line-up's model takes over (fresh offset
+       estimate) and they stop: a stop never starts from a suction already at its bound.
+
+    The line-up at the first call is the one running then. ``lineups`` records the line-up of every
+    call, ``shedding`` whether it was shedding.
     """
 
-    def __init__(self, models: dict, lineup_for, horizon: int, **options):
+    def __init__(self, models: dict, lineup_for, horizon: int, *, f_min, f_max, shed_hold: int = 5, **options):
         if not models:
             raise KoopocError("models: expected at least one line-up with its model, got none")
-        self.controllers = {tuple(k): ScheduleMPC(m, horizon, running=list(k), **options) for k, m in models.items()}
+        check_positive(shed_hold, "shed_hold", integer=True)
+        self.controllers = {tuple(k): ScheduleMPC(m, horizon, running=list(k), f_min=f_min, f_max=f_max, **options)
+                            for k, m in models.items()}
         dts = {c.dt for c in self.controllers.values()}
         if len(dts) != 1:
             raise KoopocError(f"models: expected one sampling time for every line-up's model, got {sorted(dts)}")
-        self.dt, self.horizon, self.lineup_for = dts.pop(), int(horizon), lineup_for
+        inputs = {tuple(c.model.input_names) for c in self.controllers.values()}
+        if len(inputs) != 1:
+            raise KoopocError(f"models: expected the same inputs for every line-up's model, got {sorted(inputs)}")
+        self.stations = tuple(n[2:] for n in inputs.pop())
         first = next(iter(self.controllers.values()))
+        self.f_min, self.f_max = as_array(f_min, "f_min", (first.nu,)), as_array(f_max, "f_max", (first.nu,))
+        self.dt, self.horizon, self.lineup_for, self.shed_hold = dts.pop(), int(horizon), lineup_for, int(shed_hold)
         self.flow_column, self.measure = first.flow_column, options.get("measure")
+        self._options, self._shedders = options, {}
         self.reset()
 
     @classmethod
@@ -243,24 +298,86 @@ class LineupScheduleMPC:
     def reset(self) -> None:
         for c in self.controllers.values():
             c.reset()
-        self.active, self.stats, self.lineups = None, None, []
+        self.active, self.stats, self.lineups, self.shedding = None, None, [], []
+        self._current, self._at_minimum = None, 0
+        self._shed_flow = None
+
+    def _shedder(self, lineup: tuple, stopping: tuple) -> ScheduleMPC:
+        """The line-up in force with the stations to stop capped at their minimum speed (made once)."""
+        if (lineup, stopping) not in self._shedders:
+            capped = np.array([s in stopping for s in self.stations])
+            self._shedders[lineup, stopping] = ScheduleMPC(
+                self.controllers[lineup].model, self.horizon, running=list(lineup), f_min=self.f_min,
+                f_max=np.where(capped, self.f_min, self.f_max), **self._options)
+        return self._shedders[lineup, stopping]
+
+    def _use(self, controller: ScheduleMPC, x) -> None:
+        if controller is self._current:
+            return
+        if self._current is not None and controller.model is self._current.model:
+            controller.carry_over(self._current)
+        elif self._current is not None and self.measure is not None:
+            controller.reset(setpoints=self.measure(x)[1])
+        else:
+            controller.reset()
+        self._current = controller
+
+    def _wanted(self, flow: float) -> tuple:
+        """The table's line-up for ``flow``; the one in force where the table's has no model."""
+        wanted = tuple(self.lineup_for(flow))
+        return wanted if wanted in self.controllers else self.active
+
+    def _within_lineup(self, reference) -> np.ndarray:
+        """The reference rows with every row from the first one that needs another line-up held at
+        the current target: a controller that sees the schedule ahead starts early only the changes
+        its line-up makes; one that switches line-ups comes when it is due (a stop needs the shed
+        first, at the flow in force)."""
+        reference = np.array(reference, dtype=float)
+        flows = reference[:, self.flow_column]
+        for k in range(1, len(flows)):
+            if flows[k] != flows[k - 1] and self._wanted(float(flows[k])) != self.active:
+                reference[k:, self.flow_column] = flows[0]
+                break
+        return reference
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
         target = float(np.asarray(reference, dtype=float)[0, self.flow_column])
-        wanted = tuple(self.lineup_for(target))
-        if wanted not in self.controllers:
-            wanted = self.active if self.active is not None else next(iter(self.controllers))
-        if wanted != self.active:
-            controller = self.controllers[wanted]
-            if self.active is not None and self.measure is not None:
-                controller.reset(setpoints=self.measure(x)[1])
-            else:
-                controller.reset()
-            self.active = wanted
-        controller = self.controllers[self.active]
+        if self.active is None:     # taking over: the line-up in force is the one running now
+            table = tuple(self.lineup_for(target))
+            now = table if self.measure is None else \
+                tuple(s for s, f in zip(self.stations, self.measure(x)[1]) if f > 0)
+            self.active = now if now in self.controllers else table if table in self.controllers \
+                else next(iter(self.controllers))
+        wanted = self._wanted(target)
+        stopping = tuple(s for s in self.active if s not in wanted)
+        shedding = bool(stopping) and self._at_minimum < self.shed_hold
+        if not stopping:
+            self._at_minimum = 0
+        if shedding:
+            controller = self._shedder(self.active, stopping)
+        else:
+            if wanted != self.active:
+                self.active, self._at_minimum = wanted, 0
+            controller = self.controllers[self.active]
+        self._use(controller, x)
+        if shedding:
+            if self._shed_flow is None:     # a stop with a station downstream waits at the higher flow
+                last = max(self.stations.index(s) for s in stopping)
+                downstream = any(s in wanted for s in self.stations[last + 1:])
+                self._shed_flow = max(target, float(controller.measured(x)[controller.flow])) if downstream else target
+            reference = np.array(reference, dtype=float)
+            reference[:, self.flow_column] = max(self._shed_flow, target)
+        else:
+            self._shed_flow = None
+            reference = self._within_lineup(reference)
         u = controller(x, reference)
+        if shedding:
+            capped = np.array([s in stopping for s in self.stations])
+            at_minimum = np.all(u[capped] <= self.f_min[capped] + 1e-6) and controller.within_limits(x)
+            self._at_minimum = self._at_minimum + 1 if at_minimum else 0
         self.stats = controller.stats
         self.lineups.append(self.active)
+        self.shedding.append(shedding)
         return u
 
 
