@@ -127,7 +127,8 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
 def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, cache: dict | None = None) -> float:
     """The energy (kWh) the line would use at its steady optimum for a flow record: the sum over the
     samples ``flows`` (m^3/h, one every ``dt`` seconds) of :func:`optimal`'s power at each flow,
-    interpolated linearly between optima on a grid of ``resolution`` m^3/h over the record's range.
+    interpolated linearly between optima at the record's lowest and highest flows and the multiples
+    of ``resolution`` m^3/h between them.
     A controller's energy over the same record, against this, counts its transients too.
     ``cache``, a dict {flow: power}, keeps the optima solved for other records of the same line.
     Raises a KoopocError (from :func:`optimal`) when the record holds a flow no line-up delivers.
@@ -146,7 +147,9 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
     if flows.size == 0 or not np.all(np.isfinite(flows)) or np.any(flows <= 0):
         raise KoopocError(f"flows: expected positive finite flows (m3/h), got {flows.size} values with "
                           f"minimum {flows.min() if flows.size else None}")
-    grid = np.arange(np.floor(flows.min() / resolution), np.ceil(flows.max() / resolution) + 1) * resolution
+    low, high = flows.min(), flows.max()     # the record's own ends: no optimum beyond what it delivered
+    inside = np.arange(np.ceil(low / resolution), np.floor(high / resolution) + 1) * resolution
+    grid = np.unique(np.concatenate([[low], inside, [high]]))
     cache = {} if cache is None else cache
     for q in grid:
         if float(q) not in cache:

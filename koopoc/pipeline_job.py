@@ -19,7 +19,8 @@ from .errors import KoopocError
 from .koopman import load
 from .koopman.evaluate import koopman_loss
 from .mpc.rule import CommonFrequencyPI
-from .mpc.schedule import LineupScheduleMPC, ScheduleMPC, ScheduleNMPC, dispatch_lineups
+from .mpc.lineups import LineupScheduleMPC, dispatch_lineups
+from .mpc.schedule import ScheduleMPC, ScheduleNMPC
 from .problem import PipelineProblem
 from .schedule import Schedule, run_schedule
 

@@ -169,7 +169,7 @@ class PipelineProblem:
     settings, and the schedules the controllers are compared on. ``lineups``: more line-ups to
     learn a model for, each (running station names, shipped folder), trained with the same
     settings on the historian's stretches that ran it; with them Koopman MPC takes each target's
-    line-up from the dispatch table (:func:`koopoc.mpc.schedule.dispatch_lineups`).
+    line-up from the dispatch table (:func:`koopoc.mpc.dispatch_lineups`).
     ``lineup_historian``: fields of :class:`HistorianSpec` the line-ups' models learn from instead
     (another record, e.g. of operators who stop stations by a line-up table)."""
 

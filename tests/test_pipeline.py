@@ -168,11 +168,15 @@ def test_optimal_energy_sums_the_optimum_over_the_record(line):
     flows = np.r_[np.full(1800, 800.0), np.full(1800, 900.0)]
     exact = (kp.dispatch.optimal(line, 800.0).power + kp.dispatch.optimal(line, 900.0).power) / 2
     assert kp.dispatch.optimal_energy(line, flows, resolution=100.0) == pytest.approx(exact, rel=1e-9)
-    # off the grid the interpolation is close: 853 m3/h between the optima at 850 and 860
+    # between grid points it interpolates: 853 m3/h between the optima at 850 and 860
     cache = {}
-    assert kp.dispatch.optimal_energy(line, np.full(60, 853.0), dt=60.0, cache=cache) == pytest.approx(
-        kp.dispatch.optimal(line, 853.0).power, rel=5e-3)
-    assert sorted(cache) == [850.0, 860.0]   # the optima it solved, for the next record to reuse
+    record = np.r_[np.full(30, 850.0), np.full(30, 853.0), np.full(30, 860.0)]
+    expected = [kp.dispatch.optimal(line, q).power for q in (850.0, 853.0, 860.0)]
+    interpolated = 0.7 * expected[0] + 0.3 * expected[2]
+    assert kp.dispatch.optimal_energy(line, record, dt=60.0, cache=cache) == pytest.approx(
+        (expected[0] + interpolated + expected[2]) * 30 * 60 / 3600, rel=1e-9)
+    assert interpolated == pytest.approx(expected[1], rel=5e-3)
+    assert sorted(cache) == [850.0, 860.0]   # the optima it solved, kept for the next record
     with pytest.raises(kp.KoopocError, match="flows: expected positive finite flows"):
         kp.dispatch.optimal_energy(line, [800.0, float("nan")])
 
@@ -211,7 +215,7 @@ def test_pi_rule_restarts_from_a_given_frequency():
 
 
 def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
-    from koopoc.mpc.schedule import dispatch_lineups
+    from koopoc.mpc import dispatch_lineups
 
     table = dispatch_lineups(line, resolution=10.0)
     assert table(700.0) == ("HS", "WR", "GL", "SF")          # NB stopped at low flow
@@ -220,6 +224,6 @@ def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
 
 
 def test_dispatch_lineups_runs_every_station_beyond_what_the_limits_allow(line):
-    from koopoc.mpc.schedule import dispatch_lineups
+    from koopoc.mpc import dispatch_lineups
 
     assert dispatch_lineups(line, margin=150.0)(1100.0) == ("HS", "WR", "GL", "NB", "SF")

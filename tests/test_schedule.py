@@ -160,8 +160,8 @@ def test_rule_on_the_line_keeps_the_schedule():
 def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     _, _, model = toy_model()
     table = lambda flow: ("A",) if flow < 600 else ("A", "B")  # noqa: E731
-    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
-                                            f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
+    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+                                   f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
     line, x = ToyLine(), np.zeros(3)
     targets = [500.0] * 15 + [900.0] * 15
     for target in targets:
@@ -171,25 +171,36 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
         x = line.step(x, u)
     assert mpc.lineups == [("A",)] * 15 + [("A", "B")] * 15
     assert x[0] == pytest.approx(900.0, rel=1e-3)
-    # stopping B: first it goes to its minimum speed on the line-up in force and stays there
-    # shed_hold calls, then the line-up without it takes over and B stops
-    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
-                                            f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, shed_hold=3)
+    # stopping B: first the line-up in force holds it at its minimum speed; after shed_hold more
+    # intervals there (and inside the limits) the line-up without it, on its own model, takes over
+    _, _, alone = toy_model()
+    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
+                                   f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, shed_hold=3)
     x, applied = np.zeros(3), []
     for target in [900.0] * 10 + [500.0] * 20:
         u = mpc(x, np.tile([target, 0.0, 0.0], (11, 1)))
         applied.append(u[1])
         x = line.step(x, u)
-    first = 10 + mpc.shedding[10:].index(False)
-    assert mpc.shedding[:10] == [False] * 10 and all(mpc.shedding[10:first])
-    assert applied[first - 3:first] == pytest.approx([30.0] * 3) and first - 10 >= 3
-    assert all(a == 0.0 for a in applied[first:]) and mpc.lineups[first:] == [("A",)] * (30 - first)
-    assert mpc.lineups[:first] == [("A", "B")] * first
+    assert mpc.shedding == [False] * 10 + [True] * 4 + [False] * 16   # one call to get there, three at it
+    assert applied[10:14] == pytest.approx([30.0] * 4) and all(a == 0.0 for a in applied[14:])
+    assert mpc.lineups == [("A", "B")] * 14 + [("A",)] * 16
     assert x[0] == pytest.approx(500.0, rel=1e-3)
+    # a stop only from inside the limits: A alone cannot keep Pd_A = 80 f_A below 2300 kPa at its
+    # minimum, so the shed never gets there and is given up after shed_limit intervals
+    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
+                                   f_max=[60.0, 60.0], maop=2300.0, min_suction=-1e5, shed_hold=3, shed_limit=6)
+    x = np.zeros(3)
+    for target in [900.0] * 10 + [500.0] * 10 + [450.0]:
+        x = line.step(x, mpc(x, np.tile([target, 0.0, 0.0], (11, 1))))
+    assert mpc.shedding == [False] * 10 + [True] * 6 + [False] * 4 + [True]   # the new target tries again
+    assert mpc.lineups == [("A", "B")] * 21 and mpc.shed_given_up == 1
+    with pytest.raises(kp.KoopocError, match="du_max: a line-up switch caps a station"):
+        kp.mpc.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5,
+                                 min_suction=-1e5, du_max=2.0)
     # seen ahead, a change within the line-up is started early; one that stops a station is not
     def first_move(flows):
-        mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
-                                                f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
+        mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+                                       f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
         x = np.zeros(3)
         for _ in range(15):
             x = line.step(x, mpc(x, np.tile([900.0, 0.0, 0.0], (11, 1))))
@@ -200,8 +211,11 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     steady = first_move([900.0] * 11)
     np.testing.assert_array_equal(first_move([900.0] * 5 + [500.0] * 6), steady)
     assert np.abs(first_move([900.0] * 5 + [990.0] * 6) - steady).max() > 0.1
+    # past a change within the line-up, the rows that need another one hold its last target
+    np.testing.assert_array_equal(first_move([900.0] * 3 + [990.0] * 3 + [500.0] * 5),
+                                  first_move([900.0] * 3 + [990.0] * 8))
     # a line-up without a model keeps the one in force
-    mpc = kp.mpc.schedule.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
+    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
                                             maop=1e5, min_suction=-1e5)
     mpc(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1)))
     assert mpc.lineups == [("A", "B")]

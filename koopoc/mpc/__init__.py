@@ -3,6 +3,9 @@ from .base import SolveStats
 from .koopman import KoopmanMPC
 from .lqr import LiftedLQR
 from .nmpc import NMPC
+from .lineups import LineupScheduleMPC, dispatch_lineups
 from .rule import CommonFrequencyPI
+from .schedule import ScheduleMPC, ScheduleNMPC
 
-__all__ = ["CommonFrequencyPI", "KoopmanMPC", "LiftedLQR", "NMPC", "SolveStats"]
+__all__ = ["CommonFrequencyPI", "KoopmanMPC", "LiftedLQR", "LineupScheduleMPC", "NMPC", "ScheduleMPC", "ScheduleNMPC",
+           "SolveStats", "dispatch_lineups"]

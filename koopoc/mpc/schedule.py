@@ -62,7 +62,8 @@ class ScheduleMPC:
         re-lifted each step drifts from it over the horizon, and where a pressure limit or the
         spread term binds the QP trades the flow against them: the flow then settles off its
         target (1.5 % on a learned line-up model) unless the integral takes it there. Outside the
-        band it holds (no wind-up through a transient).
+        band it holds, and the correction itself never leaves the band (no wind-up through a
+        transient or against a target the line cannot reach).
     """
 
     def __init__(self, model, horizon: int, *, f_min, f_max, maop: float, min_suction: float, running=None,
@@ -119,13 +120,11 @@ class ScheduleMPC:
         """The controller for a simulated ``line``: its stations' speed ranges, its MAOP and minimum
         suction, measurements taken from its state (:func:`line_measurement`), and the flow target
         read from the delivery flow's column of the line's state-shaped reference rows."""
-        return cls(model, horizon, f_min=[s.f_min for s in line.stations], f_max=[s.f_max for s in line.stations],
-                   maop=line.maop, min_suction=line.min_suction, measure=line_measurement(line, model.state_names),
-                   flow_column=line.flow_index, **options)
+        return cls(model, horizon, **line_options(line, model.state_names), **options)
 
     def reset(self, setpoints=None) -> None:
-        """Forget the warm start and the flow bias; ``setpoints`` (nu,) are those in force when
-        taking over (else read through ``measure`` at the first call, or zeros)."""
+        """Forget the warm start, the offset estimate and the flow integral; ``setpoints`` (nu,) are
+        those in force when taking over (else read through ``measure`` at the first call, or zeros)."""
         self.stats, self.bias, self._predicted = None, np.zeros(self.model.nx), None
         self.correction = 0.0
         if setpoints is None:
@@ -149,7 +148,8 @@ class ScheduleMPC:
         """Take over from ``other``, a controller on the same model (another line-up's limits, say):
         its offset estimate, its flow correction and the set points it applied last."""
         if other.model is not self.model:
-            raise KoopocError("other: expected a controller on the same model")
+            raise KoopocError(f"other: expected a controller on the same model (states {self.names}), got one on "
+                              f"another model (states {list(other.model.state_names)})")
         self.reset(setpoints=other.mpc._u_prev)
         self.bias, self.correction, self._predicted = other.bias.copy(), other.correction, other._predicted
 
@@ -167,7 +167,8 @@ class ScheduleMPC:
         target = ref[:, self.flow_column]
         error = target[0] - z[self.flow]
         if self.integral_time is not None and abs(error) <= self.integral_band * target[0]:
-            self.correction += error * self.dt / self.integral_time
+            band = self.integral_band * target[0]   # anti-wind-up: the correction stays inside the band
+            self.correction = float(np.clip(self.correction + error * self.dt / self.integral_time, -band, band))
         window = np.zeros((ref.shape[0], self.model.nx))
         window[:, self.flow] = target + self.correction
         u = np.where(self.running, self.mpc(z, window, offset=self.bias), 0.0)  # stopped: exactly 0, not 1e-15
@@ -188,6 +189,13 @@ def running_mask(stations, running) -> np.ndarray:
     if unknown or not running:
         raise KoopocError(f"running: expected station names from {list(stations)}, got {running}")
     return np.array([s in running for s in stations])
+
+
+def line_options(line, state_names) -> dict:
+    """What a schedule MPC takes from a simulated ``line``: its stations' speed ranges, its MAOP and
+    minimum suction, its measurements (:func:`line_measurement`) and its delivery flow's column."""
+    return dict(f_min=[s.f_min for s in line.stations], f_max=[s.f_max for s in line.stations], maop=line.maop,
+                min_suction=line.min_suction, measure=line_measurement(line, state_names), flow_column=line.flow_index)
 
 
 def line_measurement(line, state_names):
@@ -244,165 +252,3 @@ class ScheduleNMPC:
         u = np.where(self.running, self.nmpc(x, reference), 0.0)
         self.stats = self.nmpc.stats
         return u
-
-
-class LineupScheduleMPC:
-    """The schedule MPC across line-ups: for each flow target the line-up ``lineup_for(flow)``
-    gives runs, on the model learned for that line-up (:class:`ScheduleMPC` each).
-
-    ``models`` maps line-ups (tuples of running station names) to learned models; a target whose
-    line-up has no model keeps the line-up in force. Starting a station switches at once (the new
-    station from its minimum speed). Stopping one is planned, because a stop takes the station's
-    boost off the line at once and the suction downstream falls until the line pack refills:
-
-    1. Shedding: the line-up in force, on its own model and offset estimate, brings the stations
-       to stop down to their minimum speed while the others take over their share, and holds the
-       higher of the new target and the flow when the change came: the stations downstream then
-       still run fast enough to slow down and keep their suction when the stop comes.
-    2. After ``shed_hold`` control intervals with those stations at their minimum and the pressures
-       inside the limits less the margin, the new line-up's model takes over (fresh offset
-       estimate) and they stop: a stop never starts from a suction already at its bound.
-
-    The line-up at the first call is the one running then. ``lineups`` records the line-up of every
-    call, ``shedding`` whether it was shedding.
-    """
-
-    def __init__(self, models: dict, lineup_for, horizon: int, *, f_min, f_max, shed_hold: int = 5, **options):
-        if not models:
-            raise KoopocError("models: expected at least one line-up with its model, got none")
-        check_positive(shed_hold, "shed_hold", integer=True)
-        self.controllers = {tuple(k): ScheduleMPC(m, horizon, running=list(k), f_min=f_min, f_max=f_max, **options)
-                            for k, m in models.items()}
-        dts = {c.dt for c in self.controllers.values()}
-        if len(dts) != 1:
-            raise KoopocError(f"models: expected one sampling time for every line-up's model, got {sorted(dts)}")
-        inputs = {tuple(c.model.input_names) for c in self.controllers.values()}
-        if len(inputs) != 1:
-            raise KoopocError(f"models: expected the same inputs for every line-up's model, got {sorted(inputs)}")
-        self.stations = tuple(n[2:] for n in inputs.pop())
-        first = next(iter(self.controllers.values()))
-        self.f_min, self.f_max = as_array(f_min, "f_min", (first.nu,)), as_array(f_max, "f_max", (first.nu,))
-        self.dt, self.horizon, self.lineup_for, self.shed_hold = dts.pop(), int(horizon), lineup_for, int(shed_hold)
-        self.flow_column, self.measure = first.flow_column, options.get("measure")
-        self._options, self._shedders = options, {}
-        self.reset()
-
-    @classmethod
-    def for_line(cls, models: dict, line, horizon: int, lineup_for, **options) -> "LineupScheduleMPC":
-        """On a simulated ``line``: its limits and measurements, as :meth:`ScheduleMPC.for_line`."""
-        any_model = next(iter(models.values()))
-        return cls(models, lineup_for, horizon, f_min=[s.f_min for s in line.stations],
-                   f_max=[s.f_max for s in line.stations], maop=line.maop, min_suction=line.min_suction,
-                   measure=line_measurement(line, any_model.state_names), flow_column=line.flow_index, **options)
-
-    def reset(self) -> None:
-        for c in self.controllers.values():
-            c.reset()
-        self.active, self.stats, self.lineups, self.shedding = None, None, [], []
-        self._current, self._at_minimum = None, 0
-        self._shed_flow = None
-
-    def _shedder(self, lineup: tuple, stopping: tuple) -> ScheduleMPC:
-        """The line-up in force with the stations to stop capped at their minimum speed (made once)."""
-        if (lineup, stopping) not in self._shedders:
-            capped = np.array([s in stopping for s in self.stations])
-            self._shedders[lineup, stopping] = ScheduleMPC(
-                self.controllers[lineup].model, self.horizon, running=list(lineup), f_min=self.f_min,
-                f_max=np.where(capped, self.f_min, self.f_max), **self._options)
-        return self._shedders[lineup, stopping]
-
-    def _use(self, controller: ScheduleMPC, x) -> None:
-        if controller is self._current:
-            return
-        if self._current is not None and controller.model is self._current.model:
-            controller.carry_over(self._current)
-        elif self._current is not None and self.measure is not None:
-            controller.reset(setpoints=self.measure(x)[1])
-        else:
-            controller.reset()
-        self._current = controller
-
-    def _wanted(self, flow: float) -> tuple:
-        """The table's line-up for ``flow``; the one in force where the table's has no model."""
-        wanted = tuple(self.lineup_for(flow))
-        return wanted if wanted in self.controllers else self.active
-
-    def _within_lineup(self, reference) -> np.ndarray:
-        """The reference rows with every row from the first one that needs another line-up held at
-        the current target: a controller that sees the schedule ahead starts early only the changes
-        its line-up makes; one that switches line-ups comes when it is due (a stop needs the shed
-        first, at the flow in force)."""
-        reference = np.array(reference, dtype=float)
-        flows = reference[:, self.flow_column]
-        for k in range(1, len(flows)):
-            if flows[k] != flows[k - 1] and self._wanted(float(flows[k])) != self.active:
-                reference[k:, self.flow_column] = flows[0]
-                break
-        return reference
-
-    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
-        target = float(np.asarray(reference, dtype=float)[0, self.flow_column])
-        if self.active is None:     # taking over: the line-up in force is the one running now
-            table = tuple(self.lineup_for(target))
-            now = table if self.measure is None else \
-                tuple(s for s, f in zip(self.stations, self.measure(x)[1]) if f > 0)
-            self.active = now if now in self.controllers else table if table in self.controllers \
-                else next(iter(self.controllers))
-        wanted = self._wanted(target)
-        stopping = tuple(s for s in self.active if s not in wanted)
-        shedding = bool(stopping) and self._at_minimum < self.shed_hold
-        if not stopping:
-            self._at_minimum = 0
-        if shedding:
-            controller = self._shedder(self.active, stopping)
-        else:
-            if wanted != self.active:
-                self.active, self._at_minimum = wanted, 0
-            controller = self.controllers[self.active]
-        self._use(controller, x)
-        if shedding:
-            if self._shed_flow is None:     # a stop with a station downstream waits at the higher flow
-                last = max(self.stations.index(s) for s in stopping)
-                downstream = any(s in wanted for s in self.stations[last + 1:])
-                self._shed_flow = max(target, float(controller.measured(x)[controller.flow])) if downstream else target
-            reference = np.array(reference, dtype=float)
-            reference[:, self.flow_column] = max(self._shed_flow, target)
-        else:
-            self._shed_flow = None
-            reference = self._within_lineup(reference)
-        u = controller(x, reference)
-        if shedding:
-            capped = np.array([s in stopping for s in self.stations])
-            at_minimum = np.all(u[capped] <= self.f_min[capped] + 1e-6) and controller.within_limits(x)
-            self._at_minimum = self._at_minimum + 1 if at_minimum else 0
-        self.stats = controller.stats
-        self.lineups.append(self.active)
-        self.shedding.append(shedding)
-        return u
-
-
-def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
-    """``flow -> running station names`` of the dispatch optimum on ``line``'s own model (the line-up
-    table a pipeline's hydraulic study gives), looked up on a grid of ``resolution`` m^3/h, with the
-    MAOP and minimum suction tightened by ``margin`` kPa (the MPC's own pressure margin: a line-up
-    that meets the limits only without it is one the MPC cannot run at that flow)."""
-    from ..dispatch import optimal
-
-    check_positive(resolution, "resolution")
-    if margin < 0:
-        raise KoopocError(f"margin: expected kPa >= 0, got {margin}")
-    if margin:
-        line = line.replaced(maop=line.maop - margin, min_suction=line.min_suction + margin)
-    table: dict = {}
-
-    def lineup_for(flow: float) -> tuple:
-        key = round(flow / resolution) * resolution
-        if key not in table:
-            try:
-                best = optimal(line, key).f
-            except KoopocError:   # beyond what any line-up carries within the limits: run them all
-                best = np.ones(line.n_stations)
-            table[key] = tuple(s.name for s, f in zip(line.stations, best) if f > 0)
-        return table[key]
-
-    return lineup_for
