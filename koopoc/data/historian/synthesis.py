@@ -141,10 +141,11 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     trim_end = trip_end = -1.0
     tripped, trip_plan = None, None
     events = []
-    def trims(t, running):
-        """Single-station trims: Poisson starts on one of ``running`` (indices), +-1..3 Hz for 10-60 min."""
+    def trims(t, running, start=True):
+        """Single-station trims: Poisson starts (where ``start``) on one of ``running`` (indices),
+        +-1..3 Hz for 10-60 min."""
         nonlocal trim, trim_end
-        if t >= trim_end and rng.random() < trims_per_hour * steps / 3600:
+        if start and t >= trim_end and rng.random() < trims_per_hour * steps / 3600:
             trim = np.zeros(n)
             trim[rng.integers(n) if len(running) == n else rng.choice(running)] = rng.choice([-3, -2, -1, 1, 2, 3])
             trim_end = t + rng.uniform(600, 3600)
@@ -154,7 +155,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
 
     def operators(t, x):
         """Every station in the line-up: trips, trims and the common-frequency rule."""
-        nonlocal tripped, trip_end, trip_plan, trim, trim_end
+        nonlocal tripped, trip_end, trip_plan
         if tripped is None and outage_ranges and rng.random() < trips_per_day * steps / 86400:
             tripped = int(rng.choice(list(outage_ranges)))
             trip_end = t + rng.uniform(600, 2400)
@@ -168,10 +169,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
             tripped = None
             # back on the rule from where the other stations run: the restarted one joins them
             rule.reset(frequency=float(np.clip(trip_plan[running].mean(), rule.f_low, rule.f_high)))
-        if tripped is None:
-            trims(t, range(n))
-        elif t >= trim_end:
-            trim = np.zeros(n)
+        trims(t, range(n), start=tripped is None)
         if tripped is not None:
             u = trip_plan
         else:
