@@ -83,8 +83,7 @@ def _cmd_train(args) -> int:
         from .pipeline_job import train_model
 
         for i, (lineup_problem, shipped) in enumerate(problem.models()):
-            running = lineup_problem.historian.lineup or lineup_problem.historian.inputs
-            folder = out if i == 0 else shipped or f"models/{problem.name}-{'-'.join(n[2:] for n in running)}"
+            folder = out if i == 0 else shipped or f"models/{problem.name}-{'-'.join(lineup_problem.running)}"
             card = train_model(lineup_problem, folder, progress=not args.quiet,
                                command=f"koopoc train {args.problem}" + (f" --out {out}" if args.out else ""))
             print(f"{folder}: eq. 3.26 on held-out days: " +

@@ -190,8 +190,7 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
             train_model(lineup_problem, model_folder, progress=progress)
         else:
             model_folder = Path(shipped)
-        running = tuple(n[2:] for n in (lineup_problem.historian.lineup or lineup_problem.historian.inputs))
-        models[running] = load(model_folder)
+        models[lineup_problem.running] = load(model_folder)
         card_path = Path(model_folder, "card.json")
         cards[model_folder] = json.loads(card_path.read_text()) if card_path.exists() else {}
     results, figures = {}, []
@@ -229,8 +228,9 @@ def _report(problem, cards, results, figures) -> str:
               "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
               "delivered m3 | above optimum at the same flows % | MAOP s | suction s | solve p50 / p95 ms | failed |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines_of = {label: problem.line(1.0, maop=next(iter(runs.values())).maop) for label, runs in results.items()}
     for label, runs in results.items():
-        line, optima = problem.line(1.0, maop=next(iter(runs.values())).maop), {}
+        line, optima = lines_of[label], {}
         for name, run in runs.items():
             m = run.metrics
             settle = ", ".join(f"{p['settling_s']:.0f}" for p in m["periods"])
@@ -247,7 +247,7 @@ def _report(problem, cards, results, figures) -> str:
               "| schedule | controller | target | held flow | held power | optimum | rule | above optimum % | below rule % |",
               "|---|---|---|---|---|---|---|---|---|"]
     for label, runs in results.items():
-        line = problem.line(1.0, maop=next(iter(runs.values())).maop)
+        line = lines_of[label]
         for name, run in runs.items():
             for p in run.metrics["periods"]:
                 if p["flow_held"] is None:

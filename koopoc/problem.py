@@ -197,6 +197,11 @@ class PipelineProblem:
             else self.historian
         return replace(self, historian=replace(historian, lineup=ordered))
 
+    @property
+    def running(self) -> tuple:
+        """The station names of the line-up this problem's model is for."""
+        return tuple(n[2:] for n in (self.historian.lineup or self.historian.inputs))
+
     def models(self) -> list:
         """(line-up problem, shipped folder) of every model: the main one, then ``lineups``."""
         main = [(self, self.model.shipped.get(1))]

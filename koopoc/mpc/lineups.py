@@ -150,7 +150,7 @@ class LineupScheduleMPC:
         if shedding and self._shed_calls >= self.shed_limit:
             log.info("line-up %s: gave up stopping %s after %d intervals", self.active, stopping, self._shed_calls)
             self.shed_given_up += 1
-            self._given_up_at, wanted, stopping, shedding = target, self.active, (), False
+            self._given_up_at, wanted, shedding = target, self.active, False
             self._stopping, self._shed_calls, self._at_minimum = (), 0, 0
         if shedding:
             controller = self._shedder(self.active, stopping)
@@ -161,9 +161,8 @@ class LineupScheduleMPC:
             reference = np.array(reference, dtype=float)
             reference[:, self.flow_column] = max(self._shed_flow, target)
         else:
-            if wanted != self.active:
-                self.active = wanted
-            controller = self.controllers[self.active]
+            self.active = wanted
+            controller = self.controllers[wanted]
             reference = self._within_lineup(reference)
         self._use(controller, x)
         if shedding:
@@ -172,7 +171,7 @@ class LineupScheduleMPC:
             self._shed_calls += 1
         u = controller(x, reference)
         if shedding:
-            ok = at_minimum and controller.stats.success and controller.within_limits(x)
+            ok = at_minimum and controller.stats.success and controller.inside_limits
             self._at_minimum = self._at_minimum + 1 if ok else 0
         self.stats = controller.stats
         self.lineups.append(self.active)

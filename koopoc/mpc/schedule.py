@@ -126,7 +126,7 @@ class ScheduleMPC:
         """Forget the warm start, the offset estimate and the flow integral; ``setpoints`` (nu,) are
         those in force when taking over (else read through ``measure`` at the first call, or zeros)."""
         self.stats, self.bias, self._predicted = None, np.zeros(self.model.nx), None
-        self.correction = 0.0
+        self.correction, self.inside_limits = 0.0, None
         if setpoints is None:
             self.mpc.reset()
             self._started = False
@@ -137,12 +137,6 @@ class ScheduleMPC:
     def measured(self, x) -> np.ndarray:
         """The model state read from ``x`` (through ``measure``, else ``x`` itself)."""
         return np.asarray(x, dtype=float) if self.measure is None else self.measure(x)[0]
-
-    def within_limits(self, x, tolerance: float = 1.0) -> bool:
-        """Whether the pressures measured at ``x`` lie inside the MAOP and the minimum suction less
-        the margin (to ``tolerance`` kPa)."""
-        z = self.measured(x)
-        return bool(np.all(z >= self.mpc.x_min - tolerance) and np.all(z <= self.mpc.x_max + tolerance))
 
     def carry_over(self, other: "ScheduleMPC") -> None:
         """Take over from ``other``, a controller on the same model (another line-up's limits, say):
@@ -162,6 +156,8 @@ class ScheduleMPC:
         else:
             z = np.asarray(x, dtype=float)
         self._started = True
+        # the pressures measured now inside the MAOP and the minimum suction less the margin (to 1 kPa)
+        self.inside_limits = bool(np.all(z >= self.mpc.x_min - 1.0) and np.all(z <= self.mpc.x_max + 1.0))
         if self._predicted is not None:
             self.bias += self.bias_gain * (z - self._predicted - self.bias)
         target = ref[:, self.flow_column]
