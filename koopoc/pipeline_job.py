@@ -224,10 +224,14 @@ def _report(problem, cards, results, figures) -> str:
         lines += ["", "Pressure restrictions: " + "; ".join(restricted) + "."]
     lines += ["", "Energy against the optimum at the same flows: the run's energy over what the steady dispatch "
               "optimum uses for the flow the run delivered, second by second (`kp.dispatch.optimal_energy`: "
-              "transients count).", "",
+              "transients count). The steady optimum never changes the line pack; a run that ends on a line-up "
+              "with higher pressures than it started on has oil pumped in and not yet delivered (line pack "
+              "change), whose energy comes back when the pressures fall. A schedule that returns to its start "
+              "compares like with like.", "",
               "| schedule | controller | all settled | settling per change (s) | mean error % | energy kWh | "
-              "delivered m3 | above optimum at the same flows % | MAOP s | suction s | solve p50 / p95 ms | failed |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "delivered m3 | line pack change m3 | above optimum at the same flows % | MAOP s | suction s | "
+              "solve p50 / p95 ms | failed |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     lines_of = {label: problem.line(1.0, maop=next(iter(runs.values())).maop) for label, runs in results.items()}
     for label, runs in results.items():
         line, optima = lines_of[label], {}
@@ -239,7 +243,7 @@ def _report(problem, cards, results, figures) -> str:
             except KoopocError:     # the run delivered a flow no line-up carries within the limits
                 above = "-"
             lines.append(f"| {label} | {name} | {m['all_settled']} | {settle} | {m['mean_abs_error_pct']:.3f} | "
-                         f"{m['energy_kwh']:.0f} | {m['volume_m3']:.0f} | {above} | "
+                         f"{m['energy_kwh']:.0f} | {m['volume_m3']:.0f} | {m['line_pack_change_m3']:+.1f} | {above} | "
                          f"{m['maop_violation_s']} | {m['suction_violation_s']} | "
                          f"{m['solve_ms_p50']:.2f} / {m['solve_ms_p95']:.2f} | {m['failed_solves']} |")
     lines += ["", "Power over the last 30 minutes of each target's hold, against the steady dispatch at the flow held "

@@ -90,7 +90,8 @@ class Schedule:
 @dataclass(frozen=True)
 class ScheduleRun:
     """One run at 1 s: ``t`` (s), ``outputs`` (dict of the line's outputs over t), ``target``, the
-    set points ``u`` (one row per control step), ``stats`` per control step, and :attr:`metrics`."""
+    set points ``u`` (one row per control step), ``stats`` per control step, ``line_pack`` (m^3
+    over t, where the line reports it) and :attr:`metrics`."""
 
     t: np.ndarray
     outputs: dict
@@ -105,6 +106,7 @@ class ScheduleRun:
     lead_s: float
     preview: bool = False
     min_hold_s: float = 600.0
+    line_pack: np.ndarray | None = None
     metrics: dict = field(init=False)
 
     def __post_init__(self):
@@ -119,7 +121,8 @@ def schedule_metrics(run: ScheduleRun) -> dict:
     ahead starts the next change early: that lead is reported, and not counted against it when the
     run had ``preview``; without it, and for the last period, the hold must reach the change or the
     end), the largest error while held, the mean flow and power over the hold's last 30 minutes (nearest steady: the figures compared with the steady dispatch), and
-    the period's energy. Over the run: energy, the volume delivered, pressure violations (beyond MAOP at any discharge,
+    the period's energy. Over the run: energy, the volume delivered, the line pack's change from
+    the start to the end (oil pumped in but not yet delivered; None without ``line_pack``), pressure violations (beyond MAOP at any discharge,
     below the minimum at any suction but the origin's), solve times and failed solves."""
     flow, t = run.outputs["delivery_flow"], run.t
     ends = np.append(run.schedule.times[1:], t[-1] + 1)
@@ -160,6 +163,7 @@ def schedule_metrics(run: ScheduleRun) -> dict:
         "mean_abs_error_pct": float(100 * np.mean(np.abs(flow - run.target) / run.target)),
         "energy_kwh": float(run.outputs["power"][:-1].sum() / 3600),  # each 1 s sample for the second after it
         "volume_m3": float(flow[:-1].sum() / 3600),
+        "line_pack_change_m3": None if run.line_pack is None else float(run.line_pack[-1] - run.line_pack[0]),
         "maop_violation_s": int(np.sum(np.any(over > 0, axis=1))),
         "maop_worst_kpa": float(max(over.max(), 0.0)),
         "suction_violation_s": int(np.sum(np.any(under > 0, axis=1))),
@@ -214,4 +218,5 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
     t = np.arange(len(X), dtype=float)
     return ScheduleRun(t=t, outputs=line.outputs(X), target=schedule.at(t), u=np.array(U), stats=tuple(stats),
                        schedule=schedule, control_interval=float(steps), maop=line.maop,
-                       min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s), preview=bool(preview))
+                       min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s), preview=bool(preview),
+                       line_pack=line.line_pack(X))

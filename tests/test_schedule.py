@@ -61,6 +61,7 @@ def test_metrics_of_a_known_trace():
     # without preview a controller has no reason to leave early: the same trace is not settled
     assert not synthetic_run(flow, schedule, preview=False).metrics["periods"][0]["settled"]
     assert metrics["maop_violation_s"] == 0 and metrics["suction_violation_s"] == 0
+    assert metrics["line_pack_change_m3"] is None          # the trace carries no line pack
     flow[900:1000] = 850.0            # leaves 100 s early, then 1 s more: beyond the allowance
     flow[899] = 850.0
     assert not synthetic_run(flow, schedule).metrics["periods"][0]["settled"]
@@ -155,6 +156,8 @@ def test_rule_on_the_line_keeps_the_schedule():
     with pytest.raises(kp.KoopocError, match="control_interval: the controller works at 60 s"):
         run_schedule(line, rule, schedule, x0, 600, control_interval=30)
     assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)
+    assert run.line_pack[0] == pytest.approx(line.line_pack(x0))
+    assert run.metrics["line_pack_change_m3"] == pytest.approx(run.line_pack[-1] - run.line_pack[0])
 
 
 def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():

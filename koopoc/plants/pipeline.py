@@ -173,9 +173,10 @@ class Pipeline(Plant):
             gain = self.pump_head(st, speeds[i], flows[i])
             drop = heads[i] + gain - heads[i + 1] - self.friction_head(seg.length, flows[i])
             qdot.append(G * area / seg.length * drop * 3600.0)
+        self.capacitance = np.array([G * area * (segments[j - 1].length + segments[j].length) / 2 / wave_speed**2
+                                     for j in range(1, n)])     # m^3 stored per metre of head at each suction node
         for j in range(1, n):
-            capacitance = G * area * (segments[j - 1].length + segments[j].length) / 2 / wave_speed**2
-            hdot.append((flows[j - 1] - flows[j]) / capacitance * self._kpa_per_m)
+            hdot.append((flows[j - 1] - flows[j]) / self.capacitance[j - 1] * self._kpa_per_m)
         sdot = [(u[i] - speeds[i]) / drive_time_constant for i in range(n)]
         xdot = ca.vertcat(*qdot, *hdot, *sdot)
         flow_names = [f"Q_{a}_{b}" for a, b in zip(ns, ns[1:] + ["delivery"])]
@@ -250,6 +251,18 @@ class Pipeline(Plant):
         Y = np.asarray(self.h.map(X.shape[0])(X.T)).T
         single = np.ndim(x) == 1
         return {name: float(Y[0, i]) if single else Y[:, i] for i, name in enumerate(self.output_names)}
+
+    def line_pack(self, x):
+        """The volume (m^3) the line holds by its pressure at state ``x`` (nx,) or states (T, nx):
+        each suction node's capacitance times its pressure head above gauge zero. Its rate of change
+        is the first segment's flow less the delivery flow (continuity), so a change of line-up that
+        raises the pressures along the line stores oil that the delivery has not yet seen."""
+        X = np.atleast_2d(as_array(x, "x"))
+        if X.shape[1] != self.nx:
+            raise KoopocError(f"x: expected {self.nx} states per row, got shape {X.shape}")
+        n = self.n_stations
+        pack = X[:, n:2 * n - 1] / self._kpa_per_m @ self.capacitance
+        return float(pack[0]) if np.ndim(x) == 1 else pack
 
     def check_speeds(self, f, field: str = "f") -> np.ndarray:
         """``f`` (n_stations,) checked: each 0 (stopped) or within its station's [f_min, f_max]."""
