@@ -1,13 +1,15 @@
 """Koopman MPC's sequence of QPs, given the *true* cart-pole instead of a learned model: does the
 method swing up when the model is exact? Separates the algorithm from the model's accuracy.
 
-    .venv/bin/python benchmarks/sqp_true_model.py [--terminal-heavy] [--iterations 1]
+    .venv/bin/python benchmarks/sqp_true_model.py [--terminal-heavy] [--iterations 1] [--mass-error 0.01]
 
 The plant is wrapped as a "lifted model" whose lift is the identity and whose step and Jacobians
 are the plant's own (RK4), so ``kp.KoopmanMPC`` runs its bilinear path (condensed Gauss-Newton QPs,
 real-time iteration) on exact dynamics, with the cart-pole problem's weights (Q on every step);
 ``--terminal-heavy`` weighs steps 1..N-1 with Q / 10 and step N with 10 Q instead. NMPC (IPOPT) on
 the same cost beside it. Each case of problems/cartpole.py runs 8 s on the true plant.
+``--mass-error e`` gives both controllers a model whose pole mass is (1 + e) times the plant's:
+how exact must a model be for this task?
 """
 from __future__ import annotations
 
@@ -47,17 +49,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--terminal-heavy", action="store_true", help="Q / 10 on steps 1..N-1, 10 Q at N")
     parser.add_argument("--iterations", type=int, default=1, help="QPs per step (default 1: real-time iteration)")
+    parser.add_argument("--mass-error", type=float, default=0.0, help="relative error of the models' pole mass")
     args = parser.parse_args()
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
+    model = plant if not args.mass_error else \
+        kp.plants.CartPole(dt=plant.dt, **dict(plant.params, m=plant.params["m"] * (1 + args.mass_error)))
     Q = Q_terminal = np.diag(m.Q)
     if args.terminal_heavy:
         Q, Q_terminal = Q / 10, 10 * Q
     weights = dict(Q=Q, Q_terminal=Q_terminal, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
                    x_max=m.x_max)
-    controllers = {"SQP on the true model": kp.KoopmanMPC(TruePlantModel(plant), m.horizon, sqp_iterations=args.iterations,
-                                                          **weights),
-                   "NMPC (IPOPT)": kp.NMPC(plant, m.horizon, **weights)}
+    controllers = {"SQP on the plant's equations": kp.KoopmanMPC(TruePlantModel(model), m.horizon,
+                                                                 sqp_iterations=args.iterations, **weights),
+                   "NMPC (IPOPT)": kp.NMPC(model, m.horizon, **weights)}
     steps = int(round(problem.task.duration / plant.dt))
     rows = []
     for label, x0, target in problem.task.cases:
@@ -68,7 +73,7 @@ def main() -> None:
                          "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
                          str(res.metrics["failed_solves"])])
     print(f"N = {m.horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
-          f"{args.iterations} QP(s) a step")
+          f"{args.iterations} QP(s) a step, the models' pole mass {1 + args.mass_error:g} times the plant's")
     print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
 
 

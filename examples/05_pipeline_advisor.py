@@ -1,7 +1,7 @@
 """The pipeline advisor: recommended station speeds for the next hour from the recent historian and
 the delivery schedule, and the steady dispatch an operator checks them against.
 
-    .venv/bin/python examples/06_pipeline_advisor.py
+    .venv/bin/python examples/05_pipeline_advisor.py
 
 Uses the shipped model learned from the historian (models/pipeline; `koopoc train pipeline`
 rebuilds it). The "recent historian" here is synthesized; point `historian` at your own export.

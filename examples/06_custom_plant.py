@@ -1,6 +1,6 @@
 """Your own plant in a few lines: a damped pendulum driven by a torque, stabilised upright by NMPC.
 
-    .venv/bin/python examples/custom_plant.py
+    .venv/bin/python examples/06_custom_plant.py
 """
 import casadi as ca
 import numpy as np
