@@ -110,7 +110,7 @@ class KoopmanMPC:
     >>> identity = ca.Function("lift", [x], [x])
     >>> model = kp.LiftedModel(identity, identity, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
     >>> mpc = kp.KoopmanMPC(model, horizon=10, Q=1.0, R=1e-3, u_min=-1, u_max=1)
-    >>> float(mpc([0.0], np.ones((11, 1)))[0])
+    >>> round(float(mpc([0.0], np.ones((11, 1)))[0]), 6)
     1.0
     """
 

@@ -16,7 +16,7 @@ class DubinsCar(Plant):
     --------
     >>> import koopoc as kp
     >>> car = kp.plants.DubinsCar(dt=0.01)
-    >>> car.step([0, 0, 0, 1.0], [0, 0])[0].round(6)
+    >>> round(float(car.step([0, 0, 0, 1.0], [0, 0])[0]), 6)
     0.01
     """
 
