@@ -3,8 +3,9 @@ the delivery schedule, and the steady dispatch an operator checks them against.
 
     .venv/bin/python examples/05_pipeline_advisor.py
 
-Uses the shipped model learned from the historian (models/pipeline; `koopoc train pipeline`
-rebuilds it). The "recent historian" here is synthesized; point `historian` at your own export.
+Uses the shipped models learned from the historians, one per line-up (models/pipeline and the
+line-ups with NB or SF stopped; `koopoc train pipeline` rebuilds them): the advice plans on the one
+for the line-up in force. The "recent historian" here is synthesized; point `historian` at your own export.
 Advisory only: nothing is sent to any control system.
 """
 from pathlib import Path
@@ -15,7 +16,8 @@ from _common import size
 import koopoc as kp
 from koopoc.advise import advise
 
-MODEL = Path(__file__).resolve().parent.parent / "models" / "pipeline"
+MODELS = [Path(__file__).resolve().parent.parent / "models" / name
+          for name in ("pipeline", "pipeline-without-NB", "pipeline-without-SF")]
 out = Path("runs") / "advice"
 out.mkdir(parents=True, exist_ok=True)
 
@@ -29,8 +31,9 @@ schedule = out / "schedule.csv"
 schedule.write_text(f"time,flow\n{(now - pd.Timedelta('2h')).isoformat()},850\n"
                     f"{(now + pd.Timedelta('20min')).isoformat()},950\n")
 
-advice = advise(MODEL, historian, schedule, horizon=size(60, 20))
-print(f"advice as of {advice.as_of}; the model says the line carries at most {advice.capacity:.0f} m3/h now")
+advice = advise(MODELS, historian, schedule, horizon=size(60, 20))
+print(f"advice as of {advice.as_of} on {Path(advice.model).name}; the model says the line carries at most "
+      f"{advice.capacity:.0f} m3/h now")
 print("\n".join(advice.table().splitlines()[:8]))
 print("written:", ", ".join(str(p) for p in advice.save(out)))
 

@@ -7,7 +7,9 @@ schedule MPC (:class:`koopoc.mpc.ScheduleMPC`) plans the running stations' set p
 horizon within the speed ranges, the MAOP and the minimum suction, and the model predicts the
 flow, pressures and power that plan gives. A schedule above what the model says the line can
 carry, a historian too stale or too short, a tag the model needs that the historian lacks, or a
-line-up the model was not learned for, each stops it with a message saying what to do.
+line-up the model was not learned for, each stops it with a message saying what to do. Given a
+model for each of several line-ups (``koopoc train pipeline`` writes them), it plans on the one
+learned for the line-up in force.
 """
 from __future__ import annotations
 
@@ -27,7 +29,8 @@ from .schedule import Schedule
 class Advice:
     """The plan: ``times`` (ISO 8601, the start of each control interval), ``setpoints``
     (horizon, nu) in Hz, ``predicted`` {state name: (horizon + 1,) from now}, the flow targets, the
-    highest flow the model says the running line-up carries, and the time of the state it starts from."""
+    highest flow the model says the running line-up carries, the time of the state it starts from,
+    and the model folder it planned on."""
 
     times: list
     setpoints: np.ndarray
@@ -36,6 +39,7 @@ class Advice:
     input_names: tuple
     capacity: float
     as_of: str
+    model: str = ""
 
     def table(self) -> str:
         """A plain-text table, one row per control interval."""
@@ -66,7 +70,8 @@ class Advice:
                               **{f"predicted_{n}": v[1:] for n, v in self.predicted.items()}})
         paths = [folder / "advice.csv", folder / "advice.json", folder / "advice.png"]
         frame.to_csv(paths[0], index=False)
-        paths[1].write_text(json.dumps({"as_of": self.as_of, "capacity_m3h": self.capacity, "advisory_only": True,
+        paths[1].write_text(json.dumps({"as_of": self.as_of, "model": self.model, "capacity_m3h": self.capacity,
+                                        "advisory_only": True,
                                         "rows": frame.to_dict(orient="records")}, indent=2))
         fig = plot_advice(self)
         fig.savefig(paths[2], dpi=110)
@@ -113,14 +118,17 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
 
 
 def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=None, lineup=None, max_age: float = 300.0,
-           min_history: int = 10, horizon: int | None = None, options: dict | None = None) -> Advice:
+           min_history: int = 10, horizon: int | None = None, pressure_margin: float = 150.0,
+           options: dict | None = None) -> Advice:
     """Recommended set points for the next horizon (see the module docstring).
 
     Parameters
     ----------
-    model_folder : str or Path
+    model_folder : str, Path or a sequence of them
         A model learned from the historian, with its card (``koopoc train pipeline``): the card gives
-        the historian tags and the operating limits unless ``tags`` / ``limits`` are passed.
+        the historian tags and the operating limits unless ``tags`` / ``limits`` are passed. Several
+        folders: models of the same states and inputs for different line-ups; the advice uses the
+        one learned for the line-up in force.
     historian : str, Path or DataFrame
         The recent historian (CSV or Parquet), at least ``min_history`` clean control intervals.
     schedule : Schedule, str or Path
@@ -130,6 +138,9 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         historian's newest clean sample must be at most ``max_age`` seconds older.
     lineup : sequence of str, optional
         Running stations; default those whose latest set point is not 0.
+    pressure_margin : float
+        kPa the plan keeps inside the MAOP and the minimum suction (default 150, as in
+        ``problems/pipeline.py``: three times the shipped model's worst one-step RMS discharge error).
     horizon, options : optional
         The MPC's horizon (default 60) and further :class:`~koopoc.mpc.ScheduleMPC` options.
     """
@@ -137,10 +148,19 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
 
     from .data.historian import read
 
-    folder = Path(model_folder)
-    model = load(folder)
-    card_path = folder / "card.json"
-    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    folders = [Path(model_folder)] if isinstance(model_folder, (str, Path)) else [Path(f) for f in model_folder]
+    if not folders:
+        raise KoopocError("model_folder: expected a model folder or a list of them, got an empty list")
+    models = {folder: load(folder) for folder in folders}
+    cards = {folder: json.loads((folder / "card.json").read_text()) if (folder / "card.json").exists() else {}
+             for folder in folders}
+    folder = folders[0]
+    model, card = models[folder], cards[folder]
+    for other in folders[1:]:
+        if (models[other].state_names, models[other].input_names, models[other].dt) != \
+                (model.state_names, model.input_names, model.dt):
+            raise KoopocError(f"model_folder: {other} has other states, inputs or dt than {folder}; the models "
+                              "given together must differ only in the line-up they were learned for")
     tags = tags if tags is not None else card.get("tags")
     limits = limits if limits is not None else card.get("limits")
     if tags is None or limits is None:
@@ -174,10 +194,15 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]  # set points in force: the last step's
     stations = [n[2:] for n in model.input_names]
     running = [s for s, f in zip(stations, last_u) if f != 0] if lineup is None else list(lineup)
-    trained_for = card.get("data", {}).get("historian", {}).get("lineup") or list(model.input_names)
-    if sorted(f"f_{s}" for s in running) != sorted(trained_for):
-        raise KoopocError(f"lineup: the model was learned for running {sorted(trained_for)}; the line runs "
-                          f"{sorted(f'f_{s}' for s in running)}")
+    learned_for = {f: sorted(c.get("data", {}).get("historian", {}).get("lineup") or model.input_names)
+                   for f, c in cards.items()}
+    in_force = sorted(f"f_{s}" for s in running)
+    matching = [f for f in folders if learned_for[f] == in_force]
+    if not matching:
+        known = "; ".join(f"{f}: {learned_for[f]}" for f in folders)
+        raise KoopocError(f"lineup: the line runs {in_force}; the model was learned for running {known}")
+    folder = matching[0]
+    model = models[folder]
     if not isinstance(schedule, Schedule):
         schedule = Schedule.from_csv(schedule, now=now_ts)
     N = 60 if horizon is None else int(horizon)
@@ -188,7 +213,8 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         raise KoopocError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
                           f"limits with stations {running} running: at most {capacity:.0f} m3/h (the model's estimate)")
     mpc = ScheduleMPC(model, N, f_min=limits["f_min"], f_max=limits["f_max"], maop=limits["maop"],
-                      min_suction=limits["min_suction"], running=running, **(options or {}))
+                      min_suction=limits["min_suction"], running=running, pressure_margin=pressure_margin,
+                      **(options or {}))
     mpc.reset(setpoints=last_u)
     window = np.zeros((N + 1, model.nx))
     window[:, mpc.flow] = targets
@@ -200,4 +226,4 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     times = [(now_ts + pd.Timedelta(seconds=float(k * model.dt))).strftime("%Y-%m-%dT%H:%M:%SZ") for k in range(N)]
     return Advice(times=times, setpoints=plan, predicted={n: Z[:, i] for i, n in enumerate(model.state_names)},
                   targets=targets[:N], input_names=tuple(model.input_names), capacity=capacity,
-                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"))
+                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"), model=str(folder))

@@ -160,8 +160,9 @@ def _cmd_advise(args) -> int:
     from .advise import advise
 
     advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
-                    horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None)
-    print(f"Advisory set points from {advice.as_of} (model {args.model}); nothing is sent to any control system.")
+                    horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None,
+                    pressure_margin=args.pressure_margin)
+    print(f"Advisory set points from {advice.as_of} (model {advice.model}); nothing is sent to any control system.")
     print(advice.table())
     paths = advice.save(args.out)
     print("written: " + ", ".join(str(p) for p in paths))
@@ -215,13 +216,18 @@ def build_parser() -> argparse.ArgumentParser:
     nmpc.set_defaults(func=_cmd_nmpc)
 
     adv = sub.add_parser("advise", help="pipeline: recommended speed set points for the next horizon (advisory only)")
-    adv.add_argument("--model", required=True, help="model folder learned from the historian (e.g. models/pipeline)")
+    adv.add_argument("--model", required=True, nargs="+",
+                     help="model folder learned from the historian (e.g. models/pipeline), or one per line-up: "
+                          "the advice uses the one learned for the line-up in force")
     adv.add_argument("--historian", required=True, help="recent historian, CSV or Parquet")
     adv.add_argument("--schedule", required=True, help="schedule CSV: columns time (ISO 8601 or seconds from now), flow")
     adv.add_argument("--now", help="the time the advice is for, ISO 8601 (default: the historian's last sample)")
     adv.add_argument("--max-age", type=float, default=300.0, help="seconds the newest clean sample may be old")
     adv.add_argument("--horizon", type=int, help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
+    adv.add_argument("--pressure-margin", type=float, default=150.0,
+                     help="kPa the plan keeps inside the MAOP and the minimum suction (default 150: problems/pipeline.py's, "
+                          "3x the shipped model's worst one-step RMS discharge error)")
     adv.add_argument("--out", default="advice", help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)
 

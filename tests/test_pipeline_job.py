@@ -1,6 +1,7 @@
 """`koopoc run pipeline` and `koopoc advise` end to end at toy sizes: historian, model and card,
 schedules, report, advice and its refusals."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -9,6 +10,7 @@ import pytest
 import koopoc as kp
 from koopoc import pipeline_job
 from koopoc.advise import advise
+from koopoc.cli import main
 from koopoc.data import historian
 
 STATIONS = ("HS", "WR", "GL", "NB", "SF")
@@ -121,9 +123,37 @@ def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
         advise(model, record.frame.drop(columns=["GL_PDIS"]), schedule, horizon=10)
     stopped = record.frame.copy()
     stopped.loc[stopped.index[-1200:], "NB_FREQ_SP"] = 0.0
-    with pytest.raises(kp.KoopocError, match="lineup: the model was learned for running"):
+    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the model was learned for running"):
         advise(model, stopped, schedule, horizon=10)
     late = tmp_path / "late.csv"
     late.write_text(f"time,flow\n{(last + pd.Timedelta('1h')).isoformat()},800\n")
     with pytest.raises(kp.KoopocError, match="it must say what flow holds now"):
         advise(model, path, late, horizon=10)
+
+
+def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path):
+    models = Path(__file__).resolve().parent.parent / "models"
+    # operators on the line-up table stop NB at these flows: the line runs without it
+    record = historian.synthesize(hours=1.5, seed=0, lineup_table=True, flow_range=(720.0, 780.0))
+    assert (record.clean["NB_FREQ_SP"] == 0).all() and (record.clean["SF_FREQ_SP"] > 0).all()
+    path = record.write(tmp_path / "recent.csv")
+    last = pd.Timestamp(record.clean["time"].iloc[-1])
+    schedule = tmp_path / "schedule.csv"
+    schedule.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},750\n")
+    advice = advise([models / "pipeline", models / "pipeline-without-NB"], path, schedule, horizon=10)
+    assert advice.model == str(models / "pipeline-without-NB")
+    limits = json.loads((models / "pipeline-without-NB" / "card.json").read_text())["limits"]
+    running = [0, 1, 2, 4]
+    assert np.all(advice.setpoints[:, 3] == 0.0)
+    assert np.all(advice.setpoints[:, running] >= np.array(limits["f_min"])[running] - 1e-6)
+    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the model was learned for running "
+                                             r".*pipeline: \['f_GL', 'f_HS', 'f_NB', 'f_SF', 'f_WR'\]"):
+        advise(models / "pipeline", path, schedule, horizon=10)
+    # the command: both models, a margin inside the limits, the files written
+    argv = ["advise", "--model", str(models / "pipeline"), str(models / "pipeline-without-NB"), "--historian", str(path),
+            "--schedule", str(schedule), "--horizon", "10", "--out", str(tmp_path / "advice")]
+    assert main(argv + ["--pressure-margin", "200"]) == 0
+    written = json.loads((tmp_path / "advice" / "advice.json").read_text())
+    assert written["model"] == str(models / "pipeline-without-NB")
+    assert min(r["predicted_Ps_SF"] for r in written["rows"][1:]) >= limits["min_suction"] + 200 - 1.0
+    assert main(argv[:3] + argv[4:]) == 2          # the all-five model alone refuses this line-up
