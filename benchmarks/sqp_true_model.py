@@ -51,6 +51,8 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=1, help="QPs per step (default 1: real-time iteration)")
     parser.add_argument("--mass-error", type=float, default=0.0, help="relative error of the models' pole mass")
     args = parser.parse_args()
+    if not args.mass_error > -1:
+        parser.error(f"--mass-error: expected a fraction above -1 (a positive pole mass), got {args.mass_error}")
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
     model = plant if not args.mass_error else \

@@ -32,7 +32,7 @@ schedule.write_text(f"time,flow\n{(now - pd.Timedelta('2h')).isoformat()},850\n"
                     f"{(now + pd.Timedelta('20min')).isoformat()},950\n")
 
 advice = advise(MODELS, historian, schedule, horizon=size(60, 20))
-print(f"advice as of {advice.as_of} on {Path(advice.model).name}; the model says the line carries at most "
+print(f"advice as of {advice.as_of} on {Path(advice.model_folder).name}; the model says the line carries at most "
       f"{advice.capacity:.0f} m3/h now")
 print("\n".join(advice.table().splitlines()[:8]))
 print("written:", ", ".join(str(p) for p in advice.save(out)))

@@ -14,6 +14,7 @@ learned for the line-up in force.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,13 +25,15 @@ from .koopman import load
 from .mpc.schedule import ScheduleMPC
 from .schedule import Schedule
 
+PRESSURE_MARGIN = 150.0     # kPa, problems/pipeline.py's: three times the shipped model's worst one-step RMS discharge error
+
 
 @dataclass(frozen=True)
 class Advice:
     """The plan: ``times`` (ISO 8601, the start of each control interval), ``setpoints``
     (horizon, nu) in Hz, ``predicted`` {state name: (horizon + 1,) from now}, the flow targets, the
     highest flow the model says the running line-up carries, the time of the state it starts from,
-    and the model folder it planned on."""
+    and the folder of the model it planned on."""
 
     times: list
     setpoints: np.ndarray
@@ -39,7 +42,7 @@ class Advice:
     input_names: tuple
     capacity: float
     as_of: str
-    model: str = ""
+    model_folder: str = ""
 
     def table(self) -> str:
         """A plain-text table, one row per control interval."""
@@ -70,7 +73,7 @@ class Advice:
                               **{f"predicted_{n}": v[1:] for n, v in self.predicted.items()}})
         paths = [folder / "advice.csv", folder / "advice.json", folder / "advice.png"]
         frame.to_csv(paths[0], index=False)
-        paths[1].write_text(json.dumps({"as_of": self.as_of, "model": self.model, "capacity_m3h": self.capacity,
+        paths[1].write_text(json.dumps({"as_of": self.as_of, "model_folder": self.model_folder, "capacity_m3h": self.capacity,
                                         "advisory_only": True,
                                         "rows": frame.to_dict(orient="records")}, indent=2))
         fig = plot_advice(self)
@@ -81,30 +84,31 @@ class Advice:
         return paths
 
 
-def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: int) -> float:
+def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: int, margin: float = 0.0) -> float:
     """The highest delivery flow the model predicts ``steps`` intervals ahead from ``z0`` under
     constant set points within the speed ranges whose predicted pressures stay within the MAOP and
-    the minimum suction all along: a linear programme on the lifted model."""
+    the minimum suction all along, and ``margin`` (kPa) inside them at the end, where the flow is
+    read (the line may start inside the margin): a linear programme on the lifted model."""
     from scipy.optimize import linprog
 
     names = list(model.state_names)
     origin = f"Ps_{model.input_names[0][2:]}"  # the first station's suction is its origin tank's
     A, B, C = model.A, model.B, model.C
     y = np.asarray(model.lift(z0), dtype=float)
-    free, gain = [], np.zeros((model.k, model.nu))
+    gain = np.zeros((model.k, model.nu))
     rows_ub, rhs_ub = [], []
-    for _ in range(steps):
+    for step in range(steps):
         y = A @ y
         gain = A @ gain + B
-        free.append(C @ y)
+        inside = margin if step == steps - 1 else 0.0
         for i, n in enumerate(names):
             row = C[i] @ gain
             if n.startswith("Pd_"):
                 rows_ub.append(row)
-                rhs_ub.append(maop - (C[i] @ y))
+                rhs_ub.append(maop - inside - (C[i] @ y))
             elif n.startswith("Ps_") and n != origin:
                 rows_ub.append(-row)
-                rhs_ub.append((C[i] @ y) - min_suction)
+                rhs_ub.append((C[i] @ y) - min_suction - inside)
     flow = names.index("delivery_flow")
     objective = -(C[flow] @ gain)
     bounds = [(lo, hi) if on else (0.0, 0.0) for lo, hi, on in zip(f_min, f_max, running)]
@@ -117,8 +121,35 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
     return float(C[flow] @ y - result.fun)
 
 
+def models_by_lineup(model_folder) -> dict:
+    """{running stations' inputs (sorted tuple): (folder, LiftedModel, card)} for one model folder or
+    several; several must share states, inputs, dt and historian tags, one per line-up."""
+    folders = [Path(model_folder)] if isinstance(model_folder, (str, os.PathLike)) else [Path(f) for f in model_folder]
+    if not folders:
+        raise KoopocError("model_folder: expected a model folder or a list of them, got an empty list")
+    out = {}
+    for folder in folders:
+        model = load(folder)
+        card = json.loads((folder / "card.json").read_text()) if (folder / "card.json").exists() else {}
+        if out:
+            first_folder, first, first_card = next(iter(out.values()))
+            for what in ("state_names", "input_names", "dt"):
+                if getattr(model, what) != getattr(first, what):
+                    raise KoopocError(f"model_folder: {folder} has {what} {getattr(model, what)}, {first_folder} has "
+                                      f"{getattr(first, what)}; models given together must differ only in their line-up")
+            if card.get("tags") != first_card.get("tags"):
+                raise KoopocError(f"model_folder: {folder} reads other historian tags than {first_folder}; models "
+                                  "given together must read the same historian")
+        lineup = tuple(sorted(card.get("data", {}).get("historian", {}).get("lineup") or model.input_names))
+        if lineup in out:
+            raise KoopocError(f"model_folder: {out[lineup][0]} and {folder} were both learned for running {list(lineup)}; "
+                              "give one model per line-up")
+        out[lineup] = (folder, model, card)
+    return out
+
+
 def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=None, lineup=None, max_age: float = 300.0,
-           min_history: int = 10, horizon: int | None = None, pressure_margin: float = 150.0,
+           min_history: int = 10, horizon: int | None = None, pressure_margin: float = PRESSURE_MARGIN,
            options: dict | None = None) -> Advice:
     """Recommended set points for the next horizon (see the module docstring).
 
@@ -139,8 +170,8 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     lineup : sequence of str, optional
         Running stations; default those whose latest set point is not 0.
     pressure_margin : float
-        kPa the plan keeps inside the MAOP and the minimum suction (default 150, as in
-        ``problems/pipeline.py``: three times the shipped model's worst one-step RMS discharge error).
+        kPa the plan keeps inside the MAOP and the minimum suction, and the capacity it reports is
+        what the line carries within them (default :data:`PRESSURE_MARGIN`).
     horizon, options : optional
         The MPC's horizon (default 60) and further :class:`~koopoc.mpc.ScheduleMPC` options.
     """
@@ -148,25 +179,15 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
 
     from .data.historian import read
 
-    folders = [Path(model_folder)] if isinstance(model_folder, (str, Path)) else [Path(f) for f in model_folder]
-    if not folders:
-        raise KoopocError("model_folder: expected a model folder or a list of them, got an empty list")
-    models = {folder: load(folder) for folder in folders}
-    cards = {folder: json.loads((folder / "card.json").read_text()) if (folder / "card.json").exists() else {}
-             for folder in folders}
-    folder = folders[0]
-    model, card = models[folder], cards[folder]
-    for other in folders[1:]:
-        if (models[other].state_names, models[other].input_names, models[other].dt) != \
-                (model.state_names, model.input_names, model.dt):
-            raise KoopocError(f"model_folder: {other} has other states, inputs or dt than {folder}; the models "
-                              "given together must differ only in the line-up they were learned for")
-    tags = tags if tags is not None else card.get("tags")
-    limits = limits if limits is not None else card.get("limits")
-    if tags is None or limits is None:
-        raise KoopocError(f"model: {folder} has no card with the historian tags and operating limits; pass tags= and limits=")
     check_positive(max_age, "max_age")
     check_positive(min_history, "min_history", integer=True)
+    if not pressure_margin >= 0:
+        raise KoopocError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
+    by_lineup = models_by_lineup(model_folder)
+    folder, model, card = next(iter(by_lineup.values()))
+    tags = tags if tags is not None else card.get("tags")
+    if tags is None:
+        raise KoopocError(f"model: {folder} has no card with the historian tags; pass tags=")
     needed = set(model.state_names) | set(model.input_names)
     tags = {t: n for t, n in tags.items() if n in needed}
     missing = sorted(needed - set(tags.values()))
@@ -193,25 +214,28 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
                           f"{now_ts.isoformat()}; the advisor needs one at most {max_age:.0f} s old")
     z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]  # set points in force: the last step's
     stations = [n[2:] for n in model.input_names]
-    running = [s for s, f in zip(stations, last_u) if f != 0] if lineup is None else list(lineup)
-    learned_for = {f: sorted(c.get("data", {}).get("historian", {}).get("lineup") or model.input_names)
-                   for f, c in cards.items()}
-    in_force = sorted(f"f_{s}" for s in running)
-    matching = [f for f in folders if learned_for[f] == in_force]
-    if not matching:
-        known = "; ".join(f"{f}: {learned_for[f]}" for f in folders)
-        raise KoopocError(f"lineup: the line runs {in_force}; the model was learned for running {known}")
-    folder = matching[0]
-    model = models[folder]
+    running = [s for s, setpoint in zip(stations, last_u) if setpoint != 0] if lineup is None else list(lineup)
+    in_force = tuple(sorted(f"f_{s}" for s in running))
+    if in_force not in by_lineup:
+        known = "; ".join(f"{f}: {list(k)}" for k, (f, _, _) in by_lineup.items())
+        raise KoopocError(f"lineup: the line runs {list(in_force)}; the models given were learned for running {known}. "
+                          "Pass a model learned for this line-up (koopoc train pipeline writes one per line-up of "
+                          "the problem), or --lineup if the historian's set points mislead")
+    folder, model, card = by_lineup[in_force]
+    limits = limits if limits is not None else card.get("limits")
+    if limits is None:
+        raise KoopocError(f"model: {folder} has no card with the operating limits; pass limits=")
     if not isinstance(schedule, Schedule):
         schedule = Schedule.from_csv(schedule, now=now_ts)
     N = 60 if horizon is None else int(horizon)
     on = np.array([s in running for s in stations])
-    capacity = model_capacity(model, z0, limits["f_min"], limits["f_max"], on, limits["maop"], limits["min_suction"], N)
+    capacity = model_capacity(model, z0, limits["f_min"], limits["f_max"], on, limits["maop"], limits["min_suction"], N,
+                              margin=pressure_margin)
     targets = schedule.at(np.arange(N + 1) * model.dt)
     if np.max(targets) > capacity * 1.001:
         raise KoopocError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
-                          f"limits with stations {running} running: at most {capacity:.0f} m3/h (the model's estimate)")
+                          f"limits, {pressure_margin:g} kPa inside them within the horizon, with stations {running} "
+                          f"running: at most {capacity:.0f} m3/h (the model's estimate)")
     mpc = ScheduleMPC(model, N, f_min=limits["f_min"], f_max=limits["f_max"], maop=limits["maop"],
                       min_suction=limits["min_suction"], running=running, pressure_margin=pressure_margin,
                       **(options or {}))
@@ -226,4 +250,4 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     times = [(now_ts + pd.Timedelta(seconds=float(k * model.dt))).strftime("%Y-%m-%dT%H:%M:%SZ") for k in range(N)]
     return Advice(times=times, setpoints=plan, predicted={n: Z[:, i] for i, n in enumerate(model.state_names)},
                   targets=targets[:N], input_names=tuple(model.input_names), capacity=capacity,
-                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"), model=str(folder))
+                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"), model_folder=str(folder))

@@ -161,8 +161,8 @@ def _cmd_advise(args) -> int:
 
     advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
                     horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None,
-                    pressure_margin=args.pressure_margin)
-    print(f"Advisory set points from {advice.as_of} (model {advice.model}); nothing is sent to any control system.")
+                    **({} if args.pressure_margin is None else {"pressure_margin": args.pressure_margin}))
+    print(f"Advisory set points from {advice.as_of} (model {advice.model_folder}); nothing is sent to any control system.")
     print(advice.table())
     paths = advice.save(args.out)
     print("written: " + ", ".join(str(p) for p in paths))
@@ -225,9 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     adv.add_argument("--max-age", type=float, default=300.0, help="seconds the newest clean sample may be old")
     adv.add_argument("--horizon", type=int, help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
-    adv.add_argument("--pressure-margin", type=float, default=150.0,
-                     help="kPa the plan keeps inside the MAOP and the minimum suction (default 150: problems/pipeline.py's, "
-                          "3x the shipped model's worst one-step RMS discharge error)")
+    adv.add_argument("--pressure-margin", type=float,
+                     help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.advise.PRESSURE_MARGIN, "
+                          "problems/pipeline.py's margin)")
     adv.add_argument("--out", default="advice", help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)
 

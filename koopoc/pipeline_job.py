@@ -210,6 +210,11 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
     return folder / "report.md", results
 
 
+def _signed(value) -> str:
+    """A change to one decimal with its sign, +0.0 for what rounds to zero; "-" where there is none."""
+    return "-" if value is None else f"{round(value, 1) + 0.0:+.1f}"
+
+
 def _report(problem, cards, results, figures) -> str:
     lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, ""]
     for model_folder, card in cards.items():
@@ -243,7 +248,7 @@ def _report(problem, cards, results, figures) -> str:
             except KoopocError:     # the run delivered a flow no line-up carries within the limits
                 above = "-"
             lines.append(f"| {label} | {name} | {m['all_settled']} | {settle} | {m['mean_abs_error_pct']:.3f} | "
-                         f"{m['energy_kwh']:.0f} | {m['volume_m3']:.0f} | {m['line_pack_change_m3']:+.1f} | {above} | "
+                         f"{m['energy_kwh']:.0f} | {m['volume_m3']:.0f} | {_signed(m['line_pack_change_m3'])} | {above} | "
                          f"{m['maop_violation_s']} | {m['suction_violation_s']} | "
                          f"{m['solve_ms_p50']:.2f} / {m['solve_ms_p95']:.2f} | {m['failed_solves']} |")
     lines += ["", "Power over the last 30 minutes of each target's hold, against the steady dispatch at the flow held "

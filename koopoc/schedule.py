@@ -219,4 +219,4 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
     return ScheduleRun(t=t, outputs=line.outputs(X), target=schedule.at(t), u=np.array(U), stats=tuple(stats),
                        schedule=schedule, control_interval=float(steps), maop=line.maop,
                        min_suction=line.min_suction, tolerance=tolerance, lead_s=float(lead_s), preview=bool(preview),
-                       line_pack=line.line_pack(X))
+                       line_pack=line.line_pack(X) if hasattr(line, "line_pack") else None)

@@ -41,12 +41,12 @@ problem = kp.PipelineProblem(
                             start_flow=900.0, duration=8 * 3600),
         kp.ScheduleScenario("high flow under a pressure restriction", times=(0, 3600), flows=(850.0, 1000.0),
                             start_flow=850.0, duration=3 * 3600, maop=8000.0),
+        kp.ScheduleScenario("up, up, down, seen ahead", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
+                            start_flow=760.0, duration=9 * 3600, preview=True),
         # starts and ends at 950 m3/h with every station running: the line pack it ends with is the
         # one it started with, so its energy against the steady optimum counts no stored oil
         kp.ScheduleScenario("stops and starts, back to the start", times=(0, 3 * 3600, 6 * 3600, 9 * 3600),
                             flows=(700.0, 950.0, 800.0, 950.0), start_flow=950.0, duration=12 * 3600),
-        kp.ScheduleScenario("up, up, down, seen ahead", times=(0, 3 * 3600, 6 * 3600), flows=(800.0, 950.0, 700.0),
-                            start_flow=760.0, duration=9 * 3600, preview=True),
     ),
     description="Delivery schedules on the true line: the operators' common-frequency PI rule against Koopman MPC "
                 "(60 s control interval, 60-step horizon in 12 move blocks) on Deep Koopman models learned from "

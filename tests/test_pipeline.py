@@ -90,12 +90,12 @@ def test_line_pack_makes_an_upstream_step_slow_and_the_last_station_fast(line):
 
 
 def test_line_pack_changes_by_the_inflow_less_the_delivery(line):
-    f0, f1 = np.full(5, 50.0), np.array([55.0, 52.0, 50.0, 0.0, 48.0])     # NB stops
+    f0, f1 = np.full(5, 50.0), np.array([50.0, 50.0, 50.0, 0.0, 50.0])     # NB stops
     X = line.simulate(line.steady_state(f0), np.tile(f1, (1800, 1)))
     pack = line.line_pack(X)
-    inflow, delivery = X[:, 0], X[:, line.flow_index]
-    stored = np.concatenate([[0.0], np.cumsum((inflow - delivery)[1:] + (inflow - delivery)[:-1]) / 2 / 3600])
-    assert pack[-1] - pack[0] > 10                                  # a stop packs the line upstream of it
+    inflow, delivery = X[:, 0], X[:, line.flow_index]                    # m3/h
+    stored = np.concatenate([[0.0], np.cumsum((inflow - delivery)[1:] + (inflow - delivery)[:-1]) / 2 * line.dt / 3600])
+    assert pack[-1] - pack[0] > 10                                  # the stations upstream now supply NB's head
     np.testing.assert_allclose(pack - pack[0], stored, atol=1e-3 * np.ptp(pack))
     assert line.line_pack(X[0]) == pytest.approx(pack[0])
 

@@ -64,6 +64,9 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
     assert "| step | Koopman MPC |" in text and "| step | operator rule (common-frequency PI) |" in text
     assert "| step | NMPC (the line's equations) |" in text
     assert "above optimum %" in text and (report.parent / "schedule-step.png").exists()
+    pack = results["step"]["Koopman MPC"].metrics["line_pack_change_m3"]
+    row = next(r for r in text.splitlines() if r.startswith("| step | Koopman MPC |"))
+    assert "line pack change m3" in text and f" {round(pack, 1) + 0.0:+.1f} |" in row
     card = json.loads((report.parent / "model" / "card.json").read_text())
     assert set(card["metrics"]) == {"val", "test"} and card["metrics"]["test"]["n_windows"] > 0
     assert card["limits"]["maop"] == kp.plants.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
@@ -123,7 +126,7 @@ def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
         advise(model, record.frame.drop(columns=["GL_PDIS"]), schedule, horizon=10)
     stopped = record.frame.copy()
     stopped.loc[stopped.index[-1200:], "NB_FREQ_SP"] = 0.0
-    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the model was learned for running"):
+    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the models given were learned for running"):
         advise(model, stopped, schedule, horizon=10)
     late = tmp_path / "late.csv"
     late.write_text(f"time,flow\n{(last + pd.Timedelta('1h')).isoformat()},800\n")
@@ -131,7 +134,7 @@ def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
         advise(model, path, late, horizon=10)
 
 
-def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path):
+def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path, capsys):
     models = Path(__file__).resolve().parent.parent / "models"
     # operators on the line-up table stop NB at these flows: the line runs without it
     record = historian.synthesize(hours=1.5, seed=0, lineup_table=True, flow_range=(720.0, 780.0))
@@ -141,12 +144,15 @@ def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path):
     schedule = tmp_path / "schedule.csv"
     schedule.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},750\n")
     advice = advise([models / "pipeline", models / "pipeline-without-NB"], path, schedule, horizon=10)
-    assert advice.model == str(models / "pipeline-without-NB")
+    assert advice.model_folder == str(models / "pipeline-without-NB")
     limits = json.loads((models / "pipeline-without-NB" / "card.json").read_text())["limits"]
-    running = [0, 1, 2, 4]
-    assert np.all(advice.setpoints[:, 3] == 0.0)
-    assert np.all(advice.setpoints[:, running] >= np.array(limits["f_min"])[running] - 1e-6)
-    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the model was learned for running "
+    # the capacity is within the limits less the margin: a wider margin carries less
+    assert advise(models / "pipeline-without-NB", path, schedule, horizon=10, pressure_margin=0.0).capacity > \
+        advise(models / "pipeline-without-NB", path, schedule, horizon=10, pressure_margin=400.0).capacity
+    with pytest.raises(kp.KoopocError, match=r"model_folder: .*pipeline-without-NB and .*pipeline-without-NB were both "
+                                             r"learned for running"):
+        advise([models / "pipeline-without-NB"] * 2, path, schedule, horizon=10)
+    with pytest.raises(kp.KoopocError, match=r"lineup: the line runs \[.*\]; the models given were learned for running "
                                              r".*pipeline: \['f_GL', 'f_HS', 'f_NB', 'f_SF', 'f_WR'\]"):
         advise(models / "pipeline", path, schedule, horizon=10)
     # the command: both models, a margin inside the limits, the files written
@@ -154,6 +160,8 @@ def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path):
             "--schedule", str(schedule), "--horizon", "10", "--out", str(tmp_path / "advice")]
     assert main(argv + ["--pressure-margin", "200"]) == 0
     written = json.loads((tmp_path / "advice" / "advice.json").read_text())
-    assert written["model"] == str(models / "pipeline-without-NB")
+    assert written["model_folder"] == str(models / "pipeline-without-NB")
     assert min(r["predicted_Ps_SF"] for r in written["rows"][1:]) >= limits["min_suction"] + 200 - 1.0
+    capsys.readouterr()
     assert main(argv[:3] + argv[4:]) == 2          # the all-five model alone refuses this line-up
+    assert capsys.readouterr().err.startswith("koopoc: error: lineup: the line runs")

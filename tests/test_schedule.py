@@ -156,7 +156,8 @@ def test_rule_on_the_line_keeps_the_schedule():
     with pytest.raises(kp.KoopocError, match="control_interval: the controller works at 60 s"):
         run_schedule(line, rule, schedule, x0, 600, control_interval=30)
     assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)
-    assert run.line_pack[0] == pytest.approx(line.line_pack(x0))
+    # the run records the line's pack from its first state on (its physics: tests/test_pipeline.py)
+    assert run.line_pack[0] == pytest.approx(line.line_pack(x0)) and run.line_pack.shape == run.t.shape
     assert run.metrics["line_pack_change_m3"] == pytest.approx(run.line_pack[-1] - run.line_pack[0])
 
 
