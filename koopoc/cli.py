@@ -45,6 +45,12 @@ def _cmd_nmpc(args) -> int:
 def _run_pipeline(problem, args) -> int:
     from .pipeline_job import run
 
+    if args.schedule:
+        labels = [s.label for s in problem.scenarios]
+        unknown = [name for name in args.schedule if name not in labels]
+        if unknown:
+            raise KoopocError(f"--schedule: {problem.name} has no schedule {unknown[0]!r}; it has {labels}")
+        problem = replace(problem, scenarios=tuple(s for s in problem.scenarios if s.label in args.schedule))
     path, results = run(problem, out=args.out, retrain=args.train, nmpc=args.nmpc, progress=not args.quiet)
     for label, runs in results.items():
         for name, result in runs.items():
@@ -64,8 +70,9 @@ def _cmd_run(args) -> int:
     problem = load_problem(args.problem)
     if isinstance(problem, PipelineProblem):
         return _run_pipeline(problem, args)
-    if args.nmpc:
-        raise KoopocError(f"--nmpc: only the pipeline problems take it; `koopoc run {args.problem}` always runs NMPC")
+    for option in ("nmpc", "schedule"):
+        if getattr(args, option):
+            raise KoopocError(f"--{option}: only the pipeline problems take it, not `koopoc run {args.problem}`")
     path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
     print(text_table(rows))
     print(f"\n{sum(bool(r.passed) for r in rows)} of {len(rows)} runs pass.")
@@ -179,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
     run.add_argument("--nmpc", action="store_true", help="pipeline: also NMPC on the line's equations (slow: ~1 s a step)")
+    run.add_argument("--schedule", action="append", metavar="LABEL",
+                     help="pipeline: run only this schedule of the problem (repeatable; default all)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_cmd_run)
 

@@ -51,3 +51,11 @@ def test_options_that_do_not_apply_are_refused(tmp_path):
     assert out.returncode == 2 and "--seed" in out.stderr
     out = run("data", "dubins-bezier", "--u-low", "-1", "--out", str(tmp_path / "d"))
     assert out.returncode == 2 and "--u-low" in out.stderr
+
+
+def test_schedule_names_a_pipeline_schedule():
+    out = run("run", "pipeline", "--schedule", "no such schedule")
+    assert out.returncode == 2 and "--schedule: pipeline has no schedule 'no such schedule'; it has [" in out.stderr
+    assert "'low and high'" in out.stderr
+    out = run("run", "dubins", "--schedule", "low and high")
+    assert out.returncode == 2 and "--schedule: only the pipeline problems take it" in out.stderr
