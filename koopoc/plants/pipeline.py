@@ -245,9 +245,7 @@ class Pipeline(Plant):
     def outputs(self, x) -> dict:
         """What the historian records at state ``x`` (nx,) or states (T, nx): a dict of the
         :attr:`output_names` to floats or (T,) arrays."""
-        X = np.atleast_2d(as_array(x, "x"))
-        if X.shape[1] != self.nx:
-            raise KoopocError(f"x: expected {self.nx} states per row, got shape {X.shape}")
+        X = self._state_rows(x)
         Y = np.asarray(self.h.map(X.shape[0])(X.T)).T
         single = np.ndim(x) == 1
         return {name: float(Y[0, i]) if single else Y[:, i] for i, name in enumerate(self.output_names)}
@@ -257,12 +255,16 @@ class Pipeline(Plant):
         each suction node's capacitance times its pressure head above gauge zero. Its rate of change
         is the first segment's flow less the delivery flow (continuity), so a change of line-up that
         raises the pressures along the line stores oil that the delivery has not yet seen."""
+        n = self.n_stations
+        pack = self._state_rows(x)[:, n:2 * n - 1] / self._kpa_per_m @ self.capacitance
+        return float(pack[0]) if np.ndim(x) == 1 else pack
+
+    def _state_rows(self, x) -> np.ndarray:
+        """``x`` (nx,) or (T, nx) as checked rows (T, nx)."""
         X = np.atleast_2d(as_array(x, "x"))
         if X.shape[1] != self.nx:
             raise KoopocError(f"x: expected {self.nx} states per row, got shape {X.shape}")
-        n = self.n_stations
-        pack = X[:, n:2 * n - 1] / self._kpa_per_m @ self.capacitance
-        return float(pack[0]) if np.ndim(x) == 1 else pack
+        return X
 
     def check_speeds(self, f, field: str = "f") -> np.ndarray:
         """``f`` (n_stations,) checked: each 0 (stopped) or within its station's [f_min, f_max]."""
