@@ -161,9 +161,8 @@ class ScheduleMPC:
         if self._predicted is not None:
             self.bias += self.bias_gain * (z - self._predicted - self.bias)
         target = ref[:, self.flow_column]
-        error = target[0] - z[self.flow]
-        if self.integral_time is not None and abs(error) <= self.integral_band * target[0]:
-            band = self.integral_band * target[0]   # anti-wind-up: the correction stays inside the band
+        error, band = target[0] - z[self.flow], self.integral_band * target[0]
+        if self.integral_time is not None and abs(error) <= band:   # anti-wind-up: the correction stays inside the band
             self.correction = float(np.clip(self.correction + error * self.dt / self.integral_time, -band, band))
         window = np.zeros((ref.shape[0], self.model.nx))
         window[:, self.flow] = target + self.correction
