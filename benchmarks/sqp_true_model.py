@@ -2,6 +2,7 @@
 method swing up when the model is exact? Separates the algorithm from the model's accuracy.
 
     .venv/bin/python benchmarks/sqp_true_model.py [--terminal-heavy] [--iterations 1] [--mass-error 0.01]
+                                                  [--warm-start shifted]
 
 The plant is wrapped as a "lifted model" whose lift is the identity and whose step and Jacobians
 are the plant's own (RK4), so ``kp.KoopmanMPC`` runs its bilinear path (condensed Gauss-Newton QPs,
@@ -9,7 +10,8 @@ real-time iteration) on exact dynamics, with the cart-pole problem's weights (Q 
 ``--terminal-heavy`` weighs steps 1..N-1 with Q / 10 and step N with 10 Q instead. NMPC (IPOPT) on
 the same cost beside it. Each case of problems/cartpole.py runs 8 s on the true plant.
 ``--mass-error e`` gives both controllers a model whose pole mass is (1 + e) times the plant's:
-how exact must a model be for this task?
+how exact must a model be for this task? ``--warm-start shifted`` replays the previous plan as it
+is instead of tracking it (``kp.KoopmanMPC(warm_start=...)``).
 """
 from __future__ import annotations
 
@@ -50,6 +52,8 @@ def main() -> None:
     parser.add_argument("--terminal-heavy", action="store_true", help="Q / 10 on steps 1..N-1, 10 Q at N")
     parser.add_argument("--iterations", type=int, default=1, help="QPs per step (default 1: real-time iteration)")
     parser.add_argument("--mass-error", type=float, default=0.0, help="relative error of the models' pole mass")
+    parser.add_argument("--warm-start", choices=("tracked", "shifted"), default="tracked",
+                        help="where each step's first QP starts (default: the previous plan, tracked)")
     args = parser.parse_args()
     if not args.mass_error > -1:
         parser.error(f"--mass-error: expected a fraction above -1 (a positive pole mass), got {args.mass_error}")
@@ -63,7 +67,8 @@ def main() -> None:
     weights = dict(Q=Q, Q_terminal=Q_terminal, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
                    x_max=m.x_max)
     controllers = {"SQP on the plant's equations": kp.KoopmanMPC(TruePlantModel(model), m.horizon,
-                                                                 sqp_iterations=args.iterations, **weights),
+                                                                 sqp_iterations=args.iterations,
+                                                                 warm_start=args.warm_start, **weights),
                    "NMPC (IPOPT)": kp.NMPC(model, m.horizon, **weights)}
     steps = int(round(problem.task.duration / plant.dt))
     rows = []
@@ -75,7 +80,7 @@ def main() -> None:
                          "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
                          str(res.metrics["failed_solves"])])
     print(f"N = {m.horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
-          f"{args.iterations} QP(s) a step, the models' pole mass {1 + args.mass_error:g} times the plant's")
+          f"{args.iterations} QP(s) a step, warm start {args.warm_start}, the models' pole mass {1 + args.mass_error:g} times the plant's")
     print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
 
 

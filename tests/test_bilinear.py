@@ -193,3 +193,72 @@ def test_dense_bilinear_refit_is_the_least_squares_fit_on_the_learned_lift():
     k = model.k
     assert np.allclose(model.A, W[:k].T, atol=1e-6) and np.allclose(model.B, W[k:k + 2].T, atol=1e-6)
     assert np.allclose(model.N[1], W[k + 2 + k:].T, atol=1e-6)
+
+
+def test_sqp_feedback_gains_over_a_long_horizon_are_the_infinite_horizon_lqr():
+    import control
+
+    mpc = kp.KoopmanMPC(_identity_model(N=np.zeros_like(N)), 300, Q=[1.0, 0.1], R=0.01)
+    mpc(np.array([-0.3, 0.2]), np.zeros(2))
+    K_lqr, _, _ = control.dlqr(A, B, np.diag([1.0, 0.1]), 0.01)
+    K = mpc._sqp.feedback_gains()
+    assert np.allclose(K[0], -K_lqr, atol=1e-8)
+    assert not np.allclose(K[-1], K[0], atol=1e-3)          # time-varying: one step from the end, Q alone
+
+
+def _warm_starts(model, x_next):
+    """(tracked, shifted) warm starts after one step of an SQP MPC on ``model`` from x0 to x_next."""
+    mpc = _mpc(model)
+    ref = np.tile([0.4, 0.0], (16, 1))
+    mpc(np.array([-0.3, 0.2]), ref)
+    x_next = x_next(mpc._plan[0])
+    tracked = mpc._initial_plan(x_next, ref[1:], np.zeros((15, 1)))
+    cost = lambda U: mpc._sqp.cost(x_next, U, ref[1:], np.zeros((15, 1)), mpc._u_prev)
+    return mpc, tracked, cost
+
+
+def test_tracked_warm_start_is_the_shifted_plan_where_the_model_was_right():
+    x0 = np.array([-0.3, 0.2])
+    mpc, tracked, _ = _warm_starts(_identity_model(), lambda u: A @ x0 + B @ u + u[0] * (N[0] @ x0))
+    assert np.allclose(tracked, np.vstack([mpc._plan[1:], mpc._plan[-1:]]), atol=1e-12)
+
+
+def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
+    unstable = np.array([[1.1, 0.1], [0.0, 1.05]])         # open-loop unstable: a replayed plan diverges
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    model = kp.LiftedModel(f, f, unstable, B, np.eye(2), dt=0.1, N=N)
+    x0 = np.array([-0.3, 0.2])
+    mpc, tracked, cost = _warm_starts(model, lambda u: unstable @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.05, -0.05])
+    shifted = np.vstack([mpc._plan[1:], mpc._plan[-1:]])
+    assert np.all(np.abs(tracked) <= 1 + 1e-9) and not np.allclose(tracked, shifted)
+    assert cost(tracked) < cost(shifted)
+    x_next = unstable @ x0 + B @ mpc._plan[0] + mpc._plan[0, 0] * (N[0] @ x0) + [0.05, -0.05]
+    expected = mpc._sqp.predict(mpc._plan_states[1], shifted)     # the old plan, from where it expected to be
+    gap = lambda U: np.abs(mpc._sqp.predict(x_next, U)[-1] - expected[-1]).max()
+    assert gap(tracked) < 0.2 * gap(shifted)                      # back on the old plan by the horizon's end
+
+
+def test_tracked_sqp_swings_up_a_cartpole_on_a_model_with_a_one_percent_mass_error():
+    """The real-time iteration on the plant's own equations, but with the pole 1 % heavy, applied
+    to the true plant (``benchmarks/sqp_true_model.py --mass-error 0.01``, first swing-up case)."""
+    import importlib.util
+    from pathlib import Path
+
+    from koopoc.problem import load_problem
+    from koopoc.run import task_passed
+
+    path = Path(__file__).parents[1] / "benchmarks" / "sqp_true_model.py"
+    spec = importlib.util.spec_from_file_location("sqp_true_model", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    problem = load_problem("cartpole")
+    plant, m = problem.plant_at(1), problem.mpc
+    heavy = kp.plants.CartPole(dt=plant.dt, **dict(plant.params, m=1.01 * plant.params["m"]))
+    mpc = kp.KoopmanMPC(bench.TruePlantModel(heavy), m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
+                        u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)
+    label, x0, target = next(case for case in problem.task.cases if case[0].startswith("swing-up x*=0"))
+    steps = int(round(problem.task.duration / plant.dt))
+    res = kp.simulate(plant, mpc, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
+    assert task_passed(problem, res) and res.metrics["failed_solves"] == 0
+    assert np.all(np.abs(res.u) <= 2 + 1e-9) and np.all(np.abs(res.x[:, 0]) <= 1)

@@ -102,6 +102,11 @@ class KoopmanMPC:
         condensed about the current plan, the first about the previous step's plan shifted by one
         step (default 1: the real-time iteration). ``stats.iterations`` counts the QPs solved.
         Ignored for a linear model, whose one QP is exact.
+    warm_start : {"tracked", "shifted"}
+        On a bilinear model, where the first QP of a step starts: the previous plan shifted by one
+        step and tracked from the new state by the time-varying LQR of its linearisation, or that
+        plan replayed as it is, whichever has the lower cost ("tracked", default); or always the
+        plan replayed ("shifted"). See ``koopoc.mpc.sqp``.
 
     Examples
     --------
@@ -117,8 +122,8 @@ class KoopmanMPC:
     def __init__(self, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None,
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
-                 solver_options: dict | None = None, sqp_iterations: int = 1, move_blocks=None,
-                 slack: str = "per_step"):
+                 solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
+                 move_blocks=None, slack: str = "per_step"):
         model = _as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -145,6 +150,8 @@ class KoopmanMPC:
         self.state_constraints, self.slack_weight = state_constraints, float(slack_weight)
         check_positive(sqp_iterations, "sqp_iterations", integer=True)
         self.sqp_iterations = int(sqp_iterations)
+        check_choice(warm_start, "warm_start", ("tracked", "shifted"))
+        self.warm_start = warm_start
         check_choice(slack, "slack", ("per_step", "per_bound"))
         self.slack = slack
         self.block_of = _block_index(move_blocks, N)
@@ -286,16 +293,21 @@ class KoopmanMPC:
             ref_near[:, i] = angle_window_near(x[i], ref[:, i])
         return ref_near
 
-    def _initial_plan(self, u_ref) -> np.ndarray:
-        """Where the SQP starts: the previous plan shifted by one step, or the (clipped) input reference."""
-        return np.clip(u_ref, self.u_min, self.u_max) if self._plan is None else shift_one_step(self._plan)
+    def _initial_plan(self, y0, target, u_ref) -> np.ndarray:
+        """Where the SQP starts: the previous plan, shifted and tracked from y0 (``warm_start``), or
+        the (clipped) input reference."""
+        if self._plan is None:
+            return np.clip(u_ref, self.u_min, self.u_max)
+        if self.warm_start == "shifted" or self._plan_states is None:
+            return shift_one_step(self._plan)
+        return self._sqp.warm_start(y0, self._plan, self._plan_states, target, u_ref, self._u_prev)
 
     def _call_sqp(self, x, ref, u_ref) -> np.ndarray:
         start = time.perf_counter()
         ref_near = self._reference_near(x, ref)[1:]
         target = ref_near if self.cost == "state" else self.model.lift(ref_near)
         y0 = self.model.lift(x)
-        U = self._initial_plan(u_ref)
+        U = self._initial_plan(y0, target, u_ref)
         done, status, failure = 0, "not solved", None
         for _ in range(self.sqp_iterations):
             new, st = self._sqp.iterate(y0, U, target, u_ref, self._u_prev)
@@ -313,11 +325,12 @@ class KoopmanMPC:
                 break
         ok = done > 0
         if ok:
-            self._plan = U
+            self._plan, self._plan_states = U, self._sqp.predict(y0, U)
             u = U[0]
         else:
             log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", failure)
             u = self._fallback()
+            self._plan_states = None
             status = failure
         self._u_prev = u
         self.stats = SolveStats(time.perf_counter() - start, done, status, ok)
@@ -328,7 +341,7 @@ class KoopmanMPC:
         """Forget the warm start; the previous input (what the rate terms start from) becomes
         ``u_previous``, default zeros: pass the set points in force when taking over a running plant."""
         self._z = np.zeros(self._n_z) if self._sqp is None else None
-        self._plan = None
+        self._plan = self._plan_states = None
         self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
         self.stats = None
 
@@ -406,7 +419,8 @@ class KoopmanMPC:
         opti.set_value(u_prev_p, self._u_prev)
         opti.set_value(offset_p, np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,)))
         if self._sqp is not None:
-            opti.set_initial(self._U, self._initial_plan(u_ref).T)
+            target = ref_near[1:] if self.cost == "state" else self.model.lift(ref_near[1:])
+            opti.set_initial(self._U, self._initial_plan(self.model.lift(x), target, u_ref).T)
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]

@@ -9,15 +9,25 @@ iteration linearises the lifted rollout about the current plan U (Gauss-Newton),
 eliminates the dy (condensing: dY = M dU, M built forward in time), and solves the resulting QP in
 dU with the same cost, bounds and soft state constraints as the linear case; the next plan is
 U + a dU with the longest a in 1, 1/2, ... that lowers the nonlinear cost. One iteration per step,
-warm-started from the shifted plan of the previous step, is the real-time iteration; more
-iterations converge to a local solution of the nonlinear problem.
+warm-started from the previous step's plan, is the real-time iteration; more iterations converge to
+a local solution of the nonlinear problem.
+
+The warm start. Replaying the previous plan's inputs from the state actually reached diverges from
+that plan wherever the model is unstable (a pendulum near upright, a swing that must arrive with the
+right energy): a small model error moves the start into another, much worse, local solution, where
+a few Gauss-Newton steps stay. So the shifted plan is *tracked* instead: u_t = U_t + K_t (y_t - Y_t),
+with K_t the time-varying LQR gains of the last QP's linearisation (the same Jacobians and weights),
+clipped to the input and rate bounds; the start is whichever of that and the plain shifted plan has
+the lower nonlinear cost. On the cart-pole swing-up with a model whose pole mass is 1 % off, the plain
+shifted plan fails all six cases and the tracked one passes all six
+(``benchmarks/sqp_true_model.py --mass-error 0.01``).
 """
 from __future__ import annotations
 
 import casadi as ca
 import numpy as np
 
-from .base import wrap_angle
+from .base import shift_one_step, wrap_angle
 
 
 class SequentialQP:
@@ -52,6 +62,7 @@ class SequentialQP:
                                                        "a": ca.Sparsity.dense(self.n_con, nv)},
                            dict(error_on_fail=False, **solver_options))
         self.H = np.zeros((nv, nv))
+        self.linearisation = []             # (A_t, B_t) along the plan of the last QP
         self.Acon = np.zeros((self.n_con, nv))
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
@@ -72,13 +83,51 @@ class SequentialQP:
         inputs after t)."""
         N, nu = self.N, self.nu
         M = np.zeros((N, self.k, N * nu))
+        self.linearisation = []
         with np.errstate(over="ignore", invalid="ignore"):
             for t in range(N):
                 A_t, B_t = self.model.jacobians(Y[t], U[t])
+                self.linearisation.append((A_t, B_t))
                 if t:
                     M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
                 M[t, :, t * nu:(t + 1) * nu] = B_t
         return M
+
+    def feedback_gains(self) -> list[np.ndarray]:
+        """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
+        output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
+        K = [np.zeros((self.nu, self.k))] * self.N
+        P = self.output.T @ self.weights[-1] @ self.output
+        for t in reversed(range(self.N)):
+            A_t, B_t = self.linearisation[t]
+            K[t] = -np.linalg.solve(self.R + B_t.T @ P @ B_t, B_t.T @ P @ A_t)
+            P = A_t.T @ P @ (A_t + B_t @ K[t])
+            if t:
+                P = 0.5 * (P + P.T) + self.output.T @ self.weights[t - 1] @ self.output
+        return K
+
+    def warm_start(self, y0, plan, plan_states, reference, u_reference, u_prev) -> np.ndarray:
+        """Where the next step's iterations start: the previous ``plan`` (N, nu) and its predicted
+        ``plan_states`` (N + 1, k), shifted by one step and tracked from y0 by the feedback of
+        :meth:`feedback_gains` (see the module's docstring), or the plain shifted plan when that
+        has the lower nonlinear cost (or the tracked rollout overflows)."""
+        shifted = shift_one_step(plan)
+        with np.errstate(over="ignore", invalid="ignore"):
+            gains = self.feedback_gains()
+            if not all(np.all(np.isfinite(K)) for K in gains):
+                return shifted
+            gains, targets = gains[1:] + gains[-1:], plan_states[1:]
+            tracked, y, u_last = np.empty_like(shifted), np.asarray(y0, float), np.asarray(u_prev, float)
+            for t in range(self.N):
+                lo, hi = self.u_min, self.u_max
+                if self.du_max is not None:
+                    lo, hi = np.maximum(lo, u_last - self.du_max), np.minimum(hi, u_last + self.du_max)
+                tracked[t] = u_last = np.clip(shifted[t] + gains[t] @ (y - targets[t]), lo, hi)
+                y = self.model.advance(y[None], tracked[t][None])[0]
+        if not np.all(np.isfinite(tracked)):
+            return shifted
+        cost = lambda U: self.cost(y0, U, reference, u_reference, u_prev)
+        return tracked if cost(tracked) <= cost(shifted) else shifted
 
     def tracking_error(self, Y: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """output y_t - r_t for t = 1..N, angle components wrapped."""
