@@ -2,7 +2,7 @@
 method swing up when the model is exact? Separates the algorithm from the model's accuracy.
 
     .venv/bin/python benchmarks/sqp_true_model.py [--terminal-heavy] [--iterations 1] [--mass-error 0.01]
-                                                  [--warm-start shifted]
+                                                  [--warm-start shifted] [--horizon 40]
 
 The plant is wrapped as a "lifted model" whose lift is the identity and whose step and Jacobians
 are the plant's own (RK4), so ``kp.KoopmanMPC`` runs its bilinear path (condensed Gauss-Newton QPs,
@@ -11,7 +11,8 @@ real-time iteration) on exact dynamics, with the cart-pole problem's weights (Q 
 the same cost beside it. Each case of problems/cartpole.py runs 8 s on the true plant.
 ``--mass-error e`` gives both controllers a model whose pole mass is (1 + e) times the plant's:
 how exact must a model be for this task? ``--warm-start shifted`` replays the previous plan as it
-is instead of tracking it (``kp.KoopmanMPC(warm_start=...)``).
+is instead of tracking it (``kp.KoopmanMPC(warm_start=...)``); ``--horizon`` replaces the problem's N
+(60) for both controllers.
 """
 from __future__ import annotations
 
@@ -54,11 +55,15 @@ def main() -> None:
     parser.add_argument("--mass-error", type=float, default=0.0, help="relative error of the models' pole mass")
     parser.add_argument("--warm-start", choices=("tracked", "shifted"), default="tracked",
                         help="where each step's first QP starts (default: the previous plan, tracked)")
+    parser.add_argument("--horizon", type=int, help="control intervals ahead (default: the problem's)")
     args = parser.parse_args()
     if not args.mass_error > -1:
         parser.error(f"--mass-error: expected a fraction above -1 (a positive pole mass), got {args.mass_error}")
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
+    horizon = m.horizon if args.horizon is None else args.horizon
+    if horizon < 1:
+        parser.error(f"--horizon: expected a positive number of control intervals, got {horizon}")
     model = plant if not args.mass_error else \
         kp.plants.CartPole(dt=plant.dt, **dict(plant.params, m=plant.params["m"] * (1 + args.mass_error)))
     Q = Q_terminal = np.diag(m.Q)
@@ -66,10 +71,10 @@ def main() -> None:
         Q, Q_terminal = Q / 10, 10 * Q
     weights = dict(Q=Q, Q_terminal=Q_terminal, R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
                    x_max=m.x_max)
-    controllers = {"SQP on the plant's equations": kp.KoopmanMPC(TruePlantModel(model), m.horizon,
+    controllers = {"SQP on the plant's equations": kp.KoopmanMPC(TruePlantModel(model), horizon,
                                                                  sqp_iterations=args.iterations,
                                                                  warm_start=args.warm_start, **weights),
-                   "NMPC (IPOPT)": kp.NMPC(model, m.horizon, **weights)}
+                   "NMPC (IPOPT)": kp.NMPC(model, horizon, **weights)}
     steps = int(round(problem.task.duration / plant.dt))
     rows = []
     for label, x0, target in problem.task.cases:
@@ -79,7 +84,7 @@ def main() -> None:
             rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
                          "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
                          str(res.metrics["failed_solves"])])
-    print(f"N = {m.horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
+    print(f"N = {horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
           f"{args.iterations} QP(s) a step, warm start {args.warm_start}, the models' pole mass {1 + args.mass_error:g} times the plant's")
     print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
 

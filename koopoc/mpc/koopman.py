@@ -302,36 +302,25 @@ class KoopmanMPC:
             return shift_one_step(self._plan)
         return self._sqp.warm_start(y0, self._plan, self._plan_states, target, u_ref, self._u_prev)
 
+    def _sqp_target(self, x, ref) -> np.ndarray:
+        """What the SQP's cost tracks at steps 1..N: the reference near x, or its lift."""
+        ref_near = self._reference_near(x, ref)[1:]
+        return ref_near if self.cost == "state" else self.model.lift(ref_near)
+
     def _call_sqp(self, x, ref, u_ref) -> np.ndarray:
         start = time.perf_counter()
-        ref_near = self._reference_near(x, ref)[1:]
-        target = ref_near if self.cost == "state" else self.model.lift(ref_near)
+        target = self._sqp_target(x, ref)
         y0 = self.model.lift(x)
         U = self._initial_plan(y0, target, u_ref)
-        done, status, failure = 0, "not solved", None
-        for _ in range(self.sqp_iterations):
-            new, st = self._sqp.iterate(y0, U, target, u_ref, self._u_prev)
-            if new is None:
-                failure = str(st.get("return_status", "unknown"))
-                break
-            status = str(st.get("return_status", "unknown"))
-            done += 1
-            new = self._sqp.line_search(y0, U, new - U, target, u_ref, self._u_prev)
-            if new is None:     # no step lowers the cost: the plan is (locally) optimal
-                break
-            converged = np.max(np.abs(new - U)) < 1e-10
-            U = new
-            if converged:
-                break
+        U, done, status = self._sqp.solve(y0, U, target, u_ref, self._u_prev, self.sqp_iterations)
         ok = done > 0
         if ok:
             self._plan, self._plan_states = U, self._sqp.predict(y0, U)
             u = U[0]
         else:
-            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", failure)
+            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", status)
             u = self._fallback()
             self._plan_states = None
-            status = failure
         self._u_prev = u
         self.stats = SolveStats(time.perf_counter() - start, done, status, ok)
         return u.copy()
@@ -419,8 +408,7 @@ class KoopmanMPC:
         opti.set_value(u_prev_p, self._u_prev)
         opti.set_value(offset_p, np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,)))
         if self._sqp is not None:
-            target = ref_near[1:] if self.cost == "state" else self.model.lift(ref_near[1:])
-            opti.set_initial(self._U, self._initial_plan(self.model.lift(x), target, u_ref).T)
+            opti.set_initial(self._U, self._initial_plan(self.model.lift(x), self._sqp_target(x, ref), u_ref).T)
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]

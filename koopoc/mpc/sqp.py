@@ -217,3 +217,26 @@ class SequentialQP:
         if not stats.get("success", False) or not np.all(np.isfinite(step)):
             return None, stats
         return U + step.reshape(N, nu), stats
+
+    def solve(self, y0, U, reference, u_reference, u_prev, iterations: int) -> tuple[np.ndarray, int, str]:
+        """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
+        search; stops early when no step lowers the cost or the plan moves less than 1e-10.
+        Returns (plan, QPs solved, status): the status of the last QP solved, or, when the first
+        fails, why it failed."""
+        done, status = 0, "not solved"
+        for _ in range(iterations):
+            new, st = self.iterate(y0, U, reference, u_reference, u_prev)
+            if new is None:
+                if not done:
+                    status = str(st.get("return_status", "unknown"))
+                break
+            status = str(st.get("return_status", "unknown"))
+            done += 1
+            new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
+            if new is None:     # no step lowers the cost: the plan is (locally) optimal
+                break
+            converged = np.max(np.abs(new - U)) < 1e-10
+            U = new
+            if converged:
+                break
+        return U, done, status
