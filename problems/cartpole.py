@@ -36,7 +36,7 @@ problem = kp.Problem(
         bilinear_refit=True,
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
-    mpc=kp.MPCSpec(horizon=60, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
+    mpc=kp.MPCSpec(horizon=30, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
                    x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf)),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),
