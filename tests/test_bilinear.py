@@ -262,3 +262,62 @@ def test_tracked_sqp_swings_up_a_cartpole_on_a_model_with_a_one_percent_mass_err
     res = kp.simulate(plant, mpc, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
     assert task_passed(problem, res) and res.metrics["failed_solves"] == 0
     assert np.all(np.abs(res.u) <= 2 + 1e-9) and np.all(np.abs(res.x[:, 0]) <= 1)
+
+
+def _polynomial_model(input_form="linear"):
+    """A Polynomial(3) EDMD fit of the Van der Pol oscillator: a lift that relifting changes."""
+    plant = kp.plants.VanDerPol(dt=0.1)
+    data = kp.data.random_excitation(plant, 20, 30, x0_low=-1.5, x0_high=1.5, hold=3, u_low=-1, u_high=1, seed=0)
+    return kp.EDMD(kp.dictionaries.Polynomial(3), input_form=input_form, regularization=1e-8).fit(data)
+
+
+def _relifted_mpc(model, **kw):
+    return kp.KoopmanMPC(model, 12, Q=[1.0, 0.1], R=0.05, u_min=-1, u_max=1, prediction="relifted", **kw)
+
+
+def test_relifted_prediction_reads_out_and_lifts_again_at_every_step():
+    from koopoc.mpc.prediction import LiftedPrediction, ReliftedPrediction
+
+    model = _polynomial_model("bilinear")
+    x0, U = np.array([0.8, -0.4]), np.random.default_rng(1).uniform(-1, 1, (12, 1))
+    expected = [x0]
+    for u in U:                                   # the reference: decode(advance(lift(x))), step by step
+        expected.append(model.decode(model.advance(model.lift(expected[-1])[None], u[None]))[0])
+    relifted = ReliftedPrediction(model, 12)
+    assert np.allclose(relifted.rollout(x0, U), expected, atol=1e-12)
+    lifted = model.decode(LiftedPrediction(model).rollout(model.lift(x0), U))
+    assert np.abs(lifted - np.array(expected)).max() > 1e-3          # the option changes the prediction
+    A_t, B_t = relifted.jacobians_along(relifted.rollout(x0, U), U)[3]
+    step = lambda x, u: relifted.step(x, u)
+    x3, u3, h = np.array(expected[3]), U[3], 1e-6
+    A_fd = np.column_stack([(step(x3 + h * e, u3) - step(x3 - h * e, u3)) / (2 * h) for e in np.eye(2)])
+    assert np.allclose(A_t, A_fd, atol=1e-6)
+    assert np.allclose(B_t[:, 0], (step(x3, u3 + h) - step(x3, u3 - h)) / (2 * h), atol=1e-6)
+
+
+def test_relifted_on_an_identity_lift_is_the_lifted_prediction():
+    x0, ref = np.array([-0.3, 0.2]), np.tile([0.4, 0.0], (16, 1))
+    lifted, relifted = _mpc(_identity_model()), _mpc(_identity_model(), prediction="relifted")
+    for _ in range(5):
+        u, u_re = lifted(x0, ref), relifted(x0, ref)
+        assert np.allclose(u, u_re, atol=1e-9)
+        x0 = A @ x0 + B @ u + u[0] * (N[0] @ x0)
+
+
+@pytest.mark.parametrize("input_form", ["linear", "bilinear"])
+def test_converged_relifted_sqp_matches_ipopt_on_the_relifted_problem(input_form):
+    mpc = _relifted_mpc(_polynomial_model(input_form), sqp_iterations=100)
+    x0, ref = np.array([1.0, -0.5]), np.zeros((13, 2))
+    u_ipopt = mpc.solve_with_opti(x0, ref)
+    u_sqp = mpc(x0, ref)
+    assert mpc.stats.success and mpc.stats.iterations > 1
+    assert np.allclose(u_sqp, u_ipopt, atol=1e-6)
+
+
+def test_relifted_prediction_refuses_what_it_cannot_do():
+    with pytest.raises(KoopocError, match="cost"):
+        _relifted_mpc(_polynomial_model(), cost="lifted")
+    with pytest.raises(KoopocError, match="move_blocks"):
+        _relifted_mpc(_polynomial_model(), move_blocks=3)
+    with pytest.raises(KoopocError, match="prediction"):
+        _mpc(_identity_model(), prediction="re-lifted")

@@ -56,7 +56,7 @@ def test_an_output_offset_shifts_cost_and_bounds_alike():
     np.testing.assert_allclose(with_offset.solve_with_opti(x0, REF, offset=d), expected, atol=1e-6)
     np.testing.assert_allclose(with_offset(x0, REF, offset=d), expected, atol=1e-8)  # after: it moves u_prev
     lifted = kp.KoopmanMPC(lifted_oscillator(), 20, Q=[10.0, 1.0], R=0.1, cost="lifted")
-    with pytest.raises(kp.KoopocError, match="offset: available with cost='state' on linear models only"):
+    with pytest.raises(kp.KoopocError, match="offset: available with cost='state' on linear models predicted in the lifted space only"):
         lifted(x0, REF, offset=d)
 
 

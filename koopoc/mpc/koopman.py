@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
+from .prediction import PREDICTIONS, LiftedPrediction, ReliftedPrediction
 from .sqp import SequentialQP
 
 log = logging.getLogger(__name__)
@@ -107,6 +108,12 @@ class KoopmanMPC:
         step and tracked from the new state by the time-varying LQR of its linearisation, or that
         plan replayed as it is, whichever has the lower cost ("tracked", default); or always the
         plan replayed ("shifted"). See ``koopoc.mpc.sqp``.
+    prediction : {"lifted", "relifted"}
+        How the model predicts over the horizon: in the lifted space ("lifted", default: the
+        Koopman predictor, y_0 = lift(x)), or read out and lifted again at every step
+        ("relifted": x+ = decode(A lift(x) + B u + sum_i u_i N_i lift(x)), a nonlinear model on x,
+        solved by the sequence of QPs on linear models too; ``cost="state"`` only). See
+        ``koopoc.mpc.prediction``.
 
     Examples
     --------
@@ -123,7 +130,7 @@ class KoopmanMPC:
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
-                 move_blocks=None, slack: str = "per_step"):
+                 prediction: str = "lifted", move_blocks=None, slack: str = "per_step"):
         model = _as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -154,12 +161,18 @@ class KoopmanMPC:
         self.warm_start = warm_start
         check_choice(slack, "slack", ("per_step", "per_bound"))
         self.slack = slack
+        check_choice(prediction, "prediction", PREDICTIONS)
+        self.prediction = prediction
+        if prediction == "relifted" and cost != "state":
+            raise KoopocError(f"cost: prediction='relifted' tracks the states themselves (cost='state'), got {cost!r}")
+        nonlinear = getattr(model, "N", None) is not None or prediction == "relifted"
         self.block_of = _block_index(move_blocks, N)
-        if (move_blocks is not None or slack != "per_step") and getattr(model, "N", None) is not None:
-            raise KoopocError("move_blocks, slack: available on linear models only; this one is bilinear")
+        if (move_blocks is not None or slack != "per_step") and nonlinear:
+            raise KoopocError("move_blocks, slack: available on linear models predicted in the lifted space only; "
+                              f"this one is {'bilinear' if getattr(model, 'N', None) is not None else 're-lifted'}")
         options = dict(SOLVERS[solver], **(solver_options or {}))
         self._sqp = None
-        if getattr(model, "N", None) is not None:
+        if nonlinear:
             with _quiet_c_stdout():
                 self._sqp = self._build_sqp(options)
             self.reset()
@@ -176,21 +189,26 @@ class KoopmanMPC:
         bilinear one the same problem is an NLP (plain ``Opti``), the reference of the SQP."""
         m, N, nx, nu = self.model, self.horizon, self.nx, self.nu
         A, B = ca.DM(m.A), ca.DM(m.B)
-        Ns = [ca.DM(n) for n in m.N] if bilinear else []
+        Ns = [ca.DM(n) for n in m.N] if bilinear and m.N is not None else []
+        relifted = self.prediction == "relifted"
         C = None if m.C is None else ca.DM(m.C)
         opti = ca.Opti() if bilinear else ca.Opti("conic")
         blocks = opti.variable(nu, int(self.block_of[-1]) + 1)
         U = blocks if blocks.shape[1] == N else ca.horzcat(*[blocks[:, b] for b in self.block_of])
-        y0, ref = opti.parameter(m.k), opti.parameter(nx, N + 1)
+        y0, ref = opti.parameter(nx if relifted else m.k), opti.parameter(nx, N + 1)
         ref_lifted, u_ref, u_prev = opti.parameter(m.k, N + 1), opti.parameter(nu, N), opti.parameter(nu)
         offset = opti.parameter(nx)  # an output disturbance: the states predicted are C y_k + offset
         S = None if self.state_constraints == "hard" else \
             opti.variable(self._constrained.size, N if self.slack == "per_step" else 1)
         cost, y = 0, y0
         for k in range(N):
-            y = A @ y + B @ U[:, k] + sum(U[i, k] * (Ns[i] @ y) for i in range(len(Ns)))
+            y_now = m.lift_function(y) if relifted else y       # relifted: y holds x itself
+            y = A @ y_now + B @ U[:, k] + sum(U[i, k] * (Ns[i] @ y_now) for i in range(len(Ns)))
+            if relifted:
+                y = m.decode_function(y)
+            x_k = y if relifted else C @ y if C is not None else None
             if self.cost == "state":
-                e = C @ y + offset - ref[:, k + 1]
+                e = x_k + offset - ref[:, k + 1]
                 cost += ca.bilin(self.Q_terminal if k == N - 1 else self.Q, e, e)
             else:
                 e = y - ref_lifted[:, k + 1]
@@ -204,7 +222,7 @@ class KoopmanMPC:
             if self.du_max is not None and moves:
                 opti.subject_to(opti.bounded(-self.du_max, rate, self.du_max))
             for j, i in enumerate(self._constrained):
-                xi = (C @ y)[i] + offset[i]
+                xi = x_k[i] + offset[i]
                 if S is None:
                     opti.subject_to(opti.bounded(self.x_min[i], xi, self.x_max[i]))
                     continue
@@ -276,12 +294,13 @@ class KoopmanMPC:
     # -- bilinear models: a sequence of condensed QPs ------------------------------------------
     def _build_sqp(self, solver_options: dict) -> SequentialQP:
         m, N = self.model, self.horizon
+        dynamics = ReliftedPrediction(m, N) if self.prediction == "relifted" else LiftedPrediction(m)
         if self.cost == "state":
-            output, stage, terminal, angles = m.C, self.Q, self.Q_terminal, self.angles
+            output, stage, terminal, angles = dynamics.C, self.Q, self.Q_terminal, self.angles
         else:
             output, stage, terminal, angles = np.eye(m.k), self.Q_lifted, self.Q_lifted, ()
         weights = np.stack([terminal if t == N - 1 else stage for t in range(N)])
-        sqp = SequentialQP(m, N, output, weights, angles, self.R, self.R_delta, self.u_min, self.u_max, self.du_max,
+        sqp = SequentialQP(dynamics, N, output, weights, angles, self.R, self.R_delta, self.u_min, self.u_max, self.du_max,
                            self._constrained, self.x_min, self.x_max, self.state_constraints == "soft",
                            self.slack_weight, self.solver, solver_options)
         self.qp_size = {"variables": sqp.H.shape[0], "constraints": sqp.n_con}
@@ -310,7 +329,7 @@ class KoopmanMPC:
     def _call_sqp(self, x, ref, u_ref) -> np.ndarray:
         start = time.perf_counter()
         target = self._sqp_target(x, ref)
-        y0 = self.model.lift(x)
+        y0 = self._sqp.dynamics.lift(x)
         U = self._initial_plan(y0, target, u_ref)
         U, done, status = self._sqp.solve(y0, U, target, u_ref, self._u_prev, self.sqp_iterations)
         ok = done > 0
@@ -341,8 +360,9 @@ class KoopmanMPC:
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         offset = np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,))
         if np.any(offset != 0) and (self._sqp is not None or self.cost != "state"):
-            raise KoopocError("offset: available with cost='state' on linear models only; this controller has "
-                              f"cost={self.cost!r} on a {'bilinear' if self._sqp is not None else 'linear'} model")
+            raise KoopocError("offset: available with cost='state' on linear models predicted in the lifted space "
+                              f"only; this controller has cost={self.cost!r}, prediction={self.prediction!r} on a "
+                              f"{'bilinear' if getattr(self.model, 'N', None) is not None else 'linear'} model")
         if self._sqp is not None:
             return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()
@@ -401,14 +421,14 @@ class KoopmanMPC:
                                         "ipopt.sb": "yes"})
         y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p, offset_p = self._params
         opti = self._opti
-        opti.set_value(y0, self.model.lift(x))
+        opti.set_value(y0, self.model.lift(x) if self.prediction == "lifted" else x)
         opti.set_value(ref_p, ref_near.T)
         opti.set_value(ref_lifted_p, self.model.lift(ref_near).T if self.cost == "lifted" else 0)
         opti.set_value(u_ref_p, u_ref.T)
         opti.set_value(u_prev_p, self._u_prev)
         opti.set_value(offset_p, np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,)))
         if self._sqp is not None:
-            opti.set_initial(self._U, self._initial_plan(self.model.lift(x), self._sqp_target(x, ref), u_ref).T)
+            opti.set_initial(self._U, self._initial_plan(self._sqp.dynamics.lift(x), self._sqp_target(x, ref), u_ref).T)
         with _quiet_c_stdout():
             solution = opti.solve()
         return np.asarray(solution.value(self._U)).reshape(self.nu, self.horizon)[:, 0]

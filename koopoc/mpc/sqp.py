@@ -33,7 +33,8 @@ from .base import shift_one_step, wrap_angle
 class SequentialQP:
     """The condensed Gauss-Newton QP of a bilinear lifted model, rebuilt about each plan.
 
-    ``output`` (n_z, k) maps y to what the cost tracks (C for ``cost="state"``, I for
+    ``dynamics`` is how it predicts (``prediction.py``: in the lifted space, or re-lifted each
+    step, where y is x itself); ``output`` (n_z, k) maps y to what the cost tracks (C for ``cost="state"``, I for
     ``"lifted"``); ``weights`` are the (N, n_z, n_z) stage weights on it; ``angles`` are the
     output components whose errors are wrapped to (-pi, pi] at every predicted step, as NMPC does
     (the linear QP can only move the reference branch; here the residual is nonlinear anyway, and
@@ -41,14 +42,14 @@ class SequentialQP:
     carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
     """
 
-    def __init__(self, model, horizon: int, output: np.ndarray, weights: np.ndarray, angles, R: np.ndarray,
+    def __init__(self, dynamics, horizon: int, output: np.ndarray, weights: np.ndarray, angles, R: np.ndarray,
                  R_delta, u_min, u_max, du_max, constrained, x_min, x_max, soft: bool, slack_weight: float,
                  solver: str, solver_options: dict):
-        self.model, self.N, self.nu, self.k = model, horizon, model.nu, model.k
+        self.dynamics, self.N, self.nu, self.k = dynamics, horizon, dynamics.nu, dynamics.k
         self.output, self.weights, self.angles, self.R, self.R_delta = output, weights, list(angles), R, R_delta
         self.u_min, self.u_max, self.du_max = u_min, u_max, du_max
         self.constrained, self.soft, self.slack_weight = constrained, soft, slack_weight
-        self.C_con = model.C[constrained] if len(constrained) else np.zeros((0, model.k))
+        self.C_con = dynamics.C[constrained] if len(constrained) else np.zeros((0, dynamics.k))
         self.x_lo, self.x_hi = x_min[constrained], x_max[constrained]
         N, nu, nc = horizon, self.nu, len(constrained)
         self.n_du, self.n_s = N * nu, (N * nc if soft else 0)
@@ -70,24 +71,18 @@ class SequentialQP:
             self.Acon[:n_rate, :self.n_du] = self.D
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """The lifted rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows."""
-        Y = np.empty((self.N + 1, self.k))
-        Y[0] = y0
+        """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows."""
         with np.errstate(over="ignore", invalid="ignore"):
-            for t in range(self.N):
-                Y[t + 1] = self.model.advance(Y[t][None], U[t][None])[0]
-        return Y
+            return self.dynamics.rollout(y0, U)
 
     def sensitivities(self, Y: np.ndarray, U: np.ndarray) -> np.ndarray:
         """M (N, k, N nu): M[t] = d y_{t+1} / d U along the rollout Y (forward in time, zero for
         inputs after t)."""
         N, nu = self.N, self.nu
         M = np.zeros((N, self.k, N * nu))
-        self.linearisation = []
         with np.errstate(over="ignore", invalid="ignore"):
-            for t in range(N):
-                A_t, B_t = self.model.jacobians(Y[t], U[t])
-                self.linearisation.append((A_t, B_t))
+            self.linearisation = self.dynamics.jacobians_along(Y, U)
+            for t, (A_t, B_t) in enumerate(self.linearisation):
                 if t:
                     M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
                 M[t, :, t * nu:(t + 1) * nu] = B_t
@@ -123,7 +118,7 @@ class SequentialQP:
                 if self.du_max is not None:
                     lo, hi = np.maximum(lo, u_last - self.du_max), np.minimum(hi, u_last + self.du_max)
                 tracked[t] = u_last = np.clip(shifted[t] + gains[t] @ (y - targets[t]), lo, hi)
-                y = self.model.advance(y[None], tracked[t][None])[0]
+                y = self.dynamics.step(y, tracked[t])
         if not np.all(np.isfinite(tracked)):
             return shifted
         cost = lambda U: self.cost(y0, U, reference, u_reference, u_prev)
