@@ -12,7 +12,7 @@ the same cost beside it. Each case of problems/cartpole.py runs 8 s on the true 
 ``--mass-error e`` gives both controllers a model whose pole mass is (1 + e) times the plant's:
 how exact must a model be for this task? ``--warm-start shifted`` replays the previous plan as it
 is instead of tracking it (``kp.KoopmanMPC(warm_start=...)``); ``--horizon`` replaces the problem's N
-(60) for both controllers.
+(30) for both controllers.
 """
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ import pytest
 import koopoc as kp
 from koopoc.errors import KoopocError
 from koopoc.koopman.evaluate import one_step_mse
+from koopoc.mpc.base import shift_one_step
 
 A = np.array([[1.0, 0.1], [0.0, 0.98]])
 B = np.array([[0.0], [0.1]])
@@ -198,17 +199,50 @@ def test_dense_bilinear_refit_is_the_least_squares_fit_on_the_learned_lift():
 def test_sqp_feedback_gains_over_a_long_horizon_are_the_infinite_horizon_lqr():
     import control
 
-    mpc = kp.KoopmanMPC(_identity_model(N=np.zeros_like(N)), 300, Q=[1.0, 0.1], R=0.01)
+    Q_N = np.diag([5.0, 2.0])
+    mpc = kp.KoopmanMPC(_identity_model(N=np.zeros_like(N)), 300, Q=[1.0, 0.1], Q_terminal=Q_N, R=0.01)
     mpc(np.array([-0.3, 0.2]), np.zeros(2))
     K_lqr, _, _ = control.dlqr(A, B, np.diag([1.0, 0.1]), 0.01)
     K = mpc._sqp.feedback_gains()
     assert np.allclose(K[0], -K_lqr, atol=1e-8)
-    assert not np.allclose(K[-1], K[0], atol=1e-3)          # time-varying: one step from the end, Q alone
+    # one step from the end only the terminal weight is ahead
+    assert np.allclose(K[-1], -np.linalg.solve(0.01 + B.T @ Q_N @ B, B.T @ Q_N @ A), atol=1e-12)
 
 
-def _warm_starts(model, x_next):
-    """(tracked, shifted) warm starts after one step of an SQP MPC on ``model`` from x0 to x_next."""
-    mpc = _mpc(model)
+def test_sqp_feedback_gains_solve_the_time_varying_lq_problem_from_every_step():
+    rng = np.random.default_rng(3)
+    H = 6
+    mpc = kp.KoopmanMPC(_two_input_model(), H, Q=[1.0, 0.5, 2.0], Q_terminal=[4.0, 1.0, 3.0], R=[0.1, 0.3])
+    sqp = mpc._sqp
+    sqp.linearisation = [(A2 + 0.3 * rng.normal(size=(3, 3)), B2 + 0.3 * rng.normal(size=(3, 2))) for _ in range(H)]
+    K = sqp.feedback_gains()
+    for j in range(H):            # min sum_t |y_t+1|^2_W_t + |u_t|^2_R over t = j..H-1, by batch least squares
+        n = H - j
+        Phi, Gamma = np.zeros((3 * n, 3)), np.zeros((3 * n, 2 * n))
+        M = np.eye(3)
+        for t in range(n):
+            A_t, B_t = sqp.linearisation[j + t]
+            M = A_t @ M
+            Phi[3 * t:3 * t + 3] = M
+            for s_ in range(t + 1):
+                prod = B_t if s_ == t else None
+                if prod is None:
+                    prod = sqp.linearisation[j + s_][1]
+                    for r in range(s_ + 1, t + 1):
+                        prod = sqp.linearisation[j + r][0] @ prod
+                Gamma[3 * t:3 * t + 3, 2 * s_:2 * s_ + 2] = prod
+        W = np.zeros((3 * n, 3 * n))
+        for t in range(n):
+            W[3 * t:3 * t + 3, 3 * t:3 * t + 3] = sqp.weights[j + t]
+        Rb = np.kron(np.eye(n), np.diag([0.1, 0.3]))
+        batch = -np.linalg.solve(Gamma.T @ W @ Gamma + Rb, Gamma.T @ W @ Phi)[:2]
+        assert np.allclose(K[j], batch, atol=1e-10)
+
+
+def _warm_starts(model, x_next, **kw):
+    """The controller, its tracked warm start and its cost after one step of an SQP MPC on
+    ``model`` from x0 to x_next(u applied)."""
+    mpc = _mpc(model, **kw)
     ref = np.tile([0.4, 0.0], (16, 1))
     mpc(np.array([-0.3, 0.2]), ref)
     x_next = x_next(mpc._plan[0])
@@ -220,7 +254,7 @@ def _warm_starts(model, x_next):
 def test_tracked_warm_start_is_the_shifted_plan_where_the_model_was_right():
     x0 = np.array([-0.3, 0.2])
     mpc, tracked, _ = _warm_starts(_identity_model(), lambda u: A @ x0 + B @ u + u[0] * (N[0] @ x0))
-    assert np.allclose(tracked, np.vstack([mpc._plan[1:], mpc._plan[-1:]]), atol=1e-12)
+    assert np.allclose(tracked, shift_one_step(mpc._plan), atol=1e-12)
 
 
 def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
@@ -230,7 +264,7 @@ def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
     model = kp.LiftedModel(f, f, unstable, B, np.eye(2), dt=0.1, N=N)
     x0 = np.array([-0.3, 0.2])
     mpc, tracked, cost = _warm_starts(model, lambda u: unstable @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.05, -0.05])
-    shifted = np.vstack([mpc._plan[1:], mpc._plan[-1:]])
+    shifted = shift_one_step(mpc._plan)
     assert np.all(np.abs(tracked) <= 1 + 1e-9) and not np.allclose(tracked, shifted)
     assert cost(tracked) < cost(shifted)
     x_next = unstable @ x0 + B @ mpc._plan[0] + mpc._plan[0, 0] * (N[0] @ x0) + [0.05, -0.05]
@@ -239,9 +273,22 @@ def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
     assert gap(tracked) < 0.2 * gap(shifted)                      # back on the old plan by the horizon's end
 
 
-def test_tracked_sqp_swings_up_a_cartpole_on_a_model_with_a_one_percent_mass_error():
-    """The real-time iteration on the plant's own equations, but with the pole 1 % heavy, applied
-    to the true plant (``benchmarks/sqp_true_model.py --mass-error 0.01``, first swing-up case)."""
+def test_tracked_warm_start_keeps_the_rate_limit():
+    unstable = np.array([[1.1, 0.1], [0.0, 1.05]])
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    model = kp.LiftedModel(f, f, unstable, B, np.eye(2), dt=0.1, N=N)
+    x0 = np.array([-0.3, 0.2])
+    mpc, tracked, _ = _warm_starts(model, lambda u: unstable @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.2, -0.2],
+                                   du_max=0.15)
+    assert not np.allclose(tracked, shift_one_step(mpc._plan))          # the feedback acted
+    assert np.all(np.abs(np.diff(np.vstack([mpc._u_prev, tracked]), axis=0)) <= 0.15 + 1e-12)
+
+
+def test_tracked_sqp_swings_up_a_cartpole_on_a_model_five_percent_off():
+    """The real-time iteration at N = 30 on the plant's own equations, but with the pole 5 % heavy,
+    applied to the true plant (``benchmarks/sqp_true_model.py --mass-error 0.05 --horizon 30``,
+    first swing-up case): the tracked start swings up, the replayed plan does not."""
     import importlib.util
     from pathlib import Path
 
@@ -254,14 +301,17 @@ def test_tracked_sqp_swings_up_a_cartpole_on_a_model_with_a_one_percent_mass_err
     spec.loader.exec_module(bench)
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
-    heavy = kp.plants.CartPole(dt=plant.dt, **dict(plant.params, m=1.01 * plant.params["m"]))
-    mpc = kp.KoopmanMPC(bench.TruePlantModel(heavy), m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
-                        u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)
+    heavy = kp.plants.CartPole(dt=plant.dt, **dict(plant.params, m=1.05 * plant.params["m"]))
     label, x0, target = next(case for case in problem.task.cases if case[0].startswith("swing-up x*=0"))
     steps = int(round(problem.task.duration / plant.dt))
-    res = kp.simulate(plant, mpc, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
-    assert task_passed(problem, res) and res.metrics["failed_solves"] == 0
-    assert np.all(np.abs(res.u) <= 2 + 1e-9) and np.all(np.abs(res.x[:, 0]) <= 1)
+    passed = {}
+    for warm_start in ("tracked", "shifted"):
+        mpc = kp.KoopmanMPC(bench.TruePlantModel(heavy), 30, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
+                            u_max=m.u_max, x_min=m.x_min, x_max=m.x_max, warm_start=warm_start)
+        res = kp.simulate(plant, mpc, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
+        passed[warm_start] = task_passed(problem, res) and bool(np.all(np.abs(res.x[:, 0]) <= 1))
+        assert res.metrics["failed_solves"] == 0 and np.all(np.abs(res.u) <= 2 + 1e-9)
+    assert passed == {"tracked": True, "shifted": False}
 
 
 def _polynomial_model(input_form="linear"):

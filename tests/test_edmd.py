@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.koopman.edmd import least_squares
+from koopoc.errors import KoopocError
+from koopoc.koopman.edmd import equality_constrained, least_squares
 from koopoc.koopman.evaluate import errors_table, koopman_loss, one_step_mse, prediction_errors
 
 D = kp.dictionaries
@@ -288,3 +289,61 @@ def test_bad_evaluation_input(system):
                         (lambda: one_step_mse("model", data), "model")]:
         with pytest.raises(kp.KoopocError, match=match):
             call()
+
+
+def _vanderpol_data():
+    plant = kp.plants.VanDerPol(dt=0.1)
+    return kp.data.random_excitation(plant, 20, 30, x0_low=-1.5, x0_high=1.5, hold=3, u_low=-1, u_high=1, seed=0)
+
+
+# Van der Pol with a constant input u rests at x = (u, 0)
+RESTS = [([0.5, 0.0], [0.5]), ([-0.3, 0.0], [-0.3])]
+
+
+@pytest.mark.parametrize("input_form", ["linear", "bilinear"])
+def test_edmd_holds_the_equilibria_it_is_given_exactly(input_form):
+    data = _vanderpol_data()
+    free = kp.EDMD(kp.dictionaries.Polynomial(3), input_form=input_form).fit(data)
+    held = kp.EDMD(kp.dictionaries.Polynomial(3), input_form=input_form, equilibria=RESTS).fit(data)
+    for x_e, u_e in RESTS:
+        y_e = held.lift(np.array(x_e))
+        assert np.allclose(held.advance(y_e[None], np.array([u_e]))[0], y_e, atol=1e-10)
+        y_free = free.lift(np.array(x_e))
+        assert np.abs(free.advance(y_free[None], np.array([u_e]))[0] - y_free).max() > 1e-6   # the plain fit drifts
+    assert held.info["equilibria"] == [[list(map(float, x)), list(map(float, u))] for x, u in RESTS]
+    # the constraint costs little where the data are: one-step MSE within 2x of the free fit
+    assert held.info["train_one_step_mse"] <= 2 * free.info["train_one_step_mse"]
+
+
+def test_deep_refit_holds_the_equilibria_and_refuses_them_in_the_eigen_form():
+    data = _vanderpol_data()
+    deep = kp.DeepKoopman(2, 1, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=2)
+    held = deep.refit(data, keep_eigen_form=False, input_form="bilinear", equilibria=RESTS).to_lifted()
+    for x_e, u_e in RESTS:
+        y_e = held.lift(np.array(x_e))
+        assert np.allclose(held.advance(y_e[None], np.array([u_e]))[0], y_e, atol=1e-9)
+    with pytest.raises(KoopocError, match="equilibria: available with keep_eigen_form=False"):
+        deep.refit(data, equilibria=RESTS)
+
+
+def test_equilibria_are_checked():
+    data = _vanderpol_data()
+    with pytest.raises(KoopocError, match=r"equilibria\[0\]: expected finite x_e of 2 and u_e of 1 values"):
+        kp.EDMD(kp.dictionaries.Polynomial(2), equilibria=[([0.5], [0.5])]).fit(data)
+    with pytest.raises(KoopocError, match="equilibria: expected a sequence of"):
+        kp.EDMD(kp.dictionaries.Polynomial(2), equilibria=[0.5]).fit(data)
+    # Z_e W = T_e with two equal rows and different targets: no W satisfies both
+    solve = lambda Z, T: least_squares(Z, T)[0]
+    Z = np.random.default_rng(0).normal(size=(20, 3))
+    with pytest.raises(KoopocError, match="conflicting"):
+        equality_constrained(solve, Z, Z @ [[1.0], [2.0], [3.0]], np.array([[1.0, 0, 0], [1.0, 0, 0]]), [[1.0], [2.0]])
+
+
+def test_equality_constrained_least_squares_against_the_kkt_system():
+    rng = np.random.default_rng(1)
+    Z, T = rng.normal(size=(30, 4)), rng.normal(size=(30, 2))
+    Z_e, T_e = rng.normal(size=(2, 4)), rng.normal(size=(2, 2))
+    W = equality_constrained(lambda Z_, T_: least_squares(Z_, T_)[0], Z, T, Z_e, T_e)
+    kkt = np.block([[2 * Z.T @ Z, Z_e.T], [Z_e, np.zeros((2, 2))]])
+    expected = np.linalg.solve(kkt, np.vstack([2 * Z.T @ T, T_e]))[:4]
+    assert np.allclose(W, expected, atol=1e-10) and np.allclose(Z_e @ W, T_e, atol=1e-12)

@@ -283,12 +283,12 @@ class DeepKoopman:
         return _train.fit(self, train, val, **options)
 
     def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
-              input_form: str | None = None) -> "DeepKoopman":
+              input_form: str | None = None, equilibria=None) -> "DeepKoopman":
         """A new model with A and B (and N) refitted by least squares on the learned lift (this one
         unchanged); ``input_form="bilinear"`` turns a linear model bilinear. See
         :func:`koopoc.koopman.train.refit`."""
         return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
-                            input_form=input_form)
+                            input_form=input_form, equilibria=equilibria)
 
     def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:

@@ -23,7 +23,7 @@ from .dictionaries import Dictionary
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EDMD", "bilinear_terms", "least_squares", "split_bilinear"]
+__all__ = ["EDMD", "bilinear_terms", "equality_constrained", "equilibrium_arrays", "least_squares", "split_bilinear"]
 INPUT_FORMS = ("linear", "bilinear")
 
 
@@ -70,6 +70,44 @@ def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
     return Ws / norms[:, None], int(rank)
 
 
+def equilibrium_arrays(equilibria, nx: int, nu: int) -> tuple[np.ndarray, np.ndarray]:
+    """(X_e (n, nx), U_e (n, nu)) from a sequence of (x_e, u_e) pairs, checked."""
+    try:
+        pairs = [(np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float).ravel()) for x, u in equilibria]
+    except (TypeError, ValueError):
+        raise KoopocError(f"equilibria: expected a sequence of (x_e, u_e) pairs, got {equilibria!r}") from None
+    for j, (x, u) in enumerate(pairs):
+        if x.size != nx or u.size != nu or not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+            raise KoopocError(f"equilibria[{j}]: expected finite x_e of {nx} and u_e of {nu} values, "
+                              f"got {x.size} and {u.size} values ({x.tolist()}, {u.tolist()})")
+    if not pairs:
+        raise KoopocError("equilibria: expected at least one (x_e, u_e) pair, got none")
+    return np.array([x for x, _ in pairs]), np.array([u for _, u in pairs])
+
+
+def equality_constrained(solve, Z, T, Z_e, T_e) -> np.ndarray:
+    """W minimising ``solve``'s objective for Z W ~ T subject to Z_e W = T_e exactly.
+
+    The null-space method: W = W_p + V_0 V, with W_p the minimum-norm solution of the
+    constraints and V_0 a basis of the null space of Z_e (both in column-scaled coordinates),
+    and V = solve(Z V_0, T - Z W_p); a regularised ``solve`` therefore weighs V. Raises a
+    KoopocError when no W satisfies the constraints."""
+    norms = np.linalg.norm(Z, axis=0)
+    norms = np.where(norms > 0, norms, 1.0)
+    Z_es = Z_e / norms
+    W_p = np.linalg.lstsq(Z_es, T_e, rcond=None)[0] / norms[:, None]
+    gap = np.abs(Z_e @ W_p - T_e).max()
+    if gap > 1e-9 * max(1.0, np.abs(T_e).max()):
+        raise KoopocError(f"equilibria: expected points the lift can hold fixed together, got conflicting ones "
+                          f"(the closest fit misses by {gap:.3g})")
+    _, sv, Vt = np.linalg.svd(Z_es)
+    rank = int(np.sum(sv > 1e-10 * sv[0])) if sv.size else 0
+    V_0 = Vt[rank:].T / norms[:, None]
+    if not V_0.shape[1]:
+        return W_p
+    return W_p + V_0 @ solve(Z @ V_0, T - Z @ W_p)
+
+
 class EDMD:
     """EDMD with control: a dictionary lift and a least-squares fit of A, B and C.
 
@@ -88,6 +126,11 @@ class EDMD:
     input_form : {"linear", "bilinear"}
         "bilinear" adds full matrices N_i (k x k each): nu k^2 more unknowns, so it needs many
         more transitions than the linear form; the rank of the regression is in ``info``.
+    equilibria : sequence of (x_e, u_e), optional
+        States and inputs where the plant rests (an upright pendulum, a set point): the fit is
+        constrained so that lift(x_e) is a fixed point of the lifted model under u_e, exactly
+        (:func:`equality_constrained`). A least-squares fit over all the data otherwise leaves
+        the model drifting there, and a controller holding that point then settles off it.
 
     Example
     -------
@@ -102,7 +145,7 @@ class EDMD:
     """
 
     def __init__(self, dictionary: Dictionary, *, regularization: float = 0.0, readout: str = "auto",
-                 input_form: str = "linear"):
+                 input_form: str = "linear", equilibria=None):
         if not isinstance(dictionary, Dictionary):
             raise KoopocError(f"dictionary: expected a koopoc.dictionaries dictionary (Polynomial, ThinPlateRBF, "
                               f"Identity, Custom), got {type(dictionary).__name__}")
@@ -115,7 +158,7 @@ class EDMD:
             raise KoopocError(f"readout: 'exact' needs a dictionary whose first features are the state, "
                               f"got {dictionary!r} (includes_state=False); use 'regression' or 'auto'")
         self.dictionary, self.regularization, self.readout = dictionary, float(regularization), readout
-        self.input_form = input_form
+        self.input_form, self.equilibria = input_form, equilibria
 
     def lift_function(self, nx: int) -> ca.Function:
         """The (fitted) dictionary as the CasADi Function lift: x (nx) -> y (k)."""
@@ -154,7 +197,17 @@ class EDMD:
         Z = np.hstack([Y_all[now], U_all, bilinear_terms(Y_all[now], U_all) if bilinear else np.zeros((len(now), 0))])
         if not np.all(np.isfinite(Z)):
             raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
-        W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
+        held = None
+        if self.equilibria is None:
+            W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
+        else:
+            X_e, U_e = equilibrium_arrays(self.equilibria, nx, U_all.shape[1])
+            Y_e = np.asarray(lift.map(len(X_e))(X_e.T)).T
+            Z_e = np.hstack([Y_e, U_e, bilinear_terms(Y_e, U_e) if bilinear else np.zeros((len(Y_e), 0))])
+            W = equality_constrained(lambda Z_, T_: least_squares(Z_, T_, self.regularization)[0], Z, Y_all[now + 1],
+                                     Z_e, Y_e)
+            rank = int(np.linalg.matrix_rank(Z))
+            held = [[x.tolist(), u.tolist()] for x, u in zip(X_e, U_e)]
         A, B, N = split_bilinear(W, k, U_all.shape[1])
         residual = Y_all[now + 1] - Z @ W
         if self.readout == "regression" or (self.readout == "auto" and not self.dictionary.includes_state):
@@ -165,7 +218,7 @@ class EDMD:
         decode = ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"])
         scaling = train.scaling()
         info = {"dictionary": self.dictionary.config(), "regularization": self.regularization,
-                "input_form": self.input_form,
+                "input_form": self.input_form, "equilibria": held,
                 "readout": readout, "n_transitions": int(Z.shape[0]), "regression_rank": rank,
                 "n_regressors": int(Z.shape[1]), "train_one_step_mse": float(np.mean(residual**2))}
         model = LiftedModel(lift, decode, A, B, C, dt=train.dt, N=N, state_names=train.state_names,

@@ -17,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..errors import KoopocError, check_choice, check_positive
-from .edmd import bilinear_terms, split_bilinear
+from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays, split_bilinear
 from .losses import TERMS, evaluate_losses, koopman_losses
 
 logger = logging.getLogger(__name__)
@@ -254,7 +254,7 @@ def _lstsq_rows(regressors: np.ndarray, targets: np.ndarray, ridge: float = 0.0)
 
 
 def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
-          input_form: str | None = None):
+          input_form: str | None = None, equilibria=None):
     """A copy of ``model`` with A and B (and N, for the bilinear form) refitted by least squares
     on its learned lift.
 
@@ -288,6 +288,9 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
         get far worse (7-step error 4000x worse in the eigen form there). The default 1e-8 kept
         |A_xz| below 1 and improved the 1-, 7- and 100-step errors on that model; check on
         validation data.
+    equilibria : sequence of (x_e, u_e), optional
+        Hold each lift(x_e) fixed under u_e exactly, as :class:`koopoc.EDMD` does
+        (``keep_eigen_form=False`` only: the block form has too few free entries to hold them).
 
     Returns
     -------
@@ -307,6 +310,9 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     if not isinstance(ridge, (int, float, np.number)) or not np.isfinite(ridge) or ridge < 0:
         raise KoopocError(f"ridge: expected a finite number >= 0, got {ridge!r}")
     check_choice(input_form, "input_form", (None, "linear", "bilinear"))
+    if equilibria is not None and keep_eigen_form:
+        raise KoopocError("equilibria: available with keep_eigen_form=False (a dense A), got keep_eigen_form=True")
+    held = None if equilibria is None else equilibrium_arrays(equilibria, model.nx, model.nu)
     new = copy.copy(model)
     new.net = model.torch_module(torch.float64)
     if input_form is not None:
@@ -316,6 +322,7 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
             if input_form == "bilinear" else None
     new.history, new.fit_info = list(model.history), {**model.fit_info, "refit": {
         "keep_eigen_form": keep_eigen_form, "readout": readout, "ridge": ridge, "n_samples": data.n_samples,
+        "equilibria": None if held is None else [[x.tolist(), u.tolist()] for x, u in zip(*held)],
         "input_form": new.config.get("input_form", "linear") if input_form is None else input_form}}
     net = new.net
     X = np.concatenate([x[:-1] for x in data.x_list])
@@ -331,7 +338,16 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     BY = bilinear_terms(Y, U) if net.N is not None else np.zeros((len(Y), 0))
     Ns = np.zeros((nu, k, k))
     if not keep_eigen_form:
-        A, Bs, Nd = split_bilinear(_lstsq_rows(np.hstack([Y, U, BY]), Yn, ridge), k, nu)
+        Z, solve = np.hstack([Y, U, BY]), (lambda Z_, T_: _lstsq_rows(Z_, T_, ridge))
+        if held is None:
+            W = solve(Z, Yn)
+        else:
+            with torch.no_grad():
+                Y_e = net.encode(torch.tensor(held[0])).numpy()
+            U_e = held[1] / net.u_std.numpy()
+            Z_e = np.hstack([Y_e, U_e, bilinear_terms(Y_e, U_e) if net.N is not None else np.zeros((len(Y_e), 0))])
+            W = equality_constrained(solve, Z, Yn, Z_e, Y_e)
+        A, Bs, Nd = split_bilinear(W, k, nu)
         Ns = Ns if Nd is None else Nd
     else:
         if net.include_state:   # state rows: x+ from (x or x_i), z and u

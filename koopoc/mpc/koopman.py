@@ -334,7 +334,8 @@ class KoopmanMPC:
         U, done, status = self._sqp.solve(y0, U, target, u_ref, self._u_prev, self.sqp_iterations)
         ok = done > 0
         if ok:
-            self._plan, self._plan_states = U, self._sqp.predict(y0, U)
+            self._plan = U
+            self._plan_states = self._sqp.predict(y0, U) if self.warm_start == "tracked" else None
             u = U[0]
         else:
             log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", status)

@@ -18,9 +18,10 @@ right energy): a small model error moves the start into another, much worse, loc
 a few Gauss-Newton steps stay. So the shifted plan is *tracked* instead: u_t = U_t + K_t (y_t - Y_t),
 with K_t the time-varying LQR gains of the last QP's linearisation (the same Jacobians and weights),
 clipped to the input and rate bounds; the start is whichever of that and the plain shifted plan has
-the lower nonlinear cost. On the cart-pole swing-up with a model whose pole mass is 1 % off, the plain
-shifted plan fails all six cases and the tracked one passes all six
-(``benchmarks/sqp_true_model.py --mass-error 0.01``).
+the lower nonlinear cost. On the cart-pole's own equations with the pole 5 % heavy, one QP a step
+at N = 30, the plain shifted plan fails all six cases and the tracked one passes all six; at
+N = 60 with the pole 1 % heavy, 0 and 6 (``benchmarks/sqp_true_model.py --mass-error 0.05
+[--horizon 60] [--warm-start shifted]``).
 """
 from __future__ import annotations
 
@@ -63,7 +64,7 @@ class SequentialQP:
                                                        "a": ca.Sparsity.dense(self.n_con, nv)},
                            dict(error_on_fail=False, **solver_options))
         self.H = np.zeros((nv, nv))
-        self.linearisation = []             # (A_t, B_t) along the plan of the last QP
+        self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
         self.Acon = np.zeros((self.n_con, nv))
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
@@ -95,7 +96,8 @@ class SequentialQP:
         P = self.output.T @ self.weights[-1] @ self.output
         for t in reversed(range(self.N)):
             A_t, B_t = self.linearisation[t]
-            K[t] = -np.linalg.solve(self.R + B_t.T @ P @ B_t, B_t.T @ P @ A_t)
+            # least squares, not solve: R + B' P B is singular where R is only semi-definite
+            K[t] = -np.linalg.lstsq(self.R + B_t.T @ P @ B_t, B_t.T @ P @ A_t, rcond=None)[0]
             P = A_t.T @ P @ (A_t + B_t @ K[t])
             if t:
                 P = 0.5 * (P + P.T) + self.output.T @ self.weights[t - 1] @ self.output
@@ -108,7 +110,10 @@ class SequentialQP:
         has the lower nonlinear cost (or the tracked rollout overflows)."""
         shifted = shift_one_step(plan)
         with np.errstate(over="ignore", invalid="ignore"):
-            gains = self.feedback_gains()
+            try:
+                gains = self.feedback_gains()
+            except np.linalg.LinAlgError:
+                return shifted
             if not all(np.all(np.isfinite(K)) for K in gains):
                 return shifted
             gains, targets = gains[1:] + gains[-1:], plan_states[1:]
