@@ -371,3 +371,14 @@ def test_relifted_prediction_refuses_what_it_cannot_do():
         _relifted_mpc(_polynomial_model(), move_blocks=3)
     with pytest.raises(KoopocError, match="prediction"):
         _mpc(_identity_model(), prediction="re-lifted")
+
+
+def test_a_semi_definite_input_weight_does_not_break_the_tracked_start():
+    mpc = kp.KoopmanMPC(_two_input_model(), 8, Q=[0.0, 0.0, 0.0], R=[0.01, 0.0], u_min=-1, u_max=1,
+                        solver="qpoases")
+    x, ref = np.array([0.3, -0.2, 0.1]), np.zeros(3)
+    for _ in range(3):          # with Q = 0, R + B'PB = R is singular in the warm start's Riccati
+        u = mpc(x, ref)
+        assert mpc.stats.success and np.all(np.isfinite(u))
+        assert all(np.all(np.isfinite(K)) for K in mpc._sqp.feedback_gains())
+        x = A2 @ x + B2 @ u + np.einsum("i,ikl,l->k", u, N2, x)
