@@ -1,0 +1,100 @@
+"""The cart-pole swing-up on a *learned* bilinear model, re-lifted each step (issue 5's bar).
+
+    .venv/bin/python benchmarks/cartpole_relifted.py --train runs/cartpole-elu   # ~16 min on 2 cores
+    .venv/bin/python benchmarks/cartpole_relifted.py --model runs/cartpole-elu
+
+``--train`` fits a Deep Koopman lift with ELU activations (smooth Jacobians for the sequence of
+QPs) on the problem's data (train split) plus 400 twenty-step runs of random inputs from states
+across the whole swing, and saves it. Then, on that lift:
+
+- a position-blind dictionary: the lift evaluated with the cart's position set to 0, the state
+  itself kept (the cart-pole does not depend on where the cart is);
+- a bilinear EDMD fit of A, B, N on it that holds the plant's rests exactly (hanging and upright
+  at rest, cart anywhere in [-1, 1]; ``kp.EDMD(equilibria=...)``);
+- ``kp.KoopmanMPC(prediction="relifted")`` at the problem's horizon, the tracked warm start, and
+  the model's own LQR cost-to-go at upright as the terminal weight,
+
+against NMPC on the true model at the same horizon, on the problem's six cases, applied to the
+true plant for 8 s. Prints a table (pass, settling time, step median, failed solves).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import casadi as ca
+import control
+import numpy as np
+
+import koopoc as kp
+from koopoc.problem import load_problem
+from koopoc.report import plain_table
+from koopoc.run import cached_data, task_passed
+
+
+def enlarged_data(problem, plant):
+    """The problem's training split plus random-input runs from states across the whole swing."""
+    train, val, _ = cached_data(problem, 1).split(problem.data.split, seed=problem.data.seed)
+    swing = kp.data.random_excitation(plant, 400, 20, x0_low=[-0.8, -1, -np.pi, -7], x0_high=[0.8, 1, np.pi, 7],
+                                      hold=1, seed=11)
+    return kp.Trajectories.concatenate([train, swing]), val
+
+
+def train_lift(problem, plant, folder: str, epochs: int) -> None:
+    import torch
+
+    torch.set_num_threads(2)
+    data, val = enlarged_data(problem, plant)
+    deep = kp.DeepKoopman(plant.nx, plant.nu, **{**problem.model.deep, "activation": "elu"})
+    start = time.perf_counter()
+    deep.fit(data, val, **{**problem.training_at(1), "epochs": epochs})
+    print(f"trained in {time.perf_counter() - start:.0f} s; saved to {deep.save(folder)}")
+
+
+def relifted_mpc(problem, plant, folder: str):
+    lift = kp.load(folder).lift_function
+    k, position = lift.size1_out(0), 0
+    blind = lambda x: ca.vertcat(x, lift(ca.vertcat(*[0 if i == position else x[i] for i in range(plant.nx)]))[plant.nx:])
+    rests = [([p, 0.0, th, 0.0], [0.0]) for p in np.linspace(-1, 1, 9) for th in (0.0, np.pi)]
+    dictionary = kp.dictionaries.Custom(blind, n_features=k, includes_state=True, name="position-blind lift")
+    model = kp.EDMD(dictionary, input_form="bilinear", regularization=1e-8, equilibria=rests).fit(
+        enlarged_data(problem, plant)[0])
+    m, N = problem.mpc, problem.mpc.horizon
+    Q, R = np.diag(m.Q), np.diag(m.R)
+    upright = kp.KoopmanMPC(model, N, Q=Q, R=R, prediction="relifted")._sqp.dynamics
+    A, B = upright.jacobians_along(np.tile([0.0, 0.0, np.pi, 0.0], (N + 1, 1)), np.zeros((N, plant.nu)))[0]
+    P = control.dare(A, B, Q, R)[0]
+    return kp.KoopmanMPC(model, N, Q=Q, Q_terminal=P, R=R, u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
+                         x_max=m.x_max, prediction="relifted")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--train", metavar="FOLDER", help="train the ELU lift and save it here")
+    group.add_argument("--model", metavar="FOLDER", help="a lift trained with --train")
+    parser.add_argument("--epochs", type=int, default=400, help="training epochs at most (early stopping)")
+    args = parser.parse_args()
+    problem = load_problem("cartpole")
+    plant, m = problem.plant_at(1), problem.mpc
+    if args.train:
+        train_lift(problem, plant, args.train, args.epochs)
+        return
+    controllers = {"Koopman MPC (bilinear, re-lifted)": relifted_mpc(problem, plant, args.model),
+                   "NMPC (true model)": kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
+                                                u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)}
+    steps = int(round(problem.task.duration / plant.dt))
+    rows = []
+    for label, x0, target in problem.task.cases:
+        for name, controller in controllers.items():
+            res = kp.simulate(plant, controller, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
+            settled = res.settling_time(problem.task.tolerance)
+            rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
+                         "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.1f}",
+                         str(res.metrics["failed_solves"])])
+    print(f"N = {m.horizon}, abs(F) <= 2, abs(x) <= 1, {problem.task.duration:g} s on the true plant; lift {args.model}")
+    print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
+
+
+if __name__ == "__main__":
+    main()
