@@ -104,7 +104,8 @@ class KoopmanMPC:
         step (default 1: the real-time iteration). ``stats.iterations`` counts the QPs solved.
         Ignored for a linear model, whose one QP is exact.
     warm_start : {"tracked", "shifted"}
-        On a bilinear model, where the first QP of a step starts: the previous plan shifted by one
+        For the sequence of QPs (a bilinear model, or ``prediction="relifted"``), where the first QP
+        of a step starts: the previous plan shifted by one
         step and tracked from the new state by the time-varying LQR of its linearisation, or that
         plan replayed as it is, whichever has the lower cost ("tracked", default); or always the
         plan replayed ("shifted"). See ``koopoc.mpc.sqp``.
