@@ -63,7 +63,7 @@ class ReliftedPrediction:
             pass
         self._step, self._rollout = step, step.mapaccum(int(horizon))
         self._jacobians = jacobians.map(int(horizon))
-        self.k, self.nu, self.C, self.N = nx, nu, np.eye(nx), int(horizon)
+        self.k, self.nu, self.C = nx, nu, np.eye(nx)
 
     def lift(self, x) -> np.ndarray:
         return np.asarray(x, dtype=float)
