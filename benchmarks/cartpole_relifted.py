@@ -28,8 +28,8 @@ import numpy as np
 
 import koopoc as kp
 from koopoc.problem import load_problem
-from koopoc.report import plain_table
-from koopoc.run import cached_data, task_passed
+from koopoc.run import cached_data
+from sqp_true_model import case_table   # this folder is on the path when a benchmark runs
 
 
 def enlarged_data(problem, plant):
@@ -83,18 +83,9 @@ def main() -> None:
     controllers = {"Koopman MPC (bilinear, re-lifted)": relifted_mpc(problem, plant, args.model),
                    "NMPC (true model)": kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
                                                 u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)}
-    steps = int(round(problem.task.duration / plant.dt))
-    rows = []
-    for label, x0, target in problem.task.cases:
-        for name, controller in controllers.items():
-            res = kp.simulate(plant, controller, np.asarray(x0, float), np.tile(target, (steps + 1, 1)), steps=steps)
-            settled = res.settling_time(problem.task.tolerance)
-            rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
-                         "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.1f}",
-                         str(res.metrics["failed_solves"])])
+    table = case_table(problem, plant, controllers)
     print(f"N = {m.horizon}, abs(F) <= 2, abs(x) <= 1, {problem.task.duration:g} s on the true plant; lift {args.model}")
-    print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
-
+    print(table)
 
 if __name__ == "__main__":
     main()

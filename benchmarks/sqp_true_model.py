@@ -75,6 +75,15 @@ def main() -> None:
                                                                  sqp_iterations=args.iterations,
                                                                  warm_start=args.warm_start, **weights),
                    "NMPC (IPOPT)": kp.NMPC(model, horizon, **weights)}
+    table = case_table(problem, plant, controllers)
+    print(f"N = {horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
+          f"{args.iterations} QP(s) a step, warm start {args.warm_start}, the models' pole mass {1 + args.mass_error:g} times the plant's")
+    print(table)
+
+
+def case_table(problem, plant, controllers: dict) -> str:
+    """Each controller on each of the problem's cases, applied to ``plant``: pass, settling time,
+    median step and failed solves, as a plain table."""
     steps = int(round(problem.task.duration / plant.dt))
     rows = []
     for label, x0, target in problem.task.cases:
@@ -84,9 +93,7 @@ def main() -> None:
             rows.append([label, name, "yes" if task_passed(problem, res) else "NO",
                          "-" if not np.isfinite(settled) else f"{settled:.2f}", f"{res.metrics['solve_ms_p50']:.2f}",
                          str(res.metrics["failed_solves"])])
-    print(f"N = {horizon}, Q = {np.diag(Q).tolist()} on steps 1..N-1, {np.diag(Q_terminal).tolist()} at N, "
-          f"{args.iterations} QP(s) a step, warm start {args.warm_start}, the models' pole mass {1 + args.mass_error:g} times the plant's")
-    print(plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows]))
+    return plain_table([["case", "controller", "passes", "settled [s]", "step p50 [ms]", "failed"], *rows])
 
 
 if __name__ == "__main__":
