@@ -1,7 +1,7 @@
 """The cart-pole swing-up on a *learned* bilinear model, re-lifted each step (issue 5's bar).
 
     .venv/bin/python benchmarks/cartpole_relifted.py --train runs/cartpole-elu   # ~16 min on 2 cores
-    .venv/bin/python benchmarks/cartpole_relifted.py --model runs/cartpole-elu
+    .venv/bin/python benchmarks/cartpole_relifted.py --model runs/cartpole-elu [--iterations 1]
 
 ``--train`` fits a Deep Koopman lift with ELU activations (smooth Jacobians for the sequence of
 QPs) on the problem's data (train split) plus 400 twenty-step runs of random inputs from states
@@ -51,7 +51,7 @@ def train_lift(problem, plant, folder: str, epochs: int) -> None:
     print(f"trained in {time.perf_counter() - start:.0f} s; saved to {deep.save(folder)}")
 
 
-def relifted_mpc(problem, plant, folder: str):
+def relifted_mpc(problem, plant, folder: str, iterations: int = 1):
     lift = kp.load(folder).lift_function
     k, position = lift.size1_out(0), 0
     blind = lambda x: ca.vertcat(x, lift(ca.vertcat(*[0 if i == position else x[i] for i in range(plant.nx)]))[plant.nx:])
@@ -65,7 +65,7 @@ def relifted_mpc(problem, plant, folder: str):
     A, B = upright.jacobians_along(np.tile([0.0, 0.0, np.pi, 0.0], (N + 1, 1)), np.zeros((N, plant.nu)))[0]
     P = control.dare(A, B, Q, R)[0]
     return kp.KoopmanMPC(model, N, Q=Q, Q_terminal=P, R=R, u_min=m.u_min, u_max=m.u_max, x_min=m.x_min,
-                         x_max=m.x_max, prediction="relifted")
+                         x_max=m.x_max, prediction="relifted", sqp_iterations=iterations)
 
 
 def main() -> None:
@@ -74,13 +74,16 @@ def main() -> None:
     group.add_argument("--train", metavar="FOLDER", help="train the ELU lift and save it here")
     group.add_argument("--model", metavar="FOLDER", help="a lift trained with --train")
     parser.add_argument("--epochs", type=int, default=400, help="training epochs at most (early stopping)")
+    parser.add_argument("--iterations", type=int, default=1, help="QPs a control step (default 1)")
     args = parser.parse_args()
+    if args.epochs < 1 or args.iterations < 1:
+        parser.error(f"--epochs, --iterations: expected positive integers, got {args.epochs}, {args.iterations}")
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
     if args.train:
         train_lift(problem, plant, args.train, args.epochs)
         return
-    controllers = {"Koopman MPC (bilinear, re-lifted)": relifted_mpc(problem, plant, args.model),
+    controllers = {"Koopman MPC (bilinear, re-lifted)": relifted_mpc(problem, plant, args.model, args.iterations),
                    "NMPC (true model)": kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,
                                                 u_max=m.u_max, x_min=m.x_min, x_max=m.x_max)}
     table = case_table(problem, plant, controllers)
