@@ -65,6 +65,7 @@ class SequentialQP:
                            dict(error_on_fail=False, **solver_options))
         self.H = np.zeros((nv, nv))
         self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
+        self._last_rollout = None           # (y0, U, Y): a step asks for the same rollout up to three times
         self.Acon = np.zeros((self.n_con, nv))
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
@@ -72,9 +73,17 @@ class SequentialQP:
             self.Acon[:n_rate, :self.n_du] = self.D
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows."""
+        """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
+        last one is kept: the warm start's cost, the QP about that start and the line search's
+        base cost, and the plan's states after the accepted step, each roll out a plan just rolled
+        out."""
+        last = self._last_rollout
+        if last is not None and np.array_equal(last[0], y0) and np.array_equal(last[1], U):
+            return last[2]
         with np.errstate(over="ignore", invalid="ignore"):
-            return self.dynamics.rollout(y0, U)
+            Y = self.dynamics.rollout(y0, U)
+        self._last_rollout = (np.array(y0, dtype=float), np.array(U, dtype=float), Y)
+        return Y
 
     def sensitivities(self, Y: np.ndarray, U: np.ndarray) -> np.ndarray:
         """M (N, k, N nu): M[t] = d y_{t+1} / d U along the rollout Y (forward in time, zero for
