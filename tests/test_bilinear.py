@@ -14,7 +14,10 @@ B = np.array([[0.0], [0.1]])
 N = np.array([[[0.0, 0.0], [0.3, -0.2]]])
 
 
-def _identity_model(N=N, **kw):
+UNSTABLE = np.array([[1.1, 0.1], [0.0, 1.05]])             # open-loop unstable: a replayed plan diverges
+
+
+def _identity_model(N=N, A=A, **kw):
     x = ca.SX.sym("x", 2)
     f = ca.Function("f", [x], [x])
     return kp.LiftedModel(f, f, A, B, np.eye(2), dt=0.1, N=N, **kw)
@@ -218,19 +221,13 @@ def test_sqp_feedback_gains_solve_the_time_varying_lq_problem_from_every_step():
     K = sqp.feedback_gains()
     for j in range(H):            # min sum_t |y_t+1|^2_W_t + |u_t|^2_R over t = j..H-1, by batch least squares
         n = H - j
-        Phi, Gamma = np.zeros((3 * n, 3)), np.zeros((3 * n, 2 * n))
-        M = np.eye(3)
+        Phi, Gamma = np.zeros((3 * n, 3)), np.zeros((3 * n, 2 * n))   # y_{t+1} = Phi_t y_j + Gamma_t U
+        phi, gamma = np.eye(3), np.zeros((3, 2 * n))
         for t in range(n):
             A_t, B_t = sqp.linearisation[j + t]
-            M = A_t @ M
-            Phi[3 * t:3 * t + 3] = M
-            for s_ in range(t + 1):
-                prod = B_t if s_ == t else None
-                if prod is None:
-                    prod = sqp.linearisation[j + s_][1]
-                    for r in range(s_ + 1, t + 1):
-                        prod = sqp.linearisation[j + r][0] @ prod
-                Gamma[3 * t:3 * t + 3, 2 * s_:2 * s_ + 2] = prod
+            phi, gamma = A_t @ phi, A_t @ gamma
+            gamma[:, 2 * t:2 * t + 2] = B_t
+            Phi[3 * t:3 * t + 3], Gamma[3 * t:3 * t + 3] = phi, gamma
         W = np.zeros((3 * n, 3 * n))
         for t in range(n):
             W[3 * t:3 * t + 3, 3 * t:3 * t + 3] = sqp.weights[j + t]
@@ -240,46 +237,40 @@ def test_sqp_feedback_gains_solve_the_time_varying_lq_problem_from_every_step():
 
 
 def _warm_starts(model, x_next, **kw):
-    """The controller, its tracked warm start and its cost after one step of an SQP MPC on
-    ``model`` from x0 to x_next(u applied)."""
+    """The controller, its tracked warm start, its cost and the state reached after one step of an
+    SQP MPC on ``model`` from x0 to x_next(u applied)."""
     mpc = _mpc(model, **kw)
     ref = np.tile([0.4, 0.0], (16, 1))
     mpc(np.array([-0.3, 0.2]), ref)
     x_next = x_next(mpc._plan[0])
     tracked = mpc._initial_plan(x_next, ref[1:], np.zeros((15, 1)))
     cost = lambda U: mpc._sqp.cost(x_next, U, ref[1:], np.zeros((15, 1)), mpc._u_prev)
-    return mpc, tracked, cost
+    return mpc, tracked, cost, x_next
 
 
 def test_tracked_warm_start_is_the_shifted_plan_where_the_model_was_right():
     x0 = np.array([-0.3, 0.2])
-    mpc, tracked, _ = _warm_starts(_identity_model(), lambda u: A @ x0 + B @ u + u[0] * (N[0] @ x0))
+    mpc, tracked, _, _ = _warm_starts(_identity_model(), lambda u: A @ x0 + B @ u + u[0] * (N[0] @ x0))
     assert np.allclose(tracked, shift_one_step(mpc._plan), atol=1e-12)
 
 
 def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
-    unstable = np.array([[1.1, 0.1], [0.0, 1.05]])         # open-loop unstable: a replayed plan diverges
-    x = ca.SX.sym("x", 2)
-    f = ca.Function("f", [x], [x])
-    model = kp.LiftedModel(f, f, unstable, B, np.eye(2), dt=0.1, N=N)
+    model = _identity_model(A=UNSTABLE)
     x0 = np.array([-0.3, 0.2])
-    mpc, tracked, cost = _warm_starts(model, lambda u: unstable @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.05, -0.05])
+    mpc, tracked, cost, x_next = _warm_starts(model, lambda u: UNSTABLE @ x0 + B @ u + u[0] * (N[0] @ x0)
+                                              + [0.05, -0.05])
     shifted = shift_one_step(mpc._plan)
     assert np.all(np.abs(tracked) <= 1 + 1e-9) and not np.allclose(tracked, shifted)
     assert cost(tracked) < cost(shifted)
-    x_next = unstable @ x0 + B @ mpc._plan[0] + mpc._plan[0, 0] * (N[0] @ x0) + [0.05, -0.05]
     expected = mpc._sqp.predict(mpc._plan_states[1], shifted)     # the old plan, from where it expected to be
     gap = lambda U: np.abs(mpc._sqp.predict(x_next, U)[-1] - expected[-1]).max()
     assert gap(tracked) < 0.2 * gap(shifted)                      # back on the old plan by the horizon's end
 
 
 def test_tracked_warm_start_keeps_the_rate_limit():
-    unstable = np.array([[1.1, 0.1], [0.0, 1.05]])
-    x = ca.SX.sym("x", 2)
-    f = ca.Function("f", [x], [x])
-    model = kp.LiftedModel(f, f, unstable, B, np.eye(2), dt=0.1, N=N)
+    model = _identity_model(A=UNSTABLE)
     x0 = np.array([-0.3, 0.2])
-    mpc, tracked, _ = _warm_starts(model, lambda u: unstable @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.2, -0.2],
+    mpc, tracked, _, _ = _warm_starts(model, lambda u: UNSTABLE @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.2, -0.2],
                                    du_max=0.15)
     assert not np.allclose(tracked, shift_one_step(mpc._plan))          # the feedback acted
     assert np.all(np.abs(np.diff(np.vstack([mpc._u_prev, tracked]), axis=0)) <= 0.15 + 1e-12)
