@@ -4,13 +4,12 @@
     .venv/bin/python benchmarks/cartpole_relifted.py --model runs/cartpole-elu [--iterations 1]
 
 ``--train`` fits a Deep Koopman lift with ELU activations (smooth Jacobians for the sequence of
-QPs) on the problem's data (train split) plus 400 twenty-step runs of random inputs from states
+QPs), blind to the cart's position and 2 pi-periodic in the pole's angle (``ignorable=("x",)``,
+``periodic_angles=True``), on the problem's data (train split) plus 400 twenty-step runs of random inputs from states
 across the whole swing, and saves it. Then, on that lift:
 
-- a position-blind dictionary: the lift evaluated with the cart's position set to 0, the state
-  itself kept (the cart-pole does not depend on where the cart is);
-- a bilinear EDMD fit of A, B, N on it that holds the plant's rests exactly (hanging and upright
-  at rest, cart anywhere in [-1, 1]; ``kp.EDMD(equilibria=...)``);
+- a bilinear least-squares refit of A, B, N on it (``refit(input_form="bilinear")``) that holds
+  the plant's rests exactly (hanging and upright at rest, cart anywhere in [-1, 1]);
 - ``kp.KoopmanMPC(prediction="relifted")`` at the problem's horizon, the tracked warm start, and
   the model's own LQR cost-to-go at upright as the terminal weight,
 
@@ -22,7 +21,6 @@ from __future__ import annotations
 import argparse
 import time
 
-import casadi as ca
 import control
 import numpy as np
 
@@ -45,20 +43,19 @@ def train_lift(problem, plant, folder: str, epochs: int) -> None:
 
     torch.set_num_threads(2)
     data, val = enlarged_data(problem, plant)
-    deep = kp.DeepKoopman(plant.nx, plant.nu, **{**problem.model.deep, "activation": "elu"})
+    deep = kp.DeepKoopman(plant.nx, plant.nu, **{**problem.model.deep, "activation": "elu", "periodic_angles": True,
+                                                 "ignorable": ("x",)})
     start = time.perf_counter()
     deep.fit(data, val, **{**problem.training_at(1), "epochs": epochs})
     print(f"trained in {time.perf_counter() - start:.0f} s; saved to {deep.save(folder)}")
 
 
 def relifted_mpc(problem, plant, folder: str, iterations: int = 1):
-    lift = kp.load(folder).lift_function
-    k, position = lift.size1_out(0), 0
-    blind = lambda x: ca.vertcat(x, lift(ca.vertcat(*[0 if i == position else x[i] for i in range(plant.nx)]))[plant.nx:])
+    from koopoc.koopman.deep import DeepKoopman
+
     rests = [([p, 0.0, th, 0.0], [0.0]) for p in np.linspace(-1, 1, 9) for th in (0.0, np.pi)]
-    dictionary = kp.dictionaries.Custom(blind, n_features=k, includes_state=True, name="position-blind lift")
-    model = kp.EDMD(dictionary, input_form="bilinear", regularization=1e-8, equilibria=rests).fit(
-        enlarged_data(problem, plant)[0])
+    model = DeepKoopman.load(folder).refit(enlarged_data(problem, plant)[0], keep_eigen_form=False,
+                                           input_form="bilinear", equilibria=rests).to_lifted()
     m, N = problem.mpc, problem.mpc.horizon
     Q, R = np.diag(m.Q), np.diag(m.R)
     upright = kp.KoopmanMPC(model, N, Q=Q, R=R, prediction="relifted")._sqp.dynamics

@@ -373,3 +373,45 @@ def test_a_semi_definite_input_weight_does_not_break_the_tracked_start():
         assert mpc.stats.success and np.all(np.isfinite(u))
         assert all(np.all(np.isfinite(K)) for K in mpc._sqp.feedback_gains())
         x = A2 @ x + B2 @ u + np.einsum("i,ikl,l->k", u, N2, x)
+
+
+@pytest.fixture(scope="module")
+def deep_bilinear_cartpole():
+    """A briefly trained bilinear Deep Koopman cart-pole model whose lift is blind to the cart's
+    position and periodic in the pole's angle."""
+    plant = kp.plants.CartPole(dt=0.05)
+    data = kp.data.random_excitation(plant, 12, 15, x0_low=[-0.8, -1, -np.pi, -5], x0_high=[0.8, 1, np.pi, 5],
+                                     seed=3)
+    deep = kp.DeepKoopman(4, 1, num_real=3, num_complex_pairs=2, widths=(16, 16), activation="elu",
+                          ignorable=("x",), periodic_angles=True, input_form="bilinear").fit(data, epochs=3)
+    return deep.refit(data, keep_eigen_form=False).to_lifted()
+
+
+def test_the_network_relifted_prediction_equals_the_compiled_one(deep_bilinear_cartpole):
+    from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, relifted_prediction
+
+    model = deep_bilinear_cartpole
+    fast, reference = relifted_prediction(model, 20), ReliftedPrediction(model, 20)
+    assert isinstance(fast, NetworkReliftedPrediction)
+    x0, U = np.array([0.2, -0.3, 2.5, 1.0]), np.random.default_rng(2).uniform(-2, 2, (20, 1))
+    X = reference.rollout(x0, U)
+    np.testing.assert_allclose(fast.rollout(x0, U), X, rtol=0, atol=1e-10)
+    for (A_f, B_f), (A_r, B_r) in zip(fast.jacobians_along(X, U), reference.jacobians_along(X, U)):
+        np.testing.assert_allclose(A_f, A_r, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(B_f, B_r, rtol=0, atol=1e-10)
+
+
+def test_koopman_mpc_gives_the_same_inputs_on_either_relifted_path(deep_bilinear_cartpole):
+    model = deep_bilinear_cartpole
+    without = kp.LiftedModel(model.lift_function, model.decode_function, model.A, model.B, model.C, dt=model.dt,
+                             N=model.N, state_names=model.state_names, angles=model.angles)
+    plant = kp.plants.CartPole(dt=0.05)
+    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-2, u_max=2, x_min=[-1, -np.inf, -np.inf, -np.inf],
+                    x_max=[1, np.inf, np.inf, np.inf], prediction="relifted")
+    fast, reference = kp.KoopmanMPC(model, 15, **settings), kp.KoopmanMPC(without, 15, **settings)
+    x, ref = np.array([0.0, 0.0, 0.2, 0.0]), np.tile([0.0, 0.0, np.pi, 0.0], (16, 1))
+    for _ in range(6):
+        u = fast(x, ref)
+        np.testing.assert_allclose(u, reference(x, ref), rtol=0, atol=1e-7)
+        assert fast.stats.success
+        x = plant.step(x, u)

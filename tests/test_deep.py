@@ -297,3 +297,50 @@ def test_lusch_discrete_spectrum_eigenvalues():
     assert np.all(np.isreal(eig))
     rates = np.sort(np.log(eig.real) / dt)
     np.testing.assert_allclose(rates, [lam, mu], rtol=0.05)
+
+
+# -- ignorable states and periodic angles ------------------------------------------------------
+@pytest.fixture(scope="module")
+def cartpole_runs():
+    plant = kp.plants.CartPole(dt=0.05)
+    return kp.data.random_excitation(plant, 12, 15, x0_low=[-0.8, -1, -np.pi, -5], x0_high=[0.8, 1, np.pi, 5],
+                                     seed=3)
+
+
+@pytest.mark.parametrize("input_form", ["linear", "bilinear"])
+def test_ignorable_states_and_periodic_angles_shift_the_prediction_alike(cartpole_runs, input_form):
+    model = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), activation="elu", seed=1,
+                           ignorable=("x",), periodic_angles=True, input_form=input_form).fit(cartpole_runs, epochs=3)
+    assert model.net.encoder_states == (1, 3) and model.net.angles == (2,)
+    x0, U = np.array([0.3, 0.2, 1.0, -0.5]), np.random.default_rng(0).uniform(-2, 2, (15, 1))
+    shift = np.array([-0.9, 0.0, -4 * np.pi, 0.0])     # the cart elsewhere, the pole turned over twice
+    rest = [([0.5, 0.0, np.pi, 0.0], [0.0])]
+    variants = {"trained": model, "refit": model.refit(cartpole_runs),
+                "dense refit": model.refit(cartpole_runs, keep_eigen_form=False, equilibria=rest),
+                "bilinear refit": model.refit(cartpole_runs, keep_eigen_form=False, input_form="bilinear")}
+    for name, m in variants.items():
+        assert np.abs(m.lift(x0 + shift)[4:] - m.lift(x0)[4:]).max() < 1e-12, name
+        np.testing.assert_allclose(m.predict(x0 + shift, U), m.predict(x0, U) + shift, rtol=0, atol=1e-9,
+                                   err_msg=name)
+        lifted = m.to_lifted()       # the CasADi export holds the same structure
+        np.testing.assert_allclose(lifted.predict(x0 + shift, U), m.predict(x0, U) + shift, rtol=0, atol=1e-9)
+    # the unseen states' columns: identity in A, zero in N
+    dense = variants["bilinear refit"]
+    np.testing.assert_array_equal(dense.A[:, [0, 2]], np.eye(dense.k)[:, [0, 2]])
+    assert np.all(dense.N[:, :, [0, 2]] == 0) and np.abs(dense.N).max() > 0
+    # the plain model does see them: the shift changes its prediction
+    plain = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), seed=1).fit(cartpole_runs, epochs=3)
+    assert np.abs(plain.predict(x0 + shift, U) - plain.predict(x0, U) - shift).max() > 1e-3
+
+
+def test_ignorable_states_are_refused_where_they_cannot_hold(cartpole_runs):
+    with pytest.raises(kp.KoopocError, match="stable"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=(0,), stable=True)
+    with pytest.raises(kp.KoopocError, match="ignorable"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=(0,), include_state=False)
+    with pytest.raises(kp.KoopocError, match="periodic_angles"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, periodic_angles="yes")
+    with pytest.raises(kp.KoopocError, match="ignorable"):       # an unknown name, when the data names the states
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=("position",)).fit(cartpole_runs, epochs=1)
+    with pytest.raises(kp.KoopocError, match="at least one state"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=(0, 1, 2, 3)).fit(cartpole_runs, epochs=1)

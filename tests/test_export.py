@@ -196,3 +196,31 @@ def test_numpy_evaluation_of_the_export_reproduces_the_training_loss(models, dub
         for term in ("recon", "pred", "lin", "inf"):
             assert theirs[term] == pytest.approx(mine[term], rel=1e-9, abs=1e-14), term
         assert theirs["total"] == pytest.approx(mine["unregularised"], rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["state", "thesis", "tanh"])
+def test_the_numpy_lift_and_its_jacobian_match_the_casadi_lift(models, name):
+    lifted = models[name].to_lifted()
+    network, X = lifted.lift_network, random_states(40)
+    assert network is not None and (network.nx, network.k) == (lifted.nx, lifted.k)
+    expected = lifted.lift(X)
+    np.testing.assert_allclose(network.lift(X), expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.stack([network.lift_one(x) for x in X]), expected, rtol=0, atol=1e-12)
+    x = ca.SX.sym("x", 4)
+    jac = ca.Function("lift_jacobian", [x], [ca.jacobian(lifted.lift_function.expand()(x), x)])
+    Y, J = network.jacobian(X)
+    np.testing.assert_allclose(Y, expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(J, np.stack([np.asarray(jac(xi)) for xi in X]), rtol=0, atol=1e-10)
+
+
+def test_the_numpy_lift_is_saved_with_the_model(models, tmp_path):
+    lifted = models["state"].to_lifted()
+    back = kp.load(lifted.save(tmp_path / "m"))
+    X = random_states(5)
+    np.testing.assert_array_equal(back.lift_network.lift(X), lifted.lift_network.lift(X))
+    data = kp.data.dubins_bezier(n_traj=2, n_points=30, seed=0)
+    edmd = kp.EDMD(kp.dictionaries.Polynomial(2)).fit(data)
+    assert edmd.lift_network is None and kp.load(edmd.save(tmp_path / "e")).lift_network is None
+    with pytest.raises(kp.KoopocError, match="lift_network"):
+        kp.LiftedModel(edmd.lift_function, edmd.decode_function, edmd.A, edmd.B, edmd.C, dt=edmd.dt,
+                       lift_network=lifted.lift_network)

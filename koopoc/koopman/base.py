@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import KoopocError, as_array, as_angle_indices, as_names, check_positive
+from .network import DenseLift
 
 FORMAT, FORMAT_VERSION = "koopoc.LiftedModel", 1
 MODEL_FILE, MATRICES_FILE = "model.json", "matrices.npz"
@@ -49,6 +50,9 @@ class LiftedModel:
         The state standardisation of the training data, (x - x_mean) / x_std, in which losses
         are reported (default 0 and 1). The lift and decode Functions already include whatever
         scaling the learner uses; these are for evaluation.
+    lift_network : DenseLift, optional
+        The same lift as ``lift``, in numpy (Deep Koopman lifts): the re-lifted prediction's fast
+        path. Saved and loaded with the model.
     kind : str
         Which learner made it ("edmd", "deep_koopman", ...).
     info : dict, optional
@@ -66,7 +70,7 @@ class LiftedModel:
 
     def __init__(self, lift: ca.Function, decode: ca.Function, A, B, C=None, *, dt: float, N=None,
                  state_names=None, input_names=None, angles=(), x_mean=None, x_std=None,
-                 kind: str = "lifted", info=None):
+                 kind: str = "lifted", info=None, lift_network=None):
         if not isinstance(lift, ca.Function) or not isinstance(decode, ca.Function):
             raise KoopocError("lift, decode: expected CasADi Functions x -> y and y -> x")
         nx, k = lift.size1_in(0), lift.size1_out(0)
@@ -90,6 +94,10 @@ class LiftedModel:
         self.x_std = np.ones(nx) if x_std is None else as_array(x_std, "x_std", (nx,))
         if np.any(self.x_std <= 0):
             raise KoopocError(f"x_std: expected positive values, got {self.x_std}")
+        if lift_network is not None and (lift_network.nx, lift_network.k) != (nx, k):
+            raise KoopocError(f"lift_network: expected a lift x ({nx}) -> y ({k}) like lift's, got "
+                              f"{lift_network.nx} -> {lift_network.k}")
+        self.lift_network = lift_network
         self.kind = kind
         self.info = dict(info or {})
         self._lift_map: dict[int, ca.Function] = {}
@@ -164,6 +172,8 @@ class LiftedModel:
             arrays["C"] = self.C
         if self.N is not None:
             arrays["N"] = self.N
+        if self.lift_network is not None:
+            arrays.update(self.lift_network.arrays())
         np.savez(folder / MATRICES_FILE, **arrays)
         self.lift_function.save(str(folder / LIFT_FILE))
         self.decode_function.save(str(folder / DECODE_FILE))
@@ -173,6 +183,8 @@ class LiftedModel:
                   "kind": self.kind, "dt": self.dt, "nx": self.nx, "nu": self.nu, "k": self.k,
                   "state_names": list(self.state_names), "input_names": list(self.input_names),
                   "angles": list(self.angles), "info": self.info}
+        if self.lift_network is not None:
+            header["lift_network"] = self.lift_network.header()
         try:
             text = json.dumps(header, indent=2)
         except TypeError as exc:
@@ -219,7 +231,9 @@ def load(folder) -> LiftedModel:
         model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"], N=mats.get("N"),
                             state_names=header["state_names"], input_names=header["input_names"],
                             angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
-                            kind=header["kind"], info=header.get("info"))
+                            kind=header["kind"], info=header.get("info"),
+                            lift_network=None if "lift_network" not in header else
+                            DenseLift.from_saved(header["lift_network"], mats))
     except KeyError as exc:
         raise KoopocError(f"{path}: missing field {exc}") from None
     if (model.nx, model.nu, model.k) != (header.get("nx"), header.get("nu"), header.get("k")):

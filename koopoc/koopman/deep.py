@@ -45,16 +45,18 @@ class KoopmanNet(nn.Module):
     """
 
     def __init__(self, nx, nu, angles, num_real, num_complex_pairs, widths, activation,
-                 include_state, stable, rho_max, input_form="linear"):
+                 include_state, stable, rho_max, input_form="linear", encoder_states=None):
         super().__init__()
         self.nx, self.nu, self.angles = nx, nu, tuple(angles)
+        # the states the encoder sees standardised (all by default; see DeepKoopman's ignorable)
+        self.encoder_states = tuple(range(nx)) if encoder_states is None else tuple(encoder_states)
         self.num_real, self.num_complex_pairs = num_real, num_complex_pairs
         self.include_state, self.stable, self.rho_max = include_state, stable, rho_max
         self.m = num_real + 2 * num_complex_pairs
         self.k = self.m + (nx if include_state else 0)
         for name, n in (("x_mean", nx), ("x_std", nx), ("u_std", nu)):
             self.register_buffer(name, torch.zeros(n) if name == "x_mean" else torch.ones(n))
-        n_features = nx + 2 * len(self.angles)
+        n_features = len(self.encoder_states) + 2 * len(self.angles)
         self.encoder = _mlp([n_features, *widths, self.m], activation)
         # A state-inclusive lift reads x out exactly through C; a decoder network would only make
         # the model's prediction differ from what the MPC's linear read-out sees.
@@ -69,6 +71,12 @@ class KoopmanNet(nn.Module):
         if include_state:
             self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable else torch.eye(nx))
             self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
+        # The states the encoder does not see (ignorable ones, periodic angles) enter y+ only as
+        # x_i+ = x_i + ...: their columns of A are identity columns and of N_i zero, so shifting
+        # them (by anything, or by 2 pi) shifts the prediction alike. 1 marks a free column of y.
+        free = torch.ones(self.k)
+        free[[i for i in range(nx) if i not in self.encoder_states] if include_state else []] = 0.0
+        self.register_buffer("free_columns", free, persistent=False)
         self.B = nn.Parameter((torch.rand(self.k, nu) * 2 - 1) * 0.1)
         # bilinear: full N_i, starting at zero (the linear model), so training adds what the data asks for
         self.N = nn.Parameter(torch.zeros(nu, self.k, self.k)) if input_form == "bilinear" else None
@@ -99,7 +107,12 @@ class KoopmanNet(nn.Module):
     def A_xx(self) -> torch.Tensor:
         if self.stable:
             return torch.diag(self.rho_max * torch.tanh(self.state_param))
-        return self.state_param
+        free = self.free_columns[:self.nx]
+        return self.state_param * free + torch.eye(self.nx, dtype=free.dtype, device=free.device) * (1 - free)
+
+    def N_masked(self) -> torch.Tensor | None:
+        """The bilinear N_i with the columns of unseen states zero (see ``free_columns``)."""
+        return None if self.N is None else self.N * self.free_columns
 
     def A(self) -> torch.Tensor:
         """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
@@ -117,7 +130,7 @@ class KoopmanNet(nn.Module):
         v = u / self.u_std
         out = y @ A.T + v @ self.B.T
         if self.N is not None:
-            out = out + torch.einsum("ni,ikl,nl->nk", v, self.N, y)
+            out = out + torch.einsum("ni,ikl,nl->nk", v, self.N_masked(), y)
         return out
 
     # -- lift and read-out --------------------------------------------------------------------
@@ -125,8 +138,9 @@ class KoopmanNet(nn.Module):
         return (x - self.x_mean) / self.x_std
 
     def features(self, x):
-        """Encoder input: standardised x, then sin and cos of the (physical) angle states."""
-        parts = [self.standardise(x)]
+        """Encoder input: the standardised encoder states, then sin and cos of the (physical)
+        angle states."""
+        parts = [self.standardise(x)[..., list(self.encoder_states)]]
         if self.angles:
             a = x[..., list(self.angles)]
             parts += [torch.sin(a), torch.cos(a)]
@@ -181,6 +195,15 @@ class DeepKoopman:
     angles : sequence of int or str, optional
         States given to the encoder as (sin, cos) beside the angle itself; None takes the
         training data's angles at fit time.
+    periodic_angles : bool
+        Give the encoder the angles only as (sin, cos), not the angle itself, so the lift is
+        2 pi-periodic in them: a pole that has turned over once is lifted like one that has not
+        (the state rows still hold the angle). Default False (the angle and its sin, cos).
+    ignorable : sequence of int or str
+        Ignorable (cyclic) coordinates: states the dynamics do not depend on, such as the
+        cart's position on a level track. The encoder does not see them, so the learned lift
+        and dynamics are the same wherever they stand; with ``include_state`` they stay in the
+        lift's state rows, so they are still predicted and read out.
     stable : bool
         Keep every eigenvalue below ``rho_max`` in modulus by construction: real eigenvalues
         rho_max tanh(p), complex radii rho_max sigmoid(p), A_xx = diag(rho_max tanh(p))
@@ -221,8 +244,9 @@ class DeepKoopman:
     """
 
     def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
-                 activation: str = "relu", include_state: bool = True, angles=None, stable: bool = False,
-                 rho_max: float = 1.0, input_form: str = "linear", seed: int = 0):
+                 activation: str = "relu", include_state: bool = True, angles=None, periodic_angles: bool = False,
+                 ignorable=(), stable: bool = False, rho_max: float = 1.0, input_form: str = "linear",
+                 seed: int = 0):
         check_positive(nx, "nx", integer=True)
         for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
@@ -237,10 +261,20 @@ class DeepKoopman:
         check_positive(rho_max, "rho_max")
         if rho_max > 1 or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise KoopocError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
+        ignorable = list(ignorable)
+        if not isinstance(periodic_angles, (bool, np.bool_)):
+            raise KoopocError(f"periodic_angles: expected True or False, got {periodic_angles!r}")
+        if stable and (ignorable or periodic_angles):
+            raise KoopocError("stable: an ignorable state or a periodic angle is an integrator (x+ = x + ..., an "
+                              "eigenvalue at 1), got stable=True with ignorable or periodic_angles")
+        if ignorable and not include_state:
+            raise KoopocError("ignorable: expected include_state=True (the state rows keep the ignorable states), "
+                              f"got ignorable={ignorable} with include_state=False")
         self.config = {"nx": int(nx), "nu": int(nu), "num_real": int(num_real),
                        "num_complex_pairs": int(num_complex_pairs), "widths": [int(w) for w in widths],
                        "activation": activation, "include_state": bool(include_state),
-                       "angles": None if angles is None else list(angles), "stable": bool(stable),
+                       "angles": None if angles is None else list(angles), "periodic_angles": bool(periodic_angles),
+                       "ignorable": ignorable, "stable": bool(stable),
                        "rho_max": float(rho_max), "input_form": input_form, "seed": int(seed)}
         self.net: KoopmanNet | None = None
         self.dt = None
@@ -249,8 +283,8 @@ class DeepKoopman:
         self.scaling = None
         self.history: list[dict] = []
         self.fit_info: dict = {}
-        if angles is not None and all(isinstance(a, (int, np.integer)) for a in angles):
-            self._build(self._angle_indices(angles, None))  # names wait for the data's state names
+        if angles is not None and all(isinstance(a, (int, np.integer)) for a in [*angles, *ignorable]):
+            self._build(*self._encoder_inputs(self._angle_indices(angles, None), None))  # names wait for the data's
 
     nx = property(lambda self: self.config["nx"])
     nu = property(lambda self: self.config["nu"])
@@ -259,13 +293,27 @@ class DeepKoopman:
     def _angle_indices(self, angles, names) -> tuple[int, ...]:
         return as_angle_indices(angles, tuple(names or (f"x{i}" for i in range(self.nx))))
 
-    def _build(self, angles) -> None:
+    def _encoder_inputs(self, angles, names) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(the angles the encoder sees as sin, cos; the states it sees standardised) from the
+        settings, for the states named ``names`` whose angles are ``angles`` (indices)."""
+        c = self.config
+        names = tuple(names or (f"x{i}" for i in range(self.nx)))
+        ignorable = as_angle_indices(c.get("ignorable", ()), names, field="ignorable")
+        trig = tuple(a for a in angles if a not in ignorable)
+        states = tuple(i for i in range(self.nx)
+                       if i not in ignorable and not (c.get("periodic_angles", False) and i in angles))
+        if not trig and not states:
+            raise KoopocError(f"ignorable: expected the encoder to see at least one state, got every state of "
+                              f"{names} ignorable or a periodic angle")
+        return trig, states
+
+    def _build(self, angles, encoder_states) -> None:
         c = self.config
         with torch.random.fork_rng(devices=[]):  # seed the init without touching the caller's RNG
             torch.manual_seed(c["seed"])
             self.net = KoopmanNet(c["nx"], c["nu"], angles, c["num_real"], c["num_complex_pairs"],
                                   c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"],
-                                  c.get("input_form", "linear"))
+                                  c.get("input_form", "linear"), encoder_states)
 
     def _require_net(self, fitted: bool = False) -> KoopmanNet:
         if self.net is None or (fitted and self.dt is None):
@@ -347,7 +395,7 @@ class DeepKoopman:
         """Bilinear input matrices (nu, k, k) for physical inputs (N_i / u_std_i), float64; None
         for the linear form."""
         net = self.torch_module()
-        return None if net.N is None else (net.N / net.u_std[:, None, None]).detach().numpy()
+        return None if net.N is None else (net.N_masked() / net.u_std[:, None, None]).detach().numpy()
 
     @property
     def C(self) -> np.ndarray | None:

@@ -19,6 +19,7 @@ from torch import nn
 
 from ..errors import KoopocError, check_choice
 from .base import LiftedModel
+from .network import DenseLift
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +58,8 @@ def lift_function(net, symbolic: str = "MX") -> ca.Function:
     sym = ca.MX if symbolic == "MX" else ca.SX
     x = sym.sym("x", net.nx)
     mean, std = ca.DM(_numpy(net.x_mean)), ca.DM(_numpy(net.x_std))
-    parts = [(x - mean) / std]
+    z = (x - mean) / std
+    parts = [z[list(net.encoder_states)]] if net.encoder_states else []
     if net.angles:
         a = ca.vertcat(*[x[i] for i in net.angles])
         parts += [ca.sin(a), ca.cos(a)]
@@ -99,11 +101,28 @@ def to_lifted(model, symbolic: str = "MX") -> LiftedModel:
     model._require_net(fitted=True)
     net = model.torch_module(torch.float64)
     info = {"config": model.config, "training": model.fit_info,
-            "k": net.k, "encoder_angles": list(net.angles), "dense_A": net.A_dense is not None}
+            "k": net.k, "encoder_angles": list(net.angles),
+            "encoder_states": list(net.encoder_states), "dense_A": net.A_dense is not None}
     return LiftedModel(lift_function(net, symbolic), decode_function(net, symbolic), model.A, model.B, model.C,
                        dt=model.dt, N=model.N, state_names=model.state_names, input_names=model.input_names,
                        angles=model.data_angles, x_mean=_numpy(net.x_mean), x_std=_numpy(net.x_std),
-                       kind="deep_koopman", info=_json_safe(info))
+                       kind="deep_koopman", info=_json_safe(info), lift_network=dense_lift(net))
+
+
+def dense_lift(net) -> DenseLift:
+    """The network's lift in numpy (the re-lifted prediction's fast path)."""
+    layers = [m for m in net.encoder if isinstance(m, nn.Linear)]
+    return DenseLift([_numpy(m.weight) for m in layers], [_numpy(m.bias) for m in layers],
+                     net_activation(net), _numpy(net.x_mean), _numpy(net.x_std), net.encoder_states, net.angles,
+                     net.include_state)
+
+
+def net_activation(net) -> str:
+    """The name ("relu", "elu", "tanh") of the encoder's activation."""
+    kinds = {type(m).__name__.lower() for m in net.encoder if not isinstance(m, nn.Linear)}
+    if len(kinds) > 1 or not kinds <= {"relu", "elu", "tanh"}:
+        raise KoopocError(f"activation: expected one of ReLU, ELU, Tanh throughout the encoder, got {sorted(kinds)}")
+    return kinds.pop() if kinds else "tanh"
 
 
 def _json_safe(obj):
@@ -118,7 +137,7 @@ def save(model, folder) -> Path:
     config = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": model.config, "dt": model.dt,
               "state_names": list(model.state_names), "input_names": list(model.input_names),
               "data_angles": list(model.data_angles), "encoder_angles": list(net.angles),
-              "fit_info": _json_safe(model.fit_info)}
+              "encoder_states": list(net.encoder_states), "fit_info": _json_safe(model.fit_info)}
     (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2))
     torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, folder / WEIGHTS_FILE)
     (folder / SCALING_FILE).write_text(json.dumps(model.scaling.to_dict(), indent=1))
@@ -151,7 +170,7 @@ def load(cls, folder):
         settings = dict(config["settings"])
         model = cls(**{**settings, "angles": None})
         model.config["angles"] = settings["angles"]
-        model._build(tuple(config["encoder_angles"]))
+        model._build(tuple(config["encoder_angles"]), tuple(config.get("encoder_states", range(model.nx))))
         model.dt, model.data_angles = float(config["dt"]), tuple(config["data_angles"])
         model.state_names, model.input_names = tuple(config["state_names"]), tuple(config["input_names"])
         model.fit_info = dict(config.get("fit_info") or {})

@@ -17,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..errors import KoopocError, check_choice, check_positive
-from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays, split_bilinear
+from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays
 from .losses import TERMS, evaluate_losses, koopman_losses
 
 logger = logging.getLogger(__name__)
@@ -43,8 +43,9 @@ def _prepare(model, train) -> None:
         return  # an already fitted model continues from its weights and keeps its scaling
     wanted = model.config["angles"]
     angles = model._angle_indices(train.angles if wanted is None else wanted, train.state_names)
-    if model.net is None or model.net.angles != angles:
-        model._build(angles)
+    inputs = model._encoder_inputs(angles, train.state_names)
+    if model.net is None or (model.net.angles, model.net.encoder_states) != inputs:
+        model._build(*inputs)
     s = train.scaling()
     model.net.set_scaling(s.x_mean, s.x_std, s.u_std)
     model.scaling, model.dt = s, train.dt
@@ -334,34 +335,43 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     off = nx if net.include_state else 0   # where K's rows start in y
     A = np.zeros((k, k))
     Bs = np.zeros((k, nu))
+    # The unseen states' columns are fixed (identity in A, zero in N; see KoopmanNet.free_columns):
+    # their known part leaves the targets and their columns leave the regressors.
+    unseen = np.flatnonzero(net.free_columns.numpy() == 0)
+    Yn = Yn - Y * (1 - net.free_columns.numpy())
+    free_y = np.flatnonzero(net.free_columns.numpy())
     # bilinear form: every row also regresses on u_i y (its row of each N_i), in full
-    BY = bilinear_terms(Y, U) if net.N is not None else np.zeros((len(Y), 0))
+    BY = bilinear_terms(Y[:, free_y], U) if net.N is not None else np.zeros((len(Y), 0))
     Ns = np.zeros((nu, k, k))
+    Ns_free = Ns[:, :, free_y]
     if not keep_eigen_form:
-        Z, solve = np.hstack([Y, U, BY]), (lambda Z_, T_: _lstsq_rows(Z_, T_, ridge))
+        Z, solve = np.hstack([Y[:, free_y], U, BY]), (lambda Z_, T_: _lstsq_rows(Z_, T_, ridge))
         if held is None:
             W = solve(Z, Yn)
         else:
             with torch.no_grad():
                 Y_e = net.encode(torch.tensor(held[0])).numpy()
             U_e = held[1] / net.u_std.numpy()
-            Z_e = np.hstack([Y_e, U_e, bilinear_terms(Y_e, U_e) if net.N is not None else np.zeros((len(Y_e), 0))])
-            W = equality_constrained(solve, Z, Yn, Z_e, Y_e)
-        A, Bs, Nd = split_bilinear(W, k, nu)
-        Ns = Ns if Nd is None else Nd
+            Ye_free = Y_e[:, free_y]
+            Z_e = np.hstack([Ye_free, U_e, bilinear_terms(Ye_free, U_e) if net.N is not None else np.zeros((len(Y_e), 0))])
+            W = equality_constrained(solve, Z, Yn, Z_e, Y_e - Y_e * (1 - net.free_columns.numpy()))
+        nf = len(free_y)   # W's rows: [A^T; B^T; N_1^T; ...] over the free columns only
+        A[:, free_y], Bs = W[:nf].T, W[nf:nf + nu].T
+        if BY.size:
+            Ns[:, :, free_y] = W[nf + nu:].T.reshape(k, nu, nf).transpose(1, 0, 2)
     else:
         if net.include_state:   # state rows: x+ from (x or x_i), z and u
             for i in range(nx):
-                cols = [i] if net.stable else list(range(nx))
+                cols = [j for j in ([i] if net.stable else range(nx)) if j not in unseen]
                 theta = _lstsq_rows(np.hstack([Y[:, cols], Y[:, nx:], U, BY]), Yn[:, i], ridge)
                 c = len(cols) + m
                 A[i, cols], A[i, nx:], Bs[i] = theta[:len(cols)], theta[len(cols):c], theta[c:c + nu]
-                Ns[:, i] = theta[c + nu:].reshape(-1, k) if BY.size else 0
+                Ns_free[:, i] = theta[c + nu:].reshape(nu, -1) if BY.size else 0
         for j in range(r):      # real blocks: y_j+ = lambda y_j + B_j u
             row = off + j
             theta = _lstsq_rows(np.hstack([Y[:, [row]], U, BY]), Yn[:, row], ridge)
             A[row, row], Bs[row] = theta[0], theta[1:1 + nu]
-            Ns[:, row] = theta[1 + nu:].reshape(-1, k) if BY.size else 0
+            Ns_free[:, row] = theta[1 + nu:].reshape(nu, -1) if BY.size else 0
         for p in range(net.num_complex_pairs):
             i = off + r + 2 * p  # [y_i+; y_i+1+] = [[c, s], [-s, c]] [y_i; y_i+1] + B u, stacked
             y1, y2, z, zb = Y[:, i], Y[:, i + 1], np.zeros_like(U), np.zeros_like(BY)
@@ -371,8 +381,10 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
             A[i, i], A[i, i + 1], A[i + 1, i], A[i + 1, i + 1] = c, s, -s, c
             Bs[i], Bs[i + 1] = theta[2:2 + nu], theta[2 + nu:2 + 2 * nu]
             if BY.size:
-                rest = theta[2 + 2 * nu:]
-                Ns[:, i], Ns[:, i + 1] = rest[:nu * k].reshape(nu, k), rest[nu * k:].reshape(nu, k)
+                rest, n_by = theta[2 + 2 * nu:], BY.shape[1]
+                Ns_free[:, i], Ns_free[:, i + 1] = rest[:n_by].reshape(nu, -1), rest[n_by:].reshape(nu, -1)
+        Ns[:, :, free_y] = Ns_free
+    A[unseen, unseen] = 1.0
     with torch.no_grad():
         net.B.copy_(torch.tensor(Bs))
         if net.N is not None:

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
-from .prediction import PREDICTIONS, LiftedPrediction, ReliftedPrediction
+from .prediction import PREDICTIONS, LiftedPrediction, relifted_prediction
 from .sqp import SequentialQP
 
 log = logging.getLogger(__name__)
@@ -295,7 +295,7 @@ class KoopmanMPC:
     # -- bilinear models: a sequence of condensed QPs ------------------------------------------
     def _build_sqp(self, solver_options: dict) -> SequentialQP:
         m, N = self.model, self.horizon
-        dynamics = ReliftedPrediction(m, N) if self.prediction == "relifted" else LiftedPrediction(m)
+        dynamics = relifted_prediction(m, N) if self.prediction == "relifted" else LiftedPrediction(m)
         if self.cost == "state":
             output, stage, terminal, angles = dynamics.C, self.Q, self.Q_terminal, self.angles
         else:

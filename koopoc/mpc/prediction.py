@@ -43,6 +43,17 @@ class LiftedPrediction:
         return [self.model.jacobians(y, u) for y, u in zip(Y, U)]
 
 
+def relifted_prediction(model, horizon: int):
+    """The re-lifted prediction of ``model``: in numpy where the model carries its lift as a
+    network with the state in its rows (a Deep Koopman lift: :class:`NetworkReliftedPrediction`),
+    else compiled from its CasADi lift and decode (:class:`ReliftedPrediction`). Both give the
+    same numbers (tests/test_bilinear.py)."""
+    network = getattr(model, "lift_network", None)
+    if network is not None and network.include_state:
+        return NetworkReliftedPrediction(model)
+    return ReliftedPrediction(model, horizon)
+
+
 class ReliftedPrediction:
     """Predict on x, re-lifting ``model`` at every step, compiled once for plans of ``horizon``
     steps (the rollout is one ``mapaccum`` call, the Jacobians one ``map`` call)."""
@@ -79,3 +90,40 @@ class ReliftedPrediction:
         A, B = (np.asarray(J) for J in self._jacobians(np.asarray(X[:-1]).T, np.asarray(U).T))
         k, nu = self.k, self.nu
         return [(A[:, t * k:(t + 1) * k], B[:, t * nu:(t + 1) * nu]) for t in range(len(U))]
+
+
+class NetworkReliftedPrediction:
+    """Predict on x, re-lifting at every step through ``model.lift_network`` (numpy), for a
+    state-inclusive lift, whose read-out is x = C y with C = [diag(x_std) 0]: then
+    x+ = C (A + sum_i u_i N_i) lift(x) + C B u, and its Jacobians come from the network's, all
+    steps of a plan in one batch."""
+
+    def __init__(self, model):
+        self.network, nx = model.lift_network, model.nx
+        C = np.hstack([np.diag(self.network.x_std), np.zeros((nx, model.k - nx))])
+        self.CA, self.CB = C @ model.A, C @ model.B
+        self.CN = np.zeros((model.nu, nx, model.k)) if model.N is None else np.einsum("xk,ikl->ixl", C, model.N)
+        self.k, self.nu, self.C = nx, model.nu, np.eye(nx)
+
+    def lift(self, x) -> np.ndarray:
+        return np.asarray(x, dtype=float)
+
+    def step(self, x, u) -> np.ndarray:
+        y, u = self.network.lift_one(np.asarray(x, dtype=float)), np.asarray(u, dtype=float)
+        return self.CA @ y + self.CB @ u + np.tensordot(u, self.CN, 1) @ y
+
+    def rollout(self, x0, U) -> np.ndarray:
+        U = np.asarray(U, dtype=float)
+        X = np.empty((len(U) + 1, self.k))
+        X[0] = x0
+        for t in range(len(U)):
+            X[t + 1] = self.step(X[t], U[t])
+        return X
+
+    def jacobians_along(self, X, U) -> list[tuple[np.ndarray, np.ndarray]]:
+        U = np.asarray(U, dtype=float)
+        Y, J = self.network.jacobian(np.asarray(X[:-1], dtype=float))
+        M = self.CA[None] + np.einsum("ni,ixl->nxl", U, self.CN)
+        A = M @ J
+        B = self.CB[None] + np.einsum("ixl,nl->nxi", self.CN, Y)
+        return list(zip(A, B))

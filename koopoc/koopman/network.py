@@ -1,0 +1,164 @@
+"""A Deep Koopman lift evaluated in numpy, with its Jacobians: the fast path of the re-lifted
+prediction, which needs lift(x) and d lift / d x at every step of every plan.
+
+The lift is the one :func:`koopoc.koopman.export.lift_function` builds in CasADi: standardise
+x, keep the states the encoder sees, append sin and cos of its angles, apply the dense layers
+and activations, and (for a state-inclusive lift) put x / x_std in front. CasADi evaluates such
+a graph one scalar operation at a time; here each layer is one matrix product over a whole batch
+of states, and the Jacobians are pushed forward through the layers the same way. Plain numpy, so
+a saved model keeps it without torch.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import KoopocError, as_array, check_choice
+
+ACTIVATIONS = ("relu", "elu", "tanh")
+
+
+def _value(name: str, h: np.ndarray) -> np.ndarray:
+    """activation(h), elementwise (ELU with alpha = 1, as torch's default)."""
+    if name == "relu":
+        return np.maximum(h, 0.0)
+    if name == "elu":
+        return np.maximum(h, 0.0) + np.expm1(np.minimum(h, 0.0))
+    return np.tanh(h)
+
+
+def _activate(name: str, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(activation(h), its derivative at h), elementwise."""
+    if name == "relu":
+        return np.maximum(h, 0.0), (h > 0).astype(float)
+    if name == "elu":   # torch's ELU with alpha = 1
+        e = np.expm1(np.minimum(h, 0.0))
+        return np.where(h > 0, h, e), np.where(h > 0, 1.0, e + 1.0)
+    t = np.tanh(h)
+    return t, 1.0 - t * t
+
+
+class DenseLift:
+    """y = lift(x) for a dense network, batched, with forward-mode Jacobians.
+
+    Parameters
+    ----------
+    weights, biases : sequences of arrays
+        The layers, first to last: W_l (out, in) and b_l (out,); the activation follows every
+        layer but the last.
+    activation : {"relu", "elu", "tanh"}
+    x_mean, x_std : array_like (nx,)
+        The encoder sees (x - x_mean) / x_std.
+    encoder_states : sequence of int
+        The standardised states the encoder sees, in order.
+    angles : sequence of int
+        States whose sin and cos follow them in the encoder's input.
+    include_state : bool
+        y = [x / x_std; phi(x)] (True) or y = phi(x).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> lift = DenseLift([np.ones((2, 1))], [np.zeros(2)], "tanh", [0.0], [2.0], [0], [], True)
+    >>> lift.lift(np.array([[4.0]]))
+    array([[2., 2., 2.]])
+    >>> lift.jacobian(np.array([[4.0]]))[1][0].ravel()
+    array([0.5, 0.5, 0.5])
+    """
+
+    def __init__(self, weights, biases, activation: str, x_mean, x_std, encoder_states, angles,
+                 include_state: bool):
+        check_choice(activation, "activation", ACTIVATIONS)
+        self.weights = [np.asarray(W, dtype=float) for W in weights]
+        self.biases = [np.asarray(b, dtype=float) for b in biases]
+        if not self.weights or len(self.weights) != len(self.biases):
+            raise KoopocError(f"weights, biases: expected as many biases as layers (at least one), got "
+                              f"{len(self.weights)} and {len(self.biases)}")
+        self.x_mean = np.asarray(x_mean, dtype=float).ravel()
+        self.nx = self.x_mean.size
+        self.x_std = as_array(x_std, "x_std", (self.nx,))
+        self.encoder_states = [int(i) for i in encoder_states]
+        self.angles = [int(i) for i in angles]
+        self.activation, self.include_state = activation, bool(include_state)
+        n_in = len(self.encoder_states) + 2 * len(self.angles)
+        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
+            if W.ndim != 2 or W.shape[1] != n_in or b.shape != (W.shape[0],):
+                raise KoopocError(f"weights[{layer}]: expected ({b.shape[0] if b.ndim == 1 else '?'}, {n_in}) "
+                                  f"with a matching bias, got {W.shape} and {b.shape}")
+            n_in = W.shape[0]
+        self.k = n_in + (self.nx if self.include_state else 0)
+
+    def _features(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The encoder's input (n, f) and its Jacobian in x (f, nx), which is constant but for
+        the angles' sin and cos (returned per sample in that case: (n, f, nx))."""
+        n = X.shape[0]
+        Z = (X - self.x_mean) / self.x_std
+        a = X[:, self.angles]
+        F = np.hstack([Z[:, self.encoder_states], np.sin(a), np.cos(a)])
+        J = np.zeros((n, F.shape[1], self.nx))
+        r = np.arange(len(self.encoder_states))
+        J[:, r, self.encoder_states] = 1.0 / self.x_std[self.encoder_states]
+        s, q = len(r) + np.arange(len(self.angles)), len(r) + len(self.angles) + np.arange(len(self.angles))
+        J[:, s, self.angles] = np.cos(a)
+        J[:, q, self.angles] = -np.sin(a)
+        return F, J
+
+    def _checked(self, X) -> np.ndarray:
+        return as_array(X, "x", (None, self.nx))
+
+    def lift(self, X) -> np.ndarray:
+        """y (n, k) for x (n, nx)."""
+        X = self._checked(X)
+        h = self._features(X)[0]
+        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ W.T + b
+            if layer < len(self.weights) - 1:
+                h = _activate(self.activation, h)[0]
+        return np.hstack([X / self.x_std, h]) if self.include_state else h
+
+    def lift_one(self, x: np.ndarray) -> np.ndarray:
+        """y (k,) for one state x (nx,), unchecked: the inner loop of a rollout."""
+        a = x[self.angles]
+        h = np.concatenate([((x - self.x_mean) / self.x_std)[self.encoder_states], np.sin(a), np.cos(a)])
+        last = len(self.weights) - 1
+        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = W @ h + b
+            if layer < last:
+                h = _value(self.activation, h)
+        return np.concatenate([x / self.x_std, h]) if self.include_state else h
+
+    def jacobian(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """(y (n, k), d y / d x (n, k, nx)) for x (n, nx)."""
+        X = self._checked(X)
+        n = X.shape[0]
+        h, J = self._features(X)
+        J = J.transpose(1, 0, 2)    # (f, n, nx): each layer is then one matrix product
+        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h, J = h @ W.T + b, (W @ J.reshape(W.shape[1], -1)).reshape(W.shape[0], n, self.nx)
+            if layer < len(self.weights) - 1:
+                h, slope = _activate(self.activation, h)
+                J = J * slope.T[:, :, None]
+        J = J.transpose(1, 0, 2)
+        if not self.include_state:
+            return h, J
+        state = np.broadcast_to(np.diag(1.0 / self.x_std), (X.shape[0], self.nx, self.nx))
+        return np.hstack([X / self.x_std, h]), np.concatenate([state, J], axis=1)
+
+    # -- persistence (in the LiftedModel's matrices file and header) --------------------------
+    def arrays(self) -> dict:
+        """The weights as named arrays, for ``numpy.savez``."""
+        out = {f"lift_W{i}": W for i, W in enumerate(self.weights)}
+        out.update({f"lift_b{i}": b for i, b in enumerate(self.biases)})
+        return out
+
+    def header(self) -> dict:
+        """The JSON-safe settings that, with :meth:`arrays`, rebuild this lift."""
+        return {"layers": len(self.weights), "activation": self.activation, "x_mean": self.x_mean.tolist(),
+                "x_std": self.x_std.tolist(), "encoder_states": self.encoder_states, "angles": self.angles,
+                "include_state": self.include_state}
+
+    @classmethod
+    def from_saved(cls, header: dict, arrays: dict) -> "DenseLift":
+        n = int(header["layers"])
+        return cls([arrays[f"lift_W{i}"] for i in range(n)], [arrays[f"lift_b{i}"] for i in range(n)],
+                   header["activation"], header["x_mean"], header["x_std"], header["encoder_states"],
+                   header["angles"], header["include_state"])
