@@ -81,7 +81,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from .problem import PipelineProblem, load_problem
+    from .problem import PipelineProblem, load_problem, member_folder
     from .shipping import train_and_ship
 
     problem = load_problem(args.problem)
@@ -97,11 +97,13 @@ def _cmd_train(args) -> int:
                   ", ".join(f"{k} {v['total']:.4f}" for k, v in card["metrics"].items()))
         return 0
     command = f"koopoc train {args.problem} --interval {args.interval} --out {out}"
-    card = train_and_ship(problem, args.interval, out, progress=not args.quiet, command=command)
-    m = card["metrics"]
-    print(f"test loss {m['test_loss']:.3e}; prediction MAE " +
-          ", ".join(f"h={h}: {v:.2e}" for h, v in m["prediction_mae"].items()))
-    print(f"saved: {out} (model card: {out}/CARD.md)")
+    # the model, then each ensemble member beside it (one command rebuilds them all)
+    for seed, folder in [(None, out), *[(s, member_folder(out, s)) for s in problem.model.ensemble_seeds]]:
+        card = train_and_ship(problem, args.interval, folder, seed=seed, progress=not args.quiet, command=command)
+        m = card["metrics"]
+        print(f"test loss {m['test_loss']:.3e}; prediction MAE " +
+              ", ".join(f"h={h}: {v:.2e}" for h, v in m["prediction_mae"].items()))
+        print(f"saved: {folder} (model card: {folder}/CARD.md)")
     return 0
 
 

@@ -34,15 +34,25 @@ class ModelSpec:
     """The Deep Koopman model (constructor and ``fit`` settings, whether A and B are refitted by
     least squares on the learned lift after training, the shipped folder per control interval
     multiple), whether a bilinear refit of it runs beside it (``bilinear_refit``: A, B and N_i
-    fitted on its learned lift, ``DeepKoopman.refit(input_form="bilinear")``), and the EDMD
-    baselines as (label, dictionary factory) or (label, dictionary factory, EDMD options)."""
+    fitted on its learned lift, ``DeepKoopman.refit(input_form="bilinear")``, holding the rests
+    ``equilibria``, (x_e, u_e) pairs, exactly), the seeds of more lifts trained alike and shipped
+    beside it (``ensemble_seeds``: folder ``<shipped>-seed<s>``) whose bilinear refits are averaged
+    with its own (``koopoc.koopman.ensemble.average``), and the EDMD baselines as (label,
+    dictionary factory) or (label, dictionary factory, EDMD options)."""
 
     deep: Mapping = field(default_factory=dict)
     training: Mapping = field(default_factory=dict)
     refit: bool = False
     shipped: Mapping = field(default_factory=dict)     # {interval multiple: "models/<name>"}
     bilinear_refit: bool = False
+    equilibria: tuple = ()
+    ensemble_seeds: tuple = ()
     baselines: tuple = ()
+
+
+def member_folder(folder, seed: int) -> str:
+    """Where the ensemble member trained from ``seed`` beside the model in ``folder`` lives."""
+    return f"{folder}-seed{seed}"
 
 
 @dataclass(frozen=True)
@@ -59,6 +69,8 @@ class MPCSpec:
     R_delta: tuple | None = None
     Q_terminal: tuple | None = None      # the weight at k = N (default Q)
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
+    bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
+    terminal_lqr_at: tuple | None = None  # re-lifted: Q_terminal = the model's LQR cost-to-go at (x_e, u_e)
     solver: str = "daqp"
     use_input_reference: bool = False
     nmpc_initial_guess: object = "rollout"

@@ -16,9 +16,11 @@ from tqdm.auto import tqdm
 from . import __version__, analysis
 from .data import Trajectories
 from .koopman import EDMD, load
+from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
+from .mpc.lqr import relifted_cost_to_go
 from .plotting import save_figures
-from .problem import Problem, SetpointTask, TrackingTask
+from .problem import Problem, SetpointTask, TrackingTask, member_folder
 from .report import Row, write_report
 from .simulate import simulate
 
@@ -47,28 +49,36 @@ def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = F
 
 def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool) -> dict:
     """The Deep Koopman model (shipped, or trained now and saved under ``folder``), its bilinear
-    refit when the problem asks for one, and the EDMD baselines, as LiftedModels keyed by label."""
+    refit when the problem asks for one (averaged over the ensemble's members when it has them),
+    and the EDMD baselines, as LiftedModels keyed by label."""
     models = {}
     shipped = problem.model.shipped.get(multiple)
     if problem.model.deep:
         use_shipped = bool(shipped) and not retrain and Path(shipped, "model.json").exists()
         if problem.model.bilinear_refit or not use_shipped:
             from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
+        seeds = (None, *problem.model.ensemble_seeds)
         if use_shipped:
-            folder_deep = Path(shipped)
+            folders = [Path(shipped if s is None else member_folder(shipped, s)) for s in seeds]
         else:
-            plant = problem.plant_at(multiple)
-            deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep)
-            deep.fit(train, val, progress=progress, **problem.training_at(multiple))
-            if problem.model.refit:
-                deep = deep.refit(train)
-            folder_deep = deep.save(folder / "models" / f"{problem.name}-x{multiple}")
-        models[DEEP] = load(folder_deep)
+            plant, folders = problem.plant_at(multiple), []
+            for s in seeds:
+                deep = DeepKoopman(plant.nx, plant.nu, **(problem.model.deep if s is None else
+                                                          {**problem.model.deep, "seed": s}))
+                deep.fit(train, val, progress=progress, **problem.training_at(multiple))
+                if problem.model.refit:
+                    deep = deep.refit(train)
+                main = folder / "models" / f"{problem.name}-x{multiple}"
+                folders.append(deep.save(main if s is None else member_folder(main, s)))
+        models[DEEP] = load(folders[0])
         if problem.model.bilinear_refit:
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
-            bilinear = DeepKoopman.load(folder_deep).refit(train, input_form="bilinear", keep_eigen_form=False)
-            models[f"{DEEP}, bilinear refit"] = bilinear.to_lifted()
+            refits = [DeepKoopman.load(f).refit(train, input_form="bilinear", keep_eigen_form=False,
+                                                equilibria=problem.model.equilibria or None).to_lifted()
+                      for f in folders]
+            label = f"{DEEP}, bilinear refit" + (f", average of {len(refits)}" if len(refits) > 1 else "")
+            models[label] = refits[0] if len(refits) == 1 else average(refits)
     for label, dictionary, *options in problem.model.baselines:
         models[label] = EDMD(dictionary(), **(options[0] if options else {})).fit(train)
     return models
@@ -89,10 +99,14 @@ def _weights(problem: Problem) -> dict:
 
 
 def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
-    """The problem's Koopman MPC on ``model``."""
-    m = problem.mpc
-    return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, **_weights(problem),
-                      **_bounds(problem, plant))
+    """The problem's Koopman MPC on ``model``: one QP a step on a linear model; on a bilinear one,
+    the problem's sequence of QPs, its prediction, and its terminal LQR weight where it has one."""
+    m, weights = problem.mpc, _weights(problem)
+    prediction = m.bilinear_prediction if model.bilinear else "lifted"
+    if prediction == "relifted" and m.terminal_lqr_at is not None:
+        weights["Q_terminal"] = relifted_cost_to_go(model, *m.terminal_lqr_at, weights["Q"], weights["R"])
+    return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
+                      **weights, **_bounds(problem, plant))
 
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:

@@ -24,9 +24,11 @@ def model_metrics(model, test, num_shifts: int, num_shifts_middle: int) -> dict:
             "prediction_rmse": dict(zip(map(str, errors["horizon"]), errors["rmse"]))}
 
 
-def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = True, command: str = "") -> dict:
-    """Train the Deep Koopman model of ``problem`` at ``multiple`` times its dt, save it to
-    ``folder`` with its card, and return the card."""
+def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None = None, progress: bool = True,
+                   command: str = "") -> dict:
+    """Train the Deep Koopman model of ``problem`` at ``multiple`` times its dt (from ``seed``
+    instead of the problem's, for an ensemble member), save it to ``folder`` with its card, and
+    return the card."""
     from .koopman.deep import DeepKoopman
     from .run import cached_data
 
@@ -35,7 +37,8 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = 
     train, val, test = data.split(problem.data.split, seed=problem.data.seed)
     training = problem.training_at(multiple)
     start = time.perf_counter()
-    deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep).fit(train, val, progress=progress, **training)
+    settings = dict(problem.model.deep) if seed is None else {**problem.model.deep, "seed": seed}
+    deep = DeepKoopman(plant.nx, plant.nu, **settings).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start
     before_refit = None
     if problem.model.refit:
@@ -44,7 +47,7 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, progress: bool = 
         deep = deep.refit(train)
     folder = Path(deep.save(folder))
     return write_card(folder, problem, multiple, (train, val, test),
-                      settings={"model": dict(problem.model.deep), "training": training, "refit": problem.model.refit},
+                      settings={"model": settings, "training": training, "refit": problem.model.refit},
                       training_info={"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items()
                                                              if isinstance(v, (int, float, str))}},
                       command=command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",

@@ -6,20 +6,33 @@ form can). With |F| <= 2 a pole at rest tilted more than 0.283 rad cannot be cau
 best push does not reverse its fall), so from 0.3 rad every controller must let it swing down and
 bring it back up: the balancing cases are partial swing-ups.
 
-Data: the thesis's eq. 3.20 swing-up OCPs (T = 5 s, |F| <= 2, |x| <= 1) plus short random-input
-runs started near upright, so that the model has seen the region it must balance in."""
+Data: the thesis's eq. 3.20 swing-up OCPs (T = 5 s, |F| <= 2, |x| <= 1), short random-input
+runs started near upright, so that the model has seen the region it must balance in, and short
+random-input runs from states across the whole swing, so that it has seen the pole move and be
+pushed everywhere, not only along optimal swing-ups.
+
+Model: the Deep Koopman lift with ELU activations (smooth Jacobians, which the sequence of QPs
+runs on), blind to the cart's position and 2 pi-periodic in the pole's angle (the plant is both),
+trained from three seeds. Each lift's bilinear refit holds the rests (hanging, upright, the cart
+anywhere in [-1, 1]) exactly; the bilinear Koopman MPC runs on their average, re-lifted, two QPs
+a step, with the average's own LQR cost-to-go at upright as the terminal weight. The linear
+Koopman MPC runs on the first lift as trained."""
 import numpy as np
 
 import koopoc as kp
 
 
-def swingups_and_upright(plant, seed=0, progress=False, n_ocp=150, n_upright=50, upright_steps=40):
-    """OCP swing-ups (thesis algorithm 2) joined with random excitation around upright."""
+def swingups_and_upright(plant, seed=0, progress=False, n_ocp=150, n_upright=50, upright_steps=40, n_swing=400,
+                         swing_steps=20):
+    """OCP swing-ups (thesis algorithm 2) joined with random excitation around upright and from
+    states across the whole swing."""
     swingups = kp.data.ocp_sample(plant, n_ocp, horizon_time=5.0, sample_boundary=kp.data.cartpole_swingup_boundary,
                                   seed=seed, progress=progress, workers=2)
     upright = kp.data.random_excitation(plant, n_upright, upright_steps, x0_low=[-0.8, -0.5, np.pi - 0.4, -0.5],
                                         x0_high=[0.8, 0.5, np.pi + 0.4, 0.5], hold=5, seed=seed + 1)
-    return kp.Trajectories.concatenate([swingups, upright])
+    swing = kp.data.random_excitation(plant, n_swing, swing_steps, x0_low=[-0.8, -1, -np.pi, -7],
+                                      x0_high=[0.8, 1, np.pi, 7], hold=1, seed=seed + 2)
+    return kp.Trajectories.concatenate([swingups, upright, swing])
 
 
 
@@ -28,16 +41,20 @@ problem = kp.Problem(
     plant=kp.plants.CartPole,
     dt=0.05,
     description=__doc__,
-    data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 150, "n_upright": 50}, seed=0),
+    data=kp.DataSpec(swingups_and_upright, params={"n_ocp": 150, "n_upright": 50, "n_swing": 400}, seed=0),
     model=kp.ModelSpec(
-        deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True},
+        deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True,
+              "activation": "elu", "ignorable": ("x",), "periodic_angles": True},
         training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 400, "patience": 40},
         shipped={1: "models/cartpole"},
         bilinear_refit=True,
+        ensemble_seeds=(1, 2),
+        equilibria=tuple(([p, 0.0, theta, 0.0], [0.0]) for p in np.linspace(-1, 1, 9) for theta in (0.0, np.pi)),
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
     mpc=kp.MPCSpec(horizon=30, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
-                   x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf)),
+                   x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf),
+                   sqp_iterations=2, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0])),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),
         ("balance x*=0 from theta=pi+0.3", [0.0, 0.0, np.pi + 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),

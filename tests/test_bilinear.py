@@ -415,3 +415,16 @@ def test_koopman_mpc_gives_the_same_inputs_on_either_relifted_path(deep_bilinear
         np.testing.assert_allclose(u, reference(x, ref), rtol=0, atol=1e-7)
         assert fast.stats.success
         x = plant.step(x, u)
+
+
+def test_the_relifted_cost_to_go_is_the_riccati_solution_of_the_linearisation():
+    import control
+
+    from koopoc.mpc.lqr import relifted_cost_to_go
+
+    model = _identity_model()        # x+ = A x + B u + u N x, so at (x_e, u_e): A + u_e N, B + N x_e
+    x_e, u_e, Q, R = np.array([0.4, -0.2]), np.array([0.5]), np.diag([2.0, 1.0]), np.array([[0.3]])
+    expected = control.dare(A + u_e[0] * N[0], B + (N[0] @ x_e)[:, None], Q, R)[0]
+    np.testing.assert_allclose(relifted_cost_to_go(model, x_e, u_e, Q, R), expected, rtol=1e-10)
+    with pytest.raises(KoopocError, match="x_e"):
+        relifted_cost_to_go(model, [0.0], u_e, Q, R)

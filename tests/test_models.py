@@ -16,6 +16,13 @@ MODELS = sorted(p.parent for p in (Path(__file__).resolve().parent.parent / "mod
 
 def test_the_main_problems_ship_models():
     assert {p.name for p in MODELS} >= {"dubins", "cartpole"}
+    from koopoc.problem import member_folder
+
+    for name in ("dubins", "cartpole"):     # and every ensemble member beside the model
+        spec = load_problem(name).model
+        for folder in spec.shipped.values():
+            root = Path(__file__).resolve().parent.parent
+            assert all((root / member_folder(folder, s) / "card.json").exists() for s in spec.ensemble_seeds), name
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +31,14 @@ def historian_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("historian")
 
 
+@pytest.fixture(scope="module")
+def data_cache(tmp_path_factory):
+    """One cache for the problems' data: models of one problem (an ensemble's members) share it."""
+    return tmp_path_factory.mktemp("data")
+
+
 @pytest.mark.parametrize("folder", MODELS, ids=[p.name for p in MODELS])
-def test_card_metrics_hold(folder, tmp_path, historian_cache):
+def test_card_metrics_hold(folder, data_cache, historian_cache):
     card = json.loads((folder / "card.json").read_text())
     problem = load_problem(card["problem"])
     model = kp.load(folder)
@@ -43,7 +56,7 @@ def test_card_metrics_hold(folder, tmp_path, historian_cache):
             loss = koopman_loss(model, data, training["num_shifts"], training["num_shifts_middle"])
             np.testing.assert_allclose(loss["total"], card["metrics"][name]["total"], rtol=1e-6)
         return
-    data = cached_data(problem, card["interval_multiple"], cache=tmp_path)
+    data = cached_data(problem, card["interval_multiple"], cache=data_cache)
     test = data.split(problem.data.split, seed=problem.data.seed)[2]
     assert len(test) == card["data"]["n_test"]
     training = card["settings"]["training"]

@@ -62,3 +62,31 @@ def test_fit_models_adds_the_bilinear_refit_and_passes_edmd_options(tmp_path, mo
     # the refit keeps the trained lift: same features for the same state
     x = train.x[0, 0]
     assert (models["Deep Koopman"].lift(x) == models["Deep Koopman, bilinear refit"].lift(x)).all()
+
+
+def test_the_problems_bilinear_controller_is_relifted_with_its_terminal_lqr_weight(tmp_path):
+    from dataclasses import replace
+
+    import casadi as ca
+    import numpy as np
+
+    from koopoc.mpc.lqr import relifted_cost_to_go
+    from koopoc.run import koopman_mpc
+
+    problem = tiny(tmp_path)
+    rest = ([0.0, 0.0, 0.0, 1.0], [0.0, 0.0])
+    problem = replace(problem, mpc=replace(problem.mpc, sqp_iterations=2, bilinear_prediction="relifted",
+                                           terminal_lqr_at=rest))
+    x = ca.SX.sym("x", 4)
+    identity = ca.Function("lift", [x], [x])
+    rng = np.random.default_rng(0)
+    A, B = np.eye(4) + 0.05 * rng.normal(size=(4, 4)), 0.1 * rng.normal(size=(4, 2))
+    linear = kp.LiftedModel(identity, identity, A, B, np.eye(4), dt=0.01)
+    bilinear = kp.LiftedModel(identity, identity, A, B, np.eye(4), dt=0.01, N=0.05 * rng.normal(size=(2, 4, 4)))
+    plant = problem.plant_at(1)
+    mpc = koopman_mpc(problem, plant, bilinear)
+    assert mpc.prediction == "relifted" and mpc.sqp_iterations == 2
+    np.testing.assert_allclose(mpc.Q_terminal, relifted_cost_to_go(bilinear, *rest, np.diag(problem.mpc.Q),
+                                                                   np.diag(problem.mpc.R)))
+    plain = koopman_mpc(problem, plant, linear)        # a linear model keeps the one QP and its Q
+    assert plain.prediction == "lifted" and np.array_equal(plain.Q_terminal, np.diag(problem.mpc.Q))

@@ -11,6 +11,7 @@ a saved model keeps it without torch.
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from ..errors import KoopocError, as_array, check_choice
 
@@ -118,13 +119,11 @@ class DenseLift:
     def lift_one(self, x: np.ndarray) -> np.ndarray:
         """y (k,) for one state x (nx,), unchecked: the inner loop of a rollout."""
         a = x[self.angles]
-        h = np.concatenate([((x - self.x_mean) / self.x_std)[self.encoder_states], np.sin(a), np.cos(a)])
-        last = len(self.weights) - 1
-        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
-            h = W @ h + b
-            if layer < last:
-                h = _value(self.activation, h)
-        return np.concatenate([x / self.x_std, h]) if self.include_state else h
+        h = np.concatenate((((x - self.x_mean) / self.x_std)[self.encoder_states], np.sin(a), np.cos(a)))
+        for W, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = _value(self.activation, W @ h + b)
+        h = self.weights[-1] @ h + self.biases[-1]
+        return np.concatenate((x / self.x_std, h)) if self.include_state else h
 
     def jacobian(self, X) -> tuple[np.ndarray, np.ndarray]:
         """(y (n, k), d y / d x (n, k, nx)) for x (n, nx)."""
@@ -142,6 +141,25 @@ class DenseLift:
             return h, J
         state = np.broadcast_to(np.diag(1.0 / self.x_std), (X.shape[0], self.nx, self.nx))
         return np.hstack([X / self.x_std, h]), np.concatenate([state, J], axis=1)
+
+    @classmethod
+    def stack(cls, networks) -> "DenseLift | None":
+        """One state-inclusive network computing [x / x_std; phi_1; ...; phi_M] for networks that
+        see the same inputs alike (scaling, encoder states, angles, activation, depth): the first
+        layers stacked, the later ones block-diagonal. None when any is missing or they differ."""
+        if any(n is None or not n.include_state for n in networks):
+            return None
+        first = networks[0]
+        same = [(n.activation, len(n.weights), n.encoder_states, n.angles) ==
+                (first.activation, len(first.weights), first.encoder_states, first.angles)
+                and np.array_equal(n.x_mean, first.x_mean) and np.array_equal(n.x_std, first.x_std) for n in networks]
+        if not all(same):
+            return None
+        weights = [np.vstack([n.weights[0] for n in networks])]
+        weights += [block_diag(*[n.weights[layer] for n in networks]) for layer in range(1, len(first.weights))]
+        biases = [np.concatenate([n.biases[layer] for n in networks]) for layer in range(len(first.weights))]
+        return cls(weights, biases, first.activation, first.x_mean, first.x_std, first.encoder_states, first.angles,
+                   True)
 
     # -- persistence (in the LiftedModel's matrices file and header) --------------------------
     def arrays(self) -> dict:

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from ..errors import KoopocError, as_bounds
+from ..errors import KoopocError, as_array, as_bounds
 from .base import SolveStats, check_reference, weight_matrix
 from .koopman import _as_lifted
 
@@ -64,3 +64,33 @@ class LiftedLQR:
         u = np.clip(u, self.u_min, self.u_max)
         self.stats = SolveStats(time.perf_counter() - start, 0, "saturated" if saturated else "ok", True)
         return u
+
+
+def relifted_cost_to_go(model, x_e, u_e, Q, R) -> np.ndarray:
+    """The LQR cost-to-go P (nx, nx) of ``model``'s re-lifted one-step map
+    x+ = decode(A lift(x) + B u + sum_i u_i N_i lift(x)), linearised at the rest (x_e, u_e): the
+    solution of python-control's ``dare`` with Q and R. As Koopman MPC's ``Q_terminal`` with
+    ``prediction="relifted"``, it stands for the cost beyond the horizon, as the model itself sees
+    it near that rest.
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, koopoc as kp
+    >>> x = ca.SX.sym("x", 1); lift = ca.Function("lift", [x], [x])
+    >>> model = kp.LiftedModel(lift, lift, A=[[1.0]], B=[[1.0]], C=[[1.0]], dt=0.1)
+    >>> float(relifted_cost_to_go(model, [0.0], [0.0], 1.0, 1.0)[0, 0]).__round__(6)  # (1 + 5 ** 0.5) / 2
+    1.618034
+    """
+    import control
+
+    from .prediction import relifted_prediction
+
+    model = _as_lifted(model)
+    x_e = as_array(x_e, "x_e", (model.nx,))
+    u_e = as_array(u_e, "u_e", (model.nu,))
+    (A, B), = relifted_prediction(model, 1).jacobians_along(np.stack([x_e, x_e]), u_e[None])
+    Q, R = weight_matrix(Q, model.nx, "Q"), weight_matrix(R, model.nu, "R")
+    try:
+        return np.asarray(control.dare(A, B, Q, R)[0])
+    except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as exc:
+        raise KoopocError(f"x_e, u_e: the model linearised there has no stabilising LQR ({exc})") from None

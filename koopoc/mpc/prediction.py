@@ -103,14 +103,16 @@ class NetworkReliftedPrediction:
         C = np.hstack([np.diag(self.network.x_std), np.zeros((nx, model.k - nx))])
         self.CA, self.CB = C @ model.A, C @ model.B
         self.CN = np.zeros((model.nu, nx, model.k)) if model.N is None else np.einsum("xk,ikl->ixl", C, model.N)
+        self._stacked = np.vstack([self.CA, *self.CN])   # one product gives C A y and every C N_i y
         self.k, self.nu, self.C = nx, model.nu, np.eye(nx)
 
     def lift(self, x) -> np.ndarray:
         return np.asarray(x, dtype=float)
 
     def step(self, x, u) -> np.ndarray:
-        y, u = self.network.lift_one(np.asarray(x, dtype=float)), np.asarray(u, dtype=float)
-        return self.CA @ y + self.CB @ u + np.tensordot(u, self.CN, 1) @ y
+        z = (self._stacked @ self.network.lift_one(np.asarray(x, dtype=float))).reshape(self.nu + 1, self.k)
+        u = np.asarray(u, dtype=float)
+        return z[0] + self.CB @ u + u @ z[1:]
 
     def rollout(self, x0, U) -> np.ndarray:
         U = np.asarray(U, dtype=float)
