@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -57,12 +58,15 @@ def main() -> None:
         return
     shipped = problem.model.shipped[1]
     folders = args.model or [shipped, *[member_folder(shipped, s) for s in problem.model.ensemble_seeds]]
+    missing = [f for f in folders if not Path(f, "model.json").exists()]
+    if missing:
+        parser.error(f"--model: expected Deep Koopman folders, got {', '.join(missing)} without a model.json")
     refits = []
     for folder in folders:     # each lift's bilinear refit, as the problem makes it
         one = dataclasses.replace(problem, model=dataclasses.replace(problem.model, shipped={1: folder},
                                                                      ensemble_seeds=(), baselines=()))
         with tempfile.TemporaryDirectory() as scratch:
-            refits.append(fit_models(one, 1, train, val, scratch, retrain=False, progress=False)[f"{DEEP}, bilinear refit"])
+            refits.append(fit_models(one, 1, train, val, Path(scratch), retrain=False, progress=False)[f"{DEEP}, bilinear refit"])
     bilinear = refits[0] if len(refits) == 1 else average(refits)
     controllers = {"Koopman MPC (bilinear, re-lifted)": koopman_mpc(problem, plant, bilinear),
                    "NMPC (true model)": kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min,

@@ -49,6 +49,15 @@ class ModelSpec:
     ensemble_seeds: tuple = ()
     baselines: tuple = ()
 
+    def __post_init__(self):
+        seeds = tuple(self.ensemble_seeds)
+        if seeds and not self.bilinear_refit:
+            raise KoopocError(f"ensemble_seeds: the members serve the averaged bilinear refit, expected "
+                              f"bilinear_refit=True, got ensemble_seeds={seeds} without it")
+        main = dict(self.deep).get("seed", 0)
+        if any(not isinstance(s, int) or isinstance(s, bool) for s in seeds) or len(set(seeds) | {main}) != len(seeds) + 1:
+            raise KoopocError(f"ensemble_seeds: expected distinct integer seeds other than the model's ({main}), got {seeds}")
+
 
 def member_folder(folder, seed: int) -> str:
     """Where the ensemble member trained from ``seed`` beside the model in ``folder`` lives."""
@@ -71,9 +80,21 @@ class MPCSpec:
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
     bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
     terminal_lqr_at: tuple | None = None  # re-lifted: Q_terminal = the model's LQR cost-to-go at (x_e, u_e)
+    # Koopman MPC's state bounds tightened by this much per state: a learned model's prediction
+    # errs, and the true plant must stay within the bounds themselves
+    koopman_state_margin: tuple | None = None
     solver: str = "daqp"
     use_input_reference: bool = False
     nmpc_initial_guess: object = "rollout"
+
+    def __post_init__(self):
+        if self.bilinear_prediction not in ("lifted", "relifted"):
+            raise KoopocError(f"bilinear_prediction: expected 'lifted' or 'relifted', got {self.bilinear_prediction!r}")
+        if self.terminal_lqr_at is not None:
+            if len(self.terminal_lqr_at) != 2:
+                raise KoopocError(f"terminal_lqr_at: expected a rest (x_e, u_e), got {self.terminal_lqr_at!r}")
+            if self.Q_terminal is not None:
+                raise KoopocError("Q_terminal, terminal_lqr_at: expected one terminal weight, got both")
 
 
 @dataclass(frozen=True)

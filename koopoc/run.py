@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from . import __version__, analysis
 from .data import Trajectories
+from .errors import KoopocError, as_array, as_bounds
 from .koopman import EDMD, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
@@ -60,6 +61,10 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
         seeds = (None, *problem.model.ensemble_seeds)
         if use_shipped:
             folders = [Path(shipped if s is None else member_folder(shipped, s)) for s in seeds]
+            for f in folders[1:]:
+                if not (f / "model.json").exists():
+                    raise KoopocError(f"{f}: the ensemble member is missing (expected it beside {shipped}; "
+                                      f"`koopoc train {problem.name}` trains them all)")
         else:
             plant, folders = problem.plant_at(multiple), []
             for s in seeds:
@@ -101,12 +106,18 @@ def _weights(problem: Problem) -> dict:
 def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
     """The problem's Koopman MPC on ``model``: one QP a step on a linear model; on a bilinear one,
     the problem's sequence of QPs, its prediction, and its terminal LQR weight where it has one."""
-    m, weights = problem.mpc, _weights(problem)
+    m, weights, bounds = problem.mpc, _weights(problem), _bounds(problem, plant)
     prediction = m.bilinear_prediction if model.bilinear else "lifted"
     if prediction == "relifted" and m.terminal_lqr_at is not None:
         weights["Q_terminal"] = relifted_cost_to_go(model, *m.terminal_lqr_at, weights["Q"], weights["R"])
+    if m.koopman_state_margin is not None:
+        margin = as_array(m.koopman_state_margin, "koopman_state_margin", (plant.nx,))
+        if np.any(margin < 0):
+            raise KoopocError(f"koopman_state_margin: expected margins >= 0, got {margin}")
+        low, high = as_bounds(bounds["x_min"], bounds["x_max"], plant.nx, "state")
+        bounds["x_min"], bounds["x_max"] = low + margin, high - margin
     return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
-                      **weights, **_bounds(problem, plant))
+                      **weights, **bounds)
 
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:

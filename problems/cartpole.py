@@ -54,7 +54,8 @@ problem = kp.Problem(
     ),
     mpc=kp.MPCSpec(horizon=30, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
                    x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf),
-                   sqp_iterations=2, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0])),
+                   sqp_iterations=2, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0]),
+                   koopman_state_margin=(0.02, 0.0, 0.0, 0.0)),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),
         ("balance x*=0 from theta=pi+0.3", [0.0, 0.0, np.pi + 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),

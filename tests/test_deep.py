@@ -324,6 +324,14 @@ def test_ignorable_states_and_periodic_angles_shift_the_prediction_alike(cartpol
                                    err_msg=name)
         lifted = m.to_lifted()       # the CasADi export holds the same structure
         np.testing.assert_allclose(lifted.predict(x0 + shift, U), m.predict(x0, U) + shift, rtol=0, atol=1e-9)
+    # the rest held by the dense refit stays put, wherever the cart stands and however the pole turned
+    held = variants["dense refit"]
+    for shift_x in (0.0, 2.5):
+        x_e = np.array([0.5 + shift_x, 0.0, np.pi + 2 * np.pi, 0.0])
+        np.testing.assert_allclose(held.predict(x_e, np.zeros((5, 1))), np.tile(x_e, (6, 1)), rtol=0, atol=1e-9)
+    # trained further after a dense refit, it keeps the structure
+    further = held.fit(cartpole_runs, epochs=1)
+    np.testing.assert_allclose(further.predict(x0 + shift, U), further.predict(x0, U) + shift, rtol=0, atol=1e-9)
     # the unseen states' columns: identity in A, zero in N
     dense = variants["bilinear refit"]
     np.testing.assert_array_equal(dense.A[:, [0, 2]], np.eye(dense.k)[:, [0, 2]])
@@ -340,6 +348,10 @@ def test_ignorable_states_are_refused_where_they_cannot_hold(cartpole_runs):
         kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=(0,), include_state=False)
     with pytest.raises(kp.KoopocError, match="periodic_angles"):
         kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, periodic_angles="yes")
+    with pytest.raises(kp.KoopocError, match="periodic_angles"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, periodic_angles=True, include_state=False)
+    with pytest.raises(kp.KoopocError, match="the string"):
+        kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable="x")
     with pytest.raises(kp.KoopocError, match="ignorable"):       # an unknown name, when the data names the states
         kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=0, ignorable=("position",)).fit(cartpole_runs, epochs=1)
     with pytest.raises(kp.KoopocError, match="at least one state"):

@@ -198,9 +198,16 @@ def test_numpy_evaluation_of_the_export_reproduces_the_training_loss(models, dub
         assert theirs["total"] == pytest.approx(mine["unregularised"], rel=1e-9)
 
 
-@pytest.mark.parametrize("name", ["state", "thesis", "tanh"])
-def test_the_numpy_lift_and_its_jacobian_match_the_casadi_lift(models, name):
-    lifted = models[name].to_lifted()
+@pytest.fixture(scope="module")
+def unseen(dubins):
+    """A lift blind to the Dubins car's position and periodic in its heading."""
+    return kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=2, widths=(16, 16), activation="elu",
+                          ignorable=("x", "y"), periodic_angles=True).fit(dubins[0], epochs=2)
+
+
+@pytest.mark.parametrize("name", ["state", "thesis", "tanh", "unseen"])
+def test_the_numpy_lift_and_its_jacobian_match_the_casadi_lift(models, unseen, name):
+    lifted = (unseen if name == "unseen" else models[name]).to_lifted()
     network, X = lifted.lift_network, random_states(40)
     assert network is not None and (network.nx, network.k) == (lifted.nx, lifted.k)
     expected = lifted.lift(X)
@@ -224,3 +231,7 @@ def test_the_numpy_lift_is_saved_with_the_model(models, tmp_path):
     with pytest.raises(kp.KoopocError, match="lift_network"):
         kp.LiftedModel(edmd.lift_function, edmd.decode_function, edmd.A, edmd.B, edmd.C, dt=edmd.dt,
                        lift_network=lifted.lift_network)
+    other = models["tanh"].to_lifted()          # the right sizes, another function
+    with pytest.raises(kp.KoopocError, match="same function"):
+        kp.LiftedModel(lifted.lift_function, lifted.decode_function, lifted.A, lifted.B, lifted.C, dt=lifted.dt,
+                       lift_network=other.lift_network)

@@ -90,3 +90,38 @@ def test_the_problems_bilinear_controller_is_relifted_with_its_terminal_lqr_weig
                                                                    np.diag(problem.mpc.R)))
     plain = koopman_mpc(problem, plant, linear)        # a linear model keeps the one QP and its Q
     assert plain.prediction == "lifted" and np.array_equal(plain.Q_terminal, np.diag(problem.mpc.Q))
+
+
+def test_koopman_mpc_keeps_the_problems_margin_inside_the_state_bounds(tmp_path):
+    from dataclasses import replace
+
+    import casadi as ca
+    import numpy as np
+
+    from koopoc.run import koopman_mpc
+
+    problem = tiny(tmp_path)
+    problem = replace(problem, mpc=replace(problem.mpc, x_min=(-1.0, -2.0, -np.inf, -np.inf),
+                                           x_max=(1.0, 2.0, np.inf, np.inf), koopman_state_margin=(0.02, 0.1, 0, 0)))
+    x = ca.SX.sym("x", 4)
+    identity = ca.Function("lift", [x], [x])
+    model = kp.LiftedModel(identity, identity, np.eye(4), np.zeros((4, 2)), np.eye(4), dt=0.01)
+    mpc = koopman_mpc(problem, problem.plant_at(1), model)
+    np.testing.assert_array_equal(mpc.x_min, [-0.98, -1.9, -np.inf, -np.inf])
+    np.testing.assert_array_equal(mpc.x_max, [0.98, 1.9, np.inf, np.inf])
+    with pytest.raises(kp.KoopocError, match="koopman_state_margin"):
+        koopman_mpc(replace(problem, mpc=replace(problem.mpc, koopman_state_margin=(-0.1, 0, 0, 0))),
+                    problem.plant_at(1), model)
+
+
+def test_bad_bilinear_settings_name_the_field():
+    with pytest.raises(kp.KoopocError, match="bilinear_prediction"):
+        kp.MPCSpec(horizon=5, Q=(1.0,), R=(1.0,), bilinear_prediction="re-lifted")
+    with pytest.raises(kp.KoopocError, match="terminal_lqr_at"):
+        kp.MPCSpec(horizon=5, Q=(1.0,), R=(1.0,), terminal_lqr_at=([0.0],))
+    with pytest.raises(kp.KoopocError, match="Q_terminal, terminal_lqr_at"):
+        kp.MPCSpec(horizon=5, Q=(1.0,), R=(1.0,), Q_terminal=(2.0,), terminal_lqr_at=([0.0], [0.0]))
+    with pytest.raises(kp.KoopocError, match="bilinear_refit=True"):
+        kp.ModelSpec(ensemble_seeds=(1,))
+    with pytest.raises(kp.KoopocError, match="distinct"):
+        kp.ModelSpec(bilinear_refit=True, ensemble_seeds=(0, 1))

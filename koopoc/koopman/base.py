@@ -94,9 +94,14 @@ class LiftedModel:
         self.x_std = np.ones(nx) if x_std is None else as_array(x_std, "x_std", (nx,))
         if np.any(self.x_std <= 0):
             raise KoopocError(f"x_std: expected positive values, got {self.x_std}")
-        if lift_network is not None and (lift_network.nx, lift_network.k) != (nx, k):
-            raise KoopocError(f"lift_network: expected a lift x ({nx}) -> y ({k}) like lift's, got "
-                              f"{lift_network.nx} -> {lift_network.k}")
+        if lift_network is not None:
+            if (lift_network.nx, lift_network.k) != (nx, k):
+                raise KoopocError(f"lift_network: expected a lift x ({nx}) -> y ({k}) like lift's, got "
+                                  f"{lift_network.nx} -> {lift_network.k}")
+            x_check = np.linspace(-1.0, 1.0, nx) + lift_network.x_mean    # one point: the same function?
+            gap = np.abs(lift_network.lift(x_check[None])[0] - np.asarray(lift(x_check)).ravel()).max()
+            if not gap <= 1e-9 * max(1.0, np.abs(np.asarray(lift(x_check))).max()):
+                raise KoopocError(f"lift_network: expected the same function as lift, got values {gap:.3g} apart")
         self.lift_network = lift_network
         self.kind = kind
         self.info = dict(info or {})
@@ -235,7 +240,8 @@ def load(folder) -> LiftedModel:
                             lift_network=None if "lift_network" not in header else
                             DenseLift.from_saved(header["lift_network"], mats))
     except KeyError as exc:
-        raise KoopocError(f"{path}: missing field {exc}") from None
+        where = folder / MATRICES_FILE if str(exc).strip("'").startswith("lift_") else path
+        raise KoopocError(f"{where}: missing field {exc}") from None
     if (model.nx, model.nu, model.k) != (header.get("nx"), header.get("nu"), header.get("k")):
         raise KoopocError(f"{folder}: the files disagree on the sizes (header nx, nu, k = "
                           f"{header.get('nx')}, {header.get('nu')}, {header.get('k')}; files "

@@ -116,8 +116,9 @@ class KoopmanNet(nn.Module):
 
     def A(self) -> torch.Tensor:
         """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
-        if self.A_dense is not None:
-            return self.A_dense
+        if self.A_dense is not None:    # trained further after a dense refit, it keeps the unseen columns
+            free = self.free_columns
+            return self.A_dense * free + torch.diag(1 - free).to(self.A_dense.dtype)
         if not self.include_state:
             return self.K()
         zeros = torch.zeros(self.m, self.nx, dtype=self.A_xz.dtype, device=self.A_xz.device)
@@ -261,9 +262,14 @@ class DeepKoopman:
         check_positive(rho_max, "rho_max")
         if rho_max > 1 or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
             raise KoopocError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
-        ignorable = list(ignorable)
+        if isinstance(ignorable, str):
+            raise KoopocError(f"ignorable: expected a sequence of state names or indices, got the string {ignorable!r}")
+        ignorable = [int(i) if isinstance(i, (int, np.integer)) else i for i in ignorable]
         if not isinstance(periodic_angles, (bool, np.bool_)):
             raise KoopocError(f"periodic_angles: expected True or False, got {periodic_angles!r}")
+        if periodic_angles and not include_state:
+            raise KoopocError("periodic_angles: expected include_state=True (the state rows keep the angle itself; "
+                              "a periodic lift alone cannot tell one turn from the next), got include_state=False")
         if stable and (ignorable or periodic_angles):
             raise KoopocError("stable: an ignorable state or a periodic angle is an integrator (x+ = x + ..., an "
                               "eigenvalue at 1), got stable=True with ignorable or periodic_angles")

@@ -2,11 +2,12 @@
 
 Members trained alike but from different seeds err differently; where a controller acts on
 their mean, it acts on a model with less of each one's error (bagging). For state-inclusive
-members, y_j = [x / s; phi_j(x)] with the same read-out x = C y_j, the average is itself a lifted
-model of the same form, on the stacked lift y = [x / s; phi_1(x); ...; phi_M(x)]:
+members, y_j = [x / d_j; phi_j(x)] read out as x = [D_j 0] y_j, the average is itself a lifted
+model of the same form, on the stacked lift y = [x / d_1; phi_1(x); ...; phi_M(x)] (each
+member's state rows rescaled to the first's):
 
-    x / s +  =  (1 / M) sum_j (state rows of member j's step)
-    phi_j +  =  member j's feature rows, on [x / s; phi_j]
+    x / d_1 +  =  (1 / M) sum_j (state rows of member j's step)
+    phi_j +    =  member j's feature rows, on [x / d_1; phi_j]
 
 so its re-lifted prediction x+ = decode(step(lift(x), u)) is exactly the mean of the members'
 re-lifted predictions, and it is saved, loaded and controlled like any LiftedModel.
@@ -60,10 +61,16 @@ def average(models, *, kind: str = "ensemble") -> LiftedModel:
         if (m.nx, m.nu, m.dt, m.bilinear) != (nx, nu, first.dt, first.bilinear):
             raise KoopocError(f"models[{i}]: expected nx={nx}, nu={nu}, dt={first.dt}, bilinear={first.bilinear} "
                               f"like models[0], got {m.nx}, {m.nu}, {m.dt}, {m.bilinear}")
+        if m.state_names != first.state_names or m.angles != first.angles:
+            raise KoopocError(f"models[{i}]: expected the states {first.state_names} (angles {first.angles}) "
+                              f"like models[0], got {m.state_names} (angles {m.angles})")
         D = None if m.C is None else m.C[:, :nx]
-        if D is None or np.any(m.C[:, nx:]) or np.any(D - np.diag(np.diag(D))) or np.any(np.diag(D) <= 0):
+        x_check = m.x_mean + np.linspace(-1.0, 1.0, nx)
+        if D is None or np.any(m.C[:, nx:]) or np.any(D - np.diag(np.diag(D))) or np.any(np.diag(D) <= 0) or \
+                not np.allclose(m.C @ m.lift(x_check), x_check, rtol=1e-9, atol=1e-12):
             raise KoopocError(f"models[{i}]: expected a state-inclusive lift read out as C = [D 0] with D "
-                              f"diagonal and positive, got {'no C' if m.C is None else 'another read-out'}")
+                              f"diagonal and positive (C lift(x) = x), got "
+                              f"{'no C' if m.C is None else 'another read-out'}")
     M = len(models)
     sizes = [m.k - nx for m in models]
     k = nx + sum(sizes)

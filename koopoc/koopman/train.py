@@ -392,6 +392,7 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
         if not keep_eigen_form:
             net.A_dense = torch.nn.Parameter(torch.tensor(A))
         else:
+            net.A_dense = None      # a dense refit before would otherwise hide the new block form
             _set_structured(net, A, off)
         if readout and not net.include_state:
             net.C_readout = torch.tensor(_lstsq_rows(Y, np.concatenate([x[:-1] for x in data.x_list])).T)

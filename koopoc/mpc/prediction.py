@@ -49,7 +49,7 @@ def relifted_prediction(model, horizon: int):
     else compiled from its CasADi lift and decode (:class:`ReliftedPrediction`). Both give the
     same numbers (tests/test_bilinear.py)."""
     network = getattr(model, "lift_network", None)
-    if network is not None and network.include_state:
+    if network is not None and network.include_state and model.C is not None:
         return NetworkReliftedPrediction(model)
     return ReliftedPrediction(model, horizon)
 
@@ -94,13 +94,11 @@ class ReliftedPrediction:
 
 class NetworkReliftedPrediction:
     """Predict on x, re-lifting at every step through ``model.lift_network`` (numpy), for a
-    state-inclusive lift, whose read-out is x = C y with C = [diag(x_std) 0]: then
-    x+ = C (A + sum_i u_i N_i) lift(x) + C B u, and its Jacobians come from the network's, all
-    steps of a plan in one batch."""
+    state-inclusive lift read out linearly, x = C y: then x+ = C (A + sum_i u_i N_i) lift(x) +
+    C B u, and its Jacobians come from the network's, all steps of a plan in one batch."""
 
     def __init__(self, model):
-        self.network, nx = model.lift_network, model.nx
-        C = np.hstack([np.diag(self.network.x_std), np.zeros((nx, model.k - nx))])
+        self.network, nx, C = model.lift_network, model.nx, model.C
         self.CA, self.CB = C @ model.A, C @ model.B
         self.CN = np.zeros((model.nu, nx, model.k)) if model.N is None else np.einsum("xk,ikl->ixl", C, model.N)
         self._stacked = np.vstack([self.CA, *self.CN])   # one product gives C A y and every C N_i y
