@@ -58,6 +58,10 @@ class ModelSpec:
         if any(not isinstance(s, int) or isinstance(s, bool) for s in seeds) or len(set(seeds) | {main}) != len(seeds) + 1:
             raise KoopocError(f"ensemble_seeds: expected distinct integer seeds other than the model's ({main}), got {seeds}")
 
+    def deep_settings(self, seed: int | None = None) -> dict:
+        """The DeepKoopman settings, from ``seed`` instead of the model's own (an ensemble member)."""
+        return dict(self.deep) if seed is None else {**self.deep, "seed": seed}
+
 
 def member_folder(folder, seed: int) -> str:
     """Where the ensemble member trained from ``seed`` beside the model in ``folder`` lives."""

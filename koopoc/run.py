@@ -68,8 +68,7 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
         else:
             plant, folders = problem.plant_at(multiple), []
             for s in seeds:
-                deep = DeepKoopman(plant.nx, plant.nu, **(problem.model.deep if s is None else
-                                                          {**problem.model.deep, "seed": s}))
+                deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep_settings(s))
                 deep.fit(train, val, progress=progress, **problem.training_at(multiple))
                 if problem.model.refit:
                     deep = deep.refit(train)

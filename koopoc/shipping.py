@@ -37,7 +37,7 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
     train, val, test = data.split(problem.data.split, seed=problem.data.seed)
     training = problem.training_at(multiple)
     start = time.perf_counter()
-    settings = dict(problem.model.deep) if seed is None else {**problem.model.deep, "seed": seed}
+    settings = problem.model.deep_settings(seed)
     deep = DeepKoopman(plant.nx, plant.nu, **settings).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start
     before_refit = None
