@@ -235,3 +235,12 @@ def test_the_numpy_lift_is_saved_with_the_model(models, tmp_path):
     with pytest.raises(kp.KoopocError, match="same function"):
         kp.LiftedModel(lifted.lift_function, lifted.decode_function, lifted.A, lifted.B, lifted.C, dt=lifted.dt,
                        lift_network=other.lift_network)
+
+
+def test_a_damaged_numpy_lift_is_refused():
+    from koopoc.koopman.network import DenseLift
+
+    with pytest.raises(kp.KoopocError, match="encoder_states"):
+        DenseLift([np.ones((2, 1))], [np.zeros(2)], "tanh", [0.0], [2.0], [3], [], True)
+    with pytest.raises(kp.KoopocError, match="weights"):
+        DenseLift([np.ones((2, 3))], [np.zeros(2)], "tanh", [0.0], [2.0], [0], [], True)

@@ -79,6 +79,9 @@ class DenseLift:
         self.x_std = as_array(x_std, "x_std", (self.nx,))
         self.encoder_states = [int(i) for i in encoder_states]
         self.angles = [int(i) for i in angles]
+        if np.any(self.x_std <= 0) or any(not 0 <= i < self.nx for i in [*self.encoder_states, *self.angles]):
+            raise KoopocError(f"x_std, encoder_states, angles: expected positive x_std and state indices in "
+                              f"[0, {self.nx}), got {self.x_std}, {self.encoder_states}, {self.angles}")
         self.activation, self.include_state = activation, bool(include_state)
         n_in = len(self.encoder_states) + 2 * len(self.angles)
         for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
