@@ -263,6 +263,8 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     transitions of ``data`` (y = lift(x_k), y+ = lift(x_{k+1})), minimising the squared one-step
     error of the lifted state, which for a state-inclusive lift contains the (scaled) state
     itself: with ``ridge=0`` the refit cannot make the one-step state error on ``data`` worse.
+    The states the encoder does not see (``ignorable`` ones, ``periodic_angles``) keep their fixed
+    columns, identity in A and zero in each N_i, so the refit keeps the lift's symmetries.
 
     Parameters
     ----------
