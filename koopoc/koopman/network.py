@@ -29,13 +29,12 @@ def _value(name: str, h: np.ndarray) -> np.ndarray:
 
 def _activate(name: str, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(activation(h), its derivative at h), elementwise."""
+    v = _value(name, h)
     if name == "relu":
-        return np.maximum(h, 0.0), (h > 0).astype(float)
-    if name == "elu":   # torch's ELU with alpha = 1
-        e = np.expm1(np.minimum(h, 0.0))
-        return np.where(h > 0, h, e), np.where(h > 0, 1.0, e + 1.0)
-    t = np.tanh(h)
-    return t, 1.0 - t * t
+        return v, (h > 0).astype(float)
+    if name == "elu":   # exp(h) = v + 1 where h <= 0
+        return v, np.where(h > 0, 1.0, v + 1.0)
+    return v, 1.0 - v * v
 
 
 class DenseLift:
@@ -92,8 +91,7 @@ class DenseLift:
         self.k = n_in + (self.nx if self.include_state else 0)
 
     def _features(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The encoder's input (n, f) and its Jacobian in x (f, nx), which is constant but for
-        the angles' sin and cos (returned per sample in that case: (n, f, nx))."""
+        """The encoder's input (n, f) and its Jacobian in x, per sample (n, f, nx)."""
         n = X.shape[0]
         Z = (X - self.x_mean) / self.x_std
         a = X[:, self.angles]
@@ -116,7 +114,7 @@ class DenseLift:
         for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ W.T + b
             if layer < len(self.weights) - 1:
-                h = _activate(self.activation, h)[0]
+                h = _value(self.activation, h)
         return np.hstack([X / self.x_std, h]) if self.include_state else h
 
     def lift_one(self, x: np.ndarray) -> np.ndarray:
