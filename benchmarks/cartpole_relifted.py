@@ -53,7 +53,7 @@ def main() -> None:
         torch.set_num_threads(2)
         start = time.perf_counter()
         deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep_settings(args.seed))
-        deep.fit(train, val, **problem.training_at(1))
+        deep.fit(problem.model.augmented(train), problem.model.augmented(val), **problem.training_at(1))
         print(f"trained in {time.perf_counter() - start:.0f} s; saved to {deep.save(args.train)}")
         return
     shipped = problem.model.shipped[1]

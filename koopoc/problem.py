@@ -35,7 +35,9 @@ class ModelSpec:
     least squares on the learned lift after training, the shipped folder per control interval
     multiple), whether a bilinear refit of it runs beside it (``bilinear_refit``: A, B and N_i
     fitted on its learned lift, ``DeepKoopman.refit(input_form="bilinear")``, holding the rests
-    ``equilibria``, (x_e, u_e) pairs, exactly), the seeds of more lifts trained alike and shipped
+    ``equilibria``, (x_e, u_e) pairs, exactly), a reflection the plant is symmetric under
+    (``symmetry``: (state_signs, input_signs); the lifts train and refit on the training and
+    validation data together with its image), the seeds of more lifts trained alike and shipped
     beside it (``ensemble_seeds``: folder ``<shipped>-seed<s>``) whose bilinear refits are averaged
     with its own (``koopoc.koopman.ensemble.average``), and the EDMD baselines as (label,
     dictionary factory) or (label, dictionary factory, EDMD options)."""
@@ -47,6 +49,7 @@ class ModelSpec:
     bilinear_refit: bool = False
     equilibria: tuple = ()
     ensemble_seeds: tuple = ()
+    symmetry: tuple | None = None
     baselines: tuple = ()
 
     def __post_init__(self):
@@ -54,9 +57,16 @@ class ModelSpec:
         if seeds and not self.bilinear_refit:
             raise KoopocError(f"ensemble_seeds: the members serve the averaged bilinear refit, expected "
                               f"bilinear_refit=True, got ensemble_seeds={seeds} without it")
+        if self.symmetry is not None and len(self.symmetry) != 2:
+            raise KoopocError(f"symmetry: expected (state_signs, input_signs), got {self.symmetry!r}")
         main = dict(self.deep).get("seed", 0)
         if any(not isinstance(s, int) or isinstance(s, bool) for s in seeds) or len(set(seeds) | {main}) != len(seeds) + 1:
             raise KoopocError(f"ensemble_seeds: expected distinct integer seeds other than the model's ({main}), got {seeds}")
+
+    def augmented(self, data):
+        """``data`` and, under ``symmetry``, its reflected image after it (the Deep Koopman
+        lifts' training data; the EDMD baselines see ``data`` as it is)."""
+        return data if self.symmetry is None else type(data).concatenate([data, data.reflected(*self.symmetry)])
 
     def deep_settings(self, seed: int | None = None) -> dict:
         """The DeepKoopman settings, from ``seed`` instead of the model's own (an ensemble member)."""

@@ -38,16 +38,18 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
     training = problem.training_at(multiple)
     start = time.perf_counter()
     settings = problem.model.deep_settings(seed)
-    deep = DeepKoopman(plant.nx, plant.nu, **settings).fit(train, val, progress=progress, **training)
+    fit_train, fit_val = problem.model.augmented(train), problem.model.augmented(val)
+    deep = DeepKoopman(plant.nx, plant.nu, **settings).fit(fit_train, fit_val, progress=progress, **training)
     wall = time.perf_counter() - start
     before_refit = None
     if problem.model.refit:
         before_refit = model_metrics(deep.to_lifted(), test, training.get("num_shifts", 7),
                                      training.get("num_shifts_middle", 7))
-        deep = deep.refit(train)
+        deep = deep.refit(fit_train)
     folder = Path(deep.save(folder))
     return write_card(folder, problem, multiple, (train, val, test),
-                      settings={"model": settings, "training": training, "refit": problem.model.refit},
+                      settings={"model": settings, "training": training, "refit": problem.model.refit,
+                                "symmetry": problem.model.symmetry},
                       training_info={"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items()
                                                              if isinstance(v, (int, float, str))}},
                       command=command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",

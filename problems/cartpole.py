@@ -13,7 +13,8 @@ pushed everywhere, not only along optimal swing-ups.
 
 Model: the Deep Koopman lift with ELU activations (smooth Jacobians, which the sequence of QPs
 runs on), blind to the cart's position and 2 pi-periodic in the pole's angle (the plant is both),
-trained from three seeds. Each lift's bilinear refit holds the rests (hanging, upright, the cart
+trained from three seeds on the data and its mirror image (the plant is symmetric under
+negating every state and the force). Each lift's bilinear refit holds the rests (hanging, upright, the cart
 anywhere in [-1, 1]) exactly; the bilinear Koopman MPC runs on their average, re-lifted, two QPs
 a step, with the average's own LQR cost-to-go at upright as the terminal weight. The linear
 Koopman MPC runs on the first lift as trained."""
@@ -49,6 +50,7 @@ problem = kp.Problem(
         shipped={1: "models/cartpole"},
         bilinear_refit=True,
         ensemble_seeds=(1, 2),
+        symmetry=((-1.0, -1.0, -1.0, -1.0), (-1.0,)),     # (x, v, theta, omega, F) -> (-x, ...)
         equilibria=tuple(([p, 0.0, theta, 0.0], [0.0]) for p in np.linspace(-1, 1, 9) for theta in (0.0, np.pi)),
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),

@@ -125,3 +125,15 @@ def test_bad_bilinear_settings_name_the_field():
         kp.ModelSpec(ensemble_seeds=(1,))
     with pytest.raises(kp.KoopocError, match="distinct"):
         kp.ModelSpec(bilinear_refit=True, ensemble_seeds=(0, 1))
+
+
+def test_a_symmetry_adds_the_reflected_data_for_the_lifts():
+    import numpy as np
+
+    data = kp.Trajectories(np.arange(6.0).reshape(1, 3, 2), np.ones((1, 2, 1)), dt=0.1)
+    spec = kp.ModelSpec(symmetry=((-1, 1), (-1,)))
+    both = spec.augmented(data)
+    assert len(both) == 2 and np.array_equal(both.x_list[1], data.x_list[0] * [-1, 1])
+    assert kp.ModelSpec().augmented(data) is data
+    with pytest.raises(kp.KoopocError, match="symmetry"):
+        kp.ModelSpec(symmetry=((-1, 1),))

@@ -5,6 +5,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+import koopoc as kp
 from koopoc.data.trajectories import Scaling, Trajectories
 from koopoc.errors import KoopocError
 from koopoc.plant import Plant
@@ -339,3 +340,16 @@ def test_csv_errors(tmp_path, edit, match):
 def test_csv_missing_file(tmp_path):
     with pytest.raises(KoopocError, match="nope.csv: could not read CSV"):
         Trajectories.from_csv(tmp_path / "nope.csv", states=["x0"], inputs=[])
+
+
+def test_the_reflected_image_is_what_a_symmetric_plant_produces():
+    plant = kp.plants.CartPole(dt=0.05)
+    data = kp.data.random_excitation(plant, 3, 10, x0_low=[-0.5, -1, -3, -3], x0_high=[0.5, 1, 3, 3], seed=0)
+    image = data.reflected([-1, -1, -1, -1], [-1])
+    for x, u in zip(image.x_list, image.u_list):       # the cart-pole run from the negated start and force
+        np.testing.assert_allclose(plant.simulate(x[0], u), x, rtol=0, atol=1e-12)
+    assert image.state_names == data.state_names and image.angles == data.angles
+    with pytest.raises(kp.KoopocError, match="state_signs"):
+        data.reflected([-1, 0.5, 1, 1], [1])
+    with pytest.raises(kp.KoopocError, match="input_signs"):
+        data.reflected([1, 1, 1, 1], [1, 1])

@@ -243,6 +243,24 @@ class Trajectories:
         meta = metas[0] if all(m == metas[0] for m in metas) else {"parts": metas}
         return first._like([xi for p in parts for xi in p._x], [ui for p in parts for ui in p._u], meta)
 
+    def reflected(self, state_signs, input_signs) -> "Trajectories":
+        """Every trajectory's image under the reflection x -> diag(state_signs) x,
+        u -> diag(input_signs) u (signs +1 or -1): what a plant symmetric under it produces from
+        the reflected start and inputs (the cart-pole: all states and the force negated).
+
+        Examples
+        --------
+        >>> import numpy as np, koopoc as kp
+        >>> d = kp.Trajectories(np.ones((1, 2, 2)), np.ones((1, 1, 1)), dt=0.1)
+        >>> d.reflected([-1, 1], [-1]).x[0, 0], d.reflected([-1, 1], [-1]).u[0, 0]
+        (array([-1.,  1.]), array([-1.]))
+        """
+        s = as_array(state_signs, "state_signs", (self.nx,))
+        t = as_array(input_signs, "input_signs", (self.nu,))
+        if not (np.all(np.abs(s) == 1) and np.all(np.abs(t) == 1)):
+            raise KoopocError(f"state_signs, input_signs: expected +1 or -1 each, got {s.tolist()}, {t.tolist()}")
+        return self._like([xi * s for xi in self._x], [ui * t for ui in self._u])
+
     # -- learning helpers ---------------------------------------------------------------------
     def split(self, fractions=(0.8, 0.1, 0.1), seed=0) -> tuple["Trajectories", ...]:
         """Split by trajectory (never within one) with a permutation from ``default_rng(seed)``.
