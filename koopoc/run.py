@@ -59,6 +59,7 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
         if problem.model.bilinear_refit or not use_shipped:
             from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
         seeds = (None, *problem.model.ensemble_seeds)
+        fit_train = problem.model.augmented(train)     # what the lifts train and refit on
         if use_shipped:
             folders = [Path(shipped if s is None else member_folder(shipped, s)) for s in seeds]
             for f in folders[1:]:
@@ -69,18 +70,16 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
             plant, folders = problem.plant_at(multiple), []
             for s in seeds:
                 deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep_settings(s))
-                deep.fit(problem.model.augmented(train), problem.model.augmented(val), progress=progress,
-                         **problem.training_at(multiple))
+                deep.fit(fit_train, problem.model.augmented(val), progress=progress, **problem.training_at(multiple))
                 if problem.model.refit:
-                    deep = deep.refit(problem.model.augmented(train))
+                    deep = deep.refit(fit_train)
                 main = folder / "models" / f"{problem.name}-x{multiple}"
                 folders.append(deep.save(main if s is None else member_folder(main, s)))
         models[DEEP] = load(folders[0])
         if problem.model.bilinear_refit:
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
-            fit_data = problem.model.augmented(train)
-            refits = [DeepKoopman.load(f).refit(fit_data, input_form="bilinear", keep_eigen_form=False,
+            refits = [DeepKoopman.load(f).refit(fit_train, input_form="bilinear", keep_eigen_form=False,
                                                 equilibria=problem.model.equilibria or None).to_lifted()
                       for f in folders]
             label = f"{DEEP}, bilinear refit" + (f", average of {len(refits)}" if len(refits) > 1 else "")
