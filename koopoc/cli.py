@@ -9,6 +9,7 @@ import logging
 import sys
 from dataclasses import replace
 
+from . import cli_types as T
 from .errors import KoopocError
 
 PLANTS = ("dubins", "cartpole", "vanderpol")
@@ -178,14 +179,24 @@ def _cmd_advise(args) -> int:
     return 0
 
 
+def _cmd_convert_model(args) -> int:
+    from .koopman.folder import convert_legacy
+
+    for folder in args.folder:
+        convert_legacy(folder)
+        print(f"converted: {folder}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="koopoc", description=__doc__.splitlines()[0])
+    parser = T.Parser(prog="koopoc", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log solver warnings and progress details")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="the main job: Koopman MPC against NMPC and EDMD on a problem")
     run.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
-    run.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
+    run.add_argument("--out", default="runs", type=T.out_folder, help="folder for the run's report (default: runs)")
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
     run.add_argument("--nmpc", action="store_true", help="pipeline: also NMPC on the line's equations (slow: ~1 s a step)")
     run.add_argument("--schedule", action="append", metavar="LABEL",
@@ -195,34 +206,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train a problem's Deep Koopman model and save it with its model card")
     train.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
-    train.add_argument("--interval", type=int, default=1, help="control interval as a multiple of the data's dt")
+    train.add_argument("--interval", type=T.integer(1, 1000), default=1, help="control interval as a multiple of the data's dt")
     train.add_argument("--out", help="model folder (default: the problem's shipped folder for that interval)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)
 
     sw = sub.add_parser("sweep", help="hyperparameter search judged by closed-loop control (Optuna)")
     sw.add_argument("problem", help="a shipped problem (dubins, cartpole) or the path of a problem file")
-    sw.add_argument("--trials", type=int, default=40, help="finished trials the study should have (default 40)")
+    sw.add_argument("--trials", type=T.integer(1), default=40, help="finished trials the study should have (default 40)")
     sw.add_argument("--storage", help="database URL (sqlite:///..., postgresql://user@host/db); "
                     "default: SQLite in the sweep folder")
-    sw.add_argument("--study", help="study name (default: <problem>-sweep); same name and storage resume it")
-    sw.add_argument("--workers", type=int, default=1, help="local worker processes on the study (default 1)")
+    sw.add_argument("--study", type=T.plain_name, help="study name (default: <problem>-sweep); same name and storage resume it")
+    sw.add_argument("--workers", type=T.integer(1, 64), default=1, help="local worker processes on the study (default 1)")
     sw.add_argument("--objectives", default="control", help="control (default) or control,training")
     sw.add_argument("--seed", type=int, default=0, help="sampler seed")
-    sw.add_argument("--out", default="runs", help="folder under which sweep-<study>/ is kept (default: runs)")
+    sw.add_argument("--out", default="runs", type=T.out_folder, help="folder under which sweep-<study>/ is kept (default: runs)")
     sw.add_argument("--export", help="folder for the best model (default: models/<problem>-sweep)")
-    sw.add_argument("--heartbeat", type=int, default=10, help="seconds between worker heartbeats; a trial "
+    sw.add_argument("--heartbeat", type=T.integer(1, 3600), default=10, help="seconds between worker heartbeats; a trial "
                     "silent for twice that is marked failed")
     sw.add_argument("--quiet", action="store_true", help="no progress bars")
     sw.set_defaults(func=_cmd_sweep)
 
     nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
     nmpc.add_argument("problem", choices=("dubins", "cartpole"))
-    nmpc.add_argument("--out", default="runs", help="folder for the run's report (default: runs)")
-    nmpc.add_argument("--horizon", type=int, help="prediction horizon N (default: 20 Dubins, 60 cart-pole)")
-    nmpc.add_argument("--n-references", type=int, help="Dubins: held-out trajectories to track (default 5)")
+    nmpc.add_argument("--out", default="runs", type=T.out_folder, help="folder for the run's report (default: runs)")
+    nmpc.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="prediction horizon N (default: 20 Dubins, 60 cart-pole)")
+    nmpc.add_argument("--n-references", type=T.integer(1, 1000), help="Dubins: held-out trajectories to track (default 5)")
     nmpc.add_argument("--seed", type=int, help="Dubins: data and split seed (default 0)")
-    nmpc.add_argument("--targets", type=float, nargs="+", help="cart-pole: target cart positions (default 0 1)")
+    nmpc.add_argument("--targets", type=T.number(), nargs="+", help="cart-pole: target cart positions (default 0 1)")
     nmpc.add_argument("--quiet", action="store_true", help="no progress bars")
     nmpc.set_defaults(func=_cmd_nmpc)
 
@@ -232,41 +243,71 @@ def build_parser() -> argparse.ArgumentParser:
                           "the advice uses the one learned for the line-up in force")
     adv.add_argument("--historian", required=True, help="recent historian, CSV or Parquet")
     adv.add_argument("--schedule", required=True, help="schedule CSV: columns time (ISO 8601 or seconds from now), flow")
-    adv.add_argument("--now", help="the time the advice is for, ISO 8601 (default: the historian's last sample)")
-    adv.add_argument("--max-age", type=float, default=300.0, help="seconds the newest clean sample may be old")
-    adv.add_argument("--horizon", type=int, help="control intervals planned (default 60)")
+    adv.add_argument("--now", type=T.timestamp, help="the time the advice is for, ISO 8601 (default: the historian's last sample)")
+    adv.add_argument("--max-age", type=T.number(0.0, strict=True), default=300.0, help="seconds the newest clean sample may be old")
+    adv.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
-    adv.add_argument("--pressure-margin", type=float,
+    adv.add_argument("--pressure-margin", type=T.number(0.0),
                      help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.advise.PRESSURE_MARGIN, "
                           "problems/pipeline.py's margin)")
-    adv.add_argument("--out", default="advice", help="folder for advice.csv, advice.json, advice.png")
+    adv.add_argument("--out", default="advice", type=T.out_folder, help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)
+
+    conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 (CasADi Function files) in the "
+                          "current, data-only format; reads those files, so use it only on folders you trust")
+    conv.add_argument("folder", nargs="+", help="model folders to convert in place")
+    conv.set_defaults(func=_cmd_convert_model)
 
     gen = sub.add_parser("data", help="generate trajectories and save them (npz + json)")
     gen.add_argument("generator", choices=("dubins-bezier", "cartpole-ocp", "excitation"))
     gen.add_argument("--out", required=True, help="path of the data set (without suffix)")
     gen.add_argument("--plant", choices=PLANTS, help="plant (default: the generator's own)")
-    gen.add_argument("--n-traj", type=int, default=70)
-    gen.add_argument("--n-points", type=int, help="samples per trajectory (Bezier, excitation; default 1000)")
+    gen.add_argument("--n-traj", type=T.integer(1), default=70)
+    gen.add_argument("--n-points", type=T.integer(2), help="samples per trajectory (Bezier, excitation; default 1000)")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--workers", type=int, default=1, help="processes for the OCP sampler")
-    gen.add_argument("--x0-low", type=float, nargs="+", help="excitation: lower corner of the initial states")
-    gen.add_argument("--x0-high", type=float, nargs="+", help="excitation: upper corner of the initial states")
-    gen.add_argument("--u-low", type=float, nargs="+", help="excitation: lower input bound (default: the plant's)")
-    gen.add_argument("--u-high", type=float, nargs="+", help="excitation: upper input bound (default: the plant's)")
+    gen.add_argument("--workers", type=T.integer(1, 64), default=1, help="processes for the OCP sampler")
+    gen.add_argument("--x0-low", type=T.number(), nargs="+", help="excitation: lower corner of the initial states")
+    gen.add_argument("--x0-high", type=T.number(), nargs="+", help="excitation: upper corner of the initial states")
+    gen.add_argument("--u-low", type=T.number(), nargs="+", help="excitation: lower input bound (default: the plant's)")
+    gen.add_argument("--u-high", type=T.number(), nargs="+", help="excitation: upper input bound (default: the plant's)")
     gen.add_argument("--quiet", action="store_true", help="no progress bars")
     gen.set_defaults(func=_cmd_data)
     return parser
 
 
 def main(argv=None) -> int:
+    """Run the command line; every error ends in one line on stderr (a traceback with --debug).
+
+    Exit codes: 0 done, 2 bad input (options, files, paths, a koopoc error), 130 interrupted,
+    1 an unexpected error inside koopoc.
+    """
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except KoopocError as exc:
-        print(f"koopoc: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print("koopoc: interrupted", file=sys.stderr)
+        return 130
+    except (KoopocError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"koopoc: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a bug: say so in one line, keep the traceback for --debug
+        if args.debug:
+            raise
+        print(f"koopoc: error: unexpected {type(exc).__name__}: {_one_line(exc)} (rerun with --debug for the "
+              "traceback, and please report it)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror}"
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

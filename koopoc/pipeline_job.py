@@ -17,6 +17,7 @@ from .data.historian.synthesis import SYNTHESIS_VERSION
 from .dispatch import common_frequency, optimal, optimal_energy
 from .errors import KoopocError
 from .koopman import load
+from .koopman.folder import record_files
 from .koopman.evaluate import koopman_loss
 from .mpc.rule import CommonFrequencyPI
 from .mpc.lineups import LineupScheduleMPC, dispatch_lineups
@@ -119,6 +120,7 @@ def train_model(problem: PipelineProblem, folder, *, progress: bool = True, comm
     }
     (folder / "card.json").write_text(json.dumps(card, indent=2, default=str))
     (folder / "CARD.md").write_text(_card_markdown(card))
+    record_files(folder, ["card.json", "CARD.md"])
     return card
 
 

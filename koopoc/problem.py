@@ -9,6 +9,7 @@ A problem file (``problems/dubins.py``) is a short Python file that defines ``pr
 from __future__ import annotations
 
 import importlib.util
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
@@ -268,7 +269,14 @@ def load_problem(name_or_path) -> "Problem | PipelineProblem":
         raise KoopocError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
     spec = importlib.util.spec_from_file_location(f"koopoc_problem_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as exc:
+        raise KoopocError(f"{path}:{exc.lineno}: syntax error: {exc.msg}") from None
+    except Exception as exc:    # the problem file's own error: where in it, and what
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() == path.resolve()]
+        line = f":{frames[-1].lineno}" if frames else ""
+        raise KoopocError(f"{path}{line}: the problem file failed ({type(exc).__name__}: {exc})") from None
     problem = getattr(module, "problem", None)
     if not isinstance(problem, (Problem, PipelineProblem)):
         raise KoopocError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from .koopman import load
+from .koopman.folder import record_files
 from .koopman.evaluate import koopman_loss, prediction_errors
 from .problem import Problem
 
@@ -77,6 +78,7 @@ def write_card(folder, problem: Problem, multiple: int, splits, *, settings: dic
     }
     (folder / CARD_JSON).write_text(json.dumps(card, indent=2, default=str))
     (folder / CARD_MD).write_text(card_markdown(card))
+    record_files(folder, [CARD_JSON, CARD_MD])
     return card
 
 

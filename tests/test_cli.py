@@ -2,6 +2,8 @@
 import subprocess
 import sys
 
+import pytest
+
 import koopoc as kp
 from koopoc.cli import main
 
@@ -34,7 +36,7 @@ def test_excitation_needs_its_box(tmp_path):
 def test_bad_value_is_one_line_and_exit_2(tmp_path):
     out = run("data", "dubins-bezier", "--n-traj", "0", "--out", str(tmp_path / "x"))
     assert out.returncode == 2
-    assert out.stderr.strip().count("\n") == 0 and "n_traj" in out.stderr
+    assert out.stderr.strip().count("\n") == 0 and "n-traj" in out.stderr
     assert run("nmpc", "nosuchproblem").returncode == 2
 
 
@@ -59,3 +61,66 @@ def test_schedule_names_a_pipeline_schedule():
     assert "'low and high'" in out.stderr
     out = run("run", "dubins", "--schedule", "low and high")
     assert out.returncode == 2 and "--schedule: only the pipeline problems take it" in out.stderr
+
+
+def one_line(capsys, *argv):
+    """(exit code, stderr) of the command run in this process; stderr must be one koopoc line."""
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:       # argparse's error path
+        code = exc.code
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("koopoc: "), err
+    return code, err
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["run", "dubins", "--out", "FILE"], "expected a folder, got the file"),
+    (["nmpc", "dubins", "--out", "FILE/sub"], "not writable"),
+    (["sweep", "dubins", "--study", "../escape"], "without path separators"),
+    (["nmpc", "dubins", "--n-references", "0"], "--n-references"),
+    (["nmpc", "cartpole", "--horizon", "-5"], "--horizon"),
+    (["nmpc", "cartpole", "--horizon", "100000"], "in [1, 1000]"),
+    (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--now", "garbage"], "ISO 8601"),
+    (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--pressure-margin", "inf"], "finite"),
+    (["data", "dubins-bezier", "--out", "x", "--x0-low", "nan"], "finite"),
+    (["train", "dubins", "--interval", "zero"], "expected an integer"),
+    (["nosuchcommand"], "invalid choice"),
+])
+def test_bad_options_end_in_one_line_with_exit_2(tmp_path, monkeypatch, capsys, argv, words):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("")
+    code, err = one_line(capsys, *argv)
+    assert code == 2 and words in err
+
+
+def test_a_broken_problem_file_is_named_with_its_line(tmp_path, capsys):
+    bad = tmp_path / "bad.py"
+    bad.write_text("import koopoc as kp\nproblem = kp.Problem(\n")
+    code, err = one_line(capsys, "run", str(bad), "--out", str(tmp_path))
+    assert code == 2 and f"{bad}:2" in err and "syntax error" in err
+    bad.write_text("x = 1\nraise RuntimeError('no licence server')\n")
+    code, err = one_line(capsys, "run", str(bad), "--out", str(tmp_path))
+    assert code == 2 and f"{bad}:2" in err and "RuntimeError: no licence server" in err
+
+
+def test_interrupt_and_unexpected_errors_are_one_line(monkeypatch, capsys, tmp_path):
+    import koopoc.cli as cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    def buggy(args):
+        raise TypeError("a bug")
+
+    for func, code, words in ((interrupted, 130, "interrupted"), (buggy, 1, "unexpected TypeError: a bug")):
+        monkeypatch.setattr(cli, "_cmd_convert_model", func)
+        got, err = one_line(capsys, "convert-model", str(tmp_path))
+        assert got == code and words in err
+    with pytest.raises(TypeError):
+        main(["--debug", "convert-model", str(tmp_path)])
+
+
+def test_a_missing_file_is_one_line(capsys, tmp_path):
+    code, err = one_line(capsys, "convert-model", str(tmp_path / "nothing"))
+    assert code == 2 and "nothing" in err

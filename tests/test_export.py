@@ -86,9 +86,10 @@ def test_save_and_load_restore_the_torch_model_and_the_lifted_one(models, dubins
     x0, U = val.x[0, 0], val.u[0, :25]
     for name, model in models.items():
         folder = model.save(tmp_path / name)
-        for f in ("model.json", "matrices.npz", "lift.casadi", "decode.casadi", "config.json", "weights.pt",
-                  "scaling.json", "history.json"):
-            assert (folder / f).exists(), f
+        assert sorted(p.name for p in folder.iterdir()) == sorted(
+            ("model.json", "matrices.npz", "config.json", "weights.pt", "scaling.json", "history.json"))
+        assert sorted(json.loads((folder / "model.json").read_text())["files"]) == sorted(
+            ("matrices.npz", "config.json", "weights.pt", "scaling.json", "history.json"))
         back = kp.DeepKoopman.load(folder)
         np.testing.assert_array_equal(back.predict(x0, U), model.predict(x0, U))
         assert back.history == json.loads(json.dumps(model.history)) and back.config == model.config

@@ -12,19 +12,12 @@ MPC (and is saved and loaded) without torch: learners (EDMD, DeepKoopman) build 
 """
 from __future__ import annotations
 
-import json
-import zipfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..errors import KoopocError, as_array, as_angle_indices, as_names, check_positive
-from .network import DenseLift
-
-FORMAT, FORMAT_VERSION = "koopoc.LiftedModel", 1
-MODEL_FILE, MATRICES_FILE = "model.json", "matrices.npz"
-LIFT_FILE, DECODE_FILE = "lift.casadi", "decode.casadi"
 
 
 class LiftedModel:
@@ -169,33 +162,13 @@ class LiftedModel:
 
     # -- persistence ------------------------------------------------------------------------
     def save(self, folder) -> Path:
-        """Write the model folder: model.json, matrices.npz, lift.casadi, decode.casadi."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        arrays = {"A": self.A, "B": self.B, "x_mean": self.x_mean, "x_std": self.x_std}
-        if self.C is not None:
-            arrays["C"] = self.C
-        if self.N is not None:
-            arrays["N"] = self.N
-        if self.lift_network is not None:
-            arrays.update(self.lift_network.arrays())
-        np.savez(folder / MATRICES_FILE, **arrays)
-        self.lift_function.save(str(folder / LIFT_FILE))
-        self.decode_function.save(str(folder / DECODE_FILE))
-        from .. import __version__
+        """Write the model folder (model.json, matrices.npz), replacing an earlier model there
+        whole (see :mod:`koopoc.koopman.folder`)."""
+        from . import folder as model_folder
 
-        header = {"format": FORMAT, "format_version": FORMAT_VERSION, "koopoc_version": __version__,
-                  "kind": self.kind, "dt": self.dt, "nx": self.nx, "nu": self.nu, "k": self.k,
-                  "state_names": list(self.state_names), "input_names": list(self.input_names),
-                  "angles": list(self.angles), "info": self.info}
-        if self.lift_network is not None:
-            header["lift_network"] = self.lift_network.header()
-        try:
-            text = json.dumps(header, indent=2)
-        except TypeError as exc:
-            raise KoopocError(f"info: expected JSON-serialisable values ({exc})") from None
-        (folder / MODEL_FILE).write_text(text)
-        return folder
+        with model_folder.replacing(folder) as tmp:
+            model_folder.write_into(self, tmp)
+        return Path(folder)
 
     def __repr__(self) -> str:
         form = ", bilinear=True" if self.N is not None else ""
@@ -206,44 +179,10 @@ class LiftedModel:
 def load(folder) -> LiftedModel:
     """Load a saved model folder as a :class:`LiftedModel` (numpy and CasADi only, no torch).
 
-    A missing, truncated or incompatible folder raises KoopocError naming the file.
+    Nothing in the folder is run: the lift and read-out are rebuilt from arrays and declared
+    structure, and every file is checked against the SHA-256 recorded at save. A missing,
+    edited, truncated or incompatible folder raises KoopocError naming the file.
     """
-    folder = Path(folder)
-    path = folder / MODEL_FILE
-    try:
-        header = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise KoopocError(f"{path}: no model here (expected a koopoc model folder)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise KoopocError(f"{path}: corrupt model header ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise KoopocError(f"{path}: not a koopoc model (format {header.get('format') if isinstance(header, dict) else None!r})")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise KoopocError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
-    try:
-        with np.load(folder / MATRICES_FILE, allow_pickle=False) as z:
-            mats = {key: np.array(z[key]) for key in z.files}
-        A, B = mats["A"], mats["B"]
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise KoopocError(f"{folder / MATRICES_FILE}: missing or corrupt ({exc})") from None
-    fns = []
-    for name in (LIFT_FILE, DECODE_FILE):
-        try:
-            fns.append(ca.Function.load(str(folder / name)))
-        except RuntimeError as exc:
-            raise KoopocError(f"{folder / name}: missing or corrupt CasADi Function ({str(exc).splitlines()[0]})") from None
-    try:
-        model = LiftedModel(fns[0], fns[1], A, B, mats.get("C"), dt=header["dt"], N=mats.get("N"),
-                            state_names=header["state_names"], input_names=header["input_names"],
-                            angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
-                            kind=header["kind"], info=header.get("info"),
-                            lift_network=None if "lift_network" not in header else
-                            DenseLift.from_saved(header["lift_network"], mats))
-    except KeyError as exc:
-        where = folder / MATRICES_FILE if str(exc).strip("'").startswith("lift_") else path
-        raise KoopocError(f"{where}: missing field {exc}") from None
-    if (model.nx, model.nu, model.k) != (header.get("nx"), header.get("nu"), header.get("k")):
-        raise KoopocError(f"{folder}: the files disagree on the sizes (header nx, nu, k = "
-                          f"{header.get('nx')}, {header.get('nu')}, {header.get('k')}; files "
-                          f"{model.nx}, {model.nu}, {model.k})")
-    return model
+    from . import folder as model_folder
+
+    return model_folder.read(folder)

@@ -2,9 +2,9 @@
 
 The encoder (with the state scaling and the (sin, cos) angle features) and the decoder are rebuilt
 layer by layer as CasADi Functions from the float64 values of the trained weights, so a saved
-model lifts, predicts and drives MPC without torch. The folder is the LiftedModel's (model.json,
-matrices.npz, lift.casadi, decode.casadi: what ``kp.load`` reads) plus what restores the torch
-model: config.json, weights.pt, scaling.json, history.json.
+model lifts, predicts and drives MPC without torch. The folder is the LiftedModel's (model.json and
+matrices.npz: what ``kp.load`` reads; see :mod:`koopoc.koopman.folder`) plus what restores the
+torch model: config.json, weights.pt, scaling.json, history.json, all hashed in model.json.
 """
 from __future__ import annotations
 
@@ -18,8 +18,9 @@ import torch
 from torch import nn
 
 from ..errors import KoopocError, check_choice
+from . import folder as model_folder
 from .base import LiftedModel
-from .network import DenseLift
+from .network import DenseLift, casadi_activation
 
 logger = logging.getLogger(__name__)
 
@@ -31,41 +32,19 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().to(torch.float64).numpy()
 
 
-def _activation(module: nn.Module, h):
-    """The CasADi form of a torch activation module (elementwise)."""
-    if isinstance(module, nn.ReLU):
-        return ca.fmax(h, 0)
-    if isinstance(module, nn.ELU):  # x for x > 0 else exp(x) - 1, without a branch
-        return ca.fmax(h, 0) + ca.fmin(ca.expm1(h), 0)
-    if isinstance(module, nn.Tanh):
-        return ca.tanh(h)
-    raise KoopocError(f"activation: expected ReLU, ELU or Tanh layers, got {type(module).__name__}")
-
-
 def mlp_expression(sequential: nn.Sequential, h):
     """Apply a torch Sequential of Linear and activation layers to the CasADi column ``h``."""
     for module in sequential:
         if isinstance(module, nn.Linear):
             h = ca.mtimes(ca.DM(_numpy(module.weight)), h) + ca.DM(_numpy(module.bias))
         else:
-            h = _activation(module, h)
+            h = casadi_activation(_activation_name(module), h)
     return h
 
 
 def lift_function(net, symbolic: str = "MX") -> ca.Function:
     """CasADi ``lift``: x (physical) -> y, as ``net.encode`` computes it in float64."""
-    check_choice(symbolic, "symbolic", ("MX", "SX"))
-    sym = ca.MX if symbolic == "MX" else ca.SX
-    x = sym.sym("x", net.nx)
-    mean, std = ca.DM(_numpy(net.x_mean)), ca.DM(_numpy(net.x_std))
-    z = (x - mean) / std
-    parts = [z[list(net.encoder_states)]] if net.encoder_states else []
-    if net.angles:
-        a = ca.vertcat(*[x[i] for i in net.angles])
-        parts += [ca.sin(a), ca.cos(a)]
-    phi = mlp_expression(net.encoder, ca.vertcat(*parts))
-    y = ca.vertcat(x / std, phi) if net.include_state else phi
-    return ca.Function("lift", [x], [y], ["x"], ["y"])
+    return dense_lift(net).function(symbolic)
 
 
 def decode_function(net, symbolic: str = "MX") -> ca.Function:
@@ -117,6 +96,13 @@ def dense_lift(net) -> DenseLift:
                      net.include_state)
 
 
+def _activation_name(module: nn.Module) -> str:
+    name = type(module).__name__.lower()
+    if name not in ("relu", "elu", "tanh"):
+        raise KoopocError(f"activation: expected ReLU, ELU or Tanh layers, got {type(module).__name__}")
+    return name
+
+
 def net_activation(net) -> str:
     """The name ("relu", "elu", "tanh") of the encoder's activation."""
     kinds = {type(m).__name__.lower() for m in net.encoder if not isinstance(m, nn.Linear)}
@@ -130,18 +116,21 @@ def _json_safe(obj):
 
 
 def save(model, folder) -> Path:
-    """Write the LiftedModel files plus config.json, weights.pt, scaling.json, history.json."""
+    """Write the LiftedModel files plus config.json, weights.pt, scaling.json, history.json, all
+    hashed in model.json, replacing an earlier model in ``folder`` whole."""
     net = model._require_net(fitted=True)
     folder = Path(folder)
-    model.to_lifted().save(folder)
+    lifted = model.to_lifted()
     config = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": model.config, "dt": model.dt,
               "state_names": list(model.state_names), "input_names": list(model.input_names),
               "data_angles": list(model.data_angles), "encoder_angles": list(net.angles),
               "encoder_states": list(net.encoder_states), "fit_info": _json_safe(model.fit_info)}
-    (folder / CONFIG_FILE).write_text(json.dumps(config, indent=2))
-    torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, folder / WEIGHTS_FILE)
-    (folder / SCALING_FILE).write_text(json.dumps(model.scaling.to_dict(), indent=1))
-    (folder / HISTORY_FILE).write_text(json.dumps(_json_safe(model.history), indent=1))
+    with model_folder.replacing(folder) as tmp:
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2))
+        torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, tmp / WEIGHTS_FILE)
+        (tmp / SCALING_FILE).write_text(json.dumps(model.scaling.to_dict(), indent=1))
+        (tmp / HISTORY_FILE).write_text(json.dumps(_json_safe(model.history), indent=1))
+        model_folder.write_into(lifted, tmp)
     return folder
 
 
@@ -159,6 +148,7 @@ def load(cls, folder):
     from ..data.trajectories import Scaling
 
     folder = Path(folder)
+    model_folder.verified_header(folder)       # every file as saved, before any is read
     path = folder / CONFIG_FILE
     config = _read_json(path)
     if not isinstance(config, dict) or config.get("format") != FORMAT:

@@ -10,6 +10,7 @@ a saved model keeps it without torch.
 """
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 from scipy.linalg import block_diag
 
@@ -25,6 +26,15 @@ def _value(name: str, h: np.ndarray) -> np.ndarray:
     if name == "elu":
         return np.maximum(h, 0.0) + np.expm1(np.minimum(h, 0.0))
     return np.tanh(h)
+
+
+def casadi_activation(name: str, h):
+    """activation(h) on a CasADi expression (ELU without a branch)."""
+    if name == "relu":
+        return ca.fmax(h, 0)
+    if name == "elu":
+        return ca.fmax(h, 0) + ca.fmin(ca.expm1(h), 0)
+    return ca.tanh(h)
 
 
 def _activate(name: str, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,6 +152,24 @@ class DenseLift:
             return h, J
         state = np.broadcast_to(np.diag(1.0 / self.x_std), (X.shape[0], self.nx, self.nx))
         return np.hstack([X / self.x_std, h]), np.concatenate([state, J], axis=1)
+
+    def function(self, symbolic: str = "MX") -> ca.Function:
+        """The same lift as a CasADi Function x (nx) -> y (k): an MX graph of dense matrix
+        products (SX on request, which makes larger generated C)."""
+        check_choice(symbolic, "symbolic", ("MX", "SX"))
+        x = (ca.MX if symbolic == "MX" else ca.SX).sym("x", self.nx)
+        z = (x - ca.DM(self.x_mean)) / ca.DM(self.x_std)
+        parts = [z[self.encoder_states]] if self.encoder_states else []
+        if self.angles:
+            a = ca.vertcat(*[x[i] for i in self.angles])
+            parts += [ca.sin(a), ca.cos(a)]
+        h = ca.vertcat(*parts)
+        for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = ca.mtimes(ca.DM(W), h) + ca.DM(b)
+            if layer < len(self.weights) - 1:
+                h = casadi_activation(self.activation, h)
+        y = ca.vertcat(x / ca.DM(self.x_std), h) if self.include_state else h
+        return ca.Function("lift", [x], [y], ["x"], ["y"])
 
     @classmethod
     def stack(cls, networks) -> "DenseLift | None":

@@ -1,0 +1,80 @@
+"""Writing folders and files so that a reader never sees them half-written, and their hashes.
+
+A folder is written into a temporary sibling and moved into place in one rename; a file is
+written beside its target and replaces it with ``os.replace``. An interrupted write leaves the
+old folder or file as it was (and a hidden ``.NAME.tmp-*`` sibling to delete), never a mix.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from .errors import KoopocError
+
+
+def sha256(path) -> str:
+    """The hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_text(path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (a temporary sibling, then ``os.replace``)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+@contextlib.contextmanager
+def replaced_folder(folder, *, replaceable=lambda old: False):
+    """Yield an empty temporary sibling of ``folder``; on success it becomes ``folder``.
+
+    An existing ``folder`` is replaced only when it is empty or ``replaceable(folder)`` says so
+    (e.g. it holds a model and nothing else); otherwise a KoopocError is raised before anything
+    is written. The old folder is moved aside, the new one moved in, then the old one removed,
+    so at every instant ``folder`` is either the old or the new one, whole.
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise KoopocError(f"{folder}: expected a folder to write into, got a file")
+    if folder.is_dir() and any(folder.iterdir()) and not replaceable(folder):
+        raise KoopocError(f"{folder}: expected an empty folder or one this writer made, got a folder holding "
+                          f"other files; choose another folder")
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
+    except OSError as exc:
+        raise KoopocError(f"{folder}: cannot write here ({exc.strerror or exc})") from None
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    moved = None
+    try:
+        if folder.exists():
+            moved = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent)) / folder.name
+            os.rename(folder, moved)
+        os.rename(tmp, folder)
+    except BaseException:
+        if moved is not None and not folder.exists():
+            os.rename(moved, folder)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if moved is not None:
+        shutil.rmtree(moved.parent, ignore_errors=True)

@@ -1,0 +1,257 @@
+"""The model folder: data only, every file hashed, written whole.
+
+A folder holds ``model.json`` (the header: sizes, names, dt, how the lift and read-out are
+built, and the SHA-256 of every other file) and ``matrices.npz`` (A, B, C, N, the scaling, and the
+lift's arrays), plus whatever a learner adds (DeepKoopman: config.json, weights.pt, scaling.json,
+history.json; a shipped model: its card). Loading runs nothing from the folder:
+
+- a dense-network lift (Deep Koopman) is rebuilt from its weights (:class:`DenseLift`);
+- any other lift or read-out (EDMD dictionaries, custom features, a user's CasADi Function) is
+  kept as an expression tape (:mod:`koopoc.koopman.tape`), which can hold arithmetic only;
+- a linear read-out x = C y is rebuilt from C.
+
+Every file listed in the header is checked against its hash before it is read, so an edited or
+half-written folder is refused naming the file. Folders of format 1 kept their lift and read-out
+as serialised CasADi Functions, which can carry compiled code that runs when they are read
+(``jit_serialize="embed"``); they are refused, and :func:`convert_legacy` (``koopoc
+convert-model FOLDER``) turns a folder you trust into the current format once.
+"""
+from __future__ import annotations
+
+import json
+import re
+import zipfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..errors import KoopocError
+from ..files import replaced_folder, sha256, write_text
+from . import tape
+from .base import LiftedModel
+from .network import DenseLift
+
+FORMAT, FORMAT_VERSION = "koopoc.LiftedModel", 2
+MODEL_FILE, MATRICES_FILE = "model.json", "matrices.npz"
+LEGACY_FILES = ("lift.casadi", "decode.casadi")
+_HEX = re.compile(r"^[0-9a-f]{64}$")
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+def _linear_readout(model: LiftedModel) -> bool:
+    """Is decode(y) = C y (to rounding) at a spread of points? Then C alone rebuilds it."""
+    if model.C is None:
+        return False
+    Y = np.random.default_rng(0).normal(size=(8, model.k)) * 10.0 ** np.arange(-2, 2, 0.5)[:, None]
+    exact = Y @ model.C.T
+    return bool(np.allclose(model.decode(Y), exact, rtol=1e-12, atol=1e-12 * np.abs(exact).max()))
+
+
+def write_into(model: LiftedModel, folder) -> Path:
+    """Write ``model``'s files into the existing ``folder``, then model.json last, with the hash
+    of every file already there (so write a learner's own files first)."""
+    folder = Path(folder)
+    arrays = {"A": model.A, "B": model.B, "x_mean": model.x_mean, "x_std": model.x_std}
+    arrays.update({name: value for name, value in (("C", model.C), ("N", model.N)) if value is not None})
+    if model.lift_network is not None:
+        lift = {"form": "network", **model.lift_network.header()}
+        arrays.update(model.lift_network.arrays())
+    else:
+        lift = {"form": "expression", **_tape(model.lift_function, "lift", arrays)}
+    decode = {"form": "linear"} if _linear_readout(model) else \
+        {"form": "expression", **_tape(model.decode_function, "decode", arrays)}
+    np.savez(folder / MATRICES_FILE, **arrays)
+    from .. import __version__
+
+    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "koopoc_version": __version__,
+              "kind": model.kind, "dt": model.dt, "nx": model.nx, "nu": model.nu, "k": model.k,
+              "state_names": list(model.state_names), "input_names": list(model.input_names),
+              "angles": list(model.angles), "lift": lift, "decode": decode, "info": model.info,
+              "files": {p.name: sha256(p) for p in sorted(folder.iterdir()) if p.name != MODEL_FILE}}
+    try:
+        text = json.dumps(header, indent=2, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise KoopocError(f"info: expected JSON-serialisable, finite values ({exc})") from None
+    write_text(folder / MODEL_FILE, text)
+    return folder
+
+
+def _tape(fn: ca.Function, key: str, arrays: dict) -> dict:
+    header, rows, constants = tape.to_arrays(fn)
+    arrays[f"{key}_tape_rows"], arrays[f"{key}_tape_constants"] = rows, constants
+    return header
+
+
+def _is_model_folder(folder: Path) -> bool:
+    """A folder koopoc may replace: it holds a koopoc model header and plain files only."""
+    try:
+        header = json.loads((folder / MODEL_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(header, dict) and header.get("format") == FORMAT and \
+        all(p.is_file() and not p.is_symlink() for p in folder.iterdir())
+
+
+def replacing(folder):
+    """A context manager yielding a temporary folder that replaces ``folder`` whole on success;
+    ``folder`` must be absent, empty or a koopoc model folder (nothing else is overwritten)."""
+    return replaced_folder(folder, replaceable=_is_model_folder)
+
+
+def record_files(folder, names) -> None:
+    """Add the hashes of files written after the model (e.g. its card) to model.json."""
+    folder = Path(folder)
+    header = verified_header(folder)
+    header["files"].update({name: sha256(folder / name) for name in names})
+    write_text(folder / MODEL_FILE, json.dumps(header, indent=2, allow_nan=False))
+
+
+def _read_header(folder: Path) -> dict:
+    path = folder / MODEL_FILE
+    try:
+        header = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise KoopocError(f"{path}: no model here (expected a koopoc model folder)") from None
+    except (OSError, ValueError) as exc:
+        raise KoopocError(f"{path}: corrupt model header ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise KoopocError(f"{path}: not a koopoc model (format "
+                          f"{header.get('format') if isinstance(header, dict) else None!r})")
+    if header.get("format_version") == 1:
+        raise KoopocError(f"{path}: a model folder of format 1, whose lift is a serialised CasADi Function "
+                          f"(such files can carry compiled code that runs when read), so koopoc does not read "
+                          f"it. If you trust this folder, convert it once: koopoc convert-model {folder}")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise KoopocError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+    return header
+
+
+def _check_types(header: dict, path: Path) -> None:
+    expect = {"kind": str, "dt": (int, float), "nx": int, "nu": int, "k": int, "state_names": list,
+              "input_names": list, "angles": list, "lift": dict, "decode": dict, "info": dict, "files": dict}
+    for field, kind in expect.items():
+        value = header.get(field)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise KoopocError(f"{path}: field {field!r}: expected {getattr(kind, '__name__', 'a number')}, "
+                              f"got {type(value).__name__}")
+    for field in ("state_names", "input_names"):
+        if not all(isinstance(n, str) for n in header[field]):
+            raise KoopocError(f"{path}: field {field!r}: expected a list of strings, got {header[field]!r}")
+    if not all(isinstance(i, int) and not isinstance(i, bool) for i in header["angles"]):
+        raise KoopocError(f"{path}: field 'angles': expected a list of state indices, got {header['angles']!r}")
+    files = header["files"]
+    if MATRICES_FILE not in files or not all(isinstance(n, str) and _NAME.match(n) and isinstance(h, str)
+                                              and _HEX.match(h) for n, h in files.items()):
+        raise KoopocError(f"{path}: field 'files': expected plain file names (with {MATRICES_FILE}) mapped to "
+                          f"SHA-256 hex digests, got {sorted(files)[:6]}")
+
+
+def verified_header(folder) -> dict:
+    """model.json of ``folder``, its fields' types checked and every file it lists checked
+    against its recorded SHA-256."""
+    folder = Path(folder)
+    header = _read_header(folder)
+    _check_types(header, folder / MODEL_FILE)
+    for name, digest in header["files"].items():
+        path = folder / name
+        try:
+            seen = sha256(path) if path.is_file() and not path.is_symlink() else None
+        except OSError:
+            seen = None
+        if seen is None:
+            raise KoopocError(f"{path}: missing (model.json lists it)")
+        if seen != digest:
+            raise KoopocError(f"{path}: changed since the model was saved (its SHA-256 differs from the one in "
+                              f"model.json); the folder is edited or half-written")
+    return header
+
+
+def _arrays(folder: Path) -> dict:
+    path = folder / MATRICES_FILE
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {key: np.array(z[key]) for key in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise KoopocError(f"{path}: missing or corrupt ({exc})") from None
+
+
+def _function(spec: dict, key: str, arrays: dict, model_arrays: dict, where: Path):
+    form = spec.get("form")
+    if key == "decode" and form == "linear":
+        if "C" not in model_arrays:
+            raise KoopocError(f"{where}: decode is linear but {MATRICES_FILE} holds no C")
+        C = np.asarray(model_arrays["C"], dtype=float)
+        y = ca.MX.sym("y", C.shape[1])
+        return ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"]), None
+    if key == "lift" and form == "network":
+        network = DenseLift.from_saved(spec, arrays)
+        return network.function(), network
+    if form == "expression":
+        rows, constants = arrays[f"{key}_tape_rows"], arrays[f"{key}_tape_constants"]
+        return tape.from_arrays(spec, rows, constants, where=f"{where} ({key})"), None
+    raise KoopocError(f"{where}: field {key!r}: expected form 'network', 'expression'"
+                      f"{' or linear' if key == 'decode' else ''}, got {form!r}")
+
+
+def read(folder) -> LiftedModel:
+    """The :class:`LiftedModel` saved in ``folder`` (see the module docstring)."""
+    folder = Path(folder)
+    header = verified_header(folder)
+    path = folder / MODEL_FILE
+    mats = _arrays(folder)
+    try:
+        lift, network = _function(header["lift"], "lift", mats, mats, path)
+        decode, _ = _function(header["decode"], "decode", mats, mats, path)
+        model = LiftedModel(lift, decode, mats["A"], mats["B"], mats.get("C"), dt=header["dt"], N=mats.get("N"),
+                            state_names=header["state_names"], input_names=header["input_names"],
+                            angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
+                            kind=header["kind"], info=header["info"], lift_network=network)
+    except KeyError as exc:
+        raise KoopocError(f"{folder / MATRICES_FILE}: missing array or field {exc}") from None
+    except (TypeError, ValueError, RuntimeError) as exc:
+        if isinstance(exc, KoopocError) and str(folder) in str(exc):
+            raise
+        raise KoopocError(f"{folder}: the files do not make a model ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if (model.nx, model.nu, model.k) != (header["nx"], header["nu"], header["k"]):
+        raise KoopocError(f"{folder}: the files disagree on the sizes (header nx, nu, k = {header['nx']}, "
+                          f"{header['nu']}, {header['k']}; files {model.nx}, {model.nu}, {model.k})")
+    return model
+
+
+def convert_legacy(folder) -> Path:
+    """Rewrite a format-1 folder you trust in the current format, in place.
+
+    This reads its serialised CasADi Functions (``casadi.Function.load``), which runs any compiled
+    code they carry: use it only on folders you made or trust. The lift is then kept as its
+    network's weights or as an expression tape, the CasADi files are dropped, and every other
+    file is kept and hashed.
+    """
+    folder = Path(folder)
+    path = folder / MODEL_FILE
+    try:
+        header = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise KoopocError(f"{path}: expected a model header ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("format_version") != 1:
+        raise KoopocError(f"{path}: expected a koopoc model of format 1, got format "
+                          f"{header.get('format') if isinstance(header, dict) else None!r} version "
+                          f"{header.get('format_version') if isinstance(header, dict) else None!r}")
+    mats = _arrays(folder)
+    try:
+        fns = [ca.Function.load(str(folder / name)) for name in LEGACY_FILES]
+    except RuntimeError as exc:
+        raise KoopocError(f"{folder}: cannot read its CasADi files ({str(exc).splitlines()[0]})") from None
+    network = DenseLift.from_saved(header["lift_network"], mats) if "lift_network" in header else None
+    model = LiftedModel(fns[0], fns[1], mats["A"], mats["B"], mats.get("C"), dt=header["dt"], N=mats.get("N"),
+                        state_names=header["state_names"], input_names=header["input_names"],
+                        angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
+                        kind=header["kind"], info=header.get("info"), lift_network=network)
+    kept = [p for p in folder.iterdir() if p.is_file() and p.name not in (MODEL_FILE, MATRICES_FILE, *LEGACY_FILES)]
+    with replaced_folder(folder, replaceable=lambda f: True) as tmp:
+        for p in kept:
+            (tmp / p.name).write_bytes(p.read_bytes())
+        write_into(model, tmp)
+    return folder
+
