@@ -2,7 +2,6 @@
 and the cart-pole swing-up, each writing a report folder under ``runs/``."""
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -11,6 +10,7 @@ from tqdm.auto import tqdm
 
 from . import plants
 from .data import dubins_bezier
+from .files import new_run_folder
 from .mpc import NMPC
 from .plotting import save_figures
 from .report import Row, write_report
@@ -54,8 +54,7 @@ class SwingUpDemo:
 
 
 def _run_folder(root, name: str) -> Path:
-    folder = Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = new_run_folder(root, name)
     return folder
 
 

@@ -16,6 +16,7 @@ from .data.historian.reading import _timestamps
 from .data.historian.synthesis import SYNTHESIS_VERSION
 from .dispatch import common_frequency, optimal, optimal_energy
 from .errors import KoopocError
+from .files import new_run_folder
 from .koopman import load
 from .koopman.folder import record_files
 from .koopman.evaluate import koopman_loss
@@ -183,8 +184,7 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
     ``nmpc`` adds NMPC on the line's equations (about a second per step at a 60-step horizon)."""
     from .plotting import schedule_figures
 
-    folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = new_run_folder(out, problem.name)
     models, cards = {}, {}
     for i, (lineup_problem, shipped) in enumerate(problem.models()):
         if retrain or not shipped or not Path(shipped, "model.json").exists():

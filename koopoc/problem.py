@@ -280,5 +280,27 @@ def load_problem(name_or_path) -> "Problem | PipelineProblem":
     problem = getattr(module, "problem", None)
     if not isinstance(problem, (Problem, PipelineProblem)):
         raise KoopocError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
-    return problem
+    return with_model_root(problem, problem_root(path))
+
+
+def problem_root(path) -> Path:
+    """The folder a problem file's relative model paths start from: the one holding its
+    ``problems/`` folder (so ``models/dubins`` of the shipped problems is the installation's), or
+    the file's own folder when it is not in a folder named ``problems``."""
+    folder = Path(path).resolve().parent
+    return folder.parent if folder.name == "problems" else folder
+
+
+def with_model_root(problem, root: Path):
+    """``problem`` with its relative shipped model folders made absolute under ``root``, so no
+    command looks for them in the working directory."""
+    from dataclasses import replace
+
+    def absolute(folder):
+        return None if folder is None else str(Path(root, folder))    # an absolute folder stays as it is
+
+    model = replace(problem.model, shipped={k: absolute(v) for k, v in problem.model.shipped.items()})
+    if isinstance(problem, PipelineProblem):
+        return replace(problem, model=model, lineups=tuple((r, absolute(f)) for r, f in problem.lineups))
+    return replace(problem, model=model)
 

@@ -13,10 +13,12 @@ figures, the best model exported with its card) are in :mod:`koopoc.sweep_result
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import logging
 import math
 import multiprocessing
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -264,13 +266,56 @@ def _jsonable(settings: dict) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
 
 
+def check_study_file(folder: Path) -> None:
+    """Refuse a sweep folder whose trials/ has models but whose SQLite study is missing, empty or
+    not a database: starting a new study there would mix new trials with the old ones' models."""
+    db, trials = folder / "study.db", folder / "trials"
+    if not trials.is_dir() or not any(trials.iterdir()):
+        return
+    try:
+        with open(db, "rb") as f:
+            head = f.read(16)
+    except FileNotFoundError:
+        head = b""
+    if head != b"SQLite format 3\x00":
+        raise KoopocError(f"{db}: damaged or missing (expected the SQLite study of the {trials} beside it); "
+                          f"restore it, or move {folder} aside to start a new sweep")
+
+
 # -- workers -----------------------------------------------------------------------------------
-def _work(config: SweepConfig, index: int, n_trials: int, spawned: bool = False) -> None:
+def _exit_with_parent(parent: int) -> None:
+    """End this worker process when the sweep that started it dies, even by kill -9: on Linux
+    the kernel sends SIGTERM (PR_SET_PDEATHSIG); everywhere a watchdog thread also checks once a
+    second that the parent is still ours, so no worker trains on as an orphan."""
+    import signal
+    import sys
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)     # 1 = PR_SET_PDEATHSIG
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    if os.getppid() != parent:      # died before we asked
+        os._exit(1)
+    threading.Thread(target=watch, name="koopoc-parent-watchdog", daemon=True).start()
+
+
+def _work(config: SweepConfig, index: int, n_trials: int, parent: int | None = None) -> None:
     """One worker: ``n_trials`` trials on the shared study, stopping early once the study has
-    ``config.trials`` finished ones (other workers or machines count too)."""
+    ``config.trials`` finished ones (other workers or machines count too). ``parent``: the pid of
+    the sweep that spawned this worker process, which must not outlive it."""
     import optuna
 
-    if spawned:
+    if parent is not None:
+        _exit_with_parent(parent)
         import torch
 
         torch.set_num_threads(1)     # one core a worker process
@@ -298,6 +343,8 @@ def sweep(config: SweepConfig):
     trial_settings(problem, {name: None for name in problem.search_space})   # names checked before any work
     folder = sweep_folder(config, problem)
     folder.mkdir(parents=True, exist_ok=True)
+    if config.storage is None:
+        check_study_file(folder)
     study = open_study(config, problem)
     optuna.storages.fail_stale_trials(study)     # trials of dead workers (heartbeat lost) -> failed
     cached_data(problem, 1, progress=config.progress)     # once, before workers race for the cache
@@ -309,7 +356,7 @@ def sweep(config: SweepConfig):
         _work(config, 0, quotas[0])
     elif quotas:
         context = multiprocessing.get_context("spawn")
-        processes = [context.Process(target=_work, args=(config, i, q, True), name=f"koopoc-sweep-{i}")
+        processes = [context.Process(target=_work, args=(config, i, q, os.getpid()), name=f"koopoc-sweep-{i}")
                      for i, q in enumerate(quotas)]
         for p in processes:
             p.start()
@@ -318,4 +365,6 @@ def sweep(config: SweepConfig):
         bad = [p.exitcode for p in processes if p.exitcode != 0]
         if bad:
             log.warning("%d sweep workers exited with codes %s", len(bad), bad)
-    return sweep_results.write(config, problem, open_study(config, problem), folder)
+    study = open_study(config, problem)
+    optuna.storages.fail_stale_trials(study)     # none of a dead worker's trials reaches the report as RUNNING
+    return sweep_results.write(config, problem, study, folder)

@@ -4,18 +4,20 @@ exported to a models/ folder with its card."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shutil
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from scipy import stats
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
+from .errors import KoopocError
+from .files import moved_aside, replaced_folder
+from .koopman.folder import is_model_folder
 
-from .errors import KoopocError  # noqa: E402
+log = logging.getLogger(__name__)
 
 AXES = ("num_shifts", "num_shifts_middle", "latent_size")
 
@@ -85,7 +87,7 @@ def plot_errors_3d(rows: list[dict], error: str, title: str):
     """Error against num_shifts, num_shifts_middle and latent size (figs. 4.6, 4.7): colour is
     log10 of the error, the marker says whether the trial passed the task."""
     done = complete(rows)
-    fig = plt.figure(figsize=(7, 5.5))
+    fig = Figure(figsize=(7, 5.5))
     ax = fig.add_subplot(projection="3d")
     if done:
         values = np.log10([r[error] for r in done])
@@ -128,12 +130,19 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
     from .shipping import write_card
     from .sweep import closed_loop_error
 
-    target = Path(config.export or f"models/{problem.name}-sweep")
-    if target.exists():
-        if not (target / "model.json").exists() and any(target.iterdir()):
+    shipped = problem.model.shipped.get(1)      # beside the problem's shipped model, not in the working directory
+    target = Path(config.export or Path(shipped or "models/x").parent / f"{problem.name}-sweep")
+    if target.resolve().is_relative_to(folder.resolve()) or folder.resolve().is_relative_to(target.resolve()):
+        raise KoopocError(f"--export: {target} lies inside the sweep's own folder {folder} (or holds it); "
+                          "export to a folder outside it")
+    if target.exists():    # an earlier model is kept, moved aside; anything else is not touched
+        if not target.is_dir() or not is_model_folder(target):
             raise KoopocError(f"--export: {target} exists and is not a koopoc model folder; not overwriting it")
-        shutil.rmtree(target)
-    shutil.copytree(folder / "trials" / f"{row['number']:04d}", target)
+        aside = moved_aside(target)
+        log.warning("--export: the earlier model in %s was moved aside to %s", target, aside)
+    with replaced_folder(target) as tmp:
+        for file in (folder / "trials" / f"{row['number']:04d}").iterdir():
+            shutil.copy2(file, tmp / file.name)
     data = cached_data(problem, 1)
     splits = data.split(problem.data.split, seed=problem.data.seed)
     error, n_passed, n = closed_loop_error(problem, load(target), splits[2])
@@ -166,7 +175,6 @@ def write(config, problem, study, folder: Path):
         fig = plot_errors_3d(rows, error, title)
         path = folder / f"{error}_3d.png"
         fig.savefig(path, dpi=110)
-        plt.close(fig)
         figures.append(path)
     exported = card = None
     if best is not None:

@@ -1,5 +1,6 @@
 """koopoc sweep: parameter draws, results (Pareto set, rank correlation), shared storage with two
 workers, kill and resume, and a real PostgreSQL server when CI provides one."""
+import contextlib
 import math
 import os
 import signal
@@ -165,3 +166,91 @@ def test_two_workers_on_a_real_postgresql_server(tiny):
     assert states == ["COMPLETE"] * 4 and sorted(t.number for t in study.trials) == [0, 1, 2, 3]
     assert all(len(t.values) == 2 for t in study.trials)
     assert results["spearman"]["n"] == 4 and len(results["pareto"]) >= 1
+
+
+def _workers_of(pid: int) -> list[int]:
+    """The pids of the live multiprocessing workers whose parent is ``pid``."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()
+            cmdline = open(f"/proc/{entry}/cmdline").read()
+        except OSError:
+            continue
+        if int(stat[1]) == pid and stat[0] != "Z" and "spawn_main" in cmdline:
+            found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_die_with_a_killed_parent_and_the_rerun_reports_no_running_trial(tiny):
+    problem_file = tiny(epochs=400)
+    config = SweepConfig(problem=problem_file, trials=4, workers=2, heartbeat=1, export="best", progress=False)
+    cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "4", "--workers", "2",
+           "--heartbeat", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline:
+            time.sleep(0.5)
+            workers = _workers_of(proc.pid)
+            if len(workers) == 2 and os.path.exists("runs/sweep-tiny-sweep/study.db") \
+                    and "RUNNING" in _states(config)[1]:
+                break
+        else:
+            pytest.fail("the workers never started a trial")
+        os.kill(proc.pid, signal.SIGKILL)            # the parent alone
+        proc.wait()
+        deadline = time.time() + 15
+        while time.time() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.2)
+        survivors = [w for w in workers if _alive(w)]
+        assert not survivors, f"workers {survivors} outlived their parent"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    time.sleep(2.5)                                   # past the grace period (2 heartbeats)
+    path, results = sweep(SweepConfig(problem=tiny(epochs=2), trials=4, workers=1, study="tiny-sweep", heartbeat=1,
+                                      export="best", progress=False))
+    states = [r["state"] for r in results["trials"]]
+    assert "RUNNING" not in states and "FAIL" in states and states.count("COMPLETE") >= 2
+    assert "RUNNING" not in path.read_text().split("| trial |")[0]   # the headline counts none running
+
+
+def test_a_damaged_study_beside_its_trials_is_refused(tiny):
+    folder = "runs/sweep-tiny-sweep"
+    os.makedirs(f"{folder}/trials/0000")
+    open(f"{folder}/study.db", "wb").close()          # zero bytes
+    with pytest.raises(KoopocError, match="study.db: damaged or missing"):
+        sweep(SweepConfig(problem=tiny(), trials=1, progress=False))
+
+
+def test_export_moves_an_old_model_aside_and_refuses_other_folders(tiny, tmp_path):
+    from koopoc.sweep_results import export_best
+
+    config = SweepConfig(problem=tiny(), trials=1, export="best", progress=False)
+    path, results = sweep(config)
+    first = sorted(os.listdir("best"))
+    path, results = sweep(SweepConfig(problem=config.problem, trials=2, export="best", progress=False))
+    aside = [p for p in os.listdir(".") if p.startswith("best.old-")]
+    assert len(aside) == 1 and sorted(os.listdir(aside[0])) == first       # the earlier model, whole
+    problem = load_problem(config.problem)
+    study = open_study(config, problem)
+    row = results["best"]
+    os.makedirs("mine")
+    open("mine/thesis.tex", "w").write("precious")
+    for target, words in (("mine", "not a koopoc model folder"), (str(path.parent / "x"), "inside the sweep")):
+        bad = SweepConfig(problem=config.problem, trials=2, export=target, progress=False)
+        with pytest.raises(KoopocError, match=words):
+            export_best(bad, problem, study, row, path.parent)
+    assert open("mine/thesis.tex").read() == "precious"

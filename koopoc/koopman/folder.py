@@ -83,7 +83,7 @@ def _tape(fn: ca.Function, key: str, arrays: dict) -> dict:
     return header
 
 
-def _is_model_folder(folder: Path) -> bool:
+def is_model_folder(folder: Path) -> bool:
     """A folder koopoc may replace: it holds a koopoc model header and plain files only."""
     try:
         header = json.loads((folder / MODEL_FILE).read_text())
@@ -96,7 +96,7 @@ def _is_model_folder(folder: Path) -> bool:
 def replacing(folder):
     """A context manager yielding a temporary folder that replaces ``folder`` whole on success;
     ``folder`` must be absent, empty or a koopoc model folder (nothing else is overwritten)."""
-    return replaced_folder(folder, replaceable=_is_model_folder)
+    return replaced_folder(folder, replaceable=is_model_folder)
 
 
 def record_files(folder, names) -> None:
