@@ -12,16 +12,32 @@ from .simulate import ClosedLoopResult
 
 @dataclass(frozen=True)
 class Row:
-    """One line of a comparison table: a controller on one case, and whether it passed."""
+    """One line of a comparison table: a controller on one case, and whether it passed.
+
+    A diverged run counts as failed: ``passed`` is False for it whatever was given, since its
+    metrics cover only the steps before it left its envelope and could otherwise look good.
+    """
 
     case: str
     controller: str
     result: ClosedLoopResult
     passed: bool | None = None
 
+    def __post_init__(self):
+        if self.result.diverged:
+            object.__setattr__(self, "passed", False)
+
 
 COLUMNS = ("case", "controller", "MAE", "RMSE", "max abs error", "solve p50 [ms]", "solve p95 [ms]",
-           "failed", "pass")
+           "failed", "diverged", "pass")
+
+
+def diverged_cell(result: ClosedLoopResult) -> str:
+    """``-``, or when and at which step of how many a run diverged."""
+    m = result.metrics
+    if not m["diverged"]:
+        return "-"
+    return f"t = {m['diverged_time']:.2f} s (step {m['diverged_step']} of {m['requested_steps']})"
 
 
 def _cells(row: Row) -> list[str]:
@@ -29,7 +45,8 @@ def _cells(row: Row) -> list[str]:
     max_err = max(m["max_abs_error"].values())
     verdict = "-" if row.passed is None else ("yes" if row.passed else "NO")
     return [row.case, row.controller, f"{m['mae']:.3e}", f"{m['rmse']:.3e}", f"{max_err:.3e}",
-            f"{m['solve_ms_p50']:.2f}", f"{m['solve_ms_p95']:.2f}", str(m["failed_solves"]), verdict]
+            f"{m['solve_ms_p50']:.2f}", f"{m['solve_ms_p95']:.2f}", str(m["failed_solves"]),
+            diverged_cell(row.result), verdict]
 
 
 def markdown_table(rows: list[Row]) -> str:
@@ -64,13 +81,35 @@ def per_state_table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def diverged_section(rows: list[Row]) -> str:
+    """Markdown: one line per diverged run (when, which states left the envelope, the envelope's
+    bounds on them), or an empty string when none diverged."""
+    lines = []
+    for r in rows:
+        res = r.result
+        if not res.diverged:
+            continue
+        lower, upper = res.envelope
+        where = ", ".join(f"{n} = {res.x[res.diverged_step][i]:.3g} outside [{lower[i]:.3g}, {upper[i]:.3g}]"
+                          for i, n in enumerate(res.state_names) if n in res.left_envelope)
+        lines.append(f"- {r.case}, {r.controller}: stopped at {diverged_cell(res)}: {where}.")
+    if not lines:
+        return ""
+    return ("## Diverged runs\n\nThese runs left the envelope around their reference, were stopped there and count "
+            "as failed; their metrics cover the samples up to and including the first one outside.\n\n"
+            + "\n".join(lines))
+
+
 def write_report(folder, title: str, rows: list[Row], *, settings: dict, figures: list[Path],
                  summary: str = "") -> Path:
-    """Write ``report.md`` (tables, settings, figures) and ``metrics.json`` under ``folder``."""
+    """Write ``report.md`` (tables, diverged runs, settings, figures) and ``metrics.json`` under
+    ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    parts = [f"# {title}", "", summary, "", "## Comparison", "", markdown_table(rows), "",
-             "## Error per state", "", per_state_table(rows), "", "## Settings", "", "```json",
+    diverged = diverged_section(rows)
+    parts = [f"# {title}", "", summary, "", "## Comparison", "", markdown_table(rows), ""]
+    parts += [diverged, ""] if diverged else []
+    parts += ["## Error per state", "", per_state_table(rows), "", "## Settings", "", "```json",
              json.dumps(settings, indent=2, default=_jsonable), "```", "", "## Figures", ""]
     parts += [f"![{p.stem}]({p.relative_to(folder).as_posix()})" for p in figures]
     path = folder / "report.md"

@@ -1,13 +1,25 @@
-"""Closed loop: any controller against any plant, with tracking and timing metrics."""
+"""Closed loop: any controller against any plant, with tracking and timing metrics.
+
+A run whose state leaves an envelope around the reference is stopped there and recorded as
+diverged (:func:`reference_envelope` states the default rule), so that a controller on a model
+that blows up ends in finite numbers instead of running on to 1e300.
+"""
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from .errors import KoopocError, as_array, check_positive
+from .errors import KoopocError, as_array, as_bounds, check_positive
 from .mpc.base import SolveStats, pad_rows, tracking_error
+
+ENVELOPE_MULTIPLE = 100.0
+"""Default widening of the reference's range, in multiples of each state's scale."""
+ENVELOPE_FLOOR = 1.0
+"""Smallest scale of a state (in its own units) when the envelope is built."""
 
 
 @dataclass(frozen=True)
@@ -24,10 +36,28 @@ class ClosedLoopResult:
     input_names: tuple[str, ...]
     angles: tuple[int, ...] = ()
     u_reference: np.ndarray | None = None
+    diverged_step: int | None = None
+    envelope: tuple[np.ndarray, np.ndarray] | None = None
+    requested_steps: int | None = None
     metrics: dict = field(init=False)
 
     def __post_init__(self):
         object.__setattr__(self, "metrics", closed_loop_metrics(self))
+
+    @property
+    def diverged(self) -> bool:
+        """Whether the run was stopped because its state left :attr:`envelope`."""
+        return self.diverged_step is not None
+
+    @property
+    def left_envelope(self) -> tuple[str, ...]:
+        """Names of the states outside the envelope at the sample that stopped the run (empty when
+        the run did not diverge)."""
+        if not self.diverged:
+            return ()
+        lower, upper = self.envelope
+        x = self.x[self.diverged_step]
+        return tuple(n for n, v, lo, hi in zip(self.state_names, x, lower, upper) if not lo <= v <= hi)
 
     @property
     def t(self) -> np.ndarray:
@@ -61,7 +91,10 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
     """Tracking errors (per state and overall), final error, solve-time percentiles, failures.
 
     Times are in milliseconds; errors in the states' units. ``mae`` is the mean absolute error
-    over all states and samples, the figure the pass criteria use.
+    over all states and samples, the figure the pass criteria use. A diverged run
+    (``diverged`` true) is measured over the samples it ran, up to and including the first one
+    outside its envelope (``diverged_step``, at ``diverged_time`` seconds), of the
+    ``requested_steps`` it was asked for.
     """
     err = np.abs(result.error)
     times = np.array([s.time for s in result.stats]) * 1e3 if result.stats else np.zeros(1)
@@ -80,11 +113,121 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
         "iterations_mean": float(np.mean([s.iterations for s in result.stats])) if result.stats else 0.0,
         "failed_solves": int(sum(not s.success for s in result.stats)),
         "steps": len(result.stats),
+        "requested_steps": int(result.requested_steps if result.requested_steps is not None
+                               else result.x.shape[0] - 1),
+        "diverged": result.diverged,
+        "diverged_step": result.diverged_step,
+        "diverged_time": None if result.diverged_step is None else float(result.diverged_step * result.dt),
     }
 
 
+def reference_envelope(x0, reference, multiple: float = ENVELOPE_MULTIPLE,
+                       floor: float = ENVELOPE_FLOOR) -> tuple[np.ndarray, np.ndarray]:
+    """The default envelope of a closed-loop run: where its state may go before it counts as diverged.
+
+    Each state's range over ``x0`` and the reference, ``[lo_i, hi_i]``, widened on both sides by
+    ``multiple`` times the state's scale::
+
+        scale_i = max(hi_i - lo_i, max(|lo_i|, |hi_i|), floor)
+        envelope_i = [lo_i - multiple * scale_i, hi_i + multiple * scale_i]
+
+    The magnitude term gives a state the reference holds constant (a velocity held at zero, a
+    pressure held at its steady value) room in proportion to its size, and the floor gives room to
+    a state held at zero. With the defaults (100 and 1) a tracking or set-point run that is merely
+    poor stays inside by orders of magnitude, while a run on an unstable model, which grows
+    geometrically, leaves it within a few dozen steps of going wrong.
+
+    Parameters
+    ----------
+    x0 : array_like (nx,)
+    reference : array_like (T, nx)
+    multiple, floor : float
+        Positive.
+
+    Returns
+    -------
+    lower, upper : ndarray (nx,)
+
+    Examples
+    --------
+    >>> lo, hi = reference_envelope([0.0, 5.0], [[1.0, 5.0], [3.0, 5.0]])
+    >>> lo.tolist(), hi.tolist()
+    ([-300.0, -495.0], [303.0, 505.0])
+    """
+    check_positive(multiple, "envelope multiple")
+    check_positive(floor, "envelope floor")
+    x0 = as_array(x0, "x0", (None,))
+    ref = as_array(reference, "reference", (None, x0.shape[0]))
+    both = np.vstack([x0[None, :], ref])
+    lo, hi = both.min(axis=0), both.max(axis=0)
+    scale = np.maximum.reduce([hi - lo, np.maximum(np.abs(lo), np.abs(hi)), np.full(lo.shape, float(floor))])
+    return lo - multiple * scale, hi + multiple * scale
+
+
+def _envelope(envelope, x0: np.ndarray, reference: np.ndarray):
+    """The (lower, upper) envelope that ``simulate``'s ``envelope`` argument asks for, or None."""
+    nx = x0.shape[0]
+    if envelope is None:
+        return None
+    if isinstance(envelope, (bool, np.bool_)):
+        raise KoopocError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
+    if isinstance(envelope, (int, float, np.number)):
+        return reference_envelope(x0, reference, multiple=envelope)
+    if isinstance(envelope, str) or not hasattr(envelope, "__len__") or len(envelope) != 2:
+        raise KoopocError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
+    lower, upper = as_bounds(envelope[0], envelope[1], nx, "envelope")
+    outside = np.flatnonzero((x0 < lower) | (x0 > upper))
+    if outside.size:
+        i = int(outside[0])
+        raise KoopocError(f"envelope: expected x0 inside it, got x0[{i}] = {x0[i]} outside "
+                          f"[{lower[i]}, {upper[i]}]")
+    return lower, upper
+
+
+def _default_names(names, prefix: str) -> bool:
+    """Whether ``names`` are koopoc's placeholders (x0, x1, ... / u0, u1, ...): no names given."""
+    return all(re.fullmatch(f"{prefix}{i}", str(n)) for i, n in enumerate(names))
+
+
+def check_consistent(plant, controller) -> None:
+    """Refuse a controller whose own model does not describe ``plant``.
+
+    The controller's ``model`` (as :class:`koopoc.KoopmanMPC` keeps it) and its ``plant`` (as
+    :class:`koopoc.NMPC` does) are compared with the plant, each where both sides say it: the
+    sampling interval ``dt`` (relative tolerance 1e-9), and the state and input names, unless
+    either side has only koopoc's placeholders (x0, x1, ... / u0, u1, ...). State names are not
+    compared for a controller that reads the plant's state through a map of its own (a ``measure``
+    that is not None, as :class:`koopoc.mpc.schedule.ScheduleMPC` may).
+
+    Raises
+    ------
+    KoopocError
+        Naming the field (``dt``, ``state_names`` or ``input_names``), the plant's value
+        (expected) and the controller's (got).
+    """
+    measured = getattr(controller, "measure", None) is not None
+    for attr in ("model", "plant"):
+        own = getattr(controller, attr, None)
+        if own is None or own is plant:
+            continue
+        where = f"controller.{attr}"
+        dt, plant_dt = getattr(own, "dt", None), getattr(plant, "dt", None)
+        if dt is not None and plant_dt is not None and not math.isclose(float(dt), float(plant_dt), rel_tol=1e-9):
+            raise KoopocError(f"dt: expected {where} at the plant's sampling interval {float(plant_dt):g} s, got "
+                              f"{float(dt):g} s (a model learned at one dt predicts wrongly at another; "
+                              f"use a model learned at {float(plant_dt):g} s)")
+        fields = (("input_names", "u"),) if measured else (("state_names", "x"), ("input_names", "u"))
+        for name, prefix in fields:
+            mine, theirs = getattr(own, name, None), getattr(plant, name, None)
+            if mine is None or theirs is None or _default_names(mine, prefix) or _default_names(theirs, prefix):
+                continue
+            if tuple(map(str, mine)) != tuple(map(str, theirs)):
+                raise KoopocError(f"{name}: expected {where}'s to be the plant's {tuple(map(str, theirs))}, "
+                                  f"got {tuple(map(str, mine))}")
+
+
 def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_reference=None,
-             progress: bool = False) -> ClosedLoopResult:
+             envelope=ENVELOPE_MULTIPLE, progress: bool = False) -> ClosedLoopResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0``.
 
     Parameters
@@ -94,7 +237,9 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         ``state_names``, ``input_names``, ``angles``).
     controller : callable
         Follows the controller protocol: ``u = controller(x, reference_window, u_reference=...)``,
-        ``reset()``, ``stats``, ``horizon``.
+        ``reset()``, ``stats``, ``horizon``. A controller that exposes its own model (``model``,
+        as KoopmanMPC, or ``plant``, as NMPC) is checked against ``plant`` first
+        (:func:`check_consistent`): its ``dt``, and its state and input names.
     x0 : array_like (nx,)
     reference : array_like (T, nx)
         The reference, row k at time k dt. A reference shorter than ``steps + horizon + 1`` rows is
@@ -103,6 +248,26 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         Closed-loop steps; default ``len(reference) - 1``.
     u_reference : array_like (T - 1, nu), optional
         Inputs known to produce the reference (for controllers that weigh u - u_ref).
+    envelope : float, (array_like, array_like) or None
+        Where the state may go. A number is the ``multiple`` of :func:`reference_envelope`, built
+        on ``x0`` and the rows of the reference the run covers (default
+        :data:`ENVELOPE_MULTIPLE`, 100); a pair gives each state's (lower, upper) bounds (scalars
+        or (nx,), +-inf for none, ``x0`` inside); None disables the check. The first state outside
+        ends the run: the result keeps it, is ``diverged`` with ``diverged_step`` its sample
+        index, and is measured over the samples it ran.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    ClosedLoopResult
+        x has ``steps + 1`` rows, or ``diverged_step + 1`` when the run diverged.
+
+    Raises
+    ------
+    KoopocError
+        On bad shapes or values, a controller whose model does not match the plant, or a plant
+        that returns a non-finite state.
 
     Examples
     --------
@@ -111,8 +276,8 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     >>> nmpc = kp.NMPC(car, horizon=10, Q=[10, 10, 1, 1], R=0.01)
     >>> ref = np.column_stack([np.linspace(0, 1, 21), np.zeros((21, 2)), np.ones(21)])
     >>> res = kp.simulate(car, nmpc, ref[0], ref)
-    >>> res.x.shape, res.metrics["failed_solves"]
-    ((21, 4), 0)
+    >>> res.x.shape, res.metrics["failed_solves"], res.diverged
+    ((21, 4), 0, False)
     """
     x = as_array(x0, "x0", (None,))
     nx = x.shape[0]
@@ -123,8 +288,10 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         raise KoopocError(f"reference: expected shape (T, {nx}) (one column per state), got {ref.shape}")
     steps = ref.shape[0] - 1 if steps is None else steps
     check_positive(steps, "steps", integer=True)
+    check_consistent(plant, controller)
     horizon = int(getattr(controller, "horizon", 0))
     ref = pad_rows(ref, steps + horizon + 1)
+    bounds = _envelope(envelope, x, ref[: steps + 1])
     nu = getattr(plant, "nu", None)
     if u_reference is not None:
         u_reference = as_array(u_reference, "u_reference")
@@ -133,7 +300,7 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         u_reference = pad_rows(u_reference, steps + horizon)
     if hasattr(controller, "reset"):
         controller.reset()
-    xs, us, stats = [x], [], []
+    xs, us, stats, diverged_step = [x], [], [], None
     for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
         window = ref[k: k + horizon + 1]
         if u_reference is None:
@@ -148,10 +315,14 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         us.append(u)
         if getattr(controller, "stats", None) is not None:
             stats.append(controller.stats)
+        if bounds is not None and not np.all((bounds[0] <= x) & (x <= bounds[1])):
+            diverged_step = k + 1
+            break
+    n = len(xs) - 1
     return ClosedLoopResult(
-        x=np.array(xs), u=np.array(us), reference=ref[: steps + 1], dt=float(getattr(plant, "dt", 1.0)),
+        x=np.array(xs), u=np.array(us), reference=ref[: n + 1], dt=float(getattr(plant, "dt", 1.0)),
         stats=tuple(stats), state_names=tuple(getattr(plant, "state_names", [f"x{i}" for i in range(nx)])),
         input_names=tuple(getattr(plant, "input_names", [f"u{i}" for i in range(len(us[0]))])),
         angles=tuple(getattr(plant, "angles", ())),
-        u_reference=None if u_reference is None else u_reference[:steps])
-
+        u_reference=None if u_reference is None else u_reference[:n],
+        diverged_step=diverged_step, envelope=bounds, requested_steps=int(steps))
