@@ -20,7 +20,7 @@ from .koopman import EDMD, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
 from .mpc.lqr import relifted_cost_to_go
-from .plotting import save_figures
+from .plotting import TradeoffPoint, plot_tradeoff, save_figures
 from .problem import Problem, SetpointTask, TrackingTask, member_folder
 from .report import Row, write_report
 from .simulate import simulate
@@ -142,7 +142,10 @@ def task_cases(problem: Problem, test, plant, multiple: int):
 
 
 def task_passed(problem: Problem, result) -> bool:
+    """Whether ``result`` meets the task's pass criterion; a diverged run never does."""
     task = problem.task
+    if result.diverged:
+        return False
     if isinstance(task, TrackingTask):
         return result.metrics["mae"] <= task.mae_max and result.metrics["failed_solves"] == 0
     last = int(round(task.hold_seconds / result.dt))     # the steps whose states holds_over_last judges
@@ -150,20 +153,52 @@ def task_passed(problem: Problem, result) -> bool:
         all(s.success for s in result.stats[len(result.stats) - last:])
 
 
-def summary_table(rows: list[Row]) -> str:
-    """Markdown: per control interval and controller, mean MAE over the cases and runs passed."""
+def _by_interval_and_controller(rows: list[Row]) -> dict:
     groups: dict = {}
     for r in rows:
         groups.setdefault((r.case.split(", ")[0], r.controller), []).append(r)
-    lines = ["| interval | controller | mean MAE | worst MAE | solve p50 [ms] | failed solves | passed |",
-             "|---|---|---|---|---|---|---|"]
-    for (interval, controller), rs in groups.items():
+    return groups
+
+
+def _median_step_ms(rs: list[Row]) -> float:
+    times = [s.time for r in rs for s in r.result.stats]
+    return float(np.median(times)) * 1e3 if times else float("nan")
+
+
+def summary_table(rows: list[Row]) -> str:
+    """Markdown: per control interval and controller, mean MAE over the cases, runs diverged and
+    passed."""
+    lines = ["| interval | controller | mean MAE | worst MAE | solve p50 [ms] | failed solves | diverged | passed |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (interval, controller), rs in _by_interval_and_controller(rows).items():
         maes = [r.result.metrics["mae"] for r in rs]
-        p50 = np.median([s.time for r in rs for s in r.result.stats]) * 1e3
         failed = sum(r.result.metrics["failed_solves"] for r in rs)
-        lines.append(f"| {interval} | {controller} | {np.mean(maes):.3e} | {max(maes):.3e} | {p50:.3f} | "
-                     f"{failed} | {sum(bool(r.passed) for r in rs)} of {len(rs)} |")
+        diverged = sum(r.result.diverged for r in rs)
+        lines.append(f"| {interval} | {controller} | {np.mean(maes):.3e} | {max(maes):.3e} | {_median_step_ms(rs):.3f} | "
+                     f"{failed} | {diverged} of {len(rs)} | {sum(bool(r.passed) for r in rs)} of {len(rs)} |")
     return "\n".join(lines)
+
+
+def tradeoff_points(rows: list[Row]) -> list[TradeoffPoint]:
+    """One :class:`~koopoc.plotting.TradeoffPoint` per (control interval, controller): the mean
+    MAE over its cases, its median step time over all of their steps, the cases passed and diverged."""
+    return [TradeoffPoint(controller=controller, interval=interval,
+                          mae=float(np.mean([r.result.metrics["mae"] for r in rs])), step_ms=_median_step_ms(rs),
+                          cases=len(rs), passed=sum(bool(r.passed) for r in rs),
+                          diverged=sum(r.result.diverged for r in rs))
+            for (interval, controller), rs in _by_interval_and_controller(rows).items()]
+
+
+def tradeoff_figure(problem: Problem, rows: list[Row], path: Path) -> Path:
+    """Write the accuracy-against-speed figure of ``rows`` (:func:`koopoc.plotting.plot_tradeoff`)
+    to ``path``, with the task's MAE bound where it has one; return ``path``."""
+    task = problem.task
+    threshold = task.mae_max if isinstance(task, TrackingTask) else None
+    title = f"{problem.name}: tracking error against step time"
+    if threshold is None:
+        title += " (no MAE bound: the task judges the final hold)"
+    plot_tradeoff(tradeoff_points(rows), threshold, title=title).savefig(path, dpi=110)
+    return path
 
 
 def verdicts(rows: list[Row]) -> str:
@@ -178,10 +213,14 @@ def verdicts(rows: list[Row]) -> str:
         for controller, rs in by_controller.items():
             n_pass, mae = sum(bool(r.passed) for r in rs), np.mean([r.result.metrics["mae"] for r in rs])
             failed = sum(r.result.metrics["failed_solves"] for r in rs)
+            diverged = [r.result.metrics["diverged_time"] for r in rs if r.result.diverged]
             verdict = f"fails all {len(rs)} cases" if n_pass == 0 else f"passes {n_pass} of {len(rs)} cases"
             text = f"- {interval}: {controller} {verdict}, mean MAE {mae:.2e}"
             if failed:
                 text += f", {failed} failed solves"
+            if diverged:
+                text += (f", diverged in {len(diverged)} of {len(rs)} cases (first at t = {min(diverged):.2f} s; "
+                         f"MAE over the steps it ran)")
             if deep_mae is not None and controller != f"KoopmanMPC ({DEEP})":
                 text += f" ({mae / deep_mae:.2g} times the Deep Koopman model's)"
             lines.append(text + ".")
@@ -219,8 +258,14 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     settings = {"problem": problem.name, "description": problem.description, "mpc": asdict(problem.mpc),
                 "task": asdict(problem.task), "data": {"generator": problem.data.generator.__name__,
                                                        "params": dict(problem.data.params), "seed": problem.data.seed}}
-    summary = (f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}\n\n## Where each controller "
-               f"succeeds or fails\n\n{verdicts(rows)}")
+    tradeoff = tradeoff_figure(problem, rows, folder / "figures" / "tradeoff.png").relative_to(folder).as_posix()
+    bound = ", below the dashed line within the task's bound" if isinstance(problem.task, TrackingTask) else ""
+    summary = (f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}\n\n"
+               f"![accuracy against speed]({tradeoff})\n\n"
+               f"Tracking error against median step time, one point per controller and interval "
+               f"([{tradeoff}]({tradeoff})): lower is more accurate, further left faster{bound}; open markers "
+               f"failed a case, red crosses diverged in one.\n\n"
+               f"## Where each controller succeeds or fails\n\n{verdicts(rows)}")
     path = write_report(folder, f"{problem.name}: Koopman MPC against NMPC and EDMD", rows, settings=settings,
                         figures=figures, summary=summary)
     return path, rows

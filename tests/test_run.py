@@ -137,3 +137,79 @@ def test_a_symmetry_adds_the_reflected_data_for_the_lifts():
     assert kp.ModelSpec().augmented(data) is data
     with pytest.raises(kp.KoopocError, match="symmetry"):
         kp.ModelSpec(symmetry=((-1, 1),))
+
+
+# -- the accuracy-against-speed figure (issue 17 item 5) --------------------------------------
+def test_the_tradeoff_figure_has_one_point_per_controller_and_interval(tmp_path, monkeypatch):
+    import numpy as np
+
+    from koopoc.plotting import plot_tradeoff
+    from koopoc.run import tradeoff_points
+
+    monkeypatch.chdir(tmp_path)
+    problem = tiny(tmp_path)
+    path, rows = run(problem, out=tmp_path / "runs", progress=False)
+    points = tradeoff_points(rows)
+    assert sorted((p.controller, p.interval) for p in points) == sorted(
+        (c, i) for c in ("KoopmanMPC (DMDc)", "NMPC (true model)") for i in ("dt=0.01", "dt=0.02"))
+    fig = plot_tradeoff(points, problem.task.mae_max)
+    ax = fig.axes[0]
+    drawn = {ln.get_gid(): (ln.get_xdata()[0], ln.get_ydata()[0]) for ln in ax.get_lines() if ln.get_gid()}
+    assert len(drawn) == 4 and ax.get_xscale() == "log" and ax.get_yscale() == "log"
+    for p in points:
+        mine = [r for r in rows if r.controller == p.controller and r.case.startswith(p.interval + ",")]
+        times = [s.time for r in mine for s in r.result.stats]
+        assert drawn[f"{p.controller} | {p.interval}"] == pytest.approx(
+            (np.median(times) * 1e3, np.mean([r.result.metrics["mae"] for r in mine])))
+    assert any(np.all(np.asarray(ln.get_ydata()) == problem.task.mae_max) for ln in ax.get_lines() if not ln.get_gid())
+    # the report shows and links the figure that run() wrote
+    text = path.read_text()
+    assert "![accuracy against speed](figures/tradeoff.png)" in text and "(figures/tradeoff.png)" in text
+    assert (path.parent / "figures" / "tradeoff.png").stat().st_size > 1000
+
+
+def test_the_tradeoff_figure_marks_diverged_and_failed_controllers():
+    import numpy as np
+
+    from koopoc.plotting import TradeoffPoint, plot_tradeoff
+
+    points = [TradeoffPoint("fast and good", "dt=0.01", 1e-4, 0.1, cases=2, passed=2, diverged=0),
+              TradeoffPoint("diverging", "dt=0.01", 3.0, 0.2, cases=2, passed=0, diverged=1),
+              TradeoffPoint("slow", "dt=0.05", 5e-4, 10.0, cases=2, passed=1, diverged=0)]
+    ax = plot_tradeoff(points, 1e-3).axes[0]
+    by_gid = {ln.get_gid(): ln for ln in ax.get_lines() if ln.get_gid()}
+    assert by_gid["fast and good | dt=0.01"].get_markerfacecolor() != "none"      # passed every case: filled
+    assert by_gid["slow | dt=0.05"].get_markerfacecolor() == "none"              # failed one: open
+    crosses = [ln for ln in ax.get_lines() if ln.get_marker() == "x"]
+    assert len(crosses) == 1 and (crosses[0].get_xdata()[0], crosses[0].get_ydata()[0]) == (0.2, 3.0)
+    assert "diverged in a case (MAE over its steps)" in [t.get_text() for t in ax.get_legend().get_texts()]
+    # a value no log axis can show is named in the title, not dropped unseen
+    ax = plot_tradeoff([TradeoffPoint("exact", "dt=0.01", 0.0, 0.1, 1, 1, 0)], None).axes[0]
+    assert "exact at dt=0.01 (MAE 0" in ax.get_title() and not [ln for ln in ax.get_lines() if ln.get_gid()]
+    assert np.isfinite(ax.get_xlim()).all()
+
+
+def test_a_diverged_run_fails_the_task(tmp_path):
+    import numpy as np
+
+    from koopoc.run import task_passed
+
+    class Nudge:
+        """A small constant acceleration: the car creeps off a reference at rest."""
+
+        horizon, stats = 0, None
+
+        def __call__(self, x, reference, u_reference=None):
+            return np.array([0.0, 1e-3])
+
+    problem = tiny(tmp_path)
+    car, ref = problem.plant_at(1), np.zeros((6, 4))
+    creeping = kp.simulate(car, Nudge(), np.zeros(4), ref)
+    assert not creeping.diverged and creeping.metrics["mae"] < problem.task.mae_max
+    assert task_passed(problem, creeping)
+    # the same run against an envelope that holds v <= 0: v = 1e-5 after one step leaves it, and
+    # the run fails though its MAE is far inside the task's bound
+    held = kp.simulate(car, Nudge(), np.zeros(4), ref, envelope=(-1.0, [1.0, 1.0, 1.0, 0.0]))
+    assert held.diverged_step == 1 and held.left_envelope == ("v",)
+    assert held.metrics["mae"] < problem.task.mae_max and held.metrics["failed_solves"] == 0
+    assert not task_passed(problem, held)
