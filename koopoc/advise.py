@@ -150,7 +150,7 @@ def models_by_lineup(model_folder) -> dict:
 
 def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=None, lineup=None, max_age: float = 300.0,
            min_history: int = 10, horizon: int | None = None, pressure_margin: float = PRESSURE_MARGIN,
-           options: dict | None = None) -> Advice:
+           options: dict | None = None, time_column: str = "time", time_zone: str | None = None) -> Advice:
     """Recommended set points for the next horizon (see the module docstring).
 
     Parameters
@@ -169,6 +169,9 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         historian's newest clean sample must be at most ``max_age`` seconds older.
     lineup : sequence of str, optional
         Running stations; default those whose latest set point is not 0.
+    time_column, time_zone : str, optional
+        The historian's time column (default "time") and the zone of times written without one
+        (see :func:`koopoc.data.historian.read`).
     pressure_margin : float
         kPa the plan keeps inside the MAOP and the minimum suction, and the capacity it reports is
         what the line carries within them (default :data:`PRESSURE_MARGIN`).
@@ -194,7 +197,7 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     if missing:
         raise KoopocError(f"tags: no historian tag is mapped to {missing}, which the model needs")
     data = read(historian, states=list(model.state_names), inputs=list(model.input_names), tags=tags, dt=model.dt,
-                min_steps=1)
+                min_steps=1, time=time_column, time_zone=time_zone)
     pieces = data.meta["historian"]["pieces"]
     last_piece = pieces[-1]
     steps = last_piece["steps"]

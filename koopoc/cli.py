@@ -171,6 +171,7 @@ def _cmd_advise(args) -> int:
 
     advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
                     horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None,
+                    time_column=args.time_column, time_zone=args.time_zone,
                     **({} if args.pressure_margin is None else {"pressure_margin": args.pressure_margin}))
     print(f"Advisory set points from {advice.as_of} (model {advice.model_folder}); nothing is sent to any control system.")
     print(advice.table())
@@ -244,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     adv.add_argument("--historian", required=True, help="recent historian, CSV or Parquet")
     adv.add_argument("--schedule", required=True, help="schedule CSV: columns time (ISO 8601 or seconds from now), flow")
     adv.add_argument("--now", type=T.timestamp, help="the time the advice is for, ISO 8601 (default: the historian's last sample)")
+    adv.add_argument("--time-column", default="time", help="the historian's time column (default: time)")
+    adv.add_argument("--time-zone", help="IANA zone of historian times written without one, e.g. Europe/Berlin or UTC")
     adv.add_argument("--max-age", type=T.number(0.0, strict=True), default=300.0, help="seconds the newest clean sample may be old")
     adv.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")

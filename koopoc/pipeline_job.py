@@ -12,7 +12,7 @@ import numpy as np
 
 from . import __version__
 from .data.historian import by_lineup, read, synthesize
-from .data.historian.reading import _timestamps
+from .data.historian.reading import timestamps
 from .data.historian.synthesis import SYNTHESIS_VERSION
 from .dispatch import common_frequency, optimal, optimal_energy
 from .errors import KoopocError
@@ -54,7 +54,7 @@ def historian_splits(problem: PipelineProblem, cache=CACHE):
     spec = problem.historian
     frame = historian_frame(problem, cache)
     tags = historian_tags(problem)
-    day = _timestamps(frame, spec.path or "historian", "time").dt.floor("D")  # refuses a bad timestamp
+    day = timestamps(frame, spec.path or "historian", "time").dt.floor("D")  # refuses a bad timestamp
     days = sorted(day.dropna().unique())
     needed = sum(spec.days)
     if len(days) < needed:

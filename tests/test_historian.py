@@ -156,7 +156,7 @@ def test_bad_input_is_refused_naming_column_row_and_value(tmp_path):
     frame = clean_frame()
     bad = frame.astype(object)
     bad.loc[7, "P"] = "12,5 kPa"
-    with pytest.raises(kp.KoopocError, match=r"column 'P', row 7: expected a number or an empty cell, got '12,5 kPa'"):
+    with pytest.raises(kp.KoopocError, match=r"column 'P', row 7: expected a number, an empty cell or a status .*, got '12,5 kPa'"):
         read_clean(bad)
     bad = frame.copy()
     bad.loc[3, "time"] = "yesterday"
@@ -222,3 +222,97 @@ def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
     moves = np.abs(np.diff(f, axis=0))
     single = same & ((moves >= 0.9).sum(axis=1) == 1) & ((moves < 0.5).sum(axis=1) == 4)
     assert single.sum() >= 2
+
+
+# -- exports as they come, and time zones ----------------------------------------------------------
+def test_a_pi_style_export_reads_with_spaced_headers_and_status_cells(tmp_path):
+    frame = clean_frame()
+    export = frame.astype(object).rename(columns={"time": "Timestamp ", "Q": " FlowRate", "P": "P ", "F": " F"})
+    export.loc[[10, 11], " FlowRate"] = "I/O Timeout"
+    export.loc[40, "P "] = " bad input "
+    path = tmp_path / "pi.csv"
+    export.to_csv(path, index=False)
+    data = historian.read(path, states=["Q", "P"], inputs=["F"], tags={"FlowRate": "Q"}, time="Timestamp",
+                          stuck_after=None)
+    meta = data.meta["historian"]
+    assert meta["status_cells"] == {"FlowRate": 2, "P": 1}
+    assert meta["renamed_columns"] == {"Timestamp": "Timestamp ", "FlowRate": " FlowRate", "P": "P ", "F": " F"}
+    assert meta["filled"] == {"FlowRate": 2, "P": 1}                       # short dropouts, filled
+    np.testing.assert_allclose(data.x_list[0][:, 0], frame["Q"].to_numpy()[:len(data.x_list[0])])   # a ramp: exact
+    with pytest.raises(kp.KoopocError, match="expected a number, an empty cell or a status"):
+        historian.read(path, states=["Q", "P"], inputs=["F"], tags={"FlowRate": "Q"}, time="Timestamp",
+                       status_strings=("Scan Off",))
+
+
+def test_duplicated_columns_infinities_and_complex_values_are_refused(tmp_path):
+    frame = clean_frame()
+    path = tmp_path / "dup.csv"
+    frame.to_csv(path, index=False)
+    path.write_text(path.read_text().replace("time,Q,P,F", "time,Q,P,Q", 1))
+    with pytest.raises(kp.KoopocError, match="columns 1 and 3 are both named 'Q'"):
+        historian.read(path, states=["Q"], inputs=["P"])
+    spaced = frame.rename(columns={"F": "Q "})
+    with pytest.raises(kp.KoopocError, match="both named 'Q' \\(after stripping spaces\\)"):
+        historian.read(spaced, states=["Q"], inputs=["P"])
+    bad = frame.copy()
+    bad.loc[5, "P"] = np.inf
+    with pytest.raises(kp.KoopocError, match="column 'P', row 5: expected a finite number"):
+        read_clean(bad)
+    bad = frame.astype({"P": complex})
+    with pytest.raises(kp.KoopocError, match="complex"):
+        read_clean(bad)
+
+
+def test_naive_and_zoned_times_are_not_mixed_and_naive_ones_need_a_zone():
+    frame = clean_frame()
+    mixed = frame.copy()
+    mixed.loc[3, "time"] = "2026-01-01T00:00:03"
+    with pytest.raises(kp.KoopocError, match=r"mixes times with a zone \(row 0.*without one \(row 3"):
+        read_clean(mixed)
+    naive = frame.assign(time=frame["time"].str.rstrip("Z"))
+    with pytest.raises(kp.KoopocError, match="times without a zone.*time_zone="):
+        read_clean(naive)
+    a, b = read_clean(naive, time_zone="UTC"), read_clean(frame)
+    np.testing.assert_array_equal(a.x_list[0], b.x_list[0])
+    with pytest.raises(kp.KoopocError, match="Not/AZone"):
+        read_clean(naive, time_zone="Not/AZone")
+
+
+def _local(start: str, end: str, zone: str):
+    t = pd.date_range(start, end, freq="1min", tz=zone)
+    return pd.DataFrame({"time": t.tz_localize(None).strftime("%Y-%m-%dT%H:%M:%S"), "Q": np.arange(len(t), dtype=float),
+                         "P": np.ones(len(t)), "F": np.ones(len(t))})
+
+
+def test_daylight_saving_changes_read_right_with_a_time_zone():
+    autumn = _local("2026-10-25 00:00", "2026-10-25 04:00", "Europe/Berlin")     # 02:00-02:59 twice
+    assert autumn["time"].duplicated().sum() == 60
+    data = read_clean(autumn, time_zone="Europe/Berlin")
+    meta = data.meta["historian"]
+    assert meta["duplicates"] == 0 and meta["gaps"] == [] and len(data) == 1
+    np.testing.assert_array_equal(data.x_list[0][:, 0], np.arange(len(autumn)))   # every row, in order
+    spring = _local("2026-03-29 00:00", "2026-03-29 05:00", "Europe/Berlin")     # 02:00-02:59 never happens
+    data = read_clean(spring, time_zone="Europe/Berlin")
+    assert data.meta["historian"]["gaps"] == [] and data.x_list[0].shape[0] == len(spring)
+    skipped = spring.copy()
+    skipped.loc[3, "time"] = "2026-03-29T02:30:00"
+    with pytest.raises(kp.KoopocError, match="2026-03-29 02:30:00 is a nonexistent time"):
+        read_clean(skipped.sort_values("time"), time_zone="Europe/Berlin")
+
+
+def test_a_row_dated_far_away_is_refused_naming_it():
+    frame = clean_frame()
+    frame.loc[123, "time"] = "2126-01-01T00:00:00Z"
+    with pytest.raises(kp.KoopocError, match="the time of row 123 .*2126-01-01"):
+        read_clean(frame)
+
+
+def test_large_repairs_warn_and_a_held_set_point_is_flagged():
+    frame = clean_frame()
+    shuffled = frame.iloc[np.arange(len(frame)) ^ 1]                  # each pair of rows swapped
+    with pytest.warns(UserWarning, match="large repairs.*rows out of order"):
+        read_clean(shuffled)
+    data = historian.read(frame, states=["Q", "P"], inputs=["F"], stuck_after=None, stuck_input_after=200.0)
+    held = data.meta["historian"]["stuck_inputs"]
+    assert [h["tag"] for h in held] == ["F", "F"]                      # 40 for 300 s, then 45 for 300 s
+    assert held[0]["start"] == "2026-01-01T00:00:00Z" and held[1]["end"] == "2026-01-01T00:09:59Z"

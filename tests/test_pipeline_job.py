@@ -108,6 +108,13 @@ def test_advice_plans_within_the_ranges_and_writes_its_files(tiny_run, recent):
     assert all(p.exists() for p in paths)
     assert json.loads(paths[1].read_text())["advisory_only"] is True
     assert "target" in advice.table().splitlines()[0]
+    # the same export with its time column named otherwise (and padded), through the command line
+    renamed = folder / "renamed.csv"
+    renamed.write_text(path.read_text().replace("time,", " Timestamp ,", 1))
+    assert main(["advise", "--model", str(model), "--historian", str(renamed), "--schedule", str(schedule),
+                 "--horizon", "10", "--time-column", "Timestamp", "--out", str(folder / "out2")]) == 0
+    rows = json.loads((folder / "out2" / "advice.json").read_text())["rows"]
+    np.testing.assert_allclose([[r[n] for n in advice.input_names] for r in rows], advice.setpoints, rtol=1e-9)
 
 
 def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):

@@ -31,11 +31,22 @@ from ...errors import KoopocError, check_positive
 from ..trajectories import Trajectories
 
 
+#: Cell texts that historians (PI, IP.21, PHD, ...) write where a tag had no good value; read as
+#: missing samples, case and surrounding spaces ignored, and counted per column.
+STATUS_STRINGS = ("I/O Timeout", "Bad Input", "Bad", "Bad Quality", "Comm Fail", "Calc Failed", "Configure",
+                  "Scan Off", "Scan Timeout", "Shutdown", "No Data", "No Good Data", "Pt Created", "Over Range",
+                  "Under Range", "Out of Serv", "Intf Shut", "Invalid Data", "Error")
+#: A repair done to more than this share of the rows is also raised as a warning.
+WARN_SHARE = 0.01
+
+
 def _load(source):
     import pandas as pd
 
     if isinstance(source, pd.DataFrame):
         return source.copy(), "frame"
+    if not isinstance(source, (str, Path)):
+        raise KoopocError(f"source: expected a file path or a pandas DataFrame, got {type(source).__name__}")
     path = Path(source)
     if not path.exists():
         raise KoopocError(f"path: no historian file at {path}")
@@ -43,10 +54,34 @@ def _load(source):
         if path.suffix == ".parquet":
             return pd.read_parquet(path), str(path)
         if path.suffix == ".csv":
-            return pd.read_csv(path, dtype=str, keep_default_na=False), str(path)
+            import csv
+
+            with open(path, newline="") as f:
+                header = next(csv.reader(f), [])
+            df = pd.read_csv(path, dtype=str, keep_default_na=False)
+            df.columns = header if len(header) == df.shape[1] else df.columns   # undo pandas' "name.1" renaming
+            return df, str(path)
+    except KoopocError:
+        raise
     except Exception as exc:
         raise KoopocError(f"{path}: could not read the historian ({type(exc).__name__}: {exc})") from None
     raise KoopocError(f"path: expected a .csv or .parquet historian, got {path.name!r}")
+
+
+def _clean_header(df, src) -> dict:
+    """Strip spaces around column names (exports pad them); refuse names that then repeat.
+    Returns {stripped: original} for the names that changed."""
+    original = [str(c) for c in df.columns]
+    stripped = [c.strip() for c in original]
+    seen: dict = {}
+    for i, name in enumerate(stripped):
+        if name in seen:
+            raise KoopocError(f"{src}: columns {seen[name]} and {i} are both named {name!r}"
+                              f"{' (after stripping spaces)' if original[i] != name or original[seen[name]] != name else ''}; "
+                              "which one holds the tag is not known")
+        seen[name] = i
+    df.columns = stripped
+    return {new: old for new, old in zip(stripped, original) if new != old}
 
 
 def _columns(df, src, states, inputs, tags, time):
@@ -56,6 +91,8 @@ def _columns(df, src, states, inputs, tags, time):
     if tags is None:
         column_of = {}
     else:
+        if not isinstance(tags, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
+            raise KoopocError(f"tags: expected a dict of historian tag -> model name (strings), got {tags!r}")
         unknown = [t for t in tags if t not in df.columns]
         if unknown:
             raise KoopocError(f"{src}: tags: tag {unknown[0]!r} (for {tags[unknown[0]]!r}) is not in the "
@@ -77,33 +114,86 @@ def _columns(df, src, states, inputs, tags, time):
     return cols
 
 
-def _timestamps(df, src, time):
+_ZONE = r"[T ]\d\d(?::\d\d)*(?:[.,]\d+)?\s*(?:Z|[+-]\d\d(?::?\d\d)?)$"     # a time, then its zone
+
+
+def timestamps(df, src, time: str, time_zone: str | None = None):
+    """The time column as UTC timestamps.
+
+    Times with a zone (``Z``, ``+01:00``) are converted to UTC. Times without one are local
+    times of ``time_zone`` (an IANA name such as ``"Europe/Berlin"``, or ``"UTC"``), read with
+    its daylight-saving rules: the repeated hour of an autumn change is told apart by its order
+    in the file, a time that does not exist (the skipped spring hour) is refused. Without a
+    ``time_zone`` such times are refused, as are columns that mix the two kinds.
+    """
     import pandas as pd
 
     raw = df[time]
-    ts = pd.to_datetime(raw, utc=True, errors="coerce", format="ISO8601")
+    if isinstance(raw.dtype, pd.DatetimeTZDtype):
+        return raw.dt.tz_convert("UTC")
+    text = raw.astype(str).str.strip()
+    if not pd.api.types.is_datetime64_dtype(raw):
+        bad = np.flatnonzero(pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601").isna().to_numpy())
+        if bad.size:
+            raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
+                              f"{raw.iloc[bad[0]]!r}")
+    aware = text.str.contains(_ZONE, regex=True).to_numpy() if not pd.api.types.is_datetime64_dtype(raw) \
+        else np.zeros(len(raw), bool)
+    if aware.any() and not aware.all():
+        i, j = int(np.flatnonzero(aware)[0]), int(np.flatnonzero(~aware)[0])
+        raise KoopocError(f"{src}: column {time!r} mixes times with a zone (row {i}: {raw.iloc[i]!r}) and "
+                          f"without one (row {j}: {raw.iloc[j]!r}); give every time a zone, or none and a time_zone")
+    if aware.all() and len(aware):
+        ts = pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601")
+    else:
+        if time_zone is None:
+            raise KoopocError(f"{src}: column {time!r}: times without a zone (row 0: {raw.iloc[0]!r}); state the "
+                              "zone they were written in (time_zone='Europe/Berlin', or 'UTC'), so that "
+                              "daylight-saving changes are read right")
+        ts = pd.to_datetime(text, errors="coerce", format="ISO8601") if not pd.api.types.is_datetime64_dtype(raw) \
+            else raw
     bad = np.flatnonzero(ts.isna().to_numpy())
     if bad.size:
         raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
                           f"{raw.iloc[bad[0]]!r}")
+    if not (aware.all() and len(aware)):
+        try:
+            ts = ts.dt.tz_localize(time_zone, ambiguous="infer", nonexistent="raise").dt.tz_convert("UTC")
+        except (KeyError, ValueError) as exc:   # unknown zone; a time skipped or left ambiguous by a change
+            message = str(exc).strip("'\"")
+            raise KoopocError(f"{src}: column {time!r} in time_zone {time_zone!r}: {message}") from None
     return ts
 
 
-def _numbers(df, src, cols) -> np.ndarray:
+def _numbers(df, src, cols, status_strings) -> tuple[np.ndarray, dict]:
+    """The columns as floats, empty and status cells missing; the status cells counted."""
     import pandas as pd
 
+    statuses = {str(v).strip().lower() for v in status_strings}
     values = np.empty((len(df), len(cols)))
+    counted = {}
     for j, col in enumerate(cols):
         raw = df[col]
+        if np.iscomplexobj(raw.to_numpy()):
+            raise KoopocError(f"{src}: column {col!r}: expected real numbers, got complex values")
         num = pd.to_numeric(raw, errors="coerce")
         text = raw.astype(str).str.strip().str.lower()
-        missing = raw.isna() | text.isin(["", "nan", "null", "none"])
-        bad = np.flatnonzero((num.isna() & ~missing).to_numpy())
+        status = text.isin(statuses).to_numpy()
+        missing = raw.isna().to_numpy() | text.isin(["", "nan", "null", "none"]).to_numpy() | status
+        bad = np.flatnonzero(num.isna().to_numpy() & ~missing)
         if bad.size:
-            raise KoopocError(f"{src}: column {col!r}, row {bad[0]}: expected a number or an empty cell, "
-                              f"got {raw.iloc[bad[0]]!r}")
-        values[:, j] = num.to_numpy(dtype=float)
-    return values
+            raise KoopocError(f"{src}: column {col!r}, row {bad[0]}: expected a number, an empty cell or a status "
+                              f"such as {status_strings[0]!r}, got {raw.iloc[bad[0]]!r}")
+        column = num.to_numpy(dtype=float, copy=True)
+        infinite = np.flatnonzero(np.isinf(column))
+        if infinite.size:
+            raise KoopocError(f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
+                              f"{raw.iloc[infinite[0]]!r}")
+        column[status] = np.nan
+        if status.any():
+            counted[col] = int(status.sum())
+        values[:, j] = column
+    return values, counted
 
 
 def _runs(mask: np.ndarray):
@@ -112,8 +202,9 @@ def _runs(mask: np.ndarray):
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
-def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_fill: float = 5.0,
-         stuck_after: float | None = 120.0, min_steps: int = 10) -> Trajectories:
+def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time_zone: str | None = None,
+         max_fill: float = 5.0, stuck_after: float | None = 120.0, stuck_input_after: float | None = 3600.0,
+         min_steps: int = 10, status_strings=STATUS_STRINGS) -> Trajectories:
     """Historian rows -> Trajectories: validated, sorted, de-duplicated, on a uniform grid, split
     at gaps (see the module docstring for each repair).
 
@@ -127,7 +218,13 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
         The grid in seconds; a whole multiple of the record's own period (default: that period,
         the median spacing of its timestamps).
     tags : dict, optional
-        Historian tag -> model name; without it the columns carry the model names.
+        Historian tag -> model name; without it the columns carry the model names. Spaces around
+        the file's column names are ignored (the renaming is reported).
+    time : str
+        The name of the time column.
+    time_zone : str, optional
+        The IANA zone (``"Europe/Berlin"``, ``"UTC"``) of times written without one; needed for
+        them, and then daylight-saving changes are read right. Times with a zone need none.
     max_fill : float
         Longest dropout (seconds) filled; longer gaps split the record.
     stuck_after : float or None
@@ -135,8 +232,14 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
         at 1 s) or more is treated as missing there
         (a noisy sensor never repeats itself that long); None turns the check off, for noise-free
         records.
+    stuck_input_after : float or None
+        An input (set point) repeating one value this long is flagged in the report
+        (``stuck_inputs``) but kept: a set point may truly hold for hours, so a person decides.
     min_steps : int
         Pieces between gaps with fewer grid steps are left out (counted in the report).
+    status_strings : sequence of str
+        Cell texts read as missing samples (counted per column in ``status_cells``); by default
+        :data:`STATUS_STRINGS`, what common historians write for a bad value.
 
     Returns
     -------
@@ -160,14 +263,22 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
     if stuck_after is not None:
         check_positive(stuck_after, "stuck_after")
     check_positive(min_steps, "min_steps", integer=True)
+    if stuck_input_after is not None:
+        check_positive(stuck_input_after, "stuck_input_after")
+    if isinstance(status_strings, str) or not all(isinstance(v, str) for v in status_strings):
+        raise KoopocError(f"status_strings: expected a sequence of strings, got {status_strings!r}")
+    if not isinstance(time, str):
+        raise KoopocError(f"time: expected the time column's name, got {type(time).__name__}")
     df, src = _load(source)
     if len(df) < 2:
         raise KoopocError(f"{src}: expected at least two rows, got {len(df)}")
-    cols = _columns(df, src, states, inputs, tags, time)
-    ts = _timestamps(df, src, time)
-    values = _numbers(df, src, cols)
+    renamed = _clean_header(df, src)
+    cols = _columns(df, src, states, inputs, tags, time.strip())
+    ts = timestamps(df, src, time.strip(), time_zone)
+    values, status_cells = _numbers(df, src, cols, tuple(status_strings))
     seconds = (ts - ts.min()).dt.total_seconds().to_numpy()
-    report = {"source": src, "rows": int(len(df)), "out_of_order": int(np.sum(np.diff(seconds) < 0))}
+    report = {"source": src, "rows": int(len(df)), "renamed_columns": renamed, "status_cells": status_cells,
+              "time_zone": time_zone, "out_of_order": int(np.sum(np.diff(seconds) < 0))}
 
     # repeated timestamps: the last written wins
     import pandas as pd
@@ -178,6 +289,7 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
                 if not np.array_equal(values[i], values[kept_of[i]], equal_nan=True)]
     report.update(duplicates=int(repeated.sum()), conflicting_duplicates=len(disagree))
     seconds, values = seconds[~repeated], values[~repeated]
+    kept_rows = np.flatnonzero(~repeated)
     order = np.argsort(seconds, kind="stable")
     seconds, values = seconds[order], values[order]
 
@@ -190,6 +302,12 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
     stride = int(round(dt / period))
     if stride < 1 or abs(stride * period - dt) > 1e-6 * dt:
         raise KoopocError(f"dt: expected a whole multiple of the historian's period {period:g} s, got {dt}")
+    instants = int(np.rint(seconds.max() / period)) + 1
+    if instants > max(20 * len(seconds), 100_000):     # a grid mostly of holes: one row's time is wrong
+        far = int(np.argmax(np.abs(seconds - np.median(seconds))))
+        raise KoopocError(f"{src}: column {time!r}: {len(seconds)} rows spread over {seconds.max():.4g} s at a "
+                          f"{period:g} s period ({instants} instants); the time of row {kept_rows[order][far]} "
+                          f"({df[time.strip()].iloc[kept_rows[order][far]]!r}) lies far from the others")
     index = np.rint(seconds / period).astype(int)
     report["snapped"] = int(np.sum(np.abs(seconds - index * period) > 1e-6 * period))
     collide = pd.Series(index).duplicated(keep="last").to_numpy()  # two samples on one grid instant
@@ -210,6 +328,13 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
             if b - a + 1 >= hold:
                 column[a - 1:b] = np.nan
                 report["stuck"].append({"tag": cols[j], "start": stamp(a - 1), "end": stamp(b - 1)})
+    report["stuck_inputs"] = []
+    hold_input = np.inf if stuck_input_after is None else int(np.ceil(stuck_input_after / period))
+    for j in range(n_states, len(cols)):
+        column = grid[:, j]
+        same = np.concatenate([[False], column[1:] == column[:-1]])
+        report["stuck_inputs"] += [{"tag": cols[j], "start": stamp(a - 1), "end": stamp(b - 1)}
+                                   for a, b in _runs(same) if b - a + 1 >= hold_input]
 
     fill = int(np.floor(max_fill / period))
     report["filled"] = {}
@@ -245,11 +370,26 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", max_
             us.append(blocks[c:d].mean(axis=1))
             pieces.append({"start": stamp(start), "end": stamp(a + d * stride), "steps": int(d - c)})
     report.update(pieces=pieces, short_pieces_left_out=short, switching_steps_left_out=switches)
+    _warn_large_repairs(report, src)
     if not xs:
         raise KoopocError(f"{src}: no piece of the record between gaps has {min_steps} steps of {dt} s "
                           f"with every state and input present")
     return Trajectories(xs, us, float(dt), state_names=states, input_names=inputs,
                         meta={"historian": report, "tags": dict(tags or {})})
+
+
+def _warn_large_repairs(report: dict, src) -> None:
+    """Warn (beside the counts in the report) when a repair touched more than WARN_SHARE of the rows."""
+    import warnings
+
+    rows = max(report["rows"], 1)
+    counts = {"repeated timestamps": report["duplicates"], "rows out of order": report["out_of_order"],
+              "samples moved to the grid": report["snapped"],
+              "filled samples": sum(report["filled"].values()), "status cells": sum(report["status_cells"].values())}
+    large = {what: n for what, n in counts.items() if n > WARN_SHARE * rows}
+    if large:
+        warnings.warn(f"{src}: large repairs in the historian ({', '.join(f'{n} {w}' for w, n in large.items())} "
+                      f"of {rows} rows); see meta['historian']", stacklevel=3)
 
 
 def by_lineup(data: Trajectories, *, min_steps: int = 10) -> dict:
