@@ -66,7 +66,8 @@ def _draw(ax, res: ClosedLoopResult, xs, ys, label: str, color: str, view, *, st
     """Draw one run's curve. A diverged run, when something else sets the axes (``view``, the
     limits those give, is not None), is added as an artist outside autoscaling, so its runaway
     values cannot set the axes; an X marks its last sample inside ``view`` (where it leaves the
-    figure, or where it ended when this curve stayed inside)."""
+    figure, or where it ended when this curve stayed inside; none when no sample is inside, and
+    the legend entry still says it diverged)."""
     if not res.diverged or view is None:
         if steps:
             ax.step(xs, ys, where="post", lw=lw, color=color, label=label)
