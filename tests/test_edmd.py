@@ -1,12 +1,15 @@
 """EDMD and its dictionaries: exact recovery of linear (and Koopman-closed) systems, RBF seeding,
-read-outs, Tikhonov shrinkage, save/load, evaluation metrics checked by hand, bad input."""
+read-outs, Tikhonov shrinkage, the Gram and SVD routes of the regression against numpy.linalg.lstsq,
+the numpy features against the CasADi expressions, save/load, evaluation metrics checked by
+hand, bad input."""
 import casadi as ca
 import numpy as np
 import pytest
 
 import koopoc as kp
 from koopoc.errors import KoopocError
-from koopoc.koopman.edmd import equality_constrained, least_squares
+from koopoc.koopman.edmd import (GRAM_COND_MAX, GRAM_CORRECT_ABOVE, equality_constrained, least_squares,
+                                 one_blas_thread, regression_rank)
 from koopoc.koopman.evaluate import errors_table, koopman_loss, one_step_mse, prediction_errors
 
 D = kp.dictionaries
@@ -82,6 +85,44 @@ def test_custom_dictionary_and_configs():
     with pytest.raises(kp.KoopocError, match="cannot be rebuilt"):
         D.from_config(trig.config())
 
+
+
+def _casadi_features(dic, X):
+    """The reference: the dictionary's CasADi expression mapped over the rows of X."""
+    return np.asarray(dic.function(X.shape[1]).map(len(X))(X.T)).T
+
+
+@pytest.mark.parametrize("make", [
+    lambda X: D.Identity(),
+    lambda X: D.Polynomial(1),
+    lambda X: D.Polynomial(3),
+    lambda X: D.Polynomial(4, include_constant=True),
+    lambda X: D.ThinPlateRBF(9, seed=2).fit(X),
+    lambda X: D.ThinPlateRBF(40, seed=1, include_state=False, standardize=False).fit(X),
+    lambda X: D.ThinPlateRBF(6, centers="data", standardize=True).fit(X),
+    lambda X: D.Custom(lambda x: ca.vertcat(x, ca.sin(x[0]) * x[-1]), 4, includes_state=True),
+], ids=["identity", "poly1", "poly3", "poly4+1", "rbf", "rbf-raw-nostate", "rbf-data", "custom"])
+def test_numpy_features_equal_the_casadi_expression(make):
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(500, 3)) * [1.0, 20.0, 0.05] + [0.0, 5.0, -1.0]   # unequal scales and offsets
+    dic = make(X)
+    states = np.vstack([rng.normal(size=(300, 3)) * [3.0, 60.0, 0.2], X[:50]])
+    if getattr(dic, "centers", None) is not None:
+        states = np.vstack([states, dic.centers])   # r = 0 exactly: the fmax branch
+    ref, got = _casadi_features(dic, states), dic.evaluate(states)
+    assert got.shape == ref.shape == (len(states), dic.n_features(3))
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    assert dic.evaluate(np.zeros((0, 3))).shape == (0, dic.n_features(3))
+
+
+def test_feature_evaluation_checks_its_input():
+    with pytest.raises(KoopocError, match="fit"):
+        D.ThinPlateRBF(3).evaluate(np.zeros((2, 2)))
+    rbf = D.ThinPlateRBF(3).fit(np.random.default_rng(0).normal(size=(20, 2)))
+    with pytest.raises(KoopocError, match=r"X: expected shape \(any, 2\), got \(4, 3\)"):
+        rbf.evaluate(np.zeros((4, 3)))
+    with pytest.raises(KoopocError, match="X: expected shape"):
+        D.Polynomial(2).evaluate(np.zeros(3))
 
 # -- EDMD on systems where the lift is exact ----------------------------------------------------
 def test_identity_edmd_is_dmdc_and_recovers_a_linear_system(system):
@@ -161,6 +202,138 @@ def test_rank_deficient_regression_is_logged(caplog):
         W, rank = least_squares(Z, Z[:, :1])
     assert rank == 2 and "rank 2 of 3" in caplog.text
     np.testing.assert_allclose(Z @ W, Z[:, :1], atol=1e-12)  # still a least-squares solution
+
+
+def reference_least_squares(Z, T, regularization=0.0):
+    """The solve EDMD used before the Gram route: SVD-based lstsq on the column-scaled (and, when
+    regularised, stacked) system."""
+    norms = np.linalg.norm(Z, axis=0)
+    norms = np.where(norms > 0, norms, 1.0)
+    Zs = Z / norms
+    if regularization > 0:
+        Zs = np.vstack([Zs, np.diag(np.sqrt(regularization) / norms)])
+        T = np.vstack([T, np.zeros((Z.shape[1], T.shape[1]))])
+    Ws, _, rank, _ = np.linalg.lstsq(Zs, T, rcond=None)
+    return Ws / norms[:, None], rank
+
+
+def conditioned(cond, n=2000, p=20, q=6, seed=0, noise=1e-3):
+    """Z (n, p) whose column-scaled singular values span cond (up to the scaling's effect),
+    columns scaled 1e-2..1e2, and targets T = Z W + noise."""
+    rng = np.random.default_rng(seed)
+    U, _ = np.linalg.qr(rng.normal(size=(n, p)))
+    V, _ = np.linalg.qr(rng.normal(size=(p, p)))
+    Z = (U * np.logspace(0, -np.log10(cond), p)) @ V.T * np.logspace(-2, 2, p)
+    T = Z @ rng.normal(size=(p, q))
+    return Z, T + noise * np.abs(T).max() * rng.normal(size=T.shape)
+
+
+def _cond(Z, regularization=0.0):
+    """The condition number of the column-scaled (stacked) regressors, by SVD."""
+    norms = np.linalg.norm(Z, axis=0)
+    Zs = np.vstack([Z / norms, np.diag(np.sqrt(regularization) / norms)])
+    s = np.linalg.svd(Zs, compute_uv=False)
+    return s[0] / s[-1]
+
+
+@pytest.mark.parametrize("cond, regularization, route", [
+    (10.0, 0.0, "Gram route,"),
+    (1e4, 0.0, "Gram route with a correction step"),
+    (3e5, 0.0, "Gram route with a correction step"),
+    (3e5, 1e-6, "Gram route with a correction step"),
+    (10.0, 1.0, "Gram route,"),
+    (1e8, 0.0, "SVD route"),
+    (1e8, 1e-16, "SVD route"),
+])
+def test_least_squares_matches_the_lstsq_reference(cond, regularization, route, caplog):
+    Z, T = conditioned(cond)
+    c = _cond(Z, regularization)   # the matrices land on the route meant
+    assert {"Gram route,": c <= GRAM_CORRECT_ABOVE, "SVD route": c > GRAM_COND_MAX}.get(
+        route, GRAM_CORRECT_ABOVE < c <= GRAM_COND_MAX)
+    with caplog.at_level("DEBUG", logger="koopoc.koopman.edmd"):
+        W, rank = least_squares(Z, T, regularization)
+    assert route in caplog.text
+    W_ref, rank_ref = reference_least_squares(Z, T, regularization)
+    assert rank == rank_ref == Z.shape[1]
+    assert np.abs(W - W_ref).max() <= 1e-8 * np.abs(W_ref).max()
+
+
+def test_regularization_moves_an_ill_conditioned_problem_onto_the_gram_route(caplog):
+    Z, T = conditioned(1e8)
+    with caplog.at_level("DEBUG", logger="koopoc.koopman.edmd"):
+        W, rank = least_squares(Z, T, 1e-2)
+    assert "Gram route" in caplog.text and rank == Z.shape[1]
+    np.testing.assert_allclose(W, reference_least_squares(Z, T, 1e-2)[0], rtol=0, atol=1e-8 * np.abs(W).max())
+
+
+def test_fewer_samples_than_regressors_take_the_minimum_norm_solution(caplog):
+    rng = np.random.default_rng(3)
+    Z, T = rng.normal(size=(5, 8)), rng.normal(size=(5, 2))
+    with caplog.at_level("DEBUG", logger="koopoc.koopman.edmd"):
+        W, rank = least_squares(Z, T)
+    assert rank == 5 and "SVD route" in caplog.text and "rank 5 of 8" in caplog.text
+    np.testing.assert_allclose(Z @ W, T, atol=1e-12)   # interpolates
+    np.testing.assert_allclose(W, reference_least_squares(Z, T)[0], atol=1e-12)
+    assert regression_rank(Z) == 5
+
+
+def test_regression_rank_is_the_scaled_svd_rank():
+    rng = np.random.default_rng(4)
+    Z = rng.normal(size=(200, 4)) * [1e-3, 1.0, 1e3, 5.0]
+    assert regression_rank(Z) == 4
+    deficient = np.c_[Z, Z[:, 0] - 2e3 * Z[:, 2]]
+    scaled = deficient / np.linalg.norm(deficient, axis=0)
+    assert regression_rank(deficient) == np.linalg.matrix_rank(scaled) == 4
+    assert regression_rank(np.zeros((10, 0))) == 0
+
+
+def test_least_squares_checks_its_input():
+    Z = np.ones((4, 2))
+    for call, match in [(lambda: least_squares(Z, np.ones(4)), "T: expected regressors Z"),
+                        (lambda: least_squares(Z, np.ones((3, 1))), r"got shapes \(4, 2\) and \(3, 1\)"),
+                        (lambda: least_squares(np.c_[Z[:, :1], [np.nan] * 4], np.ones((4, 1))), "Z: expected finite"),
+                        (lambda: least_squares(Z, np.full((4, 1), np.inf)), "T: expected finite"),
+                        (lambda: regression_rank(np.ones(3)), "Z: expected regressors")]:
+        with pytest.raises(KoopocError, match=match):
+            call()
+
+
+def test_one_blas_thread_limits_blas_and_restores_it():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    before = [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+    with one_blas_thread():
+        inside = [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+    after = [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+    assert inside and all(n == 1 for n in inside) and after == before
+
+
+@pytest.mark.parametrize("make, regularization, input_form", [
+    (lambda: D.Identity(), 0.0, "linear"),
+    (lambda: D.Polynomial(3), 0.0, "linear"),
+    (lambda: D.Polynomial(3), 1e-3, "bilinear"),
+    (lambda: D.ThinPlateRBF(15, seed=1), 0.0, "linear"),
+    (lambda: D.ThinPlateRBF(15, seed=1, include_state=False, standardize=False), 1e-6, "linear"),
+])
+def test_edmd_fit_equals_the_casadi_lift_and_lstsq_route(make, regularization, input_form):
+    """The fit before the numpy features and the Gram route: CasADi map, hstack, lstsq."""
+    data = _vanderpol_data()
+    model = kp.EDMD(make(), regularization=regularization, input_form=input_form).fit(data)
+    dic = D.from_config(model.info["dictionary"])
+    Z, T = [], []
+    for x, u in zip(data.x_list, data.u_list):
+        Y = _casadi_features(dic, x)
+        Z.append(np.hstack([Y[:-1], u] + ([u[:, [0]] * Y[:-1]] if input_form == "bilinear" else [])))
+        T.append(Y[1:])
+    Z, T = np.vstack(Z), np.vstack(T)
+    W, rank = reference_least_squares(Z, T, regularization)
+    got = np.vstack([model.A.T, model.B.T] + ([model.N[0].T] if input_form == "bilinear" else []))
+    assert np.abs(got - W).max() <= 1e-8 * np.abs(W).max()
+    assert model.info["regression_rank"] == rank
+    assert model.info["train_one_step_mse"] == pytest.approx(np.mean((T - Z @ W) ** 2), rel=1e-8)
+    if model.info["readout"] == "regression":
+        Y_all = _casadi_features(dic, np.concatenate(data.x_list))
+        C_ref = reference_least_squares(Y_all, np.concatenate(data.x_list))[0].T
+        assert np.abs(model.C - C_ref).max() <= 1e-8 * np.abs(C_ref).max()
 
 
 def test_save_load_round_trip_gives_the_same_predictions(system, tmp_path):

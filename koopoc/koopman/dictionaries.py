@@ -7,6 +7,9 @@ any regression library. Every dictionary has
 - ``fit(X) -> self``: choose whatever depends on the training states X (n, nx) (RBF centres);
 - ``n_features(nx)``: k;
 - ``expression(x)``: the features of a CasADi column symbol x, as a CasADi column;
+- ``evaluate(X)``: the features of many states X (n, nx) as an (n, k) numpy array, the values
+  ``expression`` gives (Identity, Polynomial and ThinPlateRBF compute them in numpy, which is
+  what :class:`~koopoc.koopman.edmd.EDMD` fits on; other dictionaries map the CasADi Function);
 - ``includes_state``: True when the first nx features are exactly x, so C = [I 0] reads the
   state out exactly;
 - ``config()``: a JSON-serialisable description (with fitted values), which
@@ -45,6 +48,15 @@ def _check_symbol(x, field: str = "x") -> int:
     return x.size1()
 
 
+def _states(X, nx: int | None = None) -> np.ndarray:
+    """X (n, nx) as a float array for ``evaluate``; non-finite values pass through, as they do
+    through the CasADi Function."""
+    X = as_array(X, "X", (None, nx), finite=False)
+    if X.shape[1] == 0:
+        raise KoopocError(f"X: expected states (n, nx) with nx >= 1, got shape {X.shape}")
+    return X
+
+
 def _training_states(X) -> np.ndarray:
     X = as_array(X, "X", (None, None))
     if X.shape[0] == 0 or X.shape[1] == 0:
@@ -77,6 +89,18 @@ class Dictionary:
         x = ca.SX.sym("x", nx)
         return ca.Function(name, [x], [self.expression(x)], ["x"], ["y"])
 
+    def evaluate(self, X) -> np.ndarray:
+        """The features of the states X (n, nx), as an (n, k) array: ``function`` mapped over the rows.
+
+        Subclasses whose features are plain array arithmetic override this with numpy, which for
+        tens of thousands of states is several times faster than a CasADi ``map`` and the
+        conversion of its result; the values agree with ``expression`` to rounding.
+        """
+        X = _states(X)
+        if X.shape[0] == 0:
+            return np.zeros((0, self.n_features(X.shape[1])))
+        return np.asarray(self.function(X.shape[1]).map(X.shape[0])(X.T)).T.reshape(X.shape[0], -1)
+
     def __repr__(self) -> str:
         cfg = {k: v for k, v in self.config().items() if k not in ("type", "centers", "scale")}
         return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in cfg.items())})"
@@ -101,6 +125,9 @@ class Identity(Dictionary):
     def expression(self, x):
         _check_symbol(x)
         return x
+
+    def evaluate(self, X) -> np.ndarray:
+        return _states(X).copy()
 
     def config(self) -> dict:
         return {"type": "identity"}
@@ -154,6 +181,22 @@ class Polynomial(Dictionary):
         if self.include_constant:
             terms.insert(nx, ca.DM(1.0) if isinstance(x, ca.MX) else ca.SX(1.0))
         return ca.vertcat(*terms)
+
+    def evaluate(self, X) -> np.ndarray:
+        # The products of ``expression`` in its order, so the values match it bit for bit. Each
+        # feature is one contiguous row of Yt, written in place: fresh arrays per monomial cost
+        # more in page faults than the products themselves. Returned as the (n, k) view Yt.T.
+        X = _states(X)
+        nx = X.shape[1]
+        tuples = self.exponent_tuples(nx)
+        row = {c: j + (1 if self.include_constant and j >= nx else 0) for j, c in enumerate(tuples)}
+        Yt = np.empty((self.n_features(nx), X.shape[0]))
+        Yt[:nx] = X.T
+        if self.include_constant:
+            Yt[nx] = 1.0
+        for c in tuples[nx:]:
+            np.multiply(Yt[row[c[:-1]]], Yt[row[c[-1:]]], out=Yt[row[c]])
+        return Yt.T
 
     def config(self) -> dict:
         return {"type": "polynomial", "degree": self.degree, "include_constant": self.include_constant}
@@ -233,6 +276,35 @@ class ThinPlateRBF(Dictionary):
             r2 = ca.sumsqr(xs - ca.DM(c))
             terms.append(0.5 * r2 * ca.log(ca.fmax(r2, _TINY)))  # r^2 log r = r^2 log(r^2) / 2
         return ca.vertcat(*terms)
+
+    def evaluate(self, X) -> np.ndarray:
+        if self.centers is None:
+            raise KoopocError("ThinPlateRBF: expected fit(X) before evaluate (the centres come from the data)")
+        X = _states(X, self.centers.shape[1])
+        n, nx = X.shape
+        # The arithmetic of ``expression`` (the squared distance summed state by state, in order),
+        # feature-major into Yt (k, n), in blocks of samples whose temporaries stay in cache.
+        Xs = np.ascontiguousarray((X / self.scale).T)
+        Cs = (self.centers / self.scale).T[:, :, None]     # (nx, n_centers, 1)
+        off = nx if self.include_state else 0
+        Yt = np.empty((self.n_features(nx), n))
+        if off:
+            Yt[:off] = X.T
+        block = max(256, 2**16 // self.n_centers)
+        r2, d = np.empty((self.n_centers, block)), np.empty((self.n_centers, block))
+        for lo in range(0, n, block):
+            m = min(block, n - lo)
+            acc, tmp = r2[:, :m], d[:, :m]
+            for i in range(nx):
+                np.subtract(Xs[i, lo:lo + m], Cs[i], out=tmp if i else acc)
+                if i:
+                    np.multiply(tmp, tmp, out=tmp)
+                    np.add(acc, tmp, out=acc)
+                else:
+                    np.multiply(acc, acc, out=acc)
+            np.log(np.maximum(acc, _TINY, out=tmp), out=tmp)
+            np.multiply(np.multiply(0.5, acc, out=acc), tmp, out=Yt[off:, lo:lo + m])
+        return Yt.T
 
     def config(self) -> dict:
         cfg = {"type": "thin_plate_rbf", "n_centers": self.n_centers, "seed": self.seed,

@@ -8,6 +8,11 @@ and the read-out x = C y is exact, C = [I 0], when the dictionary includes the s
 least-squares fit of x on y. With ``input_form="bilinear"`` the regression also fits N_i in
 y+ = A y + B u + sum_i u_i N_i y (regressors [phi(x_t), u_t, u_t,i phi(x_t)]). The result is a :class:`~koopoc.koopman.base.LiftedModel` (kind
 "edmd"), the same interface the deep model produces, with the dictionary as its CasADi lift.
+
+The fit itself stays in numpy: the training states are lifted with the dictionary's
+``evaluate`` (plain array arithmetic for Identity, Polynomial and ThinPlateRBF; the CasADi
+Function mapped over the states for Custom), and :func:`least_squares` solves on the small Gram
+matrix unless the regressors are ill-conditioned, on one BLAS thread (:func:`one_blas_thread`).
 """
 from __future__ import annotations
 
@@ -15,6 +20,7 @@ import logging
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from ..data.trajectories import Trajectories
 from ..errors import KoopocError, check_choice
@@ -23,7 +29,8 @@ from .dictionaries import Dictionary
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EDMD", "bilinear_terms", "equality_constrained", "equilibrium_arrays", "least_squares", "split_bilinear"]
+__all__ = ["EDMD", "GRAM_COND_MAX", "GRAM_CORRECT_ABOVE", "bilinear_terms", "equality_constrained", "equilibrium_arrays", "least_squares",
+           "one_blas_thread", "regression_rank", "split_bilinear"]
 INPUT_FORMS = ("linear", "bilinear")
 
 
@@ -39,14 +46,63 @@ def split_bilinear(W, k: int, nu: int):
     return W[:k].T, W[k:k + nu].T, N
 
 
+# The largest condition number of the column-scaled regressors (the square root of their Gram
+# matrix's) that least_squares solves through the Gram matrix. The normal equations alone lose
+# accuracy as cond^2 eps; one corrected step recovers it while cond^2 eps stays well below 1.
+# Against numpy.linalg.lstsq, on random 4000 x 30 regressors of prescribed condition and
+# unequal column scales, residuals from 1e-8 to 1e-1 of the targets (max |dW| / max |W|, worst
+# of three draws): plain normal equations 4e-15 / 3e-11 / 3e-9 / 2e-7 / 1e-5 / 2e-3 at
+# cond 1e1 / 1e3 / 1e4 / 1e5 / 1e6 / 1e7; with the correction 3e-15 / 1e-13 / 2e-12 / 2e-11 /
+# 2e-10 / 5e-6. Hence 1e6, with two orders of margin on the 1e-8 the fits promise.
+GRAM_COND_MAX = 1e6
+# Up to this condition number the plain normal equations already agree with lstsq to 3e-11
+# (above), so the correction step, two more products with the tall Z, is skipped.
+GRAM_CORRECT_ABOVE = 1e3
+
+_controller = None
+
+
+def one_blas_thread():
+    """A context in which BLAS (OpenBLAS, MKL, ...) runs on one thread, through threadpoolctl.
+
+    The regressions here are tall and thin (tens of thousands of rows, tens to hundreds of
+    columns). Multithreaded OpenBLAS gains little on them and, on a machine whose cores are
+    busy, stalls: a Gram product that takes 4-12 ms on one thread took 0.2-3.5 s with two
+    threads on a loaded 2-core machine (dsyrk; dgemm and the SVD of ``lstsq`` likewise).
+    The limit is process-wide while the context lasts, and restored on exit.
+    """
+    global _controller
+    if _controller is None:
+        from threadpoolctl import ThreadpoolController
+
+        _controller = ThreadpoolController()
+    return _controller.limit(limits=1, user_api="blas")
+
+
 def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
     """W = argmin ||Z W - T||_F^2 + regularization ||W||_F^2, and the numerical rank of Z.
 
-    The columns of Z are scaled to unit norm before an SVD-based ``numpy.linalg.lstsq`` (the
-    penalty stays on the unscaled W: the regularised problem is solved as the stacked system
-    [Z; sqrt(regularization) I] W = [T; 0], never through the squared normal equations). A
-    rank-deficient unregularised problem gets the minimum-norm solution in the scaled
-    coordinates, and a warning in the log.
+    The columns of Z are scaled to unit norm (Zs = Z / norms; the penalty stays on the unscaled
+    W, so it becomes regularization ||Ws / norms||^2 on the scaled coordinates Ws). Two routes,
+    both on one BLAS thread (:func:`one_blas_thread`):
+
+    - the Gram route, when the scaled regressors (with the penalty, the stacked system
+      [Zs; sqrt(regularization) diag(1 / norms)]) have a condition number of at most
+      ``GRAM_COND_MAX`` = 1e6, read from the eigenvalues of their small (p, p) Gram matrix: a
+      Cholesky solve of the normal equations, and above ``GRAM_CORRECT_ABOVE`` = 1e3 one
+      correction step with the residual computed on the tall Z (the corrected semi-normal
+      equations). It costs two products with Z (four with the correction), against an SVD of
+      Z for ``numpy.linalg.lstsq``, and agrees with that solution to about 1e-10 relative to
+      max |W| (the comment at GRAM_COND_MAX gives the measurements). Such a Z has full column
+      rank for ``lstsq``'s own tolerance (eps max(n, p) ~ 1e-11 relative) by a wide margin, so
+      the rank reported is the number of columns.
+    - otherwise (ill-conditioned, rank-deficient, or fewer rows than columns), the SVD-based
+      ``numpy.linalg.lstsq`` on the tall scaled matrix, as the stacked system [Zs;
+      sqrt(regularization) diag(1 / norms)] W = [T; 0] when regularised: its rank, and for a
+      rank-deficient unregularised problem the minimum-norm solution in the scaled
+      coordinates, with a warning in the log.
+
+    Which route ran is logged at DEBUG level.
 
     Example
     -------
@@ -57,17 +113,98 @@ def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
     array([2., 3.])
     """
     Z, T = np.asarray(Z, dtype=float), np.asarray(T, dtype=float)
-    norms = np.linalg.norm(Z, axis=0)
-    norms = np.where(norms > 0, norms, 1.0)
-    Zs = Z / norms
-    if regularization > 0:
-        Zs = np.vstack([Zs, np.diag(np.sqrt(regularization) / norms)])
-        T = np.vstack([T, np.zeros((Z.shape[1], T.shape[1]))])
-    Ws, _, rank, _ = np.linalg.lstsq(Zs, T, rcond=None)
-    if rank < Z.shape[1] and regularization == 0:
+    if Z.ndim != 2 or T.ndim != 2 or len(T) != len(Z):
+        raise KoopocError(f"T: expected regressors Z (n, p) and targets T (n, q) with the same n, "
+                          f"got shapes {Z.shape} and {T.shape}")
+    n, p = Z.shape
+    if not np.all(np.isfinite(T)):
+        raise KoopocError("T: expected finite values in the regression targets, got NaN or inf")
+    if p == 0:
+        return np.zeros((0, T.shape[1])), 0
+    with one_blas_thread():
+        norms, penalty, G, cond = _scaled_gram(Z, regularization)
+        if n >= p and cond <= GRAM_COND_MAX:
+            factor = cho_factor(G)
+            Ws = cho_solve(factor, (Z.T @ T) / norms[:, None])
+            corrected = cond > GRAM_CORRECT_ABOVE
+            if corrected:   # the normal equations' residual, from the residual on the tall Z
+                ZtR = _residual_products(Z, T, Ws / norms[:, None])[0]
+                Ws += cho_solve(factor, ZtR / norms[:, None] - penalty[:, None] * Ws)
+            logger.debug("least squares: Gram route%s, %d x %d, condition %.3g",
+                         " with a correction step" if corrected else "", n, p, cond)
+            return Ws / norms[:, None], p
+        Zs = Z / norms
+        if regularization > 0:
+            Zs = np.vstack([Zs, np.diag(np.sqrt(penalty))])
+            T = np.vstack([T, np.zeros((p, T.shape[1]))])
+        Ws, _, rank, _ = np.linalg.lstsq(Zs, T, rcond=None)
+    logger.debug("least squares: SVD route (lstsq), %d x %d, condition %.3g above %.0e", n, p, cond, GRAM_COND_MAX)
+    if rank < p and regularization == 0:
         logger.warning("least squares: rank %d of %d regressors (too few or collinear samples); "
-                       "taking the minimum-norm solution - consider regularization > 0", rank, Z.shape[1])
+                       "taking the minimum-norm solution - consider regularization > 0", rank, p)
     return Ws / norms[:, None], int(rank)
+
+
+def _residual_products(Z, T, W, *, gram: bool = True, squares: bool = False):
+    """Z^T (T - Z W) (with ``gram``) and the sum of squares of T - Z W (with ``squares``),
+    block by block of rows: the residual never exists as a whole (n, q) array, whose fresh
+    pages would cost more to fault in than the products themselves."""
+    n, q = T.shape
+    ZtR, ss = np.zeros((Z.shape[1], q)), 0.0
+    step = max(1024, 2**18 // max(1, Z.shape[1] + q))
+    for lo in range(0, n, step):
+        Zb = Z[lo:lo + step]
+        R = T[lo:lo + step] - Zb @ W
+        if gram:
+            ZtR += Zb.T @ R
+        if squares:
+            ss += float(np.vdot(R, R))
+    return ZtR, ss
+
+
+def _scaled_gram(Z, regularization: float = 0.0):
+    """(norms, penalty, G, cond) of Z (n, p), p >= 1: the column norms (0 read as 1), the diagonal
+    regularization / norms^2 that the penalty adds, the Gram matrix G of the column-scaled Z plus
+    that diagonal, and the condition number of the scaled (stacked) regressors, sqrt(cond(G)),
+    inf when G is not numerically positive definite. Call under :func:`one_blas_thread`."""
+    if not np.all(np.isfinite(Z)):
+        raise KoopocError("Z: expected finite values in the regressors, got NaN or inf")
+    G = Z.T @ Z
+    norms = np.sqrt(np.diag(G))
+    norms = np.where(norms > 0, norms, 1.0)
+    penalty = regularization / norms**2
+    G = G / np.outer(norms, norms) + np.diag(penalty)
+    eig = np.linalg.eigvalsh(G)
+    return norms, penalty, G, (float(np.sqrt(eig[-1] / eig[0])) if eig[0] > 0 else np.inf)
+
+
+def regression_rank(Z) -> int:
+    """The numerical rank of the column-scaled Z (n, p), as :func:`least_squares` reports it.
+
+    p when the Gram matrix certifies a condition number of at most ``GRAM_COND_MAX`` (and
+    n >= p); otherwise the SVD rank with ``lstsq``'s tolerance, singular values above
+    eps max(n, p) times the largest.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from koopoc.koopman.edmd import regression_rank
+    >>> Z = np.random.default_rng(0).normal(size=(20, 2))
+    >>> regression_rank(Z), regression_rank(np.c_[Z, 3 * Z[:, 0]])
+    (2, 2)
+    """
+    Z = np.asarray(Z, dtype=float)
+    if Z.ndim != 2:
+        raise KoopocError(f"Z: expected regressors of shape (n, p), got shape {Z.shape}")
+    n, p = Z.shape
+    if p == 0:
+        return 0
+    with one_blas_thread():
+        norms, _, _, cond = _scaled_gram(Z)
+        if n >= p and cond <= GRAM_COND_MAX:
+            return p
+        sv = np.linalg.svd(Z / norms, compute_uv=False)
+    return int(np.sum(sv > np.finfo(float).eps * max(n, p) * sv[0])) if sv.size and sv[0] > 0 else 0
 
 
 def equilibrium_arrays(equilibria, nx: int, nu: int) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +242,9 @@ def equality_constrained(solve, Z, T, Z_e, T_e) -> np.ndarray:
     V_0 = Vt[rank:].T / norms[:, None]
     if not V_0.shape[1]:
         return W_p
-    return W_p + V_0 @ solve(Z @ V_0, T - Z @ W_p)
+    with one_blas_thread():   # the two products with the tall Z (see one_blas_thread)
+        ZV, R = Z @ V_0, T - Z @ W_p
+    return W_p + V_0 @ solve(ZV, R)
 
 
 class EDMD:
@@ -168,11 +307,44 @@ class EDMD:
             raise KoopocError(f"dictionary: expression gives {lift.size1_out(0)} features, n_features says {k}")
         return lift
 
+    def _features(self, X, k: int) -> np.ndarray:
+        """The dictionary's features of the states X (n, nx), (n, k), checked against k."""
+        Y = self.dictionary.evaluate(X)
+        if Y.shape != (len(X), k):
+            raise KoopocError(f"dictionary: evaluate gives features of shape {Y.shape}, expected ({len(X)}, {k}) "
+                              f"as the expression ({self.dictionary!r})")
+        return Y
+
+    def _regressors(self, Y, U, lengths) -> tuple[np.ndarray, np.ndarray]:
+        """(Z, T): the regressors [y_t, u_t, u_t,1 y_t, ...] (n, p) and the targets y_t+1 (n, k)
+        of every transition, from the features Y of all states (trajectory after trajectory,
+        T_i + 1 states each for ``lengths`` T_i) and the inputs U (n, nu).
+
+        Both are column-major (views of feature-major arrays): the copies below move contiguous
+        runs, and the Gram products need no transposed copy.
+        """
+        k, nu, n = Y.shape[1], U.shape[1], len(U)
+        bilinear = self.input_form == "bilinear"
+        Yt = Y.T
+        Zt = np.empty((k + nu + (nu * k if bilinear else 0), n))
+        Tt = np.empty((k, n))
+        src = dst = 0
+        for T in lengths:
+            Zt[:k, dst:dst + T] = Yt[:, src:src + T]
+            Tt[:, dst:dst + T] = Yt[:, src + 1:src + T + 1]
+            src, dst = src + T + 1, dst + T
+        Zt[k:k + nu] = U.T
+        if bilinear:   # the column blocks of bilinear_terms(Y_t, U)
+            for i in range(nu):
+                np.multiply(U[:, i], Zt[:k], out=Zt[k + nu + i * k:k + nu + (i + 1) * k])
+        return Zt.T, Tt.T
+
     def fit(self, train: Trajectories, val: Trajectories | None = None) -> LiftedModel:
         """Fit the dictionary, A, B and C on ``train``; return the LiftedModel.
 
         ``info`` records the dictionary config (with its fitted centres), the regularization,
-        the read-out used, the number of transitions, the rank of the regression and
+        the read-out used, the number of transitions, the rank of the column-scaled regressors
+        (:func:`regression_rank`, constrained or not) and
         ``train_one_step_mse`` (mean over transitions and lifted components of the squared
         one-step error in the lifted space, thesis eq. 4.3 as an element mean); with ``val``
         also ``val_one_step_mse``. x_mean and x_std are ``train.scaling()``.
@@ -189,27 +361,26 @@ class EDMD:
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)
         k = lift.size1_out(0)
-        Y_all = np.asarray(lift.map(X_all.shape[0])(X_all.T)).T
-        starts = np.cumsum(np.r_[0, train.lengths[:-1] + 1])
-        now = np.concatenate([np.arange(s, s + T) for s, T in zip(starts, train.lengths)])
+        Y_all = self._features(X_all, k)
+        if not np.all(np.isfinite(Y_all)):
+            raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         U_all = np.concatenate(train.u_list)
         bilinear = self.input_form == "bilinear"
-        Z = np.hstack([Y_all[now], U_all, bilinear_terms(Y_all[now], U_all) if bilinear else np.zeros((len(now), 0))])
-        if not np.all(np.isfinite(Z)):
-            raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
+        Z, Y_next = self._regressors(Y_all, U_all, train.lengths)
         held = None
         if self.equilibria is None:
-            W, rank = least_squares(Z, Y_all[now + 1], self.regularization)
+            W, rank = least_squares(Z, Y_next, self.regularization)
         else:
             X_e, U_e = equilibrium_arrays(self.equilibria, nx, U_all.shape[1])
-            Y_e = np.asarray(lift.map(len(X_e))(X_e.T)).T
+            Y_e = self._features(X_e, k)
             Z_e = np.hstack([Y_e, U_e, bilinear_terms(Y_e, U_e) if bilinear else np.zeros((len(Y_e), 0))])
-            W = equality_constrained(lambda Z_, T_: least_squares(Z_, T_, self.regularization)[0], Z, Y_all[now + 1],
+            W = equality_constrained(lambda Z_, T_: least_squares(Z_, T_, self.regularization)[0], Z, Y_next,
                                      Z_e, Y_e)
-            rank = int(np.linalg.matrix_rank(Z))
+            rank = regression_rank(Z)
             held = [[x.tolist(), u.tolist()] for x, u in zip(X_e, U_e)]
         A, B, N = split_bilinear(W, k, U_all.shape[1])
-        residual = Y_all[now + 1] - Z @ W
+        with one_blas_thread():
+            mse = _residual_products(Z, Y_next, W, gram=False, squares=True)[1] / Y_next.size
         if self.readout == "regression" or (self.readout == "auto" and not self.dictionary.includes_state):
             readout, C = "regression", least_squares(Y_all, X_all)[0].T
         else:
@@ -220,7 +391,7 @@ class EDMD:
         info = {"dictionary": self.dictionary.config(), "regularization": self.regularization,
                 "input_form": self.input_form, "equilibria": held,
                 "readout": readout, "n_transitions": int(Z.shape[0]), "regression_rank": rank,
-                "n_regressors": int(Z.shape[1]), "train_one_step_mse": float(np.mean(residual**2))}
+                "n_regressors": int(Z.shape[1]), "train_one_step_mse": mse}
         model = LiftedModel(lift, decode, A, B, C, dt=train.dt, N=N, state_names=train.state_names,
                             input_names=train.input_names, angles=train.angles, x_mean=scaling.x_mean,
                             x_std=scaling.x_std, kind="edmd", info=info)
