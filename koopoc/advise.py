@@ -78,9 +78,6 @@ class Advice:
                                         "rows": frame.to_dict(orient="records")}, indent=2))
         fig = plot_advice(self)
         fig.savefig(paths[2], dpi=110)
-        import matplotlib.pyplot as plt
-
-        plt.close(fig)
         return paths
 
 

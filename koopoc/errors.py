@@ -17,8 +17,10 @@ def as_array(value, field: str, shape: tuple | None = None, *, finite: bool = Tr
 
     ``shape`` entries of ``None`` match any length.
     """
+    if np.iscomplexobj(value) and np.any(np.imag(value)):   # float() would drop the imaginary part
+        raise KoopocError(f"{field}: expected real numbers, got complex values")
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = np.asarray(np.real(value) if np.iscomplexobj(value) else value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise KoopocError(f"{field}: expected numbers, got {type(value).__name__} ({exc})") from None
     if shape is not None:
@@ -55,8 +57,12 @@ def as_bounds(lower, upper, n: int, field: str) -> tuple[np.ndarray, np.ndarray]
 
 def check_choice(value, field: str, choices) -> None:
     """Raise unless ``value`` is one of ``choices``."""
-    if value not in choices:
-        raise KoopocError(f"{field}: expected one of {sorted(choices)}, got {value!r}")
+    try:
+        known = value in choices
+    except TypeError:     # an unhashable value is none of the choices
+        known = False
+    if not known:
+        raise KoopocError(f"{field}: expected one of {sorted(choices, key=repr)}, got {value!r}")
 
 
 def check_positive(value, field: str, *, integer: bool = False) -> None:

@@ -135,18 +135,24 @@ def test_incompatible_weights_and_settings_raise(saved, models, tmp_path):
     other.fit(kp.data.dubins_bezier(n_traj=2, n_points=30, seed=1), epochs=1)
     other_folder = other.save(tmp_path / "other")
     shutil.copy(other_folder / "weights.pt", saved / "weights.pt")
+    with pytest.raises(kp.KoopocError, match="weights.pt: changed since the model was saved"):
+        kp.DeepKoopman.load(saved)
+    _rehash(saved)     # past the hash check (an edit made to look consistent), the contents are checked
     with pytest.raises(kp.KoopocError, match="weights.pt: incompatible"):
         kp.DeepKoopman.load(saved)
     cfg = json.loads((other_folder / "config.json").read_text())
     cfg["settings"]["activation"] = "swish"
     (other_folder / "config.json").write_text(json.dumps(cfg))
+    _rehash(other_folder)
     with pytest.raises(kp.KoopocError, match="config.json"):
         kp.DeepKoopman.load(other_folder)
     other.save(other_folder)
     torch.save({"x": torch.zeros(2)}, other_folder / "weights.pt")
+    _rehash(other_folder)
     with pytest.raises(kp.KoopocError, match="weights.pt: incompatible"):
         kp.DeepKoopman.load(other_folder)
     torch.save({"x": fractions.Fraction(1, 3)}, other_folder / "weights.pt")   # not plain tensors:
+    _rehash(other_folder)
     with pytest.raises(kp.KoopocError, match="weights.pt: corrupt or not a weights file"):  # refused
         kp.DeepKoopman.load(other_folder)
 
@@ -245,3 +251,37 @@ def test_a_damaged_numpy_lift_is_refused():
         DenseLift([np.ones((2, 1))], [np.zeros(2)], "tanh", [0.0], [2.0], [3], [], True)
     with pytest.raises(kp.KoopocError, match="weights"):
         DenseLift([np.ones((2, 3))], [np.zeros(2)], "tanh", [0.0], [2.0], [0], [], True)
+
+
+def _rehash(folder):
+    """Record the folder's current files in model.json, as an attacker who edits them would."""
+    from koopoc.files import sha256
+
+    header = json.loads((folder / "model.json").read_text())
+    header["files"] = {name: sha256(folder / name) for name in header["files"]}
+    (folder / "model.json").write_text(json.dumps(header))
+
+
+def _edit_json(folder, name, change):
+    data = json.loads((folder / name).read_text())
+    change(data)
+    (folder / name).write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda f: _edit_json(f, "config.json", lambda c: c.update(dt=-1)), "dt: expected a positive"),
+    (lambda f: _edit_json(f, "config.json", lambda c: c.update(state_names=["x", "y"])), "state_names: expected 4"),
+    (lambda f: _edit_json(f, "scaling.json", lambda c: c.update(x_std=[0.0] * len(c["x_std"]))), "x_std: expected positive"),
+    (lambda f: _edit_json(f, "scaling.json", lambda c: c.update(u_mean=[float("nan")] * len(c["u_mean"]))), "finite"),
+    (lambda f: torch.save({}, f / "weights.pt"), "state_dict of tensors.*empty"),
+    (lambda f: torch.save(7, f / "weights.pt"), "state_dict of tensors"),
+    (lambda f: torch.save({k: v * float("nan") if v.is_floating_point() else v for k, v in
+                           torch.load(f / "weights.pt", weights_only=True).items()}, f / "weights.pt"), "finite weights"),
+])
+def test_a_consistently_edited_folder_with_bad_contents_is_refused(saved, edit, words):
+    edit(saved)
+    with pytest.raises(kp.KoopocError, match="changed since the model was saved"):
+        kp.DeepKoopman.load(saved)       # the hashes catch the edit first ...
+    _rehash(saved)
+    with pytest.raises(kp.KoopocError, match=words):
+        kp.DeepKoopman.load(saved)       # ... and a folder rehashed to match is still checked

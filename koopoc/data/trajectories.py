@@ -81,7 +81,14 @@ class Scaling:
         names = [f.name for f in fields(cls)]
         if not isinstance(d, dict) or any(n not in d for n in names):
             raise KoopocError(f"scaling: expected a dict with keys {names}, got {d!r}")
-        return cls(**{n: d[n] for n in names})
+        values = {n: as_array(d[n], f"scaling {n}", (None,)) for n in names}
+        for n in ("x_std", "u_std"):
+            if np.any(values[n] <= 0):
+                raise KoopocError(f"scaling {n}: expected positive values, got {values[n].tolist()}")
+        sizes = {n: values[n].size for n in names}
+        if len({sizes[n] for n in names if n.startswith("x")}) != 1 or len({sizes[n] for n in names if n.startswith("u")}) != 1:
+            raise KoopocError(f"scaling: expected the x_ and the u_ statistics of one length each, got {sizes}")
+        return cls(**values)
 
 
 class Trajectories:

@@ -38,6 +38,11 @@ def _logit(v):
     return np.log(np.clip(v, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(v, 1e-6, 1 - 1e-6))
 
 
+#: The most weights an encoder may have: beyond it one epoch on a CPU takes hours and the
+#: network's memory grows past a workstation's.
+MAX_WEIGHTS = 20_000_000
+
+
 class KoopmanNet(nn.Module):
     """The torch module: features -> encoder -> y, y+ = A y + B (u / u_std), decoder or C.
 
@@ -254,9 +259,16 @@ class DeepKoopman:
                 raise KoopocError(f"{field}: expected an integer >= 0, got {v!r}")
         if num_real + num_complex_pairs == 0:
             raise KoopocError("num_real, num_complex_pairs: expected at least one eigenvalue, got 0 and 0")
+        if isinstance(widths, (str, bytes)) or not hasattr(widths, "__iter__"):
+            raise KoopocError(f"widths: expected a sequence of positive integers, got {widths!r}")
         widths = tuple(widths)
         for w in widths:
             check_positive(w, "widths", integer=True)
+        sizes = [nx + 2 * nx, *widths, 2 * (num_real + 2 * num_complex_pairs)]   # at most: every state an angle
+        weights = sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+        if weights > MAX_WEIGHTS or nx > MAX_WEIGHTS:
+            raise KoopocError(f"widths, nx, num_real, num_complex_pairs: about {weights:,} weights a network, more than "
+                              f"koopoc trains ({MAX_WEIGHTS:,}: hours an epoch on a CPU); got widths {widths}")
         check_choice(activation, "activation", ACTIVATIONS)
         check_choice(input_form, "input_form", ("linear", "bilinear"))
         check_positive(rho_max, "rho_max")

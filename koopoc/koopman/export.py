@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import KoopocError, check_choice
+from ..errors import KoopocError, as_names, check_choice, check_positive
 from . import folder as model_folder
 from .base import LiftedModel
 from .network import DenseLift, casadi_activation
@@ -164,6 +164,9 @@ def load(cls, folder):
         model.dt, model.data_angles = float(config["dt"]), tuple(config["data_angles"])
         model.state_names, model.input_names = tuple(config["state_names"]), tuple(config["input_names"])
         model.fit_info = dict(config.get("fit_info") or {})
+        check_positive(model.dt, "dt")
+        as_names(model.state_names, model.nx, "x", "state_names")
+        as_names(model.input_names, model.nu, "u", "input_names")
     except (KeyError, TypeError, ValueError) as exc:  # KoopocError is a ValueError
         raise KoopocError(f"{path}: invalid or incompatible settings ({type(exc).__name__}: {exc})") from None
     wpath = folder / WEIGHTS_FILE
@@ -174,8 +177,12 @@ def load(cls, folder):
     except Exception as exc:  # truncated zip, foreign pickle content refused by weights_only, ...
         raise KoopocError(f"{wpath}: corrupt or not a weights file ({type(exc).__name__}: "
                           f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
-    if not isinstance(state, dict):
-        raise KoopocError(f"{wpath}: expected a state_dict, got {type(state).__name__}")
+    if not isinstance(state, dict) or not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise KoopocError(f"{wpath}: expected a state_dict of tensors, got {type(state).__name__}"
+                          f"{' (empty)' if isinstance(state, dict) and not state else ''}")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise KoopocError(f"{wpath}: expected finite weights, got NaN or inf in {bad[:4]}")
     try:
         dtype = next(iter(state.values())).dtype
         model.net.to(dtype)

@@ -147,10 +147,16 @@ def _check_types(header: dict, path: Path) -> None:
                           f"SHA-256 hex digests, got {sorted(files)[:6]}")
 
 
+def _as_folder(folder) -> Path:
+    if not isinstance(folder, (str, Path)):
+        raise KoopocError(f"folder: expected a model folder's path, got {type(folder).__name__}")
+    return Path(folder)
+
+
 def verified_header(folder) -> dict:
     """model.json of ``folder``, its fields' types checked and every file it lists checked
     against its recorded SHA-256."""
-    folder = Path(folder)
+    folder = _as_folder(folder)
     header = _read_header(folder)
     _check_types(header, folder / MODEL_FILE)
     for name, digest in header["files"].items():
@@ -196,7 +202,7 @@ def _function(spec: dict, key: str, arrays: dict, model_arrays: dict, where: Pat
 
 def read(folder) -> LiftedModel:
     """The :class:`LiftedModel` saved in ``folder`` (see the module docstring)."""
-    folder = Path(folder)
+    folder = _as_folder(folder)
     header = verified_header(folder)
     path = folder / MODEL_FILE
     mats = _arrays(folder)
