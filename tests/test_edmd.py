@@ -61,7 +61,7 @@ def test_rbf_shape_seed_reproducibility_and_centres():
     np.testing.assert_array_equal(a.centers, b.centers)
     assert not np.allclose(a.centers, c.centers)
     assert np.all(a.centers >= X.min(0)) and np.all(a.centers <= X.max(0))
-    d = D.ThinPlateRBF(10, seed=0, centers="data").fit(X)
+    d = D.ThinPlateRBF(10, seed=0, centers="data", standardize=True).fit(X)
     assert all(np.any(np.all(X == ci, axis=1)) for ci in d.centers)
     lift = d.function(3)
     at_centre = lift(d.centers[0]).full().ravel()
@@ -70,6 +70,10 @@ def test_rbf_shape_seed_reproducibility_and_centres():
     x = X[7]
     r = np.linalg.norm((x - d.centers[1]) / X.std(0))
     np.testing.assert_allclose(lift(x).full()[4, 0], r**2 * np.log(r), rtol=1e-12)
+    raw = D.ThinPlateRBF(10, seed=0, centers="data").fit(X)   # the default: the states' own units
+    r = np.linalg.norm(x - raw.centers[1])
+    np.testing.assert_allclose(raw.function(3)(x).full()[4, 0], r**2 * np.log(r), rtol=1e-12)
+    assert not raw.standardize and raw.config()["scale"] == [1.0, 1.0, 1.0]
     no_state = D.ThinPlateRBF(5, include_state=False).fit(X)
     assert no_state.n_features(3) == 5 and not no_state.includes_state
     again = D.from_config(d.config())
@@ -312,7 +316,7 @@ def test_one_blas_thread_limits_blas_and_restores_it():
     (lambda: D.Polynomial(3), 0.0, "linear"),
     (lambda: D.Polynomial(3), 1e-3, "bilinear"),
     (lambda: D.ThinPlateRBF(15, seed=1), 0.0, "linear"),
-    (lambda: D.ThinPlateRBF(15, seed=1, include_state=False, standardize=False), 1e-6, "linear"),
+    (lambda: D.ThinPlateRBF(15, seed=1, include_state=False, standardize=True), 1e-6, "linear"),
 ])
 def test_edmd_fit_equals_the_casadi_lift_and_lstsq_route(make, regularization, input_form):
     """The fit before the numpy features and the Gram route: CasADi map, hstack, lstsq."""

@@ -205,9 +205,9 @@ class Polynomial(Dictionary):
 class ThinPlateRBF(Dictionary):
     """Thin-plate spline radial basis functions phi_j(x) = r_j^2 log r_j (Korda & Mezic 2018).
 
-    r_j = ||(x - c_j) / scale|| is the distance to centre c_j, measured in units of the
-    per-state standard deviation of the training states when ``standardize`` (so metres and
-    radians weigh alike; 1 otherwise). phi_j is 0 at the centre. Features: x first when
+    r_j = ||(x - c_j) / scale|| is the distance to centre c_j, in the states' own units by
+    default (scale = 1), or in units of each state's standard deviation over the training
+    states with ``standardize=True``. phi_j is 0 at the centre. Features: x first when
     ``include_state`` (then ``includes_state`` is True), then the ``n_centers`` RBFs.
 
     Parameters
@@ -219,7 +219,23 @@ class ThinPlateRBF(Dictionary):
     centers : {"box", "data"}
         "box": drawn uniformly in the bounding box of the training states (Korda & Mezic);
         "data": drawn without replacement from the training states.
-    standardize : bool
+    standardize : bool, default False
+        Divide each state by its training standard deviation before measuring distances, so
+        that every state spreads the basis alike. The default was chosen by measurement
+        (``benchmarks/edmd_fit.py --rbf-study``: 25, 50 and 100 centres, three centre seeds
+        each, open-loop errors on held-out trajectories): in the states' own units the 10-step
+        MAE was 1.7-4.7 times lower on the Dubins data, 1.0-1.5 times on a forced Van der Pol
+        oscillator and 1.3 times on the cart-pole, and the 1-step error lower in all nine
+        cases. At 50 steps raw units were better on Dubins, equal within 2 % on Van der Pol
+        and worse on the cart-pole, where neither setting predicts usefully that far (MAE
+        above 1) and two of three 100-centre fits diverged. In closed loop, Koopman MPC
+        (N = 20) on ThinPlateRBF(50) tracked five held-out Dubins trajectories with a median
+        MAE of 3.6e-3 in raw units against 1.4e-2 standardised. Raw units let the states with
+        the widest spread shape the basis, and on these plants those carry the nonlinearity
+        (the Dubins heading, the pole's angle and rate), while standardising spends as much
+        resolution on states that enter linearly (the Dubins position). Set True when a state
+        with a small numeric range carries the nonlinearity. Saved models record the setting
+        they were fitted with.
 
     Example
     -------
@@ -230,7 +246,7 @@ class ThinPlateRBF(Dictionary):
     """
 
     def __init__(self, n_centers: int, seed: int = 0, include_state: bool = True, *, centers: str = "box",
-                 standardize: bool = True):
+                 standardize: bool = False):
         check_positive(n_centers, "n_centers", integer=True)
         check_choice(centers, "centers", {"box", "data"})
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
