@@ -22,6 +22,7 @@ from ..errors import KoopocError, as_array, as_bounds, check_choice, check_posit
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
 from .prediction import PREDICTIONS, LiftedPrediction, relifted_prediction
 from .sqp import SequentialQP
+from .structured import QP_FORMS, StructuredQP, choose_qp_form, hessian_condition
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +116,14 @@ class KoopmanMPC:
         ("relifted": x+ = decode(A lift(x) + B u + sum_i u_i N_i lift(x)), a nonlinear model on x,
         solved by the sequence of QPs on linear models too; ``cost="state"`` only). See
         ``koopoc.mpc.prediction``.
+    qp_form : {"auto", "condensed", "structured"}
+        Linear models: the QP with the lifted states eliminated ("condensed", solved by ``solver``)
+        or kept as variables, the dynamics as constraints ("structured", HPIPM; see
+        ``koopoc.mpc.structured``), or structured where the condensed Hessian's condition number
+        (``hessian_condition``, computed once, unless "structured" is asked for) exceeds
+        ``koopoc.mpc.structured.CONDITION_LIMIT`` (1e10), as on an unstable model over a long
+        horizon ("auto", default). ``qp_form`` then holds the form chosen. Bilinear and re-lifted
+        models solve condensed QPs.
 
     Examples
     --------
@@ -131,12 +140,13 @@ class KoopmanMPC:
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
-                 prediction: str = "lifted", move_blocks=None, slack: str = "per_step"):
+                 prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto"):
         model = _as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
         check_choice(state_constraints, "state_constraints", STATE_CONSTRAINTS)
         check_choice(solver, "solver", SOLVERS)
+        check_choice(qp_form, "qp_form", QP_FORMS)
         check_positive(slack_weight, "slack_weight")
         nx, nu, N = model.nx, model.nu, int(horizon)
         self.model, self.horizon, self.nx, self.nu, self.angles = model, N, nx, nu, model.angles
@@ -172,7 +182,10 @@ class KoopmanMPC:
             raise KoopocError("move_blocks, slack: available on linear models predicted in the lifted space only; "
                               f"this one is {'bilinear' if getattr(model, 'N', None) is not None else 're-lifted'}")
         options = dict(SOLVERS[solver], **(solver_options or {}))
-        self._sqp = None
+        self._sqp = self._structured = self.hessian_condition = None
+        if nonlinear and qp_form == "structured":
+            raise KoopocError("qp_form: 'structured' is available on linear models predicted in the lifted space only")
+        self.qp_form = "condensed"
         if nonlinear:
             with _quiet_c_stdout():
                 self._sqp = self._build_sqp(options)
@@ -181,7 +194,16 @@ class KoopmanMPC:
         self._build_opti()
         with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
             self._opti.solver(solver, dict(options, error_on_fail=True))
-            self._compile(options)
+            if qp_form != "structured":     # the condensed step, and its Hessian's condition number
+                self._compile(options)
+        self.qp_form = choose_qp_form(qp_form, self.hessian_condition)
+        if self.qp_form == "structured":
+            self._structured = StructuredQP(
+                model, N, Q=self.Q, R=self.R, Q_terminal=self.Q_terminal, R_delta=self.R_delta, Q_lifted=self.Q_lifted,
+                cost=cost, u_min=self.u_min, u_max=self.u_max, du_max=self.du_max, constrained=self._constrained,
+                x_min=self.x_min, x_max=self.x_max, soft=state_constraints == "soft", slack=slack,
+                slack_weight=self.slack_weight, block_of=self.block_of)
+            self._n_z, self.qp_size = self._structured.n_z, self._structured.qp_size
         self.reset()
 
     # -- the problem, as it reads in the thesis -------------------------------------------------
@@ -251,6 +273,7 @@ class KoopmanMPC:
             raise KoopocError("internal: the Koopman MPC QP is not parametric in the gradient only")
         evaluate = ca.Function("qp_matrices", list(self._params), [H, G])
         H_num, G_num = (ca.sparsify(M) for M in evaluate(*[0] * len(self._params)))
+        self.hessian_condition = hessian_condition(H_num)
         # gradient and constraint offset are affine in the parameters: keep them as constant
         # (sparse) matrices, so a step costs O(N nu (k + N nx)), not N products with a dense A
         zero = ca.DM.zeros(z.numel())
@@ -368,18 +391,24 @@ class KoopmanMPC:
         if self._sqp is not None:
             return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()
-        # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
-        for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z, offset)):
-            arg[:] = value
-        try:
-            self._evaluate()
-            st = self._buffer.stats()
-        except RuntimeError as exc:    # an ill-posed QP (e.g. crossed bounds) is a failed solve
-            st = {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
+        if self._structured is not None:
+            z, st = self._structured.solve(x, ref, u_ref, self._u_prev, self._z, offset)
+        else:
+            # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
+            for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self._u_prev, self._z, offset)):
+                arg[:] = value
+            try:
+                self._evaluate()
+                st = self._buffer.stats()
+            except RuntimeError as exc:    # an ill-posed QP (e.g. crossed bounds) is a failed solve
+                st = {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
+            z = self._res[0].copy()
         elapsed = time.perf_counter() - start
-        z = self._res[0].copy()
         ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
-        if ok:
+        if ok and self._structured is not None:
+            self._plan, self._z = self._structured.plan(z), self._structured.shifted(z)
+            u = self._plan[0]
+        elif ok:
             n_blocks = int(self.block_of[-1]) + 1
             self._plan = z[: self.nu * n_blocks].reshape(n_blocks, self.nu)[self.block_of]
             self._z = z[self._shift]
