@@ -262,6 +262,20 @@ def test_least_squares_matches_the_lstsq_reference(cond, regularization, route, 
     assert np.abs(W - W_ref).max() <= 1e-8 * np.abs(W_ref).max()
 
 
+def test_a_failed_cholesky_falls_back_to_the_svd_route(monkeypatch, caplog):
+    from koopoc.koopman import edmd
+
+    def refuse(G):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(edmd, "cho_factor", refuse)
+    Z, T = conditioned(10.0)
+    with caplog.at_level("DEBUG", logger="koopoc.koopman.edmd"):
+        W, rank = least_squares(Z, T)
+    assert "SVD route" in caplog.text and rank == Z.shape[1]
+    np.testing.assert_allclose(W, reference_least_squares(Z, T)[0], rtol=1e-10, atol=1e-12 * np.abs(W).max())
+
+
 def test_regularization_moves_an_ill_conditioned_problem_onto_the_gram_route(caplog):
     Z, T = conditioned(1e8)
     with caplog.at_level("DEBUG", logger="koopoc.koopman.edmd"):

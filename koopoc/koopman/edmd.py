@@ -29,8 +29,8 @@ from .dictionaries import Dictionary
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EDMD", "GRAM_COND_MAX", "GRAM_CORRECT_ABOVE", "bilinear_terms", "equality_constrained", "equilibrium_arrays", "least_squares",
-           "one_blas_thread", "regression_rank", "split_bilinear"]
+__all__ = ["EDMD", "GRAM_COND_MAX", "GRAM_CORRECT_ABOVE", "bilinear_terms", "equality_constrained",
+           "equilibrium_arrays", "least_squares", "one_blas_thread", "regression_rank", "split_bilinear"]
 INPUT_FORMS = ("linear", "bilinear")
 
 
@@ -53,7 +53,7 @@ def split_bilinear(W, k: int, nu: int):
 # unequal column scales, residuals from 1e-8 to 1e-1 of the targets (max |dW| / max |W|, worst
 # of three draws): plain normal equations 4e-15 / 3e-11 / 3e-9 / 2e-7 / 1e-5 / 2e-3 at
 # cond 1e1 / 1e3 / 1e4 / 1e5 / 1e6 / 1e7; with the correction 3e-15 / 1e-13 / 2e-12 / 2e-11 /
-# 2e-10 / 5e-6. Hence 1e6, with two orders of margin on the 1e-8 the fits promise.
+# 2e-10 / 5e-6. Hence 1e6: a margin of 50 on the 1e-8 that the fits promise.
 GRAM_COND_MAX = 1e6
 # Up to this condition number the plain normal equations already agree with lstsq to 3e-11
 # (above), so the correction step, two more products with the tall Z, is skipped.
@@ -69,7 +69,9 @@ def one_blas_thread():
     columns). Multithreaded OpenBLAS gains little on them and, on a machine whose cores are
     busy, stalls: a Gram product that takes 4-12 ms on one thread took 0.2-3.5 s with two
     threads on a loaded 2-core machine (dsyrk; dgemm and the SVD of ``lstsq`` likewise).
-    The limit is process-wide while the context lasts, and restored on exit.
+    The price: on an idle many-core machine a much larger regression (millions of rows,
+    hundreds of columns) would finish sooner threaded. The limit covers the BLAS libraries
+    loaded at the first call, is process-wide while the context lasts, and is restored on exit.
     """
     global _controller
     if _controller is None:
@@ -123,8 +125,13 @@ def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
         return np.zeros((0, T.shape[1])), 0
     with one_blas_thread():
         norms, penalty, G, cond = _scaled_gram(Z, regularization)
+        factor = None
         if n >= p and cond <= GRAM_COND_MAX:
-            factor = cho_factor(G)
+            try:
+                factor = cho_factor(G)
+            except np.linalg.LinAlgError:   # not expected at cond(G) <= 1e12; the SVD route then
+                cond = np.inf
+        if factor is not None:
             Ws = cho_solve(factor, (Z.T @ T) / norms[:, None])
             corrected = cond > GRAM_CORRECT_ABOVE
             if corrected:   # the normal equations' residual, from the residual on the tall Z
