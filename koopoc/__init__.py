@@ -18,7 +18,7 @@ __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", 
 def __getattr__(name):
     # kp.DeepKoopman imports torch on first use only: `import koopoc` and `kp.load` stay torch-free.
     if name == "DeepKoopman":
-        from .koopman.deep import DeepKoopman
+        from .errors import learner_class
 
-        return DeepKoopman
+        return learner_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -17,6 +17,7 @@ from .data.historian.synthesis import SYNTHESIS_VERSION
 from .dispatch import common_frequency, optimal, optimal_energy
 from .errors import KoopocError
 from .files import new_run_folder
+from .resources import cache_dir
 from .koopman import load
 from .koopman.folder import record_files
 from .koopman.evaluate import koopman_loss
@@ -26,13 +27,14 @@ from .mpc.schedule import ScheduleMPC, ScheduleNMPC
 from .problem import PipelineProblem
 from .schedule import Schedule, run_schedule
 
-CACHE = Path(".cache") / "data"
 
 
-def historian_frame(problem: PipelineProblem, cache=CACHE):
-    """The problem's historian as a frame: read from its path, or synthesized once and cached."""
+def historian_frame(problem: PipelineProblem, cache=None):
+    """The problem's historian as a frame: read from its path, or synthesized once and kept in
+    ``cache`` (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
     import pandas as pd
 
+    cache = cache_dir() / "data" if cache is None else cache
     spec = problem.historian
     if spec.path is not None:
         path = Path(spec.path)
@@ -48,7 +50,7 @@ def historian_frame(problem: PipelineProblem, cache=CACHE):
     return record.frame
 
 
-def historian_splits(problem: PipelineProblem, cache=CACHE):
+def historian_splits(problem: PipelineProblem, cache=None):
     """(train, validation, test) Trajectories of the problem's line-up: whole days of the
     historian in time order, each read (validated, repaired, resampled) on its own."""
     spec = problem.historian
@@ -92,7 +94,9 @@ def operating_limits(line) -> dict:
 def train_model(problem: PipelineProblem, folder, *, progress: bool = True, command: str = "") -> dict:
     """Train the problem's Deep Koopman model on the historian's training days, refit it if the
     problem says so, save it to ``folder`` with a model card; return the card."""
-    from .koopman.deep import DeepKoopman
+    from .errors import learner_class
+
+    DeepKoopman = learner_class()
 
     train, val, test = historian_splits(problem)
     spec = problem.model

@@ -256,16 +256,19 @@ class PipelineProblem:
         return main + [(self.for_lineup(running), folder) for running, folder in self.lineups]
 
 
-PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
 
 
 def load_problem(name_or_path) -> "Problem | PipelineProblem":
     """A shipped problem by name (``dubins``) or a problem file by path; its ``problem`` variable."""
+    from .resources import problems_dir
+
+    if not isinstance(name_or_path, (str, Path)):
+        raise KoopocError(f"problem: expected a shipped name or a path to a .py file, got {type(name_or_path).__name__}")
     path = Path(name_or_path)
     if path.suffix != ".py":
-        path = PROBLEMS_DIR / f"{name_or_path}.py"
+        path = problems_dir() / f"{name_or_path}.py"
     if not path.is_file():
-        shipped = sorted(p.stem for p in PROBLEMS_DIR.glob("*.py")) if PROBLEMS_DIR.is_dir() else []
+        shipped = sorted(p.stem for p in problems_dir().glob("*.py"))
         raise KoopocError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
     spec = importlib.util.spec_from_file_location(f"koopoc_problem_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)

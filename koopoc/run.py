@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 
 from . import __version__, analysis
 from .data import Trajectories
-from .errors import KoopocError, as_array, as_bounds
+from .errors import KoopocError, as_array, as_bounds, learner_class
 from .koopman import EDMD, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
@@ -23,15 +23,15 @@ from .mpc.lqr import relifted_cost_to_go
 from .plotting import TradeoffPoint, plot_tradeoff, save_figures
 from .problem import Problem, SetpointTask, TrackingTask, member_folder
 from .report import Row, write_report
+from .resources import cache_dir
 from .simulate import simulate
 
 log = logging.getLogger(__name__)
 DEEP = "Deep Koopman"
-CACHE = Path(".cache") / "data"
-
-
-def cached_data(problem: Problem, multiple: int, cache=CACHE, progress: bool = False) -> Trajectories:
-    """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``."""
+def cached_data(problem: Problem, multiple: int, cache=None, progress: bool = False) -> Trajectories:
+    """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``
+    (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
+    cache = cache_dir() / "data" if cache is None else cache
     params = problem.data_params(multiple)
     plant = problem.plant_at(multiple)
     key = json.dumps([problem.name, problem.data.generator.__name__, problem.dt * multiple, problem.data.seed,
@@ -57,7 +57,7 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
     if problem.model.deep:
         use_shipped = bool(shipped) and not retrain and Path(shipped, "model.json").exists()
         if problem.model.bilinear_refit or not use_shipped:
-            from .koopman.deep import DeepKoopman   # torch only when a model is trained or refitted
+            DeepKoopman = learner_class()   # torch only when a model is trained or refitted
         seeds = (None, *problem.model.ensemble_seeds)
         fit_train = problem.model.augmented(train)     # what the lifts train and refit on
         if use_shipped:

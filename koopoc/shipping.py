@@ -30,7 +30,9 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
     """Train the Deep Koopman model of ``problem`` at ``multiple`` times its dt (from ``seed``
     instead of the problem's, for an ensemble member), save it to ``folder`` with its card, and
     return the card."""
-    from .koopman.deep import DeepKoopman
+    from .errors import learner_class
+
+    DeepKoopman = learner_class()
     from .run import cached_data
 
     plant = problem.plant_at(multiple)

@@ -172,9 +172,9 @@ def trial_settings(problem: Problem, params: dict) -> tuple[dict, dict]:
 
 
 def _deep_class():
-    from .koopman.deep import DeepKoopman
+    from .errors import learner_class
 
-    return DeepKoopman
+    return learner_class()
 
 
 class TrialObjective:

@@ -1,6 +1,7 @@
 """`koopoc run pipeline` and `koopoc advise` end to end at toy sizes: historian, model and card,
 schedules, report, advice and its refusals."""
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -49,12 +50,16 @@ def test_lineup_models_learn_from_their_own_historian(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("pipeline")
-    pipeline_job.CACHE, saved = folder / "cache", pipeline_job.CACHE
+    saved = os.environ.get("KOOPOC_CACHE")
+    os.environ["KOOPOC_CACHE"] = str(folder / "cache")      # the data cache's documented override
     try:
         problem = tiny_problem(folder)
         report, results = pipeline_job.run(problem, out=folder / "runs", nmpc=True, progress=False)
     finally:
-        pipeline_job.CACHE = saved
+        if saved is None:
+            del os.environ["KOOPOC_CACHE"]
+        else:
+            os.environ["KOOPOC_CACHE"] = saved
     return folder, problem, report, results
 
 
@@ -79,7 +84,7 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
     assert nmpc["maop_worst_kpa"] < 1e-3 * 6700.0 < 0.1 * rule["maop_worst_kpa"]
     assert nmpc["suction_violation_s"] == 0 and nmpc["failed_solves"] == 0
     # the cached historian is reused: the same splits come back
-    splits = pipeline_job.historian_splits(problem, cache=folder / "cache")
+    splits = pipeline_job.historian_splits(problem, cache=folder / "cache" / "data")
     assert [d.n_samples for d in splits] == [card["data"]["samples"][k] for k in ("train", "val", "test")]
 
 

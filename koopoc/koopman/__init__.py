@@ -9,7 +9,7 @@ __all__ = ["DeepKoopman", "EDMD", "LiftedModel", "dictionaries", "evaluate", "lo
 def __getattr__(name):
     # DeepKoopman imports torch; resolved on first use so that serving a saved model never needs it.
     if name == "DeepKoopman":
-        from .deep import DeepKoopman
+        from ..errors import learner_class
 
-        return DeepKoopman
+        return learner_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
