@@ -24,6 +24,8 @@ __all__ = ["continuous_eigenvalues", "controllability_rank", "eigenvalues", "is_
 
 
 def _model(model) -> LiftedModel:
+    if hasattr(model, "to_lifted") and not isinstance(model, LiftedModel):   # a learner (DeepKoopman)
+        model = model.to_lifted()
     if not isinstance(model, LiftedModel):
         raise KoopocError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
     return model

@@ -279,6 +279,17 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     >>> res.x.shape, res.metrics["failed_solves"], res.diverged
     ((21, 4), 0, False)
     """
+    if not callable(getattr(plant, "step", None)):
+        raise KoopocError(f"plant: expected a koopoc Plant or an object with step(x, u) -> x_next, got "
+                          f"{type(plant).__name__}")
+    if not callable(controller):
+        raise KoopocError(f"controller: expected a callable u = controller(x, reference_window), got "
+                          f"{type(controller).__name__}")
+    horizon = getattr(controller, "horizon", None)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
+        raise KoopocError(f"controller: expected the controller protocol's horizon (an integer >= 0: the "
+                          f"reference window is rows k .. k + horizon), got {horizon!r} on "
+                          f"{type(controller).__name__}")
     x = as_array(x0, "x0", (None,))
     nx = x.shape[0]
     if hasattr(plant, "nx") and plant.nx != nx:
@@ -289,7 +300,7 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     steps = ref.shape[0] - 1 if steps is None else steps
     check_positive(steps, "steps", integer=True)
     check_consistent(plant, controller)
-    horizon = int(getattr(controller, "horizon", 0))
+    horizon = int(horizon)
     ref = pad_rows(ref, steps + horizon + 1)
     bounds = _envelope(envelope, x, ref[: steps + 1])
     nu = getattr(plant, "nu", None)

@@ -132,3 +132,11 @@ def test_bad_model_names_the_field():
         analysis.eigenvalues(np.eye(2))
     with pytest.raises(kp.KoopocError, match="tol"):
         analysis.controllability_rank(linear_model(np.eye(2), np.eye(2)), tol=-1.0)
+
+
+def test_analysis_accepts_a_learner_as_koopman_mpc_does():
+    data = kp.data.dubins_bezier(n_traj=2, n_points=30, seed=0)
+    deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=1)
+    lifted = deep.to_lifted()
+    np.testing.assert_array_equal(kp.analysis.eigenvalues(deep), kp.analysis.eigenvalues(lifted))
+    assert kp.analysis.to_statespace(deep).nstates == lifted.k

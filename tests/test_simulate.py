@@ -274,3 +274,23 @@ def test_a_model_with_other_state_or_input_names_is_refused():
     named = kp.LiftedModel(model.lift_function, model.decode_function, model.A, 0.1 * np.ones((4, 2)), model.C,
                            dt=0.1, state_names=car.state_names, input_names=car.input_names)
     assert kp.simulate(car, kp.KoopmanMPC(named, 3, Q=1.0, R=1.0), np.zeros(4), ref).x.shape == (4, 4)
+
+
+def test_a_controller_without_the_protocols_horizon_or_a_plant_without_step_is_refused():
+    plant = kp.plants.DubinsCar(dt=0.05)
+    ref = np.zeros((5, 4))
+
+    def bare(x, window, u_reference=None):     # no horizon: its window length is unknown
+        return np.zeros(2)
+
+    with pytest.raises(kp.KoopocError, match="controller: expected the controller protocol's horizon"):
+        kp.simulate(plant, bare, ref[0], ref)
+    bare.horizon = -1
+    with pytest.raises(kp.KoopocError, match="integer >= 0"):
+        kp.simulate(plant, bare, ref[0], ref)
+    bare.horizon = 0
+    assert kp.simulate(plant, bare, ref[0], ref).x.shape == (5, 4)
+    with pytest.raises(kp.KoopocError, match="plant: expected a koopoc Plant or an object with step"):
+        kp.simulate("car", bare, ref[0], ref)
+    with pytest.raises(kp.KoopocError, match="controller: expected a callable"):
+        kp.simulate(plant, 5, ref[0], ref)
