@@ -4,6 +4,7 @@ from .data import Trajectories
 from .errors import KoopocError
 from .koopman import EDMD, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
+from .mpc.artifact import load_controller, save_controller
 from .plant import Plant
 from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProblem, Problem, ScheduleScenario,
                       SetpointTask, TrackingTask)
@@ -12,7 +13,8 @@ from .simulate import ClosedLoopResult, simulate
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", "KoopocError", "LiftedModel",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
-           "analysis", "data", "dispatch", "dictionaries", "load", "plants", "simulate"]
+           "analysis", "data", "dispatch", "dictionaries", "load", "load_controller", "plants", "save_controller",
+           "simulate"]
 
 
 def __getattr__(name):
