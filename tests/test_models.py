@@ -11,6 +11,8 @@ from koopoc.problem import load_problem
 from koopoc.run import cached_data
 from koopoc.shipping import model_metrics
 
+pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
+
 MODELS = sorted(p.parent for p in (Path(__file__).resolve().parent.parent / "models").glob("*/card.json"))
 
 

@@ -14,6 +14,8 @@ from koopoc.advise import advise
 from koopoc.cli import main
 from koopoc.data import historian
 
+pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
+
 STATIONS = ("HS", "WR", "GL", "NB", "SF")
 
 

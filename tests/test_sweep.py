@@ -18,6 +18,8 @@ from koopoc.problem import load_problem
 from koopoc.sweep import SweepConfig, open_study, suggest, sweep, trial_settings
 from koopoc.sweep_results import best_trial, pareto_set, rank_correlation
 
+pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
+
 TINY = '''
 import koopoc as kp
 problem = kp.Problem(
