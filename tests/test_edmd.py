@@ -538,3 +538,9 @@ def test_equality_constrained_least_squares_against_the_kkt_system():
     kkt = np.block([[2 * Z.T @ Z, Z_e.T], [Z_e, np.zeros((2, 2))]])
     expected = np.linalg.solve(kkt, np.vstack([2 * Z.T @ T, T_e]))[:4]
     assert np.allclose(W, expected, atol=1e-10) and np.allclose(Z_e @ W, T_e, atol=1e-12)
+
+
+def test_a_dictionary_too_large_to_fit_is_refused_before_any_work():
+    data = kp.data.dubins_bezier(n_traj=2, n_points=30, seed=0)
+    with pytest.raises(kp.KoopocError, match=r"Polynomial\(degree=50.*316,250 features, more than EDMD fits"):
+        kp.EDMD(kp.dictionaries.Polynomial(50)).fit(data)

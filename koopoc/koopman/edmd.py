@@ -254,6 +254,11 @@ def equality_constrained(solve, Z, T, Z_e, T_e) -> np.ndarray:
     return W_p + V_0 @ solve(ZV, R)
 
 
+#: The most lifted features EDMD fits: a dense regression over 10,000 features needs about 1 GB for
+#: its Gram matrix and a CasADi lift of that size takes minutes to build.
+MAX_FEATURES = 10_000
+
+
 class EDMD:
     """EDMD with control: a dictionary lift and a least-squares fit of A, B and C.
 
@@ -364,6 +369,11 @@ class EDMD:
         if val is not None and (val.nx, val.nu) != (train.nx, train.nu):
             raise KoopocError(f"val: expected nx={train.nx}, nu={train.nu} (as in train), got nx={val.nx}, nu={val.nu}")
         nx = train.nx
+        k = self.dictionary.n_features(nx)
+        if k > MAX_FEATURES:     # before any expression is built: its size grows with k
+            raise KoopocError(f"dictionary: {self.dictionary!r} on {nx} states has {k:,} features, more than "
+                              f"EDMD fits ({MAX_FEATURES:,}: the regression's k^2 memory and the lift's size); "
+                              "choose a smaller degree or fewer centres")
         X_all = np.concatenate(train.x_list)
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)
