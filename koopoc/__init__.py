@@ -20,7 +20,7 @@ __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", 
 def __getattr__(name):
     # kp.DeepKoopman imports torch on first use only: `import koopoc` and `kp.load` stay torch-free.
     if name == "DeepKoopman":
-        from .errors import learner_class
+        from .koopman import learner_class
 
         return learner_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -72,7 +72,7 @@ def common_frequency(line, flow, running=None) -> Dispatch:
     51.41
     """
     flow = _check_flow(flow)
-    mask = _running_mask(line, running)
+    mask = running_mask(line, running)
     lo = max(s.f_min for s, on in zip(line.stations, mask) if on)
     hi = min(s.f_max for s, on in zip(line.stations, mask) if on)
     speeds = lambda c: np.where(mask, c, 0.0)
@@ -109,7 +109,7 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
         masks = [np.array(m, dtype=bool) for m in itertools.product((True, False), repeat=line.n_stations)
                  if any(m)]
     else:
-        masks = [_running_mask(line, lineup) for lineup in lineups]
+        masks = [running_mask(line, lineup) for lineup in lineups]
     best, tried = None, []
     for mask in masks:
         f, power, status = _solve_lineup(line, flow, mask)
@@ -162,7 +162,7 @@ def deliverable_range(line, running=None) -> tuple[float, float]:
     """The lowest and highest steady flows (m^3/h) that the line-up ``running`` (default: the best
     line-up for each end) delivers within the MAOP and minimum suction, each station free to take
     its own speed. Raises a KoopocError when it delivers none."""
-    masks = [_running_mask(line, running)] if running is not None else \
+    masks = [running_mask(line, running)] if running is not None else \
         [np.array(m, dtype=bool) for m in itertools.product((True, False), repeat=line.n_stations) if any(m)]
     ends = []
     for sense in (1.0, -1.0):
@@ -257,7 +257,8 @@ def _starting_speeds(line, flow, mask, lo, hi) -> np.ndarray:
     return (lo + hi) / 2
 
 
-def _running_mask(line, running) -> np.ndarray:
+def running_mask(line, running) -> np.ndarray:
+    """A boolean per station of ``line``: True for those named in ``running`` (all for None)."""
     names = [s.name for s in line.stations]
     if running is None:
         return np.ones(line.n_stations, dtype=bool)

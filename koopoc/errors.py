@@ -16,17 +16,6 @@ class MissingExtra(KoopocError, ImportError):
     """A feature needs an optional dependency that is not installed (the message says which)."""
 
 
-def learner_class():
-    """``koopoc.koopman.deep.DeepKoopman``, or MissingExtra naming what to install when torch is absent."""
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        raise MissingExtra("DeepKoopman needs torch, which is not installed: pip install 'koopoc[learn]' "
-                           "(saved models load, predict and drive MPC without it)") from None
-    from .koopman.deep import DeepKoopman
-
-    return DeepKoopman
-
 
 def as_array(value, field: str, shape: tuple | None = None, *, finite: bool = True) -> np.ndarray:
     """Return ``value`` as a float64 array, checking its shape and that it is finite.

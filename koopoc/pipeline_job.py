@@ -94,7 +94,7 @@ def operating_limits(line) -> dict:
 def train_model(problem: PipelineProblem, folder, *, progress: bool = True, command: str = "") -> dict:
     """Train the problem's Deep Koopman model on the historian's training days, refit it if the
     problem says so, save it to ``folder`` with a model card; return the card."""
-    from .errors import learner_class
+    from .koopman import learner_class
 
     DeepKoopman = learner_class()
 

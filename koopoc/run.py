@@ -15,8 +15,8 @@ from tqdm.auto import tqdm
 
 from . import __version__, analysis
 from .data import Trajectories
-from .errors import KoopocError, as_array, as_bounds, learner_class
-from .koopman import EDMD, load
+from .errors import KoopocError, as_array, as_bounds
+from .koopman import EDMD, learner_class, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
 from .mpc.lqr import relifted_cost_to_go

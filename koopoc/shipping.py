@@ -30,7 +30,7 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
     """Train the Deep Koopman model of ``problem`` at ``multiple`` times its dt (from ``seed``
     instead of the problem's, for an ensemble member), save it to ``folder`` with its card, and
     return the card."""
-    from .errors import learner_class
+    from .koopman import learner_class
 
     DeepKoopman = learner_class()
     from .run import cached_data

@@ -172,7 +172,7 @@ def trial_settings(problem: Problem, params: dict) -> tuple[dict, dict]:
 
 
 def _deep_class():
-    from .errors import learner_class
+    from .koopman import learner_class
 
     return learner_class()
 

@@ -1,4 +1,5 @@
 """Lifted linear models: the common LiftedModel, and the learners that produce it."""
+from ..errors import MissingExtra
 from . import dictionaries, evaluate
 from .base import LiftedModel, load
 from .edmd import EDMD
@@ -6,10 +7,20 @@ from .edmd import EDMD
 __all__ = ["DeepKoopman", "EDMD", "LiftedModel", "dictionaries", "evaluate", "load"]
 
 
+def learner_class():
+    """``DeepKoopman``, or :class:`~koopoc.errors.MissingExtra` naming what to install when torch is absent."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise MissingExtra("DeepKoopman needs torch, which is not installed: pip install 'koopoc[learn]' "
+                           "(saved models load, predict and drive MPC without it)") from None
+    from .deep import DeepKoopman
+
+    return DeepKoopman
+
+
 def __getattr__(name):
     # DeepKoopman imports torch; resolved on first use so that serving a saved model never needs it.
     if name == "DeepKoopman":
-        from ..errors import learner_class
-
         return learner_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

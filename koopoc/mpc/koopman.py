@@ -49,7 +49,7 @@ def _quiet_c_stdout():
         os.close(devnull)
 
 
-def _as_lifted(model):
+def as_lifted(model):
     """Accept a LiftedModel or a learner that exports one (``to_lifted()``)."""
     if hasattr(model, "to_lifted"):
         model = model.to_lifted()
@@ -141,7 +141,7 @@ class KoopmanMPC:
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
                  prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto"):
-        model = _as_lifted(model)
+        model = as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
         check_choice(state_constraints, "state_constraints", STATE_CONSTRAINTS)

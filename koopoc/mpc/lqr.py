@@ -7,7 +7,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds
 from .base import SolveStats, check_reference, weight_matrix
-from .koopman import _as_lifted
+from .koopman import as_lifted
 
 
 class LiftedLQR:
@@ -33,7 +33,7 @@ class LiftedLQR:
     def __init__(self, model, Q, R, *, Q_lifted=None, eps: float = 1e-6, u_min=None, u_max=None):
         import control
 
-        model = _as_lifted(model)
+        model = as_lifted(model)
         if getattr(model, "N", None) is not None:
             raise KoopocError("model: LiftedLQR needs a linear model y+ = A y + B u; this one is bilinear")
         self.model, self.nx, self.nu = model, model.nx, model.nu
@@ -85,7 +85,7 @@ def relifted_cost_to_go(model, x_e, u_e, Q, R) -> np.ndarray:
 
     from .prediction import relifted_prediction
 
-    model = _as_lifted(model)
+    model = as_lifted(model)
     x_e = as_array(x_e, "x_e", (model.nx,))
     u_e = as_array(u_e, "u_e", (model.nu,))
     (A, B), = relifted_prediction(model, 1).jacobians_along(np.stack([x_e, x_e]), u_e[None])

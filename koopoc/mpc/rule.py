@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from ..dispatch import _running_mask
+from ..dispatch import running_mask
 from ..errors import KoopocError, check_positive
 from .base import SolveStats, check_reference
 
@@ -52,7 +52,7 @@ class CommonFrequencyPI:
         self.line, self.nx, self.nu = line, line.nx, line.nu
         self.dt = float(line.dt if dt is None else dt)
         check_positive(self.dt, "dt")
-        self.mask = _running_mask(line, running)
+        self.mask = running_mask(line, running)
         self.f_low = max(s.f_min for s, on in zip(line.stations, self.mask) if on)
         self.f_high = min(s.f_max for s, on in zip(line.stations, self.mask) if on)
         if initial_frequency is not None and not self.f_low <= initial_frequency <= self.f_high:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import KoopocError, as_array, check_positive
-from .koopman import KoopmanMPC, _as_lifted
+from .koopman import KoopmanMPC, as_lifted
 
 
 class ScheduleMPC:
@@ -71,7 +71,7 @@ class ScheduleMPC:
                  flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3,
                  pressure_margin: float = 0.0, integral_time: float | None = None, integral_band: float = 0.05,
                  solver: str = "daqp"):
-        model = _as_lifted(model)
+        model = as_lifted(model)
         names = list(model.state_names)
         if "delivery_flow" not in names:
             raise KoopocError(f"model: expected a state named 'delivery_flow', got states {names}")
