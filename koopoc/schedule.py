@@ -58,6 +58,8 @@ class Schedule:
         for col in (time, flow):
             if col not in df.columns:
                 raise KoopocError(f"{path}: expected a column {col!r}, got columns {list(df.columns)}")
+        if len(df) == 0:
+            raise KoopocError(f"{path}: expected at least one row (time, flow), got only the header")
         raw = df[time]
         seconds = pd.to_numeric(raw, errors="coerce")
         if seconds.isna().any():
@@ -77,6 +79,11 @@ class Schedule:
             row = int(np.flatnonzero(flows.isna().to_numpy())[0])
             raise KoopocError(f"{path}: column {flow!r}, row {row}: expected a flow in m3/h, got {df[flow].iloc[row]!r}")
         seconds, flows = seconds.to_numpy(dtype=float), flows.to_numpy(dtype=float)
+        back = np.flatnonzero(np.diff(seconds) <= 0)
+        if back.size:    # sorting would guess which of two rows the planner meant; say where instead
+            row = int(back[0]) + 1
+            raise KoopocError(f"{path}: column {time!r}, row {row}: expected the changes in time order, got "
+                              f"{raw.iloc[row]!r} at or before the row above ({raw.iloc[row - 1]!r})")
         if now is None:
             return cls(seconds, flows)
         current = np.flatnonzero(seconds <= 0)

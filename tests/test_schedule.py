@@ -223,3 +223,15 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
                                             maop=1e5, min_suction=-1e5)
     mpc(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1)))
     assert mpc.lineups == [("A", "B")]
+
+
+def test_a_schedule_file_out_of_order_or_without_rows_is_refused(tmp_path):
+    from koopoc.schedule import Schedule
+
+    path = tmp_path / "s.csv"
+    path.write_text("time,flow\n")
+    with pytest.raises(kp.KoopocError, match="only the header"):
+        Schedule.from_csv(path)
+    path.write_text("time,flow\n2026-03-01T00:00:00Z,800\n2026-03-01T02:00:00Z,900\n2026-03-01T01:00:00Z,850\n")
+    with pytest.raises(kp.KoopocError, match="row 2: expected the changes in time order"):
+        Schedule.from_csv(path, now="2026-03-01T00:30:00Z")
