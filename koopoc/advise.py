@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +34,9 @@ class Advice:
     """The plan: ``times`` (ISO 8601, the start of each control interval), ``setpoints``
     (horizon, nu) in Hz, ``predicted`` {state name: (horizon + 1,) from now}, the flow targets, the
     highest flow the model says the running line-up carries, the time of the state it starts from,
-    and the folder of the model it planned on."""
+    the folder of the model it planned on, and ``warnings``: one per schedule entry, inside the
+    horizon or beyond it, whose target is above that flow (its time, target and the highest
+    achievable flow)."""
 
     times: list
     setpoints: np.ndarray
@@ -43,6 +46,7 @@ class Advice:
     capacity: float
     as_of: str
     model_folder: str = ""
+    warnings: tuple = ()
 
     def table(self) -> str:
         """A plain-text table, one row per control interval."""
@@ -74,7 +78,7 @@ class Advice:
         paths = [folder / "advice.csv", folder / "advice.json", folder / "advice.png"]
         frame.to_csv(paths[0], index=False)
         paths[1].write_text(json.dumps({"as_of": self.as_of, "model_folder": self.model_folder, "capacity_m3h": self.capacity,
-                                        "advisory_only": True,
+                                        "advisory_only": True, "warnings": list(self.warnings),
                                         "rows": frame.to_dict(orient="records")}, indent=2))
         fig = plot_advice(self)
         fig.savefig(paths[2], dpi=110)
@@ -232,6 +236,14 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     capacity = model_capacity(model, z0, limits["f_min"], limits["f_max"], on, limits["maop"], limits["min_suction"], N,
                               margin=pressure_margin)
     targets = schedule.at(np.arange(N + 1) * model.dt)
+    # every change the schedule shows, also past the horizon, that the line-up cannot carry
+    beyond = [{"time": (now_ts + pd.Timedelta(seconds=float(t))).strftime("%Y-%m-%dT%H:%M:%SZ"),
+               "target_m3h": float(f), "achievable_m3h": float(capacity), "in_horizon": bool(t <= N * model.dt)}
+              for t, f in zip(schedule.times, schedule.flows) if f > capacity * 1.001]
+    for w in beyond:
+        warnings.warn(f"schedule: the target of {w['target_m3h']:.0f} m3/h from {w['time']} is above what the "
+                      f"line carries with stations {running} running: at most {w['achievable_m3h']:.0f} m3/h "
+                      "(the model's estimate)", stacklevel=2)
     if np.max(targets) > capacity * 1.001:
         raise KoopocError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
                           f"limits, {pressure_margin:g} kPa inside them within the horizon, with stations {running} "
@@ -250,4 +262,4 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     times = [(now_ts + pd.Timedelta(seconds=float(k * model.dt))).strftime("%Y-%m-%dT%H:%M:%SZ") for k in range(N)]
     return Advice(times=times, setpoints=plan, predicted={n: Z[:, i] for i, n in enumerate(model.state_names)},
                   targets=targets[:N], input_names=tuple(model.input_names), capacity=capacity,
-                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"), model_folder=str(folder))
+                  as_of=as_of.strftime("%Y-%m-%dT%H:%M:%SZ"), model_folder=str(folder), warnings=tuple(beyond))

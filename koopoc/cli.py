@@ -175,6 +175,9 @@ def _cmd_advise(args) -> int:
                     **({} if args.pressure_margin is None else {"pressure_margin": args.pressure_margin}))
     print(f"Advisory set points from {advice.as_of} (model {advice.model_folder}); nothing is sent to any control system.")
     print(advice.table())
+    for w in advice.warnings:
+        print(f"warning: the target of {w['target_m3h']:.0f} m3/h from {w['time']} is above the highest achievable "
+              f"flow, {w['achievable_m3h']:.0f} m3/h, with this line-up")
     paths = advice.save(args.out)
     print("written: " + ", ".join(str(p) for p in paths))
     return 0

@@ -136,6 +136,14 @@ def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
     high.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},5000\n")
     with pytest.raises(kp.KoopocError, match=r"schedule: a target of 5000 m3/h is above what the line carries .* at most \d+ m3/h"):
         advise(model, path, high, horizon=10)
+    later = tmp_path / "later.csv"      # within the horizon: fine; two hours ahead: above capacity
+    later.write_text(f"time,flow\n{(last - pd.Timedelta('1h')).isoformat()},800\n"
+                     f"{(last + pd.Timedelta('2h')).isoformat()},5000\n")
+    with pytest.warns(UserWarning, match=r"the target of 5000 m3/h from .* at most \d+ m3/h"):
+        advice = advise(model, path, later, horizon=10)
+    assert [w["target_m3h"] for w in advice.warnings] == [5000.0] and not advice.warnings[0]["in_horizon"]
+    assert advice.warnings[0]["achievable_m3h"] == advice.capacity < 5000.0
+    assert json.loads(advice.save(tmp_path / "adv")[1].read_text())["warnings"][0]["target_m3h"] == 5000.0
     with pytest.raises(kp.KoopocError, match=r"tag 'GL_PDIS' \(for 'Pd_GL'\) is not in the historian"):
         advise(model, record.frame.drop(columns=["GL_PDIS"]), schedule, horizon=10)
     stopped = record.frame.copy()
