@@ -8,6 +8,19 @@ the lifted states stay decision variables and the dynamics are equality constrai
 time; every matrix holds A at most once, whatever the horizon, and HPIPM's Riccati-based interior
 point method solves the problem in O(N (k + nu)^3) instead of O((N nu)^3).
 
+HPIPM's tolerances are absolute, and CasADi's interface gives every variable a box (+-1e8 where
+unbounded). So the QP is solved equilibrated and scaled: z = s D z_e, rows scaled by E and the
+cost by c / s^2, where D, E and c (Ruiz equilibration of the KKT matrix, as OSQP does) come from
+the constant matrices once and s, an estimate of the solution's size, from each step's data; in
+those units infinity is :data:`INFINITY`. Measured against the condensed form where that one is
+well conditioned: plans within 3e-8 on the test oscillator; on the shipped pipeline model
+(pressures in kPa, speeds in Hz, active pressure limits) within 2e-9, or 8e-6 along a direction
+the cost hardly sees (the costs equal to 3e-11); 3e-11 with the oscillator's states in units 100
+times smaller, but 4e-6 at 1000 times (the plan's last inputs). Where the weights span many
+orders of magnitude (a slack weight of 1e4 on states in units 1e5 times smaller: 1e14 times the
+tracking weight) HPIPM reported a plan off by 0.2 (a cost 0.3 % too high) as solved. Keep the
+weights in proportion to the units.
+
 The same problem as the condensed form: cost, input and rate bounds, soft (or hard) state
 constraints, input reference, output offset, move blocks and both slack layouts. Stage k = 0..N-1
 holds, in HPIPM's order [x_0 w_0 x_1 w_1 ... x_N] with the rows [gap_0 con_0 gap_1 con_1 ...]:
@@ -45,8 +58,8 @@ QP_FORMS = ("auto", "condensed", "structured")
 #: (``benchmarks/mpc.py`` reports both forms and the condition number by horizon).
 CONDITION_LIMIT = 1e10
 
-#: What HPIPM is given for an infinite bound, in units of the step's data scale (see
-#: :class:`StructuredQP`). CasADi's interface bounds every variable, +-1e8 where unbounded; bounds
+#: What HPIPM is given for an infinite bound, in the equilibrated and scaled units (see the
+#: module's docstring). CasADi's interface bounds every variable, +-1e8 where unbounded; bounds
 #: that far out leave a residual floor (1e-16 x 1e8) above tolerances of 1e-10, and HPIPM stopped
 #: at its iteration limit even on unconstrained problems whose solution it had found. On data
 #: scaled to order one, stand-ins from 1e3 to 1e5 all reached 1e-10; 1e6 did not.
@@ -54,20 +67,18 @@ INFINITY = 1e4
 
 #: HPIPM in its robust mode, to the tolerances the condensed solvers reach (1e-10), with
 #: complementarity to 1e-11: an interior point stops with slack x multiplier below res_m_max, so
-#: on a weakly active bound both can be about its square root. At 1e-10 a plan was 6e-6 off the
-#: active-set solvers' (a bound just not reached), at 1e-11 within 1e-8; at 1e-12 HPIPM could not
-#: bring the multipliers of its stand-ins for infinity down far enough on an unconstrained problem.
-#: HPIPM starts from its own central point, not from the (shifted) guess, unless
-#: ``{"hpipm": {"warm_start": 1}}`` is passed.
+#: on a weakly active bound both can be about its square root (at 1e-10 plans were 2e-7 off the
+#: active-set solvers', at 1e-11 5e-8; at 1e-12 HPIPM stopped at its iteration limit on the
+#: upright cart-pole). HPIPM starts from its own central point, not from the (shifted) guess,
+#: unless ``{"hpipm": {"warm_start": 1}}`` is passed.
 HPIPM_OPTIONS = {"inf": INFINITY, "hpipm": {"mode": "robust", "iter_max": 100, "res_g_max": 1e-10,
                                             "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-11}}
 
-#: The tolerances of the second try, after the first stops at its iteration limit. HPIPM's
-#: tolerances are absolute, so a solution much larger than its data (a prediction that grows
-#: thousands of times over the horizon) leaves residuals above 1e-10 that no iteration removes;
-#: 1e-8 is HPIPM's own default. Measured against the condensed form on a stable model: inputs
-#: within 1e-8 with the first try's tolerances, within 5e-6 at 1e-8.
-RETRY_TOLERANCE = 1e-8
+#: A failed first try whose iterate is this many times larger than its scale is solved again at
+#: the iterate's size. A solution much larger than the estimate (a prediction that grows a
+#: thousandfold over the horizon) leaves residuals above HPIPM's absolute tolerances, or is cut
+#: off by the stand-in for infinity; the iterate it stopped at is close to it.
+RETRY_GROWTH = 10.0
 
 
 def hessian_condition(H) -> float:
@@ -106,12 +117,11 @@ class StructuredQP:
     input plan is read from it by :meth:`plan`, and :meth:`shifted` moves it one step ahead as the
     next step's starting point, as the condensed form does with its own solution.
 
-    Each step's QP is solved in variables divided by the scale of its data (the largest of 1, the
-    finite bounds and the magnitudes of y_0, the references, the previous input and the offset):
-    an equivalent QP (same Hessian and constraint matrix, vectors divided by the scale) in which
-    :data:`INFINITY` stands far enough out for HPIPM to reach its tolerances. A solution that
-    reaches half of that stand-in (a predicted state 5000 times the data's scale: an unstable
-    prediction the inputs cannot hold) belongs to another problem and is reported as failed.
+    Each step's QP is solved equilibrated and scaled (see the module's docstring). A solution
+    that reaches half of the stand-in for infinity belongs to another problem and counts as
+    failed. A failed try whose iterate is larger than :data:`RETRY_GROWTH` times its scale is
+    solved once more at the iterate's size; the status says so (``stats["scale"]``: the last
+    try's).
 
     Examples
     --------
@@ -168,77 +178,100 @@ class StructuredQP:
         options = dict(HPIPM_OPTIONS, error_on_fail=False, N=N, nx=st["nx"], nu=st["nu"], ng=st["ng"])
         for key, value in solver_options.items():
             options[key] = dict(options.get(key, {}), **value) if isinstance(value, dict) else value
-        retry = dict(options, hpipm=dict(options.get("hpipm", {}), **{f"res_{r}_max": RETRY_TOLERANCE for r in "gbdm"}))
-        pattern = {"h": H_num.sparsity(), "a": G_num.sparsity()}
-        qps = [ca.conic(f"koopman_structured_qp_{i}", "hpipm", pattern, o) for i, o in enumerate((options, retry))]
+        qp = ca.conic("koopman_structured_qp", "hpipm", {"h": H_num.sparsity(), "a": G_num.sparsity()}, options)
         self._reach_limit = 0.5 * options.get("inf", 1e8)
+
+        # HPIPM's tolerances are absolute: solved in equilibrated variables z = s D z_e, rows
+        # scaled by E, cost by c / s^2 (D, E, c from the constant matrices, once; s from the step's
+        # data), in which the matrices, the vectors and the solution are all of order one
+        D, E, c = _equilibrate(H_num, G_num)
+        H_e = ca.DM(H_num.sparsity(), c * _scaled_nonzeros(H_num, D, D))
+        G_e = ca.DM(G_num.sparsity(), _scaled_nonzeros(G_num, E, D))
+        lbx, ubx, lbg, ubg = (np.asarray(problem[b], dtype=float) for b in ("lbx", "ubx", "lbg", "ubg"))
 
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
-        offset, z_guess = ca.MX.sym("offset", nx), ca.MX.sym("z_guess", n_z)
+        offset, z_guess, at_least = ca.MX.sym("offset", nx), ca.MX.sym("z_guess", n_z), ca.MX.sym("at_least")
         ref_near = ca.vertcat(*[angle_window_near(x[i], ref[i, :]) if i in self.angles else ref[i, :]
                                 for i in range(nx)])
         lifted = m.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(m.k, N + 1)
         p_value = ca.vertcat(*[ca.vec(p) for p in (m.lift_function(x), ref_near, lifted, u_ref, u_prev, offset)])
         affine_value = ca.mtimes(J_num, p_value) + c_num
-        g_val, off_val = affine_value[:n_z], affine_value[n_z:]
-        lbx, ubx, lbg, ubg = (ca.DM(problem[b]) for b in ("lbx", "ubx", "lbg", "ubg"))
-        bounds = np.concatenate([np.ravel(b.full()) for b in (lbx, ubx, lbg, ubg)])
-        scale = ca.fmax(max(1.0, np.max(np.abs(bounds[np.isfinite(bounds)]), initial=0.0)),
-                        ca.mmax(ca.fabs(p_value)))
-        steps = []
-        for i, qp in enumerate(qps):
-            sol = qp(h=H_num, g=g_val / scale, a=G_num, lba=(lbg - off_val) / scale, uba=(ubg - off_val) / scale,
-                     lbx=lbx / scale, ubx=ubx / scale, x0=z_guess / scale)
-            reach = ca.fmax(ca.mmax(ca.fabs(sol["x"])), ca.mmax(ca.fabs(ca.mtimes(G_num, sol["x"]))))
-            # CasADi 3.8.2's HPIPM interface writes the multipliers whether or not they are asked
-            # for: a graph that leaves them out hands it null pointers and the process segfaults
-            steps.append(ca.Function(f"koopman_structured_step_{i}", [x, ref, u_ref, u_prev, z_guess, offset],
-                                     [scale * sol["x"], scale ** 2 * sol["cost"], reach, sol["lam_a"], sol["lam_x"]],
-                                     ["x", "ref", "u_ref", "u_prev", "z_guess", "offset"],
-                                     ["z", "cost", "reach", "lam_a", "lam_x"]))
-        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place (both
-        # tries read and write the same arrays)
-        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, n_z, nx)]
-        self._res = [np.zeros(n_z), np.zeros(1), np.zeros(1), np.zeros(gv.numel()), np.zeros(n_z)]
-        self._buffers = []
-        for step in steps:
-            buffer, evaluate = step.buffer()
-            for i, a in enumerate(self._args):
-                buffer.set_arg(i, memoryview(a))
-            for i, r in enumerate(self._res):
-                buffer.set_res(i, memoryview(r))
-            self._buffers.append((buffer, evaluate))
+        D_dm, E_dm = ca.DM(D), ca.DM(E)
+        q = c * D_dm * affine_value[:n_z]
+        lba, uba = E_dm * (ca.DM(lbg) - affine_value[n_z:]), E_dm * (ca.DM(ubg) - affine_value[n_z:])
+        lbx_e, ubx_e = lbx / D, ubx / D
+
+        def largest(v):        # the largest finite magnitude (symbolic or constant)
+            if isinstance(v, np.ndarray):
+                return float(np.max(np.abs(v[np.isfinite(v)]), initial=0.0))
+            return ca.mmax(ca.if_else(ca.fabs(v) < np.inf, ca.fabs(v), 0.0))
+
+        # the solution's size, estimated (an overestimate loosens the tolerances as much): the
+        # dynamics' offsets (A y_0: the state), the boxes of the variables bounded on both sides
+        # (the inputs), for those without bounds (the lifted states) the unconstrained optimum along
+        # their own axis, |q_i| / H_ii (a reference tracked), and the previous solution. Not the
+        # one-sided bounds or the bounded ones' gradients: a slack's penalty says 1 / D_s, with
+        # the slack at zero, and a state bound need not be anywhere near the state.
+        diag = np.asarray(ca.diag(H_e)).ravel()
+        free = np.flatnonzero(~np.isfinite(lbx) & ~np.isfinite(ubx) & (diag > 0))
+        boxed = np.isfinite(lbx) & np.isfinite(ubx)
+        equal = np.flatnonzero(lbg == ubg)
+        along_axis = ca.mmax(ca.fabs(q[free.tolist()]) / ca.DM(diag[free])) if free.size else 0.0
+        offsets = ca.mmax(ca.fabs(lba[equal.tolist()])) if equal.size else 0.0
+        scale = ca.fmax(ca.fmax(offsets, max(largest(lbx_e[boxed]), largest(ubx_e[boxed]))), along_axis)
+        scale = ca.fmax(scale, ca.fmax(ca.mmax(ca.fabs(z_guess / D_dm)), at_least))
+        scale = ca.if_else(scale > 0, scale, 1.0)
+        sol = qp(h=H_e, g=q / scale, a=G_e, lba=lba / scale, uba=uba / scale, lbx=ca.DM(lbx_e) / scale,
+                 ubx=ca.DM(ubx_e) / scale, x0=z_guess / (D_dm * scale))
+        reach = ca.fmax(ca.mmax(ca.fabs(sol["x"])), ca.mmax(ca.fabs(ca.mtimes(G_e, sol["x"]))))
+        # CasADi 3.8.2's HPIPM interface writes the multipliers whether or not they are asked for:
+        # a graph that leaves them out hands it null pointers and the process segfaults
+        self._step = ca.Function("koopman_structured_step", [x, ref, u_ref, u_prev, z_guess, offset, at_least],
+                                 [scale * D_dm * sol["x"], scale ** 2 / c * sol["cost"], scale, reach, sol["lam_a"],
+                                  sol["lam_x"]],
+                                 ["x", "ref", "u_ref", "u_prev", "z_guess", "offset", "scale_at_least"],
+                                 ["z", "cost", "scale", "reach", "lam_a", "lam_x"])
+        self._D = D
+        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
+        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, n_z, nx, 1)]
+        self._res = [np.zeros(n_z), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(gv.numel()), np.zeros(n_z)]
+        self._buffer, self._evaluate = self._step.buffer()
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
 
     def solve(self, x, ref, u_ref, u_prev, z_guess, offset) -> tuple[np.ndarray, dict]:
         """One QP: x (nx,), the reference window (N + 1, nx), the input reference (N, nu), the
         previous input (nu,), the starting point (n_z,) and the output offset (nx,), all checked
         by the caller. Returns the solution z and HPIPM's statistics (``success``,
-        ``return_status``, ``iter_count``); an ill-posed QP is a failed solve, not an exception.
-        A first try stopped at HPIPM's iteration limit is solved again to
-        :data:`RETRY_TOLERANCE`; the status then says so, and ``iter_count`` counts both tries."""
+        ``return_status``, ``iter_count``, ``scale``); an ill-posed QP is a failed solve, not an
+        exception. A failed first try whose iterate outgrew its scale (see the class) is solved
+        again at the iterate's scale; the status then says so, and ``iter_count`` counts both."""
         # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
-        for arg, value in zip(self._args, (x, np.ravel(ref), np.ravel(u_ref), u_prev, z_guess, offset)):
+        for arg, value in zip(self._args, (x, np.ravel(ref), np.ravel(u_ref), u_prev, z_guess, offset, 0.0)):
             arg[:] = value
-        stats = self._try(0)
-        if not stats["success"] and stats.get("return_status") == 1:     # HPIPM: maximum number of iterations
-            first = int(stats.get("iter_count", 0))
-            stats = self._try(1)
-            stats = dict(stats, iter_count=first + int(stats.get("iter_count", 0)),
-                         return_status=f"{stats.get('return_status')} (at tolerance {RETRY_TOLERANCE:g}; "
-                                       f"the first try reached its iteration limit)")
+        stats = self._try()
+        size = np.max(np.abs(self._res[0] / self._D), initial=0.0)        # in the equilibrated units
+        if not stats["success"] and np.isfinite(size) and size > RETRY_GROWTH * stats["scale"]:
+            first, self._args[6][0] = stats, size
+            stats = self._try()
+            stats = dict(stats, iter_count=int(first.get("iter_count", 0)) + int(stats.get("iter_count", 0)),
+                         return_status=f"{stats.get('return_status')} (second try, at scale {size:.3g}; the first, "
+                                       f"at scale {first['scale']:.3g}, ended with {first.get('return_status')})")
         return self._res[0].copy(), stats
 
-    def _try(self, i: int) -> dict:
-        buffer, evaluate = self._buffers[i]
+    def _try(self) -> dict:
         try:
-            evaluate()
-            stats = buffer.stats()
+            self._evaluate()
+            stats = self._buffer.stats()
         except RuntimeError as exc:
-            return {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
-        if stats.get("success", False) and not self._res[2][0] < self._reach_limit:
-            return dict(stats, success=False, return_status="a predicted value reached HPIPM's stand-in for infinity")
-        return dict(stats, success=bool(stats.get("success", False)))
+            return {"success": False, "return_status": str(exc).strip().splitlines()[-1], "scale": np.inf}
+        stats = dict(stats, success=bool(stats.get("success", False)), scale=float(self._res[2][0]))
+        if stats["success"] and not self._res[3][0] < self._reach_limit:
+            stats.update(success=False, return_status="a predicted value reached HPIPM's stand-in for infinity")
+        return stats
 
     def plan(self, z: np.ndarray) -> np.ndarray:
         """The inputs u_0..u_{N-1} (N, nu) of a solution z (held inputs repeated)."""
@@ -248,6 +281,36 @@ class StructuredQP:
         """The solution moved one step ahead (last step repeated): the next call's starting
         point. Blocked inputs and per-bound slacks stay as they are, as in the condensed form."""
         return z[self._shift]
+
+
+def _equilibrate(H: ca.DM, G: ca.DM, iterations: int = 25):
+    """Ruiz equilibration of the KKT matrix [[H, G'], [G, 0]]: diagonal D (variables) and E (rows)
+    that bring every row and column of [[D H D, D G' E], [E G D, 0]] to an infinity norm near 1,
+    and a cost factor c that brings c D H D's columns to a mean norm of 1 (as OSQP does)."""
+    n, m = H.size1(), G.size1()
+    rows, cols = (np.asarray(i, dtype=int) for i in H.sparsity().get_triplet())
+    g_rows, g_cols = (np.asarray(i, dtype=int) for i in G.sparsity().get_triplet())
+    h, g = np.abs(np.asarray(H.nonzeros(), dtype=float)), np.abs(np.asarray(G.nonzeros(), dtype=float))
+    D, E = np.ones(n), np.ones(m)
+    for _ in range(iterations):
+        hs, gs = h * D[rows] * D[cols], g * E[g_rows] * D[g_cols]
+        col = np.zeros(n)
+        np.maximum.at(col, cols, hs)
+        np.maximum.at(col, g_cols, gs)
+        row = np.zeros(m)
+        np.maximum.at(row, g_rows, gs)
+        D /= np.sqrt(np.where(col > 0, col, 1.0))
+        E /= np.sqrt(np.where(row > 0, row, 1.0))
+    hs = h * D[rows] * D[cols]
+    col = np.zeros(n)
+    np.maximum.at(col, cols, hs)
+    mean = float(np.mean(col)) if n else 1.0
+    return D, E, (1.0 / mean if mean > 0 else 1.0)
+
+
+def _scaled_nonzeros(M: ca.DM, row_scale: np.ndarray, col_scale: np.ndarray) -> np.ndarray:
+    rows, cols = (np.asarray(i, dtype=int) for i in M.sparsity().get_triplet())
+    return np.asarray(M.nonzeros(), dtype=float) * row_scale[rows] * col_scale[cols]
 
 
 def _shift_permutation(keys, shift_inputs: bool) -> np.ndarray:
