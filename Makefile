@@ -1,5 +1,5 @@
 # Set-up is implicit: every target creates (or reuses) the local virtual environment .venv,
-# with torch 2.13.0 (CPU) and koopoc installed editable with its learn and test extras. Re-installs when pyproject.toml changes.
+# with torch 2.13.0 (CPU) and koopoc installed editable with its learn, test and gym extras. Re-installs when pyproject.toml changes.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[learn,test]'
+	$(BIN)/python -m pip install --quiet -e '.[learn,test,gym]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -136,11 +136,80 @@ class SetpointTask:
 
 
 @dataclass(frozen=True)
+class GoalTask:
+    """Reach a goal set from given starts within a step budget.
+
+    Each case starts from a state, either given (``cases``: (label, x0)) or the plant's own
+    seeded initial state (``seeds``: ``plant.reset(seed)``, as a gymnasium plant has). The
+    controllers are asked to track ``target``, a state inside the goal set, for ``max_steps``
+    steps. A case passes when the state enters the box ``goal_low <= x <= goal_high`` (per state;
+    +-inf leaves a state free) within ``max_steps`` steps with no failed solve before it got
+    there. The report gives the steps to the goal and the energy, the sum over those steps of
+    ``u^T u`` (the input's squared magnitude; times dt it is the integral of |u|^2).
+
+    Examples
+    --------
+    >>> task = GoalTask(seeds=(0, 1), target=(0.5, 0.0), goal_low=(0.45, 0.0),
+    ...                 goal_high=(float("inf"),) * 2, max_steps=300)
+    >>> task.reached([[0.0, 0.0], [0.46, 0.01]])
+    1
+    """
+
+    target: tuple
+    goal_low: tuple
+    goal_high: tuple
+    max_steps: int
+    cases: tuple = ()
+    seeds: tuple = ()
+    intervals: tuple = (1,)
+
+    def __post_init__(self):
+        import numpy as np
+
+        from .errors import as_array, as_bounds, check_positive
+
+        check_positive(self.max_steps, "max_steps", integer=True)
+        target = as_array(self.target, "target", (None,))
+        low, high = as_bounds(self.goal_low, self.goal_high, target.shape[0], "goal")
+        outside = np.flatnonzero((target < low) | (target > high))
+        if outside.size:
+            raise KoopocError(f"target: expected a state inside the goal set, got target[{outside[0]}] = "
+                              f"{target[outside[0]]} outside [{low[outside[0]]}, {high[outside[0]]}]")
+        cases = []
+        for case in self.cases:
+            if not isinstance(case, (tuple, list)) or len(case) != 2 or not isinstance(case[0], str):
+                raise KoopocError(f"cases: expected (label, x0) pairs, got {case!r}")
+            cases.append((case[0], tuple(as_array(case[1], f"cases {case[0]!r} x0", target.shape).tolist())))
+        for seed in self.seeds:
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise KoopocError(f"seeds: expected non-negative integers, got {seed!r}")
+        if not cases and not self.seeds:
+            raise KoopocError("cases, seeds: expected at least one start, got none")
+        object.__setattr__(self, "cases", tuple(cases))
+        object.__setattr__(self, "target", tuple(target.tolist()))
+        object.__setattr__(self, "goal_low", tuple(float(v) for v in low))
+        object.__setattr__(self, "goal_high", tuple(float(v) for v in high))
+
+    def reached(self, x) -> int | None:
+        """The first sample index of ``x`` (T, nx) inside the goal set, or None."""
+        import numpy as np
+
+        X = np.asarray(x, dtype=float)
+        inside = np.all((X >= np.asarray(self.goal_low)) & (X <= np.asarray(self.goal_high)), axis=1)
+        hits = np.flatnonzero(inside)
+        return int(hits[0]) if hits.size else None
+
+
+@dataclass(frozen=True)
 class Problem:
     """A plant factory ``plant(dt)``, its data, model, controller settings, task, the ranges a
     sweep may search (``search_space``: {parameter: (low, high) or list of choices}; a parameter
-    of ``kp.DeepKoopman`` or of its ``fit``) and the training settings a sweep trial changes
-    (``sweep_training``, over ``model.training``: a shorter budget per trial)."""
+    of ``kp.DeepKoopman`` or of its ``fit``), the training settings a sweep trial changes
+    (``sweep_training``, over ``model.training``: a shorter budget per trial), and controllers
+    that need no learned model, run beside the MPCs (``baseline_controllers``: (label,
+    ``factory(plant)``) pairs; each controller follows the controller protocol, ``horizon`` 0 for
+    a feedback rule). The plant may be a black box (``kp.plants.BlackBox``): NMPC on the true
+    model then does not run, and the report says so."""
 
     name: str
     plant: Callable
@@ -148,10 +217,11 @@ class Problem:
     data: DataSpec
     model: ModelSpec
     mpc: MPCSpec
-    task: TrackingTask | SetpointTask
+    task: TrackingTask | SetpointTask | GoalTask
     search_space: Mapping = field(default_factory=dict)
     sweep_training: Mapping = field(default_factory=dict)
     description: str = ""
+    baseline_controllers: tuple = ()     # (label, factory(plant) -> controller): run beside the MPCs
 
     def plant_at(self, multiple: int):
         return self.plant(dt=self.dt * multiple)

@@ -21,7 +21,8 @@ from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
 from .mpc.lqr import relifted_cost_to_go
 from .plotting import TradeoffPoint, plot_tradeoff, save_figures
-from .problem import Problem, SetpointTask, TrackingTask, member_folder
+from .plant import Plant
+from .problem import GoalTask, Problem, SetpointTask, TrackingTask, member_folder
 from .report import Row, write_report
 from .resources import cache_dir
 from .simulate import simulate
@@ -121,9 +122,15 @@ def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
 
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:
+    """Koopman MPC on every model, NMPC on the true model where the plant has equations (a
+    black-box plant has none), and the problem's baseline controllers."""
     m, bounds = problem.mpc, _bounds(problem, plant)
     out = {f"KoopmanMPC ({label})": koopman_mpc(problem, plant, model) for label, model in models.items()}
-    out["NMPC (true model)"] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem), **bounds)
+    if isinstance(plant, Plant):
+        out["NMPC (true model)"] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem),
+                                        **bounds)
+    for label, factory in problem.baseline_controllers:
+        out[label] = factory(plant)
     return out
 
 
@@ -135,6 +142,15 @@ def task_cases(problem: Problem, test, plant, multiple: int):
             x_ref, u_ref = test[i]
             yield (f"ref {i}", x_ref[0], x_ref, u_ref if problem.mpc.use_input_reference else None,
                    len(u_ref) - N)
+    elif isinstance(task, GoalTask):
+        starts = list(task.cases)
+        if task.seeds and not callable(getattr(plant, "reset", None)):
+            raise KoopocError(f"seeds: a start by seed needs a plant with reset(seed) (kp.plants.Gymnasium), "
+                              f"got {type(plant).__name__}; give the starts as cases=(label, x0)")
+        starts += [(f"seed {s}", plant.reset(s)) for s in task.seeds]
+        ref = np.tile(np.asarray(task.target, float), (task.max_steps + 1, 1))
+        for label, x0 in starts:
+            yield label, np.asarray(x0, float), ref, None, task.max_steps
     else:
         steps = int(round(task.duration / plant.dt))
         for label, x0, target in task.cases:
@@ -148,9 +164,41 @@ def task_passed(problem: Problem, result) -> bool:
         return False
     if isinstance(task, TrackingTask):
         return result.metrics["mae"] <= task.mae_max and result.metrics["failed_solves"] == 0
+    if isinstance(task, GoalTask):
+        k = task.reached(result.x)
+        return k is not None and all(s.success for s in result.stats[:k])
     last = int(round(task.hold_seconds / result.dt))     # the steps whose states holds_over_last judges
     return result.holds_over_last(task.tolerance, task.hold_seconds) and \
         all(s.success for s in result.stats[len(result.stats) - last:])
+
+
+def goal_metrics(task: GoalTask, result) -> dict:
+    """Steps to the goal (None when the run never entered it) and the energy, the sum of u^T u
+    over those steps (over the whole run when it never got there)."""
+    k = task.reached(result.x)
+    u = result.u if k is None else result.u[:k]
+    return {"steps_to_goal": k, "energy": float(np.sum(u**2)), "steps_run": int(len(result.u))}
+
+
+def goal_tables(task: GoalTask, rows: list[Row]) -> str:
+    """Markdown: per interval and controller, the cases that reached the goal, the steps it took
+    and the energy spent; then the same per case."""
+    lines = ["| interval | controller | reached the goal | mean steps to goal | worst steps | mean energy (sum u^2) | passed |",
+             "|---|---|---|---|---|---|---|"]
+    for (interval, controller), rs in _by_interval_and_controller(rows).items():
+        ms = [goal_metrics(task, r.result) for r in rs]
+        hit = [m for m in ms if m["steps_to_goal"] is not None]
+        mean = lambda key: f"{np.mean([m[key] for m in hit]):.1f}" if hit else "-"  # noqa: E731
+        worst = str(max(m["steps_to_goal"] for m in hit)) if hit else "-"
+        lines.append(f"| {interval} | {controller} | {len(hit)} of {len(rs)} | {mean('steps_to_goal')} | {worst} | "
+                     f"{mean('energy')} | {sum(bool(r.passed) for r in rs)} of {len(rs)} |")
+    lines += ["", "| case | controller | steps to goal | energy (sum u^2) | pass |", "|---|---|---|---|---|"]
+    for r in rows:
+        m = goal_metrics(task, r.result)
+        steps = "not reached" if m["steps_to_goal"] is None else str(m["steps_to_goal"])
+        lines.append(f"| {r.case} | {r.controller} | {steps} (of {task.max_steps}) | {m['energy']:.2f} | "
+                     f"{'yes' if r.passed else 'NO'} |")
+    return "\n".join(lines)
 
 
 def _by_interval_and_controller(rows: list[Row]) -> dict:
@@ -196,7 +244,8 @@ def tradeoff_figure(problem: Problem, rows: list[Row], path: Path) -> Path:
     threshold = task.mae_max if isinstance(task, TrackingTask) else None
     title = f"{problem.name}: tracking error against step time"
     if threshold is None:
-        title += " (no MAE bound: the task judges the final hold)"
+        title += (" (no MAE bound: the task judges reaching the goal)" if isinstance(task, GoalTask)
+                  else " (no MAE bound: the task judges the final hold)")
     plot_tradeoff(tradeoff_points(rows), threshold, title=title).savefig(path, dpi=110)
     return path
 
@@ -252,7 +301,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
                 res = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
                 results[label] = res
                 rows.append(Row(f"{tag}, {case}", label, res, task_passed(problem, res)))
-            if ci == 0 or isinstance(problem.task, SetpointTask):
+            if ci == 0 or isinstance(problem.task, (SetpointTask, GoalTask)):
                 xy = (0, 1) if plant.state_names[:2] == ("x", "y") else None
                 figures += save_figures(results, folder / "figures", prefix=f"{tag}_{case.replace(' ', '_')}_", xy=xy)
     settings = {"problem": problem.name, "description": problem.description, "mpc": asdict(problem.mpc),
@@ -266,6 +315,19 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
                f"([{tradeoff}]({tradeoff})): lower is more accurate, further left faster{bound}; open markers "
                f"failed a case, red crosses diverged in one.\n\n"
                f"## Where each controller succeeds or fails\n\n{verdicts(rows)}")
+    if isinstance(problem.task, GoalTask):
+        summary += (f"\n\n## Reaching the goal\n\nA case passes when the state enters the goal set "
+                    f"[{', '.join(f'{a:g}' for a in problem.task.goal_low)}] to "
+                    f"[{', '.join(f'{b:g}' for b in problem.task.goal_high)}] within {problem.task.max_steps} steps "
+                    f"with no failed solve before it; energy is the sum of u^2 over the steps to the goal (over "
+                    f"all steps where it was not reached). MAE above is to the target "
+                    f"{list(problem.task.target)} the MPCs track.\n\n{goal_tables(problem.task, rows)}")
+        goal = [{"case": r.case, "controller": r.controller, "passed": bool(r.passed),
+                 **goal_metrics(problem.task, r.result)} for r in rows]
+        (folder / "goal.json").write_text(json.dumps(goal, indent=2))
+    if not all(isinstance(problem.plant_at(m), Plant) for m in problem.task.intervals):
+        summary += ("\n\nNMPC on the true model did not run: the plant is a black box (a step function), "
+                    "without the equations NMPC needs.")
     path = write_report(folder, f"{problem.name}: Koopman MPC against NMPC and EDMD", rows, settings=settings,
                         figures=figures, summary=summary)
     return path, rows

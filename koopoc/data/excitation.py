@@ -52,14 +52,16 @@ def random_excitation(plant, n_traj: int, n_steps: int, *, x0_low, x0_high, kind
       convex combination of values in the box, so the bounds hold; larger ``smoothing`` gives
       slower inputs with a smaller spread around the box centre.
 
-    All trajectories are simulated in one batched ``plant.simulate`` call. Trajectories whose
+    All trajectories are simulated in one batched ``plant.simulate`` call (a black-box plant
+    steps them together where it has ``batch_step`` or is ``vectorized``). Trajectories whose
     states become non-finite are excluded and counted (``meta["diverged"]``); the number that
     leave the plant's finite state bounds is recorded (``meta["outside_state_bounds"]``) but
     they are kept.
 
     Parameters
     ----------
-    plant : koopoc.Plant
+    plant : koopoc.Plant or koopoc.plants.BlackBox
+        Needs only ``nx``, ``nu``, the bounds, and ``simulate(x0, U)``; no equations.
     n_traj : int
     n_steps : int
         Input steps per trajectory (states: n_steps + 1).
@@ -90,6 +92,9 @@ def random_excitation(plant, n_traj: int, n_steps: int, *, x0_low, x0_high, kind
     """
     from .trajectories import Trajectories
 
+    if not callable(getattr(plant, "simulate", None)):
+        raise KoopocError(f"plant: expected a kp.Plant or kp.plants.BlackBox (with simulate(x0, U)), got "
+                          f"{type(plant).__name__}")
     check_positive(n_traj, "n_traj", integer=True)
     check_positive(n_steps, "n_steps", integer=True)
     check_choice(kind, "kind", KINDS)

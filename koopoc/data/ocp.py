@@ -218,8 +218,10 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
     >>> data.x.shape, data.u.shape
     ((2, 101, 4), (2, 100, 1))
     """
+    from ..plants.blackbox import require_equations
     from .trajectories import Trajectories
 
+    require_equations(plant, "ocp_sample")
     check_positive(n_traj, "n_traj", integer=True)
     check_positive(horizon_time, "horizon_time")
     if n_intervals is None:

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
+from ..plants.blackbox import require_equations
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, tracking_error, weight_matrix
 
 log = logging.getLogger(__name__)
@@ -71,8 +72,7 @@ class NMPC:
     def __init__(self, plant: Plant, horizon: int, Q, R, *, Q_terminal=None, R_delta=None, u_min=None,
                  u_max=None, x_min=None, x_max=None, output_bounds=None, initial_guess="rollout",
                  max_iter: int = 200, ipopt_options: dict | None = None, verbose: bool = False):
-        if not isinstance(plant, Plant):
-            raise KoopocError(f"plant: NMPC needs a koopoc Plant (its CasADi dynamics), got {type(plant).__name__}")
+        require_equations(plant, "NMPC")
         check_positive(horizon, "horizon", integer=True)
         check_positive(max_iter, "max_iter", integer=True)
         nx, nu, N = plant.nx, plant.nu, int(horizon)
