@@ -21,6 +21,7 @@ import numpy as np
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
 from .prediction import PREDICTIONS, LiftedPrediction, relifted_prediction
+from .rti import ReliftedRiccati
 from .sqp import SequentialQP
 from .structured import QP_FORMS, StructuredQP, choose_qp_form, hessian_condition
 
@@ -116,6 +117,14 @@ class KoopmanMPC:
         ("relifted": x+ = decode(A lift(x) + B u + sum_i u_i N_i lift(x)), a nonlinear model on x,
         solved by the sequence of QPs on linear models too; ``cost="state"`` only). See
         ``koopoc.mpc.prediction``.
+    gauss_newton : {"auto", "qp", "riccati"}
+        Bilinear and re-lifted models: how each Gauss-Newton step is solved. "qp": the condensed QP
+        of the sequence of QPs (``sqp.py``), which takes bounds, rate weights and a line search.
+        "riccati": the unconstrained step by a Riccati recursion, rollout and Jacobians included,
+        in one compiled CasADi call (``rti.py``), starting from the shifted previous plan and taking
+        the full step; for ``prediction="relifted"`` with no input, rate or state bounds, no
+        ``R_delta`` and ``sqp_iterations=1``. "auto" (default): "riccati" where it applies.
+        ``gauss_newton`` then holds the choice.
     qp_form : {"auto", "condensed", "structured"}
         Linear models: the QP with the lifted states eliminated ("condensed", solved by ``solver``)
         or kept as variables, the dynamics as constraints ("structured", HPIPM; see
@@ -140,7 +149,8 @@ class KoopmanMPC:
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
-                 prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto"):
+                 prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
+                 gauss_newton: str = "auto"):
         model = as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -186,11 +196,22 @@ class KoopmanMPC:
         if nonlinear and qp_form == "structured":
             raise KoopocError("qp_form: 'structured' is available on linear models predicted in the lifted space only")
         self.qp_form = "condensed"
+        check_choice(gauss_newton, "gauss_newton", ("auto", "qp", "riccati"))
+        self._rti = None
         if nonlinear:
             with _quiet_c_stdout():
                 self._sqp = self._build_sqp(options)
+            why_not = self._riccati_refusal()
+            if gauss_newton == "riccati" and why_not:
+                raise KoopocError(f"gauss_newton: 'riccati' solves the unconstrained re-lifted problem with one step a "
+                                  f"call; this one has {why_not}")
+            if gauss_newton == "riccati" or (gauss_newton == "auto" and not why_not):
+                weights = np.stack([self.Q_terminal if t == N - 1 else self.Q for t in range(N)])
+                self._rti = ReliftedRiccati(model, N, weights, self.R, self.angles)
+            self.gauss_newton = "riccati" if self._rti is not None else "qp"
             self.reset()
             return
+        self.gauss_newton = None
         self._build_opti()
         with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
             self._opti.solver(solver, dict(options, error_on_fail=True))
@@ -316,6 +337,32 @@ class KoopmanMPC:
             pass
 
     # -- bilinear models: a sequence of condensed QPs ------------------------------------------
+    def _riccati_refusal(self) -> str:
+        """Why the Riccati step does not apply here ('' when it does)."""
+        reasons = [why for why, bad in (
+            ("prediction other than 'relifted'", self.prediction != "relifted"),
+            ("input bounds", np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any()),
+            ("input rate bounds", self.du_max is not None), ("state bounds", self._constrained.size > 0),
+            ("an input rate weight", self.R_delta is not None),
+            ("more than one QP a step", self.sqp_iterations != 1)) if bad]
+        return ", ".join(reasons)
+
+    def _call_rti(self, x, ref, u_ref) -> np.ndarray:
+        start = time.perf_counter()
+        target = self._sqp_target(x, ref)
+        U = u_ref.copy() if self._plan is None else shift_one_step(self._plan)
+        U, _ = self._rti.step(x, U, target, u_ref)
+        ok = bool(np.all(np.isfinite(U)))
+        if ok:
+            self._plan = U
+            u = U[0]
+        else:
+            log.info("Koopman MPC (Riccati step) gave a non-finite plan; applying the shifted previous plan")
+            u = self._fallback()
+        self._u_prev = u
+        self.stats = SolveStats(time.perf_counter() - start, 1, "riccati" if ok else "non-finite plan", ok)
+        return u.copy()
+
     def _build_sqp(self, solver_options: dict) -> SequentialQP:
         m, N = self.model, self.horizon
         dynamics = relifted_prediction(m, N) if self.prediction == "relifted" else LiftedPrediction(m)
@@ -388,6 +435,8 @@ class KoopmanMPC:
             raise KoopocError("offset: available with cost='state' on linear models predicted in the lifted space "
                               f"only; this controller has cost={self.cost!r}, prediction={self.prediction!r} on a "
                               f"{'bilinear' if getattr(self.model, 'N', None) is not None else 'linear'} model")
+        if self._rti is not None:
+            return self._call_rti(x, ref, u_ref)
         if self._sqp is not None:
             return self._call_sqp(x, ref, u_ref)
         start = time.perf_counter()

@@ -1,0 +1,104 @@
+"""The real-time iteration on a re-lifted model without constraints: one Gauss-Newton step a
+control step, solved by a Riccati recursion, compiled into one CasADi Function.
+
+On x+ = F(x, u) = decode(A lift(x) + B u + sum_i u_i N_i lift(x)) (``prediction="relifted"``),
+with the cost of :class:`koopoc.KoopmanMPC`,
+
+    sum_{t=1..N} ||wrap(x_t - r_t)||^2_{W_t} + sum_{t=0..N-1} ||u_t - u_ref,t||^2_R,
+
+each call starts from the previous plan shifted by one step (the input reference at the first
+call), rolls F out from the measured state, linearises it along the rollout
+(A_t = dF/dx, B_t = dF/du), and takes the full Gauss-Newton step: the linear-quadratic problem in
+(dx, du) solved backwards by the Riccati recursion and forwards by its gains. That is the same
+step the sequence of QPs (``sqp.py``) takes with one QP a step when nothing bounds it, at the cost
+of one compiled call instead of a condensed QP built in numpy: about 0.1 ms a step on the Dubins
+car's car-feature lift (N = 20) against 8-13 ms. It applies only where there are no input, rate
+or state bounds and no input-rate weight; :class:`KoopmanMPC` chooses it then (``gauss_newton``).
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .base import wrap_angle
+
+
+class ReliftedRiccati:
+    """One compiled Gauss-Newton step of the unconstrained re-lifted problem (module docstring).
+
+    Parameters
+    ----------
+    model : LiftedModel
+        Linear or bilinear, with ``lift_function`` and ``decode_function``.
+    horizon : int
+    weights : array_like (N, nx, nx)
+        W_t on x_{t+1} - r_{t+1}, t = 0..N-1 (the last one the terminal weight).
+    R : array_like (nu, nu)
+    angles : sequence of int
+        States whose errors are wrapped to (-pi, pi].
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, koopoc as kp
+    >>> x = ca.SX.sym("x", 1)
+    >>> f = ca.Function("f", [x], [x])
+    >>> model = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> rti = ReliftedRiccati(model, 5, np.ones((5, 1, 1)), np.eye(1) * 1e-3, ())
+    >>> U, X = rti.step(np.zeros(1), np.zeros((5, 1)), np.ones((5, 1)), np.zeros((5, 1)))
+    >>> (0.1 * np.cumsum(U)).round(3)         # the new plan's states: x_{t+1} = x_t + 0.1 u_t
+    array([0.916, 0.993, 0.999, 1.   , 1.   ])
+    """
+
+    def __init__(self, model, horizon: int, weights, R, angles):
+        nx, nu, N = model.nx, model.nu, int(horizon)
+        self.nx, self.nu, self.N = nx, nu, N
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        y = model.lift_function(xs)
+        y_next = ca.mtimes(ca.DM(model.A), y) + ca.mtimes(ca.DM(model.B), us)
+        for i in range(nu if model.N is not None else 0):
+            y_next = y_next + us[i] * ca.mtimes(ca.DM(model.N[i]), y)
+        x_next = model.decode_function(y_next)
+        F = ca.Function("F", [xs, us], [x_next, ca.jacobian(x_next, xs), ca.jacobian(x_next, us)])
+
+        x0, U = ca.SX.sym("x0", nx), ca.SX.sym("U", nu, N)
+        Rt, Ur = ca.SX.sym("ref", nx, N), ca.SX.sym("u_ref", nu, N)
+        W = [ca.DM(np.asarray(w, dtype=float)) for w in weights]
+        Rm = ca.DM(np.asarray(R, dtype=float))
+        X, A, B, E = [x0], [], [], []
+        for t in range(N):        # rollout and its Jacobians
+            xn, a, b = F(X[-1], U[:, t])
+            X.append(xn)
+            A.append(a)
+            B.append(b)
+            e = xn - Rt[:, t]
+            if angles:
+                e = ca.vertcat(*[wrap_angle(e[i]) if i in angles else e[i] for i in range(nx)])
+            E.append(e)
+        P, p = W[N - 1], ca.mtimes(W[N - 1], E[N - 1])       # value at x_N
+        gains = [None] * N
+        for t in range(N - 1, -1, -1):
+            a, b = A[t], B[t]
+            Quu = Rm + ca.mtimes([b.T, P, b])
+            Qux = ca.mtimes([b.T, P, a])
+            qu = ca.mtimes(Rm, U[:, t] - Ur[:, t]) + ca.mtimes(b.T, p)
+            K, k = -ca.solve(Quu, Qux), -ca.solve(Quu, qu)
+            gains[t] = (K, k)
+            if t > 0:                                         # value at x_t (its own stage cost W_{t-1})
+                P = ca.mtimes([a.T, P, a]) + ca.mtimes(Qux.T, K) + W[t - 1]
+                P = 0.5 * (P + P.T)
+                p = ca.mtimes(a.T, p) + ca.mtimes(Qux.T, k) + ca.mtimes(W[t - 1], E[t - 1])
+        dx, steps = ca.SX.zeros(nx), []
+        for t in range(N):
+            K, k = gains[t]
+            du = ca.mtimes(K, dx) + k
+            steps.append(du)
+            dx = ca.mtimes(A[t], dx) + ca.mtimes(B[t], du)
+        U_new = U + ca.horzcat(*steps)
+        self._step = ca.Function("relifted_riccati", [x0, U, Rt, Ur], [U_new, ca.horzcat(*X)])
+
+    def step(self, x0, U, reference, u_reference) -> tuple[np.ndarray, np.ndarray]:
+        """(new plan (N, nu), the rollout it was linearised along (N + 1, nx)) from the state x0, the
+        plan U (N, nu), the targets r_1..r_N (N, nx) and the input reference (N, nu)."""
+        U_new, X = self._step(x0, np.asarray(U, dtype=float).T, np.asarray(reference, dtype=float).T,
+                              np.asarray(u_reference, dtype=float).T)
+        return np.asarray(U_new).T, np.asarray(X).T
