@@ -1,11 +1,21 @@
 """Koopman MPC step latency: each QP solver, the same QP through Opti, NMPC; scaling with the lifted
-dimension and the horizon. All figures from one run, on one held-out Dubins trajectory.
+dimension and the horizon; the condensed and the structured QP by horizon. All figures from one
+run, on one held-out Dubins trajectory (and the cart-pole for the last table).
 
     .venv/bin/python benchmarks/mpc.py [--model models/dubins] [--steps 300]
+    .venv/bin/python benchmarks/mpc.py --only-qp-forms [--horizons 10 20 40 60 100 200] [--repeats 3]
 
 Latency is the wall time of the whole controller call as the closed loop sees it (lift + QP +
 Python overhead), median and p95 over the steps of a closed-loop run. Without ``--model`` (or when
 the folder does not exist) the lifted model is Polynomial(3) EDMD fitted on the training split.
+
+The last table puts ``KoopmanMPC(qp_form="condensed")`` (daqp) beside ``qp_form="structured"``
+(HPIPM) at each horizon, on the same states: the cart-pole's exact linearisation at the upright
+rest (unstable, |lambda| = 1.32) along a closed loop on the nonlinear cart-pole driven by the
+structured controller, and the Dubins model at the states of the held-out trajectory. Per form:
+the median call over ``--repeats`` runs (and the range of the runs' medians), failed solves, the
+inputs outside their bounds (a "solved" QP whose answer breaks its own constraints), and the
+largest difference between the two forms' inputs.
 """
 from __future__ import annotations
 
@@ -13,11 +23,13 @@ import argparse
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 import koopoc as kp
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
 from koopoc.koopman.edmd import EDMD
+from koopoc.mpc.structured import CONDITION_LIMIT
 from koopoc.report import plain_table
 
 Q, R = [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2]
@@ -62,10 +74,97 @@ def latency_along(controller, x_ref, u_ref, steps):
     return float(np.median(times) * 1e3)
 
 
+CARTPOLE = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.1, u_min=-2.0, u_max=2.0, x_min=[-1.0, -np.inf, -np.inf, -np.inf],
+                x_max=[1.0, np.inf, np.inf, np.inf])
+
+
+def upright_cartpole():
+    """The cart-pole's exact discrete linearisation at the upright rest, in deviations from it."""
+    plant = kp.plants.CartPole()
+    lin = plant.linearize([0.0, 0.0, np.pi, 0.0], [0.0])
+    x = ca.SX.sym("x", 4)
+    identity = ca.Function("lift", [x], [x])
+    return kp.LiftedModel(identity, identity, A=lin.Ad, B=lin.Bd, C=np.eye(4), dt=plant.dt), plant
+
+
+def compare_forms(controllers, calls, repeats, u_max):
+    """Runs ``calls()`` (a generator of (x, ref, u_ref, apply)) ``repeats`` times; at each state
+    calls every controller, timing the call, and feeds the first controller's input to
+    ``apply``. Returns per controller: the repeats' medians [ms], failures and inputs beyond
+    ``u_max``, counted over all repeats, and the largest input difference to the first."""
+    out = {name: {"medians": [], "failed": 0, "outside": 0, "diff": 0.0} for name in controllers}
+    for _ in range(repeats):
+        times = {name: [] for name in controllers}
+        for mpc in controllers.values():
+            mpc.reset()
+        for x, ref, u_ref, apply in calls():
+            inputs = {}
+            for name, mpc in controllers.items():
+                start = time.perf_counter()
+                inputs[name] = mpc(x, ref, u_ref)
+                times[name].append(time.perf_counter() - start)
+                out[name]["failed"] += not mpc.stats.success
+                out[name]["outside"] += bool(np.any(np.abs(inputs[name]) > u_max + 1e-6))
+            first = next(iter(controllers))
+            for name in controllers:
+                out[name]["diff"] = max(out[name]["diff"], float(np.max(np.abs(inputs[name] - inputs[first]))))
+            apply(inputs[first])
+        for name in controllers:
+            out[name]["medians"].append(float(np.median(times[name]) * 1e3))
+    return out
+
+
+def qp_form_table(horizons, repeats, dubins_model, x_ref, u_ref, steps):
+    """Condensed and structured step times by horizon, on the cart-pole and on the Dubins model."""
+    pole_model, plant = upright_cartpole()
+    upright = np.array([0.0, 0.0, np.pi, 0.0])
+    head = ("model", "N", "cond(H) condensed", "build [s] c / s", "condensed median [ms] (runs)",
+            "structured median [ms] (runs)", "failed c / s", "|u| > bound c / s", "max |u_c - u_s|",
+            "structured / condensed")
+    rows = [head]
+    cases = [("cart-pole upright (linearised)", pole_model, CARTPOLE, 2.0),
+             ("Dubins " + str(dubins_model.k), dubins_model, dict(Q=Q, R=R), np.inf)]
+    for label, model, weights, u_max in cases:
+        for N in horizons:
+            built = {}
+            for form in ("structured", "condensed"):
+                start = time.perf_counter()
+                built[form] = kp.KoopmanMPC(model, N, qp_form=form, **weights)
+                built[form + "_s"] = time.perf_counter() - start
+            condition = built["condensed"].hessian_condition
+            controllers = {"structured": built["structured"], "condensed": built["condensed"]}
+            if model is pole_model:
+                def calls(N=N):
+                    state = {"x": upright + [0.3, 0.0, 0.15, 0.0]}
+                    for _ in range(steps):
+                        def apply(u):
+                            state["x"] = plant.step(state["x"], u)
+                        yield state["x"] - upright, np.zeros((N + 1, 4)), None, apply
+            else:
+                def calls(N=N):
+                    for k in range(steps):
+                        yield x_ref[k], x_ref[k: k + N + 1], u_ref[k: k + N], lambda u: None
+            out = compare_forms(controllers, calls, repeats, u_max)
+            c, s = out["condensed"], out["structured"]
+            med = {name: float(np.median(o["medians"])) for name, o in out.items()}
+            rng = {name: f"{min(o['medians']):.3f}-{max(o['medians']):.3f}" for name, o in out.items()}
+            build = f"{built['condensed_s']:.1f} / {built['structured_s']:.1f}"
+            times = [f"{med[form]:.3f} ({rng[form]})" for form in ("condensed", "structured")]
+            rows.append((label, str(N), f"{condition:.1e}", build, *times, f"{c['failed']} / {s['failed']}",
+                         f"{c['outside']} / {s['outside']}", f"{c['diff']:.1e}",
+                         f"{med['structured'] / med['condensed']:.2f}x"))
+            print(f"  {label} N={N} done", flush=True)
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="models/dubins")
     parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--only-qp-forms", action="store_true", help="only the condensed / structured table")
+    parser.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 40, 60, 100, 200])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--qp-form-steps", type=int, default=100)
     args = parser.parse_args()
 
     car = kp.plants.DubinsCar(dt=0.01)
@@ -77,6 +176,8 @@ def main():
     else:
         model, model_name = EDMD(Polynomial(3)).fit(train), "Polynomial(3) EDMD"
     N, steps = 20, args.steps
+    if args.only_qp_forms:
+        return print_qp_forms(args, model, x_ref, u_ref)
     print(f"model: {model_name}, lifted dimension {model.k}, horizon N={N}, {steps} closed-loop steps\n")
 
     rows = []
@@ -103,6 +204,15 @@ def main():
         cells = [f"{latency_along(kp.KoopmanMPC(lifted, n, Q, R), x_ref, u_ref, steps):.3f}" for n in (10, 20, 50)]
         grid.append((str(lifted.k), *cells))
     print(plain_table(grid))
+    print()
+    print_qp_forms(args, model, x_ref, u_ref)
+
+
+def print_qp_forms(args, model, x_ref, u_ref):
+    print(f"KoopmanMPC condensed (daqp) and structured (HPIPM) QP by horizon, {args.qp_form_steps} calls a run, "
+          f"{args.repeats} runs (cond(H): the condensed Hessian's condition number; 'auto' picks structured above "
+          f"{CONDITION_LIMIT:.0e}):")
+    print(plain_table(qp_form_table(args.horizons, args.repeats, model, x_ref, u_ref, args.qp_form_steps)))
 
 
 if __name__ == "__main__":

@@ -53,9 +53,10 @@ QP_FORMS = ("auto", "condensed", "structured")
 
 #: ``qp_form="auto"`` solves the structured QP when the condensed Hessian's condition number (its
 #: largest over its smallest eigenvalue) exceeds this. In double precision a Cholesky factor of H
-#: loses about log10(cond) of its 16 digits; above 1e10 fewer than 6 are left, below the 1e-6 the
-#: solution is used to, and the condensed daqp solutions went wrong from there on the cart-pole
-#: (``benchmarks/mpc.py`` reports both forms and the condition number by horizon).
+#: loses about log10(cond) of its 16 digits; above 1e10 fewer than 6 are left, fewer than the 1e-6
+#: a plan is used to. On the upright cart-pole the condensed daqp inputs agreed with the
+#: structured ones to 3e-7 at cond 2.8e9 (N = 40), were 1e-2 off at 1.9e14 (N = 60, reported
+#: solved) and failed at every step from N = 100 (``benchmarks/mpc.py --only-qp-forms``).
 CONDITION_LIMIT = 1e10
 
 #: What HPIPM is given for an infinite bound, in the equilibrated and scaled units (see the
@@ -159,7 +160,7 @@ class StructuredQP:
         self._compile(problem, solver_options or {})
 
     def _compile(self, problem: dict, solver_options: dict) -> None:
-        """Constant H and A, affine vectors, both tries' HPIPM instances and their step Functions."""
+        """Constant H and A, affine vectors, the HPIPM instance and the step Function."""
         f, zv, gv, params = problem["f"], problem["z"], problem["g"], problem["params"]
         N, nx, nu, n_z, m = self.N, self.nx, self.nu, self.n_z, self.model
         H = ca.hessian(f, zv)[0]
@@ -202,11 +203,6 @@ class StructuredQP:
         lba, uba = E_dm * (ca.DM(lbg) - affine_value[n_z:]), E_dm * (ca.DM(ubg) - affine_value[n_z:])
         lbx_e, ubx_e = lbx / D, ubx / D
 
-        def largest(v):        # the largest finite magnitude (symbolic or constant)
-            if isinstance(v, np.ndarray):
-                return float(np.max(np.abs(v[np.isfinite(v)]), initial=0.0))
-            return ca.mmax(ca.if_else(ca.fabs(v) < np.inf, ca.fabs(v), 0.0))
-
         # the solution's size, estimated (an overestimate loosens the tolerances as much): the
         # dynamics' offsets (A y_0: the state), the boxes of the variables bounded on both sides
         # (the inputs), for those without bounds (the lifted states) the unconstrained optimum along
@@ -219,7 +215,8 @@ class StructuredQP:
         equal = np.flatnonzero(lbg == ubg)
         along_axis = ca.mmax(ca.fabs(q[free.tolist()]) / ca.DM(diag[free])) if free.size else 0.0
         offsets = ca.mmax(ca.fabs(lba[equal.tolist()])) if equal.size else 0.0
-        scale = ca.fmax(ca.fmax(offsets, max(largest(lbx_e[boxed]), largest(ubx_e[boxed]))), along_axis)
+        box = float(np.max(np.abs(np.concatenate([lbx_e[boxed], ubx_e[boxed]])), initial=0.0))
+        scale = ca.fmax(ca.fmax(offsets, box), along_axis)
         scale = ca.fmax(scale, ca.fmax(ca.mmax(ca.fabs(z_guess / D_dm)), at_least))
         scale = ca.if_else(scale > 0, scale, 1.0)
         sol = qp(h=H_e, g=q / scale, a=G_e, lba=lba / scale, uba=uba / scale, lbx=ca.DM(lbx_e) / scale,
