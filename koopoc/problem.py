@@ -94,6 +94,7 @@ class MPCSpec:
     Q_terminal: tuple | None = None      # the weight at k = N (default Q)
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
     bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
+    jit: bool = False                    # compile Koopman MPC's Riccati step to C (KoopmanMPC(jit=...))
     terminal_lqr_at: tuple | None = None  # re-lifted: Q_terminal = the model's LQR cost-to-go at (x_e, u_e)
     # Koopman MPC's state bounds tightened by this much per state: a learned model's prediction
     # errs, and the true plant must stay within the bounds themselves

@@ -118,7 +118,7 @@ def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
         low, high = as_bounds(bounds["x_min"], bounds["x_max"], plant.nx, "state")
         bounds["x_min"], bounds["x_max"] = low + margin, high - margin
     return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
-                      **weights, **bounds)
+                      jit=m.jit, **weights, **bounds)
 
 
 def _controllers(problem: Problem, plant, models: dict) -> dict:

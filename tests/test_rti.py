@@ -70,3 +70,47 @@ def test_auto_takes_the_riccati_step_only_where_it_applies(car):
         kp.KoopmanMPC(model, gauss_newton="riccati", u_max=[1, 1], R_delta=[1, 1], **base)
     with pytest.raises(kp.KoopocError, match="gauss_newton: expected one of"):
         kp.KoopmanMPC(model, gauss_newton="newton", **base)
+
+
+def test_the_compiled_step_equals_the_virtual_machines(car):
+    import shutil
+
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("needs a C compiler")
+    _, model, test = car
+    weights, R = np.stack([np.diag([100.0, 100, 10, 10])] * 6), np.diag([1e-2, 1e-2])
+    plain, compiled = (ReliftedRiccati(model, 6, weights, R, (2,), jit=jit) for jit in (False, True))
+    assert compiled.compiled and not plain.compiled and "-O1" in compiled.compile_note
+    x_ref, u_ref = test[0]
+    for start in (0, 7):
+        args = (x_ref[start], u_ref[start:start + 6] + 0.01, x_ref[start + 1:start + 7], u_ref[start:start + 6])
+        for a, b in zip(plain.step(*args), compiled.step(*args)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_without_a_compiler_the_step_runs_uncompiled_and_says_so(car, monkeypatch):
+    _, model, _ = car
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    rti = ReliftedRiccati(model, 3, np.stack([np.eye(4)] * 3), np.eye(2), (), jit=True)
+    assert not rti.compiled and rti.compile_note == "no C compiler (gcc or cc) on PATH"
+
+
+def test_the_dubins_problems_controller_tracks_references_it_was_not_fit_on():
+    """The problem's car-feature bilinear EDMD, re-lifted with the Riccati step, within the task's
+    bound at the coarse interval on references from seeds the problem does not use."""
+    from koopoc.problem import load_problem
+    from koopoc.run import cached_data, koopman_mpc, task_passed
+
+    problem = load_problem("dubins")
+    label, dictionary, options = next(b for b in problem.model.baselines if b[0].startswith("car-feature"))
+    plant = problem.plant_at(5)
+    train, _, _ = cached_data(problem, 5).split(problem.data.split, seed=problem.data.seed)   # as koopoc run fits it
+    model = kp.EDMD(dictionary(), **options).fit(train)
+    mpc = koopman_mpc(problem, plant, model)
+    assert mpc.gauss_newton == "riccati"
+    fresh = kp.data.dubins_bezier(plant, n_traj=3, n_points=200, seed=2026)
+    N = problem.mpc.horizon
+    for x_ref, u_ref in fresh:
+        result = kp.simulate(plant, mpc, x_ref[0], x_ref, steps=len(u_ref) - N, u_reference=u_ref)
+        assert result.metrics["mae"] <= problem.task.mae_max, result.metrics["mae"]
+        assert task_passed(problem, result)

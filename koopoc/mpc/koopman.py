@@ -125,6 +125,9 @@ class KoopmanMPC:
         the full step; for ``prediction="relifted"`` with no input, rate or state bounds, no
         ``R_delta`` and ``sqp_iterations=1``. "auto" (default): "riccati" where it applies.
         ``gauss_newton`` then holds the choice.
+    jit : bool
+        With the Riccati step: compile it to C with the system's compiler (about 10 s at build,
+        6-9x faster a step); without a compiler it runs uncompiled, logged. See ``rti.py``.
     qp_form : {"auto", "condensed", "structured"}
         Linear models: the QP with the lifted states eliminated ("condensed", solved by ``solver``)
         or kept as variables, the dynamics as constraints ("structured", HPIPM; see
@@ -150,7 +153,7 @@ class KoopmanMPC:
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
                  prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
-                 gauss_newton: str = "auto"):
+                 gauss_newton: str = "auto", jit: bool = False):
         model = as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
         check_choice(cost, "cost", COSTS)
@@ -197,6 +200,8 @@ class KoopmanMPC:
             raise KoopocError("qp_form: 'structured' is available on linear models predicted in the lifted space only")
         self.qp_form = "condensed"
         check_choice(gauss_newton, "gauss_newton", ("auto", "qp", "riccati"))
+        if not isinstance(jit, (bool, np.bool_)):
+            raise KoopocError(f"jit: expected True or False, got {jit!r}")
         self._rti = None
         if nonlinear:
             with _quiet_c_stdout():
@@ -207,7 +212,7 @@ class KoopmanMPC:
                                   f"call; this one has {why_not}")
             if gauss_newton == "riccati" or (gauss_newton == "auto" and not why_not):
                 weights = np.stack([self.Q_terminal if t == N - 1 else self.Q for t in range(N)])
-                self._rti = ReliftedRiccati(model, N, weights, self.R, self.angles)
+                self._rti = ReliftedRiccati(model, N, weights, self.R, self.angles, jit=bool(jit))
             self.gauss_newton = "riccati" if self._rti is not None else "qp"
             self.reset()
             return
