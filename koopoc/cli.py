@@ -183,6 +183,19 @@ def _cmd_advise(args) -> int:
     return 0
 
 
+def _cmd_ship_controller(args) -> int:
+    from .problem import load_problem
+    from .run import ship_controller
+
+    problem = load_problem(args.problem)
+    multiples = [args.interval] if args.interval else sorted(problem.model.controllers)
+    if not multiples:
+        raise KoopocError(f"{args.problem}: the problem names no controllers to ship (ModelSpec.controllers)")
+    for multiple in multiples:
+        print(f"shipped: {ship_controller(problem, multiple, progress=not args.quiet)}")
+    return 0
+
+
 def _cmd_convert_model(args) -> int:
     from .koopman.folder import convert_legacy
 
@@ -258,6 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "problems/pipeline.py's margin)")
     adv.add_argument("--out", default="advice", type=T.out_folder, help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)
+
+    ship = sub.add_parser("ship-controller", help="save a problem's Koopman controllers of record (model and "
+                          "settings) as folders that kp.load_controller reads without torch or data")
+    ship.add_argument("problem", help="a shipped problem or the path of a problem file")
+    ship.add_argument("--interval", type=T.integer(1, 1000), help="only this interval multiple (default: all)")
+    ship.add_argument("--quiet", action="store_true", help="no progress bars")
+    ship.set_defaults(func=_cmd_ship_controller)
 
     conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 (CasADi Function files) in the "
                           "current, data-only format; reads those files, so use it only on folders you trust")

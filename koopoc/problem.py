@@ -40,8 +40,11 @@ class ModelSpec:
     (``symmetry``: (state_signs, input_signs); the lifts train and refit on the training and
     validation data together with its image), the seeds of more lifts trained alike and shipped
     beside it (``ensemble_seeds``: folder ``<shipped>-seed<s>``) whose bilinear refits are averaged
-    with its own (``koopoc.koopman.ensemble.average``), and the EDMD baselines as (label,
-    dictionary factory) or (label, dictionary factory, EDMD options)."""
+    with its own (``koopoc.koopman.ensemble.average``), the EDMD baselines as (label,
+    dictionary factory) or (label, dictionary factory, EDMD options), and the problem's Koopman
+    controllers of record (``controllers``: {interval multiple: (the label of the model it plans
+    on, its shipped controller folder)}), which ``koopoc ship-controller`` writes with
+    :func:`koopoc.save_controller` and ``koopoc run`` loads instead of fitting that model again."""
 
     deep: Mapping = field(default_factory=dict)
     training: Mapping = field(default_factory=dict)
@@ -52,6 +55,7 @@ class ModelSpec:
     ensemble_seeds: tuple = ()
     symmetry: tuple | None = None
     baselines: tuple = ()
+    controllers: Mapping = field(default_factory=dict)
 
     def __post_init__(self):
         seeds = tuple(self.ensemble_seeds)
@@ -373,7 +377,8 @@ def with_model_root(problem, root: Path):
     def absolute(folder):
         return None if folder is None else str(Path(root, folder))    # an absolute folder stays as it is
 
-    model = replace(problem.model, shipped={k: absolute(v) for k, v in problem.model.shipped.items()})
+    model = replace(problem.model, shipped={k: absolute(v) for k, v in problem.model.shipped.items()},
+                    controllers={k: (label, absolute(f)) for k, (label, f) in problem.model.controllers.items()})
     if isinstance(problem, PipelineProblem):
         return replace(problem, model=model, lineups=tuple((r, absolute(f)) for r, f in problem.lineups))
     return replace(problem, model=model)

@@ -6,7 +6,7 @@ import hashlib
 import inspect
 import json
 import logging
-import time
+import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -16,9 +16,11 @@ from tqdm.auto import tqdm
 from . import __version__, analysis
 from .data import Trajectories
 from .errors import KoopocError, as_array, as_bounds
+from .files import new_run_folder
 from .koopman import EDMD, learner_class, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
+from .mpc.artifact import load_controller, save_controller
 from .mpc.lqr import relifted_cost_to_go
 from .plotting import TradeoffPoint, plot_tradeoff, save_figures
 from .plant import Plant
@@ -49,7 +51,8 @@ def cached_data(problem: Problem, multiple: int, cache=None, progress: bool = Fa
     return data
 
 
-def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool) -> dict:
+def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool,
+               skip=()) -> dict:
     """The Deep Koopman model (shipped, or trained now and saved under ``folder``), its bilinear
     refit when the problem asks for one (averaged over the ensemble's members when it has them),
     and the EDMD baselines, as LiftedModels keyed by label."""
@@ -77,16 +80,18 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
                 main = folder / "models" / f"{problem.name}-x{multiple}"
                 folders.append(deep.save(main if s is None else member_folder(main, s)))
         models[DEEP] = load(folders[0])
-        if problem.model.bilinear_refit:
+        n_members = 1 + len(problem.model.ensemble_seeds)
+        refit_label = f"{DEEP}, bilinear refit" + (f", average of {n_members}" if n_members > 1 else "")
+        if problem.model.bilinear_refit and refit_label not in skip:
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
             refits = [DeepKoopman.load(f).refit(fit_train, input_form="bilinear", keep_eigen_form=False,
                                                 equilibria=problem.model.equilibria or None).to_lifted()
                       for f in folders]
-            label = f"{DEEP}, bilinear refit" + (f", average of {len(refits)}" if len(refits) > 1 else "")
-            models[label] = refits[0] if len(refits) == 1 else average(refits)
+            models[refit_label] = refits[0] if len(refits) == 1 else average(refits)
     for label, dictionary, *options in problem.model.baselines:
-        models[label] = EDMD(dictionary(), **(options[0] if options else {})).fit(train)
+        if label not in skip:
+            models[label] = EDMD(dictionary(), **(options[0] if options else {})).fit(train)
     return models
 
 
@@ -107,6 +112,12 @@ def _weights(problem: Problem) -> dict:
 def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
     """The problem's Koopman MPC on ``model``: one QP a step on a linear model; on a bilinear one,
     the problem's sequence of QPs, its prediction, and its terminal LQR weight where it has one."""
+    return KoopmanMPC(model, **koopman_mpc_settings(problem, plant, model))
+
+
+def koopman_mpc_settings(problem: Problem, plant, model) -> dict:
+    """What :func:`koopman_mpc` passes to ``KoopmanMPC`` after the model (what a shipped
+    controller folder records)."""
     m, weights, bounds = problem.mpc, _weights(problem), _bounds(problem, plant)
     prediction = m.bilinear_prediction if model.bilinear else "lifted"
     if prediction == "relifted" and m.terminal_lqr_at is not None:
@@ -117,15 +128,50 @@ def koopman_mpc(problem: Problem, plant, model) -> KoopmanMPC:
             raise KoopocError(f"koopman_state_margin: expected margins >= 0, got {margin}")
         low, high = as_bounds(bounds["x_min"], bounds["x_max"], plant.nx, "state")
         bounds["x_min"], bounds["x_max"] = low + margin, high - margin
-    return KoopmanMPC(model, m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
-                      jit=m.jit, **weights, **bounds)
+    return dict(horizon=m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
+                jit=m.jit, **weights, **bounds)
 
 
-def _controllers(problem: Problem, plant, models: dict) -> dict:
-    """Koopman MPC on every model, NMPC on the true model where the plant has equations (a
-    black-box plant has none), and the problem's baseline controllers."""
+def shipped_controllers(problem: Problem, multiple: int, retrain: bool = False) -> dict:
+    """{model label: KoopmanMPC} of the problem's controllers of record at ``multiple`` whose
+    folders are shipped (``ModelSpec.controllers``), loaded without training or data; empty with
+    ``retrain``."""
+    label, folder = problem.model.controllers.get(multiple, (None, None))
+    if retrain or folder is None or not Path(folder, "controller.json").exists():
+        return {}
+    return {label: load_controller(folder)}
+
+
+def ship_controller(problem: Problem, multiple: int, *, progress: bool = False) -> Path:
+    """Fit the problem's models at ``multiple`` as ``koopoc run`` does, and save the Koopman
+    controller of record there (``ModelSpec.controllers[multiple]``) with its card."""
+    if multiple not in problem.model.controllers:
+        raise KoopocError(f"interval: {problem.name} ships controllers at multiples {sorted(problem.model.controllers)}, "
+                          f"not {multiple}")
+    label, folder = problem.model.controllers[multiple]
+    plant = problem.plant_at(multiple)
+    train, val, _ = cached_data(problem, multiple, progress=progress).split(problem.data.split, seed=problem.data.seed)
+    with tempfile.TemporaryDirectory() as scratch:
+        models = fit_models(problem, multiple, train, val, Path(scratch), False, progress)
+    if label not in models:
+        raise KoopocError(f"controllers: {problem.name} fits no model labelled {label!r}; it fits {sorted(models)}")
+    command = f"koopoc ship-controller {problem.name} --interval {multiple}"
+    save_controller(folder, models[label], description=f"{problem.name}, dt = {plant.dt:g} s: Koopman MPC on "
+                    f"{label}. Rebuild: {command}", **koopman_mpc_settings(problem, plant, models[label]))
+    (Path(folder) / "CARD.md").write_text(
+        f"# Controller card: {problem.name}, dt = {plant.dt:g} s\n\nKoopman MPC on the model {label!r}, with the "
+        f"problem's settings (`problems/{problem.name}.py`), loaded by `kp.load_controller` without torch or data.\n\n"
+        f"Rebuild: `{command}`\n\nIts closed-loop figures: `koopoc run {problem.name}`.\n")
+    return Path(folder)
+
+
+def _controllers(problem: Problem, plant, models: dict, shipped: dict | None = None) -> dict:
+    """Koopman MPC on every model (the shipped controllers as loaded), NMPC on the true model
+    where the plant has equations (a black-box plant has none), and the problem's baseline
+    controllers."""
     m, bounds = problem.mpc, _bounds(problem, plant)
     out = {f"KoopmanMPC ({label})": koopman_mpc(problem, plant, model) for label, model in models.items()}
+    out.update({f"KoopmanMPC ({label})": controller for label, controller in (shipped or {}).items()})
     if isinstance(plant, Plant):
         out["NMPC (true model)"] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem),
                                         **bounds)
@@ -278,22 +324,23 @@ def verdicts(rows: list[Row]) -> str:
 
 def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True):
     """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows)."""
-    folder = Path(out) / f"{problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    (folder / "figures").mkdir(parents=True, exist_ok=True)
+    folder = new_run_folder(out, problem.name)
+    (folder / "figures").mkdir()
     rows, figures = [], []
     for multiple in problem.task.intervals:
         plant = problem.plant_at(multiple)
         data = cached_data(problem, multiple, progress=progress)
         train, val, test = data.split(problem.data.split, seed=problem.data.seed)
-        models = fit_models(problem, multiple, train, val, folder, retrain, progress)
+        shipped = shipped_controllers(problem, multiple, retrain)
+        models = fit_models(problem, multiple, train, val, folder, retrain, progress, skip=set(shipped))
         tag = f"dt={plant.dt:g}"
-        for label, model in models.items():
+        for label, model in [*models.items(), *((label, c.model) for label, c in shipped.items())]:
             fig = analysis.plot_eigenvalues(model)
             slug = "".join(c if c.isalnum() else "_" for c in label.lower())
             path = folder / "figures" / f"{tag}_eigenvalues_{slug}.png"
             fig.savefig(path, dpi=110)
             figures.append(path)
-        controllers = _controllers(problem, plant, models)
+        controllers = _controllers(problem, plant, models, shipped)
         cases = list(task_cases(problem, test, plant, multiple))
         for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
             results = {}

@@ -32,6 +32,8 @@ problem = kp.Problem(
         training={"num_shifts": 7, "num_shifts_middle": 7, "epochs": 60},
         refit=True,
         shipped={1: "models/dubins", 5: "models/dubins-x5"},
+        controllers={1: ("car-feature EDMD, bilinear", "models/dubins-controller"),
+                     5: ("car-feature EDMD, bilinear", "models/dubins-controller-x5")},
         baselines=(("Polynomial(3) EDMD", lambda: D.Polynomial(3)),
                    ("RBF EDMD", lambda: D.ThinPlateRBF(50, seed=0)),
                    ("DMDc", D.Identity),

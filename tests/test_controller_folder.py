@@ -62,3 +62,17 @@ def test_a_changed_or_bad_controller_folder_is_refused(tmp_path):
         kp.load_controller(folder)
     with pytest.raises(kp.KoopocError, match="no controller here"):
         kp.load_controller(tmp_path)
+
+
+def test_the_shipped_dubins_controllers_load_and_koopoc_run_uses_them(tmp_path, monkeypatch):
+    from koopoc.problem import load_problem
+    from koopoc.run import shipped_controllers
+
+    monkeypatch.chdir(tmp_path)                 # found from any working directory
+    problem = load_problem("dubins")
+    for multiple, (label, folder) in problem.model.controllers.items():
+        loaded = shipped_controllers(problem, multiple)
+        mpc = loaded[label]
+        assert mpc.model.dt == problem.dt * multiple and mpc.prediction == "relifted"
+        assert mpc.gauss_newton == "riccati" and mpc.horizon == problem.mpc.horizon
+        assert shipped_controllers(problem, multiple, retrain=True) == {}

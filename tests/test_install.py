@@ -59,6 +59,9 @@ def test_torch_is_an_extra_and_everything_shipped_is_installed():
     assert any(re.match(r"torch\b", d) for d in project["project"]["optional-dependencies"]["learn"])
     data_files = project["tool"]["setuptools"]["data-files"]
     assert data_files["share/koopoc/problems"] == ["problems/*.py"]
-    shipped = sorted(p.name for p in (ROOT / "models").iterdir() if p.is_dir())
-    assert sorted(k.split("/")[-1] for k in data_files if k.startswith("share/koopoc/models/")) == shipped
-    assert all(data_files[f"share/koopoc/models/{m}"] == [f"models/{m}/*"] for m in shipped)
+    shipped = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "models").rglob("*")
+                     if p.is_dir() and any(f.is_file() for f in p.iterdir()))     # controller folders nest a model
+    assert sorted(k[len("share/koopoc/"):] for k in data_files if k.startswith("share/koopoc/models/")) == shipped
+    assert all(data_files[f"share/koopoc/{m}"] == [f"{m}/*.*"] for m in shipped)     # files only, not the nested folder
+    undotted = [str(f) for f in (ROOT / "models").rglob("*") if f.is_file() and "." not in f.name]
+    assert not undotted, f"*.* would not install {undotted}"
