@@ -166,3 +166,16 @@ def test_a_turning_angle_window_stays_continuous():
     u = mpc([0.0], (ramp + 2 * np.pi)[:, None])
     np.testing.assert_allclose(u, mpc.solve_with_opti([0.0], (ramp + 2 * np.pi)[:, None]), atol=1e-6)
     assert u[0] == pytest.approx(4.0, rel=1e-2)           # follows the turn at 0.4 rad per step
+
+
+def test_a_horizon_past_the_limit_is_refused_and_a_slow_build_is_announced(caplog):
+    from koopoc.mpc.koopman import MAX_HORIZON
+
+    x = ca.SX.sym("x", 1)
+    f = ca.Function("f", [x], [x])
+    model = kp.LiftedModel(f, f, A=[[0.9]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    with pytest.raises(kp.KoopocError, match=f"horizon: expected at most {MAX_HORIZON}"):
+        kp.KoopmanMPC(model, horizon=100_000, Q=1.0, R=1.0)
+    with caplog.at_level("WARNING", logger="koopoc.mpc.koopman"):
+        kp.KoopmanMPC(model, horizon=201, Q=1.0, R=1.0, qp_form="condensed")
+    assert "201 input variables" in caplog.text

@@ -33,6 +33,9 @@ SOLVERS = {
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}},
 }
 COSTS = ("state", "lifted")
+#: The longest horizon KoopmanMPC builds, and the condensed QP size past which its build is slow
+#: enough to warn about (measured: tests/test_koopman_mpc.py's model sizes, README).
+MAX_HORIZON, SLOW_BUILD_VARIABLES = 1000, 200
 STATE_CONSTRAINTS = ("soft", "hard")
 
 
@@ -156,6 +159,9 @@ class KoopmanMPC:
                  gauss_newton: str = "auto", jit: bool = False):
         model = as_lifted(model)
         check_positive(horizon, "horizon", integer=True)
+        if horizon > MAX_HORIZON:
+            raise KoopocError(f"horizon: expected at most {MAX_HORIZON} steps (a plan longer than that is no real-time "
+                              f"controller, and its build takes hours), got {horizon}")
         check_choice(cost, "cost", COSTS)
         check_choice(state_constraints, "state_constraints", STATE_CONSTRAINTS)
         check_choice(solver, "solver", SOLVERS)
@@ -217,6 +223,10 @@ class KoopmanMPC:
             self.reset()
             return
         self.gauss_newton = None
+        if qp_form != "structured" and N * nu > SLOW_BUILD_VARIABLES:
+            log.warning("KoopmanMPC: the condensed QP has %d input variables; its build grows faster than its size "
+                        "(Dubins, 2 inputs: 1.2 s at N = 40, 8.7 s at 80, about 60 s at 200 on 2 cores); "
+                        "qp_form='structured' builds in seconds", N * nu)
         self._build_opti()
         with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
             self._opti.solver(solver, dict(options, error_on_fail=True))
