@@ -192,7 +192,14 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
         Bounds; default the plant's. Only finite bounds become constraints.
     seed : int or numpy.random.Generator
     workers : int
-        Processes solving in parallel ('spawn' start method; each builds its own Opti).
+        Processes solving in parallel ('spawn' start method; each builds its own Opti). Spawned
+        workers import the calling script again, as Python's multiprocessing does, so a script
+        that calls ``ocp_sample(..., workers=2)`` at its top level must guard that code::
+
+            if __name__ == "__main__":
+                data = kp.data.ocp_sample(plant, 150, horizon_time=5.0, workers=2, seed=0)
+
+        (without the guard each worker would run the script itself). ``workers=1`` needs none.
     progress : bool
         Show a tqdm bar over solved problems.
     ipopt_options : dict, optional
