@@ -179,3 +179,18 @@ def test_a_horizon_past_the_limit_is_refused_and_a_slow_build_is_announced(caplo
     with caplog.at_level("WARNING", logger="koopoc.mpc.koopman"):
         kp.KoopmanMPC(model, horizon=201, Q=1.0, R=1.0, qp_form="condensed")
     assert "201 input variables" in caplog.text
+
+
+def test_given_the_plant_koopman_mpc_takes_its_bounds_as_nmpc_does():
+    plant = kp.plants.CartPole(dt=0.05)
+    model = kp.load("models/cartpole")
+    nmpc = kp.NMPC(plant, horizon=5, Q=[1, 1, 1, 1], R=1.0)
+    mpc = kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0, plant=plant)
+    for name in ("u_min", "u_max", "x_min", "x_max"):
+        np.testing.assert_array_equal(getattr(mpc, name), np.broadcast_to(getattr(plant, name), getattr(mpc, name).shape))
+    assert np.isfinite(mpc.u_max).all() and np.array_equal(mpc.u_max, nmpc.u_max)
+    mine = kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0, plant=plant, u_max=[1.0])
+    assert mine.u_max.tolist() == [1.0] and mine.u_min.tolist() == plant.u_min.tolist()
+    assert np.isinf(kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0).u_max).all()    # no plant: unbounded
+    with pytest.raises(kp.KoopocError, match="dt: expected"):
+        kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0, plant=kp.plants.CartPole(dt=0.01))

@@ -85,6 +85,11 @@ class KoopmanMPC:
     Q, R : array_like
         Scalar, diagonal or matrix weights on states (nx) and inputs (nu).
     u_min, u_max, du_max, x_min, x_max : array_like, optional
+        Left out: the ``plant``'s where one is given (as :class:`koopoc.NMPC` takes its plant's),
+        else unbounded.
+    plant : Plant, optional
+        The plant this controller will drive: its input and state bounds fill those left out, and
+        its dt, state and input names must be the model's.
     cost : {"state", "lifted"}
         "state" (default) tracks r_k through x = C y (exact for state-inclusive lifts; needs C);
         "lifted" is the thesis's form, tracking lift(r_k) with ``Q_lifted`` (default identity).
@@ -156,8 +161,16 @@ class KoopmanMPC:
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = "daqp",
                  solver_options: dict | None = None, sqp_iterations: int = 1, warm_start: str = "tracked",
                  prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
-                 gauss_newton: str = "auto", jit: bool = False):
+                 gauss_newton: str = "auto", jit: bool = False, plant=None):
         model = as_lifted(model)
+        if plant is not None:     # the plant's bounds where none are given, as NMPC does
+            from types import SimpleNamespace
+
+            from ..simulate import check_consistent
+
+            check_consistent(plant, SimpleNamespace(model=model))
+            u_min, u_max, x_min, x_max = (getattr(plant, name, None) if value is None else value for name, value in
+                                          (("u_min", u_min), ("u_max", u_max), ("x_min", x_min), ("x_max", x_max)))
         check_positive(horizon, "horizon", integer=True)
         if horizon > MAX_HORIZON:
             raise KoopocError(f"horizon: expected at most {MAX_HORIZON} steps (a plan longer than that is no real-time "
