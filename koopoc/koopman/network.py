@@ -209,3 +209,127 @@ class DenseLift:
         return cls([arrays[f"lift_W{i}"] for i in range(n)], [arrays[f"lift_b{i}"] for i in range(n)],
                    header["activation"], header["x_mean"], header["x_std"], header["encoder_states"],
                    header["angles"], header["include_state"])
+
+
+def dense_blocks(W: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """The dense blocks that hold every nonzero of ``W``: (first row, rows, first column,
+    columns) for runs of consecutive rows whose nonzero columns fall in one range.
+
+    A block-diagonal matrix (the later layers of a stacked ensemble, :meth:`DenseLift.stack`)
+    gives its diagonal blocks, a dense one a single block; products then skip the zeros between
+    blocks, which are most of a stacked network's weights.
+
+    Examples
+    --------
+    >>> dense_blocks(np.array([[1.0, 2, 0], [3, 0, 0], [0, 0, 4]]))
+    [(0, 2, 0, 2), (2, 1, 2, 1)]
+    """
+    W = np.asarray(W)
+    blocks, start, lo, hi = [], 0, None, None
+    for r in range(W.shape[0]):
+        cols = np.flatnonzero(W[r])
+        if not cols.size:       # a row of zeros goes with the block it is in
+            continue
+        if lo is not None and (cols[0] >= hi or cols[-1] < lo):
+            blocks.append((start, r - start, lo, hi - lo))
+            start, lo, hi = r, None, None
+        lo = cols[0] if lo is None else min(lo, cols[0])
+        hi = cols[-1] + 1 if hi is None else max(hi, cols[-1] + 1)
+    blocks.append((start, W.shape[0] - start, 0 if lo is None else lo, 0 if lo is None else hi - lo))
+    return [tuple(int(v) for v in b) for b in blocks]
+
+
+class _Layer:
+    """W h + b over a batch, on W's dense blocks: one product when W is dense, one batched
+    product when its blocks tile it as equal diagonal blocks, else one product a block."""
+
+    def __init__(self, W: np.ndarray, b: np.ndarray):
+        self.W, self.b, self.blocks = W, b, dense_blocks(W)
+        r, c = self.blocks[0][1], self.blocks[0][3]
+        tiled = len(self.blocks) > 1 and all(blk == (i * r, r, i * c, c) for i, blk in enumerate(self.blocks)) and \
+            len(self.blocks) * r == W.shape[0] and len(self.blocks) * c == W.shape[1]
+        self.stacked = np.stack([W[i * r:(i + 1) * r, i * c:(i + 1) * c] for i in range(len(self.blocks))]) \
+            if tiled else None
+        self.dense = len(self.blocks) == 1 and self.blocks[0] == (0, W.shape[0], 0, W.shape[1])
+
+    def apply(self, H: np.ndarray) -> np.ndarray:
+        """W H for H (in, m): (out, m), without the bias."""
+        if self.dense or (self.stacked is None and len(self.blocks) == 1):
+            return self.W @ H
+        if self.stacked is not None:
+            nb, r, c = self.stacked.shape
+            return (self.stacked @ H.reshape(nb, c, -1)).reshape(nb * r, -1)
+        out = np.zeros((self.W.shape[0], H.shape[1]))
+        for r0, nr, c0, nc in self.blocks:
+            out[r0:r0 + nr] = self.W[r0:r0 + nr, c0:c0 + nc] @ H[c0:c0 + nc]
+        return out
+
+
+class ReadOutLift:
+    """z = S lift(x) for a fixed matrix S (nz, k), without forming lift(x): S is folded into the
+    last layer (S_phi W_L, S_phi b_L) and, for a state-inclusive lift, into the state's rows.
+
+    The re-lifted prediction needs only S = [C A; C N_1; ...] times the lift, nz = (1 + nu) nx
+    rows where the lift has k (on the cart-pole's stacked three lifts, 8 rows where the last
+    layer has 270), and its Jacobian only in the states the encoder sees. Layers run on their
+    dense blocks (:func:`dense_blocks`).
+
+    Parameters
+    ----------
+    network : DenseLift
+    S : array_like (nz, k)
+    """
+
+    def __init__(self, network: "DenseLift", S):
+        S = as_array(S, "S", (None, network.k))
+        nx = network.nx
+        self.network, self.nx, self.nz, self.activation = network, nx, S.shape[0], network.activation
+        S_state, S_phi = (S[:, :nx], S[:, nx:]) if network.include_state else (np.zeros((S.shape[0], nx)), S)
+        self.state_term = S_state / network.x_std        # z = state_term x + S_phi phi(x)
+        weights = network.weights[:-1] + [S_phi @ network.weights[-1]]
+        biases = network.biases[:-1] + [S_phi @ network.biases[-1]]
+        self.layers = [_Layer(W, b) for W, b in zip(weights, biases)]
+        # the states the encoder's input depends on: the Jacobian's only columns beyond state_term
+        self.tangent_states = sorted(set(network.encoder_states) | set(network.angles))
+
+    def _features(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The encoder's input (n, f) and its Jacobian in the tangent states (n, f, nt)."""
+        F, J = self.network._features(X)
+        return F, J[:, :, self.tangent_states]
+
+    def value(self, X) -> np.ndarray:
+        """z (n, nz) for x (n, nx)."""
+        X = as_array(X, "x", (None, self.nx))
+        H = self._features(X)[0].T
+        for i, layer in enumerate(self.layers):
+            H = layer.apply(H) + layer.b[:, None]
+            if i < len(self.layers) - 1:
+                H = _value(self.activation, H)
+        return H.T + X @ self.state_term.T
+
+    def value_one(self, x: np.ndarray) -> np.ndarray:
+        """z (nz,) for one state x (nx,), unchecked: the inner loop of a rollout."""
+        net = self.network
+        a = x[net.angles]
+        h = np.concatenate((((x - net.x_mean) / net.x_std)[net.encoder_states], np.sin(a), np.cos(a)))[:, None]
+        for i, layer in enumerate(self.layers):
+            h = layer.apply(h) + layer.b[:, None]
+            if i < len(self.layers) - 1:
+                h = _value(self.activation, h)
+        return h[:, 0] + self.state_term @ x
+
+    def jacobian(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """(z (n, nz), d z / d x (n, nz, nx)) for x (n, nx), forward through the layers with one
+        tangent per state the encoder sees, every sample in one product a layer."""
+        X = as_array(X, "x", (None, self.nx))
+        n, nt = X.shape[0], len(self.tangent_states)
+        F, J = self._features(X)
+        H, T = F.T, J.transpose(1, 0, 2).reshape(F.shape[1], n * nt)     # (f, n), (f, n nt)
+        for i, layer in enumerate(self.layers):
+            H, T = layer.apply(H) + layer.b[:, None], layer.apply(T)
+            if i < len(self.layers) - 1:
+                H, slope = _activate(self.activation, H)
+                T = (T.reshape(-1, n, nt) * slope[:, :, None]).reshape(-1, n * nt)
+        dz = np.broadcast_to(self.state_term, (n, self.nz, self.nx)).copy()
+        dz[:, :, self.tangent_states] += T.reshape(self.nz, n, nt).transpose(1, 0, 2)
+        return H.T + X @ self.state_term.T, dz

@@ -9,11 +9,32 @@ far more slowly over a horizon (on the cart-pole's held-out swing-ups the pole's
 rad off after 30 steps re-lifted, 1.2 after 60 in the lifted space). Both give the SQP the same
 things: a lift of the measured state, one step, the rollout along a plan and the Jacobians
 along it.
+
+Speed. A step of Koopman MPC on a re-lifted model asks for 4-6 rollouts of the horizon and two
+batches of Jacobians. On a network lift (:class:`NetworkReliftedPrediction`) they run in a C
+kernel compiled once a process with the system's C compiler (``cc``/``gcc``, or ``$CC``), on
+the network with the read-out folded into its last layer and its block-diagonal layers (a
+stacked ensemble) multiplied block by block; where no compiler builds it, the same folded
+network runs in numpy, and the reason is logged and counted (``COMPILE_FALLBACKS``). Figures:
+``benchmarks/cartpole_relifted.py --timing``.
 """
 from __future__ import annotations
 
+import collections
+import ctypes
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+
 import casadi as ca
 import numpy as np
+
+from ..errors import KoopocError
+from ..koopman.network import ReadOutLift
+
+log = logging.getLogger(__name__)
 
 PREDICTIONS = ("lifted", "relifted")
 
@@ -43,14 +64,15 @@ class LiftedPrediction:
         return [self.model.jacobians(y, u) for y, u in zip(Y, U)]
 
 
-def relifted_prediction(model, horizon: int):
-    """The re-lifted prediction of ``model``: in numpy where the model carries its lift as a
-    network with the state in its rows (a Deep Koopman lift: :class:`NetworkReliftedPrediction`),
-    else compiled from its CasADi lift and decode (:class:`ReliftedPrediction`). Both give the
-    same numbers (tests/test_bilinear.py)."""
+def relifted_prediction(model, horizon: int, compiled="auto"):
+    """The re-lifted prediction of ``model``: through its network where the model carries its
+    lift as one with the state in its rows (a Deep Koopman lift, or an average of them:
+    :class:`NetworkReliftedPrediction`, in C or numpy as ``compiled`` says), else compiled from
+    its CasADi lift and decode (:class:`ReliftedPrediction`). All give the same numbers to
+    rounding (tests/test_bilinear.py, tests/test_relifted_speed.py)."""
     network = getattr(model, "lift_network", None)
     if network is not None and network.include_state and model.C is not None:
-        return NetworkReliftedPrediction(model)
+        return NetworkReliftedPrediction(model, compiled=compiled)
     return ReliftedPrediction(model, horizon)
 
 
@@ -93,37 +115,534 @@ class ReliftedPrediction:
 
 
 class NetworkReliftedPrediction:
-    """Predict on x, re-lifting at every step through ``model.lift_network`` (numpy), for a
-    state-inclusive lift read out linearly, x = C y: then x+ = C (A + sum_i u_i N_i) lift(x) +
-    C B u, and its Jacobians come from the network's, all steps of a plan in one batch."""
+    """Predict on x, re-lifting at every step through ``model.lift_network``, for a
+    state-inclusive lift read out linearly, x = C y: then x+ = z_0 + C B u + sum_i u_i z_i with
+    z = S lift(x), S = [C A; C N_1; ...], and S is folded into the network
+    (:class:`koopoc.koopman.network.ReadOutLift`): only (1 + nu) nx rows leave its last layer.
 
-    def __init__(self, model):
-        self.network, nx, C = model.lift_network, model.nx, model.C
-        self.CA, self.CB = C @ model.A, C @ model.B
-        self.CN = np.zeros((model.nu, nx, model.k)) if model.N is None else np.einsum("xk,ikl->ixl", C, model.N)
-        self._stacked = np.vstack([self.CA, *self.CN])   # one product gives C A y and every C N_i y
-        self.k, self.nu, self.C = nx, model.nu, np.eye(nx)
+    Rollouts, the tracked rollout of the warm start and the Jacobians run in a small C kernel
+    compiled once a process (``compiled``, module docstring of :mod:`koopoc.mpc.prediction`), else
+    in numpy: the rollout one state at a time, the Jacobians all steps of a plan in one batch.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        With a state-inclusive ``lift_network`` and a read-out C.
+    compiled : {"auto", True, False}
+        The C kernel where it builds ("auto": else numpy, the reason logged and counted in
+        ``COMPILE_FALLBACKS``), required (True: a KoopocError where it does not build), or numpy
+        (False). ``self.compiled`` says which runs.
+    """
+
+    def __init__(self, model, compiled="auto"):
+        if compiled not in ("auto", True, False):
+            raise KoopocError(f"compiled: expected 'auto', True or False, got {compiled!r}")
+        network, nx, nu, C = model.lift_network, model.nx, model.nu, model.C
+        N = np.zeros((nu, model.k, model.k)) if model.N is None else model.N
+        self.readout = ReadOutLift(network, np.vstack([C @ model.A, *(C @ n for n in N)]))
+        self.CB = C @ model.B
+        self.k, self.nu, self.C = nx, nu, np.eye(nx)
+        self.kernel, self.compiled = None, False
+        if compiled is not False:
+            library, reason = kernel_library()
+            if library is None and compiled is True:
+                raise KoopocError(f"compiled: the re-lifted kernel did not build ({reason})")
+            if library is None:
+                COMPILE_FALLBACKS[reason] += 1
+                log.warning("re-lifted prediction in numpy: the C kernel is not available (%s)", reason)
+            else:
+                self.kernel, self.compiled = _Kernel(library, self.readout, self.CB), True
 
     def lift(self, x) -> np.ndarray:
         return np.asarray(x, dtype=float)
 
-    def step(self, x, u) -> np.ndarray:
-        z = (self._stacked @ self.network.lift_one(np.asarray(x, dtype=float))).reshape(self.nu + 1, self.k)
-        u = np.asarray(u, dtype=float)
+    def _advance(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        z = z.reshape(self.nu + 1, self.k)
         return z[0] + self.CB @ u + u @ z[1:]
+
+    def step(self, x, u) -> np.ndarray:
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if self.kernel is not None:
+            return self.kernel.rollout(x, u[None])[1]
+        return self._advance(self.readout.value_one(x), u)
 
     def rollout(self, x0, U) -> np.ndarray:
         U = np.asarray(U, dtype=float)
+        if self.kernel is not None:
+            return self.kernel.rollout(np.asarray(x0, dtype=float), U)
         X = np.empty((len(U) + 1, self.k))
         X[0] = x0
         for t in range(len(U)):
-            X[t + 1] = self.step(X[t], U[t])
+            X[t + 1] = self._advance(self.readout.value_one(X[t]), U[t])
         return X
 
+    def tracked_rollout(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
+        """The plan U (N, nu) tracked from x0 by u_t = clip(U_t + K_t (x_t - targets_t)) with
+        ``gains`` K (N, nu, k), within the input bounds and, where ``du_max`` is given, the rate
+        limit from ``u_prev``: (the inputs applied (N, nu), the states (N + 1, k)). The reference
+        is :func:`tracked_rollout`, which this equals to rounding."""
+        if self.kernel is None:
+            return tracked_rollout(self.step, x0, U, gains, targets, u_min, u_max, du_max, u_prev)
+        return self.kernel.tracked(np.asarray(x0, dtype=float), U, gains, targets, u_min, u_max, du_max, u_prev)
+
     def jacobians_along(self, X, U) -> list[tuple[np.ndarray, np.ndarray]]:
-        U = np.asarray(U, dtype=float)
-        Y, J = self.network.jacobian(np.asarray(X[:-1], dtype=float))
-        M = self.CA[None] + np.einsum("ni,ixl->nxl", U, self.CN)
-        A = M @ J
-        B = self.CB[None] + np.einsum("ixl,nl->nxi", self.CN, Y)
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        if self.kernel is not None:
+            return list(zip(*self.kernel.jacobians(X, U)))
+        n, nx, nu = len(U), self.k, self.nu
+        z, dz = self.readout.jacobian(X[:n])
+        w = np.hstack([np.ones((n, 1)), U])                 # x+ = sum_i w_i z_i + C B u
+        A = np.einsum("ni,nixc->nxc", w, dz.reshape(n, nu + 1, nx, nx))
+        B = self.CB[None] + z.reshape(n, nu + 1, nx)[:, 1:].transpose(0, 2, 1)
         return list(zip(A, B))
+
+
+def tracked_rollout(step, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
+    """The plan U tracked from x0 through ``step(x, u) -> x+`` (see
+    :meth:`NetworkReliftedPrediction.tracked_rollout`): (inputs applied, states)."""
+    tracked, X = np.empty_like(U, dtype=float), np.empty((len(U) + 1, len(x0)))
+    X[0], u_last = x0, np.asarray(u_prev, dtype=float)
+    for t in range(len(U)):
+        lo, hi = u_min, u_max
+        if du_max is not None:
+            lo, hi = np.maximum(lo, u_last - du_max), np.minimum(hi, u_last + du_max)
+        tracked[t] = u_last = np.clip(U[t] + gains[t] @ (X[t] - targets[t]), lo, hi)
+        X[t + 1] = step(X[t], tracked[t])
+    return tracked, X
+
+
+# -- the C kernel ------------------------------------------------------------------------------
+# One source for every network: the layout (integers) and numbers (doubles) of a folded network
+# are passed at each call, so it compiles once a process, in under a second. CasADi's generated C
+# for the same dense products walks sparsity patterns one nonzero at a time; here each block of a
+# layer is column-major, so a product is a run of contiguous multiply-adds the compiler
+# vectorises. Its ELU uses its own exp (a degree-13 polynomial after range reduction, a few ulp),
+# which vectorises where libm's expm1 is one call per unit (half of a rollout's time). No
+# -ffast-math: it would let the compiler assume that no value is inf or NaN, and overflow must
+# reach Python as a non-finite prediction.
+KERNEL_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+enum { NX, NU, NF, NT, NENC, NANG, NL, ACT, NZ, MAXW, NHEAD };
+
+typedef struct {
+    int nx, nu, nf, nt, nenc, nang, nl, act, nz, maxw;
+    const int *enc, *ang, *tan, *width, *nblocks, *blocks;
+    const double *mean, *std, *sx, *cb, *b, *w;
+} net_t;
+
+/* ip: NHEAD sizes, then enc[nenc], ang[nang], tan[nt], width[nl + 1], nblocks[nl], and per block
+   (first row, rows, first column, columns); dp: mean[nx], std[nx], sx[nz][nx], cb[nx][nu], the
+   biases of every layer, then every block's weights, column-major. */
+static void parse(const int *ip, const double *dp, net_t *n) {
+    n->nx = ip[NX]; n->nu = ip[NU]; n->nf = ip[NF]; n->nt = ip[NT]; n->nenc = ip[NENC];
+    n->nang = ip[NANG]; n->nl = ip[NL]; n->act = ip[ACT]; n->nz = ip[NZ]; n->maxw = ip[MAXW];
+    const int *p = ip + NHEAD;
+    n->enc = p; p += n->nenc;
+    n->ang = p; p += n->nang;
+    n->tan = p; p += n->nt;
+    n->width = p; p += n->nl + 1;
+    n->nblocks = p; p += n->nl;
+    n->blocks = p;
+    n->mean = dp; n->std = dp + n->nx; n->sx = n->std + n->nx; n->cb = n->sx + n->nz * n->nx;
+    n->b = n->cb + n->nx * n->nu;
+    int nb = 0;
+    for (int l = 0; l < n->nl; ++l) nb += n->width[l + 1];
+    n->w = n->b + nb;
+}
+
+/* exp(h) for h <= 0: h = n ln 2 + r, |r| <= ln 2 / 2, exp(r) by Horner, times 2^n built in the
+   exponent bits (n from the 1.5 2^52 rounding trick). */
+static inline double exp_nonpositive(double h) {
+    h = h < -708.0 ? -708.0 : h;
+    double t = h * 1.4426950408889634 + 6755399441055744.0;
+    double n = t - 6755399441055744.0;
+    double r = (h - n * 6.93147180369123816490e-01) - n * 1.90821492927058770002e-10;
+    double p = 1.6059043836821613e-10;
+    p = p * r + 2.08767569878680990e-09;
+    p = p * r + 2.50521083854417188e-08;
+    p = p * r + 2.75573192239858907e-07;
+    p = p * r + 2.75573192239858907e-06;
+    p = p * r + 2.48015873015873016e-05;
+    p = p * r + 1.98412698412698413e-04;
+    p = p * r + 1.38888888888888889e-03;
+    p = p * r + 8.33333333333333333e-03;
+    p = p * r + 4.16666666666666667e-02;
+    p = p * r + 1.66666666666666667e-01;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    int64_t bits;
+    memcpy(&bits, &t, sizeof bits);
+    bits = (bits - 0x4338000000000000LL + 1023) << 52;
+    double scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return p * scale;
+}
+
+/* out (nr, m) += W G for a column-major block W (nr, nc) and G (nc, m) row-major: tiles of
+   4 rows by 8 columns of out held in registers over the sum (each entry adds in order of j) */
+static void block_gemm(int nr, int nc, int m, const double *restrict W, const double *restrict G,
+                       double *restrict out) {
+    int i = 0;
+    for (; i + 4 <= nr; i += 4) {
+        int c = 0;
+        for (; c + 8 <= m; c += 8) {
+            double acc[4][8];
+            for (int r = 0; r < 4; ++r)
+                for (int q = 0; q < 8; ++q) acc[r][q] = out[(i + r) * m + c + q];
+            for (int j = 0; j < nc; ++j) {
+                const double *g = G + j * m + c, *w = W + j * nr + i;
+                for (int r = 0; r < 4; ++r)
+                    for (int q = 0; q < 8; ++q) acc[r][q] += w[r] * g[q];
+            }
+            for (int r = 0; r < 4; ++r)
+                for (int q = 0; q < 8; ++q) out[(i + r) * m + c + q] = acc[r][q];
+        }
+        for (; c < m; ++c)
+            for (int r = 0; r < 4; ++r) {
+                double a = out[(i + r) * m + c];
+                for (int j = 0; j < nc; ++j) a += W[j * nr + i + r] * G[j * m + c];
+                out[(i + r) * m + c] = a;
+            }
+    }
+    for (; i < nr; ++i)
+        for (int c = 0; c < m; ++c) {
+            double a = out[i * m + c];
+            for (int j = 0; j < nc; ++j) a += W[j * nr + i] * G[j * m + c];
+            out[i * m + c] = a;
+        }
+}
+
+/* activation(h) into h, its slope into s (when s is not NULL), over m values; one loop per
+   activation, so that each vectorises */
+static void activate(int act, double *restrict h, double *restrict s, int m) {
+    if (act == 0) {
+        if (s) for (int i = 0; i < m; ++i) s[i] = h[i] > 0 ? 1.0 : 0.0;
+        for (int i = 0; i < m; ++i) h[i] = h[i] > 0 ? h[i] : 0.0;
+    } else if (act == 1) {
+        if (s)
+            for (int i = 0; i < m; ++i) {
+                double x = h[i], e = exp_nonpositive(x < 0 ? x : 0.0);
+                s[i] = x > 0 ? 1.0 : e;
+                h[i] = x > 0 ? x : e - 1.0;
+            }
+        else
+            for (int i = 0; i < m; ++i) {
+                double x = h[i], e = exp_nonpositive(x < 0 ? x : 0.0);
+                h[i] = x > 0 ? x : e - 1.0;
+            }
+    } else {
+        for (int i = 0; i < m; ++i) h[i] = tanh(h[i]);
+        if (s) for (int i = 0; i < m; ++i) s[i] = 1.0 - h[i] * h[i];
+    }
+}
+
+/* out[0..nr) += W h for a column-major block W (nr, nc), four columns a pass (a quarter of the
+   loads and stores of out; each out[i] still adds the columns in order) */
+static void block_product(int nr, int nc, const double *restrict W, const double *restrict h,
+                          double *restrict out) {
+    int j = 0;
+    for (; j + 4 <= nc; j += 4) {
+        const double *a = W + j * nr, *b = a + nr, *c = b + nr, *d = c + nr;
+        double ha = h[j], hb = h[j + 1], hc = h[j + 2], hd = h[j + 3];
+        for (int i = 0; i < nr; ++i) out[i] = (((out[i] + a[i] * ha) + b[i] * hb) + c[i] * hc) + d[i] * hd;
+    }
+    for (; j < nc; ++j) {
+        const double *a = W + j * nr;
+        double ha = h[j];
+        for (int i = 0; i < nr; ++i) out[i] += a[i] * ha;
+    }
+}
+
+/* the encoder's input for x: standardised encoder states, then sin and cos of the angles */
+static void features(const net_t *n, const double *x, double *f) {
+    for (int p = 0; p < n->nenc; ++p) f[p] = (x[n->enc[p]] - n->mean[n->enc[p]]) / n->std[n->enc[p]];
+    for (int p = 0; p < n->nang; ++p) {
+        f[n->nenc + p] = sin(x[n->ang[p]]);
+        f[n->nenc + n->nang + p] = cos(x[n->ang[p]]);
+    }
+}
+
+/* z = S lift(x) for one state: each block a run of column axpys */
+static void forward_one(const net_t *n, const double *x, double *z, double *work) {
+    double *h = work, *g = work + n->maxw;
+    features(n, x, h);
+    const int *blk = n->blocks;
+    const double *w = n->w, *b = n->b;
+    for (int l = 0; l < n->nl; ++l) {
+        int wo = n->width[l + 1], last = l == n->nl - 1;
+        double *restrict out = last ? z : g;
+        memcpy(out, b, sizeof(double) * wo);
+        for (int k = 0; k < n->nblocks[l]; ++k, blk += 4) {
+            block_product(blk[1], blk[3], w, h + blk[2], out + blk[0]);
+            w += blk[1] * blk[3];
+        }
+        b += wo;
+        if (!last) {
+            activate(n->act, out, 0, wo);
+            double *swap = h; h = g; g = swap;
+        }
+    }
+    for (int r = 0; r < n->nz; ++r)
+        for (int c = 0; c < n->nx; ++c) z[r] += n->sx[r * n->nx + c] * x[c];
+}
+
+static void advance(const net_t *n, const double *z, const double *u, double *x_next) {
+    for (int r = 0; r < n->nx; ++r) {
+        double acc = z[r];
+        for (int i = 0; i < n->nu; ++i) acc += n->cb[r * n->nu + i] * u[i];
+        for (int i = 0; i < n->nu; ++i) acc += u[i] * z[(i + 1) * n->nx + r];
+        x_next[r] = acc;
+    }
+}
+
+int relift_work_size(const int *ip, int steps) {
+    int m = steps * (1 + ip[NT]);
+    return 2 * ip[MAXW] * (m > 1 ? m : 1) + ip[NZ] + ip[MAXW] * 2;
+}
+
+/* X (N + 1, nx): x0 and the states along U (N, nu) */
+void relift_rollout(const int *ip, const double *dp, const double *x0, const double *U, int N, double *X,
+                    double *work) {
+    net_t n;
+    parse(ip, dp, &n);
+    double *z = work + 2 * n.maxw;
+    memcpy(X, x0, sizeof(double) * n.nx);
+    for (int t = 0; t < N; ++t) {
+        forward_one(&n, X + t * n.nx, z, work);
+        advance(&n, z, U + t * n.nu, X + (t + 1) * n.nx);
+    }
+}
+
+/* The plan U tracked from x0: u_t = clip(U_t + K_t (x_t - T_t)) in [lo, hi], the rate limit du
+   (NULL: none) from u_prev included; the inputs applied into V (N, nu), the states into X. */
+void relift_tracked(const int *ip, const double *dp, const double *x0, const double *U, const double *K,
+                    const double *T, const double *u_min, const double *u_max, const double *du,
+                    const double *u_prev, int N, double *V, double *X, double *work) {
+    net_t n;
+    parse(ip, dp, &n);
+    int nx = n.nx, nu = n.nu;
+    double *z = work + 2 * n.maxw;
+    const double *last = u_prev;
+    memcpy(X, x0, sizeof(double) * nx);
+    for (int t = 0; t < N; ++t) {
+        const double *x = X + t * nx;
+        double *v = V + t * nu;
+        for (int i = 0; i < nu; ++i) {
+            double lo = u_min[i], hi = u_max[i];
+            if (du) {
+                double a = last[i] - du[i], c = last[i] + du[i];
+                lo = a > lo || a != a ? a : lo;
+                hi = c < hi || c != c ? c : hi;
+            }
+            double acc = 0;
+            for (int c = 0; c < nx; ++c) acc += K[(t * nu + i) * nx + c] * (x[c] - T[t * nx + c]);
+            double u = U[t * nu + i] + acc;
+            u = u < lo ? lo : u;
+            u = u > hi ? hi : u;
+            v[i] = u;
+        }
+        last = v;
+        forward_one(&n, x, z, work);
+        advance(&n, z, v, X + (t + 1) * nx);
+    }
+}
+
+/* A (N, nx, nx) = d x+ / d x, B (N, nx, nu) = d x+ / d u at the first N rows of X with U (N, nu).
+   Every step's value and tangents (one per state the encoder sees) form the columns of one
+   matrix G (width, N (1 + nt)); a layer is then one product, row by row. */
+void relift_jacobians(const int *ip, const double *dp, const double *X, const double *U, int N, double *A,
+                      double *B, double *work) {
+    net_t n;
+    parse(ip, dp, &n);
+    int nx = n.nx, nu = n.nu, nt = n.nt, nf = n.nf, m = N * (1 + nt);
+    double *G = work, *H = work + n.maxw * m, *slope = H + n.maxw * m, *f = slope + n.maxw;
+    for (int s = 0; s < N; ++s) {
+        const double *x = X + s * nx;
+        features(&n, x, f);
+        for (int p = 0; p < nf; ++p) {
+            G[p * m + s] = f[p];
+            for (int q = 0; q < nt; ++q) G[p * m + N + s * nt + q] = 0.0;
+        }
+        for (int q = 0; q < nt; ++q) {
+            int i = n.tan[q];
+            for (int p = 0; p < n.nenc; ++p)
+                if (n.enc[p] == i) G[p * m + N + s * nt + q] = 1.0 / n.std[i];
+            for (int p = 0; p < n.nang; ++p)
+                if (n.ang[p] == i) {
+                    G[(n.nenc + p) * m + N + s * nt + q] = cos(x[i]);
+                    G[(n.nenc + n.nang + p) * m + N + s * nt + q] = -sin(x[i]);
+                }
+        }
+    }
+    const int *blk = n.blocks;
+    const double *w = n.w, *b = n.b;
+    for (int l = 0; l < n.nl; ++l) {
+        int wo = n.width[l + 1];
+        memset(H, 0, sizeof(double) * wo * m);
+        for (int k = 0; k < n.nblocks[l]; ++k, blk += 4) {
+            block_gemm(blk[1], blk[3], m, w, G + blk[2] * m, H + blk[0] * m);
+            w += blk[1] * blk[3];
+        }
+        for (int r = 0; r < wo; ++r)
+            for (int s = 0; s < N; ++s) H[r * m + s] += b[r];
+        b += wo;
+        if (l < n.nl - 1)
+            for (int r = 0; r < wo; ++r) {
+                double *row = H + r * m;
+                activate(n.act, row, slope, N);
+                for (int s = 0; s < N; ++s)
+                    for (int q = 0; q < nt; ++q) row[N + s * nt + q] *= slope[s];
+            }
+        double *swap = G; G = H; H = swap;
+    }
+    /* G: z's values and tangents, without the state's term */
+    for (int s = 0; s < N; ++s) {
+        const double *x = X + s * nx, *u = U + s * nu;
+        double *As = A + s * nx * nx, *Bs = B + s * nx * nu;
+        for (int r = 0; r < nx; ++r) {
+            for (int c = 0; c < nx; ++c) {
+                double acc = n.sx[r * nx + c];
+                for (int i = 0; i < nu; ++i) acc += u[i] * n.sx[((i + 1) * nx + r) * nx + c];
+                As[r * nx + c] = acc;
+            }
+            for (int q = 0; q < nt; ++q) {
+                double acc = G[r * m + N + s * nt + q];
+                for (int i = 0; i < nu; ++i) acc += u[i] * G[((i + 1) * nx + r) * m + N + s * nt + q];
+                As[r * nx + n.tan[q]] += acc;
+            }
+            for (int i = 0; i < nu; ++i) {
+                int row = (i + 1) * nx + r;
+                double zi = G[row * m + s];
+                for (int c = 0; c < nx; ++c) zi += n.sx[row * nx + c] * x[c];
+                Bs[r * nu + i] = n.cb[r * nu + i] + zi;
+            }
+        }
+    }
+}
+"""
+
+COMPILE_FALLBACKS: collections.Counter = collections.Counter()
+"""Why the re-lifted prediction fell back to numpy, and how often (one count a prediction built)."""
+
+_ACTIVATION_CODES = {"relu": 0, "elu": 1, "tanh": 2}
+_library = None
+
+
+def kernel_library():
+    """The compiled kernel (a ctypes library, built once a process) and '' or, when it did not
+    build, None and the reason. ``$KOOPOC_COMPILE=0`` turns it off; ``$CC`` names the compiler
+    (default: cc, else gcc on the path). It is compiled into a private temporary folder that is
+    removed once the library is loaded: nothing compiled is read from anywhere else."""
+    global _library
+    if os.environ.get("KOOPOC_COMPILE", "1").strip() == "0":
+        return None, "turned off by KOOPOC_COMPILE=0"
+    if _library is None:
+        _library = _build_library()
+    return _library
+
+
+def _build_library():
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc or not shutil.which(cc):
+        return None, f"no C compiler found ({'CC=' + cc if cc else 'neither cc nor gcc on the path'})"
+    folder = tempfile.mkdtemp(prefix="koopoc-relift-")
+    try:
+        source, library = os.path.join(folder, "relift.c"), os.path.join(folder, "relift.so")
+        with open(source, "w") as f:
+            f.write(KERNEL_SOURCE)
+        reason = ""
+        for flags in (["-O3", "-march=native"], ["-O3"]):     # -march=native is not every compiler's
+            try:
+                done = subprocess.run([cc, *flags, "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC",
+                                       source, "-o", library, "-lm"], capture_output=True, text=True, timeout=120)
+            except (OSError, subprocess.SubprocessError) as exc:
+                return None, f"{cc} did not run ({exc})"
+            if done.returncode == 0:
+                try:
+                    return _bind(ctypes.CDLL(library)), ""
+                except OSError as exc:
+                    return None, f"the compiled kernel did not load ({exc})"
+            lines = (done.stderr or done.stdout).strip().splitlines()
+            reason = f"{cc} {' '.join(flags)} failed: {lines[-1] if lines else f'exit status {done.returncode}'}"
+        return None, reason
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _bind(library):
+    ints, doubles = ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_double)
+    library.relift_work_size.argtypes, library.relift_work_size.restype = [ints, ctypes.c_int], ctypes.c_int
+    library.relift_rollout.argtypes = [ints, doubles, doubles, doubles, ctypes.c_int, doubles, doubles]
+    library.relift_tracked.argtypes = [ints, doubles, doubles, doubles, doubles, doubles, doubles, doubles, doubles,
+                                       doubles, ctypes.c_int, doubles, doubles, doubles]
+    library.relift_jacobians.argtypes = [ints, doubles, doubles, doubles, ctypes.c_int, doubles, doubles, doubles]
+    for name in ("relift_rollout", "relift_tracked", "relift_jacobians"):
+        getattr(library, name).restype = None
+    return library
+
+
+def _pointer(a: np.ndarray, kind=ctypes.c_double):
+    return a.ctypes.data_as(ctypes.POINTER(kind))
+
+
+class _Kernel:
+    """A folded network (:class:`ReadOutLift`) and C B packed for the C kernel, with its calls."""
+
+    def __init__(self, library, readout: ReadOutLift, CB: np.ndarray):
+        net, nx = readout.network, readout.nx
+        widths = [readout.layers[0].W.shape[1]] + [layer.W.shape[0] for layer in readout.layers]
+        blocks = [b for layer in readout.layers for b in layer.blocks]
+        head = [nx, CB.shape[1], widths[0], len(readout.tangent_states), len(net.encoder_states), len(net.angles),
+                len(readout.layers), _ACTIVATION_CODES[readout.activation], readout.nz, max(widths)]
+        self.ints = np.ascontiguousarray(
+            head + net.encoder_states + net.angles + readout.tangent_states + widths +
+            [len(layer.blocks) for layer in readout.layers] + [v for b in blocks for v in b], dtype=np.intc)
+        weights = [layer.W[r0:r0 + nr, c0:c0 + nc].ravel(order="F")
+                   for layer in readout.layers for r0, nr, c0, nc in layer.blocks]
+        self.doubles = np.ascontiguousarray(np.concatenate(
+            [net.x_mean, net.x_std, readout.state_term.ravel(), CB.ravel(), *[layer.b for layer in readout.layers],
+             *weights]), dtype=float)
+        self.library, self.nx, self.nu = library, nx, CB.shape[1]
+        self._ip, self._dp = _pointer(self.ints, ctypes.c_int), _pointer(self.doubles)
+        self._work = {}
+
+    def _work_for(self, steps: int) -> np.ndarray:
+        if steps not in self._work:
+            self._work[steps] = np.empty(self.library.relift_work_size(self._ip, steps))
+        return self._work[steps]
+
+    def rollout(self, x0, U) -> np.ndarray:
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        U = np.ascontiguousarray(U, dtype=float)
+        if x0.shape != (self.nx,) or U.ndim != 2 or U.shape[1] != self.nu:
+            raise KoopocError(f"x0, U: expected ({self.nx},) and (N, {self.nu}), got {x0.shape} and {U.shape}")
+        X = np.empty((len(U) + 1, self.nx))
+        self.library.relift_rollout(self._ip, self._dp, _pointer(x0), _pointer(U), len(U), _pointer(X),
+                                    _pointer(self._work_for(1)))
+        return X
+
+    def tracked(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
+        N = len(U)
+        arrays = [np.ascontiguousarray(a, dtype=float) for a in (x0, U, gains, targets, u_min, u_max, u_prev)]
+        x0, U, gains, targets, u_min, u_max, u_prev = arrays
+        if gains.shape != (N, self.nu, self.nx) or targets.shape[0] < N or targets.shape[1:] != (self.nx,):
+            raise KoopocError(f"gains, targets: expected ({N}, {self.nu}, {self.nx}) and ({N}, {self.nx}), got "
+                              f"{gains.shape} and {targets.shape}")
+        du = None if du_max is None else np.ascontiguousarray(du_max, dtype=float)
+        V, X = np.empty((N, self.nu)), np.empty((N + 1, self.nx))
+        self.library.relift_tracked(self._ip, self._dp, _pointer(x0), _pointer(U), _pointer(gains), _pointer(targets),
+                                    _pointer(u_min), _pointer(u_max), None if du is None else _pointer(du),
+                                    _pointer(u_prev), N, _pointer(V), _pointer(X), _pointer(self._work_for(1)))
+        return V, X
+
+    def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
+        N = len(U)
+        X, U = np.ascontiguousarray(X[:N], dtype=float), np.ascontiguousarray(U, dtype=float)
+        A, B = np.empty((N, self.nx, self.nx)), np.empty((N, self.nx, self.nu))
+        self.library.relift_jacobians(self._ip, self._dp, _pointer(X), _pointer(U), N, _pointer(A), _pointer(B),
+                                      _pointer(self._work_for(N)))
+        return A, B

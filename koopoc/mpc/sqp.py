@@ -29,6 +29,20 @@ import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
+from .prediction import tracked_rollout
+
+KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
+
+
+def _least_squares(S: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimum-norm least-squares solution of S X = b: ``numpy.linalg.lstsq``, by division
+    for one input (its 1 x 1 case, without lstsq's SVD call, the larger part of the warm start's
+    Riccati recursion in numpy). Least squares, not solve: S = R + B' P B is singular where R is
+    only semi-definite."""
+    if S.shape == (1, 1):
+        s = S[0, 0]
+        return b / s if s != 0 else np.zeros_like(b)
+    return np.linalg.lstsq(S, b, rcond=None)[0]
 
 
 class SequentialQP:
@@ -48,6 +62,7 @@ class SequentialQP:
                  solver: str, solver_options: dict):
         self.dynamics, self.N, self.nu, self.k = dynamics, horizon, dynamics.nu, dynamics.k
         self.output, self.weights, self.angles, self.R, self.R_delta = output, weights, list(angles), R, R_delta
+        self._stage = output.T @ weights @ output        # (N, k, k): C' W_t C, the recursion's stage weights
         self.u_min, self.u_max, self.du_max = u_min, u_max, du_max
         self.constrained, self.soft, self.slack_weight = constrained, soft, slack_weight
         self.C_con = dynamics.C[constrained] if len(constrained) else np.zeros((0, dynamics.k))
@@ -63,27 +78,53 @@ class SequentialQP:
         self.qp = ca.conic("koopman_sqp_qp", solver, {"h": ca.Sparsity.dense(nv, nv),
                                                        "a": ca.Sparsity.dense(self.n_con, nv)},
                            dict(error_on_fail=False, **solver_options))
-        self.H = np.zeros((nv, nv))
+        # the QP is evaluated in place (buffer API): a call with numpy arguments converted each
+        # dense H and A to a DM, about two thirds of the call (1.5 ms against 0.6 ms on the
+        # cart-pole's N = 30 QP). H and Acon are column-major views of the solver's arguments.
+        self._qp_args = [np.zeros(self.qp.nnz_in(i)) for i in range(self.qp.n_in())]
+        self._qp_res = [np.zeros(self.qp.nnz_out(i)) for i in range(self.qp.n_out())]
+        self._qp_buffer, self._qp_evaluate = self.qp.buffer()
+        for i, a in enumerate(self._qp_args):
+            self._qp_buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._qp_res):
+            self._qp_buffer.set_res(i, memoryview(r))
+        self._qp_in = {name: self._qp_args[i] for i, name in enumerate(self.qp.name_in())}
+        self.H = self._qp_in["h"].reshape(nv, nv, order="F")
+        self.Acon = self._qp_in["a"].reshape(self.n_con, nv, order="F")
         self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
-        self._last_rollout = None           # (y0, U, Y): a step asks for the same rollout up to three times
-        self.Acon = np.zeros((self.n_con, nv))
+        self._rollouts = []                 # the last (y0, U, Y): a step asks for the same rollout up to four times
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
         if n_rate:
             self.Acon[:n_rate, :self.n_du] = self.D
+        if self.n_s:
+            n = N * nc
+            self.Acon[n_rate:n_rate + n, self.n_du:], self.Acon[n_rate + n:, self.n_du:] = -np.eye(n), np.eye(n)
+        # what every QP shares: the input weight's block, the rate terms' matrices, tiled bounds
+        self._R_blocks = np.kron(np.eye(N), R)
+        self._rate_hessian = None if R_delta is None else self.D.T @ np.kron(np.eye(N), R_delta) @ self.D
+        self._rate_gradient = None if R_delta is None else self.D.T @ np.kron(np.eye(N), R_delta)
+        self._du_bound = None if du_max is None else np.tile(du_max, N)
+        self._u_lo, self._u_hi = np.tile(u_min, N), np.tile(u_max, N)
+        self._x_lo, self._x_hi = np.tile(self.x_lo, N), np.tile(self.x_hi, N)
+        self._identity_output = output.shape == (self.k, self.k) and np.array_equal(output, np.eye(self.k))
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
-        last one is kept: the warm start's cost, the QP about that start and the line search's
-        base cost, and the plan's states after the accepted step, each roll out a plan just rolled
-        out."""
-        last = self._last_rollout
-        if last is not None and np.array_equal(last[0], y0) and np.array_equal(last[1], U):
-            return last[2]
+        last ``KEPT_ROLLOUTS`` are kept: the warm start's two candidates' costs, the QP about the
+        one chosen and the line search's base cost, and the plan's states after the accepted
+        step, each roll out a plan just rolled out."""
+        for y0_kept, U_kept, Y in self._rollouts:
+            if np.array_equal(U_kept, U) and np.array_equal(y0_kept, y0):
+                return Y
         with np.errstate(over="ignore", invalid="ignore"):
             Y = self.dynamics.rollout(y0, U)
-        self._last_rollout = (np.array(y0, dtype=float), np.array(U, dtype=float), Y)
+        self._keep(y0, U, Y)
         return Y
+
+    def _keep(self, y0, U, Y) -> None:
+        self._rollouts = [(np.array(y0, dtype=float), np.array(U, dtype=float), Y)] + \
+            self._rollouts[:KEPT_ROLLOUTS - 1]
 
     def sensitivities(self, Y: np.ndarray, U: np.ndarray) -> np.ndarray:
         """M (N, k, N nu): M[t] = d y_{t+1} / d U along the rollout Y (forward in time, zero for
@@ -102,14 +143,15 @@ class SequentialQP:
         """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
         output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
         K = [np.zeros((self.nu, self.k))] * self.N
-        P = self.output.T @ self.weights[-1] @ self.output
+        stage = self._stage
+        P = stage[-1]
         for t in reversed(range(self.N)):
             A_t, B_t = self.linearisation[t]
-            # least squares, not solve: R + B' P B is singular where R is only semi-definite
-            K[t] = -np.linalg.lstsq(self.R + B_t.T @ P @ B_t, B_t.T @ P @ A_t, rcond=None)[0]
-            P = A_t.T @ P @ (A_t + B_t @ K[t])
+            PB = P @ B_t
+            K[t] = -_least_squares(self.R + B_t.T @ PB, PB.T @ A_t)
+            P = A_t.T @ (P @ A_t + PB @ K[t])
             if t:
-                P = 0.5 * (P + P.T) + self.output.T @ self.weights[t - 1] @ self.output
+                P = 0.5 * (P + P.T) + stage[t - 1]
         return K
 
     def warm_start(self, y0, plan, plan_states, reference, u_reference, u_prev) -> np.ndarray:
@@ -125,16 +167,14 @@ class SequentialQP:
                 return shifted
             if not all(np.all(np.isfinite(K)) for K in gains):
                 return shifted
-            gains, targets = gains[1:] + gains[-1:], plan_states[1:]
-            tracked, y, u_last = np.empty_like(shifted), np.asarray(y0, float), np.asarray(u_prev, float)
-            for t in range(self.N):
-                lo, hi = self.u_min, self.u_max
-                if self.du_max is not None:
-                    lo, hi = np.maximum(lo, u_last - self.du_max), np.minimum(hi, u_last + self.du_max)
-                tracked[t] = u_last = np.clip(shifted[t] + gains[t] @ (y - targets[t]), lo, hi)
-                y = self.dynamics.step(y, tracked[t])
+            gains, targets = np.stack(gains[1:] + gains[-1:]), plan_states[1:]
+            track = getattr(self.dynamics, "tracked_rollout", None)
+            args = (np.asarray(y0, float), shifted, gains, targets, self.u_min, self.u_max, self.du_max,
+                    np.asarray(u_prev, float))
+            tracked, Y = track(*args) if track is not None else tracked_rollout(self.dynamics.step, *args)
         if not np.all(np.isfinite(tracked)):
             return shifted
+        self._keep(y0, tracked, Y)      # its cost, and the QP about it when chosen, need no new rollout
         cost = lambda U: self.cost(y0, U, reference, u_reference, u_prev)
         return tracked if cost(tracked) <= cost(shifted) else shifted
 
@@ -152,10 +192,10 @@ class SequentialQP:
         if not np.all(np.isfinite(Y)):
             return np.inf
         e, du = self.tracking_error(Y, reference), U - u_reference
-        J = np.einsum("tz,tzw,tw->", e, self.weights, e) + np.einsum("ti,ij,tj->", du, self.R, du)
+        J = np.sum((self.weights @ e[:, :, None])[:, :, 0] * e) + np.sum((du @ self.R) * du)
         if self.R_delta is not None:
             rate = np.diff(np.vstack([u_prev, U]), axis=0)
-            J += np.einsum("ti,ij,tj->", rate, self.R_delta, rate)
+            J += np.sum((rate @ self.R_delta) * rate)
         if self.soft and len(self.constrained):
             Xc = Y[1:] @ self.C_con.T
             v = np.maximum(Xc - self.x_hi, 0) + np.maximum(self.x_lo - Xc, 0)
@@ -183,46 +223,48 @@ class SequentialQP:
         M = self.sensitivities(Y, U) if np.all(np.isfinite(Y)) else Y
         if not (np.all(np.isfinite(Y)) and np.all(np.isfinite(M))):     # the model blew up along the plan
             return None, {"success": False, "return_status": "non-finite prediction along the plan"}
-        G = np.einsum("zk,tkv->tzv", self.output, M)                  # (N, n_z, N nu)
-        WG = np.einsum("tzw,twv->tzv", self.weights, G)
+        G = M if self._identity_output else self.output @ M            # (N, n_z, N nu)
+        WG = self.weights @ G
         e = self.tracking_error(Y, reference)
         u = U.ravel()
         du_ref = u - u_reference.ravel()
-        H, g = self.H, np.zeros(self.H.shape[0])
-        H[:n_du, :n_du] = 2 * (np.einsum("tzv,tzw->vw", G, WG) + np.kron(np.eye(N), self.R))
-        g[:n_du] = 2 * (np.einsum("tzv,tz->v", WG, e) + (du_ref.reshape(N, nu) @ self.R).ravel())
+        H, g = self.H, self._qp_in["g"]
+        n_out = G.shape[1]
+        H[:n_du, :n_du] = 2 * (G.reshape(N * n_out, n_du).T @ WG.reshape(N * n_out, n_du) + self._R_blocks)
+        g[:n_du] = 2 * (WG.reshape(N * n_out, n_du).T @ e.ravel() + (du_ref.reshape(N, nu) @ self.R).ravel())
         rate = self.D @ u
         rate[:nu] -= u_prev
         if self.R_delta is not None:
-            Rd = np.kron(np.eye(N), self.R_delta)
-            H[:n_du, :n_du] += 2 * self.D.T @ Rd @ self.D
-            g[:n_du] += 2 * self.D.T @ Rd @ rate
+            H[:n_du, :n_du] += 2 * self._rate_hessian
+            g[:n_du] += 2 * self._rate_gradient @ rate
         if self.n_s:
             g[n_du:] = self.slack_weight
-        lba, uba = np.full(self.n_con, -np.inf), np.full(self.n_con, np.inf)
+        lba, uba = self._qp_in["lba"], self._qp_in["uba"]
+        lba[:], uba[:] = -np.inf, np.inf
         if self.n_rate:
-            lba[:self.n_rate], uba[:self.n_rate] = -np.tile(self.du_max, N) - rate, np.tile(self.du_max, N) - rate
+            lba[:self.n_rate], uba[:self.n_rate] = -self._du_bound - rate, self._du_bound - rate
         if len(self.constrained):
-            Xc = Y[1:] @ self.C_con.T                                    # (N, nc)
-            Gc = np.einsum("ck,tkv->tcv", self.C_con, M).reshape(-1, n_du)
-            lo, hi = (np.tile(b, N) - Xc.ravel() for b in (self.x_lo, self.x_hi))
+            Xc = (Y[1:] @ self.C_con.T).ravel()                          # (N nc,)
+            Gc = (self.C_con @ M).reshape(-1, n_du)
+            lo, hi = self._x_lo - Xc, self._x_hi - Xc
             r0, n = self.n_rate, Gc.shape[0]
             if self.soft:
-                S = np.eye(n)
-                self.Acon[r0:r0 + n, :n_du], self.Acon[r0:r0 + n, n_du:] = Gc, -S
-                self.Acon[r0 + n:, :n_du], self.Acon[r0 + n:, n_du:] = Gc, S
+                self.Acon[r0:r0 + n, :n_du], self.Acon[r0 + n:, :n_du] = Gc, Gc
                 uba[r0:r0 + n], lba[r0 + n:] = hi, lo
             else:
                 self.Acon[r0:, :n_du] = Gc
                 lba[r0:], uba[r0:] = lo, hi
-        lbx = np.concatenate([np.tile(self.u_min, N) - u, np.zeros(self.n_s)])
-        ubx = np.concatenate([np.tile(self.u_max, N) - u, np.full(self.n_s, np.inf)])
+        lbx, ubx = self._qp_in["lbx"], self._qp_in["ubx"]
+        lbx[:n_du], ubx[:n_du] = self._u_lo - u, self._u_hi - u
+        lbx[n_du:], ubx[n_du:] = 0.0, np.inf
+        for name in ("x0", "lam_x0", "lam_a0"):     # the solver starts cold, as a call without them did
+            self._qp_in[name][:] = 0.0
         try:
-            sol = self.qp(h=H, g=g, a=self.Acon, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            self._qp_evaluate()
         except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
             return None, {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
-        stats = self.qp.stats()
-        step = np.asarray(sol["x"]).ravel()[:n_du]
+        stats = self._qp_buffer.stats()
+        step = self._qp_res[0][:n_du].copy()
         if not stats.get("success", False) or not np.all(np.isfinite(step)):
             return None, stats
         return U + step.reshape(N, nu), stats

@@ -1,0 +1,248 @@
+"""The re-lifted prediction's fast paths (koopoc.mpc.prediction, koopoc.koopman.network): the
+read-out folded into the network, its layers on their dense blocks, the compiled C kernel and its
+numpy fallback give the reference's numbers (CasADi's lift and Jacobians, step-by-step Python),
+and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
+compiler builds it; the fallback is tested by taking the compiler away."""
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.linalg import block_diag
+
+import koopoc as kp
+from koopoc.errors import KoopocError
+from koopoc.koopman.ensemble import average
+from koopoc.koopman.network import DenseLift, ReadOutLift, dense_blocks
+from koopoc.mpc import prediction
+from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, tracked_rollout
+from koopoc.mpc.sqp import _least_squares
+
+ATOL = 1e-10
+
+
+def _network(rng, activation="elu", widths=(12, 10), n_out=6, x_mean=None, x_std=None):
+    """A random state-inclusive lift of a 4-state plant that sees states 1 and 3 and the angle 2
+    through its sin and cos (as the cart-pole's lifts do)."""
+    sizes = [4, *widths, n_out]
+    weights = [rng.normal(scale=1.0 / np.sqrt(a), size=(b, a)) for a, b in zip(sizes[:-1], sizes[1:])]
+    biases = [rng.normal(scale=0.3, size=b) for b in sizes[1:]]
+    x_mean = rng.normal(scale=0.2, size=4) if x_mean is None else x_mean
+    x_std = rng.uniform(0.5, 3.0, size=4) if x_std is None else x_std
+    return DenseLift(weights, biases, activation, x_mean, x_std, [1, 3], [2], True)
+
+
+def _model(network, rng, nu=1, bilinear=True, dt=0.05):
+    """A lifted model on ``network`` with random, mildly contracting A, B and N."""
+    k, nx = network.k, network.nx
+    A = rng.normal(size=(k, k))
+    A *= 0.9 / max(abs(np.linalg.eigvals(A)))
+    B, C = rng.normal(scale=0.3, size=(k, nu)), np.hstack([np.diag(network.x_std), np.zeros((nx, k - nx))])
+    N = rng.normal(scale=0.05, size=(nu, k, k)) if bilinear else None
+    y = ca.SX.sym("y", k)
+    decode = ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)])
+    return kp.LiftedModel(network.function(), decode, A, B, C, dt=dt, N=N, angles=(2,), x_mean=network.x_mean,
+                          x_std=network.x_std, lift_network=network)
+
+
+def _without_network(model):
+    return kp.LiftedModel(model.lift_function, model.decode_function, model.A, model.B, model.C, dt=model.dt,
+                          N=model.N, angles=model.angles)
+
+
+def _models():
+    """A one-input and a two-input model for each activation, and an average of two (block-diagonal
+    later layers)."""
+    rng = np.random.default_rng(7)
+    out = {f"{act}, nu={nu}": _model(_network(rng, act), rng, nu=nu) for act in ("elu", "relu", "tanh")
+           for nu in (1, 2)}
+    scaling = dict(x_mean=np.zeros(4), x_std=np.array([0.6, 0.6, 2.4, 4.8]))
+    out["average of two"] = average([_model(_network(rng, **scaling), rng), _model(_network(rng, **scaling), rng)])
+    out["linear"] = _model(_network(rng), rng, bilinear=False)
+    return out
+
+
+MODELS = _models()
+needs_kernel = pytest.mark.skipif(prediction.kernel_library()[0] is None,
+                                  reason=f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+
+
+def _plan(model, n=12, seed=3):
+    rng = np.random.default_rng(seed)
+    return np.array([0.2, -0.3, 2.5, 1.0]), rng.uniform(-1.5, 1.5, (n, model.nu))
+
+
+def test_dense_blocks_cover_every_nonzero_and_find_a_stack_s_diagonal():
+    rng = np.random.default_rng(0)
+    stacked = block_diag(rng.normal(size=(3, 2)), rng.normal(size=(4, 5)), rng.normal(size=(2, 2)))
+    assert dense_blocks(stacked) == [(0, 3, 0, 2), (3, 4, 2, 5), (7, 2, 7, 2)]
+    dense = rng.normal(size=(5, 4))
+    assert dense_blocks(dense) == [(0, 5, 0, 4)]
+    assert dense_blocks(np.zeros((3, 2))) == [(0, 3, 0, 0)]
+    overlapping = np.array([[1.0, 0, 0], [0, 0, 0], [0, 2, 0], [0, 3, 4], [0, 0, 0]])
+    for W in (stacked, dense, overlapping, np.eye(4)):
+        rebuilt = np.zeros_like(W)
+        for r0, nr, c0, nc in dense_blocks(W):
+            rebuilt[r0:r0 + nr, c0:c0 + nc] = W[r0:r0 + nr, c0:c0 + nc]
+        np.testing.assert_array_equal(rebuilt, W)
+
+
+@pytest.mark.parametrize("name", ["elu, nu=2", "tanh, nu=1", "average of two"])
+def test_the_read_out_lift_is_s_times_the_lift_and_its_jacobian(name):
+    model = MODELS[name]
+    network, rng = model.lift_network, np.random.default_rng(1)
+    S = rng.normal(size=(6, network.k))
+    readout = ReadOutLift(network, S)
+    X = rng.uniform(-3, 3, size=(9, 4))
+    Y, J = network.jacobian(X)
+    z, dz = readout.jacobian(X)
+    np.testing.assert_allclose(z, Y @ S.T, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(dz, S @ J, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(readout.value(X), Y @ S.T, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(readout.value_one(X[4]), S @ Y[4], rtol=0, atol=ATOL)
+    if name == "average of two":       # the stacked network's later layers run on their blocks
+        assert [len(layer.blocks) for layer in readout.layers] == [1, 2, 1]
+        assert readout.layers[1].stacked is not None
+    assert readout.tangent_states == [1, 2, 3]
+
+
+def test_a_read_out_of_a_lift_without_the_state_folds_s_into_the_last_layer():
+    rng = np.random.default_rng(2)
+    full = _network(rng)
+    phi_only = DenseLift(full.weights, full.biases, full.activation, full.x_mean, full.x_std, [1, 3], [2], False)
+    S = rng.normal(size=(3, phi_only.k))
+    X = rng.uniform(-2, 2, size=(5, 4))
+    Y, J = phi_only.jacobian(X)
+    z, dz = ReadOutLift(phi_only, S).jacobian(X)
+    np.testing.assert_allclose(z, Y @ S.T, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(dz, S @ J, rtol=0, atol=ATOL)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_the_numpy_prediction_equals_casadi_s(name):
+    model = MODELS[name]
+    fast, reference = NetworkReliftedPrediction(model, compiled=False), ReliftedPrediction(model, 12)
+    assert not fast.compiled
+    _check_against_reference(fast, reference, model)
+
+
+@needs_kernel
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_the_compiled_prediction_equals_casadi_s(name):
+    model = MODELS[name]
+    fast, reference = NetworkReliftedPrediction(model, compiled=True), ReliftedPrediction(model, 12)
+    assert fast.compiled
+    _check_against_reference(fast, reference, model)
+
+
+def _check_against_reference(fast, reference, model):
+    x0, U = _plan(model)
+    X = reference.rollout(x0, U)
+    np.testing.assert_allclose(fast.rollout(x0, U), X, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast.step(x0, U[0]), X[1], rtol=0, atol=ATOL)
+    for (A_f, B_f), (A_r, B_r) in zip(fast.jacobians_along(X, U), reference.jacobians_along(X, U)):
+        np.testing.assert_allclose(A_f, A_r, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(B_f, B_r, rtol=0, atol=ATOL)
+    rng = np.random.default_rng(4)
+    gains, targets = rng.normal(scale=0.5, size=(len(U), model.nu, 4)), X[1:] + rng.normal(scale=0.05, size=X[1:].shape)
+    u_min, u_max, u_prev = np.full(model.nu, -1.0), np.full(model.nu, 1.2), np.full(model.nu, 0.3)
+    for du_max in (None, np.full(model.nu, 0.4)):       # clipped to the bounds, and to the rate limit
+        tracked, X_t = fast.tracked_rollout(x0, U, gains, targets, u_min, u_max, du_max, u_prev)
+        tracked_ref, X_ref = tracked_rollout(reference.step, x0, U, gains, targets, u_min, u_max, du_max, u_prev)
+        np.testing.assert_allclose(tracked, tracked_ref, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(X_t, X_ref, rtol=0, atol=ATOL)
+        assert np.all(tracked >= u_min) and np.all(tracked <= u_max)
+        rates = np.abs(np.diff(np.vstack([u_prev, tracked]), axis=0))
+        if du_max is None:      # the clipping was exercised: some inputs on their bounds, or rates at the limit
+            assert np.any(tracked == u_max) or np.any(tracked == u_min)
+        else:
+            assert np.all(rates <= du_max + 1e-12) and np.any(rates >= du_max - 1e-12)
+
+
+@needs_kernel
+def test_the_compiled_rollout_overflows_to_non_finite_states_as_numpy_does():
+    model = MODELS["tanh, nu=1"]
+    huge = kp.LiftedModel(model.lift_function, model.decode_function, model.A * 1e80, model.B, model.C,
+                          dt=model.dt, N=model.N, angles=model.angles, lift_network=model.lift_network)
+    x0, U = _plan(model, n=8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        compiled = NetworkReliftedPrediction(huge, compiled=True).rollout(x0, U)
+        numpy = NetworkReliftedPrediction(huge, compiled=False).rollout(x0, U)
+    assert not np.all(np.isfinite(compiled)) and not np.all(np.isfinite(numpy))
+    np.testing.assert_array_equal(np.isfinite(compiled), np.isfinite(numpy))
+
+
+def _mpc(model, horizon=10):
+    return kp.KoopmanMPC(model, horizon, Q=[10.0, 1.0, 10.0, 1.0], R=0.01 * np.eye(model.nu),
+                         u_min=np.full(model.nu, -0.5), u_max=np.full(model.nu, 0.5),
+                         du_max=np.full(model.nu, 0.3), x_min=[-0.3, -np.inf, -np.inf, -np.inf],
+                         x_max=[0.3, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2)
+
+
+@pytest.mark.parametrize("name", ["elu, nu=1", "relu, nu=2", "average of two"])
+def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_paths(name, monkeypatch):
+    """Ten closed-loop steps on the model's own re-lifted step, the cart's bound and the rate limit
+    in play: every path's input the reference path's (CasADi's lift and Jacobians) to 1e-7."""
+    model = MODELS[name]
+    reference = _mpc(_without_network(model))
+    paths = {"compiled": _mpc(model)}
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    paths["numpy"] = _mpc(model)
+    monkeypatch.delenv("KOOPOC_COMPILE")
+    assert not paths["numpy"]._sqp.dynamics.compiled
+    assert paths["compiled"]._sqp.dynamics.compiled == (prediction.kernel_library()[0] is not None)
+    plant = ReliftedPrediction(model, 1)
+    x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
+    bounded, u_last = 0, np.zeros(model.nu)
+    for _ in range(10):
+        u = reference(x, ref)
+        assert reference.stats.success
+        for controller in paths.values():
+            np.testing.assert_allclose(controller(x, ref), u, rtol=0, atol=1e-7)
+            assert controller.stats.success and controller.stats.iterations == reference.stats.iterations
+        bounded += int(np.any(np.abs(u) >= 0.5 - 1e-9) or np.any(np.abs(u - u_last) >= 0.3 - 1e-9))
+        x, u_last = plant.step(x, u), u
+    assert bounded      # an input bound or the rate limit was active on some step
+
+
+def test_without_a_compiler_the_prediction_runs_in_numpy_and_says_why(monkeypatch, caplog):
+    model = MODELS["elu, nu=1"]
+    monkeypatch.setattr(prediction, "_library", None)       # build again, with no compiler to be found
+    monkeypatch.setenv("CC", "koopoc-no-such-compiler")
+    before = sum(prediction.COMPILE_FALLBACKS.values())
+    with caplog.at_level("WARNING", logger="koopoc.mpc.prediction"):
+        fast = NetworkReliftedPrediction(model)
+    assert not fast.compiled and fast.kernel is None
+    reason = prediction.kernel_library()[1]
+    assert "no C compiler" in reason and "koopoc-no-such-compiler" in reason
+    assert reason in caplog.text
+    assert sum(prediction.COMPILE_FALLBACKS.values()) == before + 1 and prediction.COMPILE_FALLBACKS[reason] >= 1
+    _check_against_reference(fast, ReliftedPrediction(model, 12), model)
+    with pytest.raises(KoopocError, match="did not build"):
+        NetworkReliftedPrediction(model, compiled=True)
+
+
+def test_a_compiler_that_fails_is_a_fallback_with_its_message(monkeypatch):
+    false = __import__("shutil").which("false")
+    if false is None:
+        pytest.skip("no 'false' program to stand in for a failing compiler")
+    monkeypatch.setattr(prediction, "_library", None)
+    monkeypatch.setenv("CC", false)
+    library, reason = prediction.kernel_library()
+    assert library is None and "failed" in reason
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    assert prediction.kernel_library() == (None, "turned off by KOOPOC_COMPILE=0")
+
+
+def test_numpy_prediction_refuses_an_unknown_compiled_option():
+    with pytest.raises(KoopocError, match="compiled"):
+        NetworkReliftedPrediction(MODELS["elu, nu=1"], compiled="yes")
+
+
+def test_least_squares_is_numpy_s_minimum_norm_solution():
+    rng = np.random.default_rng(5)
+    b = rng.normal(size=(1, 4))
+    for S in (np.array([[2.5]]), np.array([[-1e-300]]), np.array([[0.0]])):
+        np.testing.assert_allclose(_least_squares(S, b), np.linalg.lstsq(S, b, rcond=None)[0], rtol=1e-14, atol=0)
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])
+    b2 = rng.normal(size=(2, 4))
+    np.testing.assert_allclose(_least_squares(singular, b2), np.linalg.lstsq(singular, b2, rcond=None)[0],
+                               rtol=1e-12, atol=1e-14)
