@@ -25,9 +25,9 @@ def set_weights(model, seed=0):
     return net
 
 
-def hand_losses(model, X, U, Sp, T, a1, a2, a3):
-    """Eqs. 3.26-3.29 written out sample by sample, with the closed-form rollout
-    y_m = A^m y_0 + sum_{n=1}^m A^(n-1) B u_(m-n+1) (physical B = B / u_std)."""
+def hand_losses(model, X, U, Sp, T, a1, a2, a3, R=0, a4=0.0):
+    """Eqs. 3.26-3.29 and the rollout term over R shifts written out sample by sample, with the
+    closed-form rollout y_m = A^m y_0 + sum_{n=1}^m A^(n-1) B u_(m-n+1) (physical B = B / u_std)."""
     p = {k: v.detach().numpy() for k, v in model.net.state_dict().items()}
     net, nx = model.net, model.nx
     mean, std = p["x_mean"], p["x_std"]
@@ -50,8 +50,10 @@ def hand_losses(model, X, U, Sp, T, a1, a2, a3):
             return (std * y[:nx] - mean) / std
         return mlp("decoder", y, 2)
 
-    lam = rho * np.tanh(p["real_param"]) if net.stable else p["real_param"]
-    mu = rho / (1 + np.exp(-p["radius_param"])) if net.stable else p["radius_param"]
+    lam = rho * np.tanh(p["real_param"]) if net.stable is True else p["real_param"]
+    mu = rho / (1 + np.exp(-p["radius_param"])) if net.stable is True else p["radius_param"]
+    if net.stable == "auto":     # clipped to the bound
+        lam, mu = np.clip(lam, -rho, rho), np.clip(mu, -rho, rho)
     K = np.zeros((net.m, net.m))
     for j, l in enumerate(lam):
         K[j, j] = l
@@ -59,28 +61,33 @@ def hand_losses(model, X, U, Sp, T, a1, a2, a3):
         i = len(lam) + 2 * j
         K[i:i + 2, i:i + 2] = r * np.array([[np.cos(w), np.sin(w)], [-np.sin(w), np.cos(w)]])
     if net.include_state:
-        Axx = np.diag(rho * np.tanh(p["state_param"])) if net.stable else p["state_param"]
+        Axx = np.diag(rho * np.tanh(p["state_param"])) if net.stable is True else p["state_param"]
+        if net.stable == "auto":    # the free matrix scaled down to spectral radius rho_max when above it
+            Axx = Axx * min(1.0, rho / np.abs(np.linalg.eigvals(Axx)).max())
         A = np.block([[Axx, p["A_xz"]], [np.zeros((net.m, nx)), K]])
     else:
         A = K
     B = p["B"] / p["u_std"]
     mp = np.linalg.matrix_power
-    recon, pred, lin, inf1, inf2 = [], [], [], 0.0, 0.0
+    recon, pred, lin, roll, inf1, inf2 = [], [], [], [], 0.0, 0.0
     for x, u in zip(X, U):
         xs = (x - mean) / std
         y0 = encode(x[0])
         e0 = decode_standardised(y0) - xs[0]
         recon.append(np.mean(e0 ** 2))
         inf1 = max(inf1, np.abs(e0).max())
-        ym = [mp(A, m) @ y0 + sum(mp(A, n - 1) @ B @ u[m - n] for n in range(1, m + 1)) for m in range(1, max(Sp, T) + 1)]
+        ym = [mp(A, m) @ y0 + sum(mp(A, n - 1) @ B @ u[m - n] for n in range(1, m + 1))
+              for m in range(1, max(Sp, T, R) + 1)]
         pred.append([np.mean((xs[m] - decode_standardised(ym[m - 1])) ** 2) for m in range(1, Sp + 1)])
         lin.append([np.mean((encode(x[m]) - ym[m - 1]) ** 2) for m in range(1, T + 1)])
+        roll.append([np.mean((xs[m] - decode_standardised(ym[m - 1])) ** 2) for m in range(1, R + 1)])
         inf2 = max(inf2, np.abs(xs[1] - decode_standardised(ym[0])).max())
     recon, pred, lin = np.mean(recon), np.mean(pred), np.mean(lin)   # equal counts: mean of means
     W = sum((v ** 2).sum() for k, v in p.items() if k.endswith("weight") and k.split(".")[0] in ("encoder", "decoder"))
-    unreg = a1 * (recon + pred) + lin + a2 * (inf1 + inf2)
+    roll = np.mean(roll) if R else 0.0
+    unreg = a1 * (recon + pred) + lin + a2 * (inf1 + inf2) + a4 * roll
     return {"recon": recon, "pred": pred, "lin": lin, "inf": inf1 + inf2, "weights": W,
-            "total": unreg + a3 * W, "unregularised": unreg}
+            "total": unreg + a3 * W, "unregularised": unreg, "rollout": roll}
 
 
 @pytest.fixture(scope="module")
@@ -94,22 +101,24 @@ def small(nu=2, **kw):
 
 
 # -- structure -------------------------------------------------------------------------------
-@pytest.mark.parametrize("include_state, stable", [(False, False), (True, False), (True, True)])
-@pytest.mark.parametrize("Sp, T", [(3, 2), (2, 3)])
-def test_each_loss_term_matches_a_hand_computation(include_state, stable, Sp, T):
+@pytest.mark.parametrize("include_state, stable", [(False, False), (True, False), (True, True), (True, "auto"),
+                                                   (False, "auto")])
+@pytest.mark.parametrize("Sp, T, R", [(3, 2, 0), (2, 3, 0), (1, 2, 3)])
+def test_each_loss_term_matches_a_hand_computation(include_state, stable, Sp, T, R):
     model = kp.DeepKoopman(2, 1, num_real=1, num_complex_pairs=1, widths=(3,), activation="tanh",
                            include_state=include_state, stable=stable, rho_max=0.9, angles=(1,))
     set_weights(model, seed=3)
     rng = np.random.default_rng(1)
     X, U = rng.normal(size=(4, 4, 2)), rng.normal(size=(4, 3, 1))
-    a1, a2, a3 = 0.7, 0.3, 1e-2
+    a1, a2, a3, a4 = 0.7, 0.3, 1e-2, (0.4 if R else 0.0)
     got = koopman_losses(model.net, torch.as_tensor(X), torch.as_tensor(U), num_shifts=Sp,
-                         num_shifts_middle=T, a1=a1, a2=a2, a3=a3).as_floats()
-    want = hand_losses(model, X, U, Sp, T, a1, a2, a3)
+                         num_shifts_middle=T, a1=a1, a2=a2, a3=a3, rollout_shifts=R, a4=a4).as_floats()
+    want = hand_losses(model, X, U, Sp, T, a1, a2, a3, R, a4)
     for term, value in want.items():
         assert got[term] == pytest.approx(value, rel=1e-12, abs=1e-14), term
     chunked = evaluate_losses(model.net, torch.as_tensor(X), torch.as_tensor(U), num_shifts=Sp,
-                              num_shifts_middle=T, a1=a1, a2=a2, a3=a3, chunk=3).as_floats()
+                              num_shifts_middle=T, a1=a1, a2=a2, a3=a3, rollout_shifts=R, a4=a4,
+                              chunk=3).as_floats()
     for term, value in want.items():
         assert chunked[term] == pytest.approx(value, rel=1e-12, abs=1e-14), term
 
@@ -134,7 +143,7 @@ def test_stable_keeps_every_eigenvalue_inside_rho_max_by_construction():
 
 def test_state_inclusive_lift_reads_the_state_out_exactly_and_A_is_block_triangular(dubins):
     train, _ = dubins
-    model = small().fit(train, epochs=1)
+    model = small().fit(train, epochs=1, refit=False)     # a dense refit would replace the block form
     A, C = model.A, model.C
     nx, m = 4, model.k - 4
     assert np.all(A[nx:, :nx] == 0)
@@ -172,7 +181,8 @@ def test_bad_training_options_and_data_raise(dubins):
 # -- training --------------------------------------------------------------------------------
 def test_training_reduces_the_validation_loss_and_restores_the_best_epoch(dubins):
     train, val = dubins
-    model = small(include_state=False).fit(train, val, epochs=12, batch_size=64, lr=3e-3)
+    model = small(include_state=False).fit(train, val, epochs=12, batch_size=64, lr=3e-3, num_shifts=7,
+                                           select="loss", refit=False, a4=0)   # the thesis's procedure
     h = model.history
     assert [e["phase"] for e in h[:3]] == ["recon", "recon", "total"]   # Algorithm 3
     total = [e["val"]["unregularised"] for e in h if e["phase"] == "total"]
@@ -187,7 +197,8 @@ def test_training_reduces_the_validation_loss_and_restores_the_best_epoch(dubins
 
 def test_early_stopping_stops_and_keeps_the_best_state(dubins):
     train, val = dubins
-    model = small().fit(train, val, epochs=300, batch_size=64, lr=3e-2, patience=2, lr_schedule="constant")
+    model = small().fit(train, val, epochs=300, batch_size=64, lr=3e-2, patience=2, lr_schedule="constant",
+                        num_shifts=7, select="loss", refit=False, a4=0)
     assert model.fit_info["stopped"] == "early_stopping"
     assert len(model.history) < 300
     best = min(e["val"]["unregularised"] for e in model.history)
@@ -219,7 +230,7 @@ def test_nan_guard_raises_and_restores_the_best_checkpoint(dubins, monkeypatch):
     monkeypatch.setattr(train_module, "koopman_losses", poisoned)
     model = small()
     with pytest.raises(kp.KoopocError, match="epoch 4, batch 0.*restored the best state"):
-        model.fit(train, val, epochs=10, batch_size=64)
+        model.fit(train, val, epochs=10, batch_size=64, num_shifts=7, a4=0)
     assert len(model.history) == 3 and model.fit_info["stopped"] == "non-finite"
     best = min(e["val"]["unregularised"] for e in model.history)
     assert model.loss_terms(val)["unregularised"] == pytest.approx(best, rel=1e-4)
@@ -257,7 +268,7 @@ def test_autonomous_system_nu_0():
 @pytest.mark.parametrize("include_state", [True, False])
 def test_refit_does_not_worsen_the_one_step_training_error(dubins, include_state):
     train, _ = dubins
-    model = small(include_state=include_state, stable=include_state).fit(train, epochs=3, batch_size=64)
+    model = small(include_state=include_state, stable=include_state).fit(train, epochs=3, batch_size=64, refit=False)
     before = model.A.copy()
     one_step = dict(num_shifts=1, num_shifts_middle=1)
     e0 = model.loss_terms(train, **one_step)
@@ -290,9 +301,9 @@ def test_lusch_discrete_spectrum_eigenvalues():
     data = kp.Trajectories(plant.simulate(x0, np.zeros((200, 50, 0))), None, dt=dt)
     train, val = data.split((0.8, 0.2), seed=0)
     model = kp.DeepKoopman(2, 0, num_real=2, num_complex_pairs=0, widths=(128,), activation="elu",
-                           include_state=False, seed=0)
+                           include_state=False, stable=False, seed=0)
     model.fit(train, val, epochs=100, batch_size=256, lr=3e-3, num_shifts=30, num_shifts_middle=30,
-              lr_schedule="cosine", patience=100)
+              lr_schedule="cosine", patience=100, select="loss", refit=False, time_limit=None, window_stride=1, a4=0)
     eig = model.eigenvalues()
     assert np.all(np.isreal(eig))
     rates = np.sort(np.log(eig.real) / dt)

@@ -66,15 +66,17 @@ class KoopmanNet(nn.Module):
         # A state-inclusive lift reads x out exactly through C; a decoder network would only make
         # the model's prediction differ from what the MPC's linear read-out sees.
         self.decoder = None if include_state else _mlp([self.m, *reversed(widths), nx], activation)
-        # Eigenvalue parameters; under stable=True they pass through bounded maps (see `eigen_parts`).
-        lam = np.linspace(0.8, 0.99, num_real) * (rho_max if stable else 1.0)
-        mu = np.linspace(0.9, 0.99, num_complex_pairs) * (rho_max if stable else 1.0)
+        # Eigenvalue parameters; under stable=True they pass through bounded maps, under "auto"
+        # they are the eigenvalues themselves, clipped (see `eigen_parts` and `project_`).
+        bounded = stable in (True, "auto")
+        lam = np.linspace(0.8, 0.99, num_real) * (rho_max if bounded else 1.0)
+        mu = np.linspace(0.9, 0.99, num_complex_pairs) * (rho_max if bounded else 1.0)
         omega = np.linspace(0.05, 0.5, num_complex_pairs)
-        self.real_param = nn.Parameter(torch.tensor(_atanh(lam / rho_max) if stable else lam))
-        self.radius_param = nn.Parameter(torch.tensor(_logit(mu / rho_max) if stable else mu))
+        self.real_param = nn.Parameter(torch.tensor(_atanh(lam / rho_max) if stable is True else lam))
+        self.radius_param = nn.Parameter(torch.tensor(_logit(mu / rho_max) if stable is True else mu))
         self.angle_param = nn.Parameter(torch.tensor(omega))
         if include_state:
-            self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable else torch.eye(nx))
+            self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable is True else torch.eye(nx))
             self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
         # The states the encoder does not see (ignorable ones, periodic angles) enter y+ only as
         # x_i+ = x_i + ...: their columns of A are identity columns and of N_i zero, so shifting
@@ -92,10 +94,30 @@ class KoopmanNet(nn.Module):
     # -- dynamics -----------------------------------------------------------------------------
     def eigen_parts(self):
         """(real eigenvalues, complex radii mu, complex angles omega) as tensors."""
-        if self.stable:
+        if self.stable is True:
             return (self.rho_max * torch.tanh(self.real_param), self.rho_max * torch.sigmoid(self.radius_param),
                     self.angle_param)
+        if self.stable == "auto":
+            # clipped rather than squashed: a limit cycle's modes sit at modulus 1, where tanh and
+            # the sigmoid pass a thousandth of the gradient at 0.999 (`project_` keeps the
+            # parameters inside, so the clip passes the gradient)
+            rho = self.rho_max
+            return self.real_param.clamp(-rho, rho), self.radius_param.clamp(-rho, rho), self.angle_param
         return self.real_param, self.radius_param, self.angle_param
+
+    @torch.no_grad()
+    def project_(self) -> None:
+        """Under ``stable="auto"``, move the parameters into the bounds the forward pass applies
+        (eigenvalues clipped to rho_max, A_xx's free block scaled to spectral radius rho_max), so
+        that the bounded values are the parameters themselves and their
+        gradients pass: projected gradient descent, called after each optimiser step."""
+        if self.stable != "auto":
+            return
+        rho = self.rho_max
+        self.real_param.clamp_(-rho, rho)
+        self.radius_param.clamp_(-rho, rho)
+        if self.include_state:
+            self.state_param.copy_(self._bounded(self.state_param, self.free_columns[:self.nx], keep=True))
 
     def K(self) -> torch.Tensor:
         """The block-diagonal K(lambda) (m, m): real blocks lambda_i, then mu [[cos, sin], [-sin, cos]]."""
@@ -110,10 +132,33 @@ class KoopmanNet(nn.Module):
         return K
 
     def A_xx(self) -> torch.Tensor:
-        if self.stable:
+        if self.stable is True:
             return torch.diag(self.rho_max * torch.tanh(self.state_param))
         free = self.free_columns[:self.nx]
+        if self.stable == "auto":
+            return self._bounded(self.state_param, free)
         return self.state_param * free + torch.eye(self.nx, dtype=free.dtype, device=free.device) * (1 - free)
+
+    def _bounded(self, M, free, keep: bool = False) -> torch.Tensor:
+        """M with its free columns (``free`` 1) scaled so that the free block M[f, f] has spectral
+        radius at most rho_max, and the other columns identity columns (the integrators).
+
+        The identity columns make the matrix block-triangular after a permutation, so its
+        eigenvalues are 1 (once per integrator) and those of the free block: scaling the free
+        columns bounds exactly the eigenvalues that are learned. The factor is computed without
+        gradient (a projection in the forward pass): eigenvalue derivatives are undefined where
+        eigenvalues repeat, as at the identity A_xx starts from. ``keep``: the fixed columns keep
+        M's values instead of becoming identity columns (for writing the parameter back).
+        """
+        f = torch.nonzero(free).flatten()
+        scale = torch.ones((), dtype=M.dtype, device=M.device)
+        if len(f):
+            with torch.no_grad():
+                rho = torch.linalg.eigvals(M.detach()[f][:, f].double().cpu()).abs().max().item()
+            if rho > self.rho_max:
+                scale = scale * (self.rho_max / rho)
+        fixed = M if keep else torch.eye(len(free), dtype=M.dtype, device=M.device)
+        return M * free * scale + fixed * (1 - free)
 
     def N_masked(self) -> torch.Tensor | None:
         """The bilinear N_i with the columns of unseen states zero (see ``free_columns``)."""
@@ -122,8 +167,8 @@ class KoopmanNet(nn.Module):
     def A(self) -> torch.Tensor:
         """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
         if self.A_dense is not None:    # trained further after a dense refit, it keeps the unseen columns
-            free = self.free_columns
-            return self.A_dense * free + torch.diag(1 - free).to(self.A_dense.dtype)
+            free = self.free_columns.to(self.A_dense.dtype)
+            return self.A_dense * free + torch.diag(1 - free)
         if not self.include_state:
             return self.K()
         zeros = torch.zeros(self.m, self.nx, dtype=self.A_xz.dtype, device=self.A_xz.device)
@@ -210,13 +255,32 @@ class DeepKoopman:
         cart's position on a level track. The encoder does not see them, so the learned lift
         and dynamics are the same wherever they stand; with ``include_state`` they stay in the
         lift's state rows, so they are still predicted and read out.
-    stable : bool
-        Keep every eigenvalue below ``rho_max`` in modulus by construction: real eigenvalues
-        rho_max tanh(p), complex radii rho_max sigmoid(p), A_xx = diag(rho_max tanh(p))
-        (diagonal, so its eigenvalues are its entries; the coupling between states goes through
-        A_xz and the features). Without it A_xx is a free matrix starting at I.
+    stable : {"auto", True, False}
+        Bound the learned eigenvalues so that a long open-loop prediction stays bounded.
+        "auto" (default): every learned eigenvalue at most ``rho_max`` in modulus by
+        construction: K's real eigenvalues and complex radii clipped to [-rho_max, rho_max], and
+        A_xx a full matrix whose free block is scaled in the forward pass to spectral radius at
+        most rho_max (the states still couple directly); after each optimiser step the
+        parameters are projected into those bounds, so that a mode can reach modulus 1 exactly
+        (a limit cycle's do) with its gradient intact. The integrators, the
+        ``ignorable`` states and ``periodic_angles`` (eigenvalue exactly 1, their columns of A
+        fixed identity columns), are left as they are, so "auto" works with them. A dense
+        least-squares refit (``refit(keep_eigen_form=False)``) is the plain least-squares A, as
+        under any setting; the refit ``fit`` makes by default is kept only within the bound (see
+        ``fit(refit=...)``). Why a default: a model trained
+        without the bound on a forced Van der Pol oscillator (1,000 runs of 200 steps) fitted
+        its 7 training shifts well and diverged over 300 steps (relative error 2.7e7 %); the
+        data of a plant that stays bounded give no reason for a mode that grows. Trajectories
+        that stay in a bounded region have no Koopman eigenvalue outside the unit circle there.
+        False: the eigenvalues are free (A_xx a free matrix starting at I): for plants that are
+        truly unstable where the model must predict, such as the cart-pole held upright, whose
+        falling pole is a growing mode. True: the older stable form, every eigenvalue bounded
+        with A_xx = diag(rho_max tanh(p)) (diagonal, so its eigenvalues are its entries; the
+        coupling between states goes through A_xz and the features); refused with ignorable
+        states or periodic angles, which are integrators.
     rho_max : float
-        Spectral-radius bound in (0, 1] under ``stable``.
+        Spectral-radius bound in (0, 1] under ``stable`` (default 1: no mode grows; a mode at 1
+        stays, as a position that is the integral of a speed needs).
     input_form : {"linear", "bilinear"}
         "linear" (default, the thesis): y+ = A y + B u. "bilinear": y+ = A y + B u + sum_i u_i
         N_i y with full matrices N_i (k x k each, starting at zero), the form a control-affine
@@ -251,7 +315,7 @@ class DeepKoopman:
 
     def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
                  activation: str = "relu", include_state: bool = True, angles=None, periodic_angles: bool = False,
-                 ignorable=(), stable: bool = False, rho_max: float = 1.0, input_form: str = "linear",
+                 ignorable=(), stable="auto", rho_max: float = 1.0, input_form: str = "linear",
                  seed: int = 0):
         check_positive(nx, "nx", integer=True)
         for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
@@ -282,9 +346,13 @@ class DeepKoopman:
         if periodic_angles and not include_state:
             raise KoopocError("periodic_angles: expected include_state=True (the state rows keep the angle itself; "
                               "a periodic lift alone cannot tell one turn from the next), got include_state=False")
-        if stable and (ignorable or periodic_angles):
+        if not (isinstance(stable, (bool, np.bool_)) or (isinstance(stable, str) and stable == "auto")):
+            raise KoopocError(f"stable: expected 'auto', True or False, got {stable!r}")
+        stable = stable if isinstance(stable, str) else bool(stable)
+        if stable is True and (ignorable or periodic_angles):
             raise KoopocError("stable: an ignorable state or a periodic angle is an integrator (x+ = x + ..., an "
-                              "eigenvalue at 1), got stable=True with ignorable or periodic_angles")
+                              "eigenvalue at 1), got stable=True with ignorable or periodic_angles; "
+                              "stable='auto' bounds the other eigenvalues and keeps the integrators")
         if ignorable and not include_state:
             raise KoopocError("ignorable: expected include_state=True (the state rows keep the ignorable states), "
                               f"got ignorable={ignorable} with include_state=False")
@@ -292,7 +360,7 @@ class DeepKoopman:
                        "num_complex_pairs": int(num_complex_pairs), "widths": [int(w) for w in widths],
                        "activation": activation, "include_state": bool(include_state),
                        "angles": None if angles is None else list(angles), "periodic_angles": bool(periodic_angles),
-                       "ignorable": ignorable, "stable": bool(stable),
+                       "ignorable": ignorable, "stable": stable,
                        "rho_max": float(rho_max), "input_form": input_form, "seed": int(seed)}
         self.net: KoopmanNet | None = None
         self.dt = None
@@ -349,12 +417,13 @@ class DeepKoopman:
         return _train.fit(self, train, val, **options)
 
     def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
-              input_form: str | None = None, equilibria=None) -> "DeepKoopman":
+              input_form: str | None = None, equilibria=None, val=None, rollout_horizon=None) -> "DeepKoopman":
         """A new model with A and B (and N) refitted by least squares on the learned lift (this one
-        unchanged); ``input_form="bilinear"`` turns a linear model bilinear. See
+        unchanged); ``input_form="bilinear"`` turns a linear model bilinear; with ``val`` the refit
+        is kept only if its rollout error on ``val`` is not worse. See
         :func:`koopoc.koopman.train.refit`."""
         return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
-                            input_form=input_form, equilibria=equilibria)
+                            input_form=input_form, equilibria=equilibria, val=val, rollout_horizon=rollout_horizon)
 
     def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:

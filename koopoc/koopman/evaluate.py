@@ -3,7 +3,11 @@
 - :func:`prediction_errors`: open-loop multi-step errors in physical units at chosen horizons;
 - :func:`koopman_loss`: the thesis eq. 3.26 loss terms without the weight penalty, on the
   standardised state;
-- :func:`one_step_mse`: the next-lifted-state error of thesis eq. 4.3 (the EDMD figure).
+- :func:`one_step_mse`: the next-lifted-state error of thesis eq. 4.3 (the EDMD figure);
+- :func:`rollout_error`: the open-loop rollout error Deep Koopman training selects by;
+- :func:`open_loop_errors`: :func:`prediction_errors`' figures with a diverging model counted, not raised;
+- :func:`baseline_comparison`: a model's errors beside DMDc's and an RBF EDMD's on the same data,
+  with a verdict that says when it loses.
 """
 from __future__ import annotations
 
@@ -16,7 +20,58 @@ from ..errors import KoopocError, check_choice, check_positive
 from ..mpc.base import wrap_angle
 from .base import LiftedModel
 
-__all__ = ["errors_table", "koopman_loss", "one_step_mse", "prediction_errors"]
+__all__ = ["MAX_ROLLOUT_HORIZON", "baseline_comparison", "errors_table", "koopman_loss", "one_step_mse",
+           "open_loop_errors", "prediction_errors", "rollout_error", "rollout_horizon", "rollout_windows"]
+
+
+#: The longest validation rollout run by default (steps). Longer trajectories (a historian of
+#: days) are cut into windows this long: one open-loop prediction over thousands of steps says
+#: more about the drift of the data than about the model.
+MAX_ROLLOUT_HORIZON = 1000
+
+
+def rollout_horizon(data, horizon=None) -> int:
+    """The rollout horizon H for ``data``: ``horizon`` if given, else the longest trajectory's
+    number of steps, at most :data:`MAX_ROLLOUT_HORIZON`."""
+    if not isinstance(data, Trajectories):
+        raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+    longest = int(np.max(data.lengths)) if len(data) else 0
+    if longest < 1:
+        raise KoopocError("data: expected a trajectory with at least one step for the rollout error, got none")
+    if horizon is None:
+        return min(longest, MAX_ROLLOUT_HORIZON)
+    check_positive(horizon, "rollout_horizon", integer=True)
+    return int(horizon)
+
+
+def rollout_windows(data, horizon: int):
+    """Every trajectory of ``data`` cut into consecutive windows of ``horizon`` steps (the last
+    piece, and a trajectory shorter than ``horizon``, is a shorter window of its own).
+
+    Returns
+    -------
+    X0 : ndarray (n, nx)
+        The first state of each window.
+    U : ndarray (n, horizon, nu)
+        Its inputs, zero-padded past its end.
+    X : ndarray (n, horizon, nx)
+        The states after each input, padded with the last one.
+    mask : ndarray (n, horizon)
+        1 where a step belongs to the window, 0 on the padding.
+    """
+    check_positive(horizon, "rollout_horizon", integer=True)
+    starts = [(i, s) for i, T in enumerate(data.lengths) for s in range(0, int(T), horizon)]
+    if not starts:
+        raise KoopocError("data: expected a trajectory with at least one step for the rollout error, got none")
+    n, nx, nu = len(starts), data.nx, data.nu
+    X0, U, X, mask = np.zeros((n, nx)), np.zeros((n, horizon, nu)), np.zeros((n, horizon, nx)), np.zeros((n, horizon))
+    xs, us = data.x_list, data.u_list
+    for w, (i, s) in enumerate(starts):
+        steps = min(horizon, len(us[i]) - s)
+        X0[w] = xs[i][s]
+        U[w, :steps], X[w, :steps], mask[w, :steps] = us[i][s:s + steps], xs[i][s + 1:s + 1 + steps], 1.0
+        X[w, steps:] = xs[i][s + steps]
+    return X0, U, X, mask
 
 
 def _check(model, data) -> None:
@@ -183,3 +238,182 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
         e = Y[1:] - model.advance(Y[:-1], u)
         total, count = total + float(np.sum(e**2)), count + len(u)
     return total / count / (model.k if reduction == "elements" else 1)
+
+
+def rollout_error(model: LiftedModel, data: Trajectories, horizon: int | None = None) -> dict:
+    """The open-loop rollout error that ``DeepKoopman.fit(select="rollout")`` selects by, for
+    any LiftedModel, in numpy.
+
+    Each trajectory of ``data`` is cut into consecutive windows of H steps
+    (:func:`rollout_windows`; a trajectory or last piece shorter than H is a window of its own
+    length); each window is predicted open loop from its first state with its inputs (lift,
+    ``advance``, decode); the error e = x_hat - x (angles ``model.angles`` wrapped to
+    (-pi, pi]) is divided by ``model.x_std`` and squared, and ``mse`` is its mean over every
+    predicted step and state of every window. H is ``horizon``, or the longest trajectory's
+    number of steps (at most :data:`MAX_ROLLOUT_HORIZON`). A prediction that overflows gives inf.
+
+    Returns
+    -------
+    dict
+        ``mse``, ``horizon``, ``n_windows``.
+
+    Example
+    -------
+    >>> rollout_error(model, val)["mse"]                                  # doctest: +SKIP
+    """
+    _check(model, data)
+    H = rollout_horizon(data, horizon)
+    X0, U, X, mask = rollout_windows(data, H)
+    Y, total = model.lift(X0), 0.0
+    for t in range(H):
+        with np.errstate(over="ignore", invalid="ignore"):
+            Y = model.advance(Y, U[:, t])
+        if not np.all(np.isfinite(Y)):
+            return {"mse": float("inf"), "horizon": H, "n_windows": int(len(X0))}
+        e = model.decode(Y) - X[:, t]
+        if model.angles:
+            idx = list(model.angles)
+            e[:, idx] = wrap_angle(e[:, idx])
+        total += float(np.sum(((e / model.x_std) ** 2) * mask[:, t, None]))
+    mse = total / (mask.sum() * model.nx)
+    return {"mse": float(mse) if np.isfinite(mse) else float("inf"), "horizon": H, "n_windows": int(len(X0))}
+
+
+def open_loop_errors(model: LiftedModel, data: Trajectories, horizons, stride: int = 1) -> dict:
+    """:func:`prediction_errors`' ``relative`` and ``rmse`` at ``horizons`` (ascending), with a
+    prediction that overflows counted as inf from the step it does instead of raising: the
+    figures for comparing models some of which may diverge.
+
+    Returns
+    -------
+    dict
+        ``relative`` and ``rmse`` (lists, one per horizon), ``diverged_at`` (the first step whose
+        lifted state is not finite, or None) and ``n_windows``.
+    """
+    _check(model, data)
+    check_positive(stride, "stride", integer=True)
+    horizons = list(horizons)
+    if not horizons or horizons != sorted(set(horizons)) or horizons[0] < 1:
+        raise KoopocError(f"horizons: expected ascending positive integers, got {horizons!r}")
+    X, U = data.windows(max(horizons), stride)
+    Y, out = model.lift(X[:, 0]), {"relative": [], "rmse": [], "diverged_at": None}
+    wanted = set(horizons)
+    for t in range(1, max(horizons) + 1):
+        with np.errstate(over="ignore", invalid="ignore"):
+            Y = model.advance(Y, U[:, t - 1])
+        if out["diverged_at"] is None and not np.all(np.isfinite(Y)):
+            out["diverged_at"] = t
+        if t not in wanted:
+            continue
+        if out["diverged_at"] is not None:
+            out["relative"].append(float("inf"))
+            out["rmse"].append(float("inf"))
+            continue
+        e = model.decode(Y) - X[:, t]
+        if model.angles:
+            idx = list(model.angles)
+            e[:, idx] = wrap_angle(e[:, idx])
+        out["relative"].append(float(np.linalg.norm(e) / max(np.linalg.norm(X[:, t]), np.finfo(float).tiny)))
+        out["rmse"].append(float(np.sqrt(np.mean(e ** 2))))
+    out["n_windows"] = int(X.shape[0])
+    return out
+
+
+def baseline_comparison(model, train: Trajectories, test: Trajectories, *, horizons=(1, 10, 100, 300),
+                        rbf_centers: int = 100, seed: int = 0, stride: int = 1, label: str = "Deep Koopman") -> dict:
+    """A trained model's open-loop errors beside DMDc's and an RBF EDMD's fitted on the same data.
+
+    The baselines are ``EDMD(Identity())`` (DMDc) and ``EDMD(ThinPlateRBF(rbf_centers,
+    seed=seed))`` with every other setting at its default, both fitted on ``train`` (the data
+    ``model`` was trained on). All three predict every window of ``test`` (starts 0, stride,
+    ... of each trajectory, windows of the longest horizon) open loop; at each horizon the
+    error is :func:`prediction_errors`' ``relative`` (the Frobenius norm of the errors over that
+    of the true states, angles wrapped) and ``rmse``. A model whose prediction overflows gets inf
+    from that step on, rather than an exception.
+
+    Parameters
+    ----------
+    model : LiftedModel or DeepKoopman
+        A DeepKoopman is compared through its ``to_lifted()``, the model MPC uses.
+    train, test : Trajectories
+    horizons : sequence of int
+        Steps ahead; those longer than the longest ``test`` trajectory are dropped (listed in
+        ``dropped_horizons``).
+    rbf_centers, seed : int
+        The RBF baseline's centres and their seed.
+    stride : int
+        Between window starts.
+    label : str
+        The model's name in the table and the verdict.
+
+    Returns
+    -------
+    dict
+        ``horizons``, ``dropped_horizons``, ``n_windows``, ``errors`` ({name: {"relative",
+        "rmse", "diverged_at"}}, the model first), ``loses_to`` (the baselines with a smaller
+        relative error at the longest horizon), ``verdict`` (one plain sentence, saying so when
+        the model loses) and ``table`` (markdown).
+
+    Examples
+    --------
+    >>> result = baseline_comparison(deep, train, test)                    # doctest: +SKIP
+    >>> print(result["verdict"])                                           # doctest: +SKIP
+    Deep Koopman loses at 300 steps to RBF EDMD: relative error 0.41 against 0.3 (RBF EDMD).
+    """
+    from .dictionaries import Identity, ThinPlateRBF
+    from .edmd import EDMD
+
+    lifted = model.to_lifted() if hasattr(model, "to_lifted") and not isinstance(model, LiftedModel) else model
+    _check(lifted, test)
+    if not isinstance(train, Trajectories):
+        raise KoopocError(f"train: expected koopoc Trajectories, got {type(train).__name__}")
+    if (train.nx, train.nu) != (lifted.nx, lifted.nu):
+        raise KoopocError(f"train: expected nx={lifted.nx}, nu={lifted.nu} (as the model), got nx={train.nx}, "
+                          f"nu={train.nu}")
+    check_positive(stride, "stride", integer=True)
+    try:
+        hs = sorted({operator.index(h) for h in np.atleast_1d(np.asarray(horizons, dtype=object))})
+    except TypeError:
+        hs = []
+    if not hs or hs[0] < 1:
+        raise KoopocError(f"horizons: expected a sequence of positive integers, got {horizons!r}")
+    longest = int(np.max(test.lengths))
+    kept = [h for h in hs if h <= longest]
+    if not kept:
+        raise KoopocError(f"horizons: expected at least one horizon within the longest test trajectory "
+                          f"({longest} steps), got {hs}")
+    models = {label: lifted,
+              "DMDc": EDMD(Identity()).fit(train),
+              "RBF EDMD": EDMD(ThinPlateRBF(rbf_centers, seed=seed)).fit(train)}
+    errors = {name: open_loop_errors(m, test, kept, stride) for name, m in models.items()}
+    n_windows = errors[label].pop("n_windows")
+    for e in list(errors.values())[1:]:
+        e.pop("n_windows")
+    H = kept[-1]
+    mine = errors[label]["relative"][-1]
+    loses_to = [name for name in list(errors)[1:] if errors[name]["relative"][-1] < mine]
+    worse_at = {name: [h for h, a, b in zip(kept, errors[label]["relative"], errors[name]["relative"]) if b < a]
+                for name in list(errors)[1:]}
+
+    def fmt(v):
+        return "diverged" if not np.isfinite(v) else f"{v:.3g}"
+
+    others = list(errors)[1:]
+
+    def against(names):
+        return " and ".join(f"{fmt(errors[n]['relative'][-1])} ({n})" for n in names)
+
+    if loses_to:
+        verdict = (f"{label} loses at {H} steps to {' and '.join(loses_to)}: relative error {fmt(mine)} against "
+                   f"{against(loses_to)}.")
+    else:
+        verdict = f"{label} beats {' and '.join(others)} at {H} steps: relative error {fmt(mine)} against {against(others)}."
+        shorter = sorted({h for hs_ in worse_at.values() for h in hs_})
+        if shorter:
+            verdict += (f" It loses at {', '.join(map(str, shorter))} steps to "
+                        + " and ".join(n for n, w in worse_at.items() if w) + ".")
+    rows = ["| model | " + " | ".join(f"{h} step" + ("s" if h > 1 else "") for h in kept) + " |", "|---" * (len(kept) + 1) + "|"]
+    rows += [f"| {name} | " + " | ".join(fmt(v) for v in e["relative"]) + " |" for name, e in errors.items()]
+    return {"horizons": kept, "dropped_horizons": [h for h in hs if h > longest], "n_windows": n_windows,
+            "errors": errors, "loses_to": loses_to, "verdict": verdict,
+            "table": "relative open-loop error on the test data\n\n" + "\n".join(rows)}

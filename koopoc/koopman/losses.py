@@ -13,28 +13,44 @@ the batch and the components (state components for recon/pred, lifted ones for l
     L_inf   = max |x_1 - dec(phi(x_1))| + max |x_2 - dec(y_1)|   (Lusch et al.'s infinity-norm terms)
     ||W||^2 = sum of the squared weight matrices of encoder and decoder (biases excluded)
     L       = a1 (L_recon + L_pred) + L_lin + a2 L_inf + a3 ||W||^2          (3.26)
+    L_roll  = 1/R  sum_{m=1}^{R}  mean |x_{m+1} - dec(y_m)|^2                 (beside 3.26)
+    L_train = L + a4 L_roll
+
+L_roll is L_pred over R = ``rollout_shifts`` shifts, a long horizon (the whole validation
+horizon by default in ``fit``), added beside eq. 3.26 rather than replacing its Sp: eq. 3.26
+keeps the first shifts accurate, L_roll the long prediction (a4 = 0 is the thesis).
 
 T counts shifts, as Lusch et al.'s ``num_shifts_middle`` does: eq. 3.29 as printed runs to T - 1
 with the window's first state counted in T; both mean the T one-step-apart comparisons above.
 The figure reported as the "test loss" is ``unregularised`` = L - a3 ||W||^2: the weight penalty
 says nothing about the data (at a3 = 1e-5 it alone is about 1e-3 for the Dubins network).
+
+Beside eq. 3.26, :func:`rollout_mse` is the figure a user of the model sees: each trajectory cut
+into windows of H steps (:func:`rollout_windows`), each window predicted open loop from its first
+state, and the squared standardised error averaged over every predicted step and state. Training
+selects its best epoch by it (``fit(select="rollout")``), since a model can fit 7 shifts well and
+still diverge over 300.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
+import numpy as np
 import torch
 
 from ..errors import KoopocError, check_positive
+from .evaluate import MAX_ROLLOUT_HORIZON, rollout_horizon, rollout_windows  # noqa: F401 (here for training)
 
-TERMS = ("recon", "pred", "lin", "inf", "weights", "total", "unregularised")
+TERMS = ("recon", "pred", "lin", "inf", "weights", "total", "unregularised", "rollout")
 
 
 @dataclass
 class LossTerms:
     """Each loss term (0-d tensors), the weighted total and the total without the a3 term.
 
-    ``inf_recon`` and ``inf_pred`` are the two maxima that make up ``inf``.
+    ``inf_recon`` and ``inf_pred`` are the two maxima that make up ``inf``; ``rollout`` is
+    L_roll (0 when no rollout shifts are asked for), in ``total`` and ``unregularised`` with
+    its weight a4.
 
     Examples
     --------
@@ -53,48 +69,60 @@ class LossTerms:
     unregularised: torch.Tensor
     inf_recon: torch.Tensor
     inf_pred: torch.Tensor
+    rollout: torch.Tensor = field(default_factory=lambda: torch.tensor(0.0))
 
     def as_floats(self) -> dict:
         return {f.name: float(getattr(self, f.name).detach()) for f in fields(self)}
 
 
-def _check_horizons(num_shifts, num_shifts_middle, steps) -> None:
+def _check_horizons(num_shifts, num_shifts_middle, steps, rollout_shifts=0, a4=0.0) -> None:
     check_positive(num_shifts, "num_shifts", integer=True)
     check_positive(num_shifts_middle, "num_shifts_middle", integer=True)
-    if steps < max(num_shifts, num_shifts_middle):
-        raise KoopocError(f"X: expected windows of at least max(num_shifts, num_shifts_middle) = "
-                          f"{max(num_shifts, num_shifts_middle)} steps, got {steps}")
+    if not isinstance(rollout_shifts, (int, np.integer)) or isinstance(rollout_shifts, bool) or rollout_shifts < 0:
+        raise KoopocError(f"rollout_shifts: expected an integer >= 0, got {rollout_shifts!r}")
+    if not isinstance(a4, (int, float, np.number)) or not np.isfinite(a4) or a4 < 0:
+        raise KoopocError(f"a4: expected a finite weight >= 0, got {a4!r}")
+    need = max(num_shifts, num_shifts_middle, rollout_shifts)
+    if steps < need:
+        raise KoopocError(f"X: expected windows of at least max(num_shifts, num_shifts_middle, rollout_shifts) = "
+                          f"{need} steps, got {steps}")
 
 
-def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3) -> LossTerms:
+def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout=None, a4=0.0) -> LossTerms:
     inf = inf_recon + inf_pred
-    unregularised = a1 * (recon + pred) + lin + a2 * inf
+    rollout = torch.zeros((), dtype=pred.dtype) if rollout is None else rollout
+    unregularised = a1 * (recon + pred) + lin + a2 * inf + (a4 * rollout if a4 else 0.0)
     return LossTerms(recon, pred, lin, inf, weights, unregularised + a3 * weights, unregularised,
-                     inf_recon, inf_pred)
+                     inf_recon, inf_pred, rollout)
 
 
-def _parts(net, X, U, Sp, T):
-    """Mean-type terms and the two maxima for one batch of windows X (b, S+1, nx), U (b, S, nu)."""
-    b, S1, nx = X.shape
-    Y = net.encode(X.reshape(-1, nx)).reshape(b, S1, -1)
+def _parts(net, X, U, Sp, T, R=0):
+    """Mean-type terms, the two maxima and L_roll (over R shifts; 0 for R = 0) for one batch of
+    windows X (b, S+1, nx), U (b, S, nu)."""
+    b, _, nx = X.shape
+    # Only x_1..x_{T+1} are lifted: L_pred compares read-outs of the rollout, so a long Sp costs
+    # S small matrix products, not S more passes through the encoder.
+    Y = net.encode(X[:, :T + 1].reshape(-1, nx)).reshape(b, T + 1, -1)
     Xs = net.standardise(X)
     A = net.A()
     y, rollout = Y[:, 0], []
-    for m in range(max(Sp, T)):
+    for m in range(max(Sp, T, R)):
         y = net.step(y, U[:, m], A)
         rollout.append(y)
     rollout = torch.stack(rollout, 1)                                       # y_1..y_S: (b, S, k)
+    roll = ((net.decode_standardised(rollout[:, :R]) - Xs[:, 1:R + 1]) ** 2).mean() if R else \
+        torch.zeros((), dtype=X.dtype, device=X.device)
     recon_err = net.decode_standardised(Y[:, 0]) - Xs[:, 0]
     pred_err = net.decode_standardised(rollout[:, :Sp]) - Xs[:, 1:Sp + 1]  # (b, Sp, nx)
     lin_err = Y[:, 1:T + 1] - rollout[:, :T]                               # (b, T, k)
     # Mean over batch and components at each shift, then over the shifts: with equal weights
     # per shift this is the 1/Sp (1/T) sum of eqs. 3.28-3.29.
     return ((recon_err ** 2).mean(), (pred_err ** 2).mean(), (lin_err ** 2).mean(),
-            recon_err.abs().max(), pred_err[:, 0].abs().max())
+            recon_err.abs().max(), pred_err[:, 0].abs().max(), roll)
 
 
 def koopman_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0,
-                   a2: float = 0.0, a3: float = 1e-5) -> LossTerms:
+                   a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0) -> LossTerms:
     """Eqs. 3.26-3.29 on a batch of windows, differentiable.
 
     Parameters
@@ -102,11 +130,13 @@ def koopman_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7
     net : KoopmanNet
         The torch module of a :class:`~koopoc.DeepKoopman` (``model.net``).
     X, U : torch.Tensor (b, S+1, nx), (b, S, nu)
-        Windows in physical units (as ``Trajectories.windows(S)`` gives them), S >= max(Sp, T).
+        Windows in physical units (as ``Trajectories.windows(S)`` gives them), S >= max(Sp, T, R).
     num_shifts, num_shifts_middle : int
         Sp (prediction shifts, eq. 3.28) and T (linearity shifts, eq. 3.29).
     a1, a2, a3 : float
         The weights of eq. 3.26.
+    rollout_shifts, a4 : int, float
+        R and the weight of L_roll (module docstring); 0 leaves it out.
 
     Returns
     -------
@@ -121,24 +151,52 @@ def koopman_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7
     >>> sorted(terms.as_floats())[:3]
     ['inf', 'inf_pred', 'inf_recon']
     """
-    _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1)
-    recon, pred, lin, inf_recon, inf_pred = _parts(net, X, U, num_shifts, num_shifts_middle)
-    return _combine(recon, pred, lin, inf_recon, inf_pred, net.weight_penalty(), a1, a2, a3)
+    _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
+    recon, pred, lin, inf_recon, inf_pred, roll = _parts(net, X, U, num_shifts, num_shifts_middle, rollout_shifts)
+    return _combine(recon, pred, lin, inf_recon, inf_pred, net.weight_penalty(), a1, a2, a3, roll, a4)
 
 
 @torch.no_grad()
 def evaluate_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0,
-                    a2: float = 0.0, a3: float = 1e-5, chunk: int = 8192) -> LossTerms:
+                    a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0,
+                    chunk: int = 8192) -> LossTerms:
     """:func:`koopman_losses` over many windows in chunks, without gradients; the same numbers as
     one full batch (means weighted by chunk size, maxima over chunks)."""
-    _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1)
+    _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
     n = X.shape[0]
     if n == 0:
         raise KoopocError("X: expected at least one window, got none")
-    sums, maxima = torch.zeros(3, dtype=X.dtype), torch.zeros(2, dtype=X.dtype)
+    sums, maxima = torch.zeros(4, dtype=X.dtype), torch.zeros(2, dtype=X.dtype)
     for start in range(0, n, chunk):
-        parts = _parts(net, X[start:start + chunk], U[start:start + chunk], num_shifts, num_shifts_middle)
+        parts = _parts(net, X[start:start + chunk], U[start:start + chunk], num_shifts, num_shifts_middle,
+                       rollout_shifts)
         w = min(chunk, n - start) / n
-        sums += torch.stack([p.to(sums) for p in parts[:3]]) * w
-        maxima = torch.maximum(maxima, torch.stack([p.to(maxima) for p in parts[3:]]))
-    return _combine(*sums, *maxima, net.weight_penalty().detach().to(sums), a1, a2, a3)
+        sums += torch.stack([p.to(sums) for p in (*parts[:3], parts[5])]) * w
+        maxima = torch.maximum(maxima, torch.stack([p.to(maxima) for p in parts[3:5]]))
+    recon, pred, lin, roll = sums
+    return _combine(recon, pred, lin, *maxima, net.weight_penalty().detach().to(sums), a1, a2, a3, roll, a4)
+
+
+
+@torch.no_grad()
+def rollout_mse(net, X0, U, X, mask, angles=(), chunk: int = 4096) -> float:
+    """The mean squared standardised open-loop error of ``net`` over the windows of
+    :func:`rollout_windows`: sum over windows, steps and states of (e / x_std)^2 on the unpadded
+    steps, divided by their number times nx, with e = x_hat - x and angle errors (states
+    ``angles``) wrapped to (-pi, pi]. inf when the prediction overflows (a diverging model is
+    never selected)."""
+    total, count = 0.0, float(mask.sum()) * X.shape[-1]
+    angles = list(angles)
+    A = net.A()
+    for start in range(0, X0.shape[0], chunk):
+        sl = slice(start, start + chunk)
+        y = net.encode(X0[sl])
+        u, x, m = U[sl], X[sl], mask[sl]
+        for t in range(U.shape[1]):
+            y = net.step(y, u[:, t], A)
+            e = net.decode(y) - x[:, t]
+            if angles:
+                e[:, angles] = torch.atan2(torch.sin(e[:, angles]), torch.cos(e[:, angles]))
+            total += float(((e / net.x_std) ** 2).sum(-1).mul(m[:, t]).sum())
+    value = total / count
+    return value if np.isfinite(value) else float("inf")
