@@ -114,7 +114,7 @@ def _columns(df, src, states, inputs, tags, time):
     return cols
 
 
-_ZONE = r"[T ]\d\d(?::\d\d)*(?:[.,]\d+)?\s*(?:Z|[+-]\d\d(?::?\d\d)?)$"     # a time, then its zone
+_ZONE_TAIL = r"(?:\dZ|\d\s*[+-]\d\d(?::?\d\d)?)$"     # the end of a time with its zone
 
 
 def timestamps(df, src, time: str, time_zone: str | None = None):
@@ -131,27 +131,30 @@ def timestamps(df, src, time: str, time_zone: str | None = None):
     raw = df[time]
     if isinstance(raw.dtype, pd.DatetimeTZDtype):
         return raw.dt.tz_convert("UTC")
-    text = raw.astype(str).str.strip()
-    if not pd.api.types.is_datetime64_dtype(raw):
-        bad = np.flatnonzero(pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601").isna().to_numpy())
+    naive_dtype = pd.api.types.is_datetime64_dtype(raw)
+    if naive_dtype:
+        text, as_utc, aware = None, None, np.zeros(len(raw), bool)
+    else:
+        text = raw.astype(str).str.strip()
+        as_utc = pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601")   # parsed once: it is the
+        bad = np.flatnonzero(as_utc.isna().to_numpy())                                 # answer for zoned times
         if bad.size:
             raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
                               f"{raw.iloc[bad[0]]!r}")
-    aware = text.str.contains(_ZONE, regex=True).to_numpy() if not pd.api.types.is_datetime64_dtype(raw) \
-        else np.zeros(len(raw), bool)
+        # a zone ends the text (Z, +01, +0100, +01:00) after a time; only the tail is searched (fast)
+        aware = ((text.str.len() > 10) & text.str[-7:].str.contains(_ZONE_TAIL, regex=True)).to_numpy()
     if aware.any() and not aware.all():
         i, j = int(np.flatnonzero(aware)[0]), int(np.flatnonzero(~aware)[0])
         raise KoopocError(f"{src}: column {time!r} mixes times with a zone (row {i}: {raw.iloc[i]!r}) and "
                           f"without one (row {j}: {raw.iloc[j]!r}); give every time a zone, or none and a time_zone")
     if aware.all() and len(aware):
-        ts = pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601")
+        ts = as_utc
     else:
         if time_zone is None:
             raise KoopocError(f"{src}: column {time!r}: times without a zone (row 0: {raw.iloc[0]!r}); state the "
                               "zone they were written in (time_zone='Europe/Berlin', or 'UTC'), so that "
                               "daylight-saving changes are read right")
-        ts = pd.to_datetime(text, errors="coerce", format="ISO8601") if not pd.api.types.is_datetime64_dtype(raw) \
-            else raw
+        ts = raw if naive_dtype else pd.to_datetime(text, errors="coerce", format="ISO8601")
     bad = np.flatnonzero(ts.isna().to_numpy())
     if bad.size:
         raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
@@ -176,6 +179,14 @@ def _numbers(df, src, cols, status_strings) -> tuple[np.ndarray, dict]:
         raw = df[col]
         if np.iscomplexobj(raw.to_numpy()):
             raise KoopocError(f"{src}: column {col!r}: expected real numbers, got complex values")
+        if pd.api.types.is_numeric_dtype(raw) and not pd.api.types.is_bool_dtype(raw):   # no text to read
+            column = raw.to_numpy(dtype=float, copy=True)
+            infinite = np.flatnonzero(np.isinf(column))
+            if infinite.size:
+                raise KoopocError(f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
+                                  f"{raw.iloc[infinite[0]]!r}")
+            values[:, j] = column
+            continue
         num = pd.to_numeric(raw, errors="coerce")
         text = raw.astype(str).str.strip().str.lower()
         status = text.isin(statuses).to_numpy()
