@@ -246,3 +246,113 @@ def test_least_squares_is_numpy_s_minimum_norm_solution():
     b2 = rng.normal(size=(2, 4))
     np.testing.assert_allclose(_least_squares(singular, b2), np.linalg.lstsq(singular, b2, rcond=None)[0],
                                rtol=1e-12, atol=1e-14)
+
+
+@needs_kernel
+@pytest.mark.parametrize("nu", [1, 2])
+def test_the_compiled_condensing_and_riccati_recursion_equal_numpy_s(nu, monkeypatch):
+    """The sequence of QPs' sensitivities and warm-start gains, in C, against its numpy code (the
+    C routines turned off)."""
+    from koopoc.mpc.sqp import SequentialQP
+
+    rng = np.random.default_rng(11)
+    N, k = 9, 4
+    A, B = rng.normal(scale=0.6, size=(N, k, k)), rng.normal(size=(N, k, nu))
+    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, k)) for _ in range(N)])
+
+    class Fixed:            # dynamics whose linearisation along any plan is (A, B)
+        k, C = 4, np.eye(4)
+
+        def __init__(self):
+            self.nu = nu
+
+        def jacobians_along(self, Y, U):
+            return list(zip(A, B))
+
+    def sqp():
+        return SequentialQP(Fixed(), N, np.eye(k), weights, (), 0.1 * np.eye(nu), None, np.full(nu, -1.0),
+                            np.full(nu, 1.0), None, np.array([], dtype=int), np.full(k, -np.inf),
+                            np.full(k, np.inf), True, 1e4, "daqp", {})
+    compiled = sqp()
+    M = compiled.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
+    K = compiled.feedback_gains()
+    monkeypatch.setattr(prediction, "SMALL_STATE", 0)      # the numpy route
+    reference = sqp()
+    np.testing.assert_allclose(M, reference.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu))), rtol=0,
+                               atol=1e-12)
+    for K_c, K_r in zip(K, reference.feedback_gains()):
+        np.testing.assert_allclose(K_c, K_r, rtol=0, atol=1e-10)
+
+
+@needs_kernel
+def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_squares():
+    N, k = 4, 4
+    A, B = np.tile(np.eye(k), (N, 1, 1)), np.zeros((N, k, 1))       # R + B'PB = 0 with R = 0
+    assert prediction.riccati_gains(A, B, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is None
+    assert prediction.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
+
+
+@pytest.mark.parametrize("state_constraints", ["soft", "hard"])
+def test_the_qp_without_state_rows_is_taken_only_where_it_is_the_full_qp_s_solution(state_constraints):
+    """Where the QP without the state rows keeps them all, its step is the full QP's; elsewhere
+    the full QP is solved. Against a controller that always solves the full QP, over steps where
+    the cart's bound binds and where it does not."""
+    model = MODELS["elu, nu=1"]
+    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[-0.6, -np.inf, -np.inf, -np.inf],
+                    x_max=[0.6, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
+                    state_constraints=state_constraints)
+    fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
+    always_full._sqp._free = None
+    used = {"free": 0, "full": 0}
+    solve_free, solve_full = fast._sqp._solve_free, fast._sqp._full.solve
+
+    def free(*args):
+        step, stats = solve_free(*args)
+        used["free"] += step is not None        # the step taken from the QP without state rows
+        return step, stats
+
+    def full():
+        used["full"] += 1
+        return solve_full()
+    fast._sqp._solve_free, fast._sqp._full.solve = free, full
+    plant = ReliftedPrediction(model, 1)
+    x, ref = np.array([0.0, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
+    for _ in range(12):
+        u = always_full(x, ref)
+        np.testing.assert_allclose(fast(x, ref), u, rtol=0, atol=1e-9)
+        assert fast.stats.success == always_full.stats.success
+        x = plant.step(x, u)
+    assert used["free"] and used["full"]        # both routes gave steps
+
+
+@needs_kernel
+@pytest.mark.parametrize("case", ["state output, soft", "lifted output, rate weight, hard"])
+def test_the_compiled_cost_equals_numpy_s(case):
+    """SequentialQP's nonlinear cost in C against its numpy code: wrapped angles, the input, rate
+    and soft-constraint terms, an output other than the identity, a rollout that overflowed."""
+    from koopoc.mpc.sqp import SequentialQP
+
+    rng = np.random.default_rng(13)
+    N, k, nu = 7, 5, 2
+    output = np.eye(k)[:4] if case.startswith("lifted") else np.eye(k)
+    nz = output.shape[0]
+    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, nz)) for _ in range(N)])
+    R, R_delta = np.diag([0.1, 0.2]), (np.diag([0.3, 0.05]) if "rate" in case else None)
+
+    class Dynamics:
+        C = np.eye(k)
+
+        def __init__(self):
+            self.k, self.nu = k, nu
+
+    sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
+                       np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
+                       "hard" not in case, 1e3, "daqp", {})
+    assert sqp._compiled_cost is not None
+    Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
+    reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
+    expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
+    assert sqp._cost(Y, U, reference, u_reference, u_prev) == pytest.approx(expected, rel=1e-13)
+    Y[3, 1] = np.inf
+    assert sqp._cost(Y, U, reference, u_reference, u_prev) == np.inf == sqp._numpy_cost(Y, U, reference,
+                                                                                        u_reference, u_prev)

@@ -148,8 +148,9 @@ class NetworkReliftedPrediction:
             if library is None and compiled is True:
                 raise KoopocError(f"compiled: the re-lifted kernel did not build ({reason})")
             if library is None:
-                COMPILE_FALLBACKS[reason] += 1
-                log.warning("re-lifted prediction in numpy: the C kernel is not available (%s)", reason)
+                COMPILE_FALLBACKS[reason] += 1      # every prediction built; the warning once a reason
+                (log.warning if COMPILE_FALLBACKS[reason] == 1 else log.debug)(
+                    "re-lifted prediction in numpy: the C kernel is not available (%s)", reason)
             else:
                 self.kernel, self.compiled = _Kernel(library, self.readout, self.CB), True
 
@@ -400,7 +401,7 @@ static void advance(const net_t *n, const double *z, const double *u, double *x_
 }
 
 int relift_work_size(const int *ip, int steps) {
-    int m = steps * (1 + ip[NT]);
+    int m = (steps * (1 + ip[NT]) + 7) / 8 * 8;
     return 2 * ip[MAXW] * (m > 1 ? m : 1) + ip[NZ] + ip[MAXW] * 2;
 }
 
@@ -458,8 +459,10 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
                       double *B, double *work) {
     net_t n;
     parse(ip, dp, &n);
-    int nx = n.nx, nu = n.nu, nt = n.nt, nf = n.nf, m = N * (1 + nt);
+    /* m: the rows' stride, padded to whole tiles of block_gemm (the pad columns stay zero) */
+    int nx = n.nx, nu = n.nu, nt = n.nt, nf = n.nf, m = (N * (1 + nt) + 7) / 8 * 8;
     double *G = work, *H = work + n.maxw * m, *slope = H + n.maxw * m, *f = slope + n.maxw;
+    memset(G, 0, sizeof(double) * nf * m);
     for (int s = 0; s < N; ++s) {
         const double *x = X + s * nx;
         features(&n, x, f);
@@ -523,6 +526,147 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
         }
     }
 }
+
+/* The sequence of QPs' small dense algebra, for any dynamics with few states (the re-lifted
+   prediction's y is x): numpy's per-call overhead is most of these at k = 4.
+   Condensing: M (N, k, N nu), M[t] = d y_{t+1} / d U, from A (N, k, k) and B (N, k, nu). */
+void sqp_condense(int N, int k, int nu, const double *A, const double *B, double *M) {
+    int w = N * nu;
+    memset(M, 0, sizeof(double) * N * k * w);
+    for (int t = 0; t < N; ++t) {
+        double *Mt = M + t * k * w;
+        const double *At = A + t * k * k, *Bt = B + t * k * nu;
+        if (t) {
+            const double *Mp = M + (t - 1) * k * w;
+            for (int r = 0; r < k; ++r)
+                for (int j = 0; j < k; ++j) {
+                    double a = At[r * k + j];
+                    for (int c = 0; c < t * nu; ++c) Mt[r * w + c] += a * Mp[j * w + c];
+                }
+        }
+        for (int r = 0; r < k; ++r)
+            for (int i = 0; i < nu; ++i) Mt[r * w + t * nu + i] = Bt[r * nu + i];
+    }
+}
+
+/* The time-varying LQR gains K (N, nu, k) of A, B with stage weights Q (N, k, k) on y_{t+1} and
+   R (nu, nu) on u_t: P = Q_{N-1}; for t = N-1..0: K_t = -(R + B'PB)^{-1} B'PA,
+   P = A'(PA + PB K_t), symmetrised, + Q_{t-1}. work: 3 k k + 2 k nu + 2 nu nu + nu k doubles.
+   Returns 1 where R + B'PB is not positive definite (its Cholesky factor fails): the caller then
+   takes the least-squares route. */
+int sqp_riccati(int N, int k, int nu, const double *A, const double *B, const double *Q, const double *R,
+                double *K, double *work) {
+    double *P = work, *PA = P + k * k, *P2 = PA + k * k, *PB = P2 + k * k, *S = PB + k * nu,
+           *L = S + nu * nu, *b = L + nu * nu;
+    memcpy(P, Q + (N - 1) * k * k, sizeof(double) * k * k);
+    for (int t = N - 1; t >= 0; --t) {
+        const double *At = A + t * k * k, *Bt = B + t * k * nu;
+        double *Kt = K + t * nu * k;
+        for (int r = 0; r < k; ++r)
+            for (int i = 0; i < nu; ++i) {
+                double a = 0;
+                for (int j = 0; j < k; ++j) a += P[r * k + j] * Bt[j * nu + i];
+                PB[r * nu + i] = a;
+            }
+        for (int i = 0; i < nu; ++i)
+            for (int q = 0; q < nu; ++q) {
+                double a = R[i * nu + q];
+                for (int j = 0; j < k; ++j) a += Bt[j * nu + i] * PB[j * nu + q];
+                S[i * nu + q] = a;
+            }
+        for (int i = 0; i < nu; ++i)
+            for (int c = 0; c < k; ++c) {
+                double a = 0;
+                for (int j = 0; j < k; ++j) a += PB[j * nu + i] * At[j * k + c];
+                b[i * k + c] = a;
+            }
+        for (int i = 0; i < nu; ++i)        /* S = L L' */
+            for (int q = 0; q <= i; ++q) {
+                double a = S[i * nu + q];
+                for (int j = 0; j < q; ++j) a -= L[i * nu + j] * L[q * nu + j];
+                if (i == q) {
+                    if (!(a > 0)) return 1;
+                    L[i * nu + i] = sqrt(a);
+                } else {
+                    L[i * nu + q] = a / L[q * nu + q];
+                }
+            }
+        for (int c = 0; c < k; ++c) {       /* K_t[:, c] = -S^{-1} b[:, c] */
+            for (int i = 0; i < nu; ++i) {
+                double a = b[i * k + c];
+                for (int j = 0; j < i; ++j) a -= L[i * nu + j] * Kt[j * k + c];
+                Kt[i * k + c] = a / L[i * nu + i];
+            }
+            for (int i = nu - 1; i >= 0; --i) {
+                double a = Kt[i * k + c];
+                for (int j = i + 1; j < nu; ++j) a -= L[j * nu + i] * Kt[j * k + c];
+                Kt[i * k + c] = a / L[i * nu + i];
+            }
+            for (int i = 0; i < nu; ++i) Kt[i * k + c] = -Kt[i * k + c];
+        }
+        for (int r = 0; r < k; ++r)         /* PA + PB K */
+            for (int c = 0; c < k; ++c) {
+                double a = 0;
+                for (int j = 0; j < k; ++j) a += P[r * k + j] * At[j * k + c];
+                for (int i = 0; i < nu; ++i) a += PB[r * nu + i] * Kt[i * k + c];
+                PA[r * k + c] = a;
+            }
+        for (int r = 0; r < k; ++r)         /* A' (PA + PB K) */
+            for (int c = 0; c < k; ++c) {
+                double a = 0;
+                for (int j = 0; j < k; ++j) a += At[j * k + r] * PA[j * k + c];
+                P2[r * k + c] = a;
+            }
+        if (t)
+            for (int r = 0; r < k; ++r)
+                for (int c = 0; c < k; ++c)
+                    P[r * k + c] = 0.5 * (P2[r * k + c] + P2[c * k + r]) + Q[(t - 1) * k * k + r * k + c];
+    }
+    return 0;
+}
+
+/* The nonlinear cost of a plan (koopoc.mpc.sqp.SequentialQP.cost): e_t = out y_t - r_t for
+   t = 1..N (out: (nz, k), or the identity where NULL; the angle components wrapped to
+   (-pi, pi] as atan2(sin e, cos e)), sum e' W_t e + du' R du (du = u - u_ref), the rate term
+   where Rd is not NULL, and the soft penalty w (v^2 + v) on the violations v of lo <= Cc y <= hi;
+   inf where a state is not finite. */
+double sqp_cost(int N, int k, int nz, int nu, int nc, const double *Y, const double *U, const double *out,
+                const double *ref, int n_ang, const int *angles, const double *W, const double *R,
+                const double *u_ref, const double *Rd, const double *u_prev, const double *Cc, const double *lo,
+                const double *hi, int soft, double w, double *e) {
+    for (int i = 0; i < (N + 1) * k; ++i)
+        if (!isfinite(Y[i])) return INFINITY;
+    double J = 0;
+    for (int t = 0; t < N; ++t) {
+        const double *y = Y + (t + 1) * k, *r = ref + t * nz, *Wt = W + t * nz * nz;
+        for (int z = 0; z < nz; ++z) {
+            double a = 0;
+            if (out) for (int j = 0; j < k; ++j) a += out[z * k + j] * y[j];
+            else a = y[z];
+            e[z] = a - r[z];
+        }
+        for (int q = 0; q < n_ang; ++q) e[angles[q]] = atan2(sin(e[angles[q]]), cos(e[angles[q]]));
+        for (int z = 0; z < nz; ++z) {
+            double a = 0;
+            for (int v = 0; v < nz; ++v) a += Wt[z * nz + v] * e[v];
+            J += e[z] * a;
+        }
+        const double *u = U + t * nu, *ur = u_ref + t * nu, *up = t ? U + (t - 1) * nu : u_prev;
+        for (int i = 0; i < nu; ++i)
+            for (int j = 0; j < nu; ++j) {
+                J += (u[i] - ur[i]) * R[i * nu + j] * (u[j] - ur[j]);
+                if (Rd) J += (u[i] - up[i]) * Rd[i * nu + j] * (u[j] - up[j]);
+            }
+        if (soft)
+            for (int c = 0; c < nc; ++c) {
+                double a = 0;
+                for (int j = 0; j < k; ++j) a += Cc[c * k + j] * y[j];
+                double v = (a > hi[c] ? a - hi[c] : 0.0) + (lo[c] > a ? lo[c] - a : 0.0);
+                J += w * (v * v + v);
+            }
+    }
+    return J;
+}
 """
 
 COMPILE_FALLBACKS: collections.Counter = collections.Counter()
@@ -574,19 +718,104 @@ def _build_library():
 
 
 def _bind(library):
-    ints, doubles = ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_double)
-    library.relift_work_size.argtypes, library.relift_work_size.restype = [ints, ctypes.c_int], ctypes.c_int
-    library.relift_rollout.argtypes = [ints, doubles, doubles, doubles, ctypes.c_int, doubles, doubles]
-    library.relift_tracked.argtypes = [ints, doubles, doubles, doubles, doubles, doubles, doubles, doubles, doubles,
-                                       doubles, ctypes.c_int, doubles, doubles, doubles]
-    library.relift_jacobians.argtypes = [ints, doubles, doubles, doubles, ctypes.c_int, doubles, doubles, doubles]
-    for name in ("relift_rollout", "relift_tracked", "relift_jacobians"):
+    # pointers go as plain addresses (c_void_p): ctypes' typed pointers cost about 15 us each to
+    # make, which was a millisecond a control step
+    ptr, i = ctypes.c_void_p, ctypes.c_int
+    library.relift_work_size.argtypes, library.relift_work_size.restype = [ptr, i], i
+    library.relift_rollout.argtypes = [ptr, ptr, ptr, ptr, i, ptr, ptr]
+    library.relift_tracked.argtypes = [ptr] * 10 + [i, ptr, ptr, ptr]
+    library.relift_jacobians.argtypes = [ptr, ptr, ptr, ptr, i, ptr, ptr, ptr]
+    library.sqp_condense.argtypes = [i, i, i, ptr, ptr, ptr]
+    library.sqp_riccati.argtypes = [i, i, i] + [ptr] * 6
+    library.sqp_riccati.restype = i
+    library.sqp_cost.argtypes = [i] * 5 + [ptr] * 4 + [i] + [ptr] * 9 + [i, ctypes.c_double, ptr]
+    library.sqp_cost.restype = ctypes.c_double
+    for name in ("relift_rollout", "relift_tracked", "relift_jacobians", "sqp_condense"):
         getattr(library, name).restype = None
     return library
 
 
-def _pointer(a: np.ndarray, kind=ctypes.c_double):
-    return a.ctypes.data_as(ctypes.POINTER(kind))
+SMALL_STATE = 16
+"""Up to this many (lifted) states the sequence of QPs condenses and runs its Riccati recursion in
+the C kernel: numpy's per-call overhead is most of these products at k = 4, and BLAS wins only
+for large k."""
+
+
+def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
+    """M (N, k, N nu) with M[t] = d y_{t+1} / d U from A (N, k, k) and B (N, k, nu), in the C
+    kernel; None where it is not built or k exceeds ``SMALL_STATE``."""
+    library = kernel_library()[0]
+    N, k, nu = B.shape
+    if library is None or k > SMALL_STATE:
+        return None
+    A, B = np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(B, dtype=float)
+    M = np.empty((N, k, N * nu))
+    library.sqp_condense(N, k, nu, _pointer(A), _pointer(B), _pointer(M))
+    return M
+
+
+class CompiledCost:
+    """The sequence of QPs' nonlinear cost in the C kernel, for fixed weights and bounds (see
+    :meth:`koopoc.mpc.sqp.SequentialQP.cost`, its reference); ``None`` from :meth:`build` where the
+    kernel is not built. numpy's dozen calls a cost were most of the line search's time."""
+
+    def __init__(self, library, output, weights, angles, R, R_delta, C_con, x_lo, x_hi, soft, slack_weight):
+        self.library = library
+        self.nz, self.k = output.shape
+        identity = output.shape[0] == output.shape[1] and np.array_equal(output, np.eye(output.shape[0]))
+        self.output = None if identity else np.ascontiguousarray(output, dtype=float)
+        self.weights, self.R = (np.ascontiguousarray(a, dtype=float) for a in (weights, R))
+        self.R_delta = None if R_delta is None else np.ascontiguousarray(R_delta, dtype=float)
+        self.angles = np.ascontiguousarray(angles, dtype=np.intc)
+        self.C_con = np.ascontiguousarray(C_con, dtype=float).reshape(-1, self.k)
+        self.lo, self.hi = (np.ascontiguousarray(np.broadcast_to(b, (len(self.C_con),)), dtype=float)
+                            for b in (x_lo, x_hi))
+        self.soft, self.slack_weight = int(bool(soft)), float(slack_weight)
+        self.nu = self.R.shape[0]
+        self._fixed = [None if self.output is None else _pointer(self.output), _pointer(self.angles),
+                       _pointer(self.weights), _pointer(self.R),
+                       None if self.R_delta is None else _pointer(self.R_delta), _pointer(self.C_con),
+                       _pointer(self.lo), _pointer(self.hi)]
+        self._slots = {}
+
+    @classmethod
+    def build(cls, *args):
+        library = kernel_library()[0]
+        return None if library is None else cls(library, *args)
+
+    def __call__(self, Y, U, reference, u_reference, u_prev) -> float:
+        N = len(U)
+        if N not in self._slots:
+            self._slots[N] = _Slots(Y=(N + 1, self.k), U=(N, self.nu), reference=(N, self.nz),
+                                    u_reference=(N, self.nu), u_prev=(self.nu,), e=(self.nz,))
+        s = self._slots[N]
+        for name, value in (("Y", Y), ("U", U), ("reference", reference), ("u_reference", u_reference),
+                            ("u_prev", u_prev)):
+            s.arrays[name][...] = value
+        a, (out, angles, W, R, Rd, Cc, lo, hi) = s.address, self._fixed
+        return self.library.sqp_cost(N, self.k, self.nz, self.nu, len(self.C_con), a["Y"], a["U"], out,
+                                     a["reference"], len(self.angles), angles, W, R, a["u_reference"], Rd,
+                                     a["u_prev"], Cc, lo, hi, self.soft, self.slack_weight, a["e"])
+
+
+def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+    """The time-varying LQR gains K (N, nu, k) of (A_t, B_t) with stage weights Q (N, k, k) and R,
+    in the C kernel (:meth:`koopoc.mpc.sqp.SequentialQP.feedback_gains` is the reference); None
+    where it is not built, k exceeds ``SMALL_STATE``, or some R + B'PB is not positive definite."""
+    library = kernel_library()[0]
+    N, k, nu = B.shape
+    if library is None or k > SMALL_STATE:
+        return None
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (A, B, Q, R)]
+    K, work = np.empty((N, nu, k)), np.empty(3 * k * k + 2 * k * nu + 2 * nu * nu + nu * k)
+    if library.sqp_riccati(N, k, nu, *[_pointer(a) for a in arrays], _pointer(K), _pointer(work)):
+        return None
+    return K
+
+
+def _pointer(a: np.ndarray) -> int:
+    """The address of a contiguous array's data, for the kernel's calls."""
+    return a.ctypes.data
 
 
 class _Kernel:
@@ -607,42 +836,58 @@ class _Kernel:
             [net.x_mean, net.x_std, readout.state_term.ravel(), CB.ravel(), *[layer.b for layer in readout.layers],
              *weights]), dtype=float)
         self.library, self.nx, self.nu = library, nx, CB.shape[1]
-        self._ip, self._dp = _pointer(self.ints, ctypes.c_int), _pointer(self.doubles)
-        self._work = {}
+        self._ip, self._dp = _pointer(self.ints), _pointer(self.doubles)
+        self._slots = {}
 
-    def _work_for(self, steps: int) -> np.ndarray:
-        if steps not in self._work:
-            self._work[steps] = np.empty(self.library.relift_work_size(self._ip, steps))
-        return self._work[steps]
+    def _slots_for(self, N: int) -> "_Slots":
+        """The kernel's arguments for plans of N steps, at fixed addresses (an address costs a few
+        microseconds to take from numpy, and a step makes dozens of calls)."""
+        if N not in self._slots:
+            nx, nu = self.nx, self.nu
+            self._slots[N] = _Slots(
+                work=(self.library.relift_work_size(self._ip, N),), x0=(nx,), U=(N, nu), X=(N + 1, nx),
+                X_in=(N, nx), gains=(N, nu, nx), targets=(N, nx), u_min=(nu,), u_max=(nu,), du=(nu,),
+                u_prev=(nu,), V=(N, nu), A=(N, nx, nx), B=(N, nx, nu))
+        return self._slots[N]
+
+    def _inputs(self, N: int, **values) -> "_Slots":
+        slots = self._slots_for(N)
+        for name, value in values.items():
+            target = slots.arrays[name]
+            value = np.asarray(value, dtype=float)
+            if value.shape != target.shape:
+                raise KoopocError(f"{name}: expected shape {target.shape}, got {value.shape}")
+            target[...] = value
+        return slots
 
     def rollout(self, x0, U) -> np.ndarray:
-        x0 = np.ascontiguousarray(x0, dtype=float)
-        U = np.ascontiguousarray(U, dtype=float)
-        if x0.shape != (self.nx,) or U.ndim != 2 or U.shape[1] != self.nu:
-            raise KoopocError(f"x0, U: expected ({self.nx},) and (N, {self.nu}), got {x0.shape} and {U.shape}")
-        X = np.empty((len(U) + 1, self.nx))
-        self.library.relift_rollout(self._ip, self._dp, _pointer(x0), _pointer(U), len(U), _pointer(X),
-                                    _pointer(self._work_for(1)))
-        return X
+        N = len(U)
+        s = self._inputs(N, x0=x0, U=U)
+        a = s.address
+        self.library.relift_rollout(self._ip, self._dp, a["x0"], a["U"], N, a["X"], a["work"])
+        return s.arrays["X"].copy()
 
     def tracked(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
         N = len(U)
-        arrays = [np.ascontiguousarray(a, dtype=float) for a in (x0, U, gains, targets, u_min, u_max, u_prev)]
-        x0, U, gains, targets, u_min, u_max, u_prev = arrays
-        if gains.shape != (N, self.nu, self.nx) or targets.shape[0] < N or targets.shape[1:] != (self.nx,):
-            raise KoopocError(f"gains, targets: expected ({N}, {self.nu}, {self.nx}) and ({N}, {self.nx}), got "
-                              f"{gains.shape} and {targets.shape}")
-        du = None if du_max is None else np.ascontiguousarray(du_max, dtype=float)
-        V, X = np.empty((N, self.nu)), np.empty((N + 1, self.nx))
-        self.library.relift_tracked(self._ip, self._dp, _pointer(x0), _pointer(U), _pointer(gains), _pointer(targets),
-                                    _pointer(u_min), _pointer(u_max), None if du is None else _pointer(du),
-                                    _pointer(u_prev), N, _pointer(V), _pointer(X), _pointer(self._work_for(1)))
-        return V, X
+        s = self._inputs(N, x0=x0, U=U, gains=gains, targets=np.asarray(targets)[:N], u_min=u_min, u_max=u_max,
+                         u_prev=u_prev, **({} if du_max is None else {"du": du_max}))
+        a = s.address
+        self.library.relift_tracked(self._ip, self._dp, a["x0"], a["U"], a["gains"], a["targets"], a["u_min"],
+                                    a["u_max"], None if du_max is None else a["du"], a["u_prev"], N, a["V"], a["X"],
+                                    a["work"])
+        return s.arrays["V"].copy(), s.arrays["X"].copy()
 
     def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
         N = len(U)
-        X, U = np.ascontiguousarray(X[:N], dtype=float), np.ascontiguousarray(U, dtype=float)
-        A, B = np.empty((N, self.nx, self.nx)), np.empty((N, self.nx, self.nu))
-        self.library.relift_jacobians(self._ip, self._dp, _pointer(X), _pointer(U), N, _pointer(A), _pointer(B),
-                                      _pointer(self._work_for(N)))
-        return A, B
+        s = self._inputs(N, X_in=np.asarray(X)[:N], U=U)
+        a = s.address
+        self.library.relift_jacobians(self._ip, self._dp, a["X_in"], a["U"], N, a["A"], a["B"], a["work"])
+        return s.arrays["A"].copy(), s.arrays["B"].copy()
+
+
+class _Slots:
+    """Zeroed arrays of the given shapes and their addresses."""
+
+    def __init__(self, **shapes):
+        self.arrays = {name: np.zeros(shape) for name, shape in shapes.items()}
+        self.address = {name: a.ctypes.data for name, a in self.arrays.items()}

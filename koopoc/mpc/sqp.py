@@ -29,9 +29,51 @@ import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
-from .prediction import tracked_rollout
+from .prediction import CompiledCost, condense, riccati_gains, tracked_rollout
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
+
+
+class _BufferedQP:
+    """A dense QP through ``casadi.conic``, evaluated in place (buffer API): a call with numpy
+    arguments converted each dense H and A to a DM, about two thirds of the call (1.5 ms against
+    0.6 ms on the cart-pole's N = 30 QP). ``H`` and ``A`` are column-major views of the solver's
+    arguments, ``inputs`` all of them by name."""
+
+    def __init__(self, name: str, solver: str, nv: int, n_con: int, options: dict):
+        self.function = ca.conic(name, solver, {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(n_con, nv)},
+                                 dict(error_on_fail=False, **options))
+        f = self.function
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        self._buffer, self._evaluate = f.buffer()
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
+        self.inputs = {n: self._args[i] for i, n in enumerate(f.name_in())}
+        self.H = self.inputs["h"].reshape(nv, nv, order="F")
+        self.A = self.inputs["a"].reshape(n_con, nv, order="F")
+
+    def solve(self) -> tuple[np.ndarray, dict]:
+        """(the solution, the solver's stats); RuntimeError where the solver refuses the QP."""
+        for name in ("x0", "lam_x0", "lam_a0"):     # the solver starts cold, as a call without them did
+            self.inputs[name][:] = 0.0
+        self._evaluate()
+        return self._res[0], self._buffer.stats()
+
+
+def _key(*arrays) -> bytes:
+    """The arrays' values as one key (their shapes are fixed within a SequentialQP)."""
+    return b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in arrays)
+
+
+def _remember(kept: dict, key: bytes, value, size: int) -> None:
+    """Keep ``value`` under ``key`` as the newest of at most ``size``."""
+    kept.pop(key, None)
+    kept[key] = value
+    while len(kept) > size:
+        del kept[next(iter(kept))]
 
 
 def _least_squares(S: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -75,24 +117,19 @@ class SequentialQP:
         n_rate = N * nu if du_max is not None else 0
         n_state = N * nc * (2 if soft else 1)
         self.n_rate, self.n_con = n_rate, n_rate + n_state
-        self.qp = ca.conic("koopman_sqp_qp", solver, {"h": ca.Sparsity.dense(nv, nv),
-                                                       "a": ca.Sparsity.dense(self.n_con, nv)},
-                           dict(error_on_fail=False, **solver_options))
-        # the QP is evaluated in place (buffer API): a call with numpy arguments converted each
-        # dense H and A to a DM, about two thirds of the call (1.5 ms against 0.6 ms on the
-        # cart-pole's N = 30 QP). H and Acon are column-major views of the solver's arguments.
-        self._qp_args = [np.zeros(self.qp.nnz_in(i)) for i in range(self.qp.n_in())]
-        self._qp_res = [np.zeros(self.qp.nnz_out(i)) for i in range(self.qp.n_out())]
-        self._qp_buffer, self._qp_evaluate = self.qp.buffer()
-        for i, a in enumerate(self._qp_args):
-            self._qp_buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._qp_res):
-            self._qp_buffer.set_res(i, memoryview(r))
-        self._qp_in = {name: self._qp_args[i] for i, name in enumerate(self.qp.name_in())}
-        self.H = self._qp_in["h"].reshape(nv, nv, order="F")
-        self.Acon = self._qp_in["a"].reshape(self.n_con, nv, order="F")
+        self._full = _BufferedQP("koopman_sqp_qp", solver, nv, self.n_con, solver_options)
+        self.qp, self.H, self.Acon = self._full.function, self._full.H, self._full.A
+        self._qp_in = self._full.inputs
+        # the same QP without the state rows and their slacks: where its solution keeps every
+        # state row, it is the full QP's (the dropped rows' multipliers and slacks are zero at
+        # it), and it solves several times faster (0.08 against 0.5 ms on the cart-pole at N = 35)
+        self._free = _BufferedQP("koopman_sqp_qp_free", solver, self.n_du, n_rate, solver_options) \
+            if n_state else None
+        self._try_free = True
+        if self._free is not None and n_rate:
+            self._free.A[:, :] = self.D
         self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
-        self._rollouts = []                 # the last (y0, U, Y): a step asks for the same rollout up to four times
+        self._rollouts, self._costs = {}, {}    # the last rollouts and costs: a step asks for each up to four times
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
         if n_rate:
@@ -108,31 +145,35 @@ class SequentialQP:
         self._u_lo, self._u_hi = np.tile(u_min, N), np.tile(u_max, N)
         self._x_lo, self._x_hi = np.tile(self.x_lo, N), np.tile(self.x_hi, N)
         self._identity_output = output.shape == (self.k, self.k) and np.array_equal(output, np.eye(self.k))
+        self._compiled_cost = CompiledCost.build(output, weights, self.angles, R, R_delta, self.C_con, self.x_lo,
+                                                 self.x_hi, soft, slack_weight)
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
         last ``KEPT_ROLLOUTS`` are kept: the warm start's two candidates' costs, the QP about the
         one chosen and the line search's base cost, and the plan's states after the accepted
         step, each roll out a plan just rolled out."""
-        for y0_kept, U_kept, Y in self._rollouts:
-            if np.array_equal(U_kept, U) and np.array_equal(y0_kept, y0):
-                return Y
-        with np.errstate(over="ignore", invalid="ignore"):
-            Y = self.dynamics.rollout(y0, U)
-        self._keep(y0, U, Y)
+        key = _key(y0, U)
+        Y = self._rollouts.get(key)
+        if Y is None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                Y = self.dynamics.rollout(y0, U)
+            self._keep(y0, U, Y, key)
         return Y
 
-    def _keep(self, y0, U, Y) -> None:
-        self._rollouts = [(np.array(y0, dtype=float), np.array(U, dtype=float), Y)] + \
-            self._rollouts[:KEPT_ROLLOUTS - 1]
+    def _keep(self, y0, U, Y, key=None) -> None:
+        _remember(self._rollouts, _key(y0, U) if key is None else key, Y, KEPT_ROLLOUTS)
 
     def sensitivities(self, Y: np.ndarray, U: np.ndarray) -> np.ndarray:
         """M (N, k, N nu): M[t] = d y_{t+1} / d U along the rollout Y (forward in time, zero for
         inputs after t)."""
         N, nu = self.N, self.nu
-        M = np.zeros((N, self.k, N * nu))
         with np.errstate(over="ignore", invalid="ignore"):
             self.linearisation = self.dynamics.jacobians_along(Y, U)
+            M = condense(*(np.asarray(J) for J in zip(*self.linearisation)))
+            if M is not None:
+                return M
+            M = np.zeros((N, self.k, N * nu))
             for t, (A_t, B_t) in enumerate(self.linearisation):
                 if t:
                     M[t, :, : t * nu] = A_t @ M[t - 1, :, : t * nu]
@@ -142,6 +183,9 @@ class SequentialQP:
     def feedback_gains(self) -> list[np.ndarray]:
         """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
         output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
+        compiled = riccati_gains(*(np.asarray(J) for J in zip(*self.linearisation)), self._stage, self.R)
+        if compiled is not None:
+            return list(compiled)
         K = [np.zeros((self.nu, self.k))] * self.N
         stage = self._stage
         P = stage[-1]
@@ -165,14 +209,15 @@ class SequentialQP:
                 gains = self.feedback_gains()
             except np.linalg.LinAlgError:
                 return shifted
-            if not all(np.all(np.isfinite(K)) for K in gains):
+            gains = np.stack(gains[1:] + gains[-1:])
+            if not np.isfinite(gains).all():
                 return shifted
-            gains, targets = np.stack(gains[1:] + gains[-1:]), plan_states[1:]
+            targets = plan_states[1:]
             track = getattr(self.dynamics, "tracked_rollout", None)
             args = (np.asarray(y0, float), shifted, gains, targets, self.u_min, self.u_max, self.du_max,
                     np.asarray(u_prev, float))
             tracked, Y = track(*args) if track is not None else tracked_rollout(self.dynamics.step, *args)
-        if not np.all(np.isfinite(tracked)):
+        if not np.isfinite(tracked).all():
             return shifted
         self._keep(y0, tracked, Y)      # its cost, and the QP about it when chosen, need no new rollout
         cost = lambda U: self.cost(y0, U, reference, u_reference, u_prev)
@@ -188,7 +233,19 @@ class SequentialQP:
     def cost(self, y0, U, reference, u_reference, u_prev) -> float:
         """The nonlinear cost of plan U, the one each QP models: tracking, input and rate terms,
         and the soft state-constraint penalty on the violations (inf when the rollout overflows)."""
-        Y = self.predict(y0, U)
+        key = _key(y0, U, reference, u_reference, u_prev)
+        if key in self._costs:      # the line search's base: the warm start's or the last step's
+            return self._costs[key]
+        J = self._cost(self.predict(y0, U), U, reference, u_reference, u_prev)
+        _remember(self._costs, key, J, KEPT_ROLLOUTS)
+        return J
+
+    def _cost(self, Y, U, reference, u_reference, u_prev) -> float:
+        if self._compiled_cost is not None:
+            return self._compiled_cost(Y, U, reference, u_reference, u_prev)
+        return self._numpy_cost(Y, U, reference, u_reference, u_prev)
+
+    def _numpy_cost(self, Y, U, reference, u_reference, u_prev) -> float:
         if not np.all(np.isfinite(Y)):
             return np.inf
         e, du = self.tracking_error(Y, reference), U - u_reference
@@ -220,8 +277,9 @@ class SequentialQP:
         for the plan when the QP failed."""
         N, nu, n_du = self.N, self.nu, self.n_du
         Y = self.predict(y0, U)
-        M = self.sensitivities(Y, U) if np.all(np.isfinite(Y)) else Y
-        if not (np.all(np.isfinite(Y)) and np.all(np.isfinite(M))):     # the model blew up along the plan
+        finite = np.isfinite(Y).all()
+        M = self.sensitivities(Y, U) if finite else Y
+        if not (finite and np.isfinite(M).all()):     # the model blew up along the plan
             return None, {"success": False, "return_status": "non-finite prediction along the plan"}
         G = M if self._identity_output else self.output @ M            # (N, n_z, N nu)
         WG = self.weights @ G
@@ -257,17 +315,41 @@ class SequentialQP:
         lbx, ubx = self._qp_in["lbx"], self._qp_in["ubx"]
         lbx[:n_du], ubx[:n_du] = self._u_lo - u, self._u_hi - u
         lbx[n_du:], ubx[n_du:] = 0.0, np.inf
-        for name in ("x0", "lam_x0", "lam_a0"):     # the solver starts cold, as a call without them did
-            self._qp_in[name][:] = 0.0
+        if self._free is not None and self._try_free:
+            step, stats = self._solve_free(lo, hi, Gc)
+            if step is not None:
+                return U + step.reshape(N, nu), stats
         try:
-            self._qp_evaluate()
+            x, stats = self._full.solve()
         except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
             return None, {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
-        stats = self._qp_buffer.stats()
-        step = self._qp_res[0][:n_du].copy()
+        step = x[:n_du].copy()
         if not stats.get("success", False) or not np.all(np.isfinite(step)):
             return None, stats
+        if self._free is not None:      # would the QP without state rows have done? Then try it next time
+            self._try_free = self._keeps_state_rows(step, lo, hi, Gc)
         return U + step.reshape(N, nu), stats
+
+    def _keeps_state_rows(self, step, lo, hi, Gc) -> bool:
+        v = Gc @ step
+        return bool(np.all(v <= hi) and np.all(v >= lo))
+
+    def _solve_free(self, lo, hi, Gc):
+        """The step of the QP without state rows where it keeps them all, else (None, None)."""
+        n_du, free, full = self.n_du, self._free.inputs, self._full.inputs
+        self._free.H[:, :] = self.H[:n_du, :n_du]
+        free["g"][:], free["lbx"][:], free["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
+        if self.n_rate:
+            free["lba"][:], free["uba"][:] = full["lba"][:self.n_rate], full["uba"][:self.n_rate]
+        try:
+            x, stats = self._free.solve()
+        except RuntimeError:
+            return None, None
+        step = x.copy()
+        if not (stats.get("success", False) and np.all(np.isfinite(step)) and self._keeps_state_rows(step, lo, hi, Gc)):
+            self._try_free = False
+            return None, None
+        return step, stats
 
     def solve(self, y0, U, reference, u_reference, u_prev, iterations: int) -> tuple[np.ndarray, int, str]:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
