@@ -10,13 +10,15 @@ rad off after 30 steps re-lifted, 1.2 after 60 in the lifted space). Both give t
 things: a lift of the measured state, one step, the rollout along a plan and the Jacobians
 along it.
 
-Speed. A step of Koopman MPC on a re-lifted model asks for 4-6 rollouts of the horizon and two
-batches of Jacobians. On a network lift (:class:`NetworkReliftedPrediction`) they run in a C
+Speed. A step of Koopman MPC on a re-lifted model asks for 2-6 rollouts of the horizon and one
+batch of Jacobians a QP. On a network lift (:class:`NetworkReliftedPrediction`) they run in a C
 kernel compiled once a process with the system's C compiler (``cc``/``gcc``, or ``$CC``), on
 the network with the read-out folded into its last layer and its block-diagonal layers (a
-stacked ensemble) multiplied block by block; where no compiler builds it, the same folded
-network runs in numpy, and the reason is logged and counted (``COMPILE_FALLBACKS``). Figures:
-``benchmarks/cartpole_relifted.py --timing``.
+stacked ensemble) multiplied block by block; the same library holds the sequence of QPs' small
+dense algebra (condensing, the warm start's Riccati recursion, the nonlinear cost). Where no
+compiler builds it, the same folded network runs in numpy, and the reason is logged and
+counted (``COMPILE_FALLBACKS``). Figures: ``benchmarks/cartpole_relifted.py --path compiled
+numpy casadi``.
 """
 from __future__ import annotations
 
@@ -283,32 +285,46 @@ static inline double exp_nonpositive(double h) {
     return p * scale;
 }
 
-/* out (nr, m) += W G for a column-major block W (nr, nc) and G (nc, m) row-major: tiles of
-   4 rows by 8 columns of out held in registers over the sum (each entry adds in order of j) */
+/* out (nr, m) += W G for a column-major block W (nr, nc) and G (nc, m) row-major (m a multiple of
+   8): tiles of 4 rows by 8 columns of out held in registers over the sum, each entry adding in
+   order of j. GCC's and Clang's vector types make the tile eight 4-wide registers (a third faster
+   than the same loops on arrays, which the vectoriser shuffles); other compilers take the arrays. */
+#if defined(__GNUC__)
+typedef double v4 __attribute__((vector_size(32)));
+static inline v4 load4(const double *p) { v4 v; memcpy(&v, p, sizeof v); return v; }
+static inline void store4(double *p, v4 v) { memcpy(p, &v, sizeof v); }
+static void tile_4x8(int nr, int nc, int m, const double *restrict W, const double *restrict G, double *restrict o) {
+    v4 a[8];
+    for (int r = 0; r < 4; ++r) { a[2 * r] = load4(o + r * m); a[2 * r + 1] = load4(o + r * m + 4); }
+    for (int j = 0; j < nc; ++j) {
+        const double *g = G + j * m, *w = W + j * nr;
+        v4 g0 = load4(g), g1 = load4(g + 4);
+        for (int r = 0; r < 4; ++r) {
+            v4 wr = {w[r], w[r], w[r], w[r]};
+            a[2 * r] += wr * g0;
+            a[2 * r + 1] += wr * g1;
+        }
+    }
+    for (int r = 0; r < 4; ++r) { store4(o + r * m, a[2 * r]); store4(o + r * m + 4, a[2 * r + 1]); }
+}
+#else
+static void tile_4x8(int nr, int nc, int m, const double *restrict W, const double *restrict G, double *restrict o) {
+    double acc[4][8];
+    for (int r = 0; r < 4; ++r)
+        for (int q = 0; q < 8; ++q) acc[r][q] = o[r * m + q];
+    for (int j = 0; j < nc; ++j)
+        for (int r = 0; r < 4; ++r)
+            for (int q = 0; q < 8; ++q) acc[r][q] += W[j * nr + r] * G[j * m + q];
+    for (int r = 0; r < 4; ++r)
+        for (int q = 0; q < 8; ++q) o[r * m + q] = acc[r][q];
+}
+#endif
+
 static void block_gemm(int nr, int nc, int m, const double *restrict W, const double *restrict G,
                        double *restrict out) {
     int i = 0;
-    for (; i + 4 <= nr; i += 4) {
-        int c = 0;
-        for (; c + 8 <= m; c += 8) {
-            double acc[4][8];
-            for (int r = 0; r < 4; ++r)
-                for (int q = 0; q < 8; ++q) acc[r][q] = out[(i + r) * m + c + q];
-            for (int j = 0; j < nc; ++j) {
-                const double *g = G + j * m + c, *w = W + j * nr + i;
-                for (int r = 0; r < 4; ++r)
-                    for (int q = 0; q < 8; ++q) acc[r][q] += w[r] * g[q];
-            }
-            for (int r = 0; r < 4; ++r)
-                for (int q = 0; q < 8; ++q) out[(i + r) * m + c + q] = acc[r][q];
-        }
-        for (; c < m; ++c)
-            for (int r = 0; r < 4; ++r) {
-                double a = out[(i + r) * m + c];
-                for (int j = 0; j < nc; ++j) a += W[j * nr + i + r] * G[j * m + c];
-                out[(i + r) * m + c] = a;
-            }
-    }
+    for (; i + 4 <= nr; i += 4)
+        for (int c = 0; c + 8 <= m; c += 8) tile_4x8(nr, nc, m, W + i, G + c, out + i * m + c);
     for (; i < nr; ++i)
         for (int c = 0; c < m; ++c) {
             double a = out[i * m + c];

@@ -22,6 +22,15 @@ the lower nonlinear cost. On the cart-pole's own equations with the pole 5 % hea
 at N = 30, the plain shifted plan fails all six cases and the tracked one passes all six; at
 N = 60 with the pole 1 % heavy, 0 and 6 (``benchmarks/sqp_true_model.py --mass-error 0.05
 [--horizon 60] [--warm-start shifted]``).
+
+What a step costs. The QP is evaluated in place (CasADi's buffer API); the QP without the state
+rows and their slacks is solved first where the last full QP left every state row inactive, and
+its step is taken where it keeps them all, when it is the full QP's (the dropped rows' multipliers
+and slacks are zero there). Rollouts and costs are kept for the plans a step asks for again (the
+warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
+SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
+the C kernel of ``koopoc.mpc.prediction``, numpy where it is not built; each is tested against
+its numpy code (tests/test_relifted_speed.py).
 """
 from __future__ import annotations
 
