@@ -148,7 +148,7 @@ def run(name: str, smoke: bool = False) -> dict:
         errors = {}
         for test_name, test in tests.items():
             e = open_loop_errors(model, test, HORIZONS, stride)
-            errors[test_name] = {"relative": e["relative"], "diverged_at": e["diverged_at"], "n_windows": e["n_windows"]}
+            errors[test_name] = {key: e[key] for key in ("relative", "diverged_at", "n_windows")}
         out["models"][label] = {"train_time_s": seconds, "k": int(model.k), "errors": errors, "info": info}
         print(f"{name}: {label}: {seconds:.0f} s, relative error at {HORIZONS}: "
               + ", ".join(f"{v:.3g}" for v in errors["test"]["relative"]), flush=True)

@@ -143,7 +143,7 @@ def test_stable_keeps_every_eigenvalue_inside_rho_max_by_construction():
 
 def test_state_inclusive_lift_reads_the_state_out_exactly_and_A_is_block_triangular(dubins):
     train, _ = dubins
-    model = small().fit(train, epochs=1, refit=False)     # a dense refit would replace the block form
+    model = small().fit(train, epochs=1, refit=False, min_epoch_batches=0)   # a dense refit: no block form
     A, C = model.A, model.C
     nx, m = 4, model.k - 4
     assert np.all(A[nx:, :nx] == 0)
@@ -181,8 +181,9 @@ def test_bad_training_options_and_data_raise(dubins):
 # -- training --------------------------------------------------------------------------------
 def test_training_reduces_the_validation_loss_and_restores_the_best_epoch(dubins):
     train, val = dubins
+    # the thesis's procedure
     model = small(include_state=False).fit(train, val, epochs=12, batch_size=64, lr=3e-3, num_shifts=7,
-                                           select="loss", refit=False, a4=0)   # the thesis's procedure
+                                           select="loss", refit=False, a4=0, min_epoch_batches=0)
     h = model.history
     assert [e["phase"] for e in h[:3]] == ["recon", "recon", "total"]   # Algorithm 3
     total = [e["val"]["unregularised"] for e in h if e["phase"] == "total"]
@@ -198,7 +199,7 @@ def test_training_reduces_the_validation_loss_and_restores_the_best_epoch(dubins
 def test_early_stopping_stops_and_keeps_the_best_state(dubins):
     train, val = dubins
     model = small().fit(train, val, epochs=300, batch_size=64, lr=3e-2, patience=2, lr_schedule="constant",
-                        num_shifts=7, select="loss", refit=False, a4=0)
+                        num_shifts=7, select="loss", refit=False, a4=0, min_epoch_batches=0)
     assert model.fit_info["stopped"] == "early_stopping"
     assert len(model.history) < 300
     best = min(e["val"]["unregularised"] for e in model.history)
@@ -208,7 +209,8 @@ def test_early_stopping_stops_and_keeps_the_best_state(dubins):
 
 def test_time_limit_and_cosine_schedule(dubins):
     train, val = dubins
-    model = small().fit(train, val, epochs=10_000, time_limit=1.0, lr_schedule="cosine", progress=True)
+    model = small().fit(train, val, epochs=10_000, time_limit=1.0, lr_schedule="cosine", progress=True,
+                        min_epoch_batches=0)
     assert model.fit_info["stopped"] == "time_limit"
     lrs = [e["lr"] for e in model.history]
     assert lrs[0] == pytest.approx(1e-3) and lrs[-1] < lrs[0]
@@ -230,7 +232,7 @@ def test_nan_guard_raises_and_restores_the_best_checkpoint(dubins, monkeypatch):
     monkeypatch.setattr(train_module, "koopman_losses", poisoned)
     model = small()
     with pytest.raises(kp.KoopocError, match="epoch 4, batch 0.*restored the best state"):
-        model.fit(train, val, epochs=10, batch_size=64, num_shifts=7, a4=0)
+        model.fit(train, val, epochs=10, batch_size=64, num_shifts=7, a4=0, min_epoch_batches=0)
     assert len(model.history) == 3 and model.fit_info["stopped"] == "non-finite"
     best = min(e["val"]["unregularised"] for e in model.history)
     assert model.loss_terms(val)["unregularised"] == pytest.approx(best, rel=1e-4)
@@ -246,7 +248,7 @@ def test_huge_learning_rate_is_caught(dubins):
 
 def test_same_seed_same_numbers(dubins):
     train, val = dubins
-    runs = [small(seed=s).fit(train, val, epochs=3, batch_size=64, seed=s) for s in (5, 5, 6)]
+    runs = [small(seed=s).fit(train, val, epochs=3, batch_size=64, seed=s, min_epoch_batches=0) for s in (5, 5, 6)]
     vals = [[e["val"]["total"] for e in m.history] for m in runs]
     assert vals[0] == vals[1] and vals[0] != vals[2]
     for k, v in runs[0].net.state_dict().items():
@@ -268,7 +270,8 @@ def test_autonomous_system_nu_0():
 @pytest.mark.parametrize("include_state", [True, False])
 def test_refit_does_not_worsen_the_one_step_training_error(dubins, include_state):
     train, _ = dubins
-    model = small(include_state=include_state, stable=include_state).fit(train, epochs=3, batch_size=64, refit=False)
+    model = small(include_state=include_state, stable=include_state).fit(train, epochs=3, batch_size=64, refit=False,
+                                                                                     min_epoch_batches=0)
     before = model.A.copy()
     one_step = dict(num_shifts=1, num_shifts_middle=1)
     e0 = model.loss_terms(train, **one_step)
@@ -303,7 +306,8 @@ def test_lusch_discrete_spectrum_eigenvalues():
     model = kp.DeepKoopman(2, 0, num_real=2, num_complex_pairs=0, widths=(128,), activation="elu",
                            include_state=False, stable=False, seed=0)
     model.fit(train, val, epochs=100, batch_size=256, lr=3e-3, num_shifts=30, num_shifts_middle=30,
-              lr_schedule="cosine", patience=100, select="loss", refit=False, time_limit=None, window_stride=1, a4=0)
+              lr_schedule="cosine", patience=100, select="loss", refit=False, time_limit=None, window_stride=1, a4=0,
+              min_epoch_batches=0)
     eig = model.eigenvalues()
     assert np.all(np.isreal(eig))
     rates = np.sort(np.log(eig.real) / dt)
@@ -321,7 +325,8 @@ def cartpole_runs():
 @pytest.mark.parametrize("input_form", ["linear", "bilinear"])
 def test_ignorable_states_and_periodic_angles_shift_the_prediction_alike(cartpole_runs, input_form):
     model = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), activation="elu", seed=1,
-                           ignorable=("x",), periodic_angles=True, input_form=input_form).fit(cartpole_runs, epochs=3)
+                           ignorable=("x",), periodic_angles=True, input_form=input_form).fit(cartpole_runs, epochs=3,
+                                                                                              min_epoch_batches=0)
     assert model.net.encoder_states == (1, 3) and model.net.angles == (2,)
     x0, U = np.array([0.3, 0.2, 1.0, -0.5]), np.random.default_rng(0).uniform(-2, 2, (15, 1))
     shift = np.array([-0.9, 0.0, -4 * np.pi, 0.0])     # the cart elsewhere, the pole turned over twice
@@ -341,14 +346,15 @@ def test_ignorable_states_and_periodic_angles_shift_the_prediction_alike(cartpol
         x_e = np.array([0.5 + shift_x, 0.0, np.pi + 2 * np.pi, 0.0])
         np.testing.assert_allclose(held.predict(x_e, np.zeros((5, 1))), np.tile(x_e, (6, 1)), rtol=0, atol=1e-9)
     # trained further after a dense refit, it keeps the structure
-    further = held.fit(cartpole_runs, epochs=1)
+    further = held.fit(cartpole_runs, epochs=1, min_epoch_batches=0)
     np.testing.assert_allclose(further.predict(x0 + shift, U), further.predict(x0, U) + shift, rtol=0, atol=1e-9)
     # the unseen states' columns: identity in A, zero in N
     dense = variants["bilinear refit"]
     np.testing.assert_array_equal(dense.A[:, [0, 2]], np.eye(dense.k)[:, [0, 2]])
     assert np.all(dense.N[:, :, [0, 2]] == 0) and np.abs(dense.N).max() > 0
     # the plain model does see them: the shift changes its prediction
-    plain = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), seed=1).fit(cartpole_runs, epochs=3)
+    plain = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), seed=1).fit(cartpole_runs, epochs=3,
+                                                                                             min_epoch_batches=0)
     assert np.abs(plain.predict(x0 + shift, U) - plain.predict(x0, U) - shift).max() > 1e-3
 
 

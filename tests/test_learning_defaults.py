@@ -37,7 +37,7 @@ def test_the_default_bounds_every_eigenvalue_by_rho_max(vdp):
     train, val = vdp
     model = tiny()
     assert model.config["stable"] == "auto" and model.config["rho_max"] == 1.0
-    model.fit(train, val, epochs=3, lr=1e-2, batch_size=64)     # with fit's own refit, if it is kept
+    model.fit(train, val, epochs=1, lr=1e-2, batch_size=64)     # with fit's own refit, if it is kept
     assert np.abs(model.eigenvalues()).max() <= 1 + 1e-9
     assert model.config["stable"] == "auto" and "spectral_radius" in model.fit_info["refit"]
     # an explicit refit is plain least squares, unbounded, and says so
@@ -46,7 +46,8 @@ def test_the_default_bounds_every_eigenvalue_by_rho_max(vdp):
     # fit's refit past the bound is refused: a plant whose least-squares A has a mode above 1
     grow = kp.data.random_excitation(scalar_plant(0.5), 30, 20, x0_low=-1, x0_high=1, u_low=-0.5, u_high=0.5,
                                      hold=1, seed=0)
-    bounded = kp.DeepKoopman(1, 1, num_real=1, num_complex_pairs=0, widths=(4,)).fit(grow, epochs=3, refit="auto")
+    bounded = kp.DeepKoopman(1, 1, num_real=1, num_complex_pairs=0, widths=(4,)).fit(grow, epochs=3, refit="auto",
+                                                                                    min_epoch_batches=0)
     info = bounded.fit_info["refit"]
     assert info["spectral_radius"] > 1.03 and info["kept"] is False
     assert np.abs(bounded.eigenvalues()).max() <= 1 + 1e-9
@@ -67,7 +68,7 @@ def test_the_default_bounds_every_eigenvalue_by_rho_max(vdp):
 def test_the_switch_lets_an_unstable_plant_be_learned():
     plant = scalar_plant(0.5)                 # exp(0.05) = 1.0513 a step
     data = kp.data.random_excitation(plant, 30, 20, x0_low=-1, x0_high=1, u_low=-0.5, u_high=0.5, hold=1, seed=0)
-    options = dict(epochs=40, lr=1e-2, batch_size=64, select="loss")
+    options = dict(epochs=40, lr=1e-2, batch_size=64, select="loss", min_epoch_batches=0)
     free = kp.DeepKoopman(1, 1, num_real=1, num_complex_pairs=0, widths=(4,), stable=False).fit(data, **options)
     auto = kp.DeepKoopman(1, 1, num_real=1, num_complex_pairs=0, widths=(4,)).fit(data, **options)
     assert np.abs(free.eigenvalues()).max() > 1.03
@@ -82,7 +83,7 @@ def test_auto_keeps_the_integrators_of_ignorable_states_and_periodic_angles(inpu
     plant = kp.plants.CartPole(dt=0.05)
     data = kp.data.random_excitation(plant, 12, 15, x0_low=[-0.8, -1, -np.pi, -5], x0_high=[0.8, 1, np.pi, 5], seed=3)
     model = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), ignorable=("x",),
-                           periodic_angles=True, input_form=input_form).fit(data, epochs=2)
+                           periodic_angles=True, input_form=input_form).fit(data, epochs=2, min_epoch_batches=0)
     eig = np.abs(model.eigenvalues())
     assert np.sum(np.isclose(eig, 1.0, atol=1e-9)) >= 2 and eig.max() <= 1 + 1e-9
     for m in (model, model.refit(data), model.refit(data, keep_eigen_form=False)):
@@ -103,7 +104,8 @@ def test_the_best_epoch_is_the_smallest_recomputed_rollout_error(vdp):
 
     model = tiny(seed=1)
     # eq. 3.26 over one shift alone (a4=0): the case where it and the 60-step rollout disagree
-    model.fit(train, val, epochs=8, lr=1e-2, batch_size=64, num_shifts=1, num_shifts_middle=1, a4=0, callback=keep)
+    model.fit(train, val, epochs=8, lr=1e-2, batch_size=64, num_shifts=1, num_shifts_middle=1, a4=0, callback=keep,
+              min_epoch_batches=0)
     info = model.fit_info
     assert info["select"] == "rollout" and info["rollout_horizon"] == 60
     recomputed = {}
@@ -127,7 +129,7 @@ def test_the_best_epoch_is_the_smallest_recomputed_rollout_error(vdp):
 def test_select_loss_keeps_the_thesis_criterion(vdp):
     train, val = vdp
     model = tiny(seed=1).fit(train, val, epochs=8, lr=1e-2, batch_size=64, num_shifts=1, num_shifts_middle=1,
-                             a4=0, select="loss")
+                             a4=0, select="loss", min_epoch_batches=0)
     losses = {r["epoch"]: r["val"]["unregularised"] for r in model.history}
     assert model.fit_info["best_epoch"] == min(losses, key=losses.get)
     assert model.fit_info["best_val"] == min(losses.values())
@@ -135,7 +137,7 @@ def test_select_loss_keeps_the_thesis_criterion(vdp):
 
 def test_the_torch_rollout_error_equals_the_numpy_one_on_uneven_trajectories(vdp):
     train, _ = vdp
-    model = tiny().fit(train, epochs=1)
+    model = tiny().fit(train, epochs=1, min_epoch_batches=0)
     short = kp.Trajectories(train.x[1:2, :26], train.u[1:2, :25], dt=train.dt, state_names=train.state_names,
                             input_names=train.input_names)
     data = kp.Trajectories.concatenate([train[[0]], short])     # 60 and 25 steps
@@ -163,7 +165,7 @@ def test_the_time_budget_stops_training_with_the_best_state(vdp):
 # -- 2b. the refit kept only when it does not worsen the rollout error ------------------------------
 def test_refit_with_val_is_kept_only_when_the_rollout_error_does_not_grow(vdp):
     train, val = vdp
-    model = tiny().fit(train, val, epochs=2, refit=False)
+    model = tiny().fit(train, val, epochs=2, refit=False, min_epoch_batches=0)
     before = evaluate.rollout_error(model.to_lifted(), val)["mse"]
     candidate = model.refit(train, keep_eigen_form=False)
     after = evaluate.rollout_error(candidate.to_lifted(), val)["mse"]
@@ -192,7 +194,7 @@ def test_the_baseline_comparison_equals_an_independent_computation(vdp):
     train, _ = vdp
     plant = kp.plants.VanDerPol()
     test = kp.data.random_excitation(plant, 6, 40, x0_low=-1, x0_high=1, u_low=-1, u_high=1, hold=1, seed=9)
-    model = tiny().fit(train, epochs=2)
+    model = tiny().fit(train, epochs=2, min_epoch_batches=0)
     horizons = (1, 5, 40, 300)
     result = evaluate.baseline_comparison(model, train, test, horizons=horizons, rbf_centers=20, seed=3)
     assert result["horizons"] == [1, 5, 40] and result["dropped_horizons"] == [300]
@@ -217,7 +219,8 @@ def test_the_baseline_comparison_equals_an_independent_computation(vdp):
     losers = [n for n in ("DMDc", "RBF EDMD") if want[n][-1] < mine]
     assert result["loses_to"] == losers
     assert ("loses at" in result["verdict"]) == bool(losers)
-    rows = [line.split(" | ")[0] for line in result["table"].splitlines() if line.startswith("| ") and "---" not in line]
+    rows = [line.split(" | ")[0] for line in result["table"].splitlines()
+            if line.startswith("| ") and "---" not in line]
     assert rows == ["| model", "| Deep Koopman", "| DMDc", "| RBF EDMD"]
 
 

@@ -108,8 +108,8 @@ class KoopmanNet(nn.Module):
     @torch.no_grad()
     def project_(self) -> None:
         """Under ``stable="auto"``, move the parameters into the bounds the forward pass applies
-        (eigenvalues clipped to rho_max, A_xx's free block scaled to spectral radius rho_max), so
-        that the bounded values are the parameters themselves and their
+        (eigenvalues clipped to rho_max, A_xx's or a dense A's free block scaled to spectral radius
+        rho_max), so that the bounded values are the parameters themselves and their
         gradients pass: projected gradient descent, called after each optimiser step."""
         if self.stable != "auto":
             return
@@ -118,6 +118,8 @@ class KoopmanNet(nn.Module):
         self.radius_param.clamp_(-rho, rho)
         if self.include_state:
             self.state_param.copy_(self._bounded(self.state_param, self.free_columns[:self.nx], keep=True))
+        if self.A_dense is not None:
+            self.A_dense.copy_(self._bounded(self.A_dense, self.free_columns.to(self.A_dense.dtype), keep=True))
 
     def K(self) -> torch.Tensor:
         """The block-diagonal K(lambda) (m, m): real blocks lambda_i, then mu [[cos, sin], [-sin, cos]]."""
@@ -168,6 +170,8 @@ class KoopmanNet(nn.Module):
         """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
         if self.A_dense is not None:    # trained further after a dense refit, it keeps the unseen columns
             free = self.free_columns.to(self.A_dense.dtype)
+            if self.stable == "auto":      # fit's own refit, kept within the bound, trained further
+                return self._bounded(self.A_dense, free)
             return self.A_dense * free + torch.diag(1 - free)
         if not self.include_state:
             return self.K()
@@ -262,16 +266,15 @@ class DeepKoopman:
         A_xx a full matrix whose free block is scaled in the forward pass to spectral radius at
         most rho_max (the states still couple directly); after each optimiser step the
         parameters are projected into those bounds, so that a mode can reach modulus 1 exactly
-        (a limit cycle's do) with its gradient intact. The integrators, the
-        ``ignorable`` states and ``periodic_angles`` (eigenvalue exactly 1, their columns of A
-        fixed identity columns), are left as they are, so "auto" works with them. A dense
-        least-squares refit (``refit(keep_eigen_form=False)``) is the plain least-squares A, as
-        under any setting; the refit ``fit`` makes by default is kept only within the bound (see
-        ``fit(refit=...)``). Why a default: a model trained
-        without the bound on a forced Van der Pol oscillator (1,000 runs of 200 steps) fitted
-        its 7 training shifts well and diverged over 300 steps (relative error 2.7e7 %); the
-        data of a plant that stays bounded give no reason for a mode that grows. Trajectories
-        that stay in a bounded region have no Koopman eigenvalue outside the unit circle there.
+        (a limit cycle's do) with its gradient intact. The integrators, the ``ignorable``
+        states and ``periodic_angles`` (eigenvalue exactly 1, their columns of A fixed identity
+        columns), are left as they are, so "auto" works with them. An explicit least-squares
+        ``refit`` is plain least squares and returns a ``stable=False`` model; the dense refit
+        ``fit`` makes by default is kept only within the bound (see ``fit(refit=...)``), and then
+        stays bounded alike if trained further. Why a default: a model trained without the
+        bound on a forced Van der Pol oscillator (1,000 runs of 200 steps) fitted its 7 training
+        shifts well and diverged over 300 steps (relative error 2.7e7 %); trajectories that stay
+        in a bounded region give no reason for a mode that grows.
         False: the eigenvalues are free (A_xx a free matrix starting at I): for plants that are
         truly unstable where the model must predict, such as the cart-pole held upright, whose
         falling pole is a growing mode. True: the older stable form, every eigenvalue bounded

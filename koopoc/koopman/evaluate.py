@@ -407,12 +407,14 @@ def baseline_comparison(model, train: Trajectories, test: Trajectories, *, horiz
         verdict = (f"{label} loses at {H} steps to {' and '.join(loses_to)}: relative error {fmt(mine)} against "
                    f"{against(loses_to)}.")
     else:
-        verdict = f"{label} beats {' and '.join(others)} at {H} steps: relative error {fmt(mine)} against {against(others)}."
+        verdict = (f"{label} beats {' and '.join(others)} at {H} steps: relative error {fmt(mine)} against "
+                   f"{against(others)}.")
         shorter = sorted({h for hs_ in worse_at.values() for h in hs_})
         if shorter:
             verdict += (f" It loses at {', '.join(map(str, shorter))} steps to "
                         + " and ".join(n for n, w in worse_at.items() if w) + ".")
-    rows = ["| model | " + " | ".join(f"{h} step" + ("s" if h > 1 else "") for h in kept) + " |", "|---" * (len(kept) + 1) + "|"]
+    rows = ["| model | " + " | ".join(f"{h} step" + ("s" if h > 1 else "") for h in kept) + " |",
+            "|---" * (len(kept) + 1) + "|"]
     rows += [f"| {name} | " + " | ".join(fmt(v) for v in e["relative"]) + " |" for name, e in errors.items()]
     return {"horizons": kept, "dropped_horizons": [h for h in hs if h > longest], "n_windows": n_windows,
             "errors": errors, "loses_to": loses_to, "verdict": verdict,

@@ -94,9 +94,11 @@ class _Validation:
 
 def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr: float = 1e-3,
         num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0, a2: float = 0.0,
-        a3: float = 1e-5, rollout_shifts: int | None = None, a4: float = 1.0, recon_epochs: int = 2, patience: int = 20, lr_schedule: str = "plateau",
+        a3: float = 1e-5, rollout_shifts: int | None = None, a4: float = 1.0, recon_epochs: int = 2,
+        patience: int = 20, lr_schedule: str = "plateau",
         grad_clip: float | None = 1.0, time_limit: float | None = DEFAULT_TIME_LIMIT, select: str = "rollout",
-        rollout_horizon: int | None = None, window_stride: int | None = None, refit: str | bool = "auto",
+        rollout_horizon: int | None = None, window_stride: int | None = None, min_epoch_batches: int = 100,
+        refit: str | bool = "auto",
         threads: int | None = 1, device: str = "cpu",
         seed: int | None = None, progress: bool = False, callback=None):
     """Train ``model`` (a :class:`~koopoc.DeepKoopman`) in place and return it.
@@ -161,6 +163,12 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
         3.26). Default max(1, max(Sp, T, R) // 10): every window for the short windows of the
         thesis, and for long ones a tenth of the overlapping windows, which share all but a few
         of their steps, so that an epoch costs about what the data are, not Sp times that.
+    min_epoch_batches : int
+        An epoch is at least this many batches (default 100; 0 for one pass): when the windows
+        are few and long, they are drawn again in fresh orders. The learning-rate schedule,
+        early stopping and validation count epochs, and with 450 windows of 400 steps an epoch of
+        one pass is 4 batches: the plateau schedule had cut the rate a thousandfold and early
+        stopping ended training after 300 optimiser steps, in 84 s of a 480 s budget.
     refit : {"auto", True, False}
         After training, refit A and B densely by least squares on the learned lift
         (:func:`refit` with ``keep_eigen_form=False``). "auto" (default): keep the refit only
@@ -216,6 +224,9 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
     for field, v in (("epochs", epochs), ("batch_size", batch_size), ("patience", patience),
                      ("num_shifts_middle", num_shifts_middle)):
         check_positive(v, field, integer=True)
+    if not isinstance(min_epoch_batches, (int, np.integer)) or isinstance(min_epoch_batches, bool) \
+            or min_epoch_batches < 0:
+        raise KoopocError(f"min_epoch_batches: expected an integer >= 0, got {min_epoch_batches!r}")
     check_positive(num_shifts, "num_shifts", integer=True)
     if window_stride is not None:
         check_positive(window_stride, "window_stride", integer=True)
@@ -268,8 +279,10 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
                 torch.tensor(U, dtype=torch.float32, device=dev))
 
     Xt, Ut = windows(train, "train")
-    windows(val, "val") if val is not None else None          # the same check, naming val
-    validate = _Validation(model, judged, steps, stride, horizon, dev)
+    try:
+        validate = _Validation(model, judged, steps, stride, horizon, dev)
+    except KoopocError as exc:
+        raise KoopocError(f"{'val' if val is not None else 'train'}: {exc}") from None
     threads_before = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -306,7 +319,11 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
                     best_by = {"loss": (math.inf, 0), "rollout": (math.inf, 0)}
                 net.train()
                 t_epoch, sums, n_seen = time.perf_counter(), None, 0
-                perm = torch.as_tensor(rng.permutation(Xt.shape[0]), device=dev)
+                n = Xt.shape[0]
+                # an epoch of at least min_epoch_batches batches: the windows drawn again in
+                # fresh orders, each draw a full permutation
+                draws = max(1, math.ceil(min_epoch_batches * batch_size / n)) if min_epoch_batches else 1
+                perm = torch.as_tensor(np.concatenate([rng.permutation(n) for _ in range(draws)]), device=dev)
                 for batch, start in enumerate(range(0, len(perm), batch_size)):
                     idx = perm[start:start + batch_size]
                     terms = koopman_losses(net, Xt[idx], Ut[idx], **weights)
@@ -386,6 +403,7 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
                       "rollout_horizon": validate.horizon,
                       "best_epoch_by_loss": best_by["loss"][1], "best_epoch_by_rollout": best_by["rollout"][1],
                       "epochs_run": len(history), "expected_time": expected_time, "window_stride": stride,
+                      "min_epoch_batches": min_epoch_batches,
                       "train_time": time.perf_counter() - t0, "time_limit": time_limit,
                       "validated_on": "val" if val is not None else "train",
                       **weights, "batch_size": batch_size, "lr": lr, "lr_schedule": lr_schedule,
