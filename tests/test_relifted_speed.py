@@ -356,3 +356,26 @@ def test_the_compiled_cost_equals_numpy_s(case):
     Y[3, 1] = np.inf
     assert sqp._cost(Y, U, reference, u_reference, u_prev) == np.inf == sqp._numpy_cost(Y, U, reference,
                                                                                         u_reference, u_prev)
+
+
+@needs_kernel
+@pytest.mark.parametrize("nu", [1, 2])
+def test_the_compiled_gauss_newton_terms_equal_numpy_s(nu):
+    """H = R2 + 2 sum G_t' W_t G_t and g = 2 sum G_t' W_t e_t in C, into a column-major view of
+    a larger QP's Hessian, against numpy; causal G (zero for the inputs after t), as condensing
+    makes it."""
+    rng = np.random.default_rng(17)
+    N, nz = 6, 3
+    n = N * nu
+    G = rng.normal(size=(N, nz, n))
+    for t in range(N):
+        G[t, :, (t + 1) * nu:] = 0.0
+    W = np.stack([(lambda a: a @ a.T)(rng.normal(size=(nz, nz))) for _ in range(N)])
+    e, R2 = rng.normal(size=(N, nz)), np.diag(rng.uniform(0.1, 1.0, n))
+    side = n + 2                    # the QP's Hessian has the slacks' rows and columns too
+    H, g = np.full(side * side, np.nan).reshape(side, side, order="F"), np.full(side, np.nan)
+    assert prediction.gauss_newton_terms(G, W, e, nu, R2, H, g)
+    WG = W @ G
+    np.testing.assert_allclose(H[:n, :n], R2 + 2 * G.reshape(-1, n).T @ WG.reshape(-1, n), rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(g[:n], 2 * WG.reshape(-1, n).T @ e.ravel(), rtol=1e-13, atol=1e-12)
+    assert np.all(np.isnan(H[n:, :])) and np.all(np.isnan(H[:, n:])) and np.all(np.isnan(g[n:]))   # nothing else

@@ -189,15 +189,19 @@ class NetworkReliftedPrediction:
         return self.kernel.tracked(np.asarray(x0, dtype=float), U, gains, targets, u_min, u_max, du_max, u_prev)
 
     def jacobians_along(self, X, U) -> list[tuple[np.ndarray, np.ndarray]]:
+        return list(zip(*self.jacobian_arrays(X, U)))
+
+    def jacobian_arrays(self, X, U) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`jacobians_along` as two arrays, A (N, k, k) and B (N, k, nu)."""
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
         if self.kernel is not None:
-            return list(zip(*self.kernel.jacobians(X, U)))
+            return self.kernel.jacobians(X, U)
         n, nx, nu = len(U), self.k, self.nu
         z, dz = self.readout.jacobian(X[:n])
         w = np.hstack([np.ones((n, 1)), U])                 # x+ = sum_i w_i z_i + C B u
         A = np.einsum("ni,nixc->nxc", w, dz.reshape(n, nu + 1, nx, nx))
         B = self.CB[None] + z.reshape(n, nu + 1, nx)[:, 1:].transpose(0, 2, 1)
-        return list(zip(A, B))
+        return A, B
 
 
 def tracked_rollout(step, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
@@ -641,6 +645,38 @@ int sqp_riccati(int N, int k, int nu, const double *A, const double *B, const do
     return 0;
 }
 
+/* The Gauss-Newton QP's Hessian and gradient in the inputs: H[a + b ld] = R2[a n + b] +
+   2 sum_t (G_t' W_t G_t)[a, b] and g[a] = 2 sum_t (G_t' W_t e_t)[a], n = N nu, for G (N, nz, n)
+   the condensed sensitivities of the tracked outputs, zero from column (t + 1) nu on (the inputs
+   after t); H column-major with leading dimension ld. work: nz n doubles. */
+void sqp_gauss_newton(int N, int nz, int nu, const double *G, const double *W, const double *e, const double *R2,
+                      int ld, double *H, double *g, double *work) {
+    int n = N * nu;
+    for (int b = 0; b < n; ++b)
+        for (int a = 0; a < n; ++a) H[a + b * ld] = R2[a * n + b];
+    memset(g, 0, sizeof(double) * n);
+    for (int t = 0; t < N; ++t) {
+        int c = (t + 1) * nu;
+        const double *Gt = G + t * nz * n, *Wt = W + t * nz * nz, *et = e + t * nz;
+        for (int z = 0; z < nz; ++z) {
+            double we = 0;
+            for (int w = 0; w < nz; ++w) we += Wt[z * nz + w] * et[w];
+            for (int a = 0; a < c; ++a) g[a] += 2.0 * Gt[z * n + a] * we;
+            for (int b = 0; b < c; ++b) {
+                double s = 0;
+                for (int w = 0; w < nz; ++w) s += Wt[z * nz + w] * Gt[w * n + b];
+                work[z * n + b] = s;
+            }
+        }
+        for (int b = 0; b < c; ++b)
+            for (int a = 0; a < c; ++a) {
+                double s = 0;
+                for (int z = 0; z < nz; ++z) s += Gt[z * n + a] * work[z * n + b];
+                H[a + b * ld] += 2.0 * s;
+            }
+    }
+}
+
 /* The nonlinear cost of a plan (koopoc.mpc.sqp.SequentialQP.cost): e_t = out y_t - r_t for
    t = 1..N (out: (nz, k), or the identity where NULL; the angle components wrapped to
    (-pi, pi] as atan2(sin e, cos e)), sum e' W_t e + du' R du (du = u - u_ref), the rate term
@@ -744,6 +780,8 @@ def _bind(library):
     library.sqp_condense.argtypes = [i, i, i, ptr, ptr, ptr]
     library.sqp_riccati.argtypes = [i, i, i] + [ptr] * 6
     library.sqp_riccati.restype = i
+    library.sqp_gauss_newton.argtypes = [i, i, i] + [ptr] * 4 + [i, ptr, ptr, ptr]
+    library.sqp_gauss_newton.restype = None
     library.sqp_cost.argtypes = [i] * 5 + [ptr] * 4 + [i] + [ptr] * 9 + [i, ctypes.c_double, ptr]
     library.sqp_cost.restype = ctypes.c_double
     for name in ("relift_rollout", "relift_tracked", "relift_jacobians", "sqp_condense"):
@@ -812,6 +850,22 @@ class CompiledCost:
         return self.library.sqp_cost(N, self.k, self.nz, self.nu, len(self.C_con), a["Y"], a["U"], out,
                                      a["reference"], len(self.angles), angles, W, R, a["u_reference"], Rd,
                                      a["u_prev"], Cc, lo, hi, self.soft, self.slack_weight, a["e"])
+
+
+def gauss_newton_terms(G, W, e, nu: int, R2, H, g) -> bool:
+    """Into H[:n, :n] (a column-major view) and g[:n], n = N nu: R2 + 2 sum_t G_t' W_t G_t and
+    2 sum_t G_t' W_t e_t, for the condensed sensitivities G (N, nz, n) of the tracked outputs, in
+    the C kernel; False (nothing written) where it is not built. The reference is the numpy code
+    of :meth:`koopoc.mpc.sqp.SequentialQP.iterate`."""
+    library = kernel_library()[0]
+    N, nz, n = G.shape
+    if library is None or not H.flags.f_contiguous or H.shape[0] < n or n != N * nu:
+        return False
+    G, W, e, R2 = (np.ascontiguousarray(a, dtype=float) for a in (G, W, e, R2))
+    work = np.empty(nz * n)
+    library.sqp_gauss_newton(N, nz, nu, _pointer(G), _pointer(W), _pointer(e), _pointer(R2), H.shape[0],
+                             _pointer(H), _pointer(g), _pointer(work))
+    return True
 
 
 def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:

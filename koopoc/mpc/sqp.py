@@ -34,11 +34,13 @@ its numpy code (tests/test_relifted_speed.py).
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
-from .prediction import CompiledCost, condense, riccati_gains, tracked_rollout
+from .prediction import CompiledCost, condense, gauss_newton_terms, riccati_gains, tracked_rollout
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
 
@@ -70,6 +72,27 @@ class _BufferedQP:
             self.inputs[name][:] = 0.0
         self._evaluate()
         return self._res[0], self._buffer.stats()
+
+
+class Linearisation(Sequence):
+    """The pairs (A_t, B_t) of a linearisation along a plan, kept as the arrays A (N, k, k) and
+    B (N, k, nu) the kernel gave (zipping and stacking them again cost more than the products
+    they feed)."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray):
+        self.A, self.B = A, B
+
+    def __len__(self) -> int:
+        return len(self.A)
+
+    def __getitem__(self, t):
+        return self.A[t], self.B[t]
+
+
+def _stacked(linearisation) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(linearisation, Linearisation):
+        return linearisation.A, linearisation.B
+    return tuple(np.asarray(J) for J in zip(*linearisation))
 
 
 def _key(*arrays) -> bytes:
@@ -147,7 +170,7 @@ class SequentialQP:
             n = N * nc
             self.Acon[n_rate:n_rate + n, self.n_du:], self.Acon[n_rate + n:, self.n_du:] = -np.eye(n), np.eye(n)
         # what every QP shares: the input weight's block, the rate terms' matrices, tiled bounds
-        self._R_blocks = np.kron(np.eye(N), R)
+        self._R2_blocks = 2 * np.kron(np.eye(N), R)
         self._rate_hessian = None if R_delta is None else self.D.T @ np.kron(np.eye(N), R_delta) @ self.D
         self._rate_gradient = None if R_delta is None else self.D.T @ np.kron(np.eye(N), R_delta)
         self._du_bound = None if du_max is None else np.tile(du_max, N)
@@ -178,8 +201,10 @@ class SequentialQP:
         inputs after t)."""
         N, nu = self.N, self.nu
         with np.errstate(over="ignore", invalid="ignore"):
-            self.linearisation = self.dynamics.jacobians_along(Y, U)
-            M = condense(*(np.asarray(J) for J in zip(*self.linearisation)))
+            arrays = getattr(self.dynamics, "jacobian_arrays", None)
+            self.linearisation = Linearisation(*arrays(Y, U)) if arrays is not None else \
+                self.dynamics.jacobians_along(Y, U)
+            M = condense(*_stacked(self.linearisation))
             if M is not None:
                 return M
             M = np.zeros((N, self.k, N * nu))
@@ -192,7 +217,7 @@ class SequentialQP:
     def feedback_gains(self) -> list[np.ndarray]:
         """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
         output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
-        compiled = riccati_gains(*(np.asarray(J) for J in zip(*self.linearisation)), self._stage, self.R)
+        compiled = riccati_gains(*_stacked(self.linearisation), self._stage, self.R)
         if compiled is not None:
             return list(compiled)
         K = [np.zeros((self.nu, self.k))] * self.N
@@ -234,7 +259,7 @@ class SequentialQP:
 
     def tracking_error(self, Y: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """output y_t - r_t for t = 1..N, angle components wrapped."""
-        e = Y[1:] @ self.output.T - reference
+        e = (Y[1:] if self._identity_output else Y[1:] @ self.output.T) - reference
         if self.angles:
             e[:, self.angles] = wrap_angle(e[:, self.angles])
         return e
@@ -275,7 +300,7 @@ class SequentialQP:
         base = self.cost(y0, U, reference, u_reference, u_prev)
         alpha = 1.0
         for _ in range(halvings + 1):
-            trial = U + alpha * step
+            trial = self._within_bounds(U + alpha * step)
             if self.cost(y0, trial, reference, u_reference, u_prev) < base or not np.isfinite(base):
                 return trial
             alpha /= 2
@@ -291,14 +316,16 @@ class SequentialQP:
         if not (finite and np.isfinite(M).all()):     # the model blew up along the plan
             return None, {"success": False, "return_status": "non-finite prediction along the plan"}
         G = M if self._identity_output else self.output @ M            # (N, n_z, N nu)
-        WG = self.weights @ G
         e = self.tracking_error(Y, reference)
         u = U.ravel()
         du_ref = u - u_reference.ravel()
         H, g = self.H, self._qp_in["g"]
-        n_out = G.shape[1]
-        H[:n_du, :n_du] = 2 * (G.reshape(N * n_out, n_du).T @ WG.reshape(N * n_out, n_du) + self._R_blocks)
-        g[:n_du] = 2 * (WG.reshape(N * n_out, n_du).T @ e.ravel() + (du_ref.reshape(N, nu) @ self.R).ravel())
+        if not gauss_newton_terms(G, self.weights, e, nu, self._R2_blocks, H, g):
+            WG = self.weights @ G
+            n_out = G.shape[1]
+            H[:n_du, :n_du] = 2 * (G.reshape(N * n_out, n_du).T @ WG.reshape(N * n_out, n_du)) + self._R2_blocks
+            g[:n_du] = 2 * (WG.reshape(N * n_out, n_du).T @ e.ravel())
+        g[:n_du] += 2 * (du_ref.reshape(N, nu) @ self.R).ravel()
         rate = self.D @ u
         rate[:nu] -= u_prev
         if self.R_delta is not None:
@@ -327,7 +354,7 @@ class SequentialQP:
         if self._free is not None and self._try_free:
             step, stats = self._solve_free(lo, hi, Gc)
             if step is not None:
-                return U + step.reshape(N, nu), stats
+                return self._within_bounds(U + step.reshape(N, nu)), stats
         try:
             x, stats = self._full.solve()
         except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
@@ -337,7 +364,12 @@ class SequentialQP:
             return None, stats
         if self._free is not None:      # would the QP without state rows have done? Then try it next time
             self._try_free = self._keeps_state_rows(step, lo, hi, Gc)
-        return U + step.reshape(N, nu), stats
+        return self._within_bounds(U + step.reshape(N, nu)), stats
+
+    def _within_bounds(self, U: np.ndarray) -> np.ndarray:
+        """U clipped to the input bounds: a QP's step to a bound lands on it only to rounding
+        (u + (u_min - u) can be an ulp past u_min), and an input is never applied past its bound."""
+        return np.minimum(np.maximum(U, self.u_min), self.u_max)
 
     def _keeps_state_rows(self, step, lo, hi, Gc) -> bool:
         v = Gc @ step
