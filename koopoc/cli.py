@@ -104,6 +104,7 @@ def _cmd_train(args) -> int:
         m = card["metrics"]
         print(f"test loss {m['test_loss']:.3e}; prediction MAE " +
               ", ".join(f"h={h}: {v:.2e}" for h, v in m["prediction_mae"].items()))
+        print(card["baselines"]["verdict"])
         print(f"saved: {folder} (model card: {folder}/CARD.md)")
     return 0
 

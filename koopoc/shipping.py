@@ -8,11 +8,12 @@ from pathlib import Path
 
 from .koopman import load
 from .koopman.folder import record_files
-from .koopman.evaluate import koopman_loss, prediction_errors
+from .koopman.evaluate import baseline_comparison, koopman_loss, prediction_errors
 from .problem import Problem
 
 CARD_JSON, CARD_MD = "card.json", "CARD.md"
 HORIZONS = (1, 10, 50)
+BASELINE_HORIZONS = (1, 10, 100, 300)   # issue 21's horizons; those past the test runs are dropped
 
 
 def model_metrics(model, test, num_shifts: int, num_shifts_middle: int) -> dict:
@@ -50,13 +51,16 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
                                      training.get("num_shifts_middle", 7))
         deep = deep.refit(fit_train)
     folder = Path(deep.save(folder))
+    comparison = baseline_comparison(load(folder), train, test, horizons=BASELINE_HORIZONS, label="Deep Koopman")
+    baselines = {k: comparison[k] for k in ("horizons", "dropped_horizons", "n_windows", "errors", "loses_to",
+                                            "verdict", "table")}
     return write_card(folder, problem, multiple, (train, val, test),
                       settings={"model": settings, "training": training, "refit": problem.model.refit,
                                 "symmetry": problem.model.symmetry},
                       training_info={"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items()
                                                              if isinstance(v, (int, float, str))}},
                       command=command or f"koopoc train {problem.name} --interval {multiple} --out {folder}",
-                      before_refit=before_refit)
+                      before_refit=before_refit, extra={"baselines": baselines})
 
 
 def write_card(folder, problem: Problem, multiple: int, splits, *, settings: dict, training_info: dict,
@@ -102,5 +106,11 @@ def card_markdown(card: dict) -> str:
     if before:
         lines += [f"- before the least-squares refit of A and B on the learned lift: test loss {before['test_loss']:.3e}, "
                   "prediction MAE " + ", ".join(f"{h}: {v:.2e}" for h, v in before["prediction_mae"].items())]
+    baselines = card.get("baselines")
+    if baselines:
+        lines += ["", "## Beside the baselines (held-out test split, open loop)", "",
+                  "DMDc and a thin-plate RBF EDMD fitted on the same training data; relative error (the norm of "
+                  "the errors over that of the true states) by horizon in steps.", "",
+                  baselines["table"].rstrip(), "", baselines["verdict"]]
     lines.append("")
     return "\n".join(lines)

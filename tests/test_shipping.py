@@ -20,6 +20,12 @@ def test_train_and_ship_writes_a_card_whose_metrics_hold(tmp_path, monkeypatch):
     assert (tmp_path / "m" / "CARD.md").read_text().startswith("# Model card: tiny")
     assert json.loads((tmp_path / "m" / "card.json").read_text())["metrics"] == card["metrics"]
     assert card["metrics_before_refit"]["test_loss"] > 0
+    # issue 21: the card states the model beside DMDc and RBF EDMD fitted on the same data
+    baselines = card["baselines"]
+    assert list(baselines["errors"]) == ["Deep Koopman", "DMDc", "RBF EDMD"]
+    assert baselines["dropped_horizons"] == [100, 300] and baselines["horizons"] == [1, 10]   # 60-point runs
+    assert ("loses" in baselines["verdict"]) == bool(baselines["loses_to"])
+    assert baselines["verdict"] in (tmp_path / "m" / "CARD.md").read_text()
     test = cached_data(problem, 1).split(problem.data.split, seed=2)[2]
     again = model_metrics(kp.load(tmp_path / "m"), test, 3, 3)
     np.testing.assert_allclose(again["test_loss"], card["metrics"]["test_loss"], rtol=1e-9)

@@ -30,11 +30,11 @@ def _mlp(sizes, activation: str) -> nn.Sequential:
     return nn.Sequential(*[m for pair in between for m in pair], layers[-1])
 
 
-def _atanh(v):  # inverse of tanh and of sigmoid, for starting values of bounded parameters
+def inverse_tanh(v):  # inverse of tanh and of sigmoid, for starting values of bounded parameters
     return np.arctanh(np.clip(v, -1 + 1e-6, 1 - 1e-6))
 
 
-def _logit(v):
+def logit(v):
     return np.log(np.clip(v, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(v, 1e-6, 1 - 1e-6))
 
 
@@ -72,11 +72,11 @@ class KoopmanNet(nn.Module):
         lam = np.linspace(0.8, 0.99, num_real) * (rho_max if bounded else 1.0)
         mu = np.linspace(0.9, 0.99, num_complex_pairs) * (rho_max if bounded else 1.0)
         omega = np.linspace(0.05, 0.5, num_complex_pairs)
-        self.real_param = nn.Parameter(torch.tensor(_atanh(lam / rho_max) if stable is True else lam))
-        self.radius_param = nn.Parameter(torch.tensor(_logit(mu / rho_max) if stable is True else mu))
+        self.real_param = nn.Parameter(torch.tensor(inverse_tanh(lam / rho_max) if stable is True else lam))
+        self.radius_param = nn.Parameter(torch.tensor(logit(mu / rho_max) if stable is True else mu))
         self.angle_param = nn.Parameter(torch.tensor(omega))
         if include_state:
-            self.state_param = nn.Parameter(torch.full((nx,), float(_atanh(0.99))) if stable is True else torch.eye(nx))
+            self.state_param = nn.Parameter(torch.full((nx,), float(inverse_tanh(0.99))) if stable is True else torch.eye(nx))
             self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
         # The states the encoder does not see (ignorable ones, periodic angles) enter y+ only as
         # x_i+ = x_i + ...: their columns of A are identity columns and of N_i zero, so shifting

@@ -647,7 +647,7 @@ def _refit(model, data, *, keep_eigen_form, readout, ridge, input_form, equilibr
 
 def _set_structured(net, A, off) -> None:
     """Write a block-form A into the eigenvalue (and state-row) parameters of ``net``."""
-    from .deep import _atanh, _logit   # the inverses of the bounded maps of `stable`
+    from .deep import inverse_tanh, logit   # the inverses of the bounded maps of `stable`
 
     r, rho, nx = net.num_real, net.rho_max, net.nx
     lam, d = np.diag(A)[off:off + r], np.diag(A)[:off]
@@ -657,7 +657,7 @@ def _set_structured(net, A, off) -> None:
         clipped = int(np.sum(np.abs(np.concatenate([lam, mu, d])) >= rho * (1 - 1e-6)))
         if clipped:
             logger.warning("refit: %d eigenvalue(s) at or above rho_max=%g clipped just inside", clipped, rho)
-        lam, mu, d = _atanh(lam / rho), _logit(mu / rho), _atanh(d / rho)
+        lam, mu, d = inverse_tanh(lam / rho), logit(mu / rho), inverse_tanh(d / rho)
     for param, value in ((net.real_param, lam), (net.radius_param, mu), (net.angle_param, omega)):
         param.copy_(torch.tensor(value))
     if net.include_state:
