@@ -67,6 +67,7 @@ class Plant:
     x, u : casadi.SX or casadi.MX, optional
         The state and input symbols; required when ``dynamics`` is an expression.
     state_names, input_names, state_units, input_units : sequence of str, optional
+        Names and units of the states and inputs (default ``x0, x1, ...`` and ``u0, ...``).
     u_min, u_max, x_min, x_max : array_like or float, optional
         Bounds; left out means unbounded.
     angles : sequence of int or str, optional
@@ -76,6 +77,7 @@ class Plant:
     substeps : int
         RK4 steps per sampling interval.
     name : str
+        The plant's name (reports, error messages).
 
     Examples
     --------
@@ -150,15 +152,53 @@ class Plant:
         return as_array(np.reshape(u, -1) if np.size(u) == self.nu else u, field, (self.nu,))
 
     def step(self, x, u) -> np.ndarray:
-        """One sampling interval: x[k+1] = F(x[k], u[k]) with u held constant."""
+        """One sampling interval: x[k+1] = F(x[k], u[k]) with u held constant.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state x[k].
+        u : array_like, shape (nu,)
+            The input u[k].
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            x[k+1].
+        """
         return np.asarray(self.F(self._check_x(x), self._check_u(u))).reshape(self.nx)
 
     def xdot(self, x, u) -> np.ndarray:
-        """The continuous dynamics f(x, u)."""
+        """The continuous dynamics f(x, u).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state.
+        u : array_like, shape (nu,)
+            The input.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            The state's time derivative.
+        """
         return np.asarray(self.f(self._check_x(x), self._check_u(u))).reshape(self.nx)
 
     def rollout_function(self, steps: int, batch: int = 1) -> ca.Function:
-        """The compiled Function (x0 (nx, batch), U (nu, steps*batch)) -> X (nx, steps*batch)."""
+        """The compiled Function (x0 (nx, batch), U (nu, steps*batch)) -> X (nx, steps*batch).
+
+        Parameters
+        ----------
+        steps : int
+            Sampling intervals per trajectory.
+        batch : int, default 1
+            Trajectories simulated in one call.
+
+        Returns
+        -------
+        casadi.Function
+        """
         key = (steps, batch)
         if key not in self._rollouts:
             acc = self.F.mapaccum("rollout", steps)
@@ -169,6 +209,17 @@ class Plant:
         """Open-loop simulation from x0 under inputs U.
 
         x0 (nx,) with U (T, nu) gives X (T+1, nx); x0 (n, nx) with U (n, T, nu) gives (n, T+1, nx).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,) or (n, nx)
+            The start, or one start per trajectory.
+        U : array_like, shape (T, nu) or (n, T, nu)
+            The inputs, each held over one sampling interval.
+
+        Returns
+        -------
+        ndarray, shape (T + 1, nx) or (n, T + 1, nx)
         """
         x0 = np.asarray(x0, dtype=float)
         batched = x0.ndim == 2
@@ -187,14 +238,37 @@ class Plant:
         return np.concatenate([x0[:, None, :], X], axis=1)
 
     def linearize(self, x, u) -> Linearization:
-        """Jacobians of f (continuous) and of F (discrete, one dt) at the point (x, u)."""
+        """Jacobians of f (continuous) and of F (discrete, one dt) at the point (x, u).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state.
+        u : array_like, shape (nu,)
+            The input.
+
+        Returns
+        -------
+        Linearization
+            ``A``, ``B`` (continuous) and ``Ad``, ``Bd`` (discrete) at the point.
+        """
         x, u = self._check_x(x), self._check_u(u)
         A, B = (np.asarray(m) for m in self._jac(x, u))
         Ad, Bd = (np.asarray(m) for m in self._jac_d(x, u))
         return Linearization(A, B.reshape(self.nx, self.nu), Ad, Bd.reshape(self.nx, self.nu))
 
     def with_dt(self, dt: float) -> "Plant":
-        """The same plant sampled at another interval."""
+        """The same plant sampled at another interval.
+
+        Parameters
+        ----------
+        dt : float
+            The new sampling interval in seconds.
+
+        Returns
+        -------
+        Plant
+        """
         return Plant(self.f, dt, state_names=self.state_names, input_names=self.input_names,
                      state_units=self.state_units, input_units=self.input_units, u_min=self.u_min,
                      u_max=self.u_max, x_min=self.x_min, x_max=self.x_max, angles=self.angles,

@@ -21,7 +21,30 @@ from .errors import KoopocError
 class DataSpec:
     """How to make the data: ``generator(plant, seed=seed, **params)`` -> Trajectories, split by
     trajectory. ``points_param`` names the parameter holding samples per trajectory, so that a
-    coarser control interval keeps the trajectories' duration."""
+    coarser control interval keeps the trajectories' duration.
+
+    Parameters
+    ----------
+    generator : callable
+        ``generator(plant, seed=seed, **params)`` returning :class:`koopoc.Trajectories`, e.g.
+        :func:`koopoc.data.dubins_bezier`.
+    params : mapping, optional
+        Keyword arguments of ``generator`` besides the plant and the seed.
+    seed : int, default 0
+        The generator's seed; the split uses it too.
+    split : tuple of float, default (0.8, 0.1, 0.1)
+        Fractions of trajectories for training, validation and test.
+    points_param : str, optional
+        The name of the parameter in ``params`` that holds samples per trajectory.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> spec = kp.DataSpec(kp.data.dubins_bezier, params={"n_traj": 70, "n_points": 1000},
+    ...                    points_param="n_points")
+    >>> spec.split
+    (0.8, 0.1, 0.1)
+    """
 
     generator: Callable
     params: Mapping = field(default_factory=dict)
@@ -44,7 +67,40 @@ class ModelSpec:
     dictionary factory) or (label, dictionary factory, EDMD options), and the problem's Koopman
     controllers of record (``controllers``: {interval multiple: (the label of the model it plans
     on, its shipped controller folder)}), which ``koopoc ship-controller`` writes with
-    :func:`koopoc.save_controller` and ``koopoc run`` loads instead of fitting that model again."""
+    :func:`koopoc.save_controller` and ``koopoc run`` loads instead of fitting that model again.
+
+    Parameters
+    ----------
+    deep : mapping, optional
+        Keyword arguments of :class:`koopoc.DeepKoopman` (``num_real``, ``widths``, ``seed``, ...).
+    training : mapping, optional
+        Keyword arguments of ``DeepKoopman.fit`` (``epochs``, ``num_shifts``, ...).
+    refit : bool, default False
+        Refit A and B by least squares on the learned lift after training.
+    shipped : mapping, optional
+        {control interval multiple: model folder}, e.g. ``{1: "models/dubins"}``.
+    bilinear_refit : bool, default False
+        Run a bilinear refit of the learned lift (A, B and N_i) beside the linear model.
+    equilibria : tuple, optional
+        Rests (x_e, u_e) the bilinear refit holds exactly.
+    ensemble_seeds : tuple of int, optional
+        Seeds of more lifts trained alike, shipped as ``<shipped>-seed<s>``, whose bilinear refits
+        are averaged with the model's own; needs ``bilinear_refit``.
+    symmetry : tuple, optional
+        (state_signs, input_signs) of a reflection the plant is symmetric under.
+    baselines : tuple, optional
+        The EDMD baselines: (label, dictionary factory) or (label, dictionary factory, EDMD
+        options).
+    controllers : mapping, optional
+        {control interval multiple: (model label, shipped controller folder)}.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> spec = kp.ModelSpec(deep={"num_real": 4}, shipped={1: "models/vdp"})
+    >>> spec.deep_settings(seed=3)
+    {'num_real': 4, 'seed': 3}
+    """
 
     deep: Mapping = field(default_factory=dict)
     training: Mapping = field(default_factory=dict)
@@ -70,11 +126,31 @@ class ModelSpec:
 
     def augmented(self, data):
         """``data`` and, under ``symmetry``, its reflected image after it (the Deep Koopman
-        lifts' training data; the EDMD baselines see ``data`` as it is)."""
+        lifts' training data; the EDMD baselines see ``data`` as it is).
+
+        Parameters
+        ----------
+        data : Trajectories
+            Training or validation data.
+
+        Returns
+        -------
+        Trajectories
+        """
         return data if self.symmetry is None else type(data).concatenate([data, data.reflected(*self.symmetry)])
 
     def deep_settings(self, seed: int | None = None) -> dict:
-        """The DeepKoopman settings, from ``seed`` instead of the model's own (an ensemble member)."""
+        """The DeepKoopman settings, from ``seed`` instead of the model's own (an ensemble member).
+
+        Parameters
+        ----------
+        seed : int, optional
+            The member's seed; None keeps the model's own settings.
+
+        Returns
+        -------
+        dict
+        """
         return dict(self.deep) if seed is None else {**self.deep, "seed": seed}
 
 
@@ -85,7 +161,47 @@ def member_folder(folder, seed: int) -> str:
 
 @dataclass(frozen=True)
 class MPCSpec:
-    """Controller settings shared by Koopman MPC and NMPC, so both are judged on one cost."""
+    """Controller settings shared by Koopman MPC and NMPC, so both are judged on one cost.
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction horizon N in control steps.
+    Q, R : tuple of float
+        Diagonal state and input weights.
+    u_min, u_max : tuple of float, optional
+        Input bounds (default: the plant's).
+    x_min, x_max : tuple of float, optional
+        State bounds.
+    R_delta : tuple of float, optional
+        Weight on the input's change from one step to the next.
+    Q_terminal : tuple of float, optional
+        The state weight at k = N (default Q).
+    sqp_iterations : int, default 1
+        Koopman MPC on a bilinear model: QPs per control step.
+    bilinear_prediction : {"lifted", "relifted"}, default "lifted"
+        How Koopman MPC predicts on a bilinear model (``KoopmanMPC(prediction=...)``).
+    jit : bool, default False
+        Compile Koopman MPC's Riccati step to C (``KoopmanMPC(jit=...)``).
+    terminal_lqr_at : tuple, optional
+        A rest (x_e, u_e): the re-lifted Koopman MPC's terminal weight is the model's LQR
+        cost-to-go there; excludes ``Q_terminal``.
+    koopman_state_margin : tuple of float, optional
+        How much Koopman MPC's state bounds are tightened per state (not NMPC's): a learned
+        model's prediction errs, and the true plant must stay within the bounds themselves.
+    solver : str, default "daqp"
+        Koopman MPC's QP solver.
+    use_input_reference : bool, default False
+        Weigh u - u_ref instead of u (the data's inputs as the reference).
+    nmpc_initial_guess : str or array_like, default "rollout"
+        NMPC's first initial guess (``NMPC(initial_guess=...)``).
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> kp.MPCSpec(horizon=25, Q=(10.0, 1.0), R=(0.1,)).solver
+    'daqp'
+    """
 
     horizon: int
     Q: tuple
@@ -120,7 +236,23 @@ class MPCSpec:
 @dataclass(frozen=True)
 class TrackingTask:
     """Track ``n_references`` held-out trajectories at each control interval multiple of the
-    data's dt; passes when the tracking MAE is at most ``mae_max`` with no failed solve."""
+    data's dt; passes when the tracking MAE is at most ``mae_max`` with no failed solve.
+
+    Parameters
+    ----------
+    n_references : int, default 5
+        Held-out test trajectories to track.
+    intervals : tuple of int, default (1,)
+        Control intervals, as multiples of the data's dt.
+    mae_max : float, default 1e-3
+        The largest tracking MAE that passes.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> kp.TrackingTask(n_references=5, intervals=(1, 5), mae_max=1.32e-3).intervals
+    (1, 5)
+    """
 
     n_references: int = 5
     intervals: tuple = (1,)
@@ -131,7 +263,29 @@ class TrackingTask:
 class SetpointTask:
     """Reach and hold set points from given starts within ``duration`` seconds; passes when every
     judged error stays below ``tolerance`` over the final ``hold_seconds`` with no failed solve
-    in that time. ``cases`` are (label, x0, target state)."""
+    in that time. ``cases`` are (label, x0, target state).
+
+    Parameters
+    ----------
+    cases : tuple
+        (label, x0, target state) triples.
+    duration : float
+        Seconds each case runs.
+    tolerance : tuple of float
+        The largest error per state that passes over the final ``hold_seconds``.
+    hold_seconds : float, default 1.0
+        How long the errors must stay within ``tolerance`` at the end.
+    intervals : tuple of int, default (1,)
+        Control intervals, as multiples of the data's dt.
+
+    Examples
+    --------
+    >>> import koopoc as kp
+    >>> task = kp.SetpointTask(cases=(("to the origin", [1.0, 0.0], [0.0, 0.0]),), duration=5.0,
+    ...                        tolerance=(0.05, 0.05))
+    >>> task.hold_seconds
+    1.0
+    """
 
     cases: tuple
     duration: float
@@ -150,7 +304,22 @@ class GoalTask:
     steps. A case passes when the state enters the box ``goal_low <= x <= goal_high`` (per state;
     +-inf leaves a state free) within ``max_steps`` steps with no failed solve before it got
     there. The report gives the steps to the goal and the energy, the sum over those steps of
-    ``u^T u`` (the input's squared magnitude; times dt it is the integral of |u|^2).
+    ``u^T u`` (the input's squared magnitude; times dt it is the integral of ``|u|^2``).
+
+    Parameters
+    ----------
+    target : tuple of float
+        The state the controllers track, inside the goal set.
+    goal_low, goal_high : tuple of float
+        The goal box per state; +-inf leaves a state free.
+    max_steps : int
+        The step budget of each case.
+    cases : tuple, optional
+        (label, x0) starts.
+    seeds : tuple of int, optional
+        Seeds of the plant's own initial states (``plant.reset(seed)``).
+    intervals : tuple of int, default (1,)
+        Control intervals, as multiples of the data's dt.
 
     Examples
     --------
@@ -196,7 +365,17 @@ class GoalTask:
         object.__setattr__(self, "goal_high", tuple(float(v) for v in high))
 
     def reached(self, x) -> int | None:
-        """The first sample index of ``x`` (T, nx) inside the goal set, or None."""
+        """The first sample index of ``x`` (T, nx) inside the goal set, or None.
+
+        Parameters
+        ----------
+        x : array_like, shape (T, nx)
+            A state trajectory.
+
+        Returns
+        -------
+        int or None
+        """
         import numpy as np
 
         X = np.asarray(x, dtype=float)
@@ -214,7 +393,39 @@ class Problem:
     that need no learned model, run beside the MPCs (``baseline_controllers``: (label,
     ``factory(plant)``) pairs; each controller follows the controller protocol, ``horizon`` 0 for
     a feedback rule). The plant may be a black box (``kp.plants.BlackBox``): NMPC on the true
-    model then does not run, and the report says so."""
+    model then does not run, and the report says so.
+
+    Parameters
+    ----------
+    name : str
+        The problem's name (run folders, reports).
+    plant : callable
+        ``plant(dt=...)`` returning the plant, e.g. ``kp.plants.DubinsCar``.
+    dt : float
+        The data's sampling interval in seconds.
+    data : DataSpec
+        How to make the data.
+    model : ModelSpec
+        The learned model and the EDMD baselines.
+    mpc : MPCSpec
+        The controllers' settings.
+    task : TrackingTask, SetpointTask or GoalTask
+        What the controllers are judged on.
+    search_space : mapping, optional
+        {parameter: (low, high) or list of choices} for ``koopoc sweep``.
+    sweep_training : mapping, optional
+        Training settings a sweep trial changes over ``model.training``.
+    description : str, optional
+        Text for the report (a problem file passes its docstring).
+    baseline_controllers : tuple, optional
+        (label, ``factory(plant)``) pairs of controllers that need no learned model.
+
+    Examples
+    --------
+    >>> from koopoc.problem import load_problem
+    >>> load_problem("dubins").mpc.horizon
+    20
+    """
 
     name: str
     plant: Callable
@@ -229,18 +440,47 @@ class Problem:
     baseline_controllers: tuple = ()     # (label, factory(plant) -> controller): run beside the MPCs
 
     def plant_at(self, multiple: int):
+        """The plant at ``multiple`` times the data's dt.
+
+        Parameters
+        ----------
+        multiple : int
+            Control interval multiple.
+        """
         return self.plant(dt=self.dt * multiple)
 
     def training_at(self, multiple: int) -> dict:
         """The fit settings at ``multiple`` times dt: trajectories keep their duration, so there
         are ``multiple`` times fewer windows, and ``multiple`` times the epochs keep the number of
-        optimiser steps."""
+        optimiser steps.
+
+        Parameters
+        ----------
+        multiple : int
+            Control interval multiple.
+
+        Returns
+        -------
+        dict
+        """
         training = dict(self.model.training)
         if "epochs" in training:
             training["epochs"] = int(training["epochs"]) * multiple
         return training
 
     def data_params(self, multiple: int) -> dict:
+        """The generator's parameters at ``multiple`` times dt: fewer samples per trajectory
+        (``data.points_param``), the same duration.
+
+        Parameters
+        ----------
+        multiple : int
+            Control interval multiple.
+
+        Returns
+        -------
+        dict
+        """
         params = dict(self.data.params)
         if self.data.points_param and multiple != 1:
             n = params[self.data.points_param]
@@ -254,7 +494,29 @@ class HistorianSpec:
     ``synthesize`` options), or read from ``path`` (CSV or Parquet, with ``tags``); resampled to
     ``dt``; its whole days split in time order into ``days`` = (train, validation, test), so the
     judged days are held out; ``lineup`` (running stations' inputs) selects the data the model is for,
-    default every input running."""
+    default every input running.
+
+    Parameters
+    ----------
+    states, inputs : tuple of str
+        The model's state and input names.
+    dt : float, default 60.0
+        Resampling interval in seconds.
+    hours : float, default 336.0
+        Hours to synthesize.
+    seed : int, default 0
+        The synthesizer's seed.
+    synthesize : mapping, optional
+        More options of :func:`koopoc.data.historian.synthesize`.
+    path : str, optional
+        A historian file (CSV or Parquet) to read instead of synthesizing one.
+    tags : mapping, optional
+        {model name: column} for a file read from ``path``.
+    days : tuple of int, default (10, 2, 2)
+        Whole days for training, validation and test, in time order.
+    lineup : tuple of str, optional
+        The running stations' inputs the model is for (default every input).
+    """
 
     states: tuple
     inputs: tuple
@@ -273,7 +535,25 @@ class ScheduleScenario:
     """A delivery schedule to run from the steady state at ``start_flow`` (the operators' common
     frequency) for ``duration`` seconds: ``flows`` (m^3/h) from ``times`` (s); with ``preview`` the
     controllers see the schedule ahead, else only the target in force; ``maop`` (kPa) a pressure
-    restriction on the whole line for this schedule (default the line's own MAOP)."""
+    restriction on the whole line for this schedule (default the line's own MAOP).
+
+    Parameters
+    ----------
+    label : str
+        The schedule's name (``koopoc run pipeline --schedule LABEL``).
+    times : tuple of float
+        Seconds from the start at which each flow target begins.
+    flows : tuple of float
+        Delivery flow targets in m^3/h.
+    start_flow : float
+        The steady flow the run starts from, in m^3/h.
+    duration : float
+        Seconds to run.
+    preview : bool, default False
+        Whether the controllers see the schedule ahead.
+    maop : float, optional
+        A pressure restriction in kPa on the whole line for this schedule.
+    """
 
     label: str
     times: tuple
@@ -294,7 +574,31 @@ class PipelineProblem:
     settings on the historian's stretches that ran it; with them Koopman MPC takes each target's
     line-up from the dispatch table (:func:`koopoc.mpc.dispatch_lineups`).
     ``lineup_historian``: fields of :class:`HistorianSpec` the line-ups' models learn from instead
-    (another record, e.g. of operators who stop stations by a line-up table)."""
+    (another record, e.g. of operators who stop stations by a line-up table).
+
+    Parameters
+    ----------
+    name : str
+        The problem's name.
+    line : callable
+        ``line(dt=...)`` returning a :class:`koopoc.plants.Pipeline`.
+    historian : HistorianSpec
+        The historian the model learns from.
+    model : ModelSpec
+        The Deep Koopman model's settings, training, refit and ``shipped`` folder (key 1).
+    mpc : mapping
+        Options of :class:`koopoc.mpc.ScheduleMPC`, with ``horizon``.
+    scenarios : tuple of ScheduleScenario
+        The schedules the controllers are compared on.
+    rule : mapping, optional
+        Options of the operators' rule, :class:`koopoc.mpc.CommonFrequencyPI`.
+    lineups : tuple, optional
+        (running station names, shipped folder) of more line-ups to learn a model for.
+    lineup_historian : mapping, optional
+        Fields of :class:`HistorianSpec` the line-ups' models learn from instead.
+    description : str, optional
+        Text for the report.
+    """
 
     name: str
     line: Callable
@@ -308,7 +612,17 @@ class PipelineProblem:
     description: str = ""
 
     def for_lineup(self, running) -> "PipelineProblem":
-        """This problem with its historian (and so its model) for the line-up ``running``."""
+        """This problem with its historian (and so its model) for the line-up ``running``.
+
+        Parameters
+        ----------
+        running : sequence of str
+            Names of the running stations.
+
+        Returns
+        -------
+        PipelineProblem
+        """
         from dataclasses import replace
 
         inputs = tuple(f"f_{s}" for s in running)

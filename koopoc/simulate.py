@@ -25,7 +25,45 @@ ENVELOPE_FLOOR = 1.0
 @dataclass(frozen=True)
 class ClosedLoopResult:
     """A closed-loop run: x (steps+1, nx), u (steps, nu), the reference (steps+1, nx) the
-    controller was asked to track, per-step solve stats, and :attr:`metrics`."""
+    controller was asked to track, per-step solve stats, and :attr:`metrics`.
+
+    :func:`simulate` makes it; the metrics are computed once, when it is made.
+
+    Parameters
+    ----------
+    x : ndarray, shape (steps + 1, nx)
+        The plant's states, ``x[0]`` the start.
+    u : ndarray, shape (steps, nu)
+        The inputs applied.
+    reference : ndarray, shape (steps + 1, nx)
+        The reference row for each state sample.
+    dt : float
+        Control interval in seconds.
+    stats : tuple of SolveStats
+        The controller's solve statistics, one per step.
+    state_names, input_names : tuple of str
+        Names of the states and inputs.
+    angles : tuple of int, optional
+        Indices of the angle states, whose errors are wrapped.
+    u_reference : ndarray, optional
+        The input reference the controller was given.
+    diverged_step : int, optional
+        The step at which the state left the envelope; None when it did not.
+    envelope : tuple of ndarray, optional
+        (lower, upper) bounds of the state the run was checked against.
+    requested_steps : int, optional
+        The steps the run was asked for (more than it ran when it diverged).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from koopoc.simulate import ClosedLoopResult
+    >>> res = ClosedLoopResult(x=np.array([[1.0], [0.5], [0.0]]), u=np.zeros((2, 1)),
+    ...                        reference=np.zeros((3, 1)), dt=0.1, stats=(), state_names=("x",),
+    ...                        input_names=("u",))
+    >>> res.metrics["mae"], res.settling_time([0.1])
+    (0.5, 0.2)
+    """
 
     x: np.ndarray
     u: np.ndarray
@@ -73,8 +111,19 @@ class ClosedLoopResult:
         return np.all(np.abs(self.error) < tol, axis=1)
 
     def settling_time(self, tolerance) -> float:
-        """The first time from which every |x_i - r_i| < tolerance_i until the end (inf where a
-        state is not judged); ``inf`` when the run never settles."""
+        """The first time from which every ``|x_i - r_i| < tolerance_i`` until the end (inf where a
+        state is not judged); ``inf`` when the run never settles.
+
+        Parameters
+        ----------
+        tolerance : array_like, shape (nx,)
+            The largest error per state; inf leaves a state unjudged.
+
+        Returns
+        -------
+        float
+            Seconds from the start.
+        """
         inside = self._inside(tolerance)
         if not inside[-1]:
             return float("inf")
@@ -82,7 +131,19 @@ class ClosedLoopResult:
         return float(0.0 if outside.size == 0 else (outside[-1] + 1) * self.dt)
 
     def holds_over_last(self, tolerance, seconds: float) -> bool:
-        """Whether every |x_i - r_i| < tolerance_i over the final ``seconds`` of the run."""
+        """Whether every ``|x_i - r_i| < tolerance_i`` over the final ``seconds`` of the run.
+
+        Parameters
+        ----------
+        tolerance : array_like, shape (nx,)
+            The largest error per state; inf leaves a state unjudged.
+        seconds : float
+            How long before the end the errors must stay within ``tolerance``.
+
+        Returns
+        -------
+        bool
+        """
         n = int(round(seconds / self.dt)) + 1
         return bool(self._inside(tolerance)[-n:].all())
 

@@ -99,6 +99,7 @@ class Trajectories:
     x : array_like (n_traj, T+1, nx) or list of array_like (T_i+1, nx)
         States; as a list, trajectories may have unequal lengths.
     u : array_like (n_traj, T, nu) or list of array_like (T_i, nu), or None (meaning nu = 0)
+        Inputs, u[k] held from x[k] to x[k+1].
     dt : float
         Sampling time in seconds.
     state_names, input_names, state_units, input_units : sequence of str, optional
@@ -171,6 +172,21 @@ class Trajectories:
         """Data of ``plant``, whose dt, names, units and angles it takes.
 
         ``meta`` gets ``"plant": plant.name`` unless it has a ``"plant"`` key already.
+
+        Parameters
+        ----------
+        plant : Plant
+            The plant the data come from.
+        x : array_like or list of array_like
+            States, as for :class:`Trajectories`.
+        u : array_like or list of array_like
+            Inputs, as for :class:`Trajectories`.
+        meta : dict, optional
+            Metadata to keep.
+
+        Returns
+        -------
+        Trajectories
         """
         return cls(x, u, plant.dt, state_names=plant.state_names, input_names=plant.input_names,
                    state_units=plant.state_units, input_units=plant.input_units, angles=plant.angles,
@@ -236,6 +252,15 @@ class Trajectories:
         """Join data sets that agree on dt, nx, nu, names, units and angles.
 
         The metadata is kept when all parts have the same, else it becomes ``{"parts": [...]}``.
+
+        Parameters
+        ----------
+        parts : sequence of Trajectories
+            The data sets, joined in order.
+
+        Returns
+        -------
+        Trajectories
         """
         parts = list(parts)
         if not parts or not all(isinstance(p, Trajectories) for p in parts):
@@ -254,6 +279,17 @@ class Trajectories:
         """Every trajectory's image under the reflection x -> diag(state_signs) x,
         u -> diag(input_signs) u (signs +1 or -1): what a plant symmetric under it produces from
         the reflected start and inputs (the cart-pole: all states and the force negated).
+
+        Parameters
+        ----------
+        state_signs : array_like of {+1, -1}, shape (nx,)
+            The reflection's sign per state.
+        input_signs : array_like of {+1, -1}, shape (nu,)
+            The reflection's sign per input.
+
+        Returns
+        -------
+        Trajectories
 
         Examples
         --------
@@ -274,6 +310,18 @@ class Trajectories:
 
         Part sizes are ``fractions * n_traj`` rounded by largest remainder; each part keeps the
         original order of its trajectories and must get at least one.
+
+        Parameters
+        ----------
+        fractions : sequence of float, default (0.8, 0.1, 0.1)
+            The parts' shares of the trajectories.
+        seed : int, default 0
+            Seed of the permutation.
+
+        Returns
+        -------
+        tuple of Trajectories
+            One part per fraction.
         """
         fr = np.asarray(fractions, dtype=float).reshape(-1)
         if fr.size == 0 or not np.all(np.isfinite(fr)) or np.any(fr <= 0) or abs(fr.sum() - 1) > 1e-9:
@@ -291,6 +339,18 @@ class Trajectories:
         """All windows (x_k..x_{k+steps}, u_k..u_{k+steps-1}), k = 0, stride, ... of each trajectory.
 
         Returns X (m, steps+1, nx) and U (m, steps, nu); shorter trajectories are skipped.
+
+        Parameters
+        ----------
+        steps : int
+            Steps per window.
+        stride : int, default 1
+            Steps between the starts of consecutive windows.
+
+        Returns
+        -------
+        X : ndarray, shape (m, steps + 1, nx)
+        U : ndarray, shape (m, steps, nu)
         """
         check_positive(steps, "steps", integer=True)
         check_positive(stride, "stride", integer=True)
@@ -330,6 +390,16 @@ class Trajectories:
         """Write ``<path>.npz`` (concatenated x, u; lengths) and ``<path>.json``; return both paths.
 
         ``path`` may carry either suffix or none.
+
+        Parameters
+        ----------
+        path : str or Path
+            Where to write, with ``.npz``, ``.json`` or no suffix.
+
+        Returns
+        -------
+        tuple of Path
+            The ``.npz`` and ``.json`` files.
         """
         from .. import __version__
 
@@ -350,7 +420,17 @@ class Trajectories:
 
     @classmethod
     def load(cls, path) -> "Trajectories":
-        """Read what `save` wrote (never unpickling); errors name the offending file."""
+        """Read what `save` wrote (never unpickling); errors name the offending file.
+
+        Parameters
+        ----------
+        path : str or Path
+            The path given to :meth:`save`, with either suffix or none.
+
+        Returns
+        -------
+        Trajectories
+        """
         npz, js = cls._paths(path)
         try:
             h = json.loads(js.read_text())
@@ -387,6 +467,25 @@ class Trajectories:
         (within 1e-9 relative) across all trajectories; the inferred value is rounded to 12
         significant digits. A given ``dt`` is checked instead. Rows in messages count data rows
         from 0 (the header not counted). ``meta`` defaults to the file name and trajectory ids.
+
+        Parameters
+        ----------
+        path : str or Path
+            The CSV file.
+        trajectory, time : str
+            Names of the trajectory-id and time columns.
+        states, inputs : sequence of str
+            Names of the state and input columns, in order.
+        dt : float, optional
+            The sampling time; inferred from the time column when left out, checked when given.
+        angles : sequence of int or str, optional
+            States that are angles.
+        meta : dict, optional
+            Metadata to keep (default: the file name and trajectory ids).
+
+        Returns
+        -------
+        Trajectories
         """
         import pandas as pd
 
@@ -435,7 +534,15 @@ class Trajectories:
         return cls(xs, us, dt, state_names=states, input_names=inputs, angles=angles, meta=meta)
 
     def to_csv(self, path, trajectory="trajectory", time="t") -> None:
-        """Write the long format `from_csv` reads: ids 0..n_traj-1, times k*dt, empty last inputs."""
+        """Write the long format `from_csv` reads: ids 0..n_traj-1, times k*dt, empty last inputs.
+
+        Parameters
+        ----------
+        path : str or Path
+            The CSV file to write.
+        trajectory, time : str
+            Names of the trajectory-id and time columns.
+        """
         import pandas as pd
 
         cols = [trajectory, time, *self._state_names, *self._input_names]

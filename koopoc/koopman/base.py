@@ -30,6 +30,7 @@ class LiftedModel:
     decode : casadi.Function
         y (k) -> x (nx), physical units out.
     A, B : array_like (k, k), (k, nu)
+        The lifted dynamics y+ = A y + B u.
     C : array_like (nx, k), optional
         A linear read-out x = C y when one exists (exact for state-inclusive lifts); ``None``
         when only the nonlinear decoder reads the state out.
@@ -38,7 +39,9 @@ class LiftedModel:
     N : array_like (nu, k, k), optional
         Bilinear input matrices: y+ = A y + B u + sum_i u_i N_i y. None (default): linear.
     state_names, input_names : sequence of str, optional
+        Names of the states and inputs.
     angles : sequence of int, optional
+        Indices of the angle states.
     x_mean, x_std : array_like (nx,), optional
         The state standardisation of the training data, (x - x_mean) / x_std, in which losses
         are reported (default 0 and 1). The lift and decode Functions already include whatever
@@ -107,7 +110,19 @@ class LiftedModel:
 
     # -- evaluation -------------------------------------------------------------------------
     def advance(self, Y, U) -> np.ndarray:
-        """One step y+ = A y + B u (+ sum_i u_i N_i y) for batches Y (n, k), U (n, nu)."""
+        """One step y+ = A y + B u (+ sum_i u_i N_i y) for batches Y (n, k), U (n, nu).
+
+        Parameters
+        ----------
+        Y : array_like, shape (n, k)
+            Lifted states.
+        U : array_like, shape (n, nu)
+            Inputs.
+
+        Returns
+        -------
+        ndarray, shape (n, k)
+        """
         Yn = Y @ self.A.T + U @ self.B.T
         if self.N is not None:
             Yn = Yn + np.einsum("ni,ikl,nl->nk", U, self.N, Y)
@@ -115,7 +130,20 @@ class LiftedModel:
 
     def jacobians(self, y, u) -> tuple[np.ndarray, np.ndarray]:
         """d y+ / d y (k, k) and d y+ / d u (k, nu) at one (y, u): A + sum_i u_i N_i and
-        B + [N_1 y ... N_nu y] (A and B for a linear model)."""
+        B + [N_1 y ... N_nu y] (A and B for a linear model).
+
+        Parameters
+        ----------
+        y : array_like, shape (k,)
+            The lifted state.
+        u : array_like, shape (nu,)
+            The input.
+
+        Returns
+        -------
+        tuple of ndarray
+            (k, k) and (k, nu).
+        """
         if self.N is None:
             return self.A, self.B
         return self.A + np.tensordot(u, self.N, 1), self.B + np.einsum("ikl,l->ki", self.N, y)
@@ -124,14 +152,34 @@ class LiftedModel:
         return np.asarray(fn.map(X.shape[0])(X.T)).T
 
     def lift(self, x) -> np.ndarray:
-        """y = lift(x) for x (nx,) or a batch (n, nx)."""
+        """y = lift(x) for x (nx,) or a batch (n, nx).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,) or (n, nx)
+            State(s) in physical units.
+
+        Returns
+        -------
+        ndarray, shape (k,) or (n, k)
+        """
         x = np.asarray(x, dtype=float)
         X = as_array(x.reshape(-1, self.nx) if x.ndim == 1 else x, "x", (None, self.nx))
         Y = self._mapped(self.lift_function, X)
         return Y[0] if x.ndim == 1 else Y
 
     def decode(self, y) -> np.ndarray:
-        """x = decode(y) for y (k,) or a batch (n, k)."""
+        """x = decode(y) for y (k,) or a batch (n, k).
+
+        Parameters
+        ----------
+        y : array_like, shape (k,) or (n, k)
+            Lifted state(s).
+
+        Returns
+        -------
+        ndarray, shape (nx,) or (n, nx)
+        """
         y = np.asarray(y, dtype=float)
         Y = as_array(y.reshape(-1, self.k) if y.ndim == 1 else y, "y", (None, self.k))
         X = self._mapped(self.decode_function, Y)
@@ -139,7 +187,19 @@ class LiftedModel:
 
     def predict(self, x0, U) -> np.ndarray:
         """Open-loop prediction: lift x0, roll the lifted dynamics, decode. Returns (len(U) + 1, nx)
-        with row 0 equal to x0; batched x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx)."""
+        with row 0 equal to x0; batched x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,) or (n, nx)
+            The start(s).
+        U : array_like, shape (T, nu) or (n, T, nu)
+            The inputs.
+
+        Returns
+        -------
+        ndarray, shape (T + 1, nx) or (n, T + 1, nx)
+        """
         x0 = np.asarray(x0, dtype=float)
         batched = x0.ndim == 2
         x0 = as_array(x0, "x0", (None, self.nx) if batched else (self.nx,))
@@ -163,7 +223,17 @@ class LiftedModel:
     # -- persistence ------------------------------------------------------------------------
     def save(self, folder) -> Path:
         """Write the model folder (model.json, matrices.npz), replacing an earlier model there
-        whole (see :mod:`koopoc.koopman.folder`)."""
+        whole (see :mod:`koopoc.koopman.folder`).
+
+        Parameters
+        ----------
+        folder : str or Path
+            The model folder: new, empty, or holding a koopoc model.
+
+        Returns
+        -------
+        Path
+        """
         from . import folder as model_folder
 
         with model_folder.replacing(folder) as tmp:
@@ -182,6 +252,15 @@ def load(folder) -> LiftedModel:
     Nothing in the folder is run: the lift and read-out are rebuilt from arrays and declared
     structure, and every file is checked against the SHA-256 recorded at save. A missing,
     edited, truncated or incompatible folder raises KoopocError naming the file.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder written by ``save``.
+
+    Returns
+    -------
+    LiftedModel
     """
     from . import folder as model_folder
 

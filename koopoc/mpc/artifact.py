@@ -81,7 +81,9 @@ def save_controller(folder, model, *, description: str = "", **settings) -> Path
     Parameters
     ----------
     folder : str or Path
+        The controller folder: new, empty, or holding a koopoc controller.
     model : LiftedModel or a learner with ``to_lifted()``
+        The model the controller plans on.
     description : str
         What this controller is for; kept in controller.json.
     **settings
@@ -127,6 +129,15 @@ def load_controller(folder) -> KoopmanMPC:
     """The Koopman MPC saved in ``folder`` by :func:`save_controller`, ready to call.
 
     Runs nothing from the folder; refuses one whose files changed since it was saved.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder written by :func:`save_controller`.
+
+    Returns
+    -------
+    KoopmanMPC
     """
     from ..koopman import load
 
