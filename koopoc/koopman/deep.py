@@ -416,7 +416,23 @@ class DeepKoopman:
 
     # -- learning (implementations in train.py) ------------------------------------------------
     def fit(self, train, val=None, **options) -> "DeepKoopman":
-        """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options."""
+        """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options.
+
+        Parameters
+        ----------
+        train : Trajectories
+            Training data.
+        val : Trajectories, optional
+            Validation data (best epoch, early stopping, the kept refit).
+        **options
+            Training settings (``epochs``, ``lr``, ``num_shifts``, ``time_limit``, ...): the keyword
+            arguments of :func:`koopoc.koopman.train.fit`.
+
+        Returns
+        -------
+        DeepKoopman
+            This model, trained.
+        """
         return _train.fit(self, train, val, **options)
 
     def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
@@ -424,13 +440,52 @@ class DeepKoopman:
         """A new model with A and B (and N) refitted by least squares on the learned lift (this one
         unchanged); ``input_form="bilinear"`` turns a linear model bilinear; with ``val`` the refit
         is kept only if its rollout error on ``val`` is not worse. See
-        :func:`koopoc.koopman.train.refit`."""
+        :func:`koopoc.koopman.train.refit`.
+
+        Parameters
+        ----------
+        data : Trajectories
+            The transitions to fit on.
+        keep_eigen_form : bool, default True
+            Keep the block (eigenvalue) form, so the model can be trained further; False fits a dense A.
+        readout : bool, default False
+            Also fit a linear read-out x = C y for a phi-only model.
+        ridge : float, default 1e-8
+            Ridge weight, relative to the mean squared regressor.
+        input_form : {None, "linear", "bilinear"}
+            None keeps the model's form; "bilinear" adds full N_i; "linear" drops them.
+        equilibria : sequence of (x_e, u_e), optional
+            Rests the refit holds exactly (needs ``keep_eigen_form=False``).
+        val : Trajectories, optional
+            Keep the refit only if its rollout error on ``val`` is not worse.
+        rollout_horizon : int, optional
+            Steps of that rollout (default: the validation runs' length, at most 1000).
+
+        Returns
+        -------
+        DeepKoopman
+        """
         return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
                             input_form=input_form, equilibria=equilibria, val=val, rollout_horizon=rollout_horizon)
 
     def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:
-        """The eq. 3.26 loss terms on all windows of ``data``, in float64, as floats."""
+        """The eq. 3.26 loss terms on all windows of ``data``, in float64, as floats.
+
+        Parameters
+        ----------
+        data : Trajectories
+            The data whose windows are scored.
+        num_shifts, num_shifts_middle : int, default 7
+            Sp and T of eq. 3.26: prediction and linearity shifts.
+        a1, a2, a3 : float
+            Weights of the prediction and linearity terms, the infinity-norm term, and the weight penalty.
+
+        Returns
+        -------
+        dict
+            Each loss term as a float.
+        """
         net = self.torch_module()
         X, U = data.windows(max(num_shifts, num_shifts_middle))
         terms = _losses.evaluate_losses(net, torch.tensor(X), torch.tensor(U), num_shifts=num_shifts,
@@ -439,11 +494,31 @@ class DeepKoopman:
 
     # -- numeric use ---------------------------------------------------------------------------
     def torch_module(self, dtype=torch.float64) -> KoopmanNet:
-        """A copy of the network in ``dtype`` on the CPU, in eval mode (float64 for exact comparisons)."""
+        """A copy of the network in ``dtype`` on the CPU, in eval mode (float64 for exact comparisons).
+
+        Parameters
+        ----------
+        dtype : torch.dtype, default torch.float64
+            The copy's floating-point type.
+
+        Returns
+        -------
+        KoopmanNet
+        """
         return copy.deepcopy(self._require_net()).to("cpu", dtype).eval()
 
     def lift(self, x) -> np.ndarray:
-        """y = lift(x) for x (nx,) or (n, nx), in float64."""
+        """y = lift(x) for x (nx,) or (n, nx), in float64.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,) or (n, nx)
+            State(s) in physical units.
+
+        Returns
+        -------
+        ndarray, shape (k,) or (n, k)
+        """
         x = np.asarray(x, dtype=float)
         X = as_array(x.reshape(-1, self.nx), "x", (None, self.nx))
         with torch.no_grad():
@@ -452,7 +527,19 @@ class DeepKoopman:
 
     def predict(self, x0, U) -> np.ndarray:
         """Open-loop prediction as :meth:`LiftedModel.predict`: (len(U) + 1, nx), row 0 is x0;
-        x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx). Float64."""
+        x0 (n, nx) with U (n, T, nu) gives (n, T + 1, nx). Float64.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,) or (n, nx)
+            The start(s).
+        U : array_like, shape (T, nu) or (n, T, nu)
+            The inputs.
+
+        Returns
+        -------
+        ndarray, shape (T + 1, nx) or (n, T + 1, nx)
+        """
         net = self.torch_module()
         x0 = np.asarray(x0, dtype=float)
         batched = x0.ndim == 2
@@ -502,20 +589,56 @@ class DeepKoopman:
 
     # -- export and files (implementations in export.py) -------------------------------------------
     def to_lifted(self, symbolic: str = "MX"):
-        """The torch-free :class:`~koopoc.LiftedModel` (kind "deep_koopman"); see export.to_lifted."""
+        """The torch-free :class:`~koopoc.LiftedModel` (kind "deep_koopman"); see export.to_lifted.
+
+        Parameters
+        ----------
+        symbolic : {"MX", "SX"}, default "MX"
+            The CasADi graph type of the exported lift and decode Functions.
+
+        Returns
+        -------
+        LiftedModel
+        """
         return _export.to_lifted(self, symbolic=symbolic)
 
     def to_casadi(self, symbolic: str = "MX") -> dict:
-        """``to_lifted().to_casadi()``: lift and decode Functions, A, B, C as DM."""
+        """``to_lifted().to_casadi()``: lift and decode Functions, A, B, C as DM.
+
+        Parameters
+        ----------
+        symbolic : {"MX", "SX"}, default "MX"
+            The CasADi graph type of the exported Functions.
+
+        Returns
+        -------
+        dict
+        """
         return self.to_lifted(symbolic=symbolic).to_casadi()
 
     def save(self, folder):
-        """Write the LiftedModel folder plus config.json, weights.pt, scaling.json, history.json."""
+        """Write the LiftedModel folder plus config.json, weights.pt, scaling.json, history.json.
+
+        Parameters
+        ----------
+        folder : str or Path
+            The model folder: new, empty, or holding a koopoc model.
+        """
         return _export.save(self, folder)
 
     @classmethod
     def load(cls, folder) -> "DeepKoopman":
-        """Restore a saved model with its torch network; errors name the offending file."""
+        """Restore a saved model with its torch network; errors name the offending file.
+
+        Parameters
+        ----------
+        folder : str or Path
+            A folder written by :meth:`save`.
+
+        Returns
+        -------
+        DeepKoopman
+        """
         return _export.load(cls, folder)
 
     def __repr__(self) -> str:

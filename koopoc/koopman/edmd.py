@@ -312,7 +312,17 @@ class EDMD:
         self.input_form, self.equilibria = input_form, equilibria
 
     def lift_function(self, nx: int) -> ca.Function:
-        """The (fitted) dictionary as the CasADi Function lift: x (nx) -> y (k)."""
+        """The (fitted) dictionary as the CasADi Function lift: x (nx) -> y (k).
+
+        Parameters
+        ----------
+        nx : int
+            Number of states.
+
+        Returns
+        -------
+        casadi.Function
+        """
         lift = self.dictionary.function(nx, "lift")
         k = self.dictionary.n_features(nx)
         if lift.size1_out(0) != k:
@@ -360,6 +370,17 @@ class EDMD:
         ``train_one_step_mse`` (mean over transitions and lifted components of the squared
         one-step error in the lifted space, thesis eq. 4.3 as an element mean); with ``val``
         also ``val_one_step_mse``. x_mean and x_std are ``train.scaling()``.
+
+        Parameters
+        ----------
+        train : Trajectories
+            Training data.
+        val : Trajectories, optional
+            Validation data, for ``info["val_one_step_mse"]``.
+
+        Returns
+        -------
+        LiftedModel
         """
         for name, data in (("train", train), ("val", val)):
             if data is not None and not isinstance(data, Trajectories):

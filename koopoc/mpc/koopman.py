@@ -447,7 +447,13 @@ class KoopmanMPC:
     # -- the controller protocol ---------------------------------------------------------------
     def reset(self, u_previous=None) -> None:
         """Forget the warm start; the previous input (what the rate terms start from) becomes
-        ``u_previous``, default zeros: pass the set points in force when taking over a running plant."""
+        ``u_previous``, default zeros: pass the set points in force when taking over a running plant.
+
+        Parameters
+        ----------
+        u_previous : array_like, shape (nu,), optional
+            The input in force (default zeros).
+        """
         self._z = np.zeros(self._n_z) if self._sqp is None else None
         self._plan = self._plan_states = None
         self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
@@ -456,7 +462,23 @@ class KoopmanMPC:
     def __call__(self, x, reference, u_reference=None, *, offset=None) -> np.ndarray:
         """The input to apply at state ``x``. ``offset`` (nx,), optional: a constant output
         disturbance added to every predicted state (C y_k + offset), in cost and constraints alike:
-        the estimate an offset-free controller keeps of what the model mispredicts (linear models)."""
+        the estimate an offset-free controller keeps of what the model mispredicts (linear models).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The plant's state now.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now.
+        u_reference : array_like, shape (horizon, nu), optional
+            Input reference (R then weighs u - u_ref).
+        offset : array_like, shape (nx,), optional
+            A constant output disturbance added to every predicted state.
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         offset = np.zeros(self.nx) if offset is None else as_array(offset, "offset", (self.nx,))
         if np.any(offset != 0) and (self._sqp is not None or self.cost != "state"):
@@ -520,7 +542,24 @@ class KoopmanMPC:
         """The same problem solved through the plain ``Opti`` path (no compilation): the reference
         the compiled step is tested against, and the baseline its speed is measured against. On a
         bilinear model it is the nonlinear problem solved by IPOPT from the plan the SQP would
-        start from, the local solution that ``sqp_iterations`` Gauss-Newton QPs converge to."""
+        start from, the local solution that ``sqp_iterations`` Gauss-Newton QPs converge to.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The plant's state now.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now.
+        u_reference : array_like, shape (horizon, nu), optional
+            Input reference (R then weighs u - u_ref).
+        offset : array_like, shape (nx,), optional
+            A constant output disturbance added to every predicted state.
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+            The first input of the plan.
+        """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         ref_near = self._reference_near(x, ref)
         if self._sqp is not None and not hasattr(self, "_opti"):

@@ -161,7 +161,13 @@ class NMPC:
 
     def reset(self, u_previous=None) -> None:
         """Forget the warm start; the previous input (what ``R_delta`` starts from) becomes
-        ``u_previous``, default zeros."""
+        ``u_previous``, default zeros.
+
+        Parameters
+        ----------
+        u_previous : array_like, shape (nu,), optional
+            The input in force (default zeros).
+        """
         self._X = None
         self._U = None
         self._u_prev = np.zeros(self.nu) if u_previous is None else as_array(u_previous, "u_previous", (self.nu,)).copy()
@@ -192,6 +198,22 @@ class NMPC:
         return self.plant.simulate(x, U.T).T, U
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The input to apply at state ``x``: the first of the plan IPOPT finds, warm started from the
+        previous plan; after a failed solve, the previous plan shifted by one step.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The plant's state now.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now.
+        u_reference : array_like, shape (horizon, nu), optional
+            Input reference (R then weighs u - u_ref).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         X0, U0 = self._guess(x, ref, u_ref)
         start = time.perf_counter()
