@@ -3,8 +3,8 @@ controllability, and the bridge to python-control.
 
 Works on any :class:`~koopoc.koopman.base.LiftedModel` (EDMD or deep).
 
-Example
--------
+Examples
+--------
 >>> import casadi as ca, numpy as np, koopoc as kp
 >>> x = ca.SX.sym("x", 2)
 >>> f = ca.Function("f", [x], [x])
@@ -43,8 +43,8 @@ def eigenvalues(model, u=None) -> np.ndarray:
     """Eigenvalues of the lifted A (complex, k of them), largest modulus first; for a bilinear
     model and an input ``u`` (nu,), of A + sum_i u_i N_i, the dynamics under that constant input.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.eigenvalues(model)                                   # doctest: +SKIP
     >>> kp.analysis.eigenvalues(bilinear_model, u=[2.0])                 # doctest: +SKIP
     """
@@ -63,8 +63,8 @@ def eigenvalues(model, u=None) -> np.ndarray:
 def spectral_radius(model) -> float:
     """max |lambda(A)|.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.spectral_radius(model)                               # doctest: +SKIP
     """
     return float(np.max(np.abs(eigenvalues(model))))
@@ -76,8 +76,8 @@ def is_stable(model, tol: float = 1e-9) -> bool:
     An eigenvalue counts as on or outside the unit circle unless |lambda| < 1 - ``tol``, so an
     integrator or rotation identified as |lambda| = 1 up to rounding is not called stable.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.is_stable(model, tol=1e-6)                           # doctest: +SKIP
     """
     if not isinstance(tol, (int, float, np.number)) or not 0 <= tol < 1:
@@ -91,8 +91,8 @@ def continuous_eigenvalues(model) -> np.ndarray:
 
     A zero eigenvalue maps to -inf; a negative real one to a rate with imaginary part pi / dt.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.continuous_eigenvalues(model).real.max()            # doctest: +SKIP
     """
     lam = eigenvalues(model)
@@ -109,8 +109,8 @@ def to_statespace(model):
     Inputs and outputs carry the model's input and state names. Needs the linear read-out C
     (a model decoded only through a nonlinear decoder raises KoopocError).
 
-    Example
-    -------
+    Examples
+    --------
     >>> sys = kp.analysis.to_statespace(model)                           # doctest: +SKIP
     >>> sys.dt                                                           # doctest: +SKIP
     0.01
@@ -141,8 +141,8 @@ def controllability_rank(model, tol: float | None = None) -> int:
     tol : float, optional
         Default 10 k eps max(||A||_1, ||B||_1), MATLAB ``ctrbf``'s choice.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.controllability_rank(model)                          # doctest: +SKIP
     """
     model = _linear(model, "controllability_rank")
@@ -167,8 +167,8 @@ def controllability_rank(model, tol: float | None = None) -> int:
 def is_controllable(model, tol: float | None = None) -> bool:
     """Whether :func:`controllability_rank` is the full lifted dimension k.
 
-    Example
-    -------
+    Examples
+    --------
     >>> kp.analysis.is_controllable(model)                               # doctest: +SKIP
     """
     return controllability_rank(model, tol) == _model(model).k
@@ -180,8 +180,8 @@ def plot_eigenvalues(model, ax=None):
     Without ``ax`` a new matplotlib Figure is made directly (no pyplot, no global state; it
     renders with the Agg canvas, so ``fig.savefig`` works without a screen).
 
-    Example
-    -------
+    Examples
+    --------
     >>> fig = kp.analysis.plot_eigenvalues(model)                        # doctest: +SKIP
     >>> fig.savefig("eigenvalues.png")                                   # doctest: +SKIP
     """

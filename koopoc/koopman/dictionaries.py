@@ -15,8 +15,8 @@ any regression library. Every dictionary has
 - ``config()``: a JSON-serialisable description (with fitted values), which
   :func:`from_config` turns back into the dictionary (all but `Custom`).
 
-Example
--------
+Examples
+--------
 >>> import casadi as ca, koopoc as kp
 >>> poly = kp.dictionaries.Polynomial(degree=3)
 >>> poly.n_features(4)
@@ -70,21 +70,73 @@ class Dictionary:
     includes_state: bool = False
 
     def fit(self, X) -> "Dictionary":
-        """Nothing to choose from the data: check X (n, nx) and return self."""
+        """Nothing to choose from the data: check X (n, nx) and return self.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, nx)
+            Training states.
+
+        Returns
+        -------
+        Dictionary
+            This dictionary, fitted.
+        """
         _training_states(X)
         return self
 
     def n_features(self, nx: int) -> int:  # pragma: no cover - abstract
+        """The number of features k for ``nx`` states.
+
+        Parameters
+        ----------
+        nx : int
+            Number of states.
+
+        Returns
+        -------
+        int
+        """
         raise NotImplementedError
 
     def expression(self, x):  # pragma: no cover - abstract
+        """The features of the CasADi symbol ``x`` as a (k, 1) expression: the lift.
+
+        Parameters
+        ----------
+        x : casadi.SX or casadi.MX, shape (nx, 1)
+            A plain state symbol.
+
+        Returns
+        -------
+        casadi.SX or casadi.MX
+        """
         raise NotImplementedError
 
     def config(self) -> dict:  # pragma: no cover - abstract
+        """The dictionary as JSON-serialisable settings (with anything fitted), which :func:`from_config`
+        rebuilds it from.
+
+        Returns
+        -------
+        dict
+        """
         raise NotImplementedError
 
     def function(self, nx: int, name: str = "lift") -> ca.Function:
-        """The lift as a CasADi Function x (nx) -> y (k) on an SX symbol."""
+        """The lift as a CasADi Function x (nx) -> y (k) on an SX symbol.
+
+        Parameters
+        ----------
+        nx : int
+            Number of states.
+        name : str, default "lift"
+            The Function's name.
+
+        Returns
+        -------
+        casadi.Function
+        """
         check_positive(nx, "nx", integer=True)
         x = ca.SX.sym("x", nx)
         return ca.Function(name, [x], [self.expression(x)], ["x"], ["y"])
@@ -95,6 +147,15 @@ class Dictionary:
         Subclasses whose features are plain array arithmetic override this with numpy, which for
         tens of thousands of states is several times faster than a CasADi ``map`` and the
         conversion of its result; the values agree with ``expression`` to rounding.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, nx)
+            States.
+
+        Returns
+        -------
+        ndarray, shape (n, k)
         """
         X = _states(X)
         if X.shape[0] == 0:
@@ -109,8 +170,8 @@ class Dictionary:
 class Identity(Dictionary):
     """y = x: EDMD with this dictionary is DMD with control (DMDc).
 
-    Example
-    -------
+    Examples
+    --------
     >>> import koopoc as kp
     >>> kp.dictionaries.Identity().n_features(4)
     4
@@ -148,8 +209,8 @@ class Polynomial(Dictionary):
         Add the feature 1 (an intercept in the lifted dynamics). The thesis fits without one, so
         that the zero state with zero input stays at zero.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import koopoc as kp
     >>> kp.dictionaries.Polynomial(degree=2, include_constant=True).n_features(3)
     10
@@ -164,7 +225,17 @@ class Polynomial(Dictionary):
         self.degree, self.include_constant = int(degree), bool(include_constant)
 
     def exponent_tuples(self, nx: int) -> list[tuple[int, ...]]:
-        """The variable indices of each non-constant monomial, in feature order."""
+        """The variable indices of each non-constant monomial, in feature order.
+
+        Parameters
+        ----------
+        nx : int
+            Number of states.
+
+        Returns
+        -------
+        list of tuple of int
+        """
         check_positive(nx, "nx", integer=True)
         return [c for d in range(1, self.degree + 1) for c in combinations_with_replacement(range(nx), d)]
 
@@ -237,8 +308,8 @@ class ThinPlateRBF(Dictionary):
         with a small numeric range carries the nonlinearity. Saved models record the setting
         they were fitted with.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np, koopoc as kp
     >>> rbf = kp.dictionaries.ThinPlateRBF(5, seed=1).fit(np.random.default_rng(0).normal(size=(50, 2)))
     >>> rbf.n_features(2), rbf.centers.shape
@@ -261,7 +332,18 @@ class ThinPlateRBF(Dictionary):
         return self.include_state
 
     def fit(self, X) -> "ThinPlateRBF":
-        """Draw the centres from X (n, nx) with the seed, and the distance scale."""
+        """Draw the centres from X (n, nx) with the seed, and the distance scale.
+
+        Parameters
+        ----------
+        X : array_like, shape (n, nx)
+            Training states.
+
+        Returns
+        -------
+        ThinPlateRBF
+            This dictionary, fitted.
+        """
         X = _training_states(X)
         rng = np.random.default_rng(self.seed)
         if self.center_sampling == "box":
@@ -339,8 +421,19 @@ class Custom(Dictionary):
     dictionary cannot be rebuilt from its config (that would mean storing code); a saved model
     keeps its lift as a CasADi Function all the same.
 
-    Example
-    -------
+    Parameters
+    ----------
+    fn : callable
+        ``fn(x)`` of a CasADi column symbol, returning an expression or a list of scalar expressions.
+    n_features : int
+        The number of features ``fn`` returns.
+    includes_state : bool, default False
+        Whether the first nx features are exactly x (then C reads the state out exactly).
+    name : str, default "custom"
+        A name for messages and the model's record.
+
+    Examples
+    --------
     >>> import casadi as ca, koopoc as kp
     >>> trig = kp.dictionaries.Custom(lambda x: ca.vertcat(x, ca.sin(x), ca.cos(x)), n_features=3,
     ...                               includes_state=True, name="trig")
@@ -386,8 +479,17 @@ class Custom(Dictionary):
 def from_config(config: dict) -> Dictionary:
     """The dictionary ``config()`` describes (fitted values included); `Custom` cannot be rebuilt.
 
-    Example
+    Parameters
+    ----------
+    config : dict
+        What a dictionary's ``config()`` returned.
+
+    Returns
     -------
+    Dictionary
+
+    Examples
+    --------
     >>> import koopoc as kp
     >>> kp.dictionaries.from_config({"type": "polynomial", "degree": 2, "include_constant": False})
     Polynomial(degree=2, include_constant=False)

@@ -106,8 +106,8 @@ def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
 
     Which route ran is logged at DEBUG level.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np
     >>> from koopoc.koopman.edmd import least_squares
     >>> Z = np.array([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
@@ -192,8 +192,8 @@ def regression_rank(Z) -> int:
     n >= p); otherwise the SVD rank with ``lstsq``'s tolerance, singular values above
     eps max(n, p) times the largest.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np
     >>> from koopoc.koopman.edmd import regression_rank
     >>> Z = np.random.default_rng(0).normal(size=(20, 2))
@@ -283,8 +283,8 @@ class EDMD:
         (:func:`equality_constrained`). A least-squares fit over all the data otherwise leaves
         the model drifting there, and a controller holding that point then settles off it.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np, koopoc as kp
     >>> rng = np.random.default_rng(0)
     >>> U = rng.normal(size=(3, 40, 1)); X = np.zeros((3, 41, 1))

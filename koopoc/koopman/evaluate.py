@@ -108,8 +108,8 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
         windows); ``rmse_standardized``: the rmse of e / model.x_std;
         ``rmse_per_state``: (n_horizons, nx) rmse of each state.
 
-    Example
-    -------
+    Examples
+    --------
     >>> errs = prediction_errors(model, test, horizons=(1, 10, 50))      # doctest: +SKIP
     >>> print(errors_table(errs))                                         # doctest: +SKIP
     """
@@ -141,8 +141,8 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
 def errors_table(errors: dict) -> str:
     """A markdown table of :func:`prediction_errors` (horizon, MAE, RMSE, relative).
 
-    Example
-    -------
+    Examples
+    --------
     >>> print(errors_table({"horizon": [1], "mae": [0.1], "rmse": [0.2], "relative": [0.01]}))
     | horizon | MAE | RMSE | relative |
     |---|---|---|---|
@@ -177,8 +177,8 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     is ``num_shifts_middle=T - 1``. Angles are not wrapped (as in training). Returns a dict
     with ``recon``, ``pred``, ``lin``, ``inf``, ``total`` and ``n_windows``.
 
-    Example
-    -------
+    Examples
+    --------
     >>> koopman_loss(model, test, num_shifts=7, num_shifts_middle=7)["total"]    # doctest: +SKIP
     """
     _check(model, data)
@@ -222,8 +222,8 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
     literally (k times the first). The value is in the model's lifted coordinates, so it
     compares models only with the same lift.
 
-    Example
-    -------
+    Examples
+    --------
     >>> one_step_mse(model, val)                                          # doctest: +SKIP
     """
     _check(model, data)
@@ -257,8 +257,8 @@ def rollout_error(model: LiftedModel, data: Trajectories, horizon: int | None = 
     dict
         ``mse``, ``horizon``, ``n_windows``.
 
-    Example
-    -------
+    Examples
+    --------
     >>> rollout_error(model, val)["mse"]                                  # doctest: +SKIP
     """
     _check(model, data)

@@ -13,8 +13,8 @@ with the operations named in the header. Rebuilding replays the rows through ``S
 elementary functions); a tape naming anything else (a call, a print, an external) is refused, as
 is one whose indices point outside it. So a tape can hold an expression and nothing more.
 
-Example
--------
+Examples
+--------
 >>> import casadi as ca, numpy as np
 >>> x = ca.SX.sym("x", 2)
 >>> f = ca.Function("lift", [x], [ca.vertcat(x[0] * x[1], ca.sin(x[0]))])

@@ -11,8 +11,8 @@ with, loaded in one call, without torch and without the data it was learned from
 Like a model folder, a controller folder is data: JSON numbers and arrays only, every file
 checked against its hash before it is read.
 
-Example
--------
+Examples
+--------
 >>> import casadi as ca, numpy as np, tempfile, koopoc as kp
 >>> x = ca.SX.sym("x", 1)
 >>> f = ca.Function("lift", [x], [x])
