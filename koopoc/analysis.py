@@ -43,6 +43,17 @@ def eigenvalues(model, u=None) -> np.ndarray:
     """Eigenvalues of the lifted A (complex, k of them), largest modulus first; for a bilinear
     model and an input ``u`` (nu,), of A + sum_i u_i N_i, the dynamics under that constant input.
 
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+    u : array_like, shape (nu,), optional
+        A constant input (bilinear models).
+
+    Returns
+    -------
+    ndarray of complex, shape (k,)
+
     Examples
     --------
     >>> kp.analysis.eigenvalues(model)                                   # doctest: +SKIP
@@ -61,7 +72,16 @@ def eigenvalues(model, u=None) -> np.ndarray:
 
 
 def spectral_radius(model) -> float:
-    """max |lambda(A)|.
+    """The spectral radius ``max |lambda(A)|``.
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+
+    Returns
+    -------
+    float
 
     Examples
     --------
@@ -71,10 +91,21 @@ def spectral_radius(model) -> float:
 
 
 def is_stable(model, tol: float = 1e-9) -> bool:
-    """The stability verdict of thesis eq. 3.31: stable when every |lambda_i(A)| < 1.
+    """The stability verdict of thesis eq. 3.31: stable when every ``|lambda_i(A)| < 1``.
 
-    An eigenvalue counts as on or outside the unit circle unless |lambda| < 1 - ``tol``, so an
-    integrator or rotation identified as |lambda| = 1 up to rounding is not called stable.
+    An eigenvalue counts as on or outside the unit circle unless ``|lambda| < 1 - tol``, so an
+    integrator or rotation identified as ``|lambda| = 1`` up to rounding is not called stable.
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+    tol : float, default 1e-9
+        The margin inside the unit circle.
+
+    Returns
+    -------
+    bool
 
     Examples
     --------
@@ -90,6 +121,15 @@ def continuous_eigenvalues(model) -> np.ndarray:
     :func:`eigenvalues`): the continuous-time rates the discrete spectrum corresponds to.
 
     A zero eigenvalue maps to -inf; a negative real one to a rate with imaginary part pi / dt.
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+
+    Returns
+    -------
+    ndarray of complex, shape (k,)
 
     Examples
     --------
@@ -108,6 +148,15 @@ def to_statespace(model):
 
     Inputs and outputs carry the model's input and state names. Needs the linear read-out C
     (a model decoded only through a nonlinear decoder raises KoopocError).
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+
+    Returns
+    -------
+    control.StateSpace
 
     Examples
     --------
@@ -130,7 +179,7 @@ def controllability_rank(model, tol: float | None = None) -> int:
     """Dimension of the controllable subspace, rank [B, AB, ..., A^(k-1) B], computed stably.
 
     The controllability matrix itself is never formed (its columns grow or shrink like
-    |lambda|^j and its rank from an SVD is unreliable). Instead the orthogonal staircase of
+    ``|lambda|^j`` and its rank from an SVD is unreliable). Instead the orthogonal staircase of
     Krylov subspaces (as in MATLAB's ``ctrbf`` / SLICOT AB01ND) is used: start from an
     orthonormal basis of range(B); repeatedly map the newest directions by A, remove their
     components in the basis so far (twice, for orthogonality), and keep the directions whose
@@ -138,8 +187,10 @@ def controllability_rank(model, tol: float | None = None) -> int:
 
     Parameters
     ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model (linear).
     tol : float, optional
-        Default 10 k eps max(||A||_1, ||B||_1), MATLAB ``ctrbf``'s choice.
+        Default ``10 k eps max(||A||_1, ||B||_1)``, MATLAB ``ctrbf``'s choice.
 
     Examples
     --------
@@ -167,6 +218,17 @@ def controllability_rank(model, tol: float | None = None) -> int:
 def is_controllable(model, tol: float | None = None) -> bool:
     """Whether :func:`controllability_rank` is the full lifted dimension k.
 
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+    tol : float, optional
+        As for :func:`controllability_rank`.
+
+    Returns
+    -------
+    bool
+
     Examples
     --------
     >>> kp.analysis.is_controllable(model)                               # doctest: +SKIP
@@ -179,6 +241,17 @@ def plot_eigenvalues(model, ax=None):
 
     Without ``ax`` a new matplotlib Figure is made directly (no pyplot, no global state; it
     renders with the Agg canvas, so ``fig.savefig`` works without a screen).
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        The lifted model.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw; default a new Figure.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
 
     Examples
     --------

@@ -30,7 +30,24 @@ class Dispatch:
     """A steady operating point: the delivery ``flow`` (m^3/h), the speed set points ``f`` (Hz, 0 =
     stopped), the total shaft ``power`` (kW), every station's suction and discharge pressure (kPa),
     and its state. ``lineups`` lists, for :func:`optimal`, every line-up tried: (running station
-    names, power in kW or None, IPOPT's status)."""
+    names, power in kW or None, IPOPT's status).
+
+    Parameters
+    ----------
+    flow : float
+        Delivery flow in m^3/h.
+    f : ndarray, shape (n_stations,)
+        Speed set points in Hz, 0 for a stopped station.
+    power : float
+        Total shaft power in kW.
+    suction, discharge : ndarray, shape (n_stations,)
+        Each station's suction and discharge pressure in kPa.
+    state : ndarray
+        The line's steady state.
+    lineups : tuple, optional
+        For :func:`optimal`: every line-up tried, as (running station names, power in kW or None,
+        IPOPT's status).
+    """
 
     flow: float
     f: np.ndarray
@@ -64,6 +81,19 @@ def common_frequency(line, flow, running=None) -> Dispatch:
 
     Raises a KoopocError when no frequency within every running station's range delivers the flow.
 
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    flow : float
+        Delivery flow in m^3/h.
+    running : sequence of str, optional
+        Names of the running stations (default all).
+
+    Returns
+    -------
+    Dispatch
+
     Examples
     --------
     >>> import koopoc as kp
@@ -94,6 +124,19 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
     non-empty subset. Each one's NLP starts from its common-frequency point where that exists, else
     from mid-range speeds. Raises a KoopocError naming the highest deliverable flow when none of
     them delivers ``flow``.
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    flow : float
+        Delivery flow in m^3/h.
+    lineups : sequence of sequence of str, optional
+        Candidate sets of running stations (default every non-empty subset).
+
+    Returns
+    -------
+    Dispatch
 
     Examples
     --------
@@ -133,6 +176,24 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
     ``cache``, a dict {flow: power}, keeps the optima solved for other records of the same line.
     Raises a KoopocError (from :func:`optimal`) when the record holds a flow no line-up delivers.
 
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    flows : array_like
+        The delivered flow in m^3/h, one sample every ``dt`` seconds.
+    dt : float, default 1.0
+        Seconds between samples.
+    resolution : float, default 10.0
+        Spacing in m^3/h of the flows the optimum is solved at.
+    cache : dict, optional
+        {flow: power} of optima already solved for this line; filled in.
+
+    Returns
+    -------
+    float
+        Energy in kWh.
+
     Examples
     --------
     >>> import koopoc as kp
@@ -161,7 +222,20 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
 def deliverable_range(line, running=None) -> tuple[float, float]:
     """The lowest and highest steady flows (m^3/h) that the line-up ``running`` (default: the best
     line-up for each end) delivers within the MAOP and minimum suction, each station free to take
-    its own speed. Raises a KoopocError when it delivers none."""
+    its own speed. Raises a KoopocError when it delivers none.
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    running : sequence of str, optional
+        Names of the running stations (default: the best line-up for each end).
+
+    Returns
+    -------
+    tuple of float
+        (lowest, highest) in m^3/h.
+    """
     masks = [running_mask(line, running)] if running is not None else \
         [np.array(m, dtype=bool) for m in itertools.product((True, False), repeat=line.n_stations) if any(m)]
     ends = []
@@ -176,7 +250,19 @@ def deliverable_range(line, running=None) -> tuple[float, float]:
 
 
 def max_flow(line, running=None) -> float:
-    """The highest steady flow (m^3/h) within the limits: ``deliverable_range(...)[1]``."""
+    """The highest steady flow (m^3/h) within the limits: ``deliverable_range(...)[1]``.
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    running : sequence of str, optional
+        Names of the running stations (default: the best line-up).
+
+    Returns
+    -------
+    float
+    """
     return deliverable_range(line, running)[1]
 
 
@@ -258,7 +344,19 @@ def _starting_speeds(line, flow, mask, lo, hi) -> np.ndarray:
 
 
 def running_mask(line, running) -> np.ndarray:
-    """A boolean per station of ``line``: True for those named in ``running`` (all for None)."""
+    """A boolean per station of ``line``: True for those named in ``running`` (all for None).
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+    running : sequence of str or None
+        Names of the running stations; None for all.
+
+    Returns
+    -------
+    ndarray of bool
+    """
     names = [s.name for s in line.stations]
     if running is None:
         return np.ones(line.n_stations, dtype=bool)

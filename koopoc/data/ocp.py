@@ -29,6 +29,16 @@ def cartpole_swingup_boundary(rng):
     x(0) = [x1, 0, theta0, 0] and x(T) = [x1T, 0, pi, 0] with x1, x1T ~ U[-1, 1] and
     theta0 ~ U[-pi/8, pi/8] (theta = 0 hanging down, pi upright).
 
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The generator the boundary states are drawn with.
+
+    Returns
+    -------
+    tuple of ndarray
+        (x(0), x(T)).
+
     Examples
     --------
     >>> import numpy as np

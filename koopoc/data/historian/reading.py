@@ -410,6 +410,18 @@ def by_lineup(data: Trajectories, *, min_steps: int = 10) -> dict:
     line-up is trained and judged on that line-up's data: a stopped station is bypassed, a change
     the inputs' values alone do not describe.
 
+    Parameters
+    ----------
+    data : Trajectories
+        Data whose inputs are the stations' set points (0 for a stopped station).
+    min_steps : int, default 10
+        The shortest piece kept, in steps.
+
+    Returns
+    -------
+    dict
+        {running inputs' names: Trajectories}.
+
     Examples
     --------
     >>> import numpy as np, koopoc as kp

@@ -21,7 +21,18 @@ SYNTHESIS_VERSION = 3  # bumped whenever the same seed would give another record
 
 
 def pipeline_tags(line) -> dict:
-    """The tags the synthesizer writes for ``line`` and the model names they map to."""
+    """The tags the synthesizer writes for ``line`` and the model names they map to.
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line (:class:`koopoc.plants.Pipeline`).
+
+    Returns
+    -------
+    dict
+        Tag -> model name.
+    """
     tags = {"DLV_FLOW": "delivery_flow", "LINE_KW": "power"}
     for st in line.stations:
         tags.update({f"{st.name}_FREQ_SP": f"f_{st.name}", f"{st.name}_PSUC": f"Ps_{st.name}",
@@ -36,7 +47,19 @@ NOISE = {"delivery_flow": 1.5, "Ps": 4.0, "Pd": 6.0, "power": 8.0}  # sensor sta
 class Historian:
     """A synthesized historian: ``frame`` as written (with faults), ``clean`` the noise- and
     fault-free record on the same 1 s grid, ``faults`` the injected faults (dicts with ``kind``,
-    ``tag`` where one, ``start`` and ``end`` timestamps or ``rows``), ``tags`` the tag map."""
+    ``tag`` where one, ``start`` and ``end`` timestamps or ``rows``), ``tags`` the tag map.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        The record as written, with faults.
+    clean : pandas.DataFrame
+        The record without noise and faults, on the same 1 s grid.
+    faults : list of dict
+        The injected faults.
+    tags : dict
+        Tag -> model name.
+    """
 
     frame: object
     clean: object
@@ -44,7 +67,17 @@ class Historian:
     tags: dict
 
     def write(self, path) -> Path:
-        """Write ``frame`` as CSV or Parquet, chosen by the suffix (.csv, .parquet)."""
+        """Write ``frame`` as CSV or Parquet, chosen by the suffix (.csv, .parquet).
+
+        Parameters
+        ----------
+        path : str or Path
+            A ``.csv`` or ``.parquet`` file.
+
+        Returns
+        -------
+        Path
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.suffix == ".csv":
@@ -67,6 +100,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     line : koopoc.plants.Pipeline, optional
         Default the five-station line. Sampled at 1 s whatever its own dt.
     hours : float
+        Hours to record.
     seed : int
         Every random choice (schedule, trims, trips, noise, faults) follows it.
     start : str
