@@ -32,7 +32,19 @@ MAX_ROLLOUT_HORIZON = 1000
 
 def rollout_horizon(data, horizon=None) -> int:
     """The rollout horizon H for ``data``: ``horizon`` if given, else the longest trajectory's
-    number of steps, at most :data:`MAX_ROLLOUT_HORIZON`."""
+    number of steps, at most :data:`MAX_ROLLOUT_HORIZON`.
+
+    Parameters
+    ----------
+    data : Trajectories
+        The data to be rolled out.
+    horizon : int, optional
+        The horizon to use instead.
+
+    Returns
+    -------
+    int
+    """
     if not isinstance(data, Trajectories):
         raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     longest = int(np.max(data.lengths)) if len(data) else 0
@@ -58,6 +70,13 @@ def rollout_windows(data, horizon: int):
         The states after each input, padded with the last one.
     mask : ndarray (n, horizon)
         1 where a step belongs to the window, 0 on the padding.
+
+    Parameters
+    ----------
+    data : Trajectories
+        The data to cut.
+    horizon : int
+        Steps per window.
     """
     check_positive(horizon, "rollout_horizon", integer=True)
     starts = [(i, s) for i, T in enumerate(data.lengths) for s in range(0, int(T), horizon)]
@@ -99,10 +118,23 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
     (``model.angles``) wrapped to [-pi, pi) when ``wrap_angles``. Every horizon uses the same
     windows, those of length max(horizons); trajectories shorter than that are skipped.
 
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    horizons : sequence of int, default (1, 5, 10, 20, 50)
+        Steps ahead.
+    stride : int, default 1
+        Steps between window starts.
+    wrap_angles : bool, default True
+        Wrap angle errors to [-pi, pi).
+
     Returns
     -------
     dict of lists, one entry per horizon (and ``n_windows``):
-        ``mae``: mean |e| over windows and states; ``rmse``: sqrt(mean e^2);
+        ``mae``: mean ``|e|`` over windows and states; ``rmse``: sqrt(mean e^2);
         ``relative``: sqrt(sum_w ||e_w||^2) / sqrt(sum_w ||x_w||^2), the Frobenius norm of all
         errors over that of the true states at that horizon (2-norm over states, pooled over
         windows); ``rmse_standardized``: the rmse of e / model.x_std;
@@ -141,6 +173,15 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
 def errors_table(errors: dict) -> str:
     """A markdown table of :func:`prediction_errors` (horizon, MAE, RMSE, relative).
 
+    Parameters
+    ----------
+    errors : dict
+        What :func:`prediction_errors` returned.
+
+    Returns
+    -------
+    str
+
     Examples
     --------
     >>> print(errors_table({"horizon": [1], "mae": [0.1], "rmse": [0.2], "relative": [0.01]}))
@@ -156,7 +197,7 @@ def errors_table(errors: dict) -> str:
 
 def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_shifts_middle: int,
                  a1: float = 1.0, a2: float = 0.0, *, stride: int = 1) -> dict:
-    """The thesis eq. 3.26 loss (without the a3 ||W||^2 weight penalty) of ``model`` on ``data``.
+    """The thesis eq. 3.26 loss (without the a3 ``||W||^2`` weight penalty) of ``model`` on ``data``.
 
     With Sp = ``num_shifts``, T = ``num_shifts_middle``, the windows x_1..x_{M+1}, u_1..u_M of
     every trajectory (M = max(Sp, T) transitions, starts k = 0, stride, ...),
@@ -167,7 +208,7 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     - L_pred = (1 / Sp) sum_{m=1..Sp} mean (s(x_{m+1}) - s(decode(y_m)))^2;
     - L_lin = (1 / T) sum_{m=1..T} mean (lift(x_{m+1}) - y_m)^2, in the model's own lifted
       coordinates (whatever scaling its lift contains), mean over lifted components;
-    - L_inf = max |s(x_1) - s(decode(lift(x_1)))| + max |s(x_2) - s(decode(y_1))|, each max
+    - L_inf = ``max |s(x_1) - s(decode(lift(x_1)))| + max |s(x_2) - s(decode(y_1))|``, each max
       over all windows and states (Lusch et al. 2018);
     - total = a1 (L_recon + L_pred) + L_lin + a2 L_inf.
 
@@ -176,6 +217,23 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     unregularised training figure and this one agree; eq. 3.29 as printed, 1/(T-1) sum to T-1,
     is ``num_shifts_middle=T - 1``. Angles are not wrapped (as in training). Returns a dict
     with ``recon``, ``pred``, ``lin``, ``inf``, ``total`` and ``n_windows``.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    num_shifts, num_shifts_middle : int
+        Sp and T.
+    a1, a2 : float
+        Weights of the reconstruction and prediction terms and of L_inf.
+    stride : int, default 1
+        Steps between window starts.
+
+    Returns
+    -------
+    dict
 
     Examples
     --------
@@ -222,6 +280,19 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
     literally (k times the first). The value is in the model's lifted coordinates, so it
     compares models only with the same lift.
 
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    reduction : {"elements", "samples"}, default "elements"
+        Average over transitions and lifted components, or sum over the components.
+
+    Returns
+    -------
+    float
+
     Examples
     --------
     >>> one_step_mse(model, val)                                          # doctest: +SKIP
@@ -251,6 +322,15 @@ def rollout_error(model: LiftedModel, data: Trajectories, horizon: int | None = 
     (-pi, pi]) is divided by ``model.x_std`` and squared, and ``mse`` is its mean over every
     predicted step and state of every window. H is ``horizon``, or the longest trajectory's
     number of steps (at most :data:`MAX_ROLLOUT_HORIZON`). A prediction that overflows gives inf.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    horizon : int, optional
+        Steps per rollout window (default :func:`rollout_horizon` of ``data``).
 
     Returns
     -------
@@ -283,6 +363,17 @@ def open_loop_errors(model: LiftedModel, data: Trajectories, horizons, stride: i
     """:func:`prediction_errors`' ``relative`` and ``rmse`` at ``horizons`` (ascending), with a
     prediction that overflows counted as inf from the step it does instead of raising: the
     figures for comparing models some of which may diverge.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    horizons : sequence of int
+        Steps ahead, ascending.
+    stride : int, default 1
+        Steps between window starts.
 
     Returns
     -------
