@@ -23,7 +23,19 @@ from ..errors import KoopocError, as_array
 @dataclass(frozen=True)
 class SolveStats:
     """One controller call: wall time in seconds, solver iterations, solver status, and whether the
-    solution was used (``success``) or a fallback was applied instead."""
+    solution was used (``success``) or a fallback was applied instead.
+
+    Parameters
+    ----------
+    time : float
+        Wall time of the call in seconds.
+    iterations : int
+        Solver iterations (QPs for a sequence of QPs).
+    status : str
+        The solver's status.
+    success : bool
+        Whether the solution was used (False: a fallback was applied).
+    """
 
     time: float
     iterations: int

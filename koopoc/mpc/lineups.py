@@ -39,6 +39,23 @@ class LineupScheduleMPC:
     ``shedding`` whether it was shedding. Seen ahead (``preview``), the changes within the line-up
     are started early; from the first row that needs another line-up on, the rows hold the last
     target of this one. ``du_max`` is refused: the shed caps a station at its minimum at once.
+
+    Parameters
+    ----------
+    models : dict
+        {running station names (tuple): learned model}.
+    lineup_for : callable
+        flow (m^3/h) -> running station names, e.g. :func:`dispatch_lineups`.
+    horizon : int
+        Control intervals ahead.
+    f_min, f_max : array_like (nu,)
+        Speed ranges of the stations.
+    shed_hold : int, default 5
+        Control intervals at minimum speed, within the limits, before a stop.
+    shed_limit : int, default 60
+        Control intervals after which a shed that has not got there is given up.
+    **options
+        Options of each line-up's :class:`ScheduleMPC` (``maop``, ``min_suction``, weights, ...).
     """
 
     def __init__(self, models: dict, lineup_for, horizon: int, *, f_min, f_max, shed_hold: int = 5,
@@ -71,7 +88,25 @@ class LineupScheduleMPC:
 
     @classmethod
     def for_line(cls, models: dict, line, horizon: int, lineup_for, **options) -> "LineupScheduleMPC":
-        """On a simulated ``line``: its limits and measurements, as :meth:`ScheduleMPC.for_line`."""
+        """On a simulated ``line``: its limits and measurements, as :meth:`ScheduleMPC.for_line`.
+
+        Parameters
+        ----------
+        models : dict
+            {running station names (tuple): learned model}.
+        line : Pipeline
+            The simulated line.
+        horizon : int
+            Control intervals ahead.
+        lineup_for : callable
+            flow (m^3/h) -> running station names.
+        **options
+            Options of each line-up's :class:`ScheduleMPC`.
+
+        Returns
+        -------
+        LineupScheduleMPC
+        """
         return cls(models, lineup_for, horizon, **line_options(line, next(iter(models.values())).state_names), **options)
 
     def _ordered(self, lineup, field: str) -> tuple:
@@ -81,6 +116,7 @@ class LineupScheduleMPC:
         return tuple(s for s in self.stations if s in lineup)
 
     def reset(self) -> None:
+        """Reset every line-up's controller; the next call takes over from the line-up running then."""
         for c in list(self.controllers.values()) + list(self._shedders.values()):
             c.reset()
         self.active, self.stats, self.lineups, self.shedding = None, None, [], []
@@ -133,6 +169,21 @@ class LineupScheduleMPC:
         return reference
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The speed set points on the model of the target's line-up (or the one shedding towards it).
+
+        Parameters
+        ----------
+        x : array_like
+            The line's state.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now; the flow target is read from row 0's flow column.
+        u_reference : array_like, optional
+            Not used (the protocol's argument).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         target = float(np.asarray(reference, dtype=float)[0, self.flow_column])
         if self.active is None:     # taking over: the line-up in force is the one running now
             table = self._ordered(self.lineup_for(target), "lineup_for")
@@ -183,7 +234,22 @@ def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
     """``flow -> running station names`` of the dispatch optimum on ``line``'s own model (the line-up
     table a pipeline's hydraulic study gives), looked up on a grid of ``resolution`` m^3/h, with the
     MAOP and minimum suction tightened by ``margin`` kPa (the MPC's own pressure margin: a line-up
-    that meets the limits only without it is one the MPC cannot run at that flow)."""
+    that meets the limits only without it is one the MPC cannot run at that flow).
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line whose own model is optimised.
+    resolution : float, default 5.0
+        Grid spacing in m^3/h.
+    margin : float, default 0.0
+        kPa the MAOP and minimum suction are tightened by.
+
+    Returns
+    -------
+    callable
+        flow -> tuple of running station names.
+    """
     from ..dispatch import optimal
 
     check_positive(resolution, "resolution")

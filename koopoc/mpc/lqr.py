@@ -18,6 +18,21 @@ class LiftedLQR:
     or a given ``Q_lifted``. The law is ``u = u_ref,0 - K (lift(x) - lift(r_1))``, saturated at the
     input bounds when given (``stats.status`` says "saturated" on those steps).
 
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        A linear lifted model with a read-out C (unless ``Q_lifted`` is given).
+    Q : array_like
+        State weight (scalar, diagonal or matrix), read through C.
+    R : array_like
+        Input weight (scalar, diagonal or matrix).
+    Q_lifted : array_like, optional
+        The lifted weight itself, instead of C^T Q C + eps I.
+    eps : float, default 1e-6
+        The identity added to C^T Q C.
+    u_min, u_max : array_like, optional
+        Input bounds the law is saturated at.
+
     Examples
     --------
     >>> import casadi as ca, numpy as np, koopoc as kp
@@ -52,9 +67,25 @@ class LiftedLQR:
         self.stats = None
 
     def reset(self) -> None:
+        """Nothing to forget (the law has no memory); clears ``stats``."""
         self.stats = None
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """u = u_ref,0 - K (lift(x) - lift(r_1)), saturated at the input bounds.
+
+        Parameters
+        ----------
+        x : array_like
+            The plant's state now.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now.
+        u_reference : array_like, optional
+            Input reference; u_ref,0 is its first row (default zeros).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         ref = check_reference(reference, 1, self.nx)
         start = time.perf_counter()
         y, y_ref = self.model.lift(x), self.model.lift(ref[1])

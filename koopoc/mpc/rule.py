@@ -23,6 +23,7 @@ class CommonFrequencyPI:
     Parameters
     ----------
     line : koopoc.plants.Pipeline
+        The line whose stations it sets.
     gain : float
         Hz per m^3/h of flow error.
     integral_time : float
@@ -31,6 +32,9 @@ class CommonFrequencyPI:
         The control interval; default the line's sampling time.
     running : sequence of str, optional
         The running stations (default all); the others get 0.
+    initial_frequency : float, optional
+        Hz the first call after construction starts from (default the running stations' mean
+        drive speed).
 
     Examples
     --------
@@ -63,13 +67,34 @@ class CommonFrequencyPI:
 
     def reset(self, frequency: float | None = None) -> None:
         """Forget the loop's memory; the next call starts from ``frequency`` (Hz) when given, else
-        as after construction."""
+        as after construction.
+
+        Parameters
+        ----------
+        frequency : float, optional
+            Hz to start from.
+        """
         if frequency is not None and not self.f_low <= frequency <= self.f_high:
             raise KoopocError(f"frequency: expected within [{self.f_low}, {self.f_high}] Hz, got {frequency}")
         self.stats, self._f, self._error = None, None, None
         self._restart = frequency
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The speed set points: the common frequency for the running stations, 0 for the others.
+
+        Parameters
+        ----------
+        x : array_like
+            The line's state (its delivery flow is measured from it).
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now; the flow target is read from row 0.
+        u_reference : array_like, optional
+            Not used (the protocol's argument).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         ref = check_reference(reference, self.horizon, self.nx)
         x = np.asarray(x, dtype=float).reshape(-1)
         start = time.perf_counter()

@@ -31,6 +31,8 @@ class ScheduleMPC:
         Speed ranges of the stations; ``running`` says which run (default all).
     maop, min_suction : float
         kPa.
+    running : sequence of str, optional
+        The running stations (default all); the others' set points are 0.
     flow_weight, move_weight, spread_weight : float
         Q on the flow error, R_delta on set-point moves, and R on the running stations' spread about
         their mean speed: the operators' common frequency is where the split starts from, and the
@@ -64,6 +66,8 @@ class ScheduleMPC:
         target (1.5 % on a learned line-up model) unless the integral takes it there. Outside the
         band it holds, and the correction itself never leaves the band (no wind-up through a
         transient or against a target the line cannot reach).
+    solver : str, default "daqp"
+        The QP solver (:class:`~koopoc.KoopmanMPC` ``solver``).
     """
 
     def __init__(self, model, horizon: int, *, f_min, f_max, maop: float, min_suction: float, running=None,
@@ -119,12 +123,34 @@ class ScheduleMPC:
     def for_line(cls, model, line, horizon: int, **options) -> "ScheduleMPC":
         """The controller for a simulated ``line``: its stations' speed ranges, its MAOP and minimum
         suction, measurements taken from its state (:func:`line_measurement`), and the flow target
-        read from the delivery flow's column of the line's state-shaped reference rows."""
+        read from the delivery flow's column of the line's state-shaped reference rows.
+
+        Parameters
+        ----------
+        model : LiftedModel or learner
+            The learned model, as for :class:`ScheduleMPC`.
+        line : Pipeline
+            The simulated line.
+        horizon : int
+            Control intervals ahead.
+        **options
+            More options of :class:`ScheduleMPC`.
+
+        Returns
+        -------
+        ScheduleMPC
+        """
         return cls(model, horizon, **line_options(line, model.state_names), **options)
 
     def reset(self, setpoints=None) -> None:
         """Forget the warm start, the offset estimate and the flow integral; ``setpoints`` (nu,) are
-        those in force when taking over (else read through ``measure`` at the first call, or zeros)."""
+        those in force when taking over (else read through ``measure`` at the first call, or zeros).
+
+        Parameters
+        ----------
+        setpoints : array_like, shape (nu,), optional
+            The set points in force.
+        """
         self.stats, self.bias, self._predicted = None, np.zeros(self.model.nx), None
         self.correction, self.inside_limits = 0.0, None
         if setpoints is None:
@@ -135,12 +161,28 @@ class ScheduleMPC:
             self._started = True
 
     def measured(self, x) -> np.ndarray:
-        """The model state read from ``x`` (through ``measure``, else ``x`` itself)."""
+        """The model state read from ``x`` (through ``measure``, else ``x`` itself).
+
+        Parameters
+        ----------
+        x : array_like
+            The measurement.
+
+        Returns
+        -------
+        ndarray
+        """
         return np.asarray(x, dtype=float) if self.measure is None else self.measure(x)[0]
 
     def carry_over(self, other: "ScheduleMPC") -> None:
         """Take over from ``other``, a controller on the same model (another line-up's limits, say):
-        its offset estimate, its flow correction and the set points it applied last."""
+        its offset estimate, its flow correction and the set points it applied last.
+
+        Parameters
+        ----------
+        other : ScheduleMPC
+            The controller handing over.
+        """
         if other.model is not self.model:
             raise KoopocError(f"other: expected a controller on the same model (states {self.names}), got one on "
                               f"another model (states {list(other.model.state_names)})")
@@ -148,6 +190,21 @@ class ScheduleMPC:
         self.bias, self.correction, self._predicted = other.bias.copy(), other.correction, other._predicted
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The speed set points for the next control interval.
+
+        Parameters
+        ----------
+        x : array_like
+            The measurement (the model state, or what ``measure`` reads it from).
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now; the flow target is read from the flow column.
+        u_reference : array_like, optional
+            Not used (the protocol's argument).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         ref = np.asarray(reference, dtype=float)
         if self.measure is not None:
             z, setpoints = self.measure(x)
@@ -208,7 +265,25 @@ class ScheduleNMPC:
     """NMPC on the line's own model (the simulator's equations) for the same schedule task as
     :class:`ScheduleMPC`: ``Q`` on the delivery flow, ``R_delta`` on moves, ``R`` on the running
     stations' speed spread, the speed ranges, and the MAOP and minimum suction as hard bounds on
-    the line's pressures; it takes over from the drive speeds in force at its first call."""
+    the line's pressures; it takes over from the drive speeds in force at its first call.
+
+    Parameters
+    ----------
+    line : Pipeline
+        The line, whose equations the NMPC predicts with.
+    horizon : int
+        Control intervals ahead.
+    dt : float, default 60.0
+        Control interval in seconds.
+    substeps : int, default 10
+        RK4 steps per control interval.
+    running : sequence of str, optional
+        The running stations (default all).
+    flow_weight, move_weight, spread_weight : float
+        As for :class:`ScheduleMPC`.
+    max_iter : int, default 100
+        IPOPT's iteration limit.
+    """
 
     def __init__(self, line, horizon: int, *, dt: float = 60.0, substeps: int = 10, running=None,
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, max_iter: int = 100):
@@ -236,10 +311,26 @@ class ScheduleNMPC:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the warm start; the next call takes over from the drive speeds in force."""
         self.nmpc.reset()
         self.stats, self._started = None, False
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The speed set points for the next control interval.
+
+        Parameters
+        ----------
+        x : array_like
+            The line's state.
+        reference : array_like, shape (horizon + 1, nx)
+            Reference rows r_0 .. r_N, r_0 now; the flow target is read from the delivery flow's column.
+        u_reference : array_like, optional
+            Not used (the protocol's argument).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
         x = np.asarray(x, dtype=float)
         if not self._started:
             self.nmpc.reset(u_previous=np.where(self.running, x[self.line.speed_slice], 0.0))
