@@ -128,7 +128,19 @@ class BlackBox:
         return arr
 
     def step(self, x, u) -> np.ndarray:
-        """One sampling interval: ``x[k+1] = step(x[k], u[k])``, checked to be finite, shape (nx,)."""
+        """One sampling interval: ``x[k+1] = step(x[k], u[k])``, checked to be finite, shape (nx,).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state.
+        u : array_like, shape (nu,)
+            The input.
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+        """
         x = as_array(x, "x", (self.nx,))
         u = as_array(np.reshape(u, -1) if np.size(u) == self.nu else u, "u", (self.nu,))
         for _ in range(self.multiple):
@@ -143,7 +155,19 @@ class BlackBox:
     def step_batch(self, X, U) -> np.ndarray:
         """Step n states at once: X (n, nx), U (n, nu) -> (n, nx); one call of ``batch_step`` per
         interval where there is one, else ``step`` row by row. Non-finite rows are returned as
-        they are (the caller decides)."""
+        they are (the caller decides).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, nx)
+            States.
+        U : array_like, shape (n, nu)
+            Inputs.
+
+        Returns
+        -------
+        ndarray, shape (n, nx)
+        """
         X = as_array(X, "X", (None, self.nx), finite=False)
         U = as_array(U, "U", (X.shape[0], self.nu))
         for _ in range(self.multiple):
@@ -160,6 +184,17 @@ class BlackBox:
 
         x0 (nx,) with U (T, nu) gives X (T+1, nx); x0 (n, nx) with U (n, T, nu) gives (n, T+1, nx).
         A trajectory whose state turns non-finite stays NaN from there on (see the class notes).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,) or (n, nx)
+            The start(s).
+        U : array_like, shape (T, nu) or (n, T, nu)
+            The inputs.
+
+        Returns
+        -------
+        ndarray, shape (T + 1, nx) or (n, T + 1, nx)
         """
         x0 = np.asarray(x0, dtype=float)
         batched = x0.ndim == 2
@@ -189,14 +224,42 @@ class BlackBox:
         raise _no_equations(self, "the continuous dynamics f")
 
     def xdot(self, x, u):
+        """Refused: a black box has no continuous dynamics (raises KoopocError).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state.
+        u : array_like, shape (nu,)
+            The input.
+        """
         raise _no_equations(self, "xdot")
 
     def linearize(self, x, u):
+        """Refused: a black box has no equations to differentiate (raises KoopocError).
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The state.
+        u : array_like, shape (nu,)
+            The input.
+        """
         raise _no_equations(self, "linearize")
 
     def with_dt(self, dt: float) -> "BlackBox":
         """The same plant sampled every ``dt``, which must be a whole multiple of its interval: the
-        step function is called that many times with the input held (zero-order hold, exact)."""
+        step function is called that many times with the input held (zero-order hold, exact).
+
+        Parameters
+        ----------
+        dt : float
+            The new sampling interval in seconds.
+
+        Returns
+        -------
+        BlackBox
+        """
         check_positive(dt, "dt")
         ratio = dt / (self.dt / self.multiple)
         k = int(round(ratio))

@@ -22,7 +22,28 @@ from ..plant import Plant
 class CartPole(Plant):
     """Cart-pole with viscous cart friction ``d``; defaults are the thesis's parameters.
 
-    ``f_max`` bounds |F| and ``x_max`` bounds |x| (None for unbounded).
+    ``f_max`` bounds ``|F|`` and ``x_max`` bounds ``|x|`` (None for unbounded).
+
+    Parameters
+    ----------
+    dt : float, default 0.05
+        Sampling time in seconds.
+    M, m : float
+        Cart and pole mass (kg).
+    l : float
+        Distance from the pivot to the pole's centre of mass (m).
+    I : float
+        The pole's moment of inertia about its centre of mass (kg m^2).
+    d : float
+        Viscous friction of the cart (N s/m).
+    g : float
+        Gravity (m/s^2).
+    f_max : float or None, default 2.0
+        Bound on the force.
+    x_max : float or None, default 1.0
+        Bound on the cart's position.
+    **kwargs
+        More options of :class:`koopoc.Plant` (``integrator``, ``substeps``, ...).
 
     Examples
     --------
@@ -54,7 +75,17 @@ class CartPole(Plant):
                          angles=("theta",), name="cartpole", **kwargs)
 
     def energy(self, x) -> float:
-        """Mechanical energy (kinetic + potential, zero potential at the pivot height)."""
+        """Mechanical energy (kinetic + potential, zero potential at the pivot height).
+
+        Parameters
+        ----------
+        x : array_like, shape (4,)
+            The state.
+
+        Returns
+        -------
+        float
+        """
         p = self.params
         _, v, th, w = (float(xi) for xi in x)
         kin = 0.5 * (p["M"] + p["m"]) * v**2 + p["m"] * p["l"] * v * w * math.cos(th) \

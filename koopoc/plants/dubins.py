@@ -12,6 +12,15 @@ class DubinsCar(Plant):
 
     Inputs are unbounded unless ``u_min``/``u_max`` are given; theta is flagged as an angle.
 
+    Parameters
+    ----------
+    dt : float, default 0.01
+        Sampling time in seconds.
+    u_min, u_max : array_like or float, optional
+        Input bounds (default unbounded).
+    **kwargs
+        More options of :class:`koopoc.Plant` (``integrator``, ``substeps``, ...).
+
     Examples
     --------
     >>> import koopoc as kp

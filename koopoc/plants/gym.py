@@ -192,7 +192,13 @@ class Gymnasium(BlackBox):
 
     def reset(self, seed: int) -> np.ndarray:
         """The environment's own initial state for ``seed`` (``env.reset(seed=seed)``), as x (nx,):
-        the same seed gives the same state."""
+        the same seed gives the same state.
+
+        Parameters
+        ----------
+        seed : int
+            The environment's reset seed.
+        """
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
         obs, _ = self.env.reset(seed=int(seed))

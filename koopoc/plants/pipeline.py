@@ -52,6 +52,23 @@ class Station:
 
     ``rated_flow`` (m^3/h) and ``rated_head`` (m) are the best-efficiency point at ``rated_frequency``;
     ``shutoff_head`` (m) the head at zero flow there.
+
+    Parameters
+    ----------
+    name : str
+        The station's name (``f_<name>``, ``Ps_<name>``, ``Pd_<name>`` in the state and outputs).
+    shutoff_head : float
+        Head at zero flow and the rated frequency, m.
+    rated_flow, rated_head : float
+        The best-efficiency point at the rated frequency, m^3/h and m.
+    best_efficiency : float
+        The pump's efficiency there (0..1).
+    elevation : float
+        m above datum.
+    f_min, f_max : float, default 36.0 and 60.0
+        The drive's speed range, Hz.
+    rated_frequency : float, default 60.0
+        Hz of the data-sheet curve.
     """
 
     name: str
@@ -84,7 +101,15 @@ class Station:
 
 @dataclass(frozen=True)
 class Segment:
-    """A pipe segment downstream of a station: its length (m) and the elevation (m) of its end."""
+    """A pipe segment downstream of a station: its length (m) and the elevation (m) of its end.
+
+    Parameters
+    ----------
+    length : float
+        m.
+    end_elevation : float
+        m above datum at the segment's end.
+    """
 
     length: float
     end_elevation: float
@@ -129,6 +154,12 @@ class Pipeline(Plant):
         Head lost through a stopped station's bypass at 1000 m^3/h, m.
     maop, min_suction : float
         Maximum allowable operating pressure at every discharge and the lowest allowed suction, kPa.
+    integrator : {"rk4", "cvodes"}, default "rk4"
+        As for :class:`koopoc.Plant`.
+    substeps : int, default 2
+        RK4 steps per sampling interval.
+    name : str, default "pipeline"
+        The plant's name.
 
     Examples
     --------
@@ -197,7 +228,15 @@ class Pipeline(Plant):
 
     # -- the hydraulics, usable on numbers and CasADi expressions alike ----------------------------
     def friction_head(self, length, flow):
-        """Darcy-Weisbach head loss (m) over ``length`` at ``flow`` (m^3/s), signed with the flow."""
+        """Darcy-Weisbach head loss (m) over ``length`` at ``flow`` (m^3/s), signed with the flow.
+
+        Parameters
+        ----------
+        length : float
+            m.
+        flow : float or casadi expression
+            m^3/s.
+        """
         p = self.params
         speed = flow / self.area
         magnitude = ca.sqrt(speed**2 + 1e-8)  # |v| kept smooth at zero flow
@@ -207,7 +246,17 @@ class Pipeline(Plant):
 
     def pump_head(self, station: Station, speed, flow):
         """Head (m) across a station at drive ``speed`` (Hz) and ``flow`` (m^3/s): the pump's
-        affinity-law curve while it runs, the bypass loss once stopped."""
+        affinity-law curve while it runs, the bypass loss once stopped.
+
+        Parameters
+        ----------
+        station : Station
+            The station.
+        speed : float or casadi expression
+            Hz.
+        flow : float or casadi expression
+            m^3/s.
+        """
         ratio = speed / station.rated_frequency
         running = station.shutoff_head * ratio**2 - station.k * flow**2
         bypass = -self.params["bypass_loss"] * flow * ca.fabs(flow) / (1000 / 3600) ** 2
@@ -216,7 +265,17 @@ class Pipeline(Plant):
     def pump_power(self, station: Station, speed, flow):
         """Shaft power (kW) drawn at drive ``speed`` and ``flow`` (m^3/s); 0 for a stopped station.
         ``rho g Q H / eta`` with ``eta = eta_bep r (2 - r)`` simplifies to the expression below, finite
-        at zero flow; a 0.95 drive-and-motor efficiency on top."""
+        at zero flow; a 0.95 drive-and-motor efficiency on top.
+
+        Parameters
+        ----------
+        station : Station
+            The station.
+        speed : float or casadi expression
+            Hz.
+        flow : float or casadi expression
+            m^3/s.
+        """
         running = speed >= station.f_min / 2
         ratio = ca.fmax(speed, station.f_min / 2) / station.rated_frequency  # the stopped branch stays finite
         bep_flow = station.rated_flow / 3600.0 * ratio
@@ -244,7 +303,17 @@ class Pipeline(Plant):
     # -- numeric interface ---------------------------------------------------------------------
     def outputs(self, x) -> dict:
         """What the historian records at state ``x`` (nx,) or states (T, nx): a dict of the
-        :attr:`output_names` to floats or (T,) arrays."""
+        :attr:`output_names` to floats or (T,) arrays.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,) or (T, nx)
+            State(s).
+
+        Returns
+        -------
+        dict
+        """
         X = self._state_rows(x)
         Y = np.asarray(self.h.map(X.shape[0])(X.T)).T
         single = np.ndim(x) == 1
@@ -254,7 +323,13 @@ class Pipeline(Plant):
         """The volume (m^3) the line holds by its pressure at state ``x`` (nx,) or states (T, nx):
         each suction node's capacitance times its pressure head above gauge zero. Its rate of change
         is the first segment's flow less the delivery flow (continuity), so a change of line-up that
-        raises the pressures along the line stores oil that the delivery has not yet seen."""
+        raises the pressures along the line stores oil that the delivery has not yet seen.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,) or (T, nx)
+            State(s).
+        """
         n = self.n_stations
         pack = self._state_rows(x)[:, n:2 * n - 1] / self._kpa_per_m @ self.capacitance
         return float(pack[0]) if np.ndim(x) == 1 else pack
@@ -267,7 +342,19 @@ class Pipeline(Plant):
         return X
 
     def check_speeds(self, f, field: str = "f") -> np.ndarray:
-        """``f`` (n_stations,) checked: each 0 (stopped) or within its station's [f_min, f_max]."""
+        """``f`` (n_stations,) checked: each 0 (stopped) or within its station's [f_min, f_max].
+
+        Parameters
+        ----------
+        f : array_like, shape (n_stations,)
+            Speed set points, Hz.
+        field : str, default "f"
+            The name error messages give.
+
+        Returns
+        -------
+        ndarray
+        """
         f = as_array(f, field, (self.n_stations,))
         for st, value in zip(self.stations, f):
             if value != 0 and not st.f_min <= value <= st.f_max:
@@ -279,7 +366,15 @@ class Pipeline(Plant):
         """Piezometric heads (m) at every suction node and the terminal, and every station's head
         gain, when each segment carries ``flow`` (m^3/h) at speeds ``f``: numbers or CasADi
         expressions. The terminal's head from this recursion equals its held head only at the
-        equilibrium flow (see :meth:`steady_state`)."""
+        equilibrium flow (see :meth:`steady_state`).
+
+        Parameters
+        ----------
+        f : array_like, shape (n_stations,)
+            Speed set points, Hz (0 = stopped).
+        flow : float
+            m^3/s.
+        """
         q = flow / 3600.0
         heads, gains = [self._node_heads(ca.DM.zeros(self.nx))[0]], []
         for st, seg, speed in zip(self.stations, self.segments, [f[i] for i in range(self.n_stations)]):
@@ -289,13 +384,31 @@ class Pipeline(Plant):
 
     def head_imbalance(self, f, flow):
         """The terminal's head from :meth:`steady_heads` minus its held head (m); zero at equilibrium,
-        decreasing in ``flow``."""
+        decreasing in ``flow``.
+
+        Parameters
+        ----------
+        f : array_like, shape (n_stations,)
+            Speed set points, Hz (0 = stopped).
+        flow : float
+            m^3/s.
+        """
         heads, _ = self.steady_heads(f, flow)
         return heads[-1] - self._node_heads(ca.DM.zeros(self.nx))[-1]
 
     def steady_state(self, f) -> np.ndarray:
         """The equilibrium state at speed set points ``f`` (Hz; 0 = stopped): every segment carries
-        the same flow, the one at which the stations' heads balance friction and elevation."""
+        the same flow, the one at which the stations' heads balance friction and elevation.
+
+        Parameters
+        ----------
+        f : array_like, shape (n_stations,)
+            Speed set points, Hz (0 = stopped).
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+        """
         from scipy.optimize import brentq
 
         f = self.check_speeds(f)
@@ -313,11 +426,35 @@ class Pipeline(Plant):
         return np.concatenate([np.full(n, flow), suction, f])
 
     def with_dt(self, dt: float) -> "Pipeline":
-        """The same line sampled at another interval."""
+        """The same line sampled at another interval.
+
+        Parameters
+        ----------
+        dt : float
+            Seconds.
+
+        Returns
+        -------
+        Pipeline
+        """
         return self.replaced(dt=dt)
 
     def replaced(self, *, dt: float | None = None, substeps: int | None = None, **params) -> "Pipeline":
-        """The same line with another sampling time, RK4 substeps, or parameters (``maop=...``)."""
+        """The same line with another sampling time, RK4 substeps, or parameters (``maop=...``).
+
+        Parameters
+        ----------
+        dt : float, optional
+            Seconds.
+        substeps : int, optional
+            RK4 steps per sampling interval.
+        **params
+            Constructor parameters to change (``maop=...``).
+
+        Returns
+        -------
+        Pipeline
+        """
         return Pipeline(self.dt if dt is None else dt, stations=self.stations, segments=self.segments,
                         integrator=self.integrator, substeps=self.substeps if substeps is None else substeps,
                         name=self.name, **dict(self.params, **params))

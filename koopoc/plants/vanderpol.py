@@ -9,6 +9,15 @@ from ..plant import Plant
 class VanDerPol(Plant):
     """Van der Pol oscillator with an additive input on the second state (a stable limit cycle).
 
+    Parameters
+    ----------
+    dt : float, default 0.01
+        Sampling time in seconds.
+    u_min, u_max : array_like or float, optional
+        Input bounds (default unbounded).
+    **kwargs
+        More options of :class:`koopoc.Plant` (``integrator``, ``substeps``, ...).
+
     Examples
     --------
     >>> import koopoc as kp
