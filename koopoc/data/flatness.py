@@ -72,7 +72,7 @@ def dubins_bezier(plant=None, n_traj: int = 70, n_points: int = 1000, *, dt: flo
     through them is found by solving M b0 = xc, M b1 = yc (eqs. 3.13-3.14). The curve is traversed
     over (n_points - 1) * dt seconds; position derivatives come analytically from the Bernstein
     derivative formulas and the chain rule. Heading theta = atan2(ydot, xdot) (unwrapped), speed
-    v = |(xdot, ydot)| (eq. 3.10), omega = (yddot xdot - xddot ydot) / v^2 and
+    v = ``|(xdot, ydot)|`` (eq. 3.10), omega = (yddot xdot - xddot ydot) / v^2 and
     a = (xdot xddot + ydot yddot) / v (eqs. 3.11-3.12).
 
     **Input sampling.** The plant holds u constant over each step (zero-order hold), so the flat

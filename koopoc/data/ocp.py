@@ -196,7 +196,7 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
         ``sample_boundary(rng) -> (x0, xT)``, each of shape (nx,); e.g. cartpole_swingup_boundary.
     cost : callable, optional
         ``cost(X, U) -> scalar casadi expression`` of the Opti variables; default
-        sum_k u_k^T u_k h (the integral of |u|^2). With ``workers > 1`` it must be picklable
+        sum_k u_k^T u_k h (the integral of ``|u|^2``). With ``workers > 1`` it must be picklable
         (a module-level function) unless the 'fork' start method is available.
     u_min, u_max, x_min, x_max : array_like or float, optional
         Bounds; default the plant's. Only finite bounds become constraints.
