@@ -25,19 +25,56 @@ def sha256(path) -> str:
     return digest.hexdigest()
 
 
-def write_text(path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (a temporary sibling, then ``os.replace``)."""
+def _write_atomically(path, write) -> Path:
+    """Call ``write(f)`` on a temporary sibling of ``path`` opened for binary writing, then move it
+    onto ``path`` with ``os.replace``; on any failure the sibling is removed and ``path`` is as it
+    was."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            write(f)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
     return path
+
+
+def write_text(path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (a temporary sibling, then ``os.replace``).
+
+    Parameters
+    ----------
+    path : path-like
+        The file to write; its folder must exist.
+    text : str
+        The content, written as UTF-8.
+
+    Returns
+    -------
+    Path
+    """
+    return _write_atomically(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def save_figure(fig, path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure to ``path`` atomically, as :func:`write_text` writes text.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+    path : path-like
+        The image file; its suffix names the format (``.png``, ``.pdf``, ...).
+    dpi : int, default 110
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    return _write_atomically(path, lambda f: fig.savefig(f, dpi=dpi, format=path.suffix.lstrip(".") or "png"))
 
 
 @contextlib.contextmanager

@@ -19,6 +19,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from .files import save_figure
 from .simulate import ClosedLoopResult
 
 PAD = 0.05
@@ -179,7 +180,7 @@ def save_figures(results: dict[str, ClosedLoopResult], folder, prefix: str = "",
     paths = []
     for name, fig in figures.items():
         path = folder / f"{prefix}{name}.png"
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path)
         paths.append(path)
     return paths
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import write_text
 from .simulate import ClosedLoopResult
 
 
@@ -112,11 +113,10 @@ def write_report(folder, title: str, rows: list[Row], *, settings: dict, figures
     parts += ["## Error per state", "", per_state_table(rows), "", "## Settings", "", "```json",
              json.dumps(settings, indent=2, default=_jsonable), "```", "", "## Figures", ""]
     parts += [f"![{p.stem}]({p.relative_to(folder).as_posix()})" for p in figures]
-    path = folder / "report.md"
-    path.write_text("\n".join(parts) + "\n")
     metrics = [{"case": r.case, "controller": r.controller, "passed": r.passed, **r.result.metrics} for r in rows]
-    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return path
+    write_text(folder / "metrics.json", json.dumps(metrics, indent=2))
+    # the report last, each file whole: a reader who finds report.md finds everything it names
+    return write_text(folder / "report.md", "\n".join(parts) + "\n")
 
 
 def _jsonable(value):

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 from . import __version__, analysis
 from .data import Trajectories
 from .errors import KoopocError, as_array, as_bounds
-from .files import new_run_folder
+from .files import new_run_folder, save_figure
 from .koopman import EDMD, learner_class, load
 from .koopman.ensemble import average
 from .mpc import KoopmanMPC, NMPC
@@ -292,7 +292,7 @@ def tradeoff_figure(problem: Problem, rows: list[Row], path: Path) -> Path:
     if threshold is None:
         title += (" (no MAE bound: the task judges reaching the goal)" if isinstance(task, GoalTask)
                   else " (no MAE bound: the task judges the final hold)")
-    plot_tradeoff(tradeoff_points(rows), threshold, title=title).savefig(path, dpi=110)
+    save_figure(plot_tradeoff(tradeoff_points(rows), threshold, title=title), path)
     return path
 
 
@@ -338,7 +338,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
             fig = analysis.plot_eigenvalues(model)
             slug = "".join(c if c.isalnum() else "_" for c in label.lower())
             path = folder / "figures" / f"{tag}_eigenvalues_{slug}.png"
-            fig.savefig(path, dpi=110)
+            save_figure(fig, path)
             figures.append(path)
         controllers = _controllers(problem, plant, models, shipped)
         cases = list(task_cases(problem, test, plant, multiple))

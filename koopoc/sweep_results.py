@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from scipy import stats
 
 from .errors import KoopocError
-from .files import moved_aside, replaced_folder
+from .files import moved_aside, replaced_folder, save_figure
 from .koopman.folder import is_model_folder
 
 log = logging.getLogger(__name__)
@@ -174,7 +174,7 @@ def write(config, problem, study, folder: Path):
                          ("training_error", "training error (eq. 3.26, validation split)")):
         fig = plot_errors_3d(rows, error, title)
         path = folder / f"{error}_3d.png"
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path)
         figures.append(path)
     exported = card = None
     if best is not None:

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from koopoc.errors import KoopocError
-from koopoc.files import moved_aside, new_run_folder, replaced_folder, write_text
+from koopoc.files import moved_aside, new_run_folder, replaced_folder, save_figure, write_text
 from koopoc.problem import load_problem
 
 
@@ -52,6 +52,44 @@ def test_write_text_replaces_atomically(tmp_path):
     write_text(tmp_path / "t", "one")
     write_text(tmp_path / "t", "two")
     assert (tmp_path / "t").read_text() == "two" and os.listdir(tmp_path) == ["t"]
+
+
+def test_a_figure_that_fails_to_render_leaves_the_old_image_and_no_partial_file(tmp_path):
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    fig.add_subplot().plot([0, 1], [1, 0])
+    path = save_figure(fig, tmp_path / "f.png")
+    old = path.read_bytes()
+    assert old.startswith(b"\x89PNG") and os.listdir(tmp_path) == ["f.png"]
+
+    class Broken(Exception):
+        pass
+
+    def fail(*args, **kwargs):
+        raise Broken
+    fig.axes[0].plot([0, 1], [0, 1])
+    fig.savefig = fail          # an interrupted render (a full disk, Ctrl-C)
+    with pytest.raises(Broken):
+        save_figure(fig, path)
+    assert path.read_bytes() == old and os.listdir(tmp_path) == ["f.png"]
+
+
+def test_a_report_names_only_what_was_written_before_it(tmp_path, monkeypatch):
+    import numpy as np
+
+    import koopoc.report as report
+    from koopoc.simulate import ClosedLoopResult
+
+    res = ClosedLoopResult(x=np.zeros((3, 1)), u=np.zeros((2, 1)), reference=np.zeros((3, 1)), dt=0.1, stats=(),
+                           state_names=("x",), input_names=("u",))
+    rows = [report.Row("case", "ctrl", res, True)]
+    written = []
+    real = report.write_text
+    monkeypatch.setattr(report, "write_text", lambda path, text: written.append(path.name) or real(path, text))
+    path = report.write_report(tmp_path, "t", rows, settings={}, figures=[])
+    assert written == ["metrics.json", "report.md"] and path == tmp_path / "report.md"
+    assert sorted(os.listdir(tmp_path)) == ["metrics.json", "report.md"]
 
 
 def test_shipped_model_folders_do_not_depend_on_the_working_directory(tmp_path, monkeypatch):
