@@ -5,6 +5,7 @@ from .errors import KoopocError
 from .koopman import EDMD, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
 from .mpc.artifact import load_controller, save_controller
+from .mpc.export_c import export_c
 from .plant import Plant
 from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProblem, Problem, ScheduleScenario,
                       SetpointTask, TrackingTask)
@@ -13,7 +14,7 @@ from .simulate import ClosedLoopResult, simulate
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", "KoopocError", "LiftedModel",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
-           "analysis", "data", "dispatch", "dictionaries", "load", "load_controller", "plants", "save_controller",
+           "analysis", "data", "dispatch", "dictionaries", "export_c", "load", "load_controller", "plants", "save_controller",
            "simulate"]
 
 

@@ -197,6 +197,54 @@ def _cmd_ship_controller(args) -> int:
     return 0
 
 
+def _export_c_controller(args):
+    """The KoopmanMPC that ``koopoc export-c`` writes: a controller folder's, or the problem's on a model."""
+    from pathlib import Path
+
+    from .koopman import load
+    from .mpc.artifact import CONTROLLER_FILE, MODEL_FOLDER, controller_settings, load_controller
+    from .mpc.export_c import BILINEAR_REFUSAL
+    from .problem import PipelineProblem, load_problem
+    from .run import koopman_mpc
+
+    folder = Path(args.model)
+    if (folder / CONTROLLER_FILE).is_file():
+        if args.problem:
+            raise KoopocError(f"--problem: {folder} is a controller folder, which holds its own settings; leave "
+                              "--problem out")
+        controller_settings(folder)
+        if load(folder / MODEL_FOLDER).bilinear:     # refused before a re-lifted controller is built
+            raise KoopocError(f"{folder}: cannot export as C: {BILINEAR_REFUSAL}")
+        return load_controller(folder)
+    if not args.problem:
+        raise KoopocError(f"--problem: {folder} is a model folder; name the problem whose MPC settings to export "
+                          "(e.g. --problem dubins)")
+    problem = load_problem(args.problem)
+    if isinstance(problem, PipelineProblem):
+        raise KoopocError(f"--problem: {problem.name} runs schedule MPCs on its line, not one KoopmanMPC; export-c "
+                          "takes the tracking and set-point problems")
+    model = load(folder)
+    if model.bilinear:
+        raise KoopocError(f"{folder}: cannot export as C: {BILINEAR_REFUSAL}")
+    multiple = round(model.dt / problem.dt)
+    if multiple < 1 or abs(multiple * problem.dt - model.dt) > 1e-9 * model.dt:
+        raise KoopocError(f"{folder}: expected a model sampled at a whole multiple of {problem.name}'s dt = "
+                          f"{problem.dt:g} s, got dt = {model.dt:g} s")
+    return koopman_mpc(problem, problem.plant_at(multiple), model)
+
+
+def _cmd_export_c(args) -> int:
+    from .mpc.export_c import export_c
+
+    mpc = _export_c_controller(args)
+    out = export_c(mpc, args.out, name=args.name, daqp_setup=args.daqp_setup)
+    sizes = mpc.qp_size
+    print(f"exported: {out} ({mpc.model.kind} model, {mpc.model.k} lifted states, horizon {mpc.horizon}, "
+          f"{sizes['variables']} QP variables, {sizes['constraints']} constraints)")
+    print(f"build: make -C {out}   (interface: {out}/{args.name}.h, {out}/README.md)")
+    return 0
+
+
 def _cmd_convert_model(args) -> int:
     from .koopman.folder import convert_legacy
 
@@ -279,6 +327,20 @@ def build_parser() -> argparse.ArgumentParser:
     ship.add_argument("--interval", type=T.integer(1, 1000), help="only this interval multiple (default: all)")
     ship.add_argument("--quiet", action="store_true", help="no progress bars")
     ship.set_defaults(func=_cmd_ship_controller)
+
+    exp = sub.add_parser("export-c", help="write a linear Koopman MPC as C (lift, QP, daqp solve) with a header, "
+                         "a Makefile and daqp, to build into a controller without Python")
+    exp.add_argument("model", help="a model folder (with --problem) or a controller folder (kp.save_controller)")
+    exp.add_argument("--problem", help="the problem whose MPC settings the model is controlled with (a shipped "
+                     "name such as dubins, or the path of a problem file)")
+    exp.add_argument("--out", required=True, type=T.out_folder, help="folder to write (replaced when it holds an "
+                     "earlier export)")
+    exp.add_argument("--name", default="koopman_mpc", help="C prefix of the interface's symbols and files "
+                     "(default koopman_mpc)")
+    exp.add_argument("--daqp-setup", choices=("once", "every_step"), default="once",
+                     help="daqp set up once in init on the constant QP matrices (default), or in every step as "
+                          "CasADi's generated conic does")
+    exp.set_defaults(func=_cmd_export_c)
 
     conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 (CasADi Function files) in the "
                           "current, data-only format; reads those files, so use it only on folders you trust")

@@ -214,6 +214,7 @@ class KoopmanMPC:
             raise KoopocError("move_blocks, slack: available on linear models predicted in the lifted space only; "
                               f"this one is {'bilinear' if getattr(model, 'N', None) is not None else 're-lifted'}")
         options = dict(SOLVERS[solver], **(solver_options or {}))
+        self.solver_options = options
         self._sqp = self._structured = self.hessian_condition = None
         if nonlinear and qp_form == "structured":
             raise KoopocError("qp_form: 'structured' is available on linear models predicted in the lifted space only")
@@ -346,6 +347,11 @@ class KoopmanMPC:
         g_val, off_val = affine_value[: z.numel()], affine_value[z.numel():]
         lbg, ubg = ca.evalf(opti.lbg), ca.evalf(opti.ubg)
         sol = qp(h=H_num, g=g_val, a=G_num, lba=lbg - off_val, uba=ubg - off_val, x0=z_guess)
+        # the same QP's data apart from its solve: what the C export hands to daqp set up once
+        self._qp_data = ca.Function("koopman_qp_data", [x, ref, u_ref, u_prev, offset],
+                                    [g_val, lbg - off_val, ubg - off_val], ["x", "ref", "u_ref", "u_prev", "offset"],
+                                    ["g", "lba", "uba"])
+        self._qp_matrices = (H_num, G_num)
         self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess, offset], [sol["x"], sol["cost"]],
                                  ["x", "ref", "u_ref", "u_prev", "z_guess", "offset"], ["z", "cost"])
         self._n_z = z.numel()
@@ -518,6 +524,38 @@ class KoopmanMPC:
         self._u_prev = u
         self.stats = SolveStats(elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), ok)
         return u.copy()
+
+    def condensed_step(self) -> dict:
+        """The compiled step of a linear controller with a condensed QP, as ``__call__`` uses it
+        (what :func:`koopoc.mpc.export_c.export_c` generates C from).
+
+        Returns
+        -------
+        dict
+            ``function``: the CasADi Function (x, ref (nx, N+1), u_ref (nu, N), u_prev, z_guess,
+            offset) -> (z, cost), lift, gradient and bound maps and QP solve in one graph;
+            ``warm_start_shift``: indices, the next call's z_guess is ``z[warm_start_shift]``;
+            ``block_of``: the input block of each predicted step (z starts with the blocks' inputs);
+            ``qp_data``: the Function (x, ref, u_ref, u_prev, offset) -> (g, lba, uba) of the QP
+            min 1/2 z'H z + g'z s.t. lba <= G z <= uba that ``function`` solves, with ``H`` and
+            ``G`` (sparse DM, constant).
+
+        Examples
+        --------
+        >>> import casadi as ca, koopoc as kp
+        >>> x = ca.SX.sym("x", 1)
+        >>> f = ca.Function("lift", [x], [x])
+        >>> model = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+        >>> step = kp.KoopmanMPC(model, horizon=3, Q=1.0, R=1e-3).condensed_step()
+        >>> step["function"].name(), step["warm_start_shift"].tolist()
+        ('koopman_mpc_step', [1, 2, 2])
+        """
+        if self._sqp is not None or self._structured is not None:
+            raise KoopocError(f"controller: a condensed QP step exists for linear models predicted in the lifted space "
+                              f"with qp_form='condensed'; this one has qp_form={self.qp_form!r}, prediction="
+                              f"{self.prediction!r} on a {'bilinear' if self.model.bilinear else 'linear'} model")
+        return {"function": self._step, "warm_start_shift": self._shift.copy(), "block_of": self.block_of.copy(),
+                "qp_data": self._qp_data, "H": self._qp_matrices[0], "G": self._qp_matrices[1]}
 
     def _shifted(self, z: np.ndarray) -> np.ndarray:
         """The solution moved one step ahead (last step repeated): the next call's starting point.
