@@ -32,6 +32,7 @@ Example
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shutil
@@ -43,6 +44,8 @@ import numpy as np
 
 from ..errors import KoopocError
 from ..files import replaced_folder, sha256, write_text
+from .base import SolveStats, check_call
+from .koopman import KoopmanMPC
 
 MANIFEST = "export.json"
 FORMAT, FORMAT_VERSION = "koopoc.CController", 1
@@ -57,8 +60,6 @@ BILINEAR_REFUSAL = ("its model is bilinear (y+ = A y + B u + sum_i u_i N_i y): e
 
 def why_not_exportable(mpc) -> str:
     """Why ``mpc`` cannot be exported as C ('' when it can)."""
-    from .koopman import KoopmanMPC
-
     if not isinstance(mpc, KoopmanMPC):
         return f"expected a koopoc KoopmanMPC, got {type(mpc).__name__}"
     if mpc.model.bilinear:
@@ -182,13 +183,91 @@ def build(folder, *, target: str = "all", timeout: float = 600.0) -> Path:
         raise KoopocError("build: expected `make` and a C compiler `cc` on PATH, found "
                           f"make={shutil.which('make')}, cc={shutil.which('cc')}")
     try:
-        done = subprocess.run(["make", "-C", str(folder), target], capture_output=True, text=True, timeout=timeout)
+        done = subprocess.run(["make", "-C", str(folder), target], capture_output=True, text=True, timeout=timeout,
+                              check=False)
     except subprocess.TimeoutExpired:
         raise KoopocError(f"{folder}: make {target} took longer than {timeout:g} s") from None
     if done.returncode != 0:
         tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
         raise KoopocError(f"{folder}: make {target} failed ({tail})")
     return folder
+
+
+class CController:
+    """A built export's ``example`` program as a koopoc controller: each call writes x and the
+    reference windows to the process and reads the input back, so ``kp.simulate`` drives the C
+    controller as it drives the Python one. ``stats.time`` is the C step's own wall time.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder written by :func:`export_c` and built (:func:`build`).
+
+    Examples
+    --------
+    >>> import casadi as ca, numpy as np, tempfile, koopoc as kp
+    >>> from koopoc.mpc.export_c import CController, build
+    >>> x = ca.SX.sym("x", 1)
+    >>> f = ca.Function("lift", [x], [x])
+    >>> model = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> mpc = kp.KoopmanMPC(model, horizon=10, Q=1.0, R=1e-3, u_min=-1, u_max=1)
+    >>> with CController(build(kp.export_c(mpc, tempfile.mkdtemp() + "/c"))) as c:  # doctest: +SKIP
+    ...     float(c([0.0], np.ones((11, 1)))[0])
+    1.0
+    """
+
+    def __init__(self, folder):
+        folder = Path(folder)
+        try:
+            manifest = json.loads((folder / MANIFEST).read_text())
+            sizes = manifest["sizes"]
+            self.nx, self.nu, self.horizon = int(sizes["nx"]), int(sizes["nu"]), int(sizes["horizon"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise KoopocError(f"{folder}: expected a folder written by export_c ({type(exc).__name__}: {exc})") from None
+        self.program = folder / "example"
+        if not self.program.is_file():
+            raise KoopocError(f"{self.program}: not built; run make -C {folder} (or koopoc.mpc.export_c.build)")
+        self._process, self.stats = None, None
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh process: the controller as ``init`` leaves it (previous input zero)."""
+        self.close()
+        self._process = subprocess.Popen([str(self.program)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         text=True, bufsize=1)
+        self.stats = None
+
+    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
+        numbers = np.concatenate([x, ref.ravel(), u_ref.ravel()])
+        self._process.stdin.write(" ".join(repr(float(v)) for v in numbers) + "\n")
+        self._process.stdin.flush()
+        line = self._process.stdout.readline().split()
+        if len(line) != self.nu + 2:
+            raise KoopocError(f"{self.program}: expected 'status u... step_ns' back, got {' '.join(line)!r}")
+        status, u, ns = int(line[0]), np.array([float(v) for v in line[1: 1 + self.nu]]), float(line[-1])
+        if status < 0:
+            raise KoopocError(f"x, reference, u_reference: the C controller refused them (status {status})")
+        self.stats = SolveStats(ns * 1e-9, -1, "solved" if status == 0 else "fallback", status == 0)
+        return u
+
+    def close(self) -> None:
+        """End the process (also on leaving a ``with`` block)."""
+        if self._process is not None:
+            self._process.stdin.close()
+            self._process.wait(timeout=10)
+            self._process.stdout.close()
+            self._process = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        with contextlib.suppress(OSError, ValueError, subprocess.TimeoutExpired):   # at interpreter exit
+            self.close()
 
 
 # -- what goes into the files ------------------------------------------------------------------
@@ -233,8 +312,8 @@ def _c_array(values, kind: str = "double") -> str:
 
 def _values(mpc, step, name: str, sizes: dict, casadi_fn: str, daqp_setup: str) -> dict:
     model = mpc.model
-    names = lambda seq: ", ".join(seq)   # noqa: E731
-    bounds = lambda lo, hi: ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))   # noqa: E731
+    names = lambda seq: ", ".join(seq)
+    bounds = lambda lo, hi: ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))
     H = np.asarray(ca.densify(step["H"]), dtype=float)
     G = np.asarray(ca.densify(step["G"]), dtype=float).reshape(-1, sizes["n_z"])
     values = {
