@@ -4,10 +4,18 @@ run, on one held-out Dubins trajectory (and the cart-pole for the last table).
 
     .venv/bin/python benchmarks/mpc.py [--model models/dubins] [--steps 300]
     .venv/bin/python benchmarks/mpc.py --only-qp-forms [--horizons 10 20 40 60 100 200] [--repeats 3]
+    .venv/bin/python benchmarks/mpc.py --only-c [--model models/dubins] [--steps 300]
 
 Latency is the wall time of the whole controller call as the closed loop sees it (lift + QP +
 Python overhead), median and p95 over the steps of a closed-loop run. Without ``--model`` (or when
 the folder does not exist) the lifted model is Polynomial(3) EDMD fitted on the training split.
+
+The C table exports the daqp controller (``kp.export_c``, both daqp setups), builds it with the
+system compiler and runs it in the closed loop on the car, with and without input bounds, the
+Python controller asked at the same states: the C step's own wall time (measured inside the C
+program around ``NAME_step``; between two C steps the Python controller runs, as other work would
+in a real controller), the same steps replayed back to back (caches warm), the Python call's time,
+and the largest difference of their inputs.
 
 The last table puts ``KoopmanMPC(qp_form="condensed")`` (daqp) beside ``qp_form="structured"``
 (HPIPM) at each horizon, on the same states: the cart-pole's exact linearisation at the upright
@@ -20,6 +28,8 @@ largest difference between the two forms' inputs.
 from __future__ import annotations
 
 import argparse
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +39,7 @@ import numpy as np
 import koopoc as kp
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
 from koopoc.koopman.edmd import EDMD
+from koopoc.mpc.export_c import CController, build
 from koopoc.mpc.structured import CONDITION_LIMIT
 from koopoc.report import plain_table
 
@@ -76,6 +87,52 @@ def latency_along(controller, x_ref, u_ref, steps):
 
 CARTPOLE = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.1, u_min=-2.0, u_max=2.0, x_min=[-1.0, -np.inf, -np.inf, -np.inf],
                 x_max=[1.0, np.inf, np.inf, np.inf])
+
+
+def back_to_back(program, samples):
+    """The C step times [s] of ``samples`` (rows x, reference, u_reference) fed to a fresh example
+    process at once: one step after the other, its code and data kept in the caches."""
+    text = "\n".join(" ".join(repr(float(v)) for v in row) for row in samples) + "\n"
+    done = subprocess.run([str(program)], input=text, capture_output=True, text=True, check=True)
+    return np.array([float(line.split()[-1]) for line in done.stdout.splitlines()]) * 1e-9
+
+
+def c_table(model, plant, x_ref, u_ref, steps, N=20):
+    """The exported C controller beside the Python one, in one closed loop each (see the docstring)."""
+    head = ("controller (daqp)", "input bounds", "build [s]", "C step median [us]", "C step p95 [us]",
+            "back to back median [us]", "Python call median [us]", "Python / C", "steps at a bound",
+            "max |u_C - u_Python|")
+    rows = [head]
+    with tempfile.TemporaryDirectory() as scratch:
+        for bounds, kw in (("none", {}), ("|omega| <= 5, |a| <= 2.5", {"u_min": [-5.0, -2.5], "u_max": [5.0, 2.5]})):
+            mpc = kp.KoopmanMPC(model, N, Q, R, solver="daqp", **kw)
+            for setup in ("once", "every_step"):
+                start = time.perf_counter()
+                folder = build(kp.export_c(mpc, Path(scratch) / f"{setup}-{len(kw)}", daqp_setup=setup))
+                build_s = time.perf_counter() - start
+                c_times, py_times, diff, at_bound, x = [], [], 0.0, 0, np.array(x_ref[0], float)
+                samples = []
+                mpc.reset()
+                with CController(folder) as c:
+                    for k in range(steps):
+                        ref, u_window = x_ref[k: k + N + 1], u_ref[k: k + N]
+                        samples.append(np.concatenate([x, ref.ravel(), u_window.ravel()]))
+                        u = c(x, ref, u_window)
+                        c_times.append(c.stats.time)
+                        begin = time.perf_counter()
+                        u_py = mpc(x, ref, u_window)
+                        py_times.append(time.perf_counter() - begin)
+                        diff = max(diff, float(np.max(np.abs(u - u_py))))
+                        at_bound += bool(kw) and bool(np.any(np.isclose(u_py, kw["u_max"], rtol=0, atol=1e-9)
+                                                             | np.isclose(u_py, kw["u_min"], rtol=0, atol=1e-9)))
+                        x = plant.step(x, u)
+                c_med, py_med = np.median(c_times) * 1e6, np.median(py_times) * 1e6
+                warm = np.median(back_to_back(c.program, samples)) * 1e6
+                rows.append((f"C, daqp set up {setup.replace('_', ' ')}", bounds, f"{build_s:.1f}", f"{c_med:.1f}",
+                             f"{np.percentile(c_times, 95) * 1e6:.1f}", f"{warm:.1f}", f"{py_med:.0f}",
+                             f"{py_med / c_med:.1f}x",
+                             str(at_bound) if kw else "-", f"{diff:.1e}"))
+    return rows
 
 
 def upright_cartpole():
@@ -165,6 +222,7 @@ def main():
     parser.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 40, 60, 100, 200])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--qp-form-steps", type=int, default=100)
+    parser.add_argument("--only-c", action="store_true", help="only the exported C controller's table")
     args = parser.parse_args()
 
     car = kp.plants.DubinsCar(dt=0.01)
@@ -178,6 +236,8 @@ def main():
     N, steps = 20, args.steps
     if args.only_qp_forms:
         return print_qp_forms(args, model, x_ref, u_ref)
+    if args.only_c:
+        return print_c(model, model_name, car, x_ref, u_ref, steps)
     print(f"model: {model_name}, lifted dimension {model.k}, horizon N={N}, {steps} closed-loop steps\n")
 
     rows = []
@@ -195,6 +255,8 @@ def main():
     table = [head] + [(r[0], f"{r[1]:.3f}", f"{r[2]:.3f}", str(r[3]), f"{r[4]:.2e}", f"{r[1] / fastest:.1f}x")
                       for r in rows]
     print(plain_table(table))
+    print()
+    print_c(model, model_name, car, x_ref, u_ref, steps)
 
     print("\nKoopmanMPC (daqp) median call [ms] at the reference's states, by lifted dimension "
           "(RBF EDMD, state included) and horizon:")
@@ -206,6 +268,12 @@ def main():
     print(plain_table(grid))
     print()
     print_qp_forms(args, model, x_ref, u_ref)
+
+
+def print_c(model, model_name, plant, x_ref, u_ref, steps):
+    print(f"KoopmanMPC exported as C (kp.export_c), {model_name}, N = 20, {steps} closed-loop steps driven by the C "
+          "controller, the Python controller asked at the same states:")
+    print(plain_table(c_table(model, plant, x_ref, u_ref, steps)))
 
 
 def print_qp_forms(args, model, x_ref, u_ref):
