@@ -65,7 +65,22 @@ BILINEAR_REFUSAL = ("its model is bilinear (y+ = A y + B u + sum_i u_i N_i y): e
 
 
 def why_not_exportable(mpc) -> str:
-    """Why ``mpc`` cannot be exported as C ('' when it can)."""
+    """Why ``mpc`` cannot be exported as C ('' when it can).
+
+    Parameters
+    ----------
+    mpc : KoopmanMPC
+        A built controller (anything else is refused, and said so).
+
+    Examples
+    --------
+    >>> import casadi as ca, koopoc as kp
+    >>> x = ca.SX.sym("x", 1)
+    >>> f = ca.Function("lift", [x], [x])
+    >>> model = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> why_not_exportable(kp.KoopmanMPC(model, horizon=5, Q=1.0, R=1e-3, solver="osqp"))[:15]
+    "solver='osqp': "
+    """
     if not isinstance(mpc, KoopmanMPC):
         return f"expected a koopoc KoopmanMPC, got {type(mpc).__name__}"
     if mpc.model.bilinear:
@@ -178,9 +193,22 @@ def _readable(folder: Path) -> None:
 
 
 def build(folder, *, target: str = "all", timeout: float = 600.0) -> Path:
-    """Run ``make`` in an exported folder (the system C compiler, ``cc``); the folder.
+    """Run ``make`` in an exported folder with the system C compiler (``cc``).
 
-    A missing ``make`` or compiler, or a failed build, is a KoopocError with the compiler's last lines.
+    Parameters
+    ----------
+    folder : str or Path
+        A folder written by :func:`export_c`.
+    target : str
+        The Makefile's target: "all" (``libNAME.a`` and ``example``) or "clean".
+    timeout : float
+        Seconds ``make`` may take (the generated C of a network lift takes gcc 5-20 s).
+
+    Returns
+    -------
+    Path
+        ``folder``. A missing ``make`` or compiler, or a failed build, is a KoopocError with the
+        compiler's last lines.
     """
     folder = Path(folder)
     if not (folder / MANIFEST).is_file():
@@ -244,6 +272,16 @@ class CController:
         self.stats = None
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
+        """The C controller's input at state ``x``, as :meth:`koopoc.KoopmanMPC.__call__` gives it.
+
+        Parameters
+        ----------
+        x : array_like (nx,)
+        reference : array_like (horizon + 1, nx)
+            Rows r_0 (the time of x) ... r_N; shorter windows are padded with their last row.
+        u_reference : array_like (horizon, nu), optional
+            Zeros when left out.
+        """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         numbers = np.concatenate([x, ref.ravel(), u_ref.ravel()])
         self._process.stdin.write(" ".join(repr(float(v)) for v in numbers) + "\n")
