@@ -2,7 +2,7 @@
 from . import analysis, data, dispatch, plants
 from .data import Trajectories
 from .errors import KoopocError
-from .koopman import EDMD, LiftedModel, dictionaries, load
+from .koopman import EDMD, KalmanFilter, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
 from .mpc.artifact import load_controller, save_controller
 from .mpc.export_c import export_c
@@ -12,7 +12,7 @@ from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProbl
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
-__all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KoopmanMPC", "KoopocError", "LiftedModel",
+__all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
            "analysis", "data", "dispatch", "dictionaries", "export_c", "load", "load_controller", "plants", "save_controller",
            "simulate"]

@@ -53,6 +53,11 @@ class ClosedLoopResult:
         (lower, upper) bounds of the state the run was checked against.
     requested_steps : int, optional
         The steps the run was asked for (more than it ran when it diverged).
+    measurements : ndarray, shape (steps, p), optional
+        On a run on measurements (``simulate(..., measurement=..., noise_std=...)``): the noisy
+        measurement o_k of each x_k that the controller or its estimator was shown.
+    estimates : ndarray, shape (steps, nx), optional
+        The estimator's x_hat_k (None without an estimator).
 
     Examples
     --------
@@ -77,6 +82,8 @@ class ClosedLoopResult:
     diverged_step: int | None = None
     envelope: tuple[np.ndarray, np.ndarray] | None = None
     requested_steps: int | None = None
+    measurements: np.ndarray | None = None
+    estimates: np.ndarray | None = None
     metrics: dict = field(init=False)
 
     def __post_init__(self):
@@ -155,7 +162,8 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
     over all states and samples, the figure the pass criteria use. A diverged run
     (``diverged`` true) is measured over the samples it ran, up to and including the first one
     outside its envelope (``diverged_step``, at ``diverged_time`` seconds), of the
-    ``requested_steps`` it was asked for.
+    ``requested_steps`` it was asked for. A run with an estimator adds
+    ``estimate_rmse_per_state``, the root mean square of x_hat_k - x_k.
     """
     err = np.abs(result.error)
     times = np.array([s.time for s in result.stats]) * 1e3 if result.stats else np.zeros(1)
@@ -179,7 +187,18 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
         "diverged": result.diverged,
         "diverged_step": result.diverged_step,
         "diverged_time": None if result.diverged_step is None else float(result.diverged_step * result.dt),
+        **_estimate_metrics(result),
     }
+
+
+def _estimate_metrics(result: ClosedLoopResult) -> dict:
+    """The estimator's error x_hat_k - x_k (angles wrapped), RMS over the run, per state."""
+    if result.estimates is None or len(result.estimates) == 0:
+        return {}
+    n = len(result.estimates)
+    err = tracking_error(result.estimates, result.x[:n], result.angles)
+    return {"estimate_rmse_per_state": {name: float(v) for name, v in
+                                        zip(result.state_names, np.sqrt((err**2).mean(axis=0)))}}
 
 
 def reference_envelope(x0, reference, multiple: float = ENVELOPE_MULTIPLE,
@@ -288,7 +307,8 @@ def check_consistent(plant, controller) -> None:
 
 
 def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_reference=None,
-             envelope=ENVELOPE_MULTIPLE, progress: bool = False) -> ClosedLoopResult:
+             envelope=ENVELOPE_MULTIPLE, measurement=None, noise_std=0.0, seed: int = 0, estimator=None,
+             progress: bool = False) -> ClosedLoopResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0``.
 
     Parameters
@@ -316,6 +336,19 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         or (nx,), +-inf for none, ``x0`` inside); None disables the check. The first state outside
         ends the run: the result keeps it, is ``diverged`` with ``diverged_step`` its sample
         index, and is measured over the samples it ran.
+    measurement : None, sequence of int or str, or array_like (p, nx)
+        What the controller's side sees of the state: o_k = H x_k + v_k, with H the measured
+        states by index or name, or H itself (:func:`koopoc.koopman.estimate.measurement_matrix`).
+        None (default): the state itself, and with ``noise_std`` 0 the loop is the plain one.
+    noise_std : float or array_like (p,)
+        Standard deviations of the Gaussian white noise v_k added to the measurements, >= 0.
+    seed : int
+        Seeds ``numpy.random.default_rng`` for the noise: a seed gives the same noise every run.
+    estimator : object, optional
+        Turns measurements into the state the controller acts on, as
+        :class:`koopoc.KalmanFilter` does: ``reset()``, ``x_hat = update(o_k)`` before the
+        controller's call, ``predict(u_k)`` after it. Required when fewer than all states are
+        measured; without one, the controller gets the (noisy) measured state.
     progress : bool
         Show a progress bar.
 
@@ -370,16 +403,22 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         if u_reference.ndim != 2 or (nu is not None and u_reference.shape[1] != nu):
             raise KoopocError(f"u_reference: expected shape (T, {nu}), got {u_reference.shape}")
         u_reference = pad_rows(u_reference, steps + horizon)
+    observe = _observer(plant, nx, measurement, noise_std, seed, estimator)
     if hasattr(controller, "reset"):
         controller.reset()
+    if estimator is not None:
+        estimator.reset()
     xs, us, stats, diverged_step = [x], [], [], None
     for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
         window = ref[k: k + horizon + 1]
+        seen = x if observe is None else observe(x)
         if u_reference is None:
-            u = controller(x, window)
+            u = controller(seen, window)
         else:
-            u = controller(x, window, u_reference=u_reference[k: k + max(horizon, 1)])
+            u = controller(seen, window, u_reference=u_reference[k: k + max(horizon, 1)])
         u = np.asarray(u, dtype=float).reshape(-1)
+        if estimator is not None:
+            estimator.predict(u)
         x = np.asarray(plant.step(x, u), dtype=float).reshape(nx)
         if not np.all(np.isfinite(x)):
             raise KoopocError(f"plant.step: returned a non-finite state {x} at step {k} (input {u})")
@@ -397,4 +436,58 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         input_names=tuple(getattr(plant, "input_names", [f"u{i}" for i in range(len(us[0]))])),
         angles=tuple(getattr(plant, "angles", ())),
         u_reference=None if u_reference is None else u_reference[:n],
-        diverged_step=diverged_step, envelope=bounds, requested_steps=int(steps))
+        diverged_step=diverged_step, envelope=bounds, requested_steps=int(steps),
+        measurements=None if observe is None else np.array(observe.measurements),
+        estimates=None if estimator is None else np.array(observe.estimates))
+
+
+class _Observer:
+    """What the controller's side sees each step: o_k = H x_k + v_k, then the estimator's x_hat_k
+    (or, without one, o_k itself, which is then the whole state)."""
+
+    def __init__(self, H, std, seed, estimator):
+        self.H, self.std, self.estimator = H, std, estimator
+        self.rng = np.random.default_rng(seed)
+        self.measurements, self.estimates = [], []
+
+    def __call__(self, x):
+        o = self.H @ x + self.std * self.rng.standard_normal(len(self.std))
+        self.measurements.append(o)
+        if self.estimator is None:
+            return o
+        x_hat = np.asarray(self.estimator.update(o), dtype=float).reshape(-1)
+        if x_hat.shape != x.shape or not np.all(np.isfinite(x_hat)):
+            raise KoopocError(f"estimator.update: expected a finite state estimate of {x.shape[0]} values, got "
+                              f"{x_hat.tolist()}")
+        self.estimates.append(x_hat)
+        return x_hat
+
+
+def _observer(plant, nx: int, measurement, noise_std, seed, estimator) -> _Observer | None:
+    """The measurement and estimation step ``simulate`` asks for, checked; None for the plain loop."""
+    from .koopman.estimate import measurement_matrix
+
+    std = np.asarray(noise_std, dtype=float) if np.ndim(noise_std) <= 1 else None
+    if measurement is None and estimator is None and std is not None and std.ndim == 0 and std == 0:
+        return None
+    H = measurement_matrix(measurement, nx, getattr(plant, "state_names", None))
+    p = H.shape[0]
+    if std is None or (std.ndim == 1 and std.shape != (p,)) or not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise KoopocError(f"noise_std: expected a number >= 0 or {p} of them (one per measured value), got {noise_std!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+    if estimator is None:
+        if p != nx or not np.array_equal(H, np.eye(nx)):
+            raise KoopocError(f"estimator: a measurement of {p} values that is not the state itself needs an "
+                              f"estimator (such as koopoc.KalmanFilter) to give the controller a state, got none")
+    else:
+        for name in ("reset", "update", "predict"):
+            if not callable(getattr(estimator, name, None)):
+                raise KoopocError(f"estimator: expected reset(), update(o) -> x_hat and predict(u), got "
+                                  f"{type(estimator).__name__} without {name}")
+        own = getattr(estimator, "H", None)
+        if own is not None and np.shape(own)[0] != p:
+            raise KoopocError(f"estimator: expected a filter of the {p} measured values, got one of "
+                              f"{np.shape(own)[0]}")
+        check_consistent(plant, estimator)
+    return _Observer(H, np.broadcast_to(std, (p,)).astype(float), int(seed), estimator)

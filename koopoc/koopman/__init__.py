@@ -1,10 +1,11 @@
 """Lifted linear models: the common LiftedModel, and the learners that produce it."""
 from ..errors import MissingExtra
-from . import dictionaries, evaluate
+from . import dictionaries, estimate, evaluate
 from .base import LiftedModel, load
 from .edmd import EDMD
+from .estimate import KalmanFilter
 
-__all__ = ["DeepKoopman", "EDMD", "LiftedModel", "dictionaries", "evaluate", "load"]
+__all__ = ["DeepKoopman", "EDMD", "KalmanFilter", "LiftedModel", "dictionaries", "estimate", "evaluate", "load"]
 
 
 def learner_class():

@@ -33,9 +33,10 @@ from math import comb
 import casadi as ca
 import numpy as np
 
+from ..data.delay import delay_embed
 from ..errors import KoopocError, as_array, check_choice, check_positive
 
-__all__ = ["Custom", "Dictionary", "Identity", "Polynomial", "ThinPlateRBF", "from_config"]
+__all__ = ["Custom", "Delay", "Dictionary", "Identity", "Polynomial", "ThinPlateRBF", "from_config"]
 
 _TINY = np.finfo(float).tiny  # log(max(r^2, tiny)) keeps r^2 log r finite (= 0) at a centre
 
@@ -476,6 +477,75 @@ class Custom(Dictionary):
                 "includes_state": self._includes_state}
 
 
+class Delay(Dictionary):
+    """A time-delay lift: ``base``'s features of the delay vector of the last ``delays``
+    observations and the inputs between them (:mod:`koopoc.data.delay`), for plants whose
+    measured outputs do not determine the state.
+
+    :class:`~koopoc.koopman.edmd.EDMD` turns the training Trajectories into delay vectors with
+    :meth:`embed` before it fits, so the model's lift input, its ``nx`` and ``state_names`` are
+    those of the delay vector z_k = [o_k, ..., o_{k-d+1}, u_{k-1}, ..., u_{k-d+1}]; online, build
+    z_k with :func:`koopoc.data.delay_vector` from the same history. With ``base`` Identity (the
+    default) EDMD is DMD with control on delay coordinates (Hankel DMDc).
+
+    Parameters
+    ----------
+    delays : int, >= 1
+        d, the observations in the delay vector.
+    base : Dictionary, optional
+        The features of z (default Identity); ``includes_state`` is base's.
+    observed : sequence of int or str, optional
+        The states of the training data that are measured, by index or name (default all: the
+        data holds observations only).
+
+    Example
+    -------
+    >>> import koopoc as kp
+    >>> lift = kp.dictionaries.Delay(3, kp.dictionaries.Polynomial(2), observed=["theta"])
+    >>> lift.n_features(kp.data.delay_size(1, 1, 3))     # z has 3 angles and 2 forces
+    20
+    """
+
+    def __init__(self, delays: int, base: Dictionary | None = None, observed=None):
+        check_positive(delays, "delays", integer=True)
+        base = Identity() if base is None else base
+        if not isinstance(base, Dictionary) or isinstance(base, Delay):
+            raise KoopocError(f"base: expected a koopoc dictionary other than Delay (Identity, Polynomial, "
+                              f"ThinPlateRBF, Custom), got {type(base).__name__}")
+        if isinstance(observed, (str, int, np.integer)):
+            observed = [observed]
+        self.delays, self.base = int(delays), base
+        self.observed = None if observed is None else [o if isinstance(o, str) else int(o) for o in observed]
+
+    @property
+    def includes_state(self) -> bool:
+        return self.base.includes_state
+
+    def embed(self, data):
+        """The delay-vector Trajectories of ``data`` (:func:`koopoc.data.delay_embed`)."""
+        return delay_embed(data, self.delays, self.observed)
+
+    def fit(self, X) -> "Delay":
+        """Fit ``base`` on the delay vectors Z (n, nz) (what :meth:`embed` made of the data)."""
+        self.base.fit(X)
+        return self
+
+    def n_features(self, nx: int) -> int:
+        return self.base.n_features(nx)
+
+    def expression(self, x):
+        return self.base.expression(x)
+
+    def evaluate(self, X) -> np.ndarray:
+        return self.base.evaluate(X)
+
+    def config(self) -> dict:
+        return {"type": "delay", "delays": self.delays, "observed": self.observed, "base": self.base.config()}
+
+    def __repr__(self) -> str:
+        return f"Delay({self.delays}, {self.base!r}, observed={self.observed!r})"
+
+
 def from_config(config: dict) -> Dictionary:
     """The dictionary ``config()`` describes (fitted values included); `Custom` cannot be rebuilt.
 
@@ -495,8 +565,10 @@ def from_config(config: dict) -> Dictionary:
     Polynomial(degree=2, include_constant=False)
     """
     kind = config.get("type") if isinstance(config, dict) else None
-    check_choice(kind, "config['type']", {"identity", "polynomial", "thin_plate_rbf", "custom"})
+    check_choice(kind, "config['type']", {"identity", "polynomial", "thin_plate_rbf", "custom", "delay"})
     try:
+        if kind == "delay":
+            return Delay(config["delays"], from_config(config["base"]), config["observed"])
         if kind == "identity":
             return Identity()
         if kind == "polynomial":

@@ -25,7 +25,7 @@ from scipy.linalg import cho_factor, cho_solve
 from ..data.trajectories import Trajectories
 from ..errors import KoopocError, check_choice
 from .base import LiftedModel
-from .dictionaries import Dictionary
+from .dictionaries import Delay, Dictionary
 
 logger = logging.getLogger(__name__)
 
@@ -265,7 +265,8 @@ class EDMD:
     Parameters
     ----------
     dictionary : koopoc.dictionaries.Dictionary
-        The lift (Polynomial, ThinPlateRBF, Identity for DMDc, or Custom); fitted on the
+        The lift (Polynomial, ThinPlateRBF, Identity for DMDc, Custom, or Delay for a
+        time-delay lift, whose model takes the delay vector as its state); fitted on the
         training states by :meth:`fit`, in physical units.
     regularization : float, >= 0
         Tikhonov weight on ||[A B]||_F^2, added to the *sum* (not the mean) of the squared
@@ -385,6 +386,8 @@ class EDMD:
         for name, data in (("train", train), ("val", val)):
             if data is not None and not isinstance(data, Trajectories):
                 raise KoopocError(f"{name}: expected koopoc Trajectories, got {type(data).__name__}")
+        if isinstance(self.dictionary, Delay):   # the lift's input is the delay vector, not the data's state
+            train, val = self.dictionary.embed(train), None if val is None else self.dictionary.embed(val)
         if train.n_samples == 0:
             raise KoopocError("train: expected at least one transition (x_t, u_t, x_t+1), got none")
         if val is not None and (val.nx, val.nu) != (train.nx, train.nu):
