@@ -89,3 +89,28 @@ def test_delay_dictionary_composes_with_a_base_and_round_trips_through_its_confi
     np.testing.assert_allclose(loaded.lift(Z[:3]), model.lift(Z[:3]), rtol=1e-12)
     with pytest.raises(KoopocError, match="base: expected a koopoc dictionary other than Delay"):
         kp.dictionaries.Delay(2, lift)
+
+
+def test_deep_koopman_delay_encoder_trains_on_the_delay_vector_and_saves_as_data(tmp_path):
+    torch = pytest.importorskip("torch")
+    data = small_data()
+    model = kp.DeepKoopman(2, 2, num_real=2, num_complex_pairs=1, widths=(8,), delays=3, observed=["a", "p"])
+    assert model.nx == kp.data.delay_size(2, 2, 3) == 10
+    model.fit(data, epochs=2, batch_size=8, min_epoch_batches=0, num_shifts=2, num_shifts_middle=2)
+    z = kp.data.delay_embed(data, 3, observed=["a", "p"])
+    assert model.state_names == z.state_names and model.data_angles == z.angles == (0, 2, 4)
+    Z = np.concatenate(z.x_list)
+    with torch.no_grad():      # the network's lift of the hand-built delay vectors
+        Y = model.torch_module().encode(torch.tensor(Z)).numpy()
+    np.testing.assert_allclose(model.lift(Z), Y, rtol=1e-12)
+    lifted = model.to_lifted()
+    assert lifted.nx == 10 and lifted.state_names == z.state_names
+    np.testing.assert_allclose(lifted.lift(Z[:4]), Y[:4], rtol=1e-9, atol=1e-12)
+    assert np.isfinite(model.loss_terms(data, num_shifts=2, num_shifts_middle=2)["total"])
+    model.save(tmp_path / "deep")
+    for again in (kp.DeepKoopman.load(tmp_path / "deep"), kp.load(tmp_path / "deep")):
+        assert again.nx == 10 and again.state_names == z.state_names
+        np.testing.assert_allclose(again.predict(Z[0], z.u_list[0][:3]), model.predict(Z[0], z.u_list[0][:3]),
+                                   rtol=1e-9, atol=1e-12)
+    with pytest.raises(kp.KoopocError, match="observed: expected nx=2 measured states, got 1"):
+        kp.DeepKoopman(2, 2, num_real=1, num_complex_pairs=0, delays=2, observed=["a"])

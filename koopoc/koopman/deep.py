@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..data.delay import delay_embed, delay_size
 from ..errors import KoopocError, as_angle_indices, as_array, check_choice, check_positive
 from . import export as _export, losses as _losses, train as _train
 
@@ -293,6 +294,18 @@ class DeepKoopman:
         be one more setting to tune. Koopman MPC solves a short sequence of QPs on this form.
     seed : int
         Seeds the weight initialisation (and is the default training seed).
+    delays : int
+        d >= 1. With d > 1 the encoder's input is the time-delay vector of the last d
+        observations and the d - 1 inputs between them (:mod:`koopoc.data.delay`), for plants
+        whose measured outputs do not determine the state: ``nx`` is then the number of
+        observed values p, and the model's ``nx`` (its lift's input, what ``lift``, ``predict``
+        and MPC take) is d p + (d - 1) nu. ``fit``, ``refit`` and ``loss_terms`` take the
+        observations' Trajectories and embed them; their state names become the delay
+        vector's (``theta``, ``theta[k-1]``, ``F[k-1]``, ...), every delayed copy of an angle an
+        angle. Default 1: the state itself.
+    observed : sequence of int or str, optional
+        With ``delays``: the measured states of the data, by index or name (nx of them), when
+        the data hold more than the observations (default: all of them).
 
     Notes
     -----
@@ -319,8 +332,13 @@ class DeepKoopman:
     def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
                  activation: str = "relu", include_state: bool = True, angles=None, periodic_angles: bool = False,
                  ignorable=(), stable="auto", rho_max: float = 1.0, input_form: str = "linear",
-                 seed: int = 0):
+                 seed: int = 0, delays: int = 1, observed=None):
         check_positive(nx, "nx", integer=True)
+        check_positive(delays, "delays", integer=True)
+        if isinstance(observed, (str, int, np.integer)):
+            observed = [observed]
+        if observed is not None and len(observed) != nx:
+            raise KoopocError(f"observed: expected nx={nx} measured states, got {len(observed)}: {list(observed)}")
         for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
                 raise KoopocError(f"{field}: expected an integer >= 0, got {v!r}")
@@ -331,7 +349,8 @@ class DeepKoopman:
         widths = tuple(widths)
         for w in widths:
             check_positive(w, "widths", integer=True)
-        sizes = [nx + 2 * nx, *widths, 2 * (num_real + 2 * num_complex_pairs)]   # at most: every state an angle
+        n_in = delay_size(nx, nu, delays) if isinstance(nu, (int, np.integer)) and nu >= 0 else nx
+        sizes = [3 * n_in, *widths, 2 * (num_real + 2 * num_complex_pairs)]   # at most: every state an angle
         weights = sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
         if weights > MAX_WEIGHTS or nx > MAX_WEIGHTS:
             raise KoopocError(f"widths, nx, num_real, num_complex_pairs: about {weights:,} weights a network, more than "
@@ -364,7 +383,9 @@ class DeepKoopman:
                        "activation": activation, "include_state": bool(include_state),
                        "angles": None if angles is None else list(angles), "periodic_angles": bool(periodic_angles),
                        "ignorable": ignorable, "stable": stable,
-                       "rho_max": float(rho_max), "input_form": input_form, "seed": int(seed)}
+                       "rho_max": float(rho_max), "input_form": input_form, "seed": int(seed),
+                       "delays": int(delays),
+                       "observed": None if observed is None else [o if isinstance(o, str) else int(o) for o in observed]}
         self.net: KoopmanNet | None = None
         self.dt = None
         self.state_names = self.input_names = None
@@ -375,7 +396,8 @@ class DeepKoopman:
         if angles is not None and all(isinstance(a, (int, np.integer)) for a in [*angles, *ignorable]):
             self._build(*self._encoder_inputs(self._angle_indices(angles, None), None))  # names wait for the data's
 
-    nx = property(lambda self: self.config["nx"])
+    nx = property(lambda self: delay_size(self.config["nx"], self.config["nu"], self.config.get("delays", 1)),
+                  doc="The lift's input dimension: the state's, or with delays the delay vector's.")
     nu = property(lambda self: self.config["nu"])
     include_state = property(lambda self: self.config["include_state"])
 
@@ -400,7 +422,7 @@ class DeepKoopman:
         c = self.config
         with torch.random.fork_rng(devices=[]):  # seed the init without touching the caller's RNG
             torch.manual_seed(c["seed"])
-            self.net = KoopmanNet(c["nx"], c["nu"], angles, c["num_real"], c["num_complex_pairs"],
+            self.net = KoopmanNet(self.nx, c["nu"], angles, c["num_real"], c["num_complex_pairs"],
                                   c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"],
                                   c.get("input_form", "linear"), encoder_states)
 
@@ -415,6 +437,14 @@ class DeepKoopman:
         return self.config["num_real"] + 2 * self.config["num_complex_pairs"] + (self.nx if self.include_state else 0)
 
     # -- learning (implementations in train.py) ------------------------------------------------
+    def embedded(self, data):
+        """``data`` as the network sees it: the delay-vector Trajectories of its observations when
+        ``delays`` > 1 (data already of the delay vector's size pass unchanged), else ``data``."""
+        c = self.config
+        if c.get("delays", 1) == 1 or data is None or getattr(data, "nx", None) == self.nx:
+            return data
+        return delay_embed(data, c["delays"], c.get("observed"))
+
     def fit(self, train, val=None, **options) -> "DeepKoopman":
         """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options.
 
@@ -433,7 +463,7 @@ class DeepKoopman:
         DeepKoopman
             This model, trained.
         """
-        return _train.fit(self, train, val, **options)
+        return _train.fit(self, self.embedded(train), self.embedded(val), **options)
 
     def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
               input_form: str | None = None, equilibria=None, val=None, rollout_horizon=None) -> "DeepKoopman":
@@ -465,8 +495,9 @@ class DeepKoopman:
         -------
         DeepKoopman
         """
-        return _train.refit(self, data, keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
-                            input_form=input_form, equilibria=equilibria, val=val, rollout_horizon=rollout_horizon)
+        return _train.refit(self, self.embedded(data), keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
+                            input_form=input_form, equilibria=equilibria, val=self.embedded(val),
+                            rollout_horizon=rollout_horizon)
 
     def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:
@@ -487,7 +518,7 @@ class DeepKoopman:
             Each loss term as a float.
         """
         net = self.torch_module()
-        X, U = data.windows(max(num_shifts, num_shifts_middle))
+        X, U = self.embedded(data).windows(max(num_shifts, num_shifts_middle))
         terms = _losses.evaluate_losses(net, torch.tensor(X), torch.tensor(U), num_shifts=num_shifts,
                                 num_shifts_middle=num_shifts_middle, a1=a1, a2=a2, a3=a3)
         return terms.as_floats()
