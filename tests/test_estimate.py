@@ -179,3 +179,25 @@ def test_refusals_name_the_field():
     kf = kp.KalmanFilter(model, [0], noise_std=0.1, data=data)
     with pytest.raises(KoopocError, match="measurement: expected shape"):
         kf.update([1.0, 2.0])
+
+
+def test_filter_on_a_delay_model_whose_shifted_entries_have_no_residual():
+    # p_{k+1} = 1.8 p_k - 0.9 p_{k-1} + 0.1 u_k + w_k, only p measured: z = (p_k, p_{k-1}, u_{k-1})
+    rng = np.random.default_rng(4)
+    U = rng.normal(size=(10, 60, 1))
+    P = np.zeros((10, 61, 1))
+    P[:, 1] = rng.normal(size=(10, 1))
+    for k in range(1, 60):
+        P[:, k + 1] = 1.8 * P[:, k] - 0.9 * P[:, k - 1] + 0.1 * U[:, k] + 1e-3 * rng.normal(size=(10, 1))
+    data = kp.Trajectories(P, U, dt=0.1, state_names=("p",), input_names=("u",))
+    lift = kp.dictionaries.Delay(2)
+    model = kp.EDMD(lift).fit(data)
+    z = lift.embed(data)
+    kf = kp.KalmanFilter(model, ["p"], noise_std=0.02, data=z)
+    assert kf.W[1, 1] < 1e-20 and kf.W[2, 2] < 1e-20       # p[k-1] and u[k-1] are shifted in exactly
+    Z, Uz = z.x_list[0], z.u_list[0]
+    O = Z[:, :1] + 0.02 * rng.normal(size=(len(Z), 1))
+    kf.reset(Z[0])
+    err = kf.filter(O, Uz) - Z
+    assert np.sqrt(np.mean(err[10:, 0] ** 2)) < 0.6 * 0.02          # better than the sensor
+    np.testing.assert_allclose(err[1:, 2], 0.0, atol=1e-12)         # the applied input is known

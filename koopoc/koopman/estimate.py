@@ -49,6 +49,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from ..data.delay import observed_indices
 from ..data.trajectories import Trajectories
 from ..errors import KoopocError, as_array
 from .base import LiftedModel
@@ -73,8 +74,6 @@ def measurement_matrix(measurement, nx: int, state_names=None) -> np.ndarray:
     >>> measurement_matrix(["theta"], 4, ("x", "xdot", "theta", "thetadot")).tolist()
     [[0.0, 0.0, 1.0, 0.0]]
     """
-    from ..data.delay import observed_indices
-
     names = tuple(state_names) if state_names is not None else tuple(f"x{i}" for i in range(nx))
     if len(names) != nx:
         raise KoopocError(f"state_names: expected {nx} names, got {len(names)}")
