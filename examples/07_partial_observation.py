@@ -3,8 +3,9 @@
 The rates are not measured and the sensors are noisy (5 mm, 0.01 rad). A Kalman filter on the
 lifted model (process covariance from the model's one-step residuals on its training data)
 gives Koopman MPC the state it acts on, beside the same controller given the full state. A
-bilinear model runs on its time-varying counterpart. Last, a time-delay lift learned from the
-position and angle alone predicts as far as the full-state model does.
+bilinear model runs on its time-varying counterpart. With the angle alone the pole is still held
+up, the cart's position (which the angle does not reveal) no longer. Last, a time-delay lift
+learned from the position and angle alone predicts as far as the full-state model does.
 
     .venv/bin/python examples/07_partial_observation.py
 """
@@ -54,6 +55,19 @@ for form, model in models.items():
             rates = "" if rmse is None else f", rate estimate RMSE {rmse['xdot']:.3f} m/s, {rmse['thetadot']:.3f} rad/s"
             print(f"  {form:8s} start {i}  {name:26s} holds upright: {res.holds_over_last(judged, 1.0)!s:5s} "
                   f"settled {res.settling_time(judged):.2f} s, MAE {res.metrics['mae']:.4f}{rates}")
+
+# The angle alone: the pole is still held up, but the cart's position, which the pole's motion
+# does not reveal (the dynamics do not depend on it), is weighted lightly and no longer held.
+model = models["linear"]
+mpc = kp.KoopmanMPC(model, 20, Q=[1, 1, 10, 1], R=1e-2, u_min=-2, u_max=2)
+kf = kp.KalmanFilter(model, ["theta"], noise_std=0.01, data=train, x0=upright)
+print("only the angle measured (steady-state KF, Q_x = 1), judged on the angle:")
+for i, x0 in enumerate(starts):
+    for seed in range(size(3, 1)):
+        res = kp.simulate(pole, mpc, x0, reference, measurement=["theta"], noise_std=0.01, seed=seed, estimator=kf)
+        print(f"  start {i}, seed {seed}: pole upright over the last second: "
+              f"{res.holds_over_last([np.inf, np.inf, 0.05, np.inf], 1.0)!s:5s} the cart ends at "
+              f"x = {res.x[-1, 0]:+.3f} m (largest |x| {np.abs(res.x[:, 0]).max():.3f} m)")
 
 # A time-delay lift from the measured position and angle alone: with d = 1 (no history) the rates
 # are missing and the prediction fails; two or more samples of history hold them.

@@ -106,3 +106,17 @@ def test_estimator_fed_koopman_mpc_balances_the_cartpole_as_the_full_state_one_d
             # the unmeasured rates are estimated, after the start-up, to a fraction of their swing
             err = est.estimates[40:] - est.x[40:-1]
             assert np.sqrt(np.mean(err[:, 3] ** 2)) < 0.3 * np.abs(est.x[:, 3]).max()
+
+
+def test_with_the_angle_alone_the_pole_is_held_up_and_the_cart_stays_on_its_track():
+    pole, data, model, _ = upright_problem()
+    # the cart's position is not revealed by the angle (the dynamics do not depend on it): weighted lightly
+    mpc = kp.KoopmanMPC(model, 20, Q=[1, 1, 10, 1], R=1e-2, u_min=-2, u_max=2)
+    kf = kp.KalmanFilter(model, ["theta"], noise_std=0.01, data=data, x0=UPRIGHT)
+    ref = np.tile(UPRIGHT, (101, 1))
+    for x0 in (UPRIGHT + [0.2, 0.0, 0.15, 0.0], UPRIGHT + [-0.1, 0.2, -0.1, 0.3]):
+        assert kp.simulate(pole, mpc, x0, ref).holds_over_last(JUDGED, 1.0)
+        for seed in (0, 1):
+            est = kp.simulate(pole, mpc, x0, ref, measurement=["theta"], noise_std=0.01, seed=seed, estimator=kf)
+            assert est.holds_over_last([np.inf, np.inf, 0.05, np.inf], 1.0), (x0, seed, est.x[-5:])
+            assert np.abs(est.x[:, 0]).max() < pole.x_max[0]
