@@ -12,8 +12,8 @@ state. :func:`delay_embed` turns Trajectories of observations into Trajectories 
 :func:`delay_vector` builds z_k online from the history a controller has seen, in the same layout.
 With d = 1, z_k = o_k.
 
-Example
--------
+Examples
+--------
 >>> import numpy as np, koopoc as kp
 >>> data = kp.Trajectories(np.arange(12.0).reshape(1, 6, 2), np.ones((1, 5, 1)), dt=0.1,
 ...                        state_names=("p", "v"))
@@ -40,8 +40,27 @@ def delay_size(n_observed: int, nu: int, delays: int) -> int:
     """The length d p + (d - 1) nu of the delay vector of ``delays`` = d observations of p =
     ``n_observed`` values and the nu-input history between them.
 
-    Example
+    Parameters
+    ----------
+    n_observed : int
+        p >= 1, the values in one observation o_k.
+    nu : int
+        The plant's input dimension, >= 0 (0: no input history).
+    delays : int
+        d >= 1, the observations in the delay vector.
+
+    Returns
     -------
+    int
+        d p + (d - 1) nu; p when d = 1.
+
+    Raises
+    ------
+    KoopocError
+        When ``n_observed`` or ``delays`` is not a positive integer, or ``nu`` not an integer >= 0.
+
+    Examples
+    --------
     >>> delay_size(2, 1, 3)
     8
     """
@@ -56,8 +75,25 @@ def observed_indices(observed, state_names) -> tuple[int, ...]:
     """The state indices ``observed`` names (indices or names, in the given order), or all
     states when ``observed`` is None.
 
-    Example
+    Parameters
+    ----------
+    observed : None, int, str, or sequence of int or str
+        The measured states, by index or by name, each at most once; None: every state.
+    state_names : sequence of str
+        The names of the states, which also fix their number.
+
+    Returns
     -------
+    tuple of int
+        The indices, in the order of ``observed``.
+
+    Raises
+    ------
+    KoopocError
+        For an unknown name, an index out of range, a repeated state or an empty ``observed``.
+
+    Examples
+    --------
     >>> observed_indices(["theta", 0], ("x", "xdot", "theta", "thetadot"))
     (2, 0)
     """
@@ -82,8 +118,24 @@ def observed_indices(observed, state_names) -> tuple[int, ...]:
 def delay_names(observation_names, input_names, delays: int) -> tuple[str, ...]:
     """The names of the delay vector's entries: ``theta``, ``theta[k-1]``, ..., ``F[k-1]``, ...
 
-    Example
+    Parameters
+    ----------
+    observation_names : sequence of str
+        The names of the p observed values, in the order of o_k.
+    input_names : sequence of str
+        The names of the nu inputs.
+    delays : int
+        d >= 1, the observations in the delay vector.
+
+    Returns
     -------
+    tuple of str
+        d p + (d - 1) nu names in :func:`delay_embed`'s layout: the observations o_k (their own
+        names), then o_{k-1} ... o_{k-d+1} (``name[k-j]``), then the inputs u_{k-1} ... u_{k-d+1}
+        (``name[k-j]``).
+
+    Examples
+    --------
     >>> delay_names(("theta",), ("F",), 3)
     ('theta', 'theta[k-1]', 'theta[k-2]', 'F[k-1]', 'F[k-2]')
     """
@@ -96,8 +148,26 @@ def delay_vector(observations, inputs) -> np.ndarray:
     """z_k from the latest observations (d, p), oldest first (o_{k-d+1} ... o_k), and the inputs
     between them (d - 1, nu), oldest first (u_{k-d+1} ... u_{k-1}), in :func:`delay_embed`'s layout.
 
-    Example
+    Parameters
+    ----------
+    observations : array_like (d, p)
+        The d latest observations, oldest first, the last row o_k; d >= 1, p >= 1.
+    inputs : array_like (d - 1, nu)
+        The inputs applied between them, oldest first (u_{k-d+1} ... u_{k-1}).
+
+    Returns
     -------
+    ndarray (d p + (d - 1) nu,)
+        [o_k, ..., o_{k-d+1}, u_{k-1}, ..., u_{k-d+1}], the layout of :func:`delay_embed` and
+        :func:`delay_names`.
+
+    Raises
+    ------
+    KoopocError
+        When ``observations`` is empty or ``inputs`` does not have d - 1 rows.
+
+    Examples
+    --------
     >>> delay_vector([[1.0], [2.0], [3.0]], [[10.0], [20.0]]).tolist()
     [3.0, 2.0, 1.0, 20.0, 10.0]
     """
@@ -134,8 +204,8 @@ def delay_embed(data: Trajectories, delays: int, observed=None) -> Trajectories:
     KoopocError
         When a trajectory has fewer than d samples (it has no full history; none is dropped).
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np, koopoc as kp
     >>> X = np.arange(8.0).reshape(1, 4, 2); U = 10 * np.arange(1.0, 4.0).reshape(1, 3, 1)
     >>> z = kp.data.delay_embed(kp.Trajectories(X, U, dt=1.0), 2, observed=[0])

@@ -439,7 +439,21 @@ class DeepKoopman:
     # -- learning (implementations in train.py) ------------------------------------------------
     def embedded(self, data):
         """``data`` as the network sees it: the delay-vector Trajectories of its observations when
-        ``delays`` > 1 (data already of the delay vector's size pass unchanged), else ``data``."""
+        ``delays`` > 1 (data already of the delay vector's size pass unchanged), else ``data``.
+
+        Parameters
+        ----------
+        data : Trajectories or None
+            Observations (or full states, of which ``observed`` are measured) and inputs, or
+            delay vectors already (``nx`` the model's); None passes through.
+
+        Returns
+        -------
+        Trajectories or None
+            :func:`koopoc.data.delay_embed` of ``data`` with the model's ``delays`` and
+            ``observed`` when ``delays`` > 1 and ``data`` is not already embedded; otherwise
+            ``data`` itself.
+        """
         c = self.config
         if c.get("delays", 1) == 1 or data is None or getattr(data, "nx", None) == self.nx:
             return data

@@ -498,8 +498,8 @@ class Delay(Dictionary):
         The states of the training data that are measured, by index or name (default all: the
         data holds observations only).
 
-    Example
-    -------
+    Examples
+    --------
     >>> import koopoc as kp
     >>> lift = kp.dictionaries.Delay(3, kp.dictionaries.Polynomial(2), observed=["theta"])
     >>> lift.n_features(kp.data.delay_size(1, 1, 3))     # z has 3 angles and 2 forces
@@ -522,11 +522,36 @@ class Delay(Dictionary):
         return self.base.includes_state
 
     def embed(self, data):
-        """The delay-vector Trajectories of ``data`` (:func:`koopoc.data.delay_embed`)."""
+        """The delay-vector Trajectories of ``data`` (:func:`koopoc.data.delay_embed`).
+
+        Parameters
+        ----------
+        data : Trajectories
+            Observations, or full states of which the dictionary's ``observed`` are measured,
+            with their inputs; every trajectory at least ``delays`` samples long.
+
+        Returns
+        -------
+        Trajectories
+            The delay vectors z_k and the inputs u_k, each trajectory ``delays`` - 1 samples
+            shorter: what :meth:`fit` and the model's lift take.
+        """
         return delay_embed(data, self.delays, self.observed)
 
     def fit(self, X) -> "Delay":
-        """Fit ``base`` on the delay vectors Z (n, nz) (what :meth:`embed` made of the data)."""
+        """Fit ``base`` on the delay vectors Z (n, nz) (what :meth:`embed` made of the data).
+
+        Parameters
+        ----------
+        X : array_like, shape (n, nz)
+            Training delay vectors, nz = :func:`koopoc.data.delay_size` of the observations,
+            inputs and ``delays``.
+
+        Returns
+        -------
+        Delay
+            This dictionary, its ``base`` fitted.
+        """
         self.base.fit(X)
         return self
 

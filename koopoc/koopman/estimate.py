@@ -30,8 +30,8 @@ Kalman filter.
 In closed loop (``koopoc.simulate(..., measurement=..., estimator=...)``) each step is
 ``x_hat = filter.update(o_k)``, then the controller acts on x_hat, then ``filter.predict(u_k)``.
 
-Example
--------
+Examples
+--------
 >>> import numpy as np, koopoc as kp
 >>> rng = np.random.default_rng(0)
 >>> U = rng.normal(size=(20, 30, 1)); X = np.zeros((20, 31, 2))
@@ -69,8 +69,8 @@ def measurement_matrix(measurement, nx: int, state_names=None) -> np.ndarray:
     state_names : sequence of str, optional
         For measurements given by name.
 
-    Example
-    -------
+    Examples
+    --------
     >>> measurement_matrix(["theta"], 4, ("x", "xdot", "theta", "thetadot")).tolist()
     [[0.0, 0.0, 1.0, 0.0]]
     """
@@ -110,8 +110,29 @@ def one_step_residuals(model: LiftedModel, data: Trajectories) -> np.ndarray:
     """r_t = lift(x_{t+1}) - A lift(x_t) - B u_t [- sum_i u_t,i N_i lift(x_t)] for every
     transition of ``data``, trajectory after trajectory: (n_transitions, k).
 
-    Example
+    Parameters
+    ----------
+    model : LiftedModel
+        The lifted model (a DeepKoopman's ``to_lifted()``); its ``advance`` gives the
+        prediction, with the bilinear terms when it has them.
+    data : Trajectories
+        Transitions in the model's own states and inputs (``nx`` and ``nu`` the model's; for a
+        time-delay model, its dictionary's ``embed(data)``), with at least one transition.
+
+    Returns
     -------
+    ndarray (n_transitions, k)
+        One row r_t per transition, the rows of each trajectory in time order, trajectory after
+        trajectory.
+
+    Raises
+    ------
+    KoopocError
+        When ``model`` is not a LiftedModel, ``data`` not Trajectories, their dimensions differ,
+        or ``data`` holds no transition.
+
+    Examples
+    --------
     >>> one_step_residuals(model, data).shape                              # doctest: +SKIP
     (600, 2)
     """
@@ -128,8 +149,27 @@ def residual_covariance(model: LiftedModel, data: Trajectories) -> np.ndarray:
     """The process covariance W = (1/n) sum_t r_t r_t^T of the one-step residuals (k, k); see the
     module docstring for why it is not mean-removed.
 
-    Example
+    Parameters
+    ----------
+    model : LiftedModel
+        The lifted model (a DeepKoopman's ``to_lifted()``); its ``advance`` gives the
+        prediction, with the bilinear terms when it has them.
+    data : Trajectories
+        Transitions in the model's own states and inputs (``nx`` and ``nu`` the model's; for a
+        time-delay model, its dictionary's ``embed(data)``), with at least one transition.
+
+    Returns
     -------
+    ndarray (k, k)
+        W, symmetric positive semidefinite; zero in the directions the model predicts exactly.
+
+    Raises
+    ------
+    KoopocError
+        As :func:`one_step_residuals`.
+
+    Examples
+    --------
     >>> residual_covariance(model, data).shape                             # doctest: +SKIP
     (2, 2)
     """
@@ -188,8 +228,8 @@ class KalmanFilter:
     y : ndarray (k,)
         The current lifted estimate.
 
-    Example
-    -------
+    Examples
+    --------
     >>> import numpy as np, koopoc as kp
     >>> model = kp.EDMD(kp.dictionaries.Identity()).fit(kp.Trajectories(
     ...     np.cumsum(np.ones((2, 6, 1)), axis=1), np.ones((2, 5, 1)), dt=1.0))
@@ -274,7 +314,15 @@ class KalmanFilter:
         return P @ Hy.T @ np.linalg.inv(Hy @ P @ Hy.T + self.V), P
 
     def reset(self, x0=None) -> None:
-        """Start again from ``x0`` (default the constructor's) with the initial covariance."""
+        """Start again from ``x0`` (default the constructor's) with the initial covariance.
+
+        Parameters
+        ----------
+        x0 : array_like (nx,), optional
+            The state estimate to start from, lifted to y; default the constructor's ``x0``.
+            ``P`` goes back to the initial covariance (the steady-state a priori one for a
+            constant gain).
+        """
         x0 = self.x0 if x0 is None else as_array(x0, "x0", (self.model.nx,))
         self.y = self.model.lift(x0)
         self.P = self.P0.copy()
@@ -292,7 +340,20 @@ class KalmanFilter:
         return self._readout(self.y)[0]
 
     def update(self, measurement) -> np.ndarray:
-        """The measurement update with o (p,); returns the state estimate (nx,)."""
+        """The measurement update with o (p,); returns the state estimate (nx,).
+
+        Parameters
+        ----------
+        measurement : array_like (p,)
+            The measured values o = H x + v, in the order of ``H``'s rows. The innovation of a
+            measured angle (a row of H that picks one of the model's ``angles``) is wrapped to
+            [-pi, pi).
+
+        Returns
+        -------
+        ndarray (nx,)
+            The a posteriori state estimate, C y or decode(y) (also :attr:`x`).
+        """
         o = as_array(measurement, "measurement", (self.n_measurements,))
         x, J = self._readout(self.y)
         e = o - self.H @ x
@@ -309,7 +370,14 @@ class KalmanFilter:
         return self.x
 
     def predict(self, u) -> None:
-        """The time update with the applied input u (nu,)."""
+        """The time update with the applied input u (nu,).
+
+        Parameters
+        ----------
+        u : array_like (nu,)
+            The input applied since the last :meth:`update`. The time-varying filter also
+            propagates ``P`` with the model's Jacobian at (y, u) plus ``W``.
+        """
         u = as_array(np.reshape(u, -1), "u", (self.model.nu,))
         if not self.steady_state:
             F = self.model.jacobians(self.y, u)[0]
@@ -318,7 +386,22 @@ class KalmanFilter:
 
     def filter(self, measurements, inputs) -> np.ndarray:
         """Estimates (T + 1, nx) of a recorded run: measurements (T + 1, p) and the inputs applied
-        between them (T, nu), from the current state of the filter (``reset`` first to start over)."""
+        between them (T, nu), from the current state of the filter (``reset`` first to start over).
+
+        Parameters
+        ----------
+        measurements : array_like (T + 1, p)
+            The measurements o_0 ... o_T, one row per sample.
+        inputs : array_like (T, nu)
+            The inputs u_0 ... u_{T-1} applied between them.
+
+        Returns
+        -------
+        ndarray (T + 1, nx)
+            The a posteriori estimates: row t after :meth:`update` with o_t, which is followed by
+            :meth:`predict` with u_t. The filter is left after the last update (no prediction
+            past o_T).
+        """
         O = as_array(measurements, "measurements", (None, self.n_measurements))
         U = as_array(np.reshape(inputs, (len(O) - 1, -1)) if np.size(inputs) == 0 else inputs, "inputs",
                      (len(O) - 1, self.model.nu))
