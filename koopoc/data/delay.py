@@ -170,12 +170,15 @@ def delay_vector(observations, inputs) -> np.ndarray:
     --------
     >>> delay_vector([[1.0], [2.0], [3.0]], [[10.0], [20.0]]).tolist()
     [3.0, 2.0, 1.0, 20.0, 10.0]
+    >>> delay_vector([[1.0, 2.0]], []).tolist()       # d = 1: the latest observation alone
+    [1.0, 2.0]
     """
     O = as_array(observations, "observations", (None, None))
     if O.shape[0] == 0 or O.shape[1] == 0:
         raise KoopocError(f"observations: expected (d, p) with d >= 1 and p >= 1, got shape {O.shape}")
     U = np.asarray(inputs, dtype=float)
-    U = as_array(U.reshape(O.shape[0] - 1, -1) if U.size == 0 else U, "inputs", (O.shape[0] - 1, None))
+    # no past inputs (d = 1, or an autonomous plant): any empty array stands for the (d - 1, 0) block
+    U = as_array(np.zeros((O.shape[0] - 1, 0)) if U.size == 0 else U, "inputs", (O.shape[0] - 1, None))
     return np.concatenate([O[::-1].ravel(), U[::-1].ravel()])
 
 
