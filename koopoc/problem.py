@@ -93,6 +93,11 @@ class ModelSpec:
         options).
     controllers : mapping, optional
         {control interval multiple: (model label, shipped controller folder)}.
+    rollout_refit : mapping, optional
+        Keyword arguments of :func:`koopoc.koopman.rollout_refit.rollout_refit` (``horizon``,
+        ``stride``, ``max_iter``): after the least-squares bilinear refits, their state rows are
+        refitted on the average's multi-step re-lifted error (validated on the validation split,
+        holding ``equilibria``); needs ``bilinear_refit``.
 
     Examples
     --------
@@ -112,9 +117,13 @@ class ModelSpec:
     symmetry: tuple | None = None
     baselines: tuple = ()
     controllers: Mapping = field(default_factory=dict)
+    rollout_refit: Mapping | None = None
 
     def __post_init__(self):
         seeds = tuple(self.ensemble_seeds)
+        if self.rollout_refit is not None and not self.bilinear_refit:
+            raise KoopocError("rollout_refit: it refits the bilinear refits' state rows, expected bilinear_refit=True, "
+                              f"got rollout_refit={dict(self.rollout_refit)} without it")
         if seeds and not self.bilinear_refit:
             raise KoopocError(f"ensemble_seeds: the members serve the averaged bilinear refit, expected "
                               f"bilinear_refit=True, got ensemble_seeds={seeds} without it")

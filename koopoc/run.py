@@ -85,9 +85,16 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
         if problem.model.bilinear_refit and refit_label not in skip:
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
+            equilibria = problem.model.equilibria or None
             refits = [DeepKoopman.load(f).refit(fit_train, input_form="bilinear", keep_eigen_form=False,
-                                                equilibria=problem.model.equilibria or None).to_lifted()
-                      for f in folders]
+                                                equilibria=equilibria) for f in folders]
+            if problem.model.rollout_refit is not None:
+                from .koopman.rollout_refit import rollout_refit   # torch, as the refits above
+
+                refits = rollout_refit(refits, fit_train, equilibria=equilibria, val=problem.model.augmented(val),
+                                       **problem.model.rollout_refit)
+                log.info("rollout refit: %s", refits[0].fit_info["rollout_refit"])
+            refits = [r.to_lifted() for r in refits]
             models[refit_label] = refits[0] if len(refits) == 1 else average(refits)
     for label, dictionary, *options in problem.model.baselines:
         if label not in skip:
