@@ -16,9 +16,8 @@ import time
 import numpy as np
 
 import koopoc as kp
-from koopoc.mpc.schedule import ScheduleMPC, ScheduleNMPC
+from koopoc.pipeline import Schedule, ScheduleMPC, ScheduleNMPC, run_schedule
 from koopoc.report import plain_table
-from koopoc.schedule import Schedule, run_schedule
 
 
 class Timed:
@@ -47,9 +46,9 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=60)
     parser.add_argument("--minutes", type=int, default=60)
     args = parser.parse_args()
-    line = kp.plants.Pipeline()
+    line = kp.pipeline.Pipeline()
     model = kp.load(args.model)
-    x0 = line.steady_state(kp.dispatch.common_frequency(line, 800.0).f)
+    x0 = line.steady_state(kp.pipeline.dispatch.common_frequency(line, 800.0).f)
     schedule = Schedule([0, 1200], [800.0, 900.0])
     weights = dict(flow_weight=1e-2, move_weight=1.0, spread_weight=1.0)
     start = time.perf_counter()

@@ -14,7 +14,7 @@ import pandas as pd
 from _common import size
 
 import koopoc as kp
-from koopoc.advise import advise
+from koopoc.pipeline import advise
 
 MODELS = [Path(__file__).resolve().parent.parent / "models" / name
           for name in ("pipeline", "pipeline-without-NB", "pipeline-without-SF")]
@@ -22,7 +22,7 @@ out = Path("runs") / "advice"
 out.mkdir(parents=True, exist_ok=True)
 
 # the last hours of the line as its historian recorded them (noise, dropouts, repeated rows...)
-record = kp.data.historian.synthesize(hours=size(3.0, 1.0), seed=7, trips_per_day=0.0)
+record = kp.pipeline.synthesize(hours=size(3.0, 1.0), seed=7, trips_per_day=0.0)
 historian = record.write(out / "recent.csv")
 now = pd.Timestamp(record.clean["time"].iloc[-1])
 
@@ -38,7 +38,7 @@ print("\n".join(advice.table().splitlines()[:8]))
 print("written:", ", ".join(str(p) for p in advice.save(out)))
 
 # what the steady dispatch says about the new target, beside the operators' common frequency
-line = kp.plants.Pipeline()
-best, rule = kp.dispatch.optimal(line, 950.0), kp.dispatch.common_frequency(line, 950.0)
+line = kp.pipeline.Pipeline()
+best, rule = kp.pipeline.dispatch.optimal(line, 950.0), kp.pipeline.dispatch.common_frequency(line, 950.0)
 print(f"950 m3/h: cheapest line-up {dict(zip([s.name for s in line.stations], best.f.round(1).tolist()))} at "
       f"{best.power:.0f} kW; one common speed {rule.f[0]:.2f} Hz at {rule.power:.0f} kW")

@@ -1,5 +1,5 @@
 """koopoc: learn linear models of controlled nonlinear plants in a lifted space, control with convex MPC."""
-from . import analysis, data, dispatch, plants
+from . import analysis, data, plants
 from .data import Trajectories
 from .errors import KoopocError
 from .koopman import EDMD, KalmanFilter, LiftedModel, dictionaries, load
@@ -14,7 +14,7 @@ from .simulate import ClosedLoopResult, simulate
 __version__ = "0.1.0"
 __all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
-           "analysis", "data", "dispatch", "dictionaries", "export_c", "load", "load_controller", "plants", "save_controller",
+           "analysis", "data", "dictionaries", "export_c", "load", "load_controller", "pipeline", "plants", "save_controller",
            "simulate"]
 
 
@@ -24,4 +24,8 @@ def __getattr__(name):
         from .koopman import learner_class
 
         return learner_class()
+    if name == "pipeline":     # the industrial case loads on first use: the core never needs it
+        import importlib
+
+        return importlib.import_module(".pipeline", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

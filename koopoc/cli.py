@@ -44,7 +44,7 @@ def _cmd_nmpc(args) -> int:
 
 
 def _run_pipeline(problem, args) -> int:
-    from .pipeline_job import run
+    from .pipeline.job import run
 
     if args.schedule:
         labels = [s.label for s in problem.scenarios]
@@ -88,7 +88,7 @@ def _cmd_train(args) -> int:
     problem = load_problem(args.problem)
     out = args.out or problem.model.shipped.get(args.interval) or f"models/{problem.name}-x{args.interval}"
     if isinstance(problem, PipelineProblem):   # the main model, then one per extra line-up
-        from .pipeline_job import train_model
+        from .pipeline.job import train_model
 
         for i, (lineup_problem, shipped) in enumerate(problem.models()):
             folder = out if i == 0 else shipped or f"models/{problem.name}-{'-'.join(lineup_problem.running)}"
@@ -168,7 +168,7 @@ def _cmd_data(args) -> int:
 
 
 def _cmd_advise(args) -> int:
-    from .advise import advise
+    from .pipeline.advisor import advise
 
     advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
                     horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None,
@@ -316,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     adv.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
     adv.add_argument("--pressure-margin", type=T.number(0.0),
-                     help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.advise.PRESSURE_MARGIN, "
+                     help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.pipeline.advisor.PRESSURE_MARGIN, "
                           "problems/pipeline.py's margin)")
     adv.add_argument("--out", default="advice", type=T.out_folder, help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)

@@ -577,11 +577,11 @@ class ScheduleScenario:
 class PipelineProblem:
     """A pipeline: the line factory ``line(dt)``, its historian, the Deep Koopman model learned
     from it (``ModelSpec``: settings, training, refit, ``shipped`` folder under key 1), the schedule
-    MPC's options (:class:`koopoc.mpc.ScheduleMPC`, with ``horizon``), the operator rule's PI
+    MPC's options (:class:`koopoc.pipeline.ScheduleMPC`, with ``horizon``), the operator rule's PI
     settings, and the schedules the controllers are compared on. ``lineups``: more line-ups to
     learn a model for, each (running station names, shipped folder), trained with the same
     settings on the historian's stretches that ran it; with them Koopman MPC takes each target's
-    line-up from the dispatch table (:func:`koopoc.mpc.dispatch_lineups`).
+    line-up from the dispatch table (:func:`koopoc.pipeline.dispatch_lineups`).
     ``lineup_historian``: fields of :class:`HistorianSpec` the line-ups' models learn from instead
     (another record, e.g. of operators who stop stations by a line-up table).
 

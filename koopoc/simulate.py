@@ -277,7 +277,7 @@ def check_consistent(plant, controller) -> None:
     sampling interval ``dt`` (relative tolerance 1e-9), and the state and input names, unless
     either side has only koopoc's placeholders (x0, x1, ... / u0, u1, ...). State names are not
     compared for a controller that reads the plant's state through a map of its own (a ``measure``
-    that is not None, as :class:`koopoc.mpc.schedule.ScheduleMPC` may).
+    that is not None, as :class:`koopoc.pipeline.ScheduleMPC` may).
 
     Raises
     ------

@@ -13,7 +13,7 @@ STATIONS = ("HS", "WR", "GL", "NB", "SF")
 
 problem = kp.PipelineProblem(
     name="pipeline",
-    line=kp.plants.Pipeline,
+    line=kp.pipeline.Pipeline,
     historian=kp.HistorianSpec(
         states=("delivery_flow",) + tuple(f"Ps_{s}" for s in STATIONS[1:]) + tuple(f"Pd_{s}" for s in STATIONS)
         + ("power",),

@@ -12,7 +12,7 @@ INPUTS = ["f_HS", "f_GL"]
 
 @pytest.fixture(scope="module")
 def record():
-    return historian.synthesize(hours=2.0, seed=3)
+    return kp.pipeline.synthesize(hours=2.0, seed=3)
 
 
 def tags_for(record, names):
@@ -31,7 +31,7 @@ def read_clean(frame, **kw):
 
 
 def test_synthesized_record_is_the_simulated_line_and_is_reproducible(record):
-    again = historian.synthesize(hours=2.0, seed=3)
+    again = kp.pipeline.synthesize(hours=2.0, seed=3)
     pd.testing.assert_frame_equal(record.frame, again.frame)
     assert len(record.clean) == 7200
     # the clean record is the plant's own output: power equals the sum of the stations'
@@ -39,8 +39,8 @@ def test_synthesized_record_is_the_simulated_line_and_is_reproducible(record):
     assert np.allclose(record.clean[stations].sum(axis=1), record.clean["LINE_KW"])
     kinds = {f["kind"] for f in record.faults}
     assert {"dropout", "stuck", "outage", "duplicate", "out_of_order"} <= kinds
-    assert len(historian.synthesize(hours=2.0, seed=4).frame) != len(record.frame) or \
-        not historian.synthesize(hours=2.0, seed=4).frame.equals(record.frame)
+    assert len(kp.pipeline.synthesize(hours=2.0, seed=4).frame) != len(record.frame) or \
+        not kp.pipeline.synthesize(hours=2.0, seed=4).frame.equals(record.frame)
 
 
 def test_read_repairs_the_synthesized_faults_and_recovers_the_clean_record(record):
@@ -200,7 +200,7 @@ def test_by_lineup_splits_where_a_station_stops_or_starts():
 
 
 def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
-    record = historian.synthesize(hours=6.0, seed=2, schedule_hours=(1.0, 1.5), lineup_table=True, faults=False)
+    record = kp.pipeline.synthesize(hours=6.0, seed=2, schedule_hours=(1.0, 1.5), lineup_table=True, faults=False)
     changes = [f for f in record.faults if f["kind"] == "lineup"]
     assert changes
     inputs = [f"f_{s}" for s in ("HS", "WR", "GL", "NB", "SF")]
@@ -208,11 +208,11 @@ def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
                           tags=tags_for(record, ["delivery_flow"] + inputs), dt=60)
     parts = historian.by_lineup(data, min_steps=1)
     assert len(parts) >= 2 and tuple(inputs) in parts
-    line = kp.plants.Pipeline()
+    line = kp.pipeline.Pipeline()
     clean = record.clean
     for change in changes:   # the line-up chosen is the dispatch optimum's for the target then
         row = clean[clean["time"] == change["start"]].iloc[0]
-        best = kp.dispatch.optimal(line, row["SCHEDULE_FLOW"]).f
+        best = kp.pipeline.dispatch.optimal(line, row["SCHEDULE_FLOW"]).f
         assert change["running"] == [s.name for s, f in zip(line.stations, best) if f > 0]
     # under a partial line-up the operators still trim single stations: steps where one running
     # station moves by a trim (>= 1 Hz) and the others hardly move (a model needs that to tell them apart)

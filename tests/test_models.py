@@ -47,7 +47,7 @@ def test_card_metrics_hold(folder, data_cache, historian_cache):
     assert model.dt == pytest.approx(card["dt"])
     if isinstance(problem, kp.PipelineProblem):   # learned from a historian, judged on its held-out days
         from koopoc.koopman.evaluate import koopman_loss
-        from koopoc.pipeline_job import historian_splits
+        from koopoc.pipeline.job import historian_splits
 
         lineup = card["data"]["historian"]["lineup"]
         if lineup:

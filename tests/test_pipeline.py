@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.plants.pipeline import G, Segment, Station
+from koopoc.pipeline.line import G, Segment, Station
 
 
 @pytest.fixture(scope="module")
 def line():
-    return kp.plants.Pipeline()
+    return kp.pipeline.Pipeline()
 
 
 def colebrook(reynolds, relative_roughness):
@@ -104,23 +104,23 @@ def test_speeds_between_stop_and_minimum_are_refused(line):
     with pytest.raises(kp.KoopocError, match="station WR must run within"):
         line.steady_state([50.0, 20.0, 50.0, 50.0, 50.0])
     with pytest.raises(kp.KoopocError, match="one segment downstream of each"):
-        kp.plants.Pipeline(segments=line.segments[:3])
+        kp.pipeline.Pipeline(segments=line.segments[:3])
     with pytest.raises(kp.KoopocError, match="rated_head must be below shutoff_head"):
         Station("X", shutoff_head=100.0, rated_flow=900.0, rated_head=120.0, best_efficiency=0.8, elevation=0.0)
 
 
 def test_common_frequency_delivers_the_flow(line):
     for flow in (650.0, 900.0, 1040.0):
-        point = kp.dispatch.common_frequency(line, flow)
+        point = kp.pipeline.dispatch.common_frequency(line, flow)
         assert np.ptp(point.f) == 0
         assert point.flow == pytest.approx(flow, rel=1e-8)
     with pytest.raises(kp.KoopocError, match=r"above what stations .* deliver at their common maximum 60.0 Hz \(1060"):
-        kp.dispatch.common_frequency(line, 1200.0)
+        kp.pipeline.dispatch.common_frequency(line, 1200.0)
 
 
 def two_station_line():
     stations = (Station("A", 900.0, 800.0, 700.0, 0.82, 0.0), Station("B", 700.0, 700.0, 560.0, 0.78, 20.0))
-    return kp.plants.Pipeline(stations=stations, segments=(Segment(55e3, 20.0), Segment(50e3, 0.0)))
+    return kp.pipeline.Pipeline(stations=stations, segments=(Segment(55e3, 20.0), Segment(50e3, 0.0)))
 
 
 def brute_force_power(line, flow, grid=1201):
@@ -150,58 +150,58 @@ def brute_force_power(line, flow, grid=1201):
 
 def test_optimal_dispatch_matches_a_brute_force_search():
     line = two_station_line()
-    low, high = kp.dispatch.deliverable_range(line)
+    low, high = kp.pipeline.dispatch.deliverable_range(line)
     for flow in np.linspace(low, high, 5)[1:-1]:
-        best = kp.dispatch.optimal(line, flow)
+        best = kp.pipeline.dispatch.optimal(line, flow)
         reference = brute_force_power(line, flow)
         assert best.power <= reference * (1 + 1e-6)
         assert best.power == pytest.approx(reference, rel=1e-4)
     with pytest.raises(kp.KoopocError, match=rf"the line delivers {low:.1f} to {high:.1f} m3/h"):
-        kp.dispatch.optimal(line, 0.9 * low)
+        kp.pipeline.dispatch.optimal(line, 0.9 * low)
 
 
 def test_optimal_dispatch_beats_the_rule_and_keeps_the_limits(line):
     for flow in (700.0, 950.0):
-        best = kp.dispatch.optimal(line, flow)
-        rule = kp.dispatch.common_frequency(line, flow)
+        best = kp.pipeline.dispatch.optimal(line, flow)
+        rule = kp.pipeline.dispatch.common_frequency(line, flow)
         assert best.power <= rule.power + 1e-9
         assert best.flow == pytest.approx(flow, rel=1e-6)
         assert best.discharge.max() <= line.maop * (1 + 1e-6)
         assert best.suction[1:].min() >= line.min_suction * (1 - 1e-6)
         assert len(best.lineups) == 31
     with pytest.raises(kp.KoopocError, match=r"no line-up delivers 1500.0 m3/h .* to 106\d\.\d m3/h"):
-        kp.dispatch.optimal(line, 1500.0)
-    assert kp.dispatch.max_flow(line) == pytest.approx(1060, rel=0.01)
+        kp.pipeline.dispatch.optimal(line, 1500.0)
+    assert kp.pipeline.dispatch.max_flow(line) == pytest.approx(1060, rel=0.01)
 
 
 def test_optimal_energy_sums_the_optimum_over_the_record(line):
     # on the grid the sum is exact: 30 min at 800 and 30 min at 900 m3/h
     flows = np.r_[np.full(1800, 800.0), np.full(1800, 900.0)]
-    exact = (kp.dispatch.optimal(line, 800.0).power + kp.dispatch.optimal(line, 900.0).power) / 2
-    assert kp.dispatch.optimal_energy(line, flows, resolution=100.0) == pytest.approx(exact, rel=1e-9)
+    exact = (kp.pipeline.dispatch.optimal(line, 800.0).power + kp.pipeline.dispatch.optimal(line, 900.0).power) / 2
+    assert kp.pipeline.dispatch.optimal_energy(line, flows, resolution=100.0) == pytest.approx(exact, rel=1e-9)
     # between grid points it interpolates: 853 m3/h between the optima at 850 and 860
     cache = {}
     record = np.r_[np.full(30, 850.0), np.full(30, 853.0), np.full(30, 860.0)]
-    expected = [kp.dispatch.optimal(line, q).power for q in (850.0, 853.0, 860.0)]
+    expected = [kp.pipeline.dispatch.optimal(line, q).power for q in (850.0, 853.0, 860.0)]
     interpolated = 0.7 * expected[0] + 0.3 * expected[2]
-    assert kp.dispatch.optimal_energy(line, record, dt=60.0, cache=cache) == pytest.approx(
+    assert kp.pipeline.dispatch.optimal_energy(line, record, dt=60.0, cache=cache) == pytest.approx(
         (expected[0] + interpolated + expected[2]) * 30 * 60 / 3600, rel=1e-9)
     assert interpolated == pytest.approx(expected[1], rel=5e-3)
     assert sorted(cache) == [850.0, 860.0]   # the optima it solved, kept for the next record
     with pytest.raises(kp.KoopocError, match="flows: expected positive finite flows"):
-        kp.dispatch.optimal_energy(line, [800.0, float("nan")])
+        kp.pipeline.dispatch.optimal_energy(line, [800.0, float("nan")])
 
 
 def test_pi_rule_settles_on_the_target_and_never_leaves_the_speed_range():
-    line = kp.plants.Pipeline(dt=10.0, substeps=10)
-    rule = kp.mpc.CommonFrequencyPI(line)
+    line = kp.pipeline.Pipeline(dt=10.0, substeps=10)
+    rule = kp.pipeline.CommonFrequencyPI(line)
     x0 = line.steady_state([50.0] * 5)
     ref = np.tile(x0, (361, 1))
     ref[:, line.flow_index] = 900.0
     res = kp.simulate(line, rule, x0, ref)
     assert res.x[-1, line.flow_index] == pytest.approx(900.0, rel=1e-3)
     # the steady speed is the one the steady-state rule computes
-    assert res.u[-1, 0] == pytest.approx(kp.dispatch.common_frequency(line, 900.0).f[0], abs=5e-3)
+    assert res.u[-1, 0] == pytest.approx(kp.pipeline.dispatch.common_frequency(line, 900.0).f[0], abs=5e-3)
     # a target beyond capacity holds the speed at the maximum, saturated, without winding up
     ref[:, line.flow_index] = 1500.0
     res = kp.simulate(line, rule, x0, ref)
@@ -210,12 +210,12 @@ def test_pi_rule_settles_on_the_target_and_never_leaves_the_speed_range():
     res = kp.simulate(line, rule, x0, ref)
     assert res.u[91, 0] < 60.0  # leaves the limit on the first step the error changes sign
     with pytest.raises(kp.KoopocError, match="running: expected a non-empty list of station names"):
-        kp.mpc.CommonFrequencyPI(line, running=["XX"])
+        kp.pipeline.CommonFrequencyPI(line, running=["XX"])
 
 
 def test_pi_rule_restarts_from_a_given_frequency():
-    line = kp.plants.Pipeline(dt=10.0, substeps=10)
-    rule = kp.mpc.CommonFrequencyPI(line)
+    line = kp.pipeline.Pipeline(dt=10.0, substeps=10)
+    rule = kp.pipeline.CommonFrequencyPI(line)
     x = line.steady_state([50.0] * 5)
     x[line.speed_slice][3] = 0.0   # a station just restarted: its drive still near 0 Hz
     at_target = x.copy()            # no flow error: the first step stays where it starts
@@ -226,7 +226,7 @@ def test_pi_rule_restarts_from_a_given_frequency():
 
 
 def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
-    from koopoc.mpc import dispatch_lineups
+    from koopoc.pipeline import dispatch_lineups
 
     table = dispatch_lineups(line, resolution=10.0)
     assert table(700.0) == ("HS", "WR", "GL", "SF")          # NB stopped at low flow
@@ -235,6 +235,6 @@ def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
 
 
 def test_dispatch_lineups_runs_every_station_beyond_what_the_limits_allow(line):
-    from koopoc.mpc import dispatch_lineups
+    from koopoc.pipeline import dispatch_lineups
 
     assert dispatch_lineups(line, margin=150.0)(1100.0) == ("HS", "WR", "GL", "NB", "SF")

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 
 import koopoc as kp
-from koopoc import pipeline_job
-from koopoc.advise import advise
+from koopoc.pipeline import job as pipeline_job
+from koopoc.pipeline import advise
 from koopoc.cli import main
 from koopoc.data import historian
 
@@ -22,7 +22,7 @@ STATIONS = ("HS", "WR", "GL", "NB", "SF")
 def tiny_problem(folder):
     return kp.PipelineProblem(
         name="pipeline-tiny",
-        line=kp.plants.Pipeline,
+        line=kp.pipeline.Pipeline,
         historian=kp.HistorianSpec(states=("delivery_flow", "Pd_GL", "Ps_NB"), inputs=tuple(f"f_{s}" for s in STATIONS),
                                    dt=60.0, hours=72.0, seed=1, days=(1, 1, 1)),
         model=kp.ModelSpec(deep=dict(num_real=3, num_complex_pairs=1, widths=(8,), seed=0),
@@ -76,7 +76,7 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
     assert "line pack change m3" in text and f" {round(pack, 1) + 0.0:+.1f} |" in row
     card = json.loads((report.parent / "model" / "card.json").read_text())
     assert set(card["metrics"]) == {"val", "test"} and card["metrics"]["test"]["n_windows"] > 0
-    assert card["limits"]["maop"] == kp.plants.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
+    assert card["limits"]["maop"] == kp.pipeline.Pipeline().maop and card["tags"]["DLV_FLOW"] == "delivery_flow"
     for run in results["step"].values():
         assert len(run.t) == 2401 and run.metrics["failed_solves"] == 0
     # NMPC on the line's own equations rides its hard pressure bound where the rule breaks it: on the
@@ -93,7 +93,7 @@ def test_run_trains_from_the_historian_and_reports_both_controllers(tiny_run):
 @pytest.fixture(scope="module")
 def recent(tmp_path_factory):
     folder = tmp_path_factory.mktemp("recent")
-    record = historian.synthesize(hours=1.0, seed=5, trips_per_day=0.0)
+    record = kp.pipeline.synthesize(hours=1.0, seed=5, trips_per_day=0.0)
     path = record.write(folder / "recent.csv")
     last = pd.Timestamp(record.clean["time"].iloc[-1])
     schedule = folder / "schedule.csv"
@@ -159,7 +159,7 @@ def test_advice_refuses_what_it_cannot_answer(tiny_run, recent, tmp_path):
 def test_advice_plans_on_the_model_of_the_lineup_in_force(tmp_path, capsys):
     models = Path(__file__).resolve().parent.parent / "models"
     # operators on the line-up table stop NB at these flows: the line runs without it
-    record = historian.synthesize(hours=1.5, seed=0, lineup_table=True, flow_range=(720.0, 780.0))
+    record = kp.pipeline.synthesize(hours=1.5, seed=0, lineup_table=True, flow_range=(720.0, 780.0))
     assert (record.clean["NB_FREQ_SP"] == 0).all() and (record.clean["SF_FREQ_SP"] > 0).all()
     path = record.write(tmp_path / "recent.csv")
     last = pd.Timestamp(record.clean["time"].iloc[-1])

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.mpc.schedule import ScheduleMPC
-from koopoc.schedule import Schedule, ScheduleRun, run_schedule
+from koopoc.pipeline import ScheduleMPC
+from koopoc.pipeline.schedule import Schedule, ScheduleRun, run_schedule
 
 
 def test_schedule_reads_seconds_and_timestamps_and_refuses_bad_rows(tmp_path):
@@ -142,10 +142,10 @@ def test_schedule_mpc_holds_stopped_stations_at_zero():
 
 
 def test_rule_on_the_line_keeps_the_schedule():
-    line = kp.plants.Pipeline()
+    line = kp.pipeline.Pipeline()
     schedule = Schedule([0, 1800], [800.0, 900.0])
-    x0 = line.steady_state(kp.dispatch.common_frequency(line, 800.0).f)
-    rule = kp.mpc.CommonFrequencyPI(line.with_dt(60.0), dt=60.0)
+    x0 = line.steady_state(kp.pipeline.dispatch.common_frequency(line, 800.0).f)
+    rule = kp.pipeline.CommonFrequencyPI(line.with_dt(60.0), dt=60.0)
     run = run_schedule(line, rule, schedule, x0, 3600)
     assert len(run.t) == 3601 and run.u.shape == (60, 5)
     first, second = run.metrics["periods"]
@@ -155,7 +155,7 @@ def test_rule_on_the_line_keeps_the_schedule():
     assert run.metrics["energy_kwh"] == pytest.approx(np.sum((p[1:] + p[:-1]) / 2) / 3600, rel=1e-4)
     with pytest.raises(kp.KoopocError, match="control_interval: the controller works at 60 s"):
         run_schedule(line, rule, schedule, x0, 600, control_interval=30)
-    assert run.outputs["power"][0] == pytest.approx(kp.dispatch.common_frequency(line, 800.0).power)
+    assert run.outputs["power"][0] == pytest.approx(kp.pipeline.dispatch.common_frequency(line, 800.0).power)
     # the run records the line's pack from its first state on (its physics: tests/test_pipeline.py)
     assert run.line_pack[0] == pytest.approx(line.line_pack(x0)) and run.line_pack.shape == run.t.shape
     assert run.metrics["line_pack_change_m3"] == pytest.approx(run.line_pack[-1] - run.line_pack[0])
@@ -164,7 +164,7 @@ def test_rule_on_the_line_keeps_the_schedule():
 def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     _, _, model = toy_model()
     table = lambda flow: ("A",) if flow < 600 else ("A", "B")  # noqa: E731
-    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+    mpc = kp.pipeline.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
                                    f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
     line, x = ToyLine(), np.zeros(3)
     targets = [500.0] * 15 + [900.0] * 15
@@ -178,7 +178,7 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     # stopping B: first the line-up in force holds it at its minimum speed; after shed_hold more
     # intervals there (and inside the limits) the line-up without it, on its own model, takes over
     _, _, alone = toy_model()
-    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
+    mpc = kp.pipeline.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
                                    f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, shed_hold=3)
     x, applied = np.zeros(3), []
     for target in [900.0] * 10 + [500.0] * 20:
@@ -191,7 +191,7 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     assert x[0] == pytest.approx(500.0, rel=1e-3)
     # a stop only from inside the limits: A alone cannot keep Pd_A = 80 f_A below 2300 kPa at its
     # minimum, so the shed never gets there and is given up after shed_limit intervals
-    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
+    mpc = kp.pipeline.LineupScheduleMPC({("A", "B"): model, ("A",): alone}, table, 10, f_min=[30.0, 30.0],
                                    f_max=[60.0, 60.0], maop=2300.0, min_suction=-1e5, shed_hold=3, shed_limit=6)
     x = np.zeros(3)
     for target in [900.0] * 10 + [500.0] * 10 + [450.0]:
@@ -199,11 +199,11 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     assert mpc.shedding == [False] * 10 + [True] * 6 + [False] * 4 + [True]   # the new target tries again
     assert mpc.lineups == [("A", "B")] * 21 and mpc.shed_given_up == 1
     with pytest.raises(kp.KoopocError, match="du_max: a line-up switch caps a station"):
-        kp.mpc.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5,
+        kp.pipeline.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5,
                                  min_suction=-1e5, du_max=2.0)
     # seen ahead, a change within the line-up is started early; one that stops a station is not
     def first_move(flows):
-        mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
+        mpc = kp.pipeline.LineupScheduleMPC({("A", "B"): model, ("A",): model}, table, 10, f_min=[30.0, 30.0],
                                        f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5)
         x = np.zeros(3)
         for _ in range(15):
@@ -219,14 +219,14 @@ def test_lineup_mpc_switches_models_with_the_line_up_the_table_gives():
     np.testing.assert_array_equal(first_move([900.0] * 3 + [990.0] * 3 + [500.0] * 5),
                                   first_move([900.0] * 3 + [990.0] * 8))
     # a line-up without a model keeps the one in force
-    mpc = kp.mpc.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
+    mpc = kp.pipeline.LineupScheduleMPC({("A", "B"): model}, table, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0],
                                             maop=1e5, min_suction=-1e5)
     mpc(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1)))
     assert mpc.lineups == [("A", "B")]
 
 
 def test_a_schedule_file_out_of_order_or_without_rows_is_refused(tmp_path):
-    from koopoc.schedule import Schedule
+    from koopoc.pipeline.schedule import Schedule
 
     path = tmp_path / "s.csv"
     path.write_text("time,flow\n")

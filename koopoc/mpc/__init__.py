@@ -1,11 +1,9 @@
-"""Controllers: NMPC on the true plant, Koopman MPC, LQR, the pipeline operator's PI rule; every controller follows the protocol in :mod:`koopoc.mpc.base`."""
+"""Controllers: NMPC on the true plant, Koopman MPC, LQR on the lift; every controller follows the
+protocol in :mod:`koopoc.mpc.base`. The pipeline's schedule controllers are in
+:mod:`koopoc.pipeline.control`."""
 from .base import SolveStats
 from .koopman import KoopmanMPC
 from .lqr import LiftedLQR
 from .nmpc import NMPC
-from .lineups import LineupScheduleMPC, dispatch_lineups
-from .rule import CommonFrequencyPI
-from .schedule import ScheduleMPC, ScheduleNMPC
 
-__all__ = ["CommonFrequencyPI", "KoopmanMPC", "LiftedLQR", "LineupScheduleMPC", "NMPC", "ScheduleMPC", "ScheduleNMPC",
-           "SolveStats", "dispatch_lineups"]
+__all__ = ["KoopmanMPC", "LiftedLQR", "NMPC", "SolveStats"]

@@ -1,6 +1,6 @@
-"""Historian data: a synthesized pipeline historian and the reader that turns any historian export
-(timestamped CSV or Parquet) into Trajectories."""
-from .reading import by_lineup, read
-from .synthesis import Historian, pipeline_tags, synthesize
+"""Historian data: the reader that turns any historian export (timestamped CSV or Parquet) into
+Trajectories, and the split of a record by line-up. A synthesized pipeline historian to read is
+:func:`koopoc.pipeline.synthesize`."""
+from .reading import by_lineup, read, timestamps
 
-__all__ = ["Historian", "by_lineup", "pipeline_tags", "read", "synthesize"]
+__all__ = ["by_lineup", "read", "timestamps"]

@@ -260,12 +260,14 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time
 
     Examples
     --------
-    >>> import koopoc as kp
-    >>> record = kp.data.historian.synthesize(hours=0.5, seed=1)
-    >>> data = kp.data.historian.read(record.frame, states=["delivery_flow"], inputs=["f_HS"],
-    ...                               tags={"DLV_FLOW": "delivery_flow", "HS_FREQ_SP": "f_HS"}, dt=10)
-    >>> data.dt, data.meta["historian"]["duplicates"] == record.faults[-2]["rows"]
-    (10.0, True)
+    >>> import numpy as np, pandas as pd, koopoc as kp
+    >>> frame = pd.DataFrame({"time": pd.date_range("2026-03-01", periods=600, freq="s", tz="UTC"),
+    ...                       "FLOW": np.linspace(800.0, 830.0, 600), "SPEED_SP": 50.0})
+    >>> frame = pd.concat([frame, frame.iloc[[7]]])       # a row sent twice
+    >>> data = kp.data.historian.read(frame, states=["flow"], inputs=["f"],
+    ...                               tags={"FLOW": "flow", "SPEED_SP": "f"}, dt=10)
+    >>> data.dt, data.n_samples, data.meta["historian"]["duplicates"]
+    (10.0, 59, 1)
     """
     states, inputs = ([c] if isinstance(c, str) else list(c) for c in (states, inputs))
     if not states:

@@ -1,6 +1,6 @@
 """Steady-state dispatch of a pump pipeline: the cheapest station line-up and speeds for a flow.
 
-At steady state every segment of a :class:`~koopoc.plants.Pipeline` carries the same flow Q, and the
+At steady state every segment of a :class:`~koopoc.pipeline.Pipeline` carries the same flow Q, and the
 stations' heads must balance friction, elevation and the terminal pressure. For a delivery flow Q
 this is, for each line-up (which stations run), a small NLP over the running stations' speeds::
 
@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from .errors import KoopocError, check_positive
+from ..errors import KoopocError, check_positive
 
 
 @dataclass(frozen=True)
@@ -97,8 +97,8 @@ def common_frequency(line, flow, running=None) -> Dispatch:
     Examples
     --------
     >>> import koopoc as kp
-    >>> line = kp.plants.Pipeline()
-    >>> round(float(kp.dispatch.common_frequency(line, 900.0).f[0]), 2)
+    >>> line = kp.pipeline.Pipeline()
+    >>> round(float(kp.pipeline.dispatch.common_frequency(line, 900.0).f[0]), 2)
     51.41
     """
     flow = _check_flow(flow)
@@ -141,9 +141,9 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
     Examples
     --------
     >>> import koopoc as kp
-    >>> line = kp.plants.Pipeline()
-    >>> best = kp.dispatch.optimal(line, 900.0)
-    >>> best.power <= kp.dispatch.common_frequency(line, 900.0).power
+    >>> line = kp.pipeline.Pipeline()
+    >>> best = kp.pipeline.dispatch.optimal(line, 900.0)
+    >>> best.power <= kp.pipeline.dispatch.common_frequency(line, 900.0).power
     True
     """
     flow = _check_flow(flow)
@@ -197,9 +197,9 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
     Examples
     --------
     >>> import koopoc as kp
-    >>> line = kp.plants.Pipeline()
-    >>> kwh = kp.dispatch.optimal_energy(line, [800.0] * 3600)
-    >>> round(kwh) == round(kp.dispatch.optimal(line, 800.0).power)
+    >>> line = kp.pipeline.Pipeline()
+    >>> kwh = kp.pipeline.dispatch.optimal_energy(line, [800.0] * 3600)
+    >>> round(kwh) == round(kp.pipeline.dispatch.optimal(line, 800.0).power)
     True
     """
     check_positive(dt, "dt")

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
-from .koopman import KoopmanMPC, as_lifted
+from ...errors import KoopocError, as_array, check_positive
+from ...mpc.koopman import KoopmanMPC, as_lifted
 
 
 class ScheduleMPC:
@@ -259,82 +259,3 @@ def line_measurement(line, state_names):
         return np.array([y[n] for n in names]), np.asarray(x)[line.speed_slice]
 
     return measure
-
-
-class ScheduleNMPC:
-    """NMPC on the line's own model (the simulator's equations) for the same schedule task as
-    :class:`ScheduleMPC`: ``Q`` on the delivery flow, ``R_delta`` on moves, ``R`` on the running
-    stations' speed spread, the speed ranges, and the MAOP and minimum suction as hard bounds on
-    the line's pressures; it takes over from the drive speeds in force at its first call.
-
-    Parameters
-    ----------
-    line : Pipeline
-        The line, whose equations the NMPC predicts with.
-    horizon : int
-        Control intervals ahead.
-    dt : float, default 60.0
-        Control interval in seconds.
-    substeps : int, default 10
-        RK4 steps per control interval.
-    running : sequence of str, optional
-        The running stations (default all).
-    flow_weight, move_weight, spread_weight : float
-        As for :class:`ScheduleMPC`.
-    max_iter : int, default 100
-        IPOPT's iteration limit.
-    """
-
-    def __init__(self, line, horizon: int, *, dt: float = 60.0, substeps: int = 10, running=None,
-                 flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, max_iter: int = 100):
-        from .nmpc import NMPC
-
-        model = line.replaced(dt=float(dt), substeps=substeps)
-        names = [s.name for s in line.stations]
-        on = running_mask(names, running)
-        Q = np.zeros(line.nx)
-        Q[line.flow_index] = flow_weight
-        share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
-        y_min = np.full(len(line.output_names), -np.inf)
-        y_max = np.full(len(line.output_names), np.inf)
-        for i, n in enumerate(line.output_names):
-            if n.startswith("Pd_"):
-                y_max[i] = line.maop
-            elif n.startswith("Ps_") and n != f"Ps_{names[0]}":  # the origin's suction is held by its tank
-                y_min[i] = line.min_suction
-        f_min = np.array([s.f_min for s in line.stations])
-        f_max = np.array([s.f_max for s in line.stations])
-        self.nmpc = NMPC(model, horizon, Q=Q, R=spread_weight * share, R_delta=move_weight * np.eye(line.nu),
-                         u_min=np.where(on, f_min, 0.0), u_max=np.where(on, f_max, 0.0), x_min=np.full(line.nx, -np.inf),
-                         x_max=np.full(line.nx, np.inf), output_bounds=(line.h, y_min, y_max), max_iter=max_iter)
-        self.line, self.horizon, self.running, self.dt = line, int(horizon), on, float(dt)
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the warm start; the next call takes over from the drive speeds in force."""
-        self.nmpc.reset()
-        self.stats, self._started = None, False
-
-    def __call__(self, x, reference, u_reference=None) -> np.ndarray:
-        """The speed set points for the next control interval.
-
-        Parameters
-        ----------
-        x : array_like
-            The line's state.
-        reference : array_like, shape (horizon + 1, nx)
-            Reference rows r_0 .. r_N, r_0 now; the flow target is read from the delivery flow's column.
-        u_reference : array_like, optional
-            Not used (the protocol's argument).
-
-        Returns
-        -------
-        ndarray, shape (nu,)
-        """
-        x = np.asarray(x, dtype=float)
-        if not self._started:
-            self.nmpc.reset(u_previous=np.where(self.running, x[self.line.speed_slice], 0.0))
-            self._started = True
-        u = np.where(self.running, self.nmpc(x, reference), 0.0)
-        self.stats = self.nmpc.stats
-        return u

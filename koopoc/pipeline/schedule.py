@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import KoopocError, as_array, check_positive
-from .mpc.base import SolveStats
+from ..errors import KoopocError, as_array, check_positive
+from ..mpc.base import SolveStats
 
 
 @dataclass(frozen=True)

@@ -164,7 +164,7 @@ class Pipeline(Plant):
     Examples
     --------
     >>> import koopoc as kp
-    >>> line = kp.plants.Pipeline()
+    >>> line = kp.pipeline.Pipeline()
     >>> x = line.steady_state([55.0] * 5)
     >>> round(float(line.outputs(x)["delivery_flow"]))
     967

@@ -3,7 +3,7 @@ the historian, the recent historian and the delivery schedule. Advisory only: it
 prints a table, and talks to no control system.
 
 The latest clean stretch of the historian gives the line's state and the set points in force; the
-schedule MPC (:class:`koopoc.mpc.ScheduleMPC`) plans the running stations' set points over its
+schedule MPC (:class:`koopoc.pipeline.ScheduleMPC`) plans the running stations' set points over its
 horizon within the speed ranges, the MAOP and the minimum suction, and the model predicts the
 flow, pressures and power that plan gives. A schedule above what the model says the line can
 carry, a historian too stale or too short, a tag the model needs that the historian lacks, or a
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import KoopocError, check_positive
-from .koopman import load
-from .mpc.schedule import ScheduleMPC
+from ..errors import KoopocError, check_positive
+from ..koopman import load
+from .control.schedule_mpc import ScheduleMPC
 from .schedule import Schedule
 
 PRESSURE_MARGIN = 150.0     # kPa, problems/pipeline.py's: three times the shipped model's worst one-step RMS discharge error
@@ -177,11 +177,11 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         kPa the plan keeps inside the MAOP and the minimum suction, and the capacity it reports is
         what the line carries within them (default :data:`PRESSURE_MARGIN`).
     horizon, options : optional
-        The MPC's horizon (default 60) and further :class:`~koopoc.mpc.ScheduleMPC` options.
+        The MPC's horizon (default 60) and further :class:`~koopoc.pipeline.ScheduleMPC` options.
     """
     import pandas as pd
 
-    from .data.historian import read
+    from ..data.historian import read
 
     check_positive(max_age, "max_age")
     check_positive(min_history, "min_history", integer=True)

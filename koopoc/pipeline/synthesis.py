@@ -15,7 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import KoopocError, check_positive
+from ..errors import KoopocError, check_positive
+from .control.rule import CommonFrequencyPI
+from .dispatch import common_frequency, deliverable_range, optimal
+from .line import Pipeline
 
 SYNTHESIS_VERSION = 3  # bumped whenever the same seed would give another record (cache keys use it)
 
@@ -97,7 +100,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
 
     Parameters
     ----------
-    line : koopoc.plants.Pipeline, optional
+    line : koopoc.pipeline.Pipeline, optional
         Default the five-station line. Sampled at 1 s whatever its own dt.
     hours : float
         Hours to record.
@@ -117,7 +120,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
         and of trips (10-40 min down). Only stations whose outage leaves a safe flow trip.
     lineup_table : bool
         Operators who, at each schedule change, look up the cheapest line-up for the new target
-        (:func:`koopoc.dispatch.optimal`) and, when it stops stations, run its speeds with one PI
+        (:func:`koopoc.pipeline.dispatch.optimal`) and, when it stops stations, run its speeds with one PI
         correction on all running stations and the same single-station trims (no trips then); with
         every station in the line-up they run the rule. Without it (default) every station always runs.
     faults : bool
@@ -128,15 +131,12 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     Examples
     --------
     >>> import koopoc as kp
-    >>> record = kp.data.historian.synthesize(hours=0.5, seed=1)
+    >>> record = kp.pipeline.synthesize(hours=0.5, seed=1)
     >>> record.frame.shape[1], sorted({f["kind"] for f in record.faults})[:2]
     (24, ['dropout', 'duplicate'])
     """
     import pandas as pd
 
-    from ...dispatch import common_frequency, deliverable_range, optimal
-    from ...mpc.rule import CommonFrequencyPI
-    from ...plants.pipeline import Pipeline
 
     check_positive(hours, "hours")
     check_positive(decision_interval, "decision_interval", integer=True)

@@ -7,8 +7,8 @@ import time
 import numpy as np
 
 from ..dispatch import running_mask
-from ..errors import KoopocError, check_positive
-from .base import SolveStats, check_reference
+from ...errors import KoopocError, check_positive
+from ...mpc.base import SolveStats, check_reference
 
 
 class CommonFrequencyPI:
@@ -22,7 +22,7 @@ class CommonFrequencyPI:
 
     Parameters
     ----------
-    line : koopoc.plants.Pipeline
+    line : koopoc.pipeline.Pipeline
         The line whose stations it sets.
     gain : float
         Hz per m^3/h of flow error.
@@ -39,8 +39,8 @@ class CommonFrequencyPI:
     Examples
     --------
     >>> import numpy as np, koopoc as kp
-    >>> line = kp.plants.Pipeline(dt=10.0, substeps=10)
-    >>> rule = kp.mpc.CommonFrequencyPI(line)
+    >>> line = kp.pipeline.Pipeline(dt=10.0, substeps=10)
+    >>> rule = kp.pipeline.CommonFrequencyPI(line)
     >>> x = line.steady_state([50.0] * 5)
     >>> target = x.copy(); target[line.flow_index] = 900.0
     >>> bool(rule(x, target)[0] > 50.0)  # below target: speed up

@@ -7,8 +7,8 @@ import logging
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
-from .schedule import ScheduleMPC, line_options
+from ...errors import KoopocError, as_array, check_positive
+from .schedule_mpc import ScheduleMPC, line_options
 
 log = logging.getLogger(__name__)
 

@@ -10,22 +10,26 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .data.historian import by_lineup, read, synthesize
-from .data.historian.reading import timestamps
-from .data.historian.synthesis import SYNTHESIS_VERSION
+from typing import TYPE_CHECKING
+
+from .. import __version__
+from ..data.historian import by_lineup, read, timestamps
+from ..errors import KoopocError
+from ..files import new_run_folder
+from ..koopman import load
+from ..koopman.evaluate import koopman_loss
+from ..koopman.folder import record_files
+from ..resources import cache_dir
+from .control.lineups import LineupScheduleMPC, dispatch_lineups
+from .control.rule import CommonFrequencyPI
+from .control.schedule_mpc import ScheduleMPC
+from .control.schedule_nmpc import ScheduleNMPC
 from .dispatch import common_frequency, optimal, optimal_energy
-from .errors import KoopocError
-from .files import new_run_folder
-from .resources import cache_dir
-from .koopman import load
-from .koopman.folder import record_files
-from .koopman.evaluate import koopman_loss
-from .mpc.rule import CommonFrequencyPI
-from .mpc.lineups import LineupScheduleMPC, dispatch_lineups
-from .mpc.schedule import ScheduleMPC, ScheduleNMPC
-from .problem import PipelineProblem
 from .schedule import Schedule, run_schedule
+from .synthesis import SYNTHESIS_VERSION, pipeline_tags, synthesize
+
+if TYPE_CHECKING:      # the problem specs are the application's; the job only reads their fields
+    from ..problem import PipelineProblem
 
 
 
@@ -76,8 +80,6 @@ def historian_splits(problem: PipelineProblem, cache=None):
 
 def historian_tags(problem: PipelineProblem) -> dict:
     """The historian tag of each model state and input: the problem's, else the synthesizer's."""
-    from .data.historian import pipeline_tags
-
     if problem.historian.tags is not None:
         return dict(problem.historian.tags)
     wanted = set(problem.historian.states) | set(problem.historian.inputs)
@@ -94,7 +96,7 @@ def operating_limits(line) -> dict:
 def train_model(problem: PipelineProblem, folder, *, progress: bool = True, command: str = "") -> dict:
     """Train the problem's Deep Koopman model on the historian's training days, refit it if the
     problem says so, save it to ``folder`` with a model card; return the card."""
-    from .koopman import learner_class
+    from ..koopman import learner_class
 
     DeepKoopman = learner_class()
 
@@ -137,7 +139,7 @@ def _card_markdown(card: dict) -> str:
         f"# Model card: {card['problem']} Deep Koopman from the historian, dt = {card['dt']:g} s", "",
         f"Rebuild: `{card['rebuild']}`", "",
         "## Data", "",
-        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.data.historian.synthesize`"
+        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.pipeline.synthesize`"
         + "".join(f", {k}={v!r}" for k, v in sorted((h.get("synthesize") or {}).items())) + "), read with "
         f"`kp.data.historian.read` at {h['dt']:g} s; whole days in time order: {h['days'][0]} train, {h['days'][1]} "
         f"validation, {h['days'][2]} test; only the stretches running line-up {h['lineup'] or h['inputs']}. "
@@ -234,7 +236,7 @@ def _report(problem, cards, results, figures) -> str:
     if restricted:
         lines += ["", "Pressure restrictions: " + "; ".join(restricted) + "."]
     lines += ["", "Energy against the optimum at the same flows: the run's energy over what the steady dispatch "
-              "optimum uses for the flow the run delivered, second by second (`kp.dispatch.optimal_energy`: "
+              "optimum uses for the flow the run delivered, second by second (`kp.pipeline.dispatch.optimal_energy`: "
               "transients count). The steady optimum never changes the line pack; a run that ends on a line-up "
               "with higher pressures than it started on has oil pumped in and not yet delivered (line pack "
               "change), whose energy comes back when the pressures fall. A schedule that returns to its start "

@@ -1,0 +1,31 @@
+"""The industrial case: pump stations in series on a crude line, learned from its historian and run
+against delivery schedules.
+
+- :mod:`~koopoc.pipeline.line`: the line itself (:class:`Pipeline`, a :class:`koopoc.Plant`).
+- :mod:`~koopoc.pipeline.dispatch`: the steady dispatch, cheapest and common-frequency.
+- :mod:`~koopoc.pipeline.synthesis`: a historian recorded under operators (:func:`synthesize`).
+- :mod:`~koopoc.pipeline.control`: the schedule MPC on a learned model, across line-ups, NMPC on
+  the line's equations, and the operators' PI rule.
+- :mod:`~koopoc.pipeline.schedule`: a controller against a delivery schedule on the true line.
+- :mod:`~koopoc.pipeline.advisor`: recommended set points from a model, the historian and a schedule.
+- :mod:`~koopoc.pipeline.job`: ``koopoc run pipeline`` and ``koopoc train pipeline`` (imported on use).
+
+The core (plants, data, koopman, mpc, simulate, analysis) never imports this package.
+
+Examples
+--------
+>>> import koopoc as kp
+>>> line = kp.pipeline.Pipeline()
+>>> [s.name for s in line.stations]
+['HS', 'WR', 'GL', 'NB', 'SF']
+"""
+from . import dispatch
+from .advisor import Advice, advise
+from .control import CommonFrequencyPI, LineupScheduleMPC, ScheduleMPC, ScheduleNMPC, dispatch_lineups
+from .line import Pipeline, Segment, Station
+from .schedule import Schedule, ScheduleRun, run_schedule
+from .synthesis import Historian, pipeline_tags, synthesize
+
+__all__ = ["Advice", "CommonFrequencyPI", "Historian", "LineupScheduleMPC", "Pipeline", "Schedule", "ScheduleMPC",
+           "ScheduleNMPC", "ScheduleRun", "Segment", "Station", "advise", "dispatch",
+           "dispatch_lineups", "pipeline_tags", "run_schedule", "synthesize"]
