@@ -634,7 +634,9 @@ class PipelineProblem:
         """
         from dataclasses import replace
 
-        inputs = tuple(f"f_{s}" for s in running)
+        from .pipeline.names import setpoints
+
+        inputs = setpoints(running)
         unknown = [i for i in inputs if i not in self.historian.inputs]
         if unknown or not inputs:
             raise KoopocError(f"running: expected station names of inputs {self.historian.inputs}, got {list(running)}")
@@ -646,7 +648,9 @@ class PipelineProblem:
     @property
     def running(self) -> tuple:
         """The station names of the line-up this problem's model is for."""
-        return tuple(n[2:] for n in (self.historian.lineup or self.historian.inputs))
+        from .pipeline.names import stations_of
+
+        return tuple(s.station for s in stations_of(self.historian.lineup or self.historian.inputs, "historian.inputs"))
 
     def models(self) -> list:
         """(line-up problem, shipped folder) of every model: the main one, then ``lineups``."""

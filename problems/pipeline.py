@@ -9,15 +9,15 @@ both beside the steady dispatch optimum at the flows they held.
 """
 import koopoc as kp
 
-STATIONS = ("HS", "WR", "GL", "NB", "SF")
+STATIONS = [kp.pipeline.StationNames(s) for s in ("HS", "WR", "GL", "NB", "SF")]
 
 problem = kp.PipelineProblem(
     name="pipeline",
     line=kp.pipeline.Pipeline,
     historian=kp.HistorianSpec(
-        states=("delivery_flow",) + tuple(f"Ps_{s}" for s in STATIONS[1:]) + tuple(f"Pd_{s}" for s in STATIONS)
+        states=("delivery_flow",) + tuple(s.suction for s in STATIONS[1:]) + tuple(s.discharge for s in STATIONS)
         + ("power",),
-        inputs=tuple(f"f_{s}" for s in STATIONS),
+        inputs=tuple(s.setpoint for s in STATIONS),
         dt=60.0, hours=14 * 24.0, seed=0, days=(10, 2, 2)),
     model=kp.ModelSpec(
         # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads: the

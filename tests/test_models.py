@@ -51,7 +51,7 @@ def test_card_metrics_hold(folder, data_cache, historian_cache):
 
         lineup = card["data"]["historian"]["lineup"]
         if lineup:
-            problem = problem.for_lineup([n[2:] for n in lineup])
+            problem = problem.for_lineup([s.station for s in kp.pipeline.names.stations_of(lineup)])
         _, val, test = historian_splits(problem, cache=historian_cache)
         training = card["settings"]["training"]
         for name, data in (("val", val), ("test", test)):

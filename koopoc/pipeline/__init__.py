@@ -2,6 +2,7 @@
 against delivery schedules.
 
 - :mod:`~koopoc.pipeline.line`: the line itself (:class:`Pipeline`, a :class:`koopoc.Plant`).
+- :mod:`~koopoc.pipeline.names`: what each station's signals are called (:class:`StationNames`).
 - :mod:`~koopoc.pipeline.dispatch`: the steady dispatch, cheapest and common-frequency.
 - :mod:`~koopoc.pipeline.synthesis`: a historian recorded under operators (:func:`synthesize`).
 - :mod:`~koopoc.pipeline.control`: the schedule MPC on a learned model, across line-ups, NMPC on
@@ -18,14 +19,17 @@ Examples
 >>> line = kp.pipeline.Pipeline()
 >>> [s.name for s in line.stations]
 ['HS', 'WR', 'GL', 'NB', 'SF']
+>>> line.stations[2].names.discharge
+'Pd_GL'
 """
-from . import dispatch
+from . import dispatch, names
 from .advisor import Advice, advise
 from .control import CommonFrequencyPI, LineupScheduleMPC, ScheduleMPC, ScheduleNMPC, dispatch_lineups
 from .line import Pipeline, Segment, Station
+from .names import StationNames, pipeline_tags
 from .schedule import Schedule, ScheduleRun, run_schedule
-from .synthesis import Historian, pipeline_tags, synthesize
+from .synthesis import Historian, synthesize
 
 __all__ = ["Advice", "CommonFrequencyPI", "Historian", "LineupScheduleMPC", "Pipeline", "Schedule", "ScheduleMPC",
-           "ScheduleNMPC", "ScheduleRun", "Segment", "Station", "advise", "dispatch",
-           "dispatch_lineups", "pipeline_tags", "run_schedule", "synthesize"]
+           "ScheduleNMPC", "ScheduleRun", "Segment", "Station", "StationNames", "advise", "dispatch",
+           "dispatch_lineups", "names", "pipeline_tags", "run_schedule", "synthesize"]

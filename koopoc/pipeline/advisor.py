@@ -24,6 +24,7 @@ import numpy as np
 from ..errors import KoopocError, check_positive
 from ..koopman import load
 from .control.schedule_mpc import ScheduleMPC
+from .names import DISCHARGE, SUCTION, StationNames, of_kind, pressure_rows, stations_of
 from .schedule import Schedule
 
 PRESSURE_MARGIN = 150.0     # kPa, problems/pipeline.py's: three times the shipped model's worst one-step RMS discharge error
@@ -53,8 +54,7 @@ class Advice:
         names = [n for n in self.predicted if n in ("delivery_flow", "power")]
         head = ["time", "target"] + [n for n in self.input_names] + [f"pred {n}" for n in names] + ["max Pd", "min Ps"]
         rows = [head]
-        discharge = [k for k in self.predicted if k.startswith("Pd_")]
-        suction = [k for k in self.predicted if k.startswith("Ps_")]
+        discharge, suction = of_kind(self.predicted, DISCHARGE), of_kind(self.predicted, SUCTION)
         for k, t in enumerate(self.times):
             row = [t, f"{self.targets[k]:.0f}"] + [f"{v:.2f}" for v in self.setpoints[k]]
             row += [f"{self.predicted[n][k + 1]:.1f}" for n in names]
@@ -93,7 +93,8 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
     from scipy.optimize import linprog
 
     names = list(model.state_names)
-    origin = f"Ps_{model.input_names[0][2:]}"  # the first station's suction is its origin tank's
+    # the first station's suction is its origin tank's: not bounded
+    discharge, suction = pressure_rows(names, origin=stations_of(model.input_names, "model")[0])
     A, B, C = model.A, model.B, model.C
     y = np.asarray(model.lift(z0), dtype=float)
     gain = np.zeros((model.k, model.nu))
@@ -102,12 +103,12 @@ def model_capacity(model, z0, f_min, f_max, running, maop, min_suction, steps: i
         y = A @ y
         gain = A @ gain + B
         inside = margin if step == steps - 1 else 0.0
-        for i, n in enumerate(names):
+        for i in sorted(discharge + suction):
             row = C[i] @ gain
-            if n.startswith("Pd_"):
+            if i in discharge:
                 rows_ub.append(row)
                 rhs_ub.append(maop - inside - (C[i] @ y))
-            elif n.startswith("Ps_") and n != origin:
+            else:
                 rows_ub.append(-row)
                 rhs_ub.append((C[i] @ y) - min_suction - inside)
     flow = names.index("delivery_flow")
@@ -217,9 +218,9 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
         raise KoopocError(f"historian: its newest clean sample is from {as_of.isoformat()}, {age:.0f} s before "
                           f"{now_ts.isoformat()}; the advisor needs one at most {max_age:.0f} s old")
     z0, last_u = data.x_list[-1][-1], data.u_list[-1][-1]  # set points in force: the last step's
-    stations = [n[2:] for n in model.input_names]
+    stations = [s.station for s in stations_of(model.input_names, "model")]
     running = [s for s, setpoint in zip(stations, last_u) if setpoint != 0] if lineup is None else list(lineup)
-    in_force = tuple(sorted(f"f_{s}" for s in running))
+    in_force = tuple(sorted(StationNames(s).setpoint for s in running))
     if in_force not in by_lineup:
         known = "; ".join(f"{f}: {list(k)}" for k, (f, _, _) in by_lineup.items())
         raise KoopocError(f"lineup: the line runs {list(in_force)}; the models given were learned for running {known}. "

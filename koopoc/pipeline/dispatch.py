@@ -61,13 +61,12 @@ class Dispatch:
 def _operating_point(line, f, flow: float, lineups=()) -> Dispatch:
     x = line.steady_state(f)
     y = line.outputs(x)
-    names = [s.name for s in line.stations]
     if abs(y["delivery_flow"] - flow) > 1e-3 * max(flow, 1.0):
         raise KoopocError(f"internal: the steady state at f={np.round(f, 3).tolist()} carries "
                           f"{y['delivery_flow']:.3f} m3/h, not the dispatched {flow:.3f}")
     return Dispatch(flow=y["delivery_flow"], f=np.asarray(f, dtype=float), power=y["power"],
-                    suction=np.array([y[f"Ps_{n}"] for n in names]),
-                    discharge=np.array([y[f"Pd_{n}"] for n in names]), state=x, lineups=tuple(lineups))
+                    suction=np.array([y[s.names.suction] for s in line.stations]),
+                    discharge=np.array([y[s.names.discharge] for s in line.stations]), state=x, lineups=tuple(lineups))
 
 
 def _check_flow(flow) -> float:
@@ -327,11 +326,10 @@ def _meets_limits(line, f, flow) -> bool:
         point = line.outputs(line.steady_state(f))
     except KoopocError:
         return False
-    names = [s.name for s in line.stations]
     tol = 1e-6 * line.maop
     return (abs(point["delivery_flow"] - flow) <= 1e-3 * max(flow, 1.0)
-            and all(point[f"Pd_{n}"] <= line.maop + tol for n in names)
-            and all(point[f"Ps_{n}"] >= line.min_suction - tol for n in names[1:]))
+            and all(point[s.names.discharge] <= line.maop + tol for s in line.stations)
+            and all(point[s.names.suction] >= line.min_suction - tol for s in line.stations[1:]))
 
 
 def _starting_speeds(line, flow, mask, lo, hi) -> np.ndarray:

@@ -25,8 +25,9 @@ from .control.rule import CommonFrequencyPI
 from .control.schedule_mpc import ScheduleMPC
 from .control.schedule_nmpc import ScheduleNMPC
 from .dispatch import common_frequency, optimal, optimal_energy
+from .names import pipeline_tags, stations_of
 from .schedule import Schedule, run_schedule
-from .synthesis import SYNTHESIS_VERSION, pipeline_tags, synthesize
+from .synthesis import SYNTHESIS_VERSION, synthesize
 
 if TYPE_CHECKING:      # the problem specs are the application's; the job only reads their fields
     from ..problem import PipelineProblem
@@ -227,7 +228,7 @@ def _report(problem, cards, results, figures) -> str:
     lines = [f"# {problem.name}: operator rule against Koopman MPC on the true line", "", problem.description, ""]
     for model_folder, card in cards.items():
         lineup = card.get("data", {}).get("historian", {}).get("lineup") or problem.historian.inputs
-        entry = f"- model `{model_folder}`, line-up {', '.join(n[2:] for n in lineup)}"
+        entry = f"- model `{model_folder}`, line-up {', '.join(s.station for s in stations_of(lineup, 'lineup'))}"
         if card:
             m = card["metrics"]
             entry += f": eq. 3.26 on held-out historian days, validation {m['val']['total']:.4f}, test {m['test']['total']:.4f}"

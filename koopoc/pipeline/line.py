@@ -41,6 +41,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, check_positive
 from ..plant import Plant
+from .names import DELIVERY_FLOW, LINE_POWER, StationNames, segment_flows
 
 G = 9.81
 
@@ -92,6 +93,11 @@ class Station:
             raise KoopocError(f"Station {self.name}: best_efficiency must be <= 1, got {self.best_efficiency}")
         if not self.f_min < self.f_max:
             raise KoopocError(f"Station {self.name}: f_min must be below f_max ({self.f_max} Hz), got {self.f_min}")
+
+    @property
+    def names(self) -> StationNames:
+        """The names of this station's set point, speed, pressures and power."""
+        return StationNames(self.name)
 
     @property
     def k(self) -> float:
@@ -198,7 +204,7 @@ class Pipeline(Plant):
         flows = x[:n] / 3600.0
         speeds = x[2 * n - 1:]
         heads = self._node_heads(x)
-        area, ns = self.area, [s.name for s in stations]
+        area = self.area
         qdot, hdot = [], []
         for i, (seg, st) in enumerate(zip(segments, stations)):
             gain = self.pump_head(st, speeds[i], flows[i])
@@ -210,17 +216,18 @@ class Pipeline(Plant):
             hdot.append((flows[j - 1] - flows[j]) / self.capacitance[j - 1] * self._kpa_per_m)
         sdot = [(u[i] - speeds[i]) / drive_time_constant for i in range(n)]
         xdot = ca.vertcat(*qdot, *hdot, *sdot)
-        flow_names = [f"Q_{a}_{b}" for a, b in zip(ns, ns[1:] + ["delivery"])]
-        flow_names[-1] = "Q_delivery"
-        state_names = flow_names + [f"Ps_{s}" for s in ns[1:]] + [f"n_{s}" for s in ns]
+        named = [st.names for st in stations]
+        state_names = (list(segment_flows(named)) + [s.suction for s in named[1:]]
+                       + [s.speed for s in named])
         inf = [math.inf] * (2 * n - 1)
-        super().__init__(xdot, dt, x=x, u=u, state_names=state_names, input_names=[f"f_{s}" for s in ns],
+        super().__init__(xdot, dt, x=x, u=u, state_names=state_names, input_names=[s.setpoint for s in named],
                          state_units=["m3/h"] * n + ["kPa"] * (n - 1) + ["Hz"] * n,
                          input_units=["Hz"] * n, u_min=[0.0] * n, u_max=[s.f_max for s in stations],
                          x_min=[-m for m in inf] + [0.0] * n, x_max=inf + [s.f_max for s in stations],
                          integrator=integrator, substeps=substeps, name=name)
-        self.output_names = (("delivery_flow",) + tuple(f"Ps_{s}" for s in ns) + tuple(f"Pd_{s}" for s in ns)
-                             + tuple(f"power_{s}" for s in ns) + ("power",))
+        self.output_names = ((DELIVERY_FLOW,) + tuple(s.suction for s in named)
+                             + tuple(s.discharge for s in named) + tuple(s.power for s in named)
+                             + (LINE_POWER,))
         self.output_units = ("m3/h",) + ("kPa",) * (2 * n) + ("kW",) * (n + 1)
         self.h = ca.Function("h", [x], [self._outputs(x)], ["x"], ["y"])
         self.flow_index = n - 1  # the delivery flow in the state

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..plotting import new_figure
+from .names import DISCHARGE, of_kind
 
 
 def plot_schedule(runs: dict, line):
@@ -21,7 +22,7 @@ def plot_schedule(runs: dict, line):
         steps = np.arange(run.u.shape[0]) * run.control_interval / 3600
         for j in range(run.u.shape[1]):
             axes[1].step(steps, run.u[:, j], where="post", lw=0.9, label=f"{label}: {line.input_names[j]}")
-        discharge = np.max([v for k, v in run.outputs.items() if k.startswith("Pd_")], axis=0)
+        discharge = np.max([run.outputs[k] for k in of_kind(run.outputs, DISCHARGE)], axis=0)
         axes[2].plot(hours, discharge, lw=1.0, label=label)
         axes[3].plot(hours, run.outputs["power"] / 1e3, lw=1.0, label=label)
     axes[2].axhline(line.maop, color="r", lw=1, ls=":", label="MAOP")
@@ -52,9 +53,8 @@ def plot_advice(advice):
         axes[0].step(k[:-1], advice.setpoints[:, j], where="post", label=name)
     axes[1].step(k[:-1], advice.targets, "k--", where="post", label="schedule")
     axes[1].plot(k, advice.predicted["delivery_flow"], label="predicted delivery flow")
-    for name, values in advice.predicted.items():
-        if name.startswith("Pd_"):
-            axes[2].plot(k, values, lw=1, label=name)
+    for name in of_kind(advice.predicted, DISCHARGE):
+        axes[2].plot(k, advice.predicted[name], lw=1, label=name)
     for ax, label in zip(axes, ("set points (Hz)", "flow (m3/h)", "discharge (kPa)")):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

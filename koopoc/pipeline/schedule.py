@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import KoopocError, as_array, check_positive
 from ..mpc.base import SolveStats
+from .names import DISCHARGE, SUCTION, of_kind, pressure_rows, signal
 
 
 @dataclass(frozen=True)
@@ -159,9 +160,11 @@ def schedule_metrics(run: ScheduleRun) -> dict:
                         "power_held_kw": float(np.mean(run.outputs["power"][inside][max(a, b - 1800):b])),
                         "flow_held": float(np.mean(flow[inside][max(a, b - 1800):b])),
                         "energy_kwh": float(run.outputs["power"][inside].sum() / 3600)})
-    names = [k for k in run.outputs if k.startswith("Pd_")]
-    discharge = np.stack([run.outputs[k] for k in names], axis=1)
-    suction = np.stack([run.outputs[k] for k in run.outputs if k.startswith("Ps_")][1:], axis=1)
+    names = list(run.outputs)
+    origin = signal(of_kind(names, DISCHARGE)[0]).station    # the line's first station: its suction is its tank's
+    bounded_above, bounded_below = pressure_rows(names, origin)
+    discharge = np.stack([run.outputs[names[i]] for i in bounded_above], axis=1)
+    suction = np.stack([run.outputs[names[i]] for i in bounded_below], axis=1)
     over, under = discharge - run.maop, run.min_suction - suction
     times = np.array([s.time for s in run.stats]) * 1e3 if run.stats else np.zeros(1)
     return {

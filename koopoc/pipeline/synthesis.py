@@ -19,31 +19,12 @@ from ..errors import KoopocError, check_positive
 from .control.rule import CommonFrequencyPI
 from .dispatch import common_frequency, deliverable_range, optimal
 from .line import Pipeline
+from .names import DISCHARGE, FLOW, POWER, SETPOINT, SUCTION, pipeline_tags, signal
 
 SYNTHESIS_VERSION = 3  # bumped whenever the same seed would give another record (cache keys use it)
 
 
-def pipeline_tags(line) -> dict:
-    """The tags the synthesizer writes for ``line`` and the model names they map to.
-
-    Parameters
-    ----------
-    line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
-
-    Returns
-    -------
-    dict
-        Tag -> model name.
-    """
-    tags = {"DLV_FLOW": "delivery_flow", "LINE_KW": "power"}
-    for st in line.stations:
-        tags.update({f"{st.name}_FREQ_SP": f"f_{st.name}", f"{st.name}_PSUC": f"Ps_{st.name}",
-                     f"{st.name}_PDIS": f"Pd_{st.name}", f"{st.name}_KW": f"power_{st.name}"})
-    return tags
-
-
-NOISE = {"delivery_flow": 1.5, "Ps": 4.0, "Pd": 6.0, "power": 8.0}  # sensor standard deviations
+NOISE = {FLOW: 1.5, SUCTION: 4.0, DISCHARGE: 6.0, POWER: 8.0}  # sensor standard deviations
 
 
 @dataclass(frozen=True)
@@ -248,7 +229,8 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     times = pd.Timestamp(start) + pd.to_timedelta(np.arange(len(X)), unit="s")
     clean = pd.DataFrame({"time": times})
     for tag, name in tags.items():
-        clean[tag] = U[:, names.index(name[2:])] if name.startswith("f_") else outputs[name]
+        what = signal(name)
+        clean[tag] = U[:, names.index(what.station)] if what.kind == SETPOINT else outputs[name]
     clean["SCHEDULE_FLOW"] = np.concatenate(targets)[: len(X)]
     fault_list = [dict(e, start=times[int(e["start"])] if e["start"] < len(X) else times[-1],
                        end=times[min(int(e["end"]), len(X) - 1)]) for e in events]
@@ -271,12 +253,11 @@ def _common_flow(line, pick) -> float:
 
 def _inject_faults(frame, tags, rng):
     """Noise on every measurement, then the faults; returns the faulty frame and the fault list."""
-    measured = [t for t, name in tags.items() if not name.startswith("f_")]
+    measured = [t for t, name in tags.items() if signal(name).kind != SETPOINT]
     rows = len(frame)
     out = frame.copy()
     for tag in measured:
-        kind = next(k for k in NOISE if tags[tag].startswith(k))
-        out[tag] = out[tag] + rng.normal(0.0, NOISE[kind], rows)
+        out[tag] = out[tag] + rng.normal(0.0, NOISE[signal(tags[tag]).kind], rows)
     faults = []
     hours = rows / 3600
     # dropouts: a few seconds of NaN in one tag

@@ -8,6 +8,7 @@ import logging
 import numpy as np
 
 from ...errors import KoopocError, as_array, check_positive
+from ..names import stations_of
 from .schedule_mpc import ScheduleMPC, line_options
 
 log = logging.getLogger(__name__)
@@ -70,7 +71,7 @@ class LineupScheduleMPC:
         inputs = {tuple(m.input_names) for m in models.values()}
         if len(inputs) != 1:
             raise KoopocError(f"models: expected the same inputs for every line-up's model, got {sorted(inputs)}")
-        self.stations = tuple(n[2:] for n in inputs.pop())
+        self.stations = tuple(s.station for s in stations_of(inputs.pop(), "models"))
         self.controllers = {}
         for lineup, model in models.items():
             key = self._ordered(lineup, "models")

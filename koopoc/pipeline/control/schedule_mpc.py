@@ -10,6 +10,7 @@ import numpy as np
 
 from ...errors import KoopocError, as_array, check_positive
 from ...mpc.koopman import KoopmanMPC, as_lifted
+from ..names import pressure_rows, stations_of
 
 
 class ScheduleMPC:
@@ -83,24 +84,20 @@ class ScheduleMPC:
         check_positive(move_weight, "move_weight")
         if spread_weight < 0:
             raise KoopocError(f"spread_weight: expected a weight >= 0, got {spread_weight}")
-        if not all(n.startswith("f_") for n in model.input_names):
-            raise KoopocError(f"model: expected inputs named f_<station>, got {list(model.input_names)}")
+        stations = [s.station for s in stations_of(model.input_names, "model")]
         self.model, self.names, self.measure = model, names, measure
         self.flow = names.index("delivery_flow")
         self.flow_column = self.flow if flow_column is None else int(flow_column)
         nu = model.nu
         f_min, f_max = as_array(f_min, "f_min", (nu,)), as_array(f_max, "f_max", (nu,))
-        stations = [n[2:] for n in model.input_names]
         on = running_mask(stations, running)
         x_min = np.full(model.nx, -np.inf)
         x_max = np.full(model.nx, np.inf)
         if pressure_margin < 0:
             raise KoopocError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
-        for i, n in enumerate(names):
-            if n.startswith("Pd_"):
-                x_max[i] = maop - pressure_margin
-            elif n.startswith("Ps_") and n != f"Ps_{stations[0]}":  # the origin's suction is its tank's
-                x_min[i] = min_suction + pressure_margin
+        discharge, suction = pressure_rows(names, origin=stations[0])     # the origin's suction is its tank's
+        x_max[discharge] = maop - pressure_margin
+        x_min[suction] = min_suction + pressure_margin
         Q = np.zeros(model.nx)
         Q[self.flow] = flow_weight
         # spread: sum over running stations of (f_i - their mean)^2, a PSD form in u

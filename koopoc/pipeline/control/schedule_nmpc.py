@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...mpc.nmpc import NMPC
+from ..names import pressure_rows
 from .schedule_mpc import running_mask
 
 
@@ -43,11 +44,9 @@ class ScheduleNMPC:
         share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
         y_min = np.full(len(line.output_names), -np.inf)
         y_max = np.full(len(line.output_names), np.inf)
-        for i, n in enumerate(line.output_names):
-            if n.startswith("Pd_"):
-                y_max[i] = line.maop
-            elif n.startswith("Ps_") and n != f"Ps_{names[0]}":  # the origin's suction is held by its tank
-                y_min[i] = line.min_suction
+        discharge, suction = pressure_rows(line.output_names, origin=names[0])  # the origin's suction is its tank's
+        y_max[discharge] = line.maop
+        y_min[suction] = line.min_suction
         f_min = np.array([s.f_min for s in line.stations])
         f_max = np.array([s.f_max for s in line.stations])
         self.nmpc = NMPC(model, horizon, Q=Q, R=spread_weight * share, R_delta=move_weight * np.eye(line.nu),
