@@ -174,7 +174,13 @@ def setpoints(stations) -> tuple[str, ...]:
 
 def segment_flows(stations) -> tuple[str, ...]:
     """The line's segment flows downstream of each of ``stations``: ``Q_<station>_<next>``, the last
-    one ``Q_delivery`` (the delivery flow as a state)."""
+    one ``Q_delivery`` (the delivery flow as a state).
+
+    Examples
+    --------
+    >>> segment_flows(["HS", "WR", "GL"])
+    ('Q_HS_WR', 'Q_WR_GL', 'Q_delivery')
+    """
     ids = [_station(s).station for s in stations]
     return tuple(f"Q_{a}_{b}" for a, b in zip(ids, ids[1:])) + ("Q_delivery",)
 

@@ -18,7 +18,7 @@ class ScheduleNMPC:
 
     Parameters
     ----------
-    line : Pipeline
+    line : koopoc.pipeline.Pipeline
         The line, whose equations the NMPC predicts with.
     horizon : int
         Control intervals ahead.
@@ -32,6 +32,17 @@ class ScheduleNMPC:
         As for :class:`ScheduleMPC`.
     max_iter : int, default 100
         IPOPT's iteration limit.
+
+    Examples
+    --------
+    >>> import numpy as np, koopoc as kp
+    >>> line = kp.pipeline.Pipeline()
+    >>> x = line.steady_state(kp.pipeline.dispatch.common_frequency(line, 800.0).f)
+    >>> nmpc = kp.pipeline.ScheduleNMPC(line, 2)
+    >>> reference = np.tile(x, (3, 1)); reference[:, line.flow_index] = 850.0
+    >>> u = nmpc(x, reference)
+    >>> bool(nmpc.stats.success and np.all(u > x[line.speed_slice]))   # more flow wanted: every station speeds up
+    True
     """
 
     def __init__(self, line, horizon: int, *, dt: float = 60.0, substeps: int = 10, running=None,
