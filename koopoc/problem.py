@@ -516,7 +516,7 @@ class HistorianSpec:
     seed : int, default 0
         The synthesizer's seed.
     synthesize : mapping, optional
-        More options of :func:`koopoc.data.historian.synthesize`.
+        More options of :func:`koopoc.pipeline.synthesize`.
     path : str, optional
         A historian file (CSV or Parquet) to read instead of synthesizing one.
     tags : mapping, optional
@@ -590,17 +590,17 @@ class PipelineProblem:
     name : str
         The problem's name.
     line : callable
-        ``line(dt=...)`` returning a :class:`koopoc.plants.Pipeline`.
+        ``line(dt=...)`` returning a :class:`koopoc.pipeline.Pipeline`.
     historian : HistorianSpec
         The historian the model learns from.
     model : ModelSpec
         The Deep Koopman model's settings, training, refit and ``shipped`` folder (key 1).
     mpc : mapping
-        Options of :class:`koopoc.mpc.ScheduleMPC`, with ``horizon``.
+        Options of :class:`koopoc.pipeline.ScheduleMPC`, with ``horizon``.
     scenarios : tuple of ScheduleScenario
         The schedules the controllers are compared on.
     rule : mapping, optional
-        Options of the operators' rule, :class:`koopoc.mpc.CommonFrequencyPI`.
+        Options of the operators' rule, :class:`koopoc.pipeline.CommonFrequencyPI`.
     lineups : tuple, optional
         (running station names, shipped folder) of more line-ups to learn a model for.
     lineup_historian : mapping, optional

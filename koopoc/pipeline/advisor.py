@@ -37,7 +37,29 @@ class Advice:
     highest flow the model says the running line-up carries, the time of the state it starts from,
     the folder of the model it planned on, and ``warnings``: one per schedule entry, inside the
     horizon or beyond it, whose target is above that flow (its time, target and the highest
-    achievable flow)."""
+    achievable flow). Made by :func:`advise`.
+
+    Parameters
+    ----------
+    times : list of str
+        The start of each control interval, ISO 8601.
+    setpoints : ndarray (horizon, nu)
+        The planned set points, Hz (0 for a stopped station).
+    predicted : dict
+        State name -> (horizon + 1,) values the model predicts from now under the plan.
+    targets : ndarray (horizon,)
+        The schedule's flow target in each interval, m^3/h.
+    input_names : tuple of str
+        The model's inputs, the columns of ``setpoints``.
+    capacity : float
+        The highest flow the model says the running line-up carries within the limits, m^3/h.
+    as_of : str
+        The time of the historian sample the plan starts from, ISO 8601.
+    model_folder : str
+        The model the plan was made on.
+    warnings : tuple of dict
+        The schedule entries above ``capacity``.
+    """
 
     times: list
     setpoints: np.ndarray
@@ -65,7 +87,18 @@ class Advice:
         return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows)
 
     def save(self, folder) -> list[Path]:
-        """advice.csv, advice.json and advice.png in ``folder``."""
+        """Write advice.csv, advice.json and advice.png.
+
+        Parameters
+        ----------
+        folder : str or Path
+            Made if missing.
+
+        Returns
+        -------
+        list of Path
+            The files written.
+        """
         import pandas as pd
 
         from .plotting import plot_advice
@@ -169,8 +202,17 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     now : str, optional
         The time the advice is for (ISO 8601); default the historian's last timestamp. The
         historian's newest clean sample must be at most ``max_age`` seconds older.
+    tags : dict, optional
+        Historian tag -> model name; default the model card's.
+    limits : dict, optional
+        ``f_min``, ``f_max`` (per station, Hz), ``maop`` and ``min_suction`` (kPa); default the
+        model card's.
     lineup : sequence of str, optional
         Running stations; default those whose latest set point is not 0.
+    max_age : float
+        The oldest the historian's newest clean sample may be, seconds before ``now``.
+    min_history : int
+        The fewest clean control intervals the latest stretch of the historian must hold.
     time_column, time_zone : str, optional
         The historian's time column (default "time") and the zone of times written without one
         (see :func:`koopoc.data.historian.read`).

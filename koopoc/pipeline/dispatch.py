@@ -83,7 +83,7 @@ def common_frequency(line, flow, running=None) -> Dispatch:
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     flow : float
         Delivery flow in m^3/h.
     running : sequence of str, optional
@@ -127,7 +127,7 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     flow : float
         Delivery flow in m^3/h.
     lineups : sequence of sequence of str, optional
@@ -178,7 +178,7 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     flows : array_like
         The delivered flow in m^3/h, one sample every ``dt`` seconds.
     dt : float, default 1.0
@@ -226,7 +226,7 @@ def deliverable_range(line, running=None) -> tuple[float, float]:
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     running : sequence of str, optional
         Names of the running stations (default: the best line-up for each end).
 
@@ -254,7 +254,7 @@ def max_flow(line, running=None) -> float:
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     running : sequence of str, optional
         Names of the running stations (default: the best line-up).
 
@@ -347,7 +347,7 @@ def running_mask(line, running) -> np.ndarray:
     Parameters
     ----------
     line : Pipeline
-        The line (:class:`koopoc.plants.Pipeline`).
+        The line (:class:`koopoc.pipeline.Pipeline`).
     running : sequence of str or None
         Names of the running stations; None for all.
 

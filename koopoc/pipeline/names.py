@@ -45,8 +45,15 @@ _TAG_SUFFIX = {SETPOINT: "_FREQ_SP", SUCTION: "_PSUC", DISCHARGE: "_PDIS", POWER
 
 
 class Signal(NamedTuple):
-    """What a name measures: its ``kind`` (one of :data:`KINDS`) and the ``station`` it belongs to
-    (None for the line's delivery flow and total power)."""
+    """What a name measures (:func:`signal`).
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`KINDS`.
+    station : str or None
+        The station it belongs to; None for the line's delivery flow and total power.
+    """
 
     kind: str
     station: str | None
@@ -113,6 +120,15 @@ def signal(name: str) -> Signal | None:
     segment flow ``Q_...`` of the line's state, or a name of another model). Read by its prefix
     alone: apply it to a pipeline's names only.
 
+    Parameters
+    ----------
+    name : str
+        A state, input or output name.
+
+    Returns
+    -------
+    Signal or None
+
     Examples
     --------
     >>> signal("power"), signal("power_SF")
@@ -131,7 +147,18 @@ def signal(name: str) -> Signal | None:
 
 
 def of_kind(names, kind: str) -> list[str]:
-    """The names in ``names`` of signals of ``kind`` (one of :data:`KINDS`), in their order.
+    """The names in ``names`` of signals of ``kind``, in their order.
+
+    Parameters
+    ----------
+    names : iterable of str
+        State, input or output names (the keys of a dict of them will do).
+    kind : str
+        One of :data:`KINDS`.
+
+    Returns
+    -------
+    list of str
 
     Examples
     --------
@@ -146,6 +173,17 @@ def of_kind(names, kind: str) -> list[str]:
 def stations_of(input_names, field: str = "model") -> tuple[StationNames, ...]:
     """The stations whose speed set points ``input_names`` are, in their order; a KoopocError
     naming ``field`` when one of them is not a set point.
+
+    Parameters
+    ----------
+    input_names : sequence of str
+        A model's or a line's inputs, ``f_<station>`` each.
+    field : str
+        What the names are, for the error message.
+
+    Returns
+    -------
+    tuple of StationNames
 
     Examples
     --------
@@ -162,7 +200,16 @@ def stations_of(input_names, field: str = "model") -> tuple[StationNames, ...]:
 
 
 def setpoints(stations) -> tuple[str, ...]:
-    """The set-point names of ``stations`` (names, :class:`StationNames` or objects with a ``name``).
+    """The set-point names of ``stations``.
+
+    Parameters
+    ----------
+    stations : iterable
+        Station names, :class:`StationNames`, or stations (objects with a ``name``).
+
+    Returns
+    -------
+    tuple of str
 
     Examples
     --------
@@ -175,6 +222,15 @@ def setpoints(stations) -> tuple[str, ...]:
 def segment_flows(stations) -> tuple[str, ...]:
     """The line's segment flows downstream of each of ``stations``: ``Q_<station>_<next>``, the last
     one ``Q_delivery`` (the delivery flow as a state).
+
+    Parameters
+    ----------
+    stations : sequence
+        The line's stations in order: names, :class:`StationNames` or stations.
+
+    Returns
+    -------
+    tuple of str
 
     Examples
     --------
@@ -189,6 +245,18 @@ def pressure_rows(names, origin) -> tuple[list[int], list[int]]:
     """Where in ``names`` the pressures bounded by the line's limits are: the indices of the
     discharge pressures (at most the MAOP) and of the suction pressures but the ``origin``
     station's (at least the minimum suction; the origin's is its tank's, held).
+
+    Parameters
+    ----------
+    names : sequence of str
+        A model's states or the line's outputs.
+    origin : str, StationNames or Station
+        The line's first station.
+
+    Returns
+    -------
+    (list of int, list of int)
+        The discharge rows and the bounded suction rows.
 
     Examples
     --------

@@ -21,6 +21,13 @@ class Schedule:
     """Piecewise-constant delivery flow targets: ``flows[i]`` (m^3/h) from ``times[i]`` (s, the first
     0, increasing) until the next time.
 
+    Parameters
+    ----------
+    times : array_like (n,)
+        Change times in seconds, starting at 0, increasing.
+    flows : array_like (n,)
+        The delivery flow target from each change on, m^3/h, positive.
+
     Examples
     --------
     >>> s = Schedule([0, 3600], [800.0, 950.0])
@@ -42,14 +49,39 @@ class Schedule:
         object.__setattr__(self, "flows", flows)
 
     def at(self, t):
-        """The target at time(s) ``t`` in seconds."""
+        """The target at time(s) ``t``.
+
+        Parameters
+        ----------
+        t : float or array_like
+            Seconds from the schedule's start.
+
+        Returns
+        -------
+        float or ndarray
+            The flow target(s) in force, m^3/h.
+        """
         return self.flows[np.searchsorted(self.times, np.asarray(t, dtype=float), side="right") - 1]
 
     @classmethod
     def from_csv(cls, path, *, time="time", flow="flow", now=None) -> "Schedule":
         """Read a schedule: a time column (ISO 8601 timestamps, or seconds) and a flow column
         (m^3/h), one row per change. Times count from the first row, or, given ``now`` (a
-        timestamp), from ``now``: the schedule then starts with the row in force at ``now``."""
+        timestamp), from ``now``: the schedule then starts with the row in force at ``now``.
+
+        Parameters
+        ----------
+        path : str or Path
+            The CSV file.
+        time, flow : str
+            The names of the time and flow columns.
+        now : str or pandas.Timestamp, optional
+            The time the schedule is for; times without a zone are read as UTC.
+
+        Returns
+        -------
+        Schedule
+        """
         import pandas as pd
 
         try:
@@ -99,7 +131,37 @@ class Schedule:
 class ScheduleRun:
     """One run at 1 s: ``t`` (s), ``outputs`` (dict of the line's outputs over t), ``target``, the
     set points ``u`` (one row per control step), ``stats`` per control step, ``line_pack`` (m^3
-    over t, where the line reports it) and :attr:`metrics`."""
+    over t, where the line reports it) and :attr:`metrics` (:func:`schedule_metrics`, computed on
+    construction). Made by :func:`run_schedule`.
+
+    Parameters
+    ----------
+    t : ndarray (T,)
+        Seconds from the start, one per 1 s sample.
+    outputs : dict
+        The line's outputs over ``t`` (:meth:`koopoc.pipeline.Pipeline.outputs`).
+    target : ndarray (T,)
+        The schedule's flow target over ``t``, m^3/h.
+    u : ndarray (calls, nu)
+        The set points applied at each control step, Hz.
+    stats : tuple of SolveStats
+        The controller's solve record per control step.
+    schedule : Schedule
+    control_interval : float
+        Seconds between the controller's calls.
+    maop, min_suction : float
+        The limits the pressures are judged against, kPa.
+    tolerance : float
+        The settling band about each target, relative.
+    lead_s : float
+        The early start allowed before a change, s, when ``preview``.
+    preview : bool
+        Whether the controller saw the schedule ahead.
+    min_hold_s : float
+        The shortest stretch inside the band that counts as holding a target, s.
+    line_pack : ndarray (T,), optional
+        The volume the line holds by its pressure, m^3 (None where the line does not report it).
+    """
 
     t: np.ndarray
     outputs: dict
@@ -196,6 +258,33 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
     a change when it comes, as the operators' PI loop does; with it, the rows follow the schedule
     ahead and a controller may start a change early (its lead is reported). ``tolerance`` (relative) and ``lead_s`` are the
     settling band and the early start allowed before a change (see :func:`schedule_metrics`).
+
+    Parameters
+    ----------
+    line : koopoc.pipeline.Pipeline
+        The true line, simulated at 1 s whatever its own dt.
+    controller : callable
+        ``u = controller(x, reference)``, with ``horizon`` and, optionally, ``dt``, ``reset`` and
+        ``stats`` (the protocol of :mod:`koopoc.mpc.base`).
+    schedule : Schedule
+    x0 : array_like (nx,)
+        The line's state at the start.
+    duration : float
+        Seconds to run.
+    control_interval : int
+        Seconds between the controller's calls; equal to its ``dt`` where it has one.
+    tolerance : float
+        The settling band, relative to the target.
+    lead_s : float
+        The early start allowed before a change with ``preview``, s.
+    preview : bool
+        Show the controller the schedule ahead.
+    progress : bool
+        A progress bar over the control steps.
+
+    Returns
+    -------
+    ScheduleRun
     """
     from tqdm.auto import tqdm
 

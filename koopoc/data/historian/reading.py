@@ -125,6 +125,22 @@ def timestamps(df, src, time: str, time_zone: str | None = None):
     its daylight-saving rules: the repeated hour of an autumn change is told apart by its order
     in the file, a time that does not exist (the skipped spring hour) is refused. Without a
     ``time_zone`` such times are refused, as are columns that mix the two kinds.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The historian's rows.
+    src : str
+        Where they came from, for error messages (a path, "frame").
+    time : str
+        The time column.
+    time_zone : str, optional
+        The IANA zone of times written without one.
+
+    Returns
+    -------
+    pandas.Series
+        The times as tz-aware UTC timestamps.
     """
     import pandas as pd
 
