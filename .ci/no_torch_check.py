@@ -22,6 +22,13 @@ reference = np.column_stack([t, 0.1 * t, np.full_like(t, np.arctan(0.1)), np.ful
 result = kp.simulate(plant, mpc, reference[0], reference, steps=30)
 assert result.metrics["failed_solves"] == 0 and np.isfinite(result.x).all()
 kp.analysis.to_statespace(model)
+# the shipped cart-pole controller swings the pole up to a target its problem does not have
+from koopoc.resources import root  # noqa: E402
+cartpole = kp.load_controller(root() / "models" / "cartpole-controller")
+swing = kp.simulate(kp.plants.CartPole(dt=0.05), cartpole, np.zeros(4), np.tile([0.5, 0, np.pi, 0], (161, 1)), steps=160)
+last = swing.x[-21:]
+assert swing.metrics["failed_solves"] == 0 and np.all(np.abs(last[:, 0] - 0.5) <= 0.05), last[:, 0]
+assert np.all(np.abs(np.angle(np.exp(1j * (last[:, 2] - np.pi)))) <= 0.05), last[:, 2]
 try:
     kp.DeepKoopman
 except kp.KoopocError as exc:
@@ -29,4 +36,5 @@ except kp.KoopocError as exc:
 else:
     raise AssertionError("kp.DeepKoopman without torch should say what to install")
 assert "torch" not in sys.modules
-print("no-torch check: koopoc serves the shipped Dubins model and its Koopman MPC without torch")
+print("no-torch check: koopoc serves the shipped Dubins model and its Koopman MPC, and swings the cart-pole up "
+      "with its shipped controller, without torch")

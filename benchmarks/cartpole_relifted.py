@@ -8,8 +8,9 @@ robust it is, and issue 17's: its step time).
     .venv/bin/python benchmarks/cartpole_relifted.py --train runs/cartpole-seed3 --seed 3   # ~4-5 min
 
 ``koopoc run cartpole`` runs every controller of problems/cartpole.py on the shipped lifts. This
-script runs only its bilinear Koopman MPC (each lift's bilinear refit holding the rests, averaged
-over the lifts given, the re-lifted prediction, the terminal LQR weight) on the lifts in
+script runs only its bilinear Koopman MPC (each lift's bilinear refit holding the rests, their
+state rows refitted together on the average's 20-step error (the problem's ``rollout_refit``),
+averaged over the lifts given, the re-lifted prediction, the terminal LQR weight) on the lifts in
 ``--model`` (default: the shipped ensemble, ``models/cartpole`` and its ``-seed1``, ``-seed2``
 members), beside NMPC on the true model at the problem's horizon, on the problem's six cases and,
 with ``--extra``, six it does not have (other targets and starts, the cart's bound nearer), 8 s
@@ -27,7 +28,6 @@ import argparse
 import dataclasses
 import itertools
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -37,7 +37,7 @@ import koopoc as kp
 from koopoc.koopman.ensemble import average
 from koopoc.problem import load_problem, member_folder
 from koopoc.report import plain_table
-from koopoc.run import DEEP, cached_data, fit_models, koopman_mpc, task_passed
+from koopoc.run import cached_data, koopman_mpc, task_passed
 
 PI = np.pi
 EXTRA_CASES = (     # the cases beyond the problem's six that the README reports
@@ -57,6 +57,24 @@ def without_network(model):
     return kp.LiftedModel(model.lift_function, model.decode_function, model.A, model.B, model.C, dt=model.dt,
                           N=model.N, state_names=model.state_names, input_names=model.input_names,
                           angles=model.angles)
+
+
+def averaged_refits(problem, folders, train, val):
+    """Each lift's bilinear refit holding the rests, their state rows refitted together on the
+    average's multi-step error where the problem asks for it, averaged: as ``fit_models`` makes
+    the problem's controller, for any lifts."""
+    from koopoc.koopman.deep import DeepKoopman
+    from koopoc.koopman.rollout_refit import rollout_refit
+
+    spec = problem.model
+    fit_train, equilibria = spec.augmented(train), spec.equilibria or None
+    refits = [DeepKoopman.load(f).refit(fit_train, input_form="bilinear", keep_eigen_form=False, equilibria=equilibria)
+              for f in folders]
+    if spec.rollout_refit is not None:
+        refits = rollout_refit(refits, fit_train, equilibria=equilibria, val=spec.augmented(val), **spec.rollout_refit)
+        print("rollout refit:", {k: v for k, v in refits[0].fit_info["rollout_refit"].items() if k != "reason"})
+    refits = [r.to_lifted() for r in refits]
+    return refits[0] if len(refits) == 1 else average(refits)
 
 
 def build(problem, plant, model, path: str):
@@ -127,13 +145,7 @@ def main() -> None:
     missing = [f for f in folders if not Path(f, "model.json").exists()]
     if missing:
         parser.error(f"--model: expected Deep Koopman folders, got {', '.join(missing)} without a model.json")
-    refits = []
-    for folder in folders:     # each lift's bilinear refit, as the problem makes it
-        one = dataclasses.replace(problem, model=dataclasses.replace(problem.model, shipped={1: folder},
-                                                                     ensemble_seeds=(), baselines=()))
-        with tempfile.TemporaryDirectory() as scratch:
-            refits.append(fit_models(one, 1, train, val, Path(scratch), retrain=False, progress=False)[f"{DEEP}, bilinear refit"])
-    bilinear = refits[0] if len(refits) == 1 else average(refits)
+    bilinear = averaged_refits(problem, folders, train, val)
     cases = problem.task.cases + (EXTRA_CASES if args.extra else ())
     print(f"{len(cases)} cases, {problem.task.duration:g} s each on the true plant, abs(F) <= 2, abs(x) <= 1; "
           f"lifts {', '.join(map(str, folders))}; {load_text()}")

@@ -15,9 +15,11 @@ Model: the Deep Koopman lift with ELU activations (smooth Jacobians, which the s
 runs on), blind to the cart's position and 2 pi-periodic in the pole's angle (the plant is both),
 trained from three seeds on the data and its mirror image (the plant is symmetric under
 negating every state and the force). Each lift's bilinear refit holds the rests (hanging, upright, the cart
-anywhere in [-1, 1]) exactly; the bilinear Koopman MPC runs on their average, re-lifted, two QPs
-a step, with the average's own LQR cost-to-go at upright as the terminal weight. The linear
-Koopman MPC runs on the first lift as trained."""
+anywhere in [-1, 1]) exactly; their state rows are then refitted on the average's 20-step
+re-lifted error (``rollout_refit``, the rests still held), and the bilinear Koopman MPC runs on
+the average, re-lifted, three QPs a step, with the average's own LQR cost-to-go at upright as
+the terminal weight; it ships as a controller folder (``koopoc ship-controller cartpole``). The
+linear Koopman MPC runs on the first lift as trained."""
 import numpy as np
 
 import koopoc as kp
@@ -55,13 +57,15 @@ problem = kp.Problem(
         shipped={1: "models/cartpole"},
         bilinear_refit=True,
         ensemble_seeds=(1, 2),
+        rollout_refit={"horizon": 20, "stride": 20, "max_iter": 30},
+        controllers={1: ("Deep Koopman, bilinear refit, average of 3", "models/cartpole-controller")},
         symmetry=((-1.0, -1.0, -1.0, -1.0), (-1.0,)),     # (x, v, theta, omega, F) -> (-x, ...)
         equilibria=tuple(([p, 0.0, theta, 0.0], [0.0]) for p in np.linspace(-1, 1, 9) for theta in (0.0, np.pi)),
         baselines=(("DMDc", kp.dictionaries.Identity),),
     ),
     mpc=kp.MPCSpec(horizon=30, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
                    x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf),
-                   sqp_iterations=2, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0]),
+                   sqp_iterations=3, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0]),
                    koopman_state_margin=(0.02, 0.0, 0.0, 0.0)),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),

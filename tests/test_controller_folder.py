@@ -76,3 +76,31 @@ def test_the_shipped_dubins_controllers_load_and_koopoc_run_uses_them(tmp_path, 
         assert mpc.model.dt == problem.dt * multiple and mpc.prediction == "relifted"
         assert mpc.gauss_newton == "riccati" and mpc.horizon == problem.mpc.horizon
         assert shipped_controllers(problem, multiple, retrain=True) == {}
+
+
+SWING_UP = """
+import sys; sys.modules["torch"] = None                  # as where torch is not installed
+import numpy as np, koopoc as kp
+from koopoc.resources import root
+mpc = kp.load_controller(root() / "models" / "cartpole-controller")
+res = kp.simulate(kp.plants.CartPole(dt=0.05), mpc, np.zeros(4), np.tile([{target}, 0, np.pi, 0], (161, 1)), steps=160)
+np.save(sys.argv[1], res.x); print(res.metrics["failed_solves"])
+"""
+
+
+@pytest.mark.parametrize("target", [0.5, -0.5])    # targets the cart-pole problem does not have
+def test_the_shipped_cartpole_controller_swings_up_from_another_folder_without_torch(tmp_path, target):
+    import subprocess
+    import sys
+
+    script = SWING_UP.format(target=target)
+    assert len(script.strip().splitlines()) == 6       # the guard line and the five that do it
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "x.npy")], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "0"                 # no failed solve
+    x = np.load(tmp_path / "x.npy")
+    last = x[-21:]                                       # the task's criterion: the final second within 5 cm / 0.05 rad
+    assert np.all(np.abs(last[:, 0] - target) <= 0.05)
+    assert np.all(np.abs(np.angle(np.exp(1j * (last[:, 2] - np.pi)))) <= 0.05)
+    assert "cache" not in " ".join(p.name for p in tmp_path.iterdir())   # nothing generated here
