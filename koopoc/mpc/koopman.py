@@ -1,11 +1,14 @@
 """Koopman MPC: a convex QP on a lifted linear model (thesis algorithm 4), compiled to one call;
 on a bilinear model, a short sequence of such QPs (``sqp.py``).
 
-The problem is written once with ``casadi.Opti('conic')`` in the form of thesis eq. 2.7, with the
-lifted states eliminated (y_{k+1} = A y_k + B u_k are expressions, not variables: the QP is
-condensed). Its Hessian and constraint matrix do not depend on the parameters, so they are
-evaluated once; each step then lifts x, forms the gradient and bounds and solves the QP inside a
-single compiled CasADi Function.
+The problem reads as thesis eq. 2.7 in ``casadi.Opti('conic')`` (:meth:`KoopmanMPC._build_opti`,
+which :meth:`KoopmanMPC.solve_with_opti` solves as the reference), with the lifted states
+eliminated (y_{k+1} = A y_k + B u_k are expressions, not variables: the QP is condensed). Its
+Hessian and constraint matrix do not depend on the parameters, and its gradient and bounds are
+affine in them; the compiled step takes all of them from ``condensed.py``, which computes the same
+matrices with numpy in O(N^2) blocks (differentiating the Opti graph took 1.2 s at N = 40 and
+about 60 s at N = 200 on the Dubins model). Each step then lifts x, forms the gradient and bounds
+and solves the QP inside a single compiled CasADi Function.
 """
 from __future__ import annotations
 
@@ -19,7 +22,9 @@ import casadi as ca
 import numpy as np
 
 from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
+from ..koopman.edmd import one_blas_thread
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, weight_matrix
+from .condensed import condense, to_dm
 from .prediction import PREDICTIONS, LiftedPrediction, relifted_prediction
 from .rti import ReliftedRiccati
 from .sqp import SequentialQP
@@ -33,8 +38,8 @@ SOLVERS = {
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000}},
 }
 COSTS = ("state", "lifted")
-#: The longest horizon KoopmanMPC builds, and the condensed QP size past which its build is slow
-#: enough to warn about (measured: tests/test_koopman_mpc.py's model sizes, README).
+#: The longest horizon KoopmanMPC builds, and the condensed QP size past which its step is slow
+#: enough to warn about (the warning's figures: ``benchmarks/mpc.py --build-times``).
 MAX_HORIZON, SLOW_BUILD_VARIABLES = 1000, 200
 STATE_CONSTRAINTS = ("soft", "hard")
 
@@ -174,7 +179,7 @@ class KoopmanMPC:
         check_positive(horizon, "horizon", integer=True)
         if horizon > MAX_HORIZON:
             raise KoopocError(f"horizon: expected at most {MAX_HORIZON} steps (a plan longer than that is no real-time "
-                              f"controller, and its build takes hours), got {horizon}")
+                              f"controller: the condensed QP at N = 1000 on 2 inputs takes seconds a step), got {horizon}")
         check_choice(cost, "cost", COSTS)
         check_choice(state_constraints, "state_constraints", STATE_CONSTRAINTS)
         check_choice(solver, "solver", SOLVERS)
@@ -238,13 +243,14 @@ class KoopmanMPC:
             return
         self.gauss_newton = None
         if qp_form != "structured" and N * nu > SLOW_BUILD_VARIABLES:
-            log.warning("KoopmanMPC: the condensed QP has %d input variables; its build grows faster than its size "
-                        "(Dubins, 2 inputs: 1.2 s at N = 40, 8.7 s at 80, about 60 s at 200 on 2 cores); "
-                        "qp_form='structured' builds in seconds", N * nu)
-        self._build_opti()
-        with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
-            self._opti.solver(solver, dict(options, error_on_fail=True))
-            if qp_form != "structured":     # the condensed step, and its Hessian's condition number
+            log.warning("KoopmanMPC: the condensed QP has %d input variables; each step solves it dense, in time "
+                        "growing with the cube of its size (Dubins, 2 inputs, daqp: 1.3 ms a step at N = 80, 31 ms at "
+                        "200, 0.5 s at 400 on a busy 2-core machine); qp_form='structured' grows linearly with N",
+                        N * nu)
+        n_con = self._constrained.size if state_constraints == "soft" else 0
+        self._slack_shape = (n_con, N if slack == "per_step" else 1) if n_con else (0, 0)
+        if qp_form != "structured":     # the condensed step, and its Hessian's condition number
+            with _quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
                 self._compile(options)
         self.qp_form = choose_qp_form(qp_form, self.hessian_condition)
         if self.qp_form == "structured":
@@ -315,37 +321,48 @@ class KoopmanMPC:
         self._params = (y0, ref, ref_lifted, u_ref, u_prev, offset)
 
     # -- compiled once: fixed Hessian and constraint matrix, one Function per step ---------------
-    def _compile(self, solver_options: dict) -> None:
-        opti, z, p = self._opti, self._opti.x, self._opti.p
-        H = ca.hessian(opti.f, z)[0]
-        G = ca.jacobian(opti.g, z)
-        if ca.depends_on(H, p) or (opti.ng and ca.depends_on(G, p)):
-            raise KoopocError("internal: the Koopman MPC QP is not parametric in the gradient only")
-        evaluate = ca.Function("qp_matrices", list(self._params), [H, G])
-        H_num, G_num = (ca.sparsify(M) for M in evaluate(*[0] * len(self._params)))
-        self.hessian_condition = hessian_condition(H_num)
-        # gradient and constraint offset are affine in the parameters: keep them as constant
-        # (sparse) matrices, so a step costs O(N nu (k + N nx)), not N products with a dense A
-        zero = ca.DM.zeros(z.numel())
-        P = ca.vertcat(*[ca.vec(v) for v in self._params])
-        affine = ca.vertcat(ca.substitute(ca.gradient(opti.f, z), z, zero), ca.substitute(opti.g, z, zero))
-        linear_maps = ca.Function("linear_maps", list(self._params), [ca.jacobian(affine, P), affine])
-        J_num, c_num = (ca.sparsify(M) for M in linear_maps(*[0] * len(self._params)))
+    def _condensed_matrices(self) -> tuple:
+        """The QP of ``_build_opti`` condensed with numpy (``koopoc.mpc.condensed``): H, G, the
+        affine maps J, c of the parameters to [gradient; constraint offset], lbg and ubg."""
+        m = self.model
+        if self.cost == "state":
+            output, stage, terminal = m.C, self.Q, self.Q_terminal
+        else:
+            output, stage, terminal = np.eye(m.k), self.Q_lifted, self.Q_lifted
+        qp = condense(m.A, m.B, m.C, self.horizon, self.block_of, nx=self.nx, output=output, W=stage,
+                      W_terminal=terminal, R=self.R, R_delta=self.R_delta, u_min=self.u_min, u_max=self.u_max,
+                      du_max=self.du_max, constrained=self._constrained, x_min=self.x_min, x_max=self.x_max,
+                      soft=self.state_constraints == "soft", per_step=self.slack == "per_step",
+                      slack_weight=self.slack_weight, state_cost=self.cost == "state")
+        return to_dm(qp.H), to_dm(qp.G), to_dm(qp.J), ca.DM(qp.c), ca.DM(qp.lbg), ca.DM(qp.ubg)
+
+    def _compile(self, solver_options: dict, matrices: tuple | None = None) -> None:
+        """The compiled step on the QP ``matrices`` (H, G, J, c, lbg, ubg as DM: the QP
+        min 1/2 z'H z + g'z s.t. lbg <= G z + o <= ubg with [g; o] = J p + c), by default
+        :meth:`_condensed_matrices`; a test passes those of the symbolic build instead."""
+        # small dense products and an eigendecomposition: a second BLAS thread gains nothing on
+        # them and, on a busy 2-core machine, stalls (eigvalsh of the N = 200 Dubins Hessian:
+        # 4.2 s on two threads at load 6, 0.03 s on one)
+        with one_blas_thread():
+            H_num, G_num, J_num, c_num, lbg, ubg = self._condensed_matrices() if matrices is None else matrices
+            self.hessian_condition = hessian_condition(H_num)
+        n_z = H_num.shape[0]
         qp = ca.conic("koopman_qp", self.solver, {"h": H_num.sparsity(), "a": G_num.sparsity()},
                       dict(error_on_fail=False, **solver_options))
         nx, nu, N = self.nx, self.nu, self.horizon
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
         offset = ca.MX.sym("offset", nx)
-        z_guess = ca.MX.sym("z_guess", z.numel())
+        z_guess = ca.MX.sym("z_guess", n_z)
         ref_near = ca.vertcat(*[angle_window_near(x[i], ref[i, :]) if i in self.angles else ref[i, :]
                                 for i in range(nx)])
         y0 = self.model.lift_function(x)
         ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(self.model.k, N + 1)
         p_value = ca.vertcat(*[ca.vec(v) for v in (y0, ref_near, ref_lifted, u_ref, u_prev, offset)])
+        # gradient and constraint offset are affine in the parameters: constant (sparse)
+        # matrices, so a step costs O(N nu (k + N nx)), not N products with a dense A
         affine_value = ca.mtimes(J_num, p_value) + c_num
-        g_val, off_val = affine_value[: z.numel()], affine_value[z.numel():]
-        lbg, ubg = ca.evalf(opti.lbg), ca.evalf(opti.ubg)
+        g_val, off_val = affine_value[:n_z], affine_value[n_z:]
         sol = qp(h=H_num, g=g_val, a=G_num, lba=lbg - off_val, uba=ubg - off_val, x0=z_guess)
         # the same QP's data apart from its solve: what the C export hands to daqp set up once
         self._qp_data = ca.Function("koopman_qp_data", [x, ref, u_ref, u_prev, offset],
@@ -354,12 +371,12 @@ class KoopmanMPC:
         self._qp_matrices = (H_num, G_num)
         self._step = ca.Function("koopman_mpc_step", [x, ref, u_ref, u_prev, z_guess, offset], [sol["x"], sol["cost"]],
                                  ["x", "ref", "u_ref", "u_prev", "z_guess", "offset"], ["z", "cost"])
-        self._n_z = z.numel()
+        self._n_z = n_z
         self._shift = self._shifted(np.arange(self._n_z))    # the warm start's permutation, once
-        self.qp_size = {"variables": z.numel(), "constraints": opti.ng}
+        self.qp_size = {"variables": n_z, "constraints": G_num.shape[0]}
         # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
-        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, z.numel(), nx)]
-        self._res = [np.zeros(z.numel()), np.zeros(1)]
+        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, n_z, nx)]
+        self._res = [np.zeros(n_z), np.zeros(1)]
         self._buffer, self._evaluate = self._step.buffer()
         for i, a in enumerate(self._args):
             self._buffer.set_arg(i, memoryview(a))
@@ -561,8 +578,7 @@ class KoopmanMPC:
         """The solution moved one step ahead (last step repeated): the next call's starting point.
         Blocked inputs and per-bound slacks have no steps to move and stay as they are."""
         n_blocks = int(self.block_of[-1]) + 1
-        n_slack = 0 if self._S is None else self._S.numel()
-        parts = [(self.nu, n_blocks), (self._S.shape[0] if n_slack else 0, self._S.shape[1] if n_slack else 0)]
+        parts = [(self.nu, n_blocks), self._slack_shape]
         out, start = [], 0
         for rows, count in parts:
             block = z[start: start + rows * count].reshape(count, rows)
@@ -600,10 +616,14 @@ class KoopmanMPC:
         """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
         ref_near = self._reference_near(x, ref)
-        if self._sqp is not None and not hasattr(self, "_opti"):
-            self._build_opti(bilinear=True)
-            self._opti.solver("ipopt", {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
-                                        "ipopt.sb": "yes"})
+        if not hasattr(self, "_opti"):     # built on first use: the compiled step does not need it
+            self._build_opti(bilinear=self._sqp is not None)
+            if self._sqp is not None:
+                self._opti.solver("ipopt", {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
+                                            "ipopt.sb": "yes"})
+            else:
+                with _quiet_c_stdout():
+                    self._opti.solver(self.solver, dict(self.solver_options, error_on_fail=True))
         y0, ref_p, ref_lifted_p, u_ref_p, u_prev_p, offset_p = self._params
         opti = self._opti
         opti.set_value(y0, self.model.lift(x) if self.prediction == "lifted" else x)
