@@ -5,6 +5,7 @@ run, on one held-out Dubins trajectory (and the cart-pole for the last table).
     .venv/bin/python benchmarks/mpc.py [--model models/dubins] [--steps 300]
     .venv/bin/python benchmarks/mpc.py --only-qp-forms [--horizons 10 20 40 60 100 200] [--repeats 3]
     .venv/bin/python benchmarks/mpc.py --only-c [--model models/dubins] [--steps 300]
+    .venv/bin/python benchmarks/mpc.py --build-times [--horizons 10 20 40 80 200] [--symbolic]
 
 Latency is the wall time of the whole controller call as the closed loop sees it (lift + QP +
 Python overhead), median and p95 over the steps of a closed-loop run. Without ``--model`` (or when
@@ -16,6 +17,13 @@ Python controller asked at the same states: the C step's own wall time (measured
 program around ``NAME_step``; between two C steps the Python controller runs, as other work would
 in a real controller), the same steps replayed back to back (caches warm), the Python call's time,
 and the largest difference of their inputs.
+
+``--build-times`` times the ``KoopmanMPC`` build (condensed, daqp) by horizon on the model, bare
+and with input, rate and soft state bounds: the whole constructor, its numeric condensation
+(``koopoc.mpc.condensed``), the first QP solve (the solver's set-up, part of the build) and a
+step's median. ``--symbolic`` adds what the symbolic condensation the build used before took on
+the same problem (CasADi differentiating the ``Opti`` graph, ``tests/test_condensed_qp.py``'s
+reference): about a minute at N = 200.
 
 The last table puts ``KoopmanMPC(qp_form="condensed")`` (daqp) beside ``qp_form="structured"``
 (HPIPM) at each horizon, on the same states: the cart-pole's exact linearisation at the upright
@@ -29,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -38,7 +47,7 @@ import numpy as np
 
 import koopoc as kp
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
-from koopoc.koopman.edmd import EDMD
+from koopoc.koopman.edmd import EDMD, one_blas_thread
 from koopoc.mpc.export_c import CController, build
 from koopoc.mpc.structured import CONDITION_LIMIT
 from koopoc.report import plain_table
@@ -214,6 +223,48 @@ def qp_form_table(horizons, repeats, dubins_model, x_ref, u_ref, steps):
     return rows
 
 
+def build_table(model, horizons, symbolic: bool):
+    """Build times of the condensed KoopmanMPC by horizon, bare and bounded (see the docstring)."""
+    if symbolic:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from test_condensed_qp import symbolic_matrices
+    bounded = dict(u_min=[-2.0, -1.0], u_max=[2.0, 1.0], du_max=[0.5, 0.5], R_delta=1e-3,
+                   x_min=[-np.inf, -np.inf, -np.inf, -0.5], x_max=[np.inf, np.inf, np.inf, 2.0])
+    head = ("problem", "N", "variables / constraints", "build [s]", "numeric condensation [s]", "first solve [s]",
+            "step median [ms]") + (("symbolic condensation [s]", "symbolic / numeric") if symbolic else ())
+    rows = [head]
+    x = np.array([0.0, 0.0, 0.3, 1.0])
+    for label, options in (("bare", {}), ("input, rate, soft state bounds", bounded)):
+        for N in horizons:
+            start = time.perf_counter()
+            mpc = kp.KoopmanMPC(model, N, Q, R, qp_form="condensed", **options)
+            build_s = time.perf_counter() - start
+            with one_blas_thread():     # as the constructor runs it
+                start = time.perf_counter()
+                mpc._condensed_matrices()
+                numeric_s = time.perf_counter() - start
+            start = time.perf_counter()
+            mpc._step(x, np.zeros((model.nx, N + 1)), np.zeros((model.nu, N)), np.zeros(model.nu), np.zeros(mpc._n_z),
+                      np.zeros(model.nx))
+            first_s = time.perf_counter() - start
+            ref = np.tile([1.0, 1.0, 0.3, 1.0], (N + 1, 1))
+            steps = []
+            for _ in range(5):
+                start = time.perf_counter()
+                mpc(x, ref)
+                steps.append(time.perf_counter() - start)
+            row = (label, str(N), f"{mpc.qp_size['variables']} / {mpc.qp_size['constraints']}", f"{build_s:.3f}",
+                   f"{numeric_s:.3f}", f"{first_s:.3f}", f"{np.median(steps) * 1e3:.2f}")
+            if symbolic:
+                start = time.perf_counter()
+                symbolic_matrices(mpc)
+                symbolic_s = time.perf_counter() - start
+                row += (f"{symbolic_s:.3f}", f"{symbolic_s / numeric_s:.0f}x")
+            rows.append(row)
+            print(f"  {label} N={N} done", flush=True)
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="models/dubins")
@@ -223,6 +274,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--qp-form-steps", type=int, default=100)
     parser.add_argument("--only-c", action="store_true", help="only the exported C controller's table")
+    parser.add_argument("--build-times", action="store_true", help="only the condensed build times by horizon")
+    parser.add_argument("--symbolic", action="store_true", help="with --build-times: the symbolic condensation too")
     args = parser.parse_args()
 
     car = kp.plants.DubinsCar(dt=0.01)
@@ -234,6 +287,10 @@ def main():
     else:
         model, model_name = EDMD(Polynomial(3)).fit(train), "Polynomial(3) EDMD"
     N, steps = 20, args.steps
+    if args.build_times:
+        horizons = args.horizons if "--horizons" in sys.argv else [10, 20, 40, 80, 200]
+        print(f"KoopmanMPC build (condensed, daqp) by horizon, {model_name}, lifted dimension {model.k}:")
+        return print(plain_table(build_table(model, horizons, args.symbolic)))
     if args.only_qp_forms:
         return print_qp_forms(args, model, x_ref, u_ref)
     if args.only_c:

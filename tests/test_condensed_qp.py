@@ -119,3 +119,19 @@ def test_the_dubins_model_and_its_heading():
     mpc = kp.KoopmanMPC(model, 16, [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2], qp_form="condensed", **options)
     for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
         assert_close(a, b, field)
+
+
+@pytest.mark.parametrize("N", [1, 2])
+def test_one_and_two_steps_and_an_unstable_model(N):
+    for name in ("soft per bound, blocks, rates", "full weights, angle"):
+        options = dict(CONFIGS[name], **({"move_blocks": N} if "move_blocks" in CONFIGS[name] else {}))
+        mpc = controller(options, N=N)
+        for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
+            assert_close(a, b, field)
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    unstable = kp.LiftedModel(f, f, A=[[1.1, 0.2], [0.0, 1.05]], B=[[0.0], [0.1]], C=np.eye(2), dt=0.1)
+    mpc = kp.KoopmanMPC(unstable, 12 * N, Q=1.0, R=0.1, u_min=-1, u_max=1, x_min=[-1, -1], x_max=[1, 1], R_delta=0.1,
+                        du_max=0.1, move_blocks=3, qp_form="condensed")
+    for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
+        assert_close(a, b, field)

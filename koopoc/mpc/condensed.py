@@ -124,7 +124,6 @@ def _group_steps(X: np.ndarray, starts: np.ndarray, axis: int) -> np.ndarray:
     return X if len(starts) == X.shape[axis] else np.add.reduceat(X, starts, axis=axis)
 
 
-
 def _stacked_powers(A: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:
     """[X A, X A^2, ..., X A^n] stacked, shape (n,) + X.shape."""
     out = np.empty((n,) + X.shape)
