@@ -134,6 +134,13 @@ def test_bad_input():
     mpc = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0)
     with pytest.raises(kp.KoopocError, match="reference"):
         mpc(np.zeros(2), np.zeros((6, 3)))
+    # an unknown solver option is one line naming it, whatever the QP form (issue 16)
+    for form in ("condensed", "structured"):
+        with pytest.raises(kp.KoopocError, match=r"solver_options: daqp does not take \['bogus'\]") as err:
+            kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, qp_form=form, solver_options={"bogus": 1})
+        assert "\n" not in str(err.value)
+    with pytest.raises(kp.KoopocError, match="solver_options: expected a dict"):
+        kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, solver_options=[("daqp", {})])
 
 
 def test_lifted_lqr_gain_matches_the_riccati_solution_and_regulates():

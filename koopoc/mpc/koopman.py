@@ -68,6 +68,17 @@ def as_lifted(model):
     return model
 
 
+
+def _check_conic_options(solver: str, options: dict) -> None:
+    """Refuse options ``solver``'s CasADi conic does not know, in one line, before anything is
+    built (CasADi would raise its own multi-line RuntimeError when the QP is made)."""
+    try:
+        ca.conic("options_check", solver, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, options)
+    except RuntimeError as exc:
+        first = next((line for line in str(exc).splitlines() if line.strip()), str(exc))
+        raise KoopocError(f"solver_options: {solver} does not take {sorted(options)}: "
+                          f"{first.split(': ', 1)[-1].strip()}") from None
+
 class KoopmanMPC:
     """Tracking MPC on a lifted linear model: one convex QP per step.
 
@@ -218,7 +229,10 @@ class KoopmanMPC:
         if (move_blocks is not None or slack != "per_step") and nonlinear:
             raise KoopocError("move_blocks, slack: available on linear models predicted in the lifted space only; "
                               f"this one is {'bilinear' if getattr(model, 'N', None) is not None else 're-lifted'}")
+        if solver_options is not None and not isinstance(solver_options, dict):
+            raise KoopocError(f"solver_options: expected a dict of {solver} options, got {type(solver_options).__name__}")
         options = dict(SOLVERS[solver], **(solver_options or {}))
+        _check_conic_options(solver, options)
         self.solver_options = options
         self._sqp = self._structured = self.hessian_condition = None
         if nonlinear and qp_form == "structured":
