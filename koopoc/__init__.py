@@ -1,7 +1,7 @@
 """koopoc: learn linear models of controlled nonlinear plants in a lifted space, control with convex MPC."""
 from . import analysis, data, plants
 from .data import Trajectories
-from .errors import KoopocError
+from .errors import ArgumentError, FileError, KoopocError, MissingExtra, SolverError, TrainingError
 from .koopman import EDMD, KalmanFilter, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
 from .mpc.artifact import load_controller, save_controller
@@ -12,8 +12,8 @@ from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProbl
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
-__all__ = ["ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel",
-           "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "TrackingTask", "Trajectories",
+__all__ = ["ArgumentError", "ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "FileError", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel", "MissingExtra",
+           "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "SolverError", "TrackingTask", "TrainingError", "Trajectories",
            "analysis", "data", "dictionaries", "export_c", "load", "load_controller", "pipeline", "plants", "save_controller",
            "simulate"]
 

@@ -13,7 +13,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from .errors import KoopocError
+from .errors import FileError
 
 
 def sha256(path) -> str:
@@ -82,21 +82,21 @@ def replaced_folder(folder, *, replaceable=lambda old: False):
     """Yield an empty temporary sibling of ``folder``; on success it becomes ``folder``.
 
     An existing ``folder`` is replaced only when it is empty or ``replaceable(folder)`` says so
-    (e.g. it holds a model and nothing else); otherwise a KoopocError is raised before anything
+    (e.g. it holds a model and nothing else); otherwise a FileError is raised before anything
     is written. The old folder is moved aside, the new one moved in, then the old one removed,
     so at every instant ``folder`` is either the old or the new one, whole.
     """
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise KoopocError(f"{folder}: expected a folder to write into, got a file")
+        raise FileError(f"{folder}: expected a folder to write into, got a file")
     if folder.is_dir() and any(folder.iterdir()) and not replaceable(folder):
-        raise KoopocError(f"{folder}: expected an empty folder or one this writer made, got a folder holding "
-                          f"other files; choose another folder")
+        raise FileError(f"{folder}: expected an empty folder or one this writer made, got a folder holding "
+                        f"other files; choose another folder")
     try:
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
     except OSError as exc:
-        raise KoopocError(f"{folder}: cannot write here ({exc.strerror or exc})") from None
+        raise FileError(f"{folder}: cannot write here ({exc.strerror or exc})") from None
     try:
         yield tmp
     except BaseException:
@@ -135,8 +135,8 @@ def new_run_folder(root, name: str) -> Path:
             except FileExistsError:
                 continue
     except OSError as exc:
-        raise KoopocError(f"{root}: cannot make a run folder here ({exc.strerror or exc})") from None
-    raise KoopocError(f"{root}: 10,000 runs named {name}-{stamp} already; choose another folder")
+        raise FileError(f"{root}: cannot make a run folder here ({exc.strerror or exc})") from None
+    raise FileError(f"{root}: 10,000 runs named {name}-{stamp} already; choose another folder")
 
 
 def moved_aside(folder) -> Path:
@@ -150,4 +150,4 @@ def moved_aside(folder) -> Path:
         if not aside.exists():
             os.rename(folder, aside)
             return aside
-    raise KoopocError(f"{folder}: no free name to move it aside")
+    raise FileError(f"{folder}: no free name to move it aside")

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError, as_angle_indices, as_array, as_names, check_positive
+from ..errors import ArgumentError, FileError, KoopocError, as_angle_indices, as_array, as_names, check_positive
 
 FORMAT, FORMAT_VERSION = "koopoc.Trajectories", 1
 
 
-class _IndexError(KoopocError, IndexError):  # also an IndexError, so that iteration protocols work
+class _IndexError(ArgumentError, IndexError):  # also an IndexError, so that iteration protocols work
     pass
 
 
@@ -28,11 +28,11 @@ def _as_meta(meta) -> dict:
     if meta is None:
         return {}
     if not isinstance(meta, dict):
-        raise KoopocError(f"meta: expected a JSON-serialisable dict, got {type(meta).__name__}")
+        raise ArgumentError(f"meta: expected a JSON-serialisable dict, got {type(meta).__name__}")
     try:
         return json.loads(json.dumps(meta, default=lambda obj: obj.tolist()))  # numpy -> lists/numbers
     except (TypeError, ValueError, AttributeError) as exc:
-        raise KoopocError(f"meta: expected a JSON-serialisable dict, got one that is not ({exc})") from None
+        raise ArgumentError(f"meta: expected a JSON-serialisable dict, got one that is not ({exc})") from None
 
 
 def _trajectory_list(value, field: str, hint3: str, hint2: str) -> list[np.ndarray]:
@@ -40,12 +40,12 @@ def _trajectory_list(value, field: str, hint3: str, hint2: str) -> list[np.ndarr
     if not isinstance(value, (list, tuple)):
         value = as_array(value, field, finite=False)
         if value.ndim != 3:
-            raise KoopocError(f"{field}: expected an array of shape {hint3} or a list of {hint2} arrays, "
-                              f"got shape {value.shape}")
+            raise ArgumentError(f"{field}: expected an array of shape {hint3} or a list of {hint2} arrays, "
+                                f"got shape {value.shape}")
     out = [np.array(as_array(v, f"{field}[{i}]", finite=False)) for i, v in enumerate(value)]
     for i, a in enumerate(out):
         if a.ndim != 2:
-            raise KoopocError(f"{field}[{i}]: expected a 2-D array of shape {hint2}, got shape {a.shape}")
+            raise ArgumentError(f"{field}[{i}]: expected a 2-D array of shape {hint2}, got shape {a.shape}")
     return out
 
 
@@ -80,14 +80,14 @@ class Scaling:
         """Inverse of ``to_dict``."""
         names = [f.name for f in fields(cls)]
         if not isinstance(d, dict) or any(n not in d for n in names):
-            raise KoopocError(f"scaling: expected a dict with keys {names}, got {d!r}")
+            raise ArgumentError(f"scaling: expected a dict with keys {names}, got {d!r}")
         values = {n: as_array(d[n], f"scaling {n}", (None,)) for n in names}
         for n in ("x_std", "u_std"):
             if np.any(values[n] <= 0):
-                raise KoopocError(f"scaling {n}: expected positive values, got {values[n].tolist()}")
+                raise ArgumentError(f"scaling {n}: expected positive values, got {values[n].tolist()}")
         sizes = {n: values[n].size for n in names}
         if len({sizes[n] for n in names if n.startswith("x")}) != 1 or len({sizes[n] for n in names if n.startswith("u")}) != 1:
-            raise KoopocError(f"scaling: expected the x_ and the u_ statistics of one length each, got {sizes}")
+            raise ArgumentError(f"scaling: expected the x_ and the u_ statistics of one length each, got {sizes}")
         return cls(**values)
 
 
@@ -129,34 +129,34 @@ class Trajectories:
         check_positive(dt, "dt")
         xs = _trajectory_list(x, "x", "(n_traj, T+1, nx)", "(T_i+1, nx)")
         if not xs:
-            raise KoopocError("x: expected at least one trajectory, got none (empty data)")
+            raise ArgumentError("x: expected at least one trajectory, got none (empty data)")
         if u is None:
             u = [np.zeros((max(len(xi) - 1, 0), 0)) for xi in xs]
         us = _trajectory_list(u, "u", "(n_traj, T, nu)", "(T_i, nu)")
         if len(us) != len(xs):
-            raise KoopocError(f"u: expected {len(xs)} trajectories (as in x), got {len(us)}")
+            raise ArgumentError(f"u: expected {len(xs)} trajectories (as in x), got {len(us)}")
         nx, nu = xs[0].shape[1], us[0].shape[1]
         if nx == 0:
-            raise KoopocError("x: expected at least one state column (nx >= 1), got nx=0")
+            raise ArgumentError("x: expected at least one state column (nx >= 1), got nx=0")
         self._state_names = as_names(state_names, nx, "x", "state_names")
         self._input_names = as_names(input_names, nu, "u", "input_names")
         self._state_units = as_names(state_units, nx, None, "state_units")
         self._input_units = as_names(input_units, nu, None, "input_units")
         for i, (xi, ui) in enumerate(zip(xs, us)):
             if len(xi) == 0:
-                raise KoopocError(f"x[{i}]: expected at least one sample (the initial state), got 0 (empty data)")
+                raise ArgumentError(f"x[{i}]: expected at least one sample (the initial state), got 0 (empty data)")
             if len(ui) != len(xi) - 1:
-                raise KoopocError(f"u[{i}]: expected len(x[{i}]) - 1 = {len(xi) - 1} time steps, got {len(ui)}")
+                raise ArgumentError(f"u[{i}]: expected len(x[{i}]) - 1 = {len(xi) - 1} time steps, got {len(ui)}")
         for field, arrays, n, names in (("x", xs, nx, self._state_names), ("u", us, nu, self._input_names)):
             for i, a in enumerate(arrays):
                 if a.shape[1] != n:
-                    raise KoopocError(f"{field}[{i}]: expected n{field}={n} columns (as in {field}[0]), "
-                                      f"got {a.shape[1]}")
+                    raise ArgumentError(f"{field}[{i}]: expected n{field}={n} columns (as in {field}[0]), "
+                                        f"got {a.shape[1]}")
                 bad = np.argwhere(~np.isfinite(a))
                 if bad.size:
                     k, c = (int(j) for j in bad[0])
-                    raise KoopocError(f"{field}[{i}]: expected finite values, got {a[k, c]} in trajectory {i} "
-                                      f"at time index {k}, column {c} ({names[c]!r})")
+                    raise ArgumentError(f"{field}[{i}]: expected finite values, got {a[k, c]} in trajectory {i} "
+                                        f"at time index {k}, column {c} ({names[c]!r})")
         self._x, self._u = [_frozen(xi) for xi in xs], [_frozen(ui) for ui in us]
         self._dt, self._meta = float(dt), _as_meta(meta)
         self._angles = as_angle_indices(angles, self._state_names)
@@ -236,15 +236,15 @@ class Trajectories:
         idx = np.arange(n)[index] if isinstance(index, slice) else np.asarray(index)
         if idx.dtype == bool:
             if idx.shape != (n,):
-                raise KoopocError(f"index: expected a boolean mask of shape ({n},), got {idx.shape}")
+                raise ArgumentError(f"index: expected a boolean mask of shape ({n},), got {idx.shape}")
             idx = np.flatnonzero(idx)
         if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
-            raise KoopocError(f"index: expected an int, a slice, or a 1-D array of ints or bools, got {index!r}")
+            raise ArgumentError(f"index: expected an int, a slice, or a 1-D array of ints or bools, got {index!r}")
         if np.any((idx < -n) | (idx >= n)):
             bad = idx[(idx < -n) | (idx >= n)][0]
             raise _IndexError(f"index: expected trajectory indices in [{-n}, {n}), got {bad}")
         if idx.size == 0:
-            raise KoopocError(f"index: expected a selection of at least one trajectory, got none from {index!r}")
+            raise ArgumentError(f"index: expected a selection of at least one trajectory, got none from {index!r}")
         return self._like([self._x[i] for i in idx], [self._u[i] for i in idx])
 
     @staticmethod
@@ -264,13 +264,13 @@ class Trajectories:
         """
         parts = list(parts)
         if not parts or not all(isinstance(p, Trajectories) for p in parts):
-            raise KoopocError(f"parts: expected a non-empty sequence of Trajectories, got {parts!r}")
+            raise ArgumentError(f"parts: expected a non-empty sequence of Trajectories, got {parts!r}")
         first = parts[0]
         for j, p in enumerate(parts[1:], 1):
             for attr in ("dt", "nx", "nu", "state_names", "input_names", "state_units", "input_units", "angles"):
                 if getattr(p, attr) != getattr(first, attr):
-                    raise KoopocError(f"parts[{j}].{attr}: expected {getattr(first, attr)!r} (as in parts[0]), "
-                                      f"got {getattr(p, attr)!r}")
+                    raise ArgumentError(f"parts[{j}].{attr}: expected {getattr(first, attr)!r} (as in parts[0]), "
+                                        f"got {getattr(p, attr)!r}")
         metas = [p._meta for p in parts]
         meta = metas[0] if all(m == metas[0] for m in metas) else {"parts": metas}
         return first._like([xi for p in parts for xi in p._x], [ui for p in parts for ui in p._u], meta)
@@ -301,7 +301,7 @@ class Trajectories:
         s = as_array(state_signs, "state_signs", (self.nx,))
         t = as_array(input_signs, "input_signs", (self.nu,))
         if not (np.all(np.abs(s) == 1) and np.all(np.abs(t) == 1)):
-            raise KoopocError(f"state_signs, input_signs: expected +1 or -1 each, got {s.tolist()}, {t.tolist()}")
+            raise ArgumentError(f"state_signs, input_signs: expected +1 or -1 each, got {s.tolist()}, {t.tolist()}")
         return self._like([xi * s for xi in self._x], [ui * t for ui in self._u])
 
     # -- learning helpers ---------------------------------------------------------------------
@@ -325,13 +325,13 @@ class Trajectories:
         """
         fr = np.asarray(fractions, dtype=float).reshape(-1)
         if fr.size == 0 or not np.all(np.isfinite(fr)) or np.any(fr <= 0) or abs(fr.sum() - 1) > 1e-9:
-            raise KoopocError(f"fractions: expected positive numbers summing to 1, got {tuple(fractions)}")
+            raise ArgumentError(f"fractions: expected positive numbers summing to 1, got {tuple(fractions)}")
         n = self.n_traj
         counts = np.floor(fr * n).astype(int)
         counts[np.argsort(-(fr * n - counts), kind="stable")[: n - counts.sum()]] += 1
         if np.any(counts == 0):
-            raise KoopocError(f"fractions: {n} trajectories split as {tuple(fractions)} give counts "
-                              f"{tuple(int(c) for c in counts)}; each part needs at least one trajectory")
+            raise ArgumentError(f"fractions: {n} trajectories split as {tuple(fractions)} give counts "
+                                f"{tuple(int(c) for c in counts)}; each part needs at least one trajectory")
         perm = np.random.default_rng(seed).permutation(n)
         return tuple(self[np.sort(perm[e - c:e])] for c, e in zip(counts, np.cumsum(counts)))
 
@@ -361,14 +361,14 @@ class Trajectories:
                 Xs.append(swv(xi, steps + 1, axis=0)[::stride].transpose(0, 2, 1))
                 Us.append(swv(ui, steps, axis=0)[::stride].transpose(0, 2, 1))
         if not Xs:
-            raise KoopocError(f"steps: expected at most the longest trajectory's {self.lengths.max()} "
-                              f"transitions, got steps={steps}; no window fits")
+            raise ArgumentError(f"steps: expected at most the longest trajectory's {self.lengths.max()} "
+                                f"transitions, got steps={steps}; no window fits")
         return np.concatenate(Xs), np.concatenate(Us)
 
     def scaling(self) -> Scaling:
         """Mean, std, min, max per channel over all samples; a std of 0 becomes 1 (see `Scaling`)."""
         if self.nu and self.n_samples == 0:
-            raise KoopocError("u: expected at least one input sample for scaling, got none (all T_i = 0)")
+            raise ArgumentError("u: expected at least one input sample for scaling, got none (all T_i = 0)")
 
         def stats(A):
             A = np.ascontiguousarray(A.T)    # one channel a row: the reductions run along memory (10-30x faster)
@@ -415,7 +415,7 @@ class Trajectories:
                                     lengths=self.lengths.astype(np.int64))
             js.write_text(json.dumps(header, indent=1))
         except OSError as exc:
-            raise KoopocError(f"path: could not write {npz} and {js} ({exc})") from None
+            raise FileError(f"path: could not write {npz} and {js} ({exc})") from None
         return npz, js
 
     @classmethod
@@ -435,27 +435,27 @@ class Trajectories:
         try:
             h = json.loads(js.read_text())
         except (OSError, ValueError) as exc:
-            raise KoopocError(f"{js}: could not read the trajectory header ({exc})") from None
+            raise FileError(f"{js}: could not read the trajectory header ({exc})") from None
         if not isinstance(h, dict) or h.get("format") != FORMAT or h.get("format_version") != FORMAT_VERSION:
             got = (h.get("format"), h.get("format_version")) if isinstance(h, dict) else type(h).__name__
-            raise KoopocError(f"{js}: expected format {FORMAT!r} version {FORMAT_VERSION}, got {got}")
+            raise FileError(f"{js}: expected format {FORMAT!r} version {FORMAT_VERSION}, got {got}")
         try:
             with np.load(npz, allow_pickle=False) as z:
                 x, u, lengths = z["x"], z["u"], z["lengths"]
         except Exception as exc:  # missing file, bad zip, missing key, object arrays (pickle)...
-            raise KoopocError(f"{npz}: could not read the trajectory arrays ({type(exc).__name__}: {exc})") \
+            raise FileError(f"{npz}: could not read the trajectory arrays ({type(exc).__name__}: {exc})") \
                 from None
         try:
             nx, nu = int(h["nx"]), int(h["nu"])
             if (lengths.ndim != 1 or not np.issubdtype(lengths.dtype, np.integer) or np.any(lengths < 0)
                     or x.shape != (int(np.sum(lengths + 1)), nx) or u.shape != (int(np.sum(lengths)), nu)):
-                raise KoopocError(f"expected lengths (n_traj,) >= 0, x (sum(T_i+1), {nx}), u (sum(T_i), {nu}); "
-                                  f"got lengths {lengths.shape}, x {x.shape}, u {u.shape}")
+                raise FileError(f"expected lengths (n_traj,) >= 0, x (sum(T_i+1), {nx}), u (sum(T_i), {nu}); "
+                                f"got lengths {lengths.shape}, x {x.shape}, u {u.shape}")
             return cls(np.split(x, np.cumsum(lengths + 1)[:-1]), np.split(u, np.cumsum(lengths)[:-1]), h["dt"],
                        state_names=h["state_names"], input_names=h["input_names"], state_units=h["state_units"],
                        input_units=h["input_units"], angles=h["angles"], meta=h["meta"])
         except (KoopocError, KeyError, TypeError, ValueError) as exc:
-            raise KoopocError(f"{npz}: invalid trajectory data ({type(exc).__name__}: {exc})") from None
+            raise FileError(f"{npz}: invalid trajectory data ({type(exc).__name__}: {exc})") from None
 
     @classmethod
     def from_csv(cls, path, *, trajectory="trajectory", time="t", states, inputs, dt=None,
@@ -494,14 +494,14 @@ class Trajectories:
             exact = {"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}
             df = pd.read_csv(path, **exact)  # pandas >= 3 reads floats exactly by default
         except Exception as exc:
-            raise KoopocError(f"{path}: could not read CSV ({type(exc).__name__}: {exc})") from None
+            raise FileError(f"{path}: could not read CSV ({type(exc).__name__}: {exc})") from None
         for col in [trajectory, time, *states, *inputs]:
             if col not in df.columns:
-                raise KoopocError(f"{path}: expected column {col!r}, got columns {list(df.columns)}")
+                raise FileError(f"{path}: expected column {col!r}, got columns {list(df.columns)}")
         ids = df[trajectory].isna().to_numpy()
         if len(df) == 0 or ids.any():
-            raise KoopocError(f"{path}: column {trajectory!r}: expected at least one row, each with an id, got "
-                              + (f"no id on row {np.argmax(ids)}" if len(df) else "no rows (empty data)"))
+            raise FileError(f"{path}: column {trajectory!r}: expected at least one row, each with an id, got "
+                            + (f"no id on row {np.argmax(ids)}" if len(df) else "no rows (empty data)"))
         num = {c: pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float) for c in [time, *states, *inputs]}
         groups = df.groupby(trajectory, sort=False).indices
         if dt is not None:
@@ -513,20 +513,20 @@ class Trajectories:
                 if nan.size:
                     why = " (only the last row of a trajectory may have no input)" if col in inputs else ""
                     raw = df[col].iloc[nan[0]]
-                    raise KoopocError(f"{path}: column {col!r}, row {nan[0]}: expected a number{why}, "
-                                      f"got {'NaN (empty)' if pd.isna(raw) else repr(raw)}")
+                    raise FileError(f"{path}: column {col!r}, row {nan[0]}: expected a number{why}, "
+                                    f"got {'NaN (empty)' if pd.isna(raw) else repr(raw)}")
             d = np.diff(num[time][rows])
             if d.size and ref is None:
                 ref = (d[0], f"the first step of trajectory {key!r}")
             bad = np.flatnonzero(~(np.abs(d - ref[0]) <= 1e-9 * abs(ref[0])) | (d <= 0)) if d.size else []
             if len(bad):
-                raise KoopocError(f"{path}: column {time!r}, row {rows[bad[0] + 1]} (trajectory {key!r}): "
-                                  f"expected uniform time steps of {ref[0]} as in {ref[1]}, "
-                                  f"got a step of {d[bad[0]]}")
+                raise FileError(f"{path}: column {time!r}, row {rows[bad[0] + 1]} (trajectory {key!r}): "
+                                f"expected uniform time steps of {ref[0]} as in {ref[1]}, "
+                                f"got a step of {d[bad[0]]}")
             xs.append(np.column_stack([num[c][rows] for c in states]))
             us.append(np.column_stack([num[c][rows[:-1]] for c in inputs] or [np.zeros((len(rows) - 1, 0))]))
         if ref is None:
-            raise KoopocError(f"{path}: column {time!r}: cannot infer dt, every trajectory has one row; pass dt")
+            raise FileError(f"{path}: column {time!r}: cannot infer dt, every trajectory has one row; pass dt")
         if dt is None:
             dt = float(f"{ref[0]:.12g}")
         if meta is None:
@@ -547,7 +547,7 @@ class Trajectories:
 
         cols = [trajectory, time, *self._state_names, *self._input_names]
         if len(set(cols)) != len(cols):
-            raise KoopocError(f"trajectory, time: expected names distinct from the channel names, got {cols}")
+            raise ArgumentError(f"trajectory, time: expected names distinct from the channel names, got {cols}")
         X = np.concatenate(self._x)
         U = np.concatenate([np.vstack([ui, np.full((1, self.nu), np.nan)]) for ui in self._u])
         data = {trajectory: np.repeat(np.arange(self.n_traj), self.lengths + 1),
@@ -557,7 +557,7 @@ class Trajectories:
         try:
             pd.DataFrame(data, columns=cols).to_csv(path, index=False)
         except OSError as exc:
-            raise KoopocError(f"path: could not write {path} ({exc})") from None
+            raise FileError(f"path: could not write {path} ({exc})") from None
 
     def __repr__(self) -> str:
         lo, hi = self.lengths.min(), self.lengths.max()

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import KoopocError, as_names, check_choice, check_positive
+from ..errors import ArgumentError, FileError, KoopocError, as_names, check_choice, check_positive
 from . import folder as model_folder
 from .base import LiftedModel
 from .network import DenseLift, casadi_activation
@@ -99,7 +99,7 @@ def dense_lift(net) -> DenseLift:
 def _activation_name(module: nn.Module) -> str:
     name = type(module).__name__.lower()
     if name not in ("relu", "elu", "tanh"):
-        raise KoopocError(f"activation: expected ReLU, ELU or Tanh layers, got {type(module).__name__}")
+        raise ArgumentError(f"activation: expected ReLU, ELU or Tanh layers, got {type(module).__name__}")
     return name
 
 
@@ -107,7 +107,7 @@ def net_activation(net) -> str:
     """The name ("relu", "elu", "tanh") of the encoder's activation."""
     kinds = {type(m).__name__.lower() for m in net.encoder if not isinstance(m, nn.Linear)}
     if len(kinds) > 1 or not kinds <= {"relu", "elu", "tanh"}:
-        raise KoopocError(f"activation: expected one of ReLU, ELU, Tanh throughout the encoder, got {sorted(kinds)}")
+        raise ArgumentError(f"activation: expected one of ReLU, ELU, Tanh throughout the encoder, got {sorted(kinds)}")
     return kinds.pop() if kinds else "tanh"
 
 
@@ -138,9 +138,9 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise KoopocError(f"{path}: missing (expected a DeepKoopman model folder written by save)") from None
+        raise FileError(f"{path}: missing (expected a DeepKoopman model folder written by save)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise KoopocError(f"{path}: corrupt ({exc})") from None
+        raise FileError(f"{path}: corrupt ({exc})") from None
 
 
 def load(cls, folder):
@@ -152,10 +152,10 @@ def load(cls, folder):
     path = folder / CONFIG_FILE
     config = _read_json(path)
     if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise KoopocError(f"{path}: not a DeepKoopman config (format "
-                          f"{config.get('format') if isinstance(config, dict) else None!r})")
+        raise FileError(f"{path}: not a DeepKoopman config (format "
+                        f"{config.get('format') if isinstance(config, dict) else None!r})")
     if config.get("format_version") != FORMAT_VERSION:
-        raise KoopocError(f"{path}: format version {config.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+        raise FileError(f"{path}: format version {config.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
     try:
         settings = dict(config["settings"])
         model = cls(**{**settings, "angles": None})
@@ -168,21 +168,21 @@ def load(cls, folder):
         as_names(model.state_names, model.nx, "x", "state_names")
         as_names(model.input_names, model.nu, "u", "input_names")
     except (KeyError, TypeError, ValueError) as exc:  # KoopocError is a ValueError
-        raise KoopocError(f"{path}: invalid or incompatible settings ({type(exc).__name__}: {exc})") from None
+        raise FileError(f"{path}: invalid or incompatible settings ({type(exc).__name__}: {exc})") from None
     wpath = folder / WEIGHTS_FILE
     try:
         state = torch.load(wpath, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise KoopocError(f"{wpath}: missing (expected the network weights)") from None
+        raise FileError(f"{wpath}: missing (expected the network weights)") from None
     except Exception as exc:  # truncated zip, foreign pickle content refused by weights_only, ...
-        raise KoopocError(f"{wpath}: corrupt or not a weights file ({type(exc).__name__}: "
-                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+        raise FileError(f"{wpath}: corrupt or not a weights file ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     if not isinstance(state, dict) or not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise KoopocError(f"{wpath}: expected a state_dict of tensors, got {type(state).__name__}"
-                          f"{' (empty)' if isinstance(state, dict) and not state else ''}")
+        raise FileError(f"{wpath}: expected a state_dict of tensors, got {type(state).__name__}"
+                        f"{' (empty)' if isinstance(state, dict) and not state else ''}")
     bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
-        raise KoopocError(f"{wpath}: expected finite weights, got NaN or inf in {bad[:4]}")
+        raise FileError(f"{wpath}: expected finite weights, got NaN or inf in {bad[:4]}")
     try:
         dtype = next(iter(state.values())).dtype
         model.net.to(dtype)
@@ -192,15 +192,15 @@ def load(cls, folder):
             model.net.C_readout = torch.zeros_like(state["C_readout"], dtype=dtype)
         model.net.load_state_dict(state)
     except (RuntimeError, StopIteration, AttributeError) as exc:
-        raise KoopocError(f"{wpath}: incompatible with {CONFIG_FILE} ({str(exc).splitlines()[0]})") from None
+        raise FileError(f"{wpath}: incompatible with {CONFIG_FILE} ({str(exc).splitlines()[0]})") from None
     model.net.eval()
     spath = folder / SCALING_FILE
     try:
         model.scaling = Scaling.from_dict(_read_json(spath))
     except (KoopocError, TypeError, ValueError) as exc:
-        raise KoopocError(f"{spath}: {exc}" if str(spath) not in str(exc) else str(exc)) from None
+        raise FileError(f"{spath}: {exc}" if str(spath) not in str(exc) else str(exc)) from None
     hpath = folder / HISTORY_FILE
     model.history = _read_json(hpath) if hpath.exists() else []
     if not isinstance(model.history, list):
-        raise KoopocError(f"{hpath}: expected a list of epochs, got {type(model.history).__name__}")
+        raise FileError(f"{hpath}: expected a list of epochs, got {type(model.history).__name__}")
     return model

@@ -26,7 +26,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import ArgumentError, FileError, KoopocError
 from ..files import replaced_folder, sha256, write_text
 from . import tape
 from .base import LiftedModel
@@ -72,7 +72,7 @@ def write_into(model: LiftedModel, folder) -> Path:
     try:
         text = json.dumps(header, indent=2, allow_nan=False)
     except (TypeError, ValueError) as exc:
-        raise KoopocError(f"info: expected JSON-serialisable, finite values ({exc})") from None
+        raise ArgumentError(f"info: expected JSON-serialisable, finite values ({exc})") from None
     write_text(folder / MODEL_FILE, text)
     return folder
 
@@ -112,18 +112,18 @@ def _read_header(folder: Path) -> dict:
     try:
         header = json.loads(path.read_text())
     except FileNotFoundError:
-        raise KoopocError(f"{path}: no model here (expected a koopoc model folder)") from None
+        raise FileError(f"{path}: no model here (expected a koopoc model folder)") from None
     except (OSError, ValueError) as exc:
-        raise KoopocError(f"{path}: corrupt model header ({exc})") from None
+        raise FileError(f"{path}: corrupt model header ({exc})") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise KoopocError(f"{path}: not a koopoc model (format "
-                          f"{header.get('format') if isinstance(header, dict) else None!r})")
+        raise FileError(f"{path}: not a koopoc model (format "
+                        f"{header.get('format') if isinstance(header, dict) else None!r})")
     if header.get("format_version") == 1:
-        raise KoopocError(f"{path}: a model folder of format 1, whose lift is a serialised CasADi Function "
-                          f"(such files can carry compiled code that runs when read), so koopoc does not read "
-                          f"it. If you trust this folder, convert it once: koopoc convert-model {folder}")
+        raise FileError(f"{path}: a model folder of format 1, whose lift is a serialised CasADi Function "
+                        f"(such files can carry compiled code that runs when read), so koopoc does not read "
+                        f"it. If you trust this folder, convert it once: koopoc convert-model {folder}")
     if header.get("format_version") != FORMAT_VERSION:
-        raise KoopocError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+        raise FileError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
     return header
 
 
@@ -133,23 +133,23 @@ def _check_types(header: dict, path: Path) -> None:
     for field, kind in expect.items():
         value = header.get(field)
         if not isinstance(value, kind) or isinstance(value, bool):
-            raise KoopocError(f"{path}: field {field!r}: expected {getattr(kind, '__name__', 'a number')}, "
-                              f"got {type(value).__name__}")
+            raise FileError(f"{path}: field {field!r}: expected {getattr(kind, '__name__', 'a number')}, "
+                            f"got {type(value).__name__}")
     for field in ("state_names", "input_names"):
         if not all(isinstance(n, str) for n in header[field]):
-            raise KoopocError(f"{path}: field {field!r}: expected a list of strings, got {header[field]!r}")
+            raise FileError(f"{path}: field {field!r}: expected a list of strings, got {header[field]!r}")
     if not all(isinstance(i, int) and not isinstance(i, bool) for i in header["angles"]):
-        raise KoopocError(f"{path}: field 'angles': expected a list of state indices, got {header['angles']!r}")
+        raise FileError(f"{path}: field 'angles': expected a list of state indices, got {header['angles']!r}")
     files = header["files"]
     if MATRICES_FILE not in files or not all(isinstance(n, str) and _NAME.match(n) and isinstance(h, str)
                                               and _HEX.match(h) for n, h in files.items()):
-        raise KoopocError(f"{path}: field 'files': expected plain file names (with {MATRICES_FILE}) mapped to "
-                          f"SHA-256 hex digests, got {sorted(files)[:6]}")
+        raise FileError(f"{path}: field 'files': expected plain file names (with {MATRICES_FILE}) mapped to "
+                        f"SHA-256 hex digests, got {sorted(files)[:6]}")
 
 
 def _as_folder(folder) -> Path:
     if not isinstance(folder, (str, Path)):
-        raise KoopocError(f"folder: expected a model folder's path, got {type(folder).__name__}")
+        raise ArgumentError(f"folder: expected a model folder's path, got {type(folder).__name__}")
     return Path(folder)
 
 
@@ -166,10 +166,10 @@ def verified_header(folder) -> dict:
         except OSError:
             seen = None
         if seen is None:
-            raise KoopocError(f"{path}: missing (model.json lists it)")
+            raise FileError(f"{path}: missing (model.json lists it)")
         if seen != digest:
-            raise KoopocError(f"{path}: changed since the model was saved (its SHA-256 differs from the one in "
-                              f"model.json); the folder is edited or half-written")
+            raise FileError(f"{path}: changed since the model was saved (its SHA-256 differs from the one in "
+                            f"model.json); the folder is edited or half-written")
     return header
 
 
@@ -179,14 +179,14 @@ def _arrays(folder: Path) -> dict:
         with np.load(path, allow_pickle=False) as z:
             return {key: np.array(z[key]) for key in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise KoopocError(f"{path}: missing or corrupt ({exc})") from None
+        raise FileError(f"{path}: missing or corrupt ({exc})") from None
 
 
 def _function(spec: dict, key: str, arrays: dict, model_arrays: dict, where: Path):
     form = spec.get("form")
     if key == "decode" and form == "linear":
         if "C" not in model_arrays:
-            raise KoopocError(f"{where}: decode is linear but {MATRICES_FILE} holds no C")
+            raise FileError(f"{where}: decode is linear but {MATRICES_FILE} holds no C")
         C = np.asarray(model_arrays["C"], dtype=float)
         y = ca.MX.sym("y", C.shape[1])
         return ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"]), None
@@ -196,8 +196,8 @@ def _function(spec: dict, key: str, arrays: dict, model_arrays: dict, where: Pat
     if form == "expression":
         rows, constants = arrays[f"{key}_tape_rows"], arrays[f"{key}_tape_constants"]
         return tape.from_arrays(spec, rows, constants, where=f"{where} ({key})"), None
-    raise KoopocError(f"{where}: field {key!r}: expected form 'network', 'expression'"
-                      f"{' or linear' if key == 'decode' else ''}, got {form!r}")
+    raise FileError(f"{where}: field {key!r}: expected form 'network', 'expression'"
+                    f"{' or linear' if key == 'decode' else ''}, got {form!r}")
 
 
 def read(folder) -> LiftedModel:
@@ -214,15 +214,17 @@ def read(folder) -> LiftedModel:
                             angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
                             kind=header["kind"], info=header["info"], lift_network=network)
     except KeyError as exc:
-        raise KoopocError(f"{folder / MATRICES_FILE}: missing array or field {exc}") from None
+        raise FileError(f"{folder / MATRICES_FILE}: missing array or field {exc}") from None
     except (TypeError, ValueError, RuntimeError) as exc:
         if isinstance(exc, KoopocError) and str(folder) in str(exc):
-            raise
-        raise KoopocError(f"{folder}: the files do not make a model ({type(exc).__name__}: "
-                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+            # a check that already names the file (the tape's, the lift's): the same message, but
+            # it is the folder's content that is wrong, not the caller's argument
+            raise exc if isinstance(exc, FileError) else FileError(str(exc)) from None
+        raise FileError(f"{folder}: the files do not make a model ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     if (model.nx, model.nu, model.k) != (header["nx"], header["nu"], header["k"]):
-        raise KoopocError(f"{folder}: the files disagree on the sizes (header nx, nu, k = {header['nx']}, "
-                          f"{header['nu']}, {header['k']}; files {model.nx}, {model.nu}, {model.k})")
+        raise FileError(f"{folder}: the files disagree on the sizes (header nx, nu, k = {header['nx']}, "
+                        f"{header['nu']}, {header['k']}; files {model.nx}, {model.nu}, {model.k})")
     return model
 
 
@@ -239,16 +241,16 @@ def convert_legacy(folder) -> Path:
     try:
         header = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise KoopocError(f"{path}: expected a model header ({exc})") from None
+        raise FileError(f"{path}: expected a model header ({exc})") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("format_version") != 1:
-        raise KoopocError(f"{path}: expected a koopoc model of format 1, got format "
-                          f"{header.get('format') if isinstance(header, dict) else None!r} version "
-                          f"{header.get('format_version') if isinstance(header, dict) else None!r}")
+        raise FileError(f"{path}: expected a koopoc model of format 1, got format "
+                        f"{header.get('format') if isinstance(header, dict) else None!r} version "
+                        f"{header.get('format_version') if isinstance(header, dict) else None!r}")
     mats = _arrays(folder)
     try:
         fns = [ca.Function.load(str(folder / name)) for name in LEGACY_FILES]
     except RuntimeError as exc:
-        raise KoopocError(f"{folder}: cannot read its CasADi files ({str(exc).splitlines()[0]})") from None
+        raise FileError(f"{folder}: cannot read its CasADi files ({str(exc).splitlines()[0]})") from None
     network = DenseLift.from_saved(header["lift_network"], mats) if "lift_network" in header else None
     model = LiftedModel(fns[0], fns[1], mats["A"], mats["B"], mats.get("C"), dt=header["dt"], N=mats.get("N"),
                         state_names=header["state_names"], input_names=header["input_names"],

@@ -27,7 +27,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import ArgumentError, FileError
 
 #: The elementary operations a tape may hold (CasADi's names without ``OP_``).
 ARITHMETIC = ("ADD", "SUB", "MUL", "DIV", "NEG", "EXP", "LOG", "POW", "CONSTPOW", "SQRT", "SQ", "TWICE",
@@ -50,17 +50,17 @@ def to_arrays(fn: ca.Function) -> tuple[dict, np.ndarray, np.ndarray]:
     refused: it is not an expression.
     """
     if not isinstance(fn, ca.Function) or fn.n_in() != 1 or fn.n_out() != 1:
-        raise KoopocError(f"function: expected a CasADi Function with one input and one output, got {fn!r}")
+        raise ArgumentError(f"function: expected a CasADi Function with one input and one output, got {fn!r}")
     if not fn.sparsity_in(0).is_dense() or fn.size2_in(0) != 1 or fn.size2_out(0) != 1:
-        raise KoopocError(f"{fn.name()}: expected a dense column input and a column output, got "
-                          f"{fn.sparsity_in(0).dim()} -> {fn.sparsity_out(0).dim()}")
+        raise ArgumentError(f"{fn.name()}: expected a dense column input and a column output, got "
+                            f"{fn.sparsity_in(0).dim()} -> {fn.sparsity_out(0).dim()}")
     try:
         expanded = fn if fn.is_a("SXFunction") else fn.expand()
         x = ca.SX.sym("x", fn.size1_in(0))
         sx = ca.Function(fn.name(), [x], [ca.densify(expanded(x))])    # structural zeros written out
     except RuntimeError as exc:
-        raise KoopocError(f"{fn.name()}: cannot be saved as an expression (it does not expand to scalar "
-                          f"operations: {str(exc).splitlines()[0]})") from None
+        raise ArgumentError(f"{fn.name()}: cannot be saved as an expression (it does not expand to scalar "
+                            f"operations: {str(exc).splitlines()[0]})") from None
     names = {code: name for name, code in _CODE.items()}
     used: list[str] = []
     rows = np.empty((sx.n_instructions(), 4), dtype=np.int64)
@@ -68,8 +68,8 @@ def to_arrays(fn: ca.Function) -> tuple[dict, np.ndarray, np.ndarray]:
     for i in range(sx.n_instructions()):
         code = sx.instruction_id(i)
         if code not in names:
-            raise KoopocError(f"{fn.name()}: cannot be saved as an expression (operation {code} is not "
-                              f"arithmetic: {sorted(ARITHMETIC)})")
+            raise ArgumentError(f"{fn.name()}: cannot be saved as an expression (operation {code} is not "
+                                f"arithmetic: {sorted(ARITHMETIC)})")
         name = names[code]
         if name not in used:
             used.append(name)
@@ -93,18 +93,18 @@ def from_arrays(header: dict, rows, constants, *, where: str = "tape") -> ca.Fun
         ops, n_in, n_out = list(header["operations"]), int(header["n_in"]), int(header["n_out"])
         name = str(header.get("name", "f"))
     except (KeyError, TypeError, ValueError) as exc:
-        raise KoopocError(f"{where}: expected a header with operations, n_in, n_out ({exc!r})") from None
+        raise FileError(f"{where}: expected a header with operations, n_in, n_out ({exc!r})") from None
     bad = [op for op in ops if op not in _CODE]
     if bad:
-        raise KoopocError(f"{where}: operations {bad} are not arithmetic (allowed: {sorted(_CODE)})")
+        raise FileError(f"{where}: operations {bad} are not arithmetic (allowed: {sorted(_CODE)})")
     rows, constants = np.asarray(rows), np.asarray(constants)
     if rows.ndim != 2 or rows.shape[1] != 4 or rows.dtype.kind not in "iu" or constants.shape != (rows.shape[0],) \
             or not rows.shape[0] <= MAX_ROWS or not 1 <= n_in <= MAX_ROWS or not 1 <= n_out <= MAX_ROWS:
-        raise KoopocError(f"{where}: expected integer rows (n, 4) with n <= {MAX_ROWS}, n constants and 1 <= "
-                          f"n_in, n_out <= {MAX_ROWS}, got rows {rows.shape} {rows.dtype}, constants "
-                          f"{constants.shape}, n_in {n_in}, n_out {n_out}")
+        raise FileError(f"{where}: expected integer rows (n, 4) with n <= {MAX_ROWS}, n constants and 1 <= "
+                        f"n_in, n_out <= {MAX_ROWS}, got rows {rows.shape} {rows.dtype}, constants "
+                        f"{constants.shape}, n_in {n_in}, n_out {n_out}")
     if rows.size and (rows[:, 0].min() < 0 or rows[:, 0].max() >= len(ops)):
-        raise KoopocError(f"{where}: an operation index outside the header's {len(ops)} operations")
+        raise FileError(f"{where}: an operation index outside the header's {len(ops)} operations")
     x = ca.SX.sym("x", n_in)
     work: dict[int, ca.SX] = {}
     out: list = [None] * n_out
@@ -112,23 +112,23 @@ def from_arrays(header: dict, rows, constants, *, where: str = "tape") -> ca.Fun
 
     def slot(i: int, row: int) -> int:
         if not 0 <= i < bound:
-            raise KoopocError(f"{where}: row {row} points outside the tape ({i})")
+            raise FileError(f"{where}: row {row} points outside the tape ({i})")
         return int(i)
 
     def operand(i: int, row: int) -> ca.SX:
         if i not in work:
-            raise KoopocError(f"{where}: row {row} reads a value never written ({i})")
+            raise FileError(f"{where}: row {row} reads a value never written ({i})")
         return work[i]
 
     for r, (op, a, b, c) in enumerate(rows.tolist()):
         kind = ops[op]
         if kind == "INPUT":
             if a != 0 or not 0 <= b < n_in:
-                raise KoopocError(f"{where}: row {r} reads input ({a}, {b}) of one input of {n_in}")
+                raise FileError(f"{where}: row {r} reads input ({a}, {b}) of one input of {n_in}")
             work[slot(c, r)] = x[b]
         elif kind == "OUTPUT":
             if b != 0 or not 0 <= c < n_out:
-                raise KoopocError(f"{where}: row {r} writes output ({b}, {c}) of one output of {n_out}")
+                raise FileError(f"{where}: row {r} writes output ({b}, {c}) of one output of {n_out}")
             out[c] = operand(a, r)
         elif kind == "CONST":
             work[slot(c, r)] = ca.SX(float(constants[r]))
@@ -138,6 +138,6 @@ def from_arrays(header: dict, rows, constants, *, where: str = "tape") -> ca.Fun
             work[slot(c, r)] = ca.SX.binary(_CODE[kind], operand(a, r), operand(b, r))
     missing = [i for i, v in enumerate(out) if v is None]
     if missing:
-        raise KoopocError(f"{where}: outputs {missing[:5]} are never written")
+        raise FileError(f"{where}: outputs {missing[:5]} are never written")
     return ca.Function(name, [x], [ca.vertcat(*out)], ["x" if name != "decode" else "y"],
                        ["y" if name != "decode" else "x"])

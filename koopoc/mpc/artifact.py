@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import ArgumentError, FileError, KoopocError
 from ..files import replaced_folder, sha256, write_text
 from .koopman import KoopmanMPC
 
@@ -52,7 +52,7 @@ def _jsonable(name: str, value):
         return [_jsonable(name, v) for v in value]
     if isinstance(value, dict):
         return {"dict": {str(k): _jsonable(f"{name}[{k!r}]", v) for k, v in value.items()}}
-    raise KoopocError(f"{name}: expected numbers, arrays, strings or dicts of them to save, got {type(value).__name__}")
+    raise ArgumentError(f"{name}: expected numbers, arrays, strings or dicts of them to save, got {type(value).__name__}")
 
 
 def _restored(name: str, value):
@@ -64,11 +64,11 @@ def _restored(name: str, value):
             shape = value["shape"]
             if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape) \
                     or int(np.prod(shape)) != len(flat):
-                raise KoopocError(f"{name}: expected an array of shape {shape} holding {len(flat)} values")
+                raise FileError(f"{name}: expected an array of shape {shape} holding {len(flat)} values")
             return np.array(flat, dtype=float).reshape(shape)
         if set(value) == {"dict"} and isinstance(value["dict"], dict):
             return {k: _restored(f"{name}[{k!r}]", v) for k, v in value["dict"].items()}
-        raise KoopocError(f"{name}: an object koopoc does not write ({sorted(value)})")
+        raise FileError(f"{name}: an object koopoc does not write ({sorted(value)})")
     if isinstance(value, list):
         return [_restored(name, v) for v in value]
     return value
@@ -110,18 +110,18 @@ def controller_settings(folder) -> dict:
     try:
         header = json.loads(path.read_text())
     except FileNotFoundError:
-        raise KoopocError(f"{path}: no controller here (expected a folder written by save_controller)") from None
+        raise FileError(f"{path}: no controller here (expected a folder written by save_controller)") from None
     except (OSError, ValueError) as exc:
-        raise KoopocError(f"{path}: corrupt controller header ({exc})") from None
+        raise FileError(f"{path}: corrupt controller header ({exc})") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("class") != "KoopmanMPC":
-        raise KoopocError(f"{path}: not a koopoc controller (format "
-                          f"{header.get('format') if isinstance(header, dict) else None!r})")
+        raise FileError(f"{path}: not a koopoc controller (format "
+                        f"{header.get('format') if isinstance(header, dict) else None!r})")
     if header.get("format_version") != FORMAT_VERSION:
-        raise KoopocError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
+        raise FileError(f"{path}: format version {header.get('format_version')!r}, this koopoc reads {FORMAT_VERSION}")
     settings, model = header.get("settings"), header.get("model")
     if not isinstance(settings, dict) or not isinstance(model, dict) or model.get("folder") != MODEL_FOLDER \
             or not isinstance(model.get("sha256"), str):
-        raise KoopocError(f"{path}: expected 'settings' and 'model' ({{'folder': 'model', 'sha256': ...}}) fields")
+        raise FileError(f"{path}: expected 'settings' and 'model' ({{'folder': 'model', 'sha256': ...}}) fields")
     return header
 
 
@@ -142,15 +142,19 @@ def load_controller(folder) -> KoopmanMPC:
     from ..koopman import load
 
     if not isinstance(folder, (str, Path)):
-        raise KoopocError(f"folder: expected a controller folder's path, got {type(folder).__name__}")
+        raise ArgumentError(f"folder: expected a controller folder's path, got {type(folder).__name__}")
     folder = Path(folder)
     header = controller_settings(folder)
     model_json = folder / MODEL_FOLDER / "model.json"
     if not model_json.is_file() or sha256(model_json) != header["model"]["sha256"]:
-        raise KoopocError(f"{model_json}: missing or changed since the controller was saved")
+        raise FileError(f"{model_json}: missing or changed since the controller was saved")
     model = load(folder / MODEL_FOLDER)
     settings = {name: _restored(name, value) for name, value in header["settings"].items()}
     try:
         return KoopmanMPC(model, **settings)
+    except FileError:
+        raise
+    except KoopocError as exc:    # checks it passed when saved: the file's values changed since
+        raise FileError(str(exc)) from None
     except TypeError as exc:      # a setting this KoopmanMPC does not take
-        raise KoopocError(f"{folder / CONTROLLER_FILE}: settings this koopoc cannot build ({exc})") from None
+        raise FileError(f"{folder / CONTROLLER_FILE}: settings this koopoc cannot build ({exc})") from None

@@ -14,7 +14,7 @@ stuck sensors                 a state repeating one exact value for ``stuck_afte
 longer gaps, outages          the record is split there; nothing is ever interpolated across them
 an input switching 0 <-> not  within one step of ``dt`` (a unit stopping or starting): the record is
                               split there and that step left out (its mean is neither state)
-non-numbers, bad timestamps   refused: a KoopocError naming the column, the row and the value
+non-numbers, bad timestamps   refused: a FileError naming the column, the row and the value
 a tag missing from the file   refused, naming the tag and the model name it was mapped to
 ============================  ===================================================================
 
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import KoopocError, check_positive
+from ...errors import ArgumentError, FileError, KoopocError, check_positive
 from ..trajectories import Trajectories
 
 
@@ -40,16 +40,22 @@ STATUS_STRINGS = ("I/O Timeout", "Bad Input", "Bad", "Bad Quality", "Comm Fail",
 WARN_SHARE = 0.01
 
 
+def _content_error(src: str, message: str) -> KoopocError:
+    """The error for a historian whose content fails a check: a FileError for a file, an
+    ArgumentError for a DataFrame the caller passed (``src`` is then ``"frame"``)."""
+    return (ArgumentError if src == "frame" else FileError)(message)
+
+
 def _load(source):
     import pandas as pd
 
     if isinstance(source, pd.DataFrame):
         return source.copy(), "frame"
     if not isinstance(source, (str, Path)):
-        raise KoopocError(f"source: expected a file path or a pandas DataFrame, got {type(source).__name__}")
+        raise ArgumentError(f"source: expected a file path or a pandas DataFrame, got {type(source).__name__}")
     path = Path(source)
     if not path.exists():
-        raise KoopocError(f"path: no historian file at {path}")
+        raise FileError(f"path: no historian file at {path}")
     try:
         if path.suffix == ".parquet":
             return pd.read_parquet(path), str(path)
@@ -64,8 +70,8 @@ def _load(source):
     except KoopocError:
         raise
     except Exception as exc:
-        raise KoopocError(f"{path}: could not read the historian ({type(exc).__name__}: {exc})") from None
-    raise KoopocError(f"path: expected a .csv or .parquet historian, got {path.name!r}")
+        raise FileError(f"{path}: could not read the historian ({type(exc).__name__}: {exc})") from None
+    raise FileError(f"path: expected a .csv or .parquet historian, got {path.name!r}")
 
 
 def _clean_header(df, src) -> dict:
@@ -76,9 +82,9 @@ def _clean_header(df, src) -> dict:
     seen: dict = {}
     for i, name in enumerate(stripped):
         if name in seen:
-            raise KoopocError(f"{src}: columns {seen[name]} and {i} are both named {name!r}"
-                              f"{' (after stripping spaces)' if original[i] != name or original[seen[name]] != name else ''}; "
-                              "which one holds the tag is not known")
+            raise _content_error(src, f"{src}: columns {seen[name]} and {i} are both named {name!r}"
+                                      f"{' (after stripping spaces)' if original[i] != name or original[seen[name]] != name else ''}; "
+                                      "which one holds the tag is not known")
         seen[name] = i
     df.columns = stripped
     return {new: old for new, old in zip(stripped, original) if new != old}
@@ -87,29 +93,29 @@ def _clean_header(df, src) -> dict:
 def _columns(df, src, states, inputs, tags, time):
     """The file column of every state and input, checked against the file."""
     if time not in df.columns:
-        raise KoopocError(f"{src}: expected a time column {time!r}, got columns {list(df.columns)}")
+        raise _content_error(src, f"{src}: expected a time column {time!r}, got columns {list(df.columns)}")
     if tags is None:
         column_of = {}
     else:
         if not isinstance(tags, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
-            raise KoopocError(f"tags: expected a dict of historian tag -> model name (strings), got {tags!r}")
+            raise ArgumentError(f"tags: expected a dict of historian tag -> model name (strings), got {tags!r}")
         unknown = [t for t in tags if t not in df.columns]
         if unknown:
-            raise KoopocError(f"{src}: tags: tag {unknown[0]!r} (for {tags[unknown[0]]!r}) is not in the "
-                              f"historian; its columns are {list(df.columns)}")
+            raise _content_error(src, f"{src}: tags: tag {unknown[0]!r} (for {tags[unknown[0]]!r}) is not in the "
+                                      f"historian; its columns are {list(df.columns)}")
         column_of = {}
         for tag, name in tags.items():
             if name in column_of:
-                raise KoopocError(f"tags: {name!r} is mapped from two tags, {column_of[name]!r} and {tag!r}")
+                raise ArgumentError(f"tags: {name!r} is mapped from two tags, {column_of[name]!r} and {tag!r}")
             column_of[name] = tag
     cols = []
     for role, names in (("state", states), ("input", inputs)):
         for name in names:
             col = column_of.get(name, name)
             if col not in df.columns:
-                raise KoopocError(f"{src}: {role} {name!r}: expected a column {col!r} in the historian"
-                                  f"{'' if tags is None else ' (or a tag mapped to it)'}, got columns "
-                                  f"{list(df.columns)}")
+                raise _content_error(src, f"{src}: {role} {name!r}: expected a column {col!r} in the historian"
+                                          f"{'' if tags is None else ' (or a tag mapped to it)'}, got columns "
+                                          f"{list(df.columns)}")
             cols.append(col)
     return cols
 
@@ -155,32 +161,32 @@ def timestamps(df, src, time: str, time_zone: str | None = None):
         as_utc = pd.to_datetime(text, utc=True, errors="coerce", format="ISO8601")   # parsed once: it is the
         bad = np.flatnonzero(as_utc.isna().to_numpy())                                 # answer for zoned times
         if bad.size:
-            raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
-                              f"{raw.iloc[bad[0]]!r}")
+            raise _content_error(src, f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
+                                      f"{raw.iloc[bad[0]]!r}")
         # a zone ends the text (Z, +01, +0100, +01:00) after a time; only the tail is searched (fast)
         aware = ((text.str.len() > 10) & text.str[-7:].str.contains(_ZONE_TAIL, regex=True)).to_numpy()
     if aware.any() and not aware.all():
         i, j = int(np.flatnonzero(aware)[0]), int(np.flatnonzero(~aware)[0])
-        raise KoopocError(f"{src}: column {time!r} mixes times with a zone (row {i}: {raw.iloc[i]!r}) and "
-                          f"without one (row {j}: {raw.iloc[j]!r}); give every time a zone, or none and a time_zone")
+        raise _content_error(src, f"{src}: column {time!r} mixes times with a zone (row {i}: {raw.iloc[i]!r}) and "
+                                  f"without one (row {j}: {raw.iloc[j]!r}); give every time a zone, or none and a time_zone")
     if aware.all() and len(aware):
         ts = as_utc
     else:
         if time_zone is None:
-            raise KoopocError(f"{src}: column {time!r}: times without a zone (row 0: {raw.iloc[0]!r}); state the "
-                              "zone they were written in (time_zone='Europe/Berlin', or 'UTC'), so that "
-                              "daylight-saving changes are read right")
+            raise _content_error(src, f"{src}: column {time!r}: times without a zone (row 0: {raw.iloc[0]!r}); state the "
+                                      "zone they were written in (time_zone='Europe/Berlin', or 'UTC'), so that "
+                                      "daylight-saving changes are read right")
         ts = raw if naive_dtype else pd.to_datetime(text, errors="coerce", format="ISO8601")
     bad = np.flatnonzero(ts.isna().to_numpy())
     if bad.size:
-        raise KoopocError(f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
-                          f"{raw.iloc[bad[0]]!r}")
+        raise _content_error(src, f"{src}: column {time!r}, row {bad[0]}: expected an ISO 8601 timestamp, got "
+                                  f"{raw.iloc[bad[0]]!r}")
     if not (aware.all() and len(aware)):
         try:
             ts = ts.dt.tz_localize(time_zone, ambiguous="infer", nonexistent="raise").dt.tz_convert("UTC")
         except (KeyError, ValueError) as exc:   # unknown zone; a time skipped or left ambiguous by a change
             message = str(exc).strip("'\"")
-            raise KoopocError(f"{src}: column {time!r} in time_zone {time_zone!r}: {message}") from None
+            raise _content_error(src, f"{src}: column {time!r} in time_zone {time_zone!r}: {message}") from None
     return ts
 
 
@@ -194,13 +200,13 @@ def _numbers(df, src, cols, status_strings) -> tuple[np.ndarray, dict]:
     for j, col in enumerate(cols):
         raw = df[col]
         if np.iscomplexobj(raw.to_numpy()):
-            raise KoopocError(f"{src}: column {col!r}: expected real numbers, got complex values")
+            raise _content_error(src, f"{src}: column {col!r}: expected real numbers, got complex values")
         if pd.api.types.is_numeric_dtype(raw) and not pd.api.types.is_bool_dtype(raw):   # no text to read
             column = raw.to_numpy(dtype=float, copy=True)
             infinite = np.flatnonzero(np.isinf(column))
             if infinite.size:
-                raise KoopocError(f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
-                                  f"{raw.iloc[infinite[0]]!r}")
+                raise _content_error(src, f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
+                                          f"{raw.iloc[infinite[0]]!r}")
             values[:, j] = column
             continue
         num = pd.to_numeric(raw, errors="coerce")
@@ -209,13 +215,13 @@ def _numbers(df, src, cols, status_strings) -> tuple[np.ndarray, dict]:
         missing = raw.isna().to_numpy() | text.isin(["", "nan", "null", "none"]).to_numpy() | status
         bad = np.flatnonzero(num.isna().to_numpy() & ~missing)
         if bad.size:
-            raise KoopocError(f"{src}: column {col!r}, row {bad[0]}: expected a number, an empty cell or a status "
-                              f"such as {status_strings[0]!r}, got {raw.iloc[bad[0]]!r}")
+            raise _content_error(src, f"{src}: column {col!r}, row {bad[0]}: expected a number, an empty cell or a status "
+                                      f"such as {status_strings[0]!r}, got {raw.iloc[bad[0]]!r}")
         column = num.to_numpy(dtype=float, copy=True)
         infinite = np.flatnonzero(np.isinf(column))
         if infinite.size:
-            raise KoopocError(f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
-                              f"{raw.iloc[infinite[0]]!r}")
+            raise _content_error(src, f"{src}: column {col!r}, row {infinite[0]}: expected a finite number, got "
+                                      f"{raw.iloc[infinite[0]]!r}")
         column[status] = np.nan
         if status.any():
             counted[col] = int(status.sum())
@@ -287,7 +293,7 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time
     """
     states, inputs = ([c] if isinstance(c, str) else list(c) for c in (states, inputs))
     if not states:
-        raise KoopocError("states: expected at least one state name, got none")
+        raise ArgumentError("states: expected at least one state name, got none")
     check_positive(max_fill, "max_fill")
     if stuck_after is not None:
         check_positive(stuck_after, "stuck_after")
@@ -295,12 +301,12 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time
     if stuck_input_after is not None:
         check_positive(stuck_input_after, "stuck_input_after")
     if isinstance(status_strings, str) or not all(isinstance(v, str) for v in status_strings):
-        raise KoopocError(f"status_strings: expected a sequence of strings, got {status_strings!r}")
+        raise ArgumentError(f"status_strings: expected a sequence of strings, got {status_strings!r}")
     if not isinstance(time, str):
-        raise KoopocError(f"time: expected the time column's name, got {type(time).__name__}")
+        raise ArgumentError(f"time: expected the time column's name, got {type(time).__name__}")
     df, src = _load(source)
     if len(df) < 2:
-        raise KoopocError(f"{src}: expected at least two rows, got {len(df)}")
+        raise _content_error(src, f"{src}: expected at least two rows, got {len(df)}")
     renamed = _clean_header(df, src)
     cols = _columns(df, src, states, inputs, tags, time.strip())
     ts = timestamps(df, src, time.strip(), time_zone)
@@ -324,19 +330,19 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time
 
     period = float(np.median(np.diff(seconds)))
     if period <= 0:
-        raise KoopocError(f"{src}: column {time!r}: cannot infer the sampling period from the timestamps")
+        raise _content_error(src, f"{src}: column {time!r}: cannot infer the sampling period from the timestamps")
     if dt is None:
         dt = period
     check_positive(dt, "dt")
     stride = int(round(dt / period))
     if stride < 1 or abs(stride * period - dt) > 1e-6 * dt:
-        raise KoopocError(f"dt: expected a whole multiple of the historian's period {period:g} s, got {dt}")
+        raise ArgumentError(f"dt: expected a whole multiple of the historian's period {period:g} s, got {dt}")
     instants = int(np.rint(seconds.max() / period)) + 1
     if instants > max(20 * len(seconds), 100_000):     # a grid mostly of holes: one row's time is wrong
         far = int(np.argmax(np.abs(seconds - np.median(seconds))))
-        raise KoopocError(f"{src}: column {time!r}: {len(seconds)} rows spread over {seconds.max():.4g} s at a "
-                          f"{period:g} s period ({instants} instants); the time of row {kept_rows[order][far]} "
-                          f"({df[time.strip()].iloc[kept_rows[order][far]]!r}) lies far from the others")
+        raise _content_error(src, f"{src}: column {time!r}: {len(seconds)} rows spread over {seconds.max():.4g} s at a "
+                                  f"{period:g} s period ({instants} instants); the time of row {kept_rows[order][far]} "
+                                  f"({df[time.strip()].iloc[kept_rows[order][far]]!r}) lies far from the others")
     index = np.rint(seconds / period).astype(int)
     report["snapped"] = int(np.sum(np.abs(seconds - index * period) > 1e-6 * period))
     collide = pd.Series(index).duplicated(keep="last").to_numpy()  # two samples on one grid instant
@@ -401,8 +407,8 @@ def read(source, *, states, inputs, dt=None, tags=None, time: str = "time", time
     report.update(pieces=pieces, short_pieces_left_out=short, switching_steps_left_out=switches)
     _warn_large_repairs(report, src)
     if not xs:
-        raise KoopocError(f"{src}: no piece of the record between gaps has {min_steps} steps of {dt} s "
-                          f"with every state and input present")
+        raise _content_error(src, f"{src}: no piece of the record between gaps has {min_steps} steps of {dt} s "
+                                  f"with every state and input present")
     return Trajectories(xs, us, float(dt), state_names=states, input_names=inputs,
                         meta={"historian": report, "tags": dict(tags or {})})
 
