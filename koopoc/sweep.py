@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import KoopocError, check_positive
+from .errors import KoopocError, TrainingError, check_positive
 from .problem import Problem, load_problem
 
 log = logging.getLogger(__name__)
@@ -239,7 +239,7 @@ class TrialObjective:
         trial.set_user_attr("latent_size", lifted.k - (self.plant.nx if deep.get("include_state", True) else 0))
         trial.set_user_attr("wall_time_s", time.perf_counter() - start)
         if not (math.isfinite(control_error) and math.isfinite(training_error)):
-            raise KoopocError(f"trial {trial.number}: non-finite error (control {control_error}, training {training_error})")
+            raise TrainingError(f"trial {trial.number}: non-finite error (control {control_error}, training {training_error})")
         return control_error if prune else (control_error, training_error)
 
 

@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..errors import KoopocError, as_array, as_bounds, check_positive
+from ..errors import KoopocError, SolverError, as_array, as_bounds, check_positive
 
 logger = logging.getLogger(__name__)
 
@@ -316,7 +316,7 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
     logger.info("ocp_sample: solved %d of %d OCPs (%d needed a retry) in %.1f s", len(good), n_traj,
                 sum(r["attempts"] > 1 for r in good), wall)
     if not good:
-        raise KoopocError(f"ocp_sample: expected at least one solved OCP, got 0 of {n_traj} "
+        raise SolverError(f"ocp_sample: expected at least one solved OCP, got 0 of {n_traj} "
                           f"(statuses: {sorted({f['status'] for f in failures})})")
     meta = {"generator": "ocp_sample", "seed": entropy, "n_traj": int(n_traj),
             "horizon_time": float(horizon_time), "n_intervals": int(n_intervals), "h": float(h),

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..errors import KoopocError, check_choice, check_positive
+from ..errors import KoopocError, TrainingError, check_choice, check_positive
 from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays
 from .losses import TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
 from .losses import rollout_horizon as _rollout_horizon
@@ -300,8 +300,8 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
         net.load_state_dict(best_state)
         model.history, model.fit_info = history, {"stopped": "non-finite", "best_epoch": best_epoch}
         where = f"epoch {epoch}" + ("" if batch is None else f", batch {batch}")
-        raise KoopocError(f"training: {what} at {where} (lr {opt.param_groups[0]['lr']:.3g}); restored the "
-                          f"best state (epoch {best_epoch}); lower lr or set grad_clip")
+        raise TrainingError(f"training: {what} at {where} (lr {opt.param_groups[0]['lr']:.3g}); restored the "
+                            f"best state (epoch {best_epoch}); lower lr or set grad_clip")
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)

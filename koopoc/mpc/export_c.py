@@ -48,7 +48,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import KoopocError, SolverError
 from ..files import replaced_folder, sha256, write_text
 from .base import SolveStats, check_call
 from .koopman import KoopmanMPC
@@ -291,7 +291,7 @@ class CController:
             raise KoopocError(f"{self.program}: expected 'status u... step_ns' back, got {' '.join(line)!r}")
         status, u, ns = int(line[0]), np.array([float(v) for v in line[1: 1 + self.nu]]), float(line[-1])
         if status < 0:
-            raise KoopocError(f"x, reference, u_reference: the C controller refused them (status {status})")
+            raise SolverError(f"x, reference, u_reference: the C controller refused them (status {status})")
         self.stats = SolveStats(ns * 1e-9, -1, "solved" if status == 0 else "fallback", status == 0)
         return u
 

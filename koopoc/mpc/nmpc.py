@@ -7,7 +7,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_array, as_bounds, check_choice, check_positive
+from ..errors import ArgumentError, KoopocError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
 from ..plants.blackbox import require_equations
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, tracking_error, weight_matrix
@@ -144,7 +144,7 @@ class NMPC:
             fn = opti.to_function("nmpc", [x0, ref, u_ref, u_prev, X, U], [X, U],
                                   ["x0", "ref", "u_ref", "u_prev", "X_guess", "U_guess"], ["X", "U"])
         except RuntimeError as exc:
-            raise KoopocError(f"ipopt_options: CasADi refused the solver options: {str(exc).splitlines()[-1]}") from None
+            raise ArgumentError(f"ipopt_options: CasADi refused the solver options: {str(exc).splitlines()[-1]}") from None
         self._check_options(fn, ipopt_options)
         return fn
 

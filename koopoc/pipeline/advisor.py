@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError, check_positive
+from ..errors import KoopocError, SolverError, check_positive
 from ..koopman import load
 from .control.schedule_mpc import ScheduleMPC
 from .names import DISCHARGE, SUCTION, StationNames, of_kind, pressure_rows, stations_of
@@ -299,7 +299,7 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     window[:, mpc.flow] = targets
     mpc(z0, window)
     if not mpc.stats.success:
-        raise KoopocError(f"advice: the MPC's QP failed ({mpc.stats.status}); no advice")
+        raise SolverError(f"advice: the MPC's QP failed ({mpc.stats.status}); no advice")
     plan = np.where(on, mpc.plan, 0.0)
     Z = model.predict(z0, plan)
     times = [(now_ts + pd.Timedelta(seconds=float(k * model.dt))).strftime("%Y-%m-%dT%H:%M:%SZ") for k in range(N)]
