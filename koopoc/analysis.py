@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import KoopocError
+from .errors import ArgumentError
 from .koopman.base import LiftedModel
 
 __all__ = ["continuous_eigenvalues", "controllability_rank", "eigenvalues", "is_controllable", "is_stable",
@@ -27,15 +27,15 @@ def _model(model) -> LiftedModel:
     if hasattr(model, "to_lifted") and not isinstance(model, LiftedModel):   # a learner (DeepKoopman)
         model = model.to_lifted()
     if not isinstance(model, LiftedModel):
-        raise KoopocError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
+        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
     return model
 
 
 def _linear(model, what: str) -> LiftedModel:
     model = _model(model)
     if model.N is not None:
-        raise KoopocError(f"model: {what} needs a linear model y+ = A y + B u; this one is bilinear "
-                          "(its input matrix depends on y); use eigenvalues(model, u=...) for its spectrum")
+        raise ArgumentError(f"model: {what} needs a linear model y+ = A y + B u; this one is bilinear "
+                            "(its input matrix depends on y); use eigenvalues(model, u=...) for its spectrum")
     return model
 
 
@@ -64,7 +64,7 @@ def eigenvalues(model, u=None) -> np.ndarray:
     if u is not None:
         u = np.asarray(u, dtype=float)
         if u.shape != (model.nu,) or not np.all(np.isfinite(u)):
-            raise KoopocError(f"u: expected {model.nu} finite input values, got {u.tolist()}")
+            raise ArgumentError(f"u: expected {model.nu} finite input values, got {u.tolist()}")
         if model.N is not None:
             A = A + np.tensordot(u, model.N, 1)
     lam = np.linalg.eigvals(A).astype(complex)
@@ -112,7 +112,7 @@ def is_stable(model, tol: float = 1e-9) -> bool:
     >>> kp.analysis.is_stable(model, tol=1e-6)                           # doctest: +SKIP
     """
     if not isinstance(tol, (int, float, np.number)) or not 0 <= tol < 1:
-        raise KoopocError(f"tol: expected a number in [0, 1), got {tol!r}")
+        raise ArgumentError(f"tol: expected a number in [0, 1), got {tol!r}")
     return spectral_radius(model) < 1.0 - tol
 
 
@@ -168,8 +168,8 @@ def to_statespace(model):
     import control
 
     if model.C is None:
-        raise KoopocError(f"model: expected a linear read-out C (x = C y) for a state-space system, got none "
-                          f"({model.kind} model decoded only through its nonlinear decoder)")
+        raise ArgumentError(f"model: expected a linear read-out C (x = C y) for a state-space system, got none "
+                            f"({model.kind} model decoded only through its nonlinear decoder)")
     D = np.zeros((model.nx, model.nu))
     return control.ss(model.A, model.B, model.C, D, model.dt, inputs=list(model.input_names),
                       outputs=list(model.state_names))
@@ -201,7 +201,7 @@ def controllability_rank(model, tol: float | None = None) -> int:
     if tol is None:
         tol = 10 * k * np.finfo(float).eps * max(np.linalg.norm(A, 1), np.linalg.norm(B, 1) if B.size else 0.0)
     elif not isinstance(tol, (int, float, np.number)) or not np.isfinite(tol) or tol < 0:
-        raise KoopocError(f"tol: expected a finite number >= 0, got {tol!r}")
+        raise ArgumentError(f"tol: expected a finite number >= 0, got {tol!r}")
     basis, new = np.zeros((k, 0)), B
     while new.size and basis.shape[1] < k:
         for _ in range(2):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .errors import KoopocError, as_angle_indices, as_array, as_bounds, as_names, check_choice, check_positive
+from .errors import ArgumentError, as_angle_indices, as_array, as_bounds, as_names, check_choice, check_positive
 
 INTEGRATORS = ("rk4", "cvodes")
 
@@ -31,17 +31,17 @@ def _check_symbols(x, u, xdot) -> None:
     and xdot depends on nothing but them."""
     for sym, field in ((x, "x"), (u, "u")):
         if not isinstance(sym, (ca.SX, ca.MX)) or not sym.is_valid_input():
-            raise KoopocError(f"dynamics: {field} must be a purely symbolic CasADi SX or MX "
-                              f"(e.g. casadi.SX.sym({field!r}, n)), got {type(sym).__name__} {sym}")
+            raise ArgumentError(f"dynamics: {field} must be a purely symbolic CasADi SX or MX "
+                                f"(e.g. casadi.SX.sym({field!r}, n)), got {type(sym).__name__} {sym}")
     if type(x) is not type(u) or not isinstance(xdot, (type(x), ca.DM)):
-        raise KoopocError(f"dynamics: x, u and xdot must be of one CasADi type (SX or MX), got "
-                          f"x {type(x).__name__}, u {type(u).__name__}, xdot {type(xdot).__name__}")
+        raise ArgumentError(f"dynamics: x, u and xdot must be of one CasADi type (SX or MX), got "
+                            f"x {type(x).__name__}, u {type(u).__name__}, xdot {type(xdot).__name__}")
     if isinstance(xdot, ca.DM):
         return
     inputs = ca.symvar(ca.vertcat(x, u))
     free = [s.name() for s in ca.symvar(xdot) if not any(ca.is_equal(s, i) for i in inputs)]
     if free:
-        raise KoopocError(f"dynamics: xdot depends on symbols that are neither x nor u: {free}")
+        raise ArgumentError(f"dynamics: xdot depends on symbols that are neither x nor u: {free}")
 
 
 @dataclass(frozen=True)
@@ -96,20 +96,20 @@ class Plant:
         check_choice(integrator, "integrator", INTEGRATORS)
         if isinstance(dynamics, ca.Function):
             if dynamics.n_in() != 2 or dynamics.n_out() != 1:
-                raise KoopocError(f"dynamics: expected a Function f(x, u) -> xdot, got {dynamics.n_in()} "
-                                  f"inputs and {dynamics.n_out()} outputs")
+                raise ArgumentError(f"dynamics: expected a Function f(x, u) -> xdot, got {dynamics.n_in()} "
+                                    f"inputs and {dynamics.n_out()} outputs")
             x, u, xdot = _symbols_like(dynamics)
         else:
             if x is None or u is None:
-                raise KoopocError("dynamics: an expression needs its symbols, pass x=... and u=...")
+                raise ArgumentError("dynamics: an expression needs its symbols, pass x=... and u=...")
             xdot = dynamics
         if not isinstance(xdot, (ca.SX, ca.MX, ca.DM)) or xdot.size2() != 1 and xdot.numel() != 0:
-            raise KoopocError(f"dynamics: expected a column expression xdot, got {type(xdot).__name__} "
-                              f"of shape {getattr(xdot, 'shape', None)}")
+            raise ArgumentError(f"dynamics: expected a column expression xdot, got {type(xdot).__name__} "
+                                f"of shape {getattr(xdot, 'shape', None)}")
         _check_symbols(x, u, xdot)
         nx, nu = x.numel(), u.numel()
         if xdot.numel() != nx:
-            raise KoopocError(f"dynamics: expected xdot of dimension nx={nx} (the state's), got {xdot.numel()}")
+            raise ArgumentError(f"dynamics: expected xdot of dimension nx={nx} (the state's), got {xdot.numel()}")
         self.nx, self.nu, self.dt = nx, nu, float(dt)
         self.name = name
         self.integrator, self.substeps = integrator, int(substeps)

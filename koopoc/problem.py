@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
 
-from .errors import KoopocError
+from .errors import ArgumentError, FileError
 
 
 @dataclass(frozen=True)
@@ -122,16 +122,16 @@ class ModelSpec:
     def __post_init__(self):
         seeds = tuple(self.ensemble_seeds)
         if self.rollout_refit is not None and not self.bilinear_refit:
-            raise KoopocError("rollout_refit: it refits the bilinear refits' state rows, expected bilinear_refit=True, "
-                              f"got rollout_refit={dict(self.rollout_refit)} without it")
+            raise ArgumentError("rollout_refit: it refits the bilinear refits' state rows, expected bilinear_refit=True, "
+                                f"got rollout_refit={dict(self.rollout_refit)} without it")
         if seeds and not self.bilinear_refit:
-            raise KoopocError(f"ensemble_seeds: the members serve the averaged bilinear refit, expected "
-                              f"bilinear_refit=True, got ensemble_seeds={seeds} without it")
+            raise ArgumentError(f"ensemble_seeds: the members serve the averaged bilinear refit, expected "
+                                f"bilinear_refit=True, got ensemble_seeds={seeds} without it")
         if self.symmetry is not None and len(self.symmetry) != 2:
-            raise KoopocError(f"symmetry: expected (state_signs, input_signs), got {self.symmetry!r}")
+            raise ArgumentError(f"symmetry: expected (state_signs, input_signs), got {self.symmetry!r}")
         main = dict(self.deep).get("seed", 0)
         if any(not isinstance(s, int) or isinstance(s, bool) for s in seeds) or len(set(seeds) | {main}) != len(seeds) + 1:
-            raise KoopocError(f"ensemble_seeds: expected distinct integer seeds other than the model's ({main}), got {seeds}")
+            raise ArgumentError(f"ensemble_seeds: expected distinct integer seeds other than the model's ({main}), got {seeds}")
 
     def augmented(self, data):
         """``data`` and, under ``symmetry``, its reflected image after it (the Deep Koopman
@@ -234,12 +234,12 @@ class MPCSpec:
 
     def __post_init__(self):
         if self.bilinear_prediction not in ("lifted", "relifted"):
-            raise KoopocError(f"bilinear_prediction: expected 'lifted' or 'relifted', got {self.bilinear_prediction!r}")
+            raise ArgumentError(f"bilinear_prediction: expected 'lifted' or 'relifted', got {self.bilinear_prediction!r}")
         if self.terminal_lqr_at is not None:
             if len(self.terminal_lqr_at) != 2:
-                raise KoopocError(f"terminal_lqr_at: expected a rest (x_e, u_e), got {self.terminal_lqr_at!r}")
+                raise ArgumentError(f"terminal_lqr_at: expected a rest (x_e, u_e), got {self.terminal_lqr_at!r}")
             if self.Q_terminal is not None:
-                raise KoopocError("Q_terminal, terminal_lqr_at: expected one terminal weight, got both")
+                raise ArgumentError("Q_terminal, terminal_lqr_at: expected one terminal weight, got both")
 
 
 @dataclass(frozen=True)
@@ -356,18 +356,18 @@ class GoalTask:
         low, high = as_bounds(self.goal_low, self.goal_high, target.shape[0], "goal")
         outside = np.flatnonzero((target < low) | (target > high))
         if outside.size:
-            raise KoopocError(f"target: expected a state inside the goal set, got target[{outside[0]}] = "
-                              f"{target[outside[0]]} outside [{low[outside[0]]}, {high[outside[0]]}]")
+            raise ArgumentError(f"target: expected a state inside the goal set, got target[{outside[0]}] = "
+                                f"{target[outside[0]]} outside [{low[outside[0]]}, {high[outside[0]]}]")
         cases = []
         for case in self.cases:
             if not isinstance(case, (tuple, list)) or len(case) != 2 or not isinstance(case[0], str):
-                raise KoopocError(f"cases: expected (label, x0) pairs, got {case!r}")
+                raise ArgumentError(f"cases: expected (label, x0) pairs, got {case!r}")
             cases.append((case[0], tuple(as_array(case[1], f"cases {case[0]!r} x0", target.shape).tolist())))
         for seed in self.seeds:
             if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-                raise KoopocError(f"seeds: expected non-negative integers, got {seed!r}")
+                raise ArgumentError(f"seeds: expected non-negative integers, got {seed!r}")
         if not cases and not self.seeds:
-            raise KoopocError("cases, seeds: expected at least one start, got none")
+            raise ArgumentError("cases, seeds: expected at least one start, got none")
         object.__setattr__(self, "cases", tuple(cases))
         object.__setattr__(self, "target", tuple(target.tolist()))
         object.__setattr__(self, "goal_low", tuple(float(v) for v in low))
@@ -639,7 +639,7 @@ class PipelineProblem:
         inputs = setpoints(running)
         unknown = [i for i in inputs if i not in self.historian.inputs]
         if unknown or not inputs:
-            raise KoopocError(f"running: expected station names of inputs {self.historian.inputs}, got {list(running)}")
+            raise ArgumentError(f"running: expected station names of inputs {self.historian.inputs}, got {list(running)}")
         ordered = tuple(i for i in self.historian.inputs if i in inputs)
         historian = replace(self.historian, **self.lineup_historian) if ordered != self.historian.inputs \
             else self.historian
@@ -665,26 +665,26 @@ def load_problem(name_or_path) -> "Problem | PipelineProblem":
     from .resources import problems_dir
 
     if not isinstance(name_or_path, (str, Path)):
-        raise KoopocError(f"problem: expected a shipped name or a path to a .py file, got {type(name_or_path).__name__}")
+        raise ArgumentError(f"problem: expected a shipped name or a path to a .py file, got {type(name_or_path).__name__}")
     path = Path(name_or_path)
     if path.suffix != ".py":
         path = problems_dir() / f"{name_or_path}.py"
     if not path.is_file():
         shipped = sorted(p.stem for p in problems_dir().glob("*.py"))
-        raise KoopocError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
+        raise ArgumentError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
     spec = importlib.util.spec_from_file_location(f"koopoc_problem_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(module)
     except SyntaxError as exc:
-        raise KoopocError(f"{path}:{exc.lineno}: syntax error: {exc.msg}") from None
+        raise FileError(f"{path}:{exc.lineno}: syntax error: {exc.msg}") from None
     except Exception as exc:    # the problem file's own error: where in it, and what
         frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() == path.resolve()]
         line = f":{frames[-1].lineno}" if frames else ""
-        raise KoopocError(f"{path}{line}: the problem file failed ({type(exc).__name__}: {exc})") from None
+        raise FileError(f"{path}{line}: the problem file failed ({type(exc).__name__}: {exc})") from None
     problem = getattr(module, "problem", None)
     if not isinstance(problem, (Problem, PipelineProblem)):
-        raise KoopocError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
+        raise FileError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
     return with_model_root(problem, problem_root(path))
 
 

@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 
 from . import __version__, analysis
 from .data import Trajectories
-from .errors import KoopocError, as_array, as_bounds
+from .errors import ArgumentError, FileError, as_array, as_bounds
 from .files import new_run_folder, save_figure
 from .koopman import EDMD, learner_class, load
 from .koopman.ensemble import average
@@ -68,8 +68,8 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
             folders = [Path(shipped if s is None else member_folder(shipped, s)) for s in seeds]
             for f in folders[1:]:
                 if not (f / "model.json").exists():
-                    raise KoopocError(f"{f}: the ensemble member is missing (expected it beside {shipped}; "
-                                      f"`koopoc train {problem.name}` trains them all)")
+                    raise FileError(f"{f}: the ensemble member is missing (expected it beside {shipped}; "
+                                    f"`koopoc train {problem.name}` trains them all)")
         else:
             plant, folders = problem.plant_at(multiple), []
             for s in seeds:
@@ -132,7 +132,7 @@ def koopman_mpc_settings(problem: Problem, plant, model) -> dict:
     if m.koopman_state_margin is not None:
         margin = as_array(m.koopman_state_margin, "koopman_state_margin", (plant.nx,))
         if np.any(margin < 0):
-            raise KoopocError(f"koopman_state_margin: expected margins >= 0, got {margin}")
+            raise ArgumentError(f"koopman_state_margin: expected margins >= 0, got {margin}")
         low, high = as_bounds(bounds["x_min"], bounds["x_max"], plant.nx, "state")
         bounds["x_min"], bounds["x_max"] = low + margin, high - margin
     return dict(horizon=m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, prediction=prediction,
@@ -153,15 +153,15 @@ def ship_controller(problem: Problem, multiple: int, *, progress: bool = False) 
     """Fit the problem's models at ``multiple`` as ``koopoc run`` does, and save the Koopman
     controller of record there (``ModelSpec.controllers[multiple]``) with its card."""
     if multiple not in problem.model.controllers:
-        raise KoopocError(f"interval: {problem.name} ships controllers at multiples {sorted(problem.model.controllers)}, "
-                          f"not {multiple}")
+        raise ArgumentError(f"interval: {problem.name} ships controllers at multiples {sorted(problem.model.controllers)}, "
+                            f"not {multiple}")
     label, folder = problem.model.controllers[multiple]
     plant = problem.plant_at(multiple)
     train, val, _ = cached_data(problem, multiple, progress=progress).split(problem.data.split, seed=problem.data.seed)
     with tempfile.TemporaryDirectory() as scratch:
         models = fit_models(problem, multiple, train, val, Path(scratch), False, progress)
     if label not in models:
-        raise KoopocError(f"controllers: {problem.name} fits no model labelled {label!r}; it fits {sorted(models)}")
+        raise ArgumentError(f"controllers: {problem.name} fits no model labelled {label!r}; it fits {sorted(models)}")
     command = f"koopoc ship-controller {problem.name} --interval {multiple}"
     save_controller(folder, models[label], description=f"{problem.name}, dt = {plant.dt:g} s: Koopman MPC on "
                     f"{label}. Rebuild: {command}", **koopman_mpc_settings(problem, plant, models[label]))
@@ -198,8 +198,8 @@ def task_cases(problem: Problem, test, plant, multiple: int):
     elif isinstance(task, GoalTask):
         starts = list(task.cases)
         if task.seeds and not callable(getattr(plant, "reset", None)):
-            raise KoopocError(f"seeds: a start by seed needs a plant with reset(seed) (kp.plants.Gymnasium), "
-                              f"got {type(plant).__name__}; give the starts as cases=(label, x0)")
+            raise ArgumentError(f"seeds: a start by seed needs a plant with reset(seed) (kp.plants.Gymnasium), "
+                                f"got {type(plant).__name__}; give the starts as cases=(label, x0)")
         starts += [(f"seed {s}", plant.reset(s)) for s in task.seeds]
         ref = np.tile(np.asarray(task.target, float), (task.max_steps + 1, 1))
         for label, x0 in starts:

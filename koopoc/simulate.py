@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
-from .errors import KoopocError, as_array, as_bounds, check_positive
+from .errors import ArgumentError, KoopocError, as_array, as_bounds, check_positive
 from .mpc.base import SolveStats, pad_rows, tracking_error
 
 ENVELOPE_MULTIPLE = 100.0
@@ -250,17 +250,17 @@ def _envelope(envelope, x0: np.ndarray, reference: np.ndarray):
     if envelope is None:
         return None
     if isinstance(envelope, (bool, np.bool_)):
-        raise KoopocError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
+        raise ArgumentError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
     if isinstance(envelope, (int, float, np.number)):
         return reference_envelope(x0, reference, multiple=envelope)
     if isinstance(envelope, str) or not hasattr(envelope, "__len__") or len(envelope) != 2:
-        raise KoopocError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
+        raise ArgumentError(f"envelope: expected None, a positive multiple or a (lower, upper) pair, got {envelope!r}")
     lower, upper = as_bounds(envelope[0], envelope[1], nx, "envelope")
     outside = np.flatnonzero((x0 < lower) | (x0 > upper))
     if outside.size:
         i = int(outside[0])
-        raise KoopocError(f"envelope: expected x0 inside it, got x0[{i}] = {x0[i]} outside "
-                          f"[{lower[i]}, {upper[i]}]")
+        raise ArgumentError(f"envelope: expected x0 inside it, got x0[{i}] = {x0[i]} outside "
+                            f"[{lower[i]}, {upper[i]}]")
     return lower, upper
 
 
@@ -293,17 +293,17 @@ def check_consistent(plant, controller) -> None:
         where = f"controller.{attr}"
         dt, plant_dt = getattr(own, "dt", None), getattr(plant, "dt", None)
         if dt is not None and plant_dt is not None and not math.isclose(float(dt), float(plant_dt), rel_tol=1e-9):
-            raise KoopocError(f"dt: expected {where} at the plant's sampling interval {float(plant_dt):g} s, got "
-                              f"{float(dt):g} s (a model learned at one dt predicts wrongly at another; "
-                              f"use a model learned at {float(plant_dt):g} s)")
+            raise ArgumentError(f"dt: expected {where} at the plant's sampling interval {float(plant_dt):g} s, got "
+                                f"{float(dt):g} s (a model learned at one dt predicts wrongly at another; "
+                                f"use a model learned at {float(plant_dt):g} s)")
         fields = (("input_names", "u"),) if measured else (("state_names", "x"), ("input_names", "u"))
         for name, prefix in fields:
             mine, theirs = getattr(own, name, None), getattr(plant, name, None)
             if mine is None or theirs is None or _default_names(mine, prefix) or _default_names(theirs, prefix):
                 continue
             if tuple(map(str, mine)) != tuple(map(str, theirs)):
-                raise KoopocError(f"{name}: expected {where}'s to be the plant's {tuple(map(str, theirs))}, "
-                                  f"got {tuple(map(str, mine))}")
+                raise ArgumentError(f"{name}: expected {where}'s to be the plant's {tuple(map(str, theirs))}, "
+                                    f"got {tuple(map(str, mine))}")
 
 
 def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_reference=None,
@@ -374,23 +374,23 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     ((21, 4), 0, False)
     """
     if not callable(getattr(plant, "step", None)):
-        raise KoopocError(f"plant: expected a koopoc Plant or an object with step(x, u) -> x_next, got "
-                          f"{type(plant).__name__}")
+        raise ArgumentError(f"plant: expected a koopoc Plant or an object with step(x, u) -> x_next, got "
+                            f"{type(plant).__name__}")
     if not callable(controller):
-        raise KoopocError(f"controller: expected a callable u = controller(x, reference_window), got "
-                          f"{type(controller).__name__}")
+        raise ArgumentError(f"controller: expected a callable u = controller(x, reference_window), got "
+                            f"{type(controller).__name__}")
     horizon = getattr(controller, "horizon", None)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
-        raise KoopocError(f"controller: expected the controller protocol's horizon (an integer >= 0: the "
-                          f"reference window is rows k .. k + horizon), got {horizon!r} on "
-                          f"{type(controller).__name__}")
+        raise ArgumentError(f"controller: expected the controller protocol's horizon (an integer >= 0: the "
+                            f"reference window is rows k .. k + horizon), got {horizon!r} on "
+                            f"{type(controller).__name__}")
     x = as_array(x0, "x0", (None,))
     nx = x.shape[0]
     if hasattr(plant, "nx") and plant.nx != nx:
-        raise KoopocError(f"x0: expected {plant.nx} states (the plant's), got {nx}")
+        raise ArgumentError(f"x0: expected {plant.nx} states (the plant's), got {nx}")
     ref = as_array(reference, "reference")
     if ref.ndim != 2 or ref.shape[1] != nx or ref.shape[0] == 0:
-        raise KoopocError(f"reference: expected shape (T, {nx}) (one column per state), got {ref.shape}")
+        raise ArgumentError(f"reference: expected shape (T, {nx}) (one column per state), got {ref.shape}")
     steps = ref.shape[0] - 1 if steps is None else steps
     check_positive(steps, "steps", integer=True)
     check_consistent(plant, controller)
@@ -401,7 +401,7 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     if u_reference is not None:
         u_reference = as_array(u_reference, "u_reference")
         if u_reference.ndim != 2 or (nu is not None and u_reference.shape[1] != nu):
-            raise KoopocError(f"u_reference: expected shape (T, {nu}), got {u_reference.shape}")
+            raise ArgumentError(f"u_reference: expected shape (T, {nu}), got {u_reference.shape}")
         u_reference = pad_rows(u_reference, steps + horizon)
     observe = _observer(plant, nx, measurement, noise_std, seed, estimator)
     if hasattr(controller, "reset"):
@@ -473,21 +473,21 @@ def _observer(plant, nx: int, measurement, noise_std, seed, estimator) -> _Obser
     H = measurement_matrix(measurement, nx, getattr(plant, "state_names", None))
     p = H.shape[0]
     if std is None or (std.ndim == 1 and std.shape != (p,)) or not np.all(np.isfinite(std)) or np.any(std < 0):
-        raise KoopocError(f"noise_std: expected a number >= 0 or {p} of them (one per measured value), got {noise_std!r}")
+        raise ArgumentError(f"noise_std: expected a number >= 0 or {p} of them (one per measured value), got {noise_std!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+        raise ArgumentError(f"seed: expected a non-negative integer, got {seed!r}")
     if estimator is None:
         if p != nx or not np.array_equal(H, np.eye(nx)):
-            raise KoopocError(f"estimator: a measurement of {p} values that is not the state itself needs an "
-                              f"estimator (such as koopoc.KalmanFilter) to give the controller a state, got none")
+            raise ArgumentError(f"estimator: a measurement of {p} values that is not the state itself needs an "
+                                f"estimator (such as koopoc.KalmanFilter) to give the controller a state, got none")
     else:
         for name in ("reset", "update", "predict"):
             if not callable(getattr(estimator, name, None)):
-                raise KoopocError(f"estimator: expected reset(), update(o) -> x_hat and predict(u), got "
-                                  f"{type(estimator).__name__} without {name}")
+                raise ArgumentError(f"estimator: expected reset(), update(o) -> x_hat and predict(u), got "
+                                    f"{type(estimator).__name__} without {name}")
         own = getattr(estimator, "H", None)
         if own is not None and np.shape(own)[0] != p:
-            raise KoopocError(f"estimator: expected a filter of the {p} measured values, got one of "
-                              f"{np.shape(own)[0]}")
+            raise ArgumentError(f"estimator: expected a filter of the {p} measured values, got one of "
+                                f"{np.shape(own)[0]}")
         check_consistent(plant, estimator)
     return _Observer(H, np.broadcast_to(std, (p,)).astype(float), int(seed), estimator)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import KoopocError, TrainingError, check_positive
+from .errors import ArgumentError, FileError, KoopocError, TrainingError, check_positive
 from .problem import Problem, load_problem
 
 log = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ class SweepConfig:
         objectives = tuple(self.objectives)
         if not objectives or objectives[0] != "control" or len(set(objectives)) != len(objectives) \
                 or not set(objectives) <= set(OBJECTIVES):
-            raise KoopocError(f"objectives: expected ('control',) or ('control', 'training'), got {objectives}")
+            raise ArgumentError(f"objectives: expected ('control',) or ('control', 'training'), got {objectives}")
         object.__setattr__(self, "objectives", objectives)
 
 
@@ -98,7 +98,7 @@ def open_study(config: SweepConfig, problem: Problem):
         study.set_user_attr("objectives", list(config.objectives))
         study.set_user_attr("problem", problem.name)
     elif tuple(stored) != config.objectives:
-        raise KoopocError(f"--objectives: study {study.study_name!r} optimises {tuple(stored)}, asked for {config.objectives}")
+        raise ArgumentError(f"--objectives: study {study.study_name!r} optimises {tuple(stored)}, asked for {config.objectives}")
     return study
 
 
@@ -139,12 +139,12 @@ def suggest(trial, space) -> dict:
         if isinstance(spec, list):
             labels = [str(c) for c in spec]
             if len(set(labels)) != len(labels):
-                raise KoopocError(f"search_space[{name!r}]: choices must differ, got {spec}")
+                raise ArgumentError(f"search_space[{name!r}]: choices must differ, got {spec}")
             params[name] = spec[labels.index(trial.suggest_categorical(name, labels))]
             continue
         if not (isinstance(spec, tuple) and len(spec) == 2) or not spec[0] < spec[1]:
-            raise KoopocError(f"search_space[{name!r}]: expected (low, high) with low < high or a list of "
-                              f"choices, got {spec!r}")
+            raise ArgumentError(f"search_space[{name!r}]: expected (low, high) with low < high or a list of "
+                                f"choices, got {spec!r}")
         low, high = spec
         if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in spec):
             params[name] = trial.suggest_int(name, int(low), int(high))
@@ -167,7 +167,7 @@ def trial_settings(problem: Problem, params: dict) -> tuple[dict, dict]:
         elif name in fit_names:
             training[name] = value
         else:
-            raise KoopocError(f"search_space: {name!r} is neither a DeepKoopman nor a fit setting")
+            raise ArgumentError(f"search_space: {name!r} is neither a DeepKoopman nor a fit setting")
     return deep, training
 
 
@@ -278,8 +278,8 @@ def check_study_file(folder: Path) -> None:
     except FileNotFoundError:
         head = b""
     if head != b"SQLite format 3\x00":
-        raise KoopocError(f"{db}: damaged or missing (expected the SQLite study of the {trials} beside it); "
-                          f"restore it, or move {folder} aside to start a new sweep")
+        raise FileError(f"{db}: damaged or missing (expected the SQLite study of the {trials} beside it); "
+                        f"restore it, or move {folder} aside to start a new sweep")
 
 
 # -- workers -----------------------------------------------------------------------------------
@@ -339,7 +339,7 @@ def sweep(config: SweepConfig):
 
     problem = load_problem(config.problem)
     if not problem.search_space:
-        raise KoopocError(f"{problem.name}: the problem has no search_space to sweep")
+        raise ArgumentError(f"{problem.name}: the problem has no search_space to sweep")
     trial_settings(problem, {name: None for name in problem.search_space})   # names checked before any work
     folder = sweep_folder(config, problem)
     folder.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from .errors import KoopocError
+from .errors import ArgumentError, FileError
 from .files import moved_aside, replaced_folder, save_figure
 from .koopman.folder import is_model_folder
 
@@ -133,11 +133,11 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
     shipped = problem.model.shipped.get(1)      # beside the problem's shipped model, not in the working directory
     target = Path(config.export or Path(shipped or "models/x").parent / f"{problem.name}-sweep")
     if target.resolve().is_relative_to(folder.resolve()) or folder.resolve().is_relative_to(target.resolve()):
-        raise KoopocError(f"--export: {target} lies inside the sweep's own folder {folder} (or holds it); "
-                          "export to a folder outside it")
+        raise ArgumentError(f"--export: {target} lies inside the sweep's own folder {folder} (or holds it); "
+                            "export to a folder outside it")
     if target.exists():    # an earlier model is kept, moved aside; anything else is not touched
         if not target.is_dir() or not is_model_folder(target):
-            raise KoopocError(f"--export: {target} exists and is not a koopoc model folder; not overwriting it")
+            raise FileError(f"--export: {target} exists and is not a koopoc model folder; not overwriting it")
         aside = moved_aside(target)
         log.warning("--export: the earlier model in %s was moved aside to %s", target, aside)
     with replaced_folder(target) as tmp:

@@ -231,7 +231,7 @@ def test_nan_guard_raises_and_restores_the_best_checkpoint(dubins, monkeypatch):
 
     monkeypatch.setattr(train_module, "koopman_losses", poisoned)
     model = small()
-    with pytest.raises(kp.KoopocError, match="epoch 4, batch 0.*restored the best state"):
+    with pytest.raises(kp.TrainingError, match="epoch 4, batch 0.*restored the best state"):
         model.fit(train, val, epochs=10, batch_size=64, num_shifts=7, a4=0, min_epoch_batches=0)
     assert len(model.history) == 3 and model.fit_info["stopped"] == "non-finite"
     best = min(e["val"]["unregularised"] for e in model.history)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
+from ..errors import ArgumentError, as_array, check_positive
 from .trajectories import Trajectories
 
 __all__ = ["delay_embed", "delay_names", "delay_size", "delay_vector", "observed_indices"]
@@ -66,7 +66,7 @@ def delay_size(n_observed: int, nu: int, delays: int) -> int:
     """
     check_positive(n_observed, "n_observed", integer=True)
     if isinstance(nu, bool) or not isinstance(nu, (int, np.integer)) or nu < 0:
-        raise KoopocError(f"nu: expected an integer >= 0, got {nu!r}")
+        raise ArgumentError(f"nu: expected an integer >= 0, got {nu!r}")
     d = _check_delays(delays)
     return d * int(n_observed) + (d - 1) * int(nu)
 
@@ -106,12 +106,12 @@ def observed_indices(observed, state_names) -> tuple[int, ...]:
     for o in observed:
         i = names.index(o) if isinstance(o, str) and o in names else o
         if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) or not 0 <= i < len(names):
-            raise KoopocError(f"observed: expected state indices in [0, {len(names)}) or names in {names}, got {o!r}")
+            raise ArgumentError(f"observed: expected state indices in [0, {len(names)}) or names in {names}, got {o!r}")
         if int(i) in out:
-            raise KoopocError(f"observed: expected each state at most once, got {names[int(i)]!r} twice")
+            raise ArgumentError(f"observed: expected each state at most once, got {names[int(i)]!r} twice")
         out.append(int(i))
     if not out:
-        raise KoopocError("observed: expected at least one observed state, got none")
+        raise ArgumentError("observed: expected at least one observed state, got none")
     return tuple(out)
 
 
@@ -175,7 +175,7 @@ def delay_vector(observations, inputs) -> np.ndarray:
     """
     O = as_array(observations, "observations", (None, None))
     if O.shape[0] == 0 or O.shape[1] == 0:
-        raise KoopocError(f"observations: expected (d, p) with d >= 1 and p >= 1, got shape {O.shape}")
+        raise ArgumentError(f"observations: expected (d, p) with d >= 1 and p >= 1, got shape {O.shape}")
     U = np.asarray(inputs, dtype=float)
     # no past inputs (d = 1, or an autonomous plant): any empty array stands for the (d - 1, 0) block
     U = as_array(np.zeros((O.shape[0] - 1, 0)) if U.size == 0 else U, "inputs", (O.shape[0] - 1, None))
@@ -216,14 +216,14 @@ def delay_embed(data: Trajectories, delays: int, observed=None) -> Trajectories:
     ([[2.0, 0.0, 10.0], [4.0, 2.0, 20.0], [6.0, 4.0, 30.0]], [20.0, 30.0])
     """
     if not isinstance(data, Trajectories):
-        raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     d = _check_delays(delays)
     obs = observed_indices(observed, data.state_names)
     xs, us = [], []
     for i, (x, u) in enumerate(data):
         if len(x) < d:
-            raise KoopocError(f"data: expected every trajectory to have at least delays={d} samples (a full "
-                              f"history), got {len(x)} in trajectory {i}")
+            raise ArgumentError(f"data: expected every trajectory to have at least delays={d} samples (a full "
+                                f"history), got {len(x)} in trajectory {i}")
         O = x[:, obs]
         n = len(x) - d + 1
         # column block j holds o_{k-j} (and u_{k-j}) for the rows k = d-1 ... T_i

@@ -5,7 +5,7 @@ import logging
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_choice, check_positive
+from ..errors import ArgumentError, as_array, check_choice, check_positive
 
 logger = logging.getLogger(__name__)
 
@@ -20,7 +20,7 @@ def _range(low, high, n: int, field: str, default_low=None, default_high=None):
     for name, value, default in (("low", low, default_low), ("high", high, default_high)):
         value = default if value is None else value
         if value is None:
-            raise KoopocError(f"{field}_{name}: expected a value, got None")
+            raise ArgumentError(f"{field}_{name}: expected a value, got None")
         arr = np.asarray(value, dtype=float)
         arr = np.full(n, float(arr)) if arr.ndim == 0 else arr
         out.append(as_array(arr, f"{field}_{name}", (n,), finite=False))
@@ -30,12 +30,12 @@ def _range(low, high, n: int, field: str, default_low=None, default_high=None):
         if bad.size:
             j = int(bad[0])
             hint = " (the plant's bound is infinite: pass u_low/u_high)" if field == "u" else ""
-            raise KoopocError(f"{field}_{name}: expected finite values, got {arr[j]} at index {j}{hint}")
+            raise ArgumentError(f"{field}_{name}: expected finite values, got {arr[j]} at index {j}{hint}")
     bad = np.flatnonzero(lo > hi)
     if bad.size:
         j = int(bad[0])
-        raise KoopocError(f"{field}_low, {field}_high: expected low <= high, got {lo[j]} > {hi[j]} "
-                          f"at index {j}")
+        raise ArgumentError(f"{field}_low, {field}_high: expected low <= high, got {lo[j]} > {hi[j]} "
+                            f"at index {j}")
     return lo, hi
 
 
@@ -93,27 +93,27 @@ def random_excitation(plant, n_traj: int, n_steps: int, *, x0_low, x0_high, kind
     from .trajectories import Trajectories
 
     if not callable(getattr(plant, "simulate", None)):
-        raise KoopocError(f"plant: expected a kp.Plant or kp.plants.BlackBox (with simulate(x0, U)), got "
-                          f"{type(plant).__name__}")
+        raise ArgumentError(f"plant: expected a kp.Plant or kp.plants.BlackBox (with simulate(x0, U)), got "
+                            f"{type(plant).__name__}")
     check_positive(n_traj, "n_traj", integer=True)
     check_positive(n_steps, "n_steps", integer=True)
     check_choice(kind, "kind", KINDS)
     check_positive(hold, "hold", integer=True)
     if not isinstance(smoothing, (int, float, np.number)) or not 0 <= smoothing < 1:
-        raise KoopocError(f"smoothing: expected a number in [0, 1), got {smoothing!r}")
+        raise ArgumentError(f"smoothing: expected a number in [0, 1), got {smoothing!r}")
     xlo, xhi = _range(x0_low, x0_high, plant.nx, "x0")
     ulo, uhi = _range(u_low, u_high, plant.nu, "u", plant.u_min, plant.u_max)
     for name, arr, ok in (("u_low", ulo, ulo >= plant.u_min), ("u_high", uhi, uhi <= plant.u_max)):
         if not np.all(ok):
             j = int(np.flatnonzero(~ok)[0])
-            raise KoopocError(f"{name}: expected values within the plant's input bounds "
-                              f"[{plant.u_min[j]}, {plant.u_max[j]}], got {arr[j]} at index {j}")
+            raise ArgumentError(f"{name}: expected values within the plant's input bounds "
+                                f"[{plant.u_min[j]}, {plant.u_max[j]}], got {arr[j]} at index {j}")
 
     try:
         rng = np.random.default_rng(seed)
     except (TypeError, ValueError) as exc:
-        raise KoopocError(f"seed: expected a non-negative integer or a numpy Generator, "
-                          f"got {seed!r} ({exc})") from None
+        raise ArgumentError(f"seed: expected a non-negative integer or a numpy Generator, "
+                            f"got {seed!r} ({exc})") from None
     x0 = rng.uniform(xlo, xhi, size=(n_traj, plant.nx))
     if kind == "piecewise":
         n_seg = -(-n_steps // hold)
@@ -134,8 +134,8 @@ def random_excitation(plant, n_traj: int, n_steps: int, *, x0_low, x0_high, kind
         logger.warning("random_excitation: %d of %d trajectories diverged (non-finite states); excluded",
                        n_div, n_traj)
     if n_div == n_traj:
-        raise KoopocError(f"random_excitation: expected at least one finite trajectory, got all {n_traj} "
-                          "diverged; shorten n_steps or narrow the input/initial-state ranges")
+        raise ArgumentError(f"random_excitation: expected at least one finite trajectory, got all {n_traj} "
+                            "diverged; shorten n_steps or narrow the input/initial-state ranges")
     logger.info("random_excitation: %d trajectories of %d steps (%s), %d leave the state bounds",
                 n_traj - n_div, n_steps, kind, int(outside.sum()))
     meta = {"generator": "random_excitation",

@@ -12,7 +12,7 @@ from math import comb
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..errors import KoopocError, check_positive
+from ..errors import ArgumentError, check_positive
 
 logger = logging.getLogger(__name__)
 
@@ -130,17 +130,17 @@ def dubins_bezier(plant=None, n_traj: int = 70, n_points: int = 1000, *, dt: flo
 
     plant = DubinsCar() if plant is None else plant
     if plant.nx != 4 or plant.nu != 2:
-        raise KoopocError(f"plant: expected a Dubins car with nx=4 (x, y, theta, v) and nu=2 (omega, a), "
-                          f"got nx={plant.nx}, nu={plant.nu}")
+        raise ArgumentError(f"plant: expected a Dubins car with nx=4 (x, y, theta, v) and nu=2 (omega, a), "
+                            f"got nx={plant.nx}, nu={plant.nu}")
     check_positive(n_traj, "n_traj", integer=True)
     check_positive(n_points, "n_points", integer=True)
     if n_points < 2:
-        raise KoopocError(f"n_points: expected an integer >= 2, got {n_points}")
+        raise ArgumentError(f"n_points: expected an integer >= 2, got {n_points}")
     if not isinstance(n_waypoints, (int, np.integer)) or n_waypoints < 3:
-        raise KoopocError(f"n_waypoints: expected an integer >= 3, got {n_waypoints!r}")
+        raise ArgumentError(f"n_waypoints: expected an integer >= 3, got {n_waypoints!r}")
     check_positive(box, "box")
     if not isinstance(min_speed, (int, float, np.number)) or not np.isfinite(min_speed) or min_speed < 0:
-        raise KoopocError(f"min_speed: expected a finite number >= 0, got {min_speed!r}")
+        raise ArgumentError(f"min_speed: expected a finite number >= 0, got {min_speed!r}")
     if dt is None:
         dt = plant.dt
     check_positive(dt, "dt")
@@ -153,8 +153,8 @@ def dubins_bezier(plant=None, n_traj: int = 70, n_points: int = 1000, *, dt: flo
     try:
         rng = np.random.default_rng(seed)
     except (TypeError, ValueError) as exc:
-        raise KoopocError(f"seed: expected a non-negative integer or a numpy Generator, "
-                          f"got {seed!r} ({exc})") from None
+        raise ArgumentError(f"seed: expected a non-negative integer or a numpy Generator, "
+                            f"got {seed!r} ({exc})") from None
     seed_meta = seed if isinstance(seed, (int, np.integer)) else None
     duration = (n_points - 1) * dt
     s_wp = np.linspace(0.0, 1.0, n_waypoints)
@@ -170,7 +170,7 @@ def dubins_bezier(plant=None, n_traj: int = 70, n_points: int = 1000, *, dt: flo
     try:
         while len(xs) < n_traj:
             if attempts >= max_attempts:
-                raise KoopocError(
+                raise ArgumentError(
                     f"max_attempts: expected enough attempts to accept n_traj={n_traj} curves, got "
                     f"{max_attempts} attempts with {len(xs)} accepted (rejected: {rejected}); "
                     f"loosen min_speed={min_speed}, box={box} or the plant's bounds")

@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..errors import KoopocError, SolverError, as_array, as_bounds, check_positive
+from ..errors import ArgumentError, SolverError, as_array, as_bounds, check_positive
 
 logger = logging.getLogger(__name__)
 
@@ -75,8 +75,8 @@ class _Solver:
                     opti.subject_to(var[j, :] <= hi[j])
         J = ca.sumsqr(U) * h if cost is None else cost(X, U)
         if not isinstance(J, ca.MX) or J.numel() != 1:
-            raise KoopocError(f"cost: expected cost(X, U) to return a scalar casadi expression, got "
-                              f"{type(J).__name__} of shape {getattr(J, 'shape', None)}")
+            raise ArgumentError(f"cost: expected cost(X, U) to return a scalar casadi expression, got "
+                                f"{type(J).__name__} of shape {getattr(J, 'shape', None)}")
         opti.minimize(J)
         opts = {"print_level": 0, "sb": "yes", "max_iter": 500}
         opts.update(ipopt_options)
@@ -157,7 +157,7 @@ def _seed_entropy(seed) -> int:
         return int(seed.integers(2**63))
     if isinstance(seed, (int, np.integer)) and seed >= 0:
         return int(seed)
-    raise KoopocError(f"seed: expected a non-negative integer or a numpy Generator, got {seed!r}")
+    raise ArgumentError(f"seed: expected a non-negative integer or a numpy Generator, got {seed!r}")
 
 
 def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | None = None,
@@ -248,11 +248,11 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
     check_positive(tol, "tol")
     check_positive(max_attempts, "max_attempts", integer=True)
     if not callable(sample_boundary):
-        raise KoopocError(f"sample_boundary: expected a callable rng -> (x0, xT), got {sample_boundary!r}")
+        raise ArgumentError(f"sample_boundary: expected a callable rng -> (x0, xT), got {sample_boundary!r}")
     if cost is not None and not callable(cost):
-        raise KoopocError(f"cost: expected None or a callable cost(X, U), got {cost!r}")
+        raise ArgumentError(f"cost: expected None or a callable cost(X, U), got {cost!r}")
     if ipopt_options is not None and not isinstance(ipopt_options, dict):
-        raise KoopocError(f"ipopt_options: expected a dict, got {type(ipopt_options).__name__}")
+        raise ArgumentError(f"ipopt_options: expected a dict, got {type(ipopt_options).__name__}")
     h = horizon_time / n_intervals
     plant_h = plant if abs(h - plant.dt) <= 1e-12 * plant.dt else plant.with_dt(h)
     bounds = (*as_bounds(plant.u_min if u_min is None else u_min, plant.u_max if u_max is None else u_max,
@@ -266,16 +266,16 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
         rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(i,)))
         pair = sample_boundary(rng)
         if not isinstance(pair, (tuple, list)) or len(pair) != 2:
-            raise KoopocError(f"sample_boundary: expected a pair (x0, xT), got {type(pair).__name__} "
-                              f"of length {len(pair) if hasattr(pair, '__len__') else 'none'}")
+            raise ArgumentError(f"sample_boundary: expected a pair (x0, xT), got {type(pair).__name__} "
+                                f"of length {len(pair) if hasattr(pair, '__len__') else 'none'}")
         x0 = as_array(pair[0], "sample_boundary x0", (plant.nx,))
         xT = as_array(pair[1], "sample_boundary xT", (plant.nx,))
         for name, xb in (("x0", x0), ("xT", xT)):
             bad = np.flatnonzero((xb < bounds[2]) | (xb > bounds[3]))
             if bad.size:
                 j = int(bad[0])
-                raise KoopocError(f"sample_boundary {name}: expected states within the bounds, got "
-                                  f"{name}[{j}]={xb[j]} outside [{bounds[2][j]}, {bounds[3][j]}]")
+                raise ArgumentError(f"sample_boundary {name}: expected states within the bounds, got "
+                                    f"{name}[{j}]={xb[j]} outside [{bounds[2][j]}, {bounds[3][j]}]")
         tasks.append((i, x0, xT, rng))
 
     args = (plant_h.F.serialize(), plant.nx, plant.nu, n_intervals, h, bounds, cost,
@@ -295,8 +295,8 @@ def ocp_sample(plant, n_traj: int, *, horizon_time: float, n_intervals: int | No
                 pickle.dumps(cost)
             except Exception:
                 if "fork" not in mp.get_all_start_methods():
-                    raise KoopocError("cost: expected a picklable callable (a module-level function) "
-                                      f"with workers={workers}, got {cost!r}") from None
+                    raise ArgumentError("cost: expected a picklable callable (a module-level function) "
+                                        f"with workers={workers}, got {cost!r}") from None
                 ctx = mp.get_context("fork")  # initargs are inherited, not pickled
             with ctx.Pool(min(workers, n_traj), initializer=_init_worker, initargs=(args,)) as pool:
                 for res in pool.imap_unordered(_solve_in_worker, tasks):

@@ -17,7 +17,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_array, as_angle_indices, as_names, check_positive
+from ..errors import ArgumentError, as_angle_indices, as_array, as_names, check_positive
 
 
 class LiftedModel:
@@ -68,13 +68,13 @@ class LiftedModel:
                  state_names=None, input_names=None, angles=(), x_mean=None, x_std=None,
                  kind: str = "lifted", info=None, lift_network=None):
         if not isinstance(lift, ca.Function) or not isinstance(decode, ca.Function):
-            raise KoopocError("lift, decode: expected CasADi Functions x -> y and y -> x")
+            raise ArgumentError("lift, decode: expected CasADi Functions x -> y and y -> x")
         nx, k = lift.size1_in(0), lift.size1_out(0)
         A = as_array(A, "A", (k, k))
         B = as_array(np.reshape(B, (k, -1)) if np.size(B) == 0 else B, "B", (k, None))
         if decode.size1_in(0) != k or decode.size1_out(0) != nx:
-            raise KoopocError(f"decode: expected a Function y ({k}) -> x ({nx}), got "
-                              f"{decode.size1_in(0)} -> {decode.size1_out(0)}")
+            raise ArgumentError(f"decode: expected a Function y ({k}) -> x ({nx}), got "
+                                f"{decode.size1_in(0)} -> {decode.size1_out(0)}")
         if C is not None:
             C = as_array(C, "C", (nx, k))
         check_positive(dt, "dt")
@@ -89,15 +89,15 @@ class LiftedModel:
         self.x_mean = np.zeros(nx) if x_mean is None else as_array(x_mean, "x_mean", (nx,))
         self.x_std = np.ones(nx) if x_std is None else as_array(x_std, "x_std", (nx,))
         if np.any(self.x_std <= 0):
-            raise KoopocError(f"x_std: expected positive values, got {self.x_std}")
+            raise ArgumentError(f"x_std: expected positive values, got {self.x_std}")
         if lift_network is not None:
             if (lift_network.nx, lift_network.k) != (nx, k):
-                raise KoopocError(f"lift_network: expected a lift x ({nx}) -> y ({k}) like lift's, got "
-                                  f"{lift_network.nx} -> {lift_network.k}")
+                raise ArgumentError(f"lift_network: expected a lift x ({nx}) -> y ({k}) like lift's, got "
+                                    f"{lift_network.nx} -> {lift_network.k}")
             x_check = np.linspace(-1.0, 1.0, nx) + lift_network.x_mean    # one point: the same function?
             gap = np.abs(lift_network.lift(x_check[None])[0] - np.asarray(lift(x_check)).ravel()).max()
             if not gap <= 1e-9 * max(1.0, np.abs(np.asarray(lift(x_check))).max()):
-                raise KoopocError(f"lift_network: expected the same function as lift, got values {gap:.3g} apart")
+                raise ArgumentError(f"lift_network: expected the same function as lift, got values {gap:.3g} apart")
         self.lift_network = lift_network
         self.kind = kind
         self.info = dict(info or {})

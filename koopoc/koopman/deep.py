@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from ..data.delay import delay_embed, delay_size
-from ..errors import KoopocError, as_angle_indices, as_array, check_choice, check_positive
+from ..errors import ArgumentError, as_angle_indices, as_array, check_choice, check_positive
 from . import export as _export, losses as _losses, train as _train
 
 logger = logging.getLogger(__name__)
@@ -338,14 +338,14 @@ class DeepKoopman:
         if isinstance(observed, (str, int, np.integer)):
             observed = [observed]
         if observed is not None and len(observed) != nx:
-            raise KoopocError(f"observed: expected nx={nx} measured states, got {len(observed)}: {list(observed)}")
+            raise ArgumentError(f"observed: expected nx={nx} measured states, got {len(observed)}: {list(observed)}")
         for field, v in (("nu", nu), ("num_real", num_real), ("num_complex_pairs", num_complex_pairs)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
-                raise KoopocError(f"{field}: expected an integer >= 0, got {v!r}")
+                raise ArgumentError(f"{field}: expected an integer >= 0, got {v!r}")
         if num_real + num_complex_pairs == 0:
-            raise KoopocError("num_real, num_complex_pairs: expected at least one eigenvalue, got 0 and 0")
+            raise ArgumentError("num_real, num_complex_pairs: expected at least one eigenvalue, got 0 and 0")
         if isinstance(widths, (str, bytes)) or not hasattr(widths, "__iter__"):
-            raise KoopocError(f"widths: expected a sequence of positive integers, got {widths!r}")
+            raise ArgumentError(f"widths: expected a sequence of positive integers, got {widths!r}")
         widths = tuple(widths)
         for w in widths:
             check_positive(w, "widths", integer=True)
@@ -353,31 +353,31 @@ class DeepKoopman:
         sizes = [3 * n_in, *widths, 2 * (num_real + 2 * num_complex_pairs)]   # at most: every state an angle
         weights = sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
         if weights > MAX_WEIGHTS or nx > MAX_WEIGHTS:
-            raise KoopocError(f"widths, nx, num_real, num_complex_pairs: about {weights:,} weights a network, more than "
-                              f"koopoc trains ({MAX_WEIGHTS:,}: hours an epoch on a CPU); got widths {widths}")
+            raise ArgumentError(f"widths, nx, num_real, num_complex_pairs: about {weights:,} weights a network, more than "
+                                f"koopoc trains ({MAX_WEIGHTS:,}: hours an epoch on a CPU); got widths {widths}")
         check_choice(activation, "activation", ACTIVATIONS)
         check_choice(input_form, "input_form", ("linear", "bilinear"))
         check_positive(rho_max, "rho_max")
         if rho_max > 1 or isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise KoopocError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
+            raise ArgumentError(f"rho_max, seed: expected rho_max in (0, 1] and an integer seed, got {rho_max}, {seed!r}")
         if isinstance(ignorable, str):
-            raise KoopocError(f"ignorable: expected a sequence of state names or indices, got the string {ignorable!r}")
+            raise ArgumentError(f"ignorable: expected a sequence of state names or indices, got the string {ignorable!r}")
         ignorable = [int(i) if isinstance(i, (int, np.integer)) else i for i in ignorable]
         if not isinstance(periodic_angles, (bool, np.bool_)):
-            raise KoopocError(f"periodic_angles: expected True or False, got {periodic_angles!r}")
+            raise ArgumentError(f"periodic_angles: expected True or False, got {periodic_angles!r}")
         if periodic_angles and not include_state:
-            raise KoopocError("periodic_angles: expected include_state=True (the state rows keep the angle itself; "
-                              "a periodic lift alone cannot tell one turn from the next), got include_state=False")
+            raise ArgumentError("periodic_angles: expected include_state=True (the state rows keep the angle itself; "
+                                "a periodic lift alone cannot tell one turn from the next), got include_state=False")
         if not (isinstance(stable, (bool, np.bool_)) or (isinstance(stable, str) and stable == "auto")):
-            raise KoopocError(f"stable: expected 'auto', True or False, got {stable!r}")
+            raise ArgumentError(f"stable: expected 'auto', True or False, got {stable!r}")
         stable = stable if isinstance(stable, str) else bool(stable)
         if stable is True and (ignorable or periodic_angles):
-            raise KoopocError("stable: an ignorable state or a periodic angle is an integrator (x+ = x + ..., an "
-                              "eigenvalue at 1), got stable=True with ignorable or periodic_angles; "
-                              "stable='auto' bounds the other eigenvalues and keeps the integrators")
+            raise ArgumentError("stable: an ignorable state or a periodic angle is an integrator (x+ = x + ..., an "
+                                "eigenvalue at 1), got stable=True with ignorable or periodic_angles; "
+                                "stable='auto' bounds the other eigenvalues and keeps the integrators")
         if ignorable and not include_state:
-            raise KoopocError("ignorable: expected include_state=True (the state rows keep the ignorable states), "
-                              f"got ignorable={ignorable} with include_state=False")
+            raise ArgumentError("ignorable: expected include_state=True (the state rows keep the ignorable states), "
+                                f"got ignorable={ignorable} with include_state=False")
         self.config = {"nx": int(nx), "nu": int(nu), "num_real": int(num_real),
                        "num_complex_pairs": int(num_complex_pairs), "widths": [int(w) for w in widths],
                        "activation": activation, "include_state": bool(include_state),
@@ -414,8 +414,8 @@ class DeepKoopman:
         states = tuple(i for i in range(self.nx)
                        if i not in ignorable and not (c.get("periodic_angles", False) and i in angles))
         if not trig and not states:
-            raise KoopocError(f"ignorable: expected the encoder to see at least one state, got every state of "
-                              f"{names} ignorable or a periodic angle")
+            raise ArgumentError(f"ignorable: expected the encoder to see at least one state, got every state of "
+                                f"{names} ignorable or a periodic angle")
         return trig, states
 
     def _build(self, angles, encoder_states) -> None:
@@ -428,7 +428,7 @@ class DeepKoopman:
 
     def _require_net(self, fitted: bool = False) -> KoopmanNet:
         if self.net is None or (fitted and self.dt is None):
-            raise KoopocError("model: expected a fitted DeepKoopman (call fit(train, val) first), got an unfitted one")
+            raise ArgumentError("model: expected a fitted DeepKoopman (call fit(train, val) first), got an unfitted one")
         return self.net
 
     @property

@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from ..data.delay import delay_embed
-from ..errors import KoopocError, as_array, check_choice, check_positive
+from ..errors import ArgumentError, KoopocError, as_array, check_choice, check_positive
 
 __all__ = ["Custom", "Delay", "Dictionary", "Identity", "Polynomial", "ThinPlateRBF", "from_config"]
 
@@ -45,7 +45,7 @@ def _check_symbol(x, field: str = "x") -> int:
     """The length of the CasADi column symbol ``x``, or a KoopocError."""
     if not isinstance(x, (ca.SX, ca.MX)) or x.size2() != 1 or x.size1() < 1:
         got = f"{type(x).__name__} of shape {getattr(x, 'shape', None)}"
-        raise KoopocError(f"{field}: expected a CasADi SX or MX column (nx, 1) with nx >= 1, got {got}")
+        raise ArgumentError(f"{field}: expected a CasADi SX or MX column (nx, 1) with nx >= 1, got {got}")
     return x.size1()
 
 
@@ -54,14 +54,14 @@ def _states(X, nx: int | None = None) -> np.ndarray:
     through the CasADi Function."""
     X = as_array(X, "X", (None, nx), finite=False)
     if X.shape[1] == 0:
-        raise KoopocError(f"X: expected states (n, nx) with nx >= 1, got shape {X.shape}")
+        raise ArgumentError(f"X: expected states (n, nx) with nx >= 1, got shape {X.shape}")
     return X
 
 
 def _training_states(X) -> np.ndarray:
     X = as_array(X, "X", (None, None))
     if X.shape[0] == 0 or X.shape[1] == 0:
-        raise KoopocError(f"X: expected training states (n, nx) with n >= 1 and nx >= 1, got shape {X.shape}")
+        raise ArgumentError(f"X: expected training states (n, nx) with n >= 1 and nx >= 1, got shape {X.shape}")
     return X
 
 
@@ -222,7 +222,7 @@ class Polynomial(Dictionary):
     def __init__(self, degree: int = 3, include_constant: bool = False):
         check_positive(degree, "degree", integer=True)
         if not isinstance(include_constant, (bool, np.bool_)):
-            raise KoopocError(f"include_constant: expected True or False, got {include_constant!r}")
+            raise ArgumentError(f"include_constant: expected True or False, got {include_constant!r}")
         self.degree, self.include_constant = int(degree), bool(include_constant)
 
     def exponent_tuples(self, nx: int) -> list[tuple[int, ...]]:
@@ -322,7 +322,7 @@ class ThinPlateRBF(Dictionary):
         check_positive(n_centers, "n_centers", integer=True)
         check_choice(centers, "centers", {"box", "data"})
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-            raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+            raise ArgumentError(f"seed: expected a non-negative integer, got {seed!r}")
         self.n_centers, self.seed, self.center_sampling = int(n_centers), int(seed), centers
         self.include_state, self.standardize = bool(include_state), bool(standardize)
         self.centers: np.ndarray | None = None
@@ -351,8 +351,8 @@ class ThinPlateRBF(Dictionary):
             self.centers = rng.uniform(X.min(axis=0), X.max(axis=0), size=(self.n_centers, X.shape[1]))
         else:
             if X.shape[0] < self.n_centers:
-                raise KoopocError(f"X: centers='data' needs at least n_centers={self.n_centers} training "
-                                  f"states, got {X.shape[0]}")
+                raise ArgumentError(f"X: centers='data' needs at least n_centers={self.n_centers} training "
+                                    f"states, got {X.shape[0]}")
             self.centers = X[np.sort(rng.choice(X.shape[0], self.n_centers, replace=False))].copy()
         std = X.std(axis=0)
         self.scale = np.where(std > 1e-12 * np.abs(X).max(axis=0, initial=0.0), std, 1.0) \
@@ -368,7 +368,7 @@ class ThinPlateRBF(Dictionary):
         if self.centers is None:
             raise KoopocError("ThinPlateRBF: expected fit(X) before expression (the centres come from the data)")
         if nx != self.centers.shape[1]:
-            raise KoopocError(f"x: expected {self.centers.shape[1]} states (as in the fitted data), got {nx}")
+            raise ArgumentError(f"x: expected {self.centers.shape[1]} states (as in the fitted data), got {nx}")
         xs = x / ca.DM(self.scale)
         terms = [x] if self.include_state else []
         for c in self.centers / self.scale:
@@ -444,7 +444,7 @@ class Custom(Dictionary):
 
     def __init__(self, fn, n_features: int, includes_state: bool = False, name: str = "custom"):
         if not callable(fn):
-            raise KoopocError(f"fn: expected a callable x -> CasADi expression, got {type(fn).__name__}")
+            raise ArgumentError(f"fn: expected a callable x -> CasADi expression, got {type(fn).__name__}")
         check_positive(n_features, "n_features", integer=True)
         self.fn, self._n_features, self.name = fn, int(n_features), str(name)
         self._includes_state = bool(includes_state)
@@ -456,7 +456,7 @@ class Custom(Dictionary):
     def n_features(self, nx: int) -> int:
         check_positive(nx, "nx", integer=True)
         if self._includes_state and self._n_features < nx:
-            raise KoopocError(f"n_features: includes_state needs at least nx={nx} features, got {self._n_features}")
+            raise ArgumentError(f"n_features: includes_state needs at least nx={nx} features, got {self._n_features}")
         return self._n_features
 
     def expression(self, x):
@@ -466,10 +466,10 @@ class Custom(Dictionary):
             out = ca.vertcat(*out) if isinstance(out, (list, tuple)) else out
             out = ca.vec(out)
         except Exception as exc:
-            raise KoopocError(f"fn ({self.name}): failed on a CasADi symbol ({type(exc).__name__}: {exc})") from None
+            raise ArgumentError(f"fn ({self.name}): failed on a CasADi symbol ({type(exc).__name__}: {exc})") from None
         if out.numel() != self._n_features:
-            raise KoopocError(f"fn ({self.name}): expected {self._n_features} features (n_features), "
-                              f"got {out.numel()}")
+            raise ArgumentError(f"fn ({self.name}): expected {self._n_features} features (n_features), "
+                                f"got {out.numel()}")
         return out
 
     def config(self) -> dict:
@@ -510,8 +510,8 @@ class Delay(Dictionary):
         check_positive(delays, "delays", integer=True)
         base = Identity() if base is None else base
         if not isinstance(base, Dictionary) or isinstance(base, Delay):
-            raise KoopocError(f"base: expected a koopoc dictionary other than Delay (Identity, Polynomial, "
-                              f"ThinPlateRBF, Custom), got {type(base).__name__}")
+            raise ArgumentError(f"base: expected a koopoc dictionary other than Delay (Identity, Polynomial, "
+                                f"ThinPlateRBF, Custom), got {type(base).__name__}")
         if isinstance(observed, (str, int, np.integer)):
             observed = [observed]
         self.delays, self.base = int(delays), base
@@ -599,12 +599,12 @@ def from_config(config: dict) -> Dictionary:
         if kind == "polynomial":
             return Polynomial(config["degree"], config["include_constant"])
         if kind == "custom":
-            raise KoopocError(f"config: a Custom dictionary ({config.get('name')!r}) cannot be rebuilt from JSON; "
-                              "pass the callable again, or load the saved model, whose lift is a CasADi Function")
+            raise ArgumentError(f"config: a Custom dictionary ({config.get('name')!r}) cannot be rebuilt from JSON; "
+                                "pass the callable again, or load the saved model, whose lift is a CasADi Function")
         rbf = ThinPlateRBF(config["n_centers"], config["seed"], config["include_state"],
                            centers=config["centers_from"], standardize=config["standardize"])
     except KeyError as exc:
-        raise KoopocError(f"config: missing key {exc} for a {kind!r} dictionary") from None
+        raise ArgumentError(f"config: missing key {exc} for a {kind!r} dictionary") from None
     if "centers" in config:
         rbf.centers = as_array(config["centers"], "config['centers']", (rbf.n_centers, None))
         rbf.scale = as_array(config["scale"], "config['scale']", (rbf.centers.shape[1],))

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from ..data.trajectories import Trajectories
-from ..errors import KoopocError, check_choice
+from ..errors import ArgumentError, check_choice
 from .base import LiftedModel
 from .dictionaries import Delay, Dictionary
 
@@ -116,11 +116,11 @@ def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
     """
     Z, T = np.asarray(Z, dtype=float), np.asarray(T, dtype=float)
     if Z.ndim != 2 or T.ndim != 2 or len(T) != len(Z):
-        raise KoopocError(f"T: expected regressors Z (n, p) and targets T (n, q) with the same n, "
-                          f"got shapes {Z.shape} and {T.shape}")
+        raise ArgumentError(f"T: expected regressors Z (n, p) and targets T (n, q) with the same n, "
+                            f"got shapes {Z.shape} and {T.shape}")
     n, p = Z.shape
     if not np.all(np.isfinite(T)):
-        raise KoopocError("T: expected finite values in the regression targets, got NaN or inf")
+        raise ArgumentError("T: expected finite values in the regression targets, got NaN or inf")
     if p == 0:
         return np.zeros((0, T.shape[1])), 0
     with one_blas_thread():
@@ -175,7 +175,7 @@ def _scaled_gram(Z, regularization: float = 0.0):
     that diagonal, and the condition number of the scaled (stacked) regressors, sqrt(cond(G)),
     inf when G is not numerically positive definite. Call under :func:`one_blas_thread`."""
     if not np.all(np.isfinite(Z)):
-        raise KoopocError("Z: expected finite values in the regressors, got NaN or inf")
+        raise ArgumentError("Z: expected finite values in the regressors, got NaN or inf")
     G = Z.T @ Z
     norms = np.sqrt(np.diag(G))
     norms = np.where(norms > 0, norms, 1.0)
@@ -202,7 +202,7 @@ def regression_rank(Z) -> int:
     """
     Z = np.asarray(Z, dtype=float)
     if Z.ndim != 2:
-        raise KoopocError(f"Z: expected regressors of shape (n, p), got shape {Z.shape}")
+        raise ArgumentError(f"Z: expected regressors of shape (n, p), got shape {Z.shape}")
     n, p = Z.shape
     if p == 0:
         return 0
@@ -219,13 +219,13 @@ def equilibrium_arrays(equilibria, nx: int, nu: int) -> tuple[np.ndarray, np.nda
     try:
         pairs = [(np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float).ravel()) for x, u in equilibria]
     except (TypeError, ValueError):
-        raise KoopocError(f"equilibria: expected a sequence of (x_e, u_e) pairs, got {equilibria!r}") from None
+        raise ArgumentError(f"equilibria: expected a sequence of (x_e, u_e) pairs, got {equilibria!r}") from None
     for j, (x, u) in enumerate(pairs):
         if x.size != nx or u.size != nu or not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-            raise KoopocError(f"equilibria[{j}]: expected finite x_e of {nx} and u_e of {nu} values, "
-                              f"got {x.size} and {u.size} values ({x.tolist()}, {u.tolist()})")
+            raise ArgumentError(f"equilibria[{j}]: expected finite x_e of {nx} and u_e of {nu} values, "
+                                f"got {x.size} and {u.size} values ({x.tolist()}, {u.tolist()})")
     if not pairs:
-        raise KoopocError("equilibria: expected at least one (x_e, u_e) pair, got none")
+        raise ArgumentError("equilibria: expected at least one (x_e, u_e) pair, got none")
     return np.array([x for x, _ in pairs]), np.array([u for _, u in pairs])
 
 
@@ -242,8 +242,8 @@ def equality_constrained(solve, Z, T, Z_e, T_e) -> np.ndarray:
     W_p = np.linalg.lstsq(Z_es, T_e, rcond=None)[0] / norms[:, None]
     gap = np.abs(Z_e @ W_p - T_e).max()
     if gap > 1e-9 * max(1.0, np.abs(T_e).max()):
-        raise KoopocError(f"equilibria: expected points the lift can hold fixed together, got conflicting ones "
-                          f"(the closest fit misses by {gap:.3g})")
+        raise ArgumentError(f"equilibria: expected points the lift can hold fixed together, got conflicting ones "
+                            f"(the closest fit misses by {gap:.3g})")
     _, sv, Vt = np.linalg.svd(Z_es)
     rank = int(np.sum(sv > 1e-10 * sv[0])) if sv.size else 0
     V_0 = Vt[rank:].T / norms[:, None]
@@ -299,16 +299,16 @@ class EDMD:
     def __init__(self, dictionary: Dictionary, *, regularization: float = 0.0, readout: str = "auto",
                  input_form: str = "linear", equilibria=None):
         if not isinstance(dictionary, Dictionary):
-            raise KoopocError(f"dictionary: expected a koopoc.dictionaries dictionary (Polynomial, ThinPlateRBF, "
-                              f"Identity, Custom), got {type(dictionary).__name__}")
+            raise ArgumentError(f"dictionary: expected a koopoc.dictionaries dictionary (Polynomial, ThinPlateRBF, "
+                                f"Identity, Custom), got {type(dictionary).__name__}")
         ok = isinstance(regularization, (int, float, np.number)) and not isinstance(regularization, bool)
         if not ok or not np.isfinite(regularization) or regularization < 0:
-            raise KoopocError(f"regularization: expected a finite number >= 0, got {regularization!r}")
+            raise ArgumentError(f"regularization: expected a finite number >= 0, got {regularization!r}")
         check_choice(readout, "readout", {"auto", "exact", "regression"})
         check_choice(input_form, "input_form", INPUT_FORMS)
         if readout == "exact" and not dictionary.includes_state:
-            raise KoopocError(f"readout: 'exact' needs a dictionary whose first features are the state, "
-                              f"got {dictionary!r} (includes_state=False); use 'regression' or 'auto'")
+            raise ArgumentError(f"readout: 'exact' needs a dictionary whose first features are the state, "
+                                f"got {dictionary!r} (includes_state=False); use 'regression' or 'auto'")
         self.dictionary, self.regularization, self.readout = dictionary, float(regularization), readout
         self.input_form, self.equilibria = input_form, equilibria
 
@@ -327,15 +327,15 @@ class EDMD:
         lift = self.dictionary.function(nx, "lift")
         k = self.dictionary.n_features(nx)
         if lift.size1_out(0) != k:
-            raise KoopocError(f"dictionary: expression gives {lift.size1_out(0)} features, n_features says {k}")
+            raise ArgumentError(f"dictionary: expression gives {lift.size1_out(0)} features, n_features says {k}")
         return lift
 
     def _features(self, X, k: int) -> np.ndarray:
         """The dictionary's features of the states X (n, nx), (n, k), checked against k."""
         Y = self.dictionary.evaluate(X)
         if Y.shape != (len(X), k):
-            raise KoopocError(f"dictionary: evaluate gives features of shape {Y.shape}, expected ({len(X)}, {k}) "
-                              f"as the expression ({self.dictionary!r})")
+            raise ArgumentError(f"dictionary: evaluate gives features of shape {Y.shape}, expected ({len(X)}, {k}) "
+                                f"as the expression ({self.dictionary!r})")
         return Y
 
     def _regressors(self, Y, U, lengths) -> tuple[np.ndarray, np.ndarray]:
@@ -385,26 +385,26 @@ class EDMD:
         """
         for name, data in (("train", train), ("val", val)):
             if data is not None and not isinstance(data, Trajectories):
-                raise KoopocError(f"{name}: expected koopoc Trajectories, got {type(data).__name__}")
+                raise ArgumentError(f"{name}: expected koopoc Trajectories, got {type(data).__name__}")
         if isinstance(self.dictionary, Delay):   # the lift's input is the delay vector, not the data's state
             train, val = self.dictionary.embed(train), None if val is None else self.dictionary.embed(val)
         if train.n_samples == 0:
-            raise KoopocError("train: expected at least one transition (x_t, u_t, x_t+1), got none")
+            raise ArgumentError("train: expected at least one transition (x_t, u_t, x_t+1), got none")
         if val is not None and (val.nx, val.nu) != (train.nx, train.nu):
-            raise KoopocError(f"val: expected nx={train.nx}, nu={train.nu} (as in train), got nx={val.nx}, nu={val.nu}")
+            raise ArgumentError(f"val: expected nx={train.nx}, nu={train.nu} (as in train), got nx={val.nx}, nu={val.nu}")
         nx = train.nx
         k = self.dictionary.n_features(nx)
         if k > MAX_FEATURES:     # before any expression is built: its size grows with k
-            raise KoopocError(f"dictionary: {self.dictionary!r} on {nx} states has {k:,} features, more than "
-                              f"EDMD fits ({MAX_FEATURES:,}: the regression's k^2 memory and the lift's size); "
-                              "choose a smaller degree or fewer centres")
+            raise ArgumentError(f"dictionary: {self.dictionary!r} on {nx} states has {k:,} features, more than "
+                                f"EDMD fits ({MAX_FEATURES:,}: the regression's k^2 memory and the lift's size); "
+                                "choose a smaller degree or fewer centres")
         X_all = np.concatenate(train.x_list)
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)
         k = lift.size1_out(0)
         Y_all = self._features(X_all, k)
         if not np.all(np.isfinite(Y_all)):
-            raise KoopocError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
+            raise ArgumentError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         U_all = np.concatenate(train.u_list)
         bilinear = self.input_form == "bilinear"
         Z, Y_next = self._regressors(Y_all, U_all, train.lengths)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import ArgumentError
 from .base import LiftedModel
 from .network import DenseLift
 
@@ -52,25 +52,25 @@ def average(models, *, kind: str = "ensemble") -> LiftedModel:
     """
     models = list(models)
     if len(models) < 2:
-        raise KoopocError(f"models: expected at least two lifted models to average, got {len(models)}")
+        raise ArgumentError(f"models: expected at least two lifted models to average, got {len(models)}")
     first = models[0]
     nx, nu = first.nx, first.nu
     for i, m in enumerate(models):
         if not isinstance(m, LiftedModel):
-            raise KoopocError(f"models[{i}]: expected a LiftedModel, got {type(m).__name__}")
+            raise ArgumentError(f"models[{i}]: expected a LiftedModel, got {type(m).__name__}")
         if (m.nx, m.nu, m.dt, m.bilinear) != (nx, nu, first.dt, first.bilinear):
-            raise KoopocError(f"models[{i}]: expected nx={nx}, nu={nu}, dt={first.dt}, bilinear={first.bilinear} "
-                              f"like models[0], got {m.nx}, {m.nu}, {m.dt}, {m.bilinear}")
+            raise ArgumentError(f"models[{i}]: expected nx={nx}, nu={nu}, dt={first.dt}, bilinear={first.bilinear} "
+                                f"like models[0], got {m.nx}, {m.nu}, {m.dt}, {m.bilinear}")
         if m.state_names != first.state_names or m.angles != first.angles:
-            raise KoopocError(f"models[{i}]: expected the states {first.state_names} (angles {first.angles}) "
-                              f"like models[0], got {m.state_names} (angles {m.angles})")
+            raise ArgumentError(f"models[{i}]: expected the states {first.state_names} (angles {first.angles}) "
+                                f"like models[0], got {m.state_names} (angles {m.angles})")
         D = None if m.C is None else m.C[:, :nx]
         x_check = m.x_mean + np.linspace(-1.0, 1.0, nx)
         if D is None or np.any(m.C[:, nx:]) or np.any(D - np.diag(np.diag(D))) or np.any(np.diag(D) <= 0) or \
                 not np.allclose(m.C @ m.lift(x_check), x_check, rtol=1e-9, atol=1e-12):
-            raise KoopocError(f"models[{i}]: expected a state-inclusive lift read out as C = [D 0] with D "
-                              f"diagonal and positive (C lift(x) = x), got "
-                              f"{'no C' if m.C is None else 'another read-out'}")
+            raise ArgumentError(f"models[{i}]: expected a state-inclusive lift read out as C = [D 0] with D "
+                                f"diagonal and positive (C lift(x) = x), got "
+                                f"{'no C' if m.C is None else 'another read-out'}")
     M = len(models)
     sizes = [m.k - nx for m in models]
     k = nx + sum(sizes)

@@ -51,7 +51,7 @@ from scipy.linalg import solve_discrete_are
 
 from ..data.delay import observed_indices
 from ..data.trajectories import Trajectories
-from ..errors import KoopocError, as_array
+from ..errors import ArgumentError, KoopocError, as_array
 from .base import LiftedModel
 
 __all__ = ["KalmanFilter", "measurement_matrix", "one_step_residuals", "residual_covariance"]
@@ -76,33 +76,33 @@ def measurement_matrix(measurement, nx: int, state_names=None) -> np.ndarray:
     """
     names = tuple(state_names) if state_names is not None else tuple(f"x{i}" for i in range(nx))
     if len(names) != nx:
-        raise KoopocError(f"state_names: expected {nx} names, got {len(names)}")
+        raise ArgumentError(f"state_names: expected {nx} names, got {len(names)}")
     if measurement is None:
         return np.eye(nx)
     arr = np.asarray(measurement, dtype=object)
     if arr.ndim == 2:
         H = as_array(measurement, "measurement", (None, nx))
         if H.shape[0] == 0 or np.any(np.all(H == 0, axis=1)):
-            raise KoopocError(f"measurement: expected a matrix (p, {nx}) with p >= 1 and no zero row, got {H.tolist()}")
+            raise ArgumentError(f"measurement: expected a matrix (p, {nx}) with p >= 1 and no zero row, got {H.tolist()}")
         return H
     try:
         rows = observed_indices(measurement, names)
     except KoopocError as exc:
-        raise KoopocError(str(exc).replace("observed:", "measurement:", 1)) from None
+        raise ArgumentError(str(exc).replace("observed:", "measurement:", 1)) from None
     return np.eye(nx)[list(rows)]
 
 
 def _transitions(model: LiftedModel, data: Trajectories):
     if not isinstance(model, LiftedModel):
-        raise KoopocError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
+        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
     if not isinstance(data, Trajectories):
-        raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     if (data.nx, data.nu) != (model.nx, model.nu):
         hint = " (for a time-delay model, pass its dictionary's embed(data))" if data.nx != model.nx else ""
-        raise KoopocError(f"data: expected nx={model.nx}, nu={model.nu} (the model's), got nx={data.nx}, "
-                          f"nu={data.nu}{hint}")
+        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (the model's), got nx={data.nx}, "
+                            f"nu={data.nu}{hint}")
     if data.n_samples == 0:
-        raise KoopocError("data: expected at least one transition (x_t, u_t, x_t+1), got none")
+        raise ArgumentError("data: expected at least one transition (x_t, u_t, x_t+1), got none")
     return data
 
 
@@ -180,12 +180,12 @@ def residual_covariance(model: LiftedModel, data: Trajectories) -> np.ndarray:
 def _noise_covariance(noise_std, p: int) -> np.ndarray:
     std = np.asarray(noise_std, dtype=float) if noise_std is not None else None
     if std is None or std.ndim > 1 or (std.ndim == 1 and std.shape != (p,)):
-        raise KoopocError(f"noise_std: expected a positive number or {p} positive numbers (one per measured "
-                          f"value), got {noise_std!r}")
+        raise ArgumentError(f"noise_std: expected a positive number or {p} positive numbers (one per measured "
+                            f"value), got {noise_std!r}")
     std = np.broadcast_to(std, (p,))
     if not np.all(np.isfinite(std)) or np.any(std <= 0):
-        raise KoopocError(f"noise_std: expected positive finite standard deviations (a Kalman filter with exact "
-                          f"measurements divides by zero), got {std.tolist()}")
+        raise ArgumentError(f"noise_std: expected positive finite standard deviations (a Kalman filter with exact "
+                            f"measurements divides by zero), got {std.tolist()}")
     return np.diag(std**2)
 
 
@@ -241,34 +241,34 @@ class KalmanFilter:
     def __init__(self, model: LiftedModel, measurement=None, noise_std=None, data: Trajectories | None = None, *,
                  process_cov=None, x0=None, P0=None, steady_state: bool | None = None):
         if not isinstance(model, LiftedModel):
-            raise KoopocError(f"model: expected a koopoc LiftedModel (a DeepKoopman's to_lifted()), got "
-                              f"{type(model).__name__}")
+            raise ArgumentError(f"model: expected a koopoc LiftedModel (a DeepKoopman's to_lifted()), got "
+                                f"{type(model).__name__}")
         self.model, k = model, model.k
         self.H = measurement_matrix(measurement, model.nx, model.state_names)
         p = self.H.shape[0]
         self.V = _noise_covariance(noise_std, p)
         if (data is None) == (process_cov is None):
-            raise KoopocError("data, process_cov: expected exactly one (the residuals' data or the covariance W), "
-                              f"got {'both' if data is not None else 'neither'}")
+            raise ArgumentError("data, process_cov: expected exactly one (the residuals' data or the covariance W), "
+                                f"got {'both' if data is not None else 'neither'}")
         if data is not None:
             self.W = residual_covariance(model, _transitions(model, data))
         else:
             W = as_array(process_cov, "process_cov", (k, k))
             if not np.allclose(W, W.T, rtol=1e-10, atol=1e-14 * max(1.0, np.abs(W).max())) \
                     or np.linalg.eigvalsh(0.5 * (W + W.T))[0] < -1e-10 * max(1.0, np.abs(W).max()):
-                raise KoopocError(f"process_cov: expected a symmetric positive semidefinite ({k}, {k}) matrix, got "
-                                  f"eigenvalues {np.linalg.eigvalsh(0.5 * (W + W.T)).round(12).tolist()[:4]}...")
+                raise ArgumentError(f"process_cov: expected a symmetric positive semidefinite ({k}, {k}) matrix, got "
+                                    f"eigenvalues {np.linalg.eigvalsh(0.5 * (W + W.T)).round(12).tolist()[:4]}...")
             self.W = 0.5 * (W + W.T)
         if steady_state is None:
             steady_state = not model.bilinear and model.C is not None
         if not isinstance(steady_state, (bool, np.bool_)):
-            raise KoopocError(f"steady_state: expected True, False or None, got {steady_state!r}")
+            raise ArgumentError(f"steady_state: expected True, False or None, got {steady_state!r}")
         if steady_state and model.bilinear:
-            raise KoopocError("steady_state: a bilinear model's transition A + sum u_i N_i changes with the input, so "
-                              "no constant gain fits it; use steady_state=False (the time-varying filter)")
+            raise ArgumentError("steady_state: a bilinear model's transition A + sum u_i N_i changes with the input, so "
+                                "no constant gain fits it; use steady_state=False (the time-varying filter)")
         if steady_state and model.C is None:
-            raise KoopocError("steady_state: a constant gain needs a linear read-out x = C y, and this model reads x out "
-                              "through a decoder only; use steady_state=False (an extended Kalman filter)")
+            raise ArgumentError("steady_state: a constant gain needs a linear read-out x = C y, and this model reads x out "
+                                "through a decoder only; use steady_state=False (an extended Kalman filter)")
         self.steady_state = bool(steady_state)
         self.x0 = model.x_mean.copy() if x0 is None else as_array(x0, "x0", (model.nx,))
         # innovations of a measured angle are wrapped, so that a reading across +-pi is a small error
@@ -293,8 +293,8 @@ class KalmanFilter:
                 Y = model.lift(np.concatenate(data.x_list))
                 self.P0 = np.atleast_2d(np.cov(Y, rowvar=False)) if len(Y) > 1 else self.W.copy()
             else:
-                raise KoopocError("P0: the time-varying filter needs the initial covariance (or data, whose lifted "
-                                  "states' covariance is the default), got neither")
+                raise ArgumentError("P0: the time-varying filter needs the initial covariance (or data, whose lifted "
+                                    "states' covariance is the default), got neither")
         self.reset()
 
     @property
@@ -306,9 +306,9 @@ class KalmanFilter:
         try:
             P = solve_discrete_are(A.T, Hy.T, self.W, self.V)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            raise KoopocError(f"measurement: no steady-state Kalman filter exists for this model and measurement "
-                              f"(the Riccati equation has no stabilising solution: {exc}); the measured values may "
-                              f"not observe every unstable lifted mode: measure more, or use steady_state=False") \
+            raise ArgumentError(f"measurement: no steady-state Kalman filter exists for this model and measurement "
+                                f"(the Riccati equation has no stabilising solution: {exc}); the measured values may "
+                                f"not observe every unstable lifted mode: measure more, or use steady_state=False") \
                 from None
         P = 0.5 * (P + P.T)
         return P @ Hy.T @ np.linalg.inv(Hy @ P @ Hy.T + self.V), P

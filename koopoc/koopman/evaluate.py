@@ -16,7 +16,7 @@ import operator
 import numpy as np
 
 from ..data.trajectories import Trajectories
-from ..errors import KoopocError, check_choice, check_positive
+from ..errors import ArgumentError, check_choice, check_positive
 from ..mpc.base import wrap_angle
 from .base import LiftedModel
 
@@ -46,10 +46,10 @@ def rollout_horizon(data, horizon=None) -> int:
     int
     """
     if not isinstance(data, Trajectories):
-        raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     longest = int(np.max(data.lengths)) if len(data) else 0
     if longest < 1:
-        raise KoopocError("data: expected a trajectory with at least one step for the rollout error, got none")
+        raise ArgumentError("data: expected a trajectory with at least one step for the rollout error, got none")
     if horizon is None:
         return min(longest, MAX_ROLLOUT_HORIZON)
     check_positive(horizon, "rollout_horizon", integer=True)
@@ -81,7 +81,7 @@ def rollout_windows(data, horizon: int):
     check_positive(horizon, "rollout_horizon", integer=True)
     starts = [(i, s) for i, T in enumerate(data.lengths) for s in range(0, int(T), horizon)]
     if not starts:
-        raise KoopocError("data: expected a trajectory with at least one step for the rollout error, got none")
+        raise ArgumentError("data: expected a trajectory with at least one step for the rollout error, got none")
     n, nx, nu = len(starts), data.nx, data.nu
     X0, U, X, mask = np.zeros((n, nx)), np.zeros((n, horizon, nu)), np.zeros((n, horizon, nx)), np.zeros((n, horizon))
     xs, us = data.x_list, data.u_list
@@ -95,11 +95,11 @@ def rollout_windows(data, horizon: int):
 
 def _check(model, data) -> None:
     if not isinstance(model, LiftedModel):
-        raise KoopocError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
+        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
     if not isinstance(data, Trajectories):
-        raise KoopocError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     if (data.nx, data.nu) != (model.nx, model.nu):
-        raise KoopocError(f"data: expected nx={model.nx}, nu={model.nu} (as the model), got nx={data.nx}, nu={data.nu}")
+        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (as the model), got nx={data.nx}, nu={data.nu}")
 
 
 def _lift_windows(model: LiftedModel, X: np.ndarray) -> np.ndarray:
@@ -152,7 +152,7 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
     except TypeError:
         hs = []
     if not hs or any(h < 1 for h in hs):
-        raise KoopocError(f"horizons: expected a sequence of positive integers, got {horizons!r}")
+        raise ArgumentError(f"horizons: expected a sequence of positive integers, got {horizons!r}")
     X, U = data.windows(max(hs), stride)
     X_hat = model.predict(X[:, 0], U)
     out = {"horizon": hs, "n_windows": int(X.shape[0]), "mae": [], "rmse": [], "relative": [],
@@ -245,7 +245,7 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     check_positive(stride, "stride", integer=True)
     for name, a in (("a1", a1), ("a2", a2)):
         if not isinstance(a, (int, float, np.number)) or not np.isfinite(a) or a < 0:
-            raise KoopocError(f"{name}: expected a finite weight >= 0, got {a!r}")
+            raise ArgumentError(f"{name}: expected a finite weight >= 0, got {a!r}")
     Sp, T = int(num_shifts), int(num_shifts_middle)
     X, U = data.windows(max(Sp, T), stride)
     n = X.shape[0]
@@ -300,7 +300,7 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
     _check(model, data)
     check_choice(reduction, "reduction", {"elements", "samples"})
     if data.n_samples == 0:
-        raise KoopocError("data: expected at least one transition, got none")
+        raise ArgumentError("data: expected at least one transition, got none")
     total, count = 0.0, 0
     for x, u in data:
         if len(u) == 0:
@@ -385,7 +385,7 @@ def open_loop_errors(model: LiftedModel, data: Trajectories, horizons, stride: i
     check_positive(stride, "stride", integer=True)
     horizons = list(horizons)
     if not horizons or horizons != sorted(set(horizons)) or horizons[0] < 1:
-        raise KoopocError(f"horizons: expected ascending positive integers, got {horizons!r}")
+        raise ArgumentError(f"horizons: expected ascending positive integers, got {horizons!r}")
     X, U = data.windows(max(horizons), stride)
     Y, out = model.lift(X[:, 0]), {"relative": [], "rmse": [], "diverged_at": None}
     wanted = set(horizons)
@@ -457,22 +457,22 @@ def baseline_comparison(model, train: Trajectories, test: Trajectories, *, horiz
     lifted = model.to_lifted() if hasattr(model, "to_lifted") and not isinstance(model, LiftedModel) else model
     _check(lifted, test)
     if not isinstance(train, Trajectories):
-        raise KoopocError(f"train: expected koopoc Trajectories, got {type(train).__name__}")
+        raise ArgumentError(f"train: expected koopoc Trajectories, got {type(train).__name__}")
     if (train.nx, train.nu) != (lifted.nx, lifted.nu):
-        raise KoopocError(f"train: expected nx={lifted.nx}, nu={lifted.nu} (as the model), got nx={train.nx}, "
-                          f"nu={train.nu}")
+        raise ArgumentError(f"train: expected nx={lifted.nx}, nu={lifted.nu} (as the model), got nx={train.nx}, "
+                            f"nu={train.nu}")
     check_positive(stride, "stride", integer=True)
     try:
         hs = sorted({operator.index(h) for h in np.atleast_1d(np.asarray(horizons, dtype=object))})
     except TypeError:
         hs = []
     if not hs or hs[0] < 1:
-        raise KoopocError(f"horizons: expected a sequence of positive integers, got {horizons!r}")
+        raise ArgumentError(f"horizons: expected a sequence of positive integers, got {horizons!r}")
     longest = int(np.max(test.lengths))
     kept = [h for h in hs if h <= longest]
     if not kept:
-        raise KoopocError(f"horizons: expected at least one horizon within the longest test trajectory "
-                          f"({longest} steps), got {hs}")
+        raise ArgumentError(f"horizons: expected at least one horizon within the longest test trajectory "
+                            f"({longest} steps), got {hs}")
     models = {label: lifted,
               "DMDc": EDMD(Identity()).fit(train),
               "RBF EDMD": EDMD(ThinPlateRBF(rbf_centers, seed=seed)).fit(train)}

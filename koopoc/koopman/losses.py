@@ -38,7 +38,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import torch
 
-from ..errors import KoopocError, check_positive
+from ..errors import ArgumentError, check_positive
 from .evaluate import MAX_ROLLOUT_HORIZON, rollout_horizon, rollout_windows  # noqa: F401 (here for training)
 
 TERMS = ("recon", "pred", "lin", "inf", "weights", "total", "unregularised", "rollout")
@@ -79,13 +79,13 @@ def _check_horizons(num_shifts, num_shifts_middle, steps, rollout_shifts=0, a4=0
     check_positive(num_shifts, "num_shifts", integer=True)
     check_positive(num_shifts_middle, "num_shifts_middle", integer=True)
     if not isinstance(rollout_shifts, (int, np.integer)) or isinstance(rollout_shifts, bool) or rollout_shifts < 0:
-        raise KoopocError(f"rollout_shifts: expected an integer >= 0, got {rollout_shifts!r}")
+        raise ArgumentError(f"rollout_shifts: expected an integer >= 0, got {rollout_shifts!r}")
     if not isinstance(a4, (int, float, np.number)) or not np.isfinite(a4) or a4 < 0:
-        raise KoopocError(f"a4: expected a finite weight >= 0, got {a4!r}")
+        raise ArgumentError(f"a4: expected a finite weight >= 0, got {a4!r}")
     need = max(num_shifts, num_shifts_middle, rollout_shifts)
     if steps < need:
-        raise KoopocError(f"X: expected windows of at least max(num_shifts, num_shifts_middle, rollout_shifts) = "
-                          f"{need} steps, got {steps}")
+        raise ArgumentError(f"X: expected windows of at least max(num_shifts, num_shifts_middle, rollout_shifts) = "
+                            f"{need} steps, got {steps}")
 
 
 def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout=None, a4=0.0) -> LossTerms:
@@ -165,7 +165,7 @@ def evaluate_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 
     _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
     n = X.shape[0]
     if n == 0:
-        raise KoopocError("X: expected at least one window, got none")
+        raise ArgumentError("X: expected at least one window, got none")
     sums, maxima = torch.zeros(4, dtype=X.dtype), torch.zeros(2, dtype=X.dtype)
     for start in range(0, n, chunk):
         parts = _parts(net, X[start:start + chunk], U[start:start + chunk], num_shifts, num_shifts_middle,

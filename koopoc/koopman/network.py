@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import block_diag
 
-from ..errors import KoopocError, as_array, check_choice
+from ..errors import ArgumentError, as_array, check_choice
 
 ACTIVATIONS = ("relu", "elu", "tanh")
 
@@ -81,22 +81,22 @@ class DenseLift:
         self.weights = [np.asarray(W, dtype=float) for W in weights]
         self.biases = [np.asarray(b, dtype=float) for b in biases]
         if not self.weights or len(self.weights) != len(self.biases):
-            raise KoopocError(f"weights, biases: expected as many biases as layers (at least one), got "
-                              f"{len(self.weights)} and {len(self.biases)}")
+            raise ArgumentError(f"weights, biases: expected as many biases as layers (at least one), got "
+                                f"{len(self.weights)} and {len(self.biases)}")
         self.x_mean = np.asarray(x_mean, dtype=float).ravel()
         self.nx = self.x_mean.size
         self.x_std = as_array(x_std, "x_std", (self.nx,))
         self.encoder_states = [int(i) for i in encoder_states]
         self.angles = [int(i) for i in angles]
         if np.any(self.x_std <= 0) or any(not 0 <= i < self.nx for i in [*self.encoder_states, *self.angles]):
-            raise KoopocError(f"x_std, encoder_states, angles: expected positive x_std and state indices in "
-                              f"[0, {self.nx}), got {self.x_std}, {self.encoder_states}, {self.angles}")
+            raise ArgumentError(f"x_std, encoder_states, angles: expected positive x_std and state indices in "
+                                f"[0, {self.nx}), got {self.x_std}, {self.encoder_states}, {self.angles}")
         self.activation, self.include_state = activation, bool(include_state)
         n_in = len(self.encoder_states) + 2 * len(self.angles)
         for layer, (W, b) in enumerate(zip(self.weights, self.biases)):
             if W.ndim != 2 or W.shape[1] != n_in or b.shape != (W.shape[0],):
-                raise KoopocError(f"weights[{layer}]: expected ({b.shape[0] if b.ndim == 1 else '?'}, {n_in}) "
-                                  f"with a matching bias, got {W.shape} and {b.shape}")
+                raise ArgumentError(f"weights[{layer}]: expected ({b.shape[0] if b.ndim == 1 else '?'}, {n_in}) "
+                                    f"with a matching bias, got {W.shape} and {b.shape}")
             n_in = W.shape[0]
         self.k = n_in + (self.nx if self.include_state else 0)
 

@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from ..errors import KoopocError, check_positive
+from ..errors import ArgumentError, KoopocError, check_positive
 from .edmd import equilibrium_arrays
 
 try:
@@ -44,20 +44,20 @@ def _check_members(members) -> list:
 
     members = list(members) if isinstance(members, (list, tuple)) else [members]
     if not members or not all(isinstance(m, DeepKoopman) for m in members):
-        raise KoopocError(f"members: expected one or more DeepKoopman models, got {[type(m).__name__ for m in members]}")
+        raise ArgumentError(f"members: expected one or more DeepKoopman models, got {[type(m).__name__ for m in members]}")
     for i, m in enumerate(members):
         net = m.net
         if net is None:
-            raise KoopocError(f"members[{i}]: expected a fitted model, got one never fitted or loaded")
+            raise ArgumentError(f"members[{i}]: expected a fitted model, got one never fitted or loaded")
         if not net.include_state:
-            raise KoopocError(f"members[{i}]: expected a state-inclusive lift (include_state=True), whose state "
-                              "rows are what the re-lifted prediction reads, got include_state=False")
+            raise ArgumentError(f"members[{i}]: expected a state-inclusive lift (include_state=True), whose state "
+                                "rows are what the re-lifted prediction reads, got include_state=False")
         if net.A_dense is None or net.N is None:
-            raise KoopocError(f"members[{i}]: expected a dense bilinear refit (refit(data, input_form='bilinear', "
-                              "keep_eigen_form=False)), got " + ("a block-form A" if net.A_dense is None else "no N"))
+            raise ArgumentError(f"members[{i}]: expected a dense bilinear refit (refit(data, input_form='bilinear', "
+                                "keep_eigen_form=False)), got " + ("a block-form A" if net.A_dense is None else "no N"))
         if (net.nx, net.nu) != (members[0].net.nx, members[0].net.nu):
-            raise KoopocError(f"members[{i}]: expected nx={members[0].net.nx}, nu={members[0].net.nu} as members[0], "
-                              f"got nx={net.nx}, nu={net.nu}")
+            raise ArgumentError(f"members[{i}]: expected nx={members[0].net.nx}, nu={members[0].net.nu} as members[0], "
+                                f"got nx={net.nx}, nu={net.nu}")
     return members
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ..errors import KoopocError, TrainingError, check_choice, check_positive
+from ..errors import ArgumentError, KoopocError, TrainingError, check_choice, check_positive
 from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays
 from .losses import TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
 from .losses import rollout_horizon as _rollout_horizon
@@ -32,12 +32,12 @@ def _check_data(model, data, field):
     from ..data import Trajectories
 
     if not isinstance(data, Trajectories):
-        raise KoopocError(f"{field}: expected koopoc Trajectories, got {type(data).__name__}")
+        raise ArgumentError(f"{field}: expected koopoc Trajectories, got {type(data).__name__}")
     if (data.nx, data.nu) != (model.nx, model.nu):
-        raise KoopocError(f"{field}: expected data with nx={model.nx}, nu={model.nu} (the model's), "
-                          f"got nx={data.nx}, nu={data.nu}")
+        raise ArgumentError(f"{field}: expected data with nx={model.nx}, nu={model.nu} (the model's), "
+                            f"got nx={data.nx}, nu={data.nu}")
     if model.dt is not None and abs(data.dt - model.dt) > 1e-12 * model.dt:
-        raise KoopocError(f"{field}: expected dt={model.dt} (the model's), got {data.dt}")
+        raise ArgumentError(f"{field}: expected dt={model.dt} (the model's), got {data.dt}")
 
 
 def _prepare(model, train) -> None:
@@ -59,7 +59,7 @@ def _prepare(model, train) -> None:
 def _device(device: str) -> torch.device:
     check_choice(device, "device", ("cpu", "cuda"))
     if device == "cuda" and not torch.cuda.is_available():
-        raise KoopocError("device: expected 'cpu' or an available 'cuda', got 'cuda' but torch sees no CUDA device")
+        raise ArgumentError("device: expected 'cpu' or an available 'cuda', got 'cuda' but torch sees no CUDA device")
     return torch.device(device)
 
 
@@ -220,29 +220,29 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
     if val is not None:
         _check_data(model, val, "val")
         if abs(val.dt - train.dt) > 1e-12 * train.dt:
-            raise KoopocError(f"val: expected dt={train.dt} (as in train), got {val.dt}")
+            raise ArgumentError(f"val: expected dt={train.dt} (as in train), got {val.dt}")
     for field, v in (("epochs", epochs), ("batch_size", batch_size), ("patience", patience),
                      ("num_shifts_middle", num_shifts_middle)):
         check_positive(v, field, integer=True)
     if not isinstance(min_epoch_batches, (int, np.integer)) or isinstance(min_epoch_batches, bool) \
             or min_epoch_batches < 0:
-        raise KoopocError(f"min_epoch_batches: expected an integer >= 0, got {min_epoch_batches!r}")
+        raise ArgumentError(f"min_epoch_batches: expected an integer >= 0, got {min_epoch_batches!r}")
     check_positive(num_shifts, "num_shifts", integer=True)
     if window_stride is not None:
         check_positive(window_stride, "window_stride", integer=True)
     if rollout_shifts is not None and (not isinstance(rollout_shifts, (int, np.integer)) or
                                        isinstance(rollout_shifts, bool) or rollout_shifts < 0):
-        raise KoopocError(f"rollout_shifts: expected an integer >= 0 or None, got {rollout_shifts!r}")
+        raise ArgumentError(f"rollout_shifts: expected an integer >= 0 or None, got {rollout_shifts!r}")
     if not isinstance(a4, (int, float, np.number)) or not np.isfinite(a4) or a4 < 0:
-        raise KoopocError(f"a4: expected a finite weight >= 0, got {a4!r}")
+        raise ArgumentError(f"a4: expected a finite weight >= 0, got {a4!r}")
     if not (refit in (True, False) or refit == "auto"):
-        raise KoopocError(f"refit: expected 'auto', True or False, got {refit!r}")
+        raise ArgumentError(f"refit: expected 'auto', True or False, got {refit!r}")
     for field, v in (("a1", a1), ("a2", a2), ("a3", a3)):
         if not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v < 0:
-            raise KoopocError(f"{field}: expected a finite weight >= 0, got {v!r}")
+            raise ArgumentError(f"{field}: expected a finite weight >= 0, got {v!r}")
     check_positive(lr, "lr")
     if not isinstance(recon_epochs, (int, np.integer)) or recon_epochs < 0:
-        raise KoopocError(f"recon_epochs: expected an integer >= 0, got {recon_epochs!r}")
+        raise ArgumentError(f"recon_epochs: expected an integer >= 0, got {recon_epochs!r}")
     check_choice(lr_schedule, "lr_schedule", LR_SCHEDULES)
     check_choice(select, "select", SELECTIONS)
     if grad_clip is not None:
@@ -258,7 +258,7 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
     try:
         horizon = _rollout_horizon(judged, rollout_horizon)
     except KoopocError as exc:
-        raise KoopocError(f"{'val' if val is not None else 'train'}: {exc}") from None
+        raise ArgumentError(f"{'val' if val is not None else 'train'}: {exc}") from None
     if a4 == 0:
         rollout_shifts = 0
     elif rollout_shifts is None:
@@ -274,7 +274,7 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
         try:
             X, U = data.windows(steps, stride)
         except KoopocError as exc:
-            raise KoopocError(f"{field}: {exc}") from None
+            raise ArgumentError(f"{field}: {exc}") from None
         return (torch.tensor(X, dtype=torch.float32, device=dev),
                 torch.tensor(U, dtype=torch.float32, device=dev))
 
@@ -282,7 +282,7 @@ def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr:
     try:
         validate = _Validation(model, judged, steps, stride, horizon, dev)
     except KoopocError as exc:
-        raise KoopocError(f"{'val' if val is not None else 'train'}: {exc}") from None
+        raise ArgumentError(f"{'val' if val is not None else 'train'}: {exc}") from None
     threads_before = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -549,10 +549,10 @@ def free_spectral_radius(model) -> float:
 def _refit(model, data, *, keep_eigen_form, readout, ridge, input_form, equilibria):
     """The least-squares refit of :func:`refit`, always returned."""
     if not isinstance(ridge, (int, float, np.number)) or not np.isfinite(ridge) or ridge < 0:
-        raise KoopocError(f"ridge: expected a finite number >= 0, got {ridge!r}")
+        raise ArgumentError(f"ridge: expected a finite number >= 0, got {ridge!r}")
     check_choice(input_form, "input_form", (None, "linear", "bilinear"))
     if equilibria is not None and keep_eigen_form:
-        raise KoopocError("equilibria: available with keep_eigen_form=False (a dense A), got keep_eigen_form=True")
+        raise ArgumentError("equilibria: available with keep_eigen_form=False (a dense A), got keep_eigen_form=True")
     held = None if equilibria is None else equilibrium_arrays(equilibria, model.nx, model.nu)
     new = copy.copy(model)
     new.net = model.torch_module(torch.float64)

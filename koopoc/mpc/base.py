@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_array
+from ..errors import ArgumentError, as_array
 
 
 @dataclass(frozen=True)
@@ -50,15 +50,15 @@ def weight_matrix(W, n: int, field: str) -> np.ndarray:
         W = W * np.eye(n)
     elif W.ndim == 1:
         if W.shape != (n,):
-            raise KoopocError(f"{field}: expected a scalar, a diagonal of length {n} or a {n}x{n} matrix, got shape {W.shape}")
+            raise ArgumentError(f"{field}: expected a scalar, a diagonal of length {n} or a {n}x{n} matrix, got shape {W.shape}")
         W = np.diag(W)
     if W.shape != (n, n):
-        raise KoopocError(f"{field}: expected a {n}x{n} matrix, got shape {W.shape}")
+        raise ArgumentError(f"{field}: expected a {n}x{n} matrix, got shape {W.shape}")
     if not np.allclose(W, W.T, atol=1e-12):
-        raise KoopocError(f"{field}: expected a symmetric matrix")
+        raise ArgumentError(f"{field}: expected a symmetric matrix")
     if n and np.linalg.eigvalsh(W).min() < -1e-10:
-        raise KoopocError(f"{field}: expected a positive semidefinite matrix, smallest eigenvalue "
-                          f"{np.linalg.eigvalsh(W).min():.3g}")
+        raise ArgumentError(f"{field}: expected a positive semidefinite matrix, smallest eigenvalue "
+                            f"{np.linalg.eigvalsh(W).min():.3g}")
     return W
 
 
@@ -124,5 +124,5 @@ def check_reference(reference, horizon: int, nx: int, field: str = "reference") 
     if ref.ndim == 1 and ref.shape == (nx,):
         ref = ref[None, :]
     if ref.ndim != 2 or ref.shape[1] != nx or ref.shape[0] == 0:
-        raise KoopocError(f"{field}: expected shape (rows, {nx}) with rows <= {horizon + 1}, got {ref.shape}")
+        raise ArgumentError(f"{field}: expected shape (rows, {nx}) with rows <= {horizon + 1}, got {ref.shape}")
     return pad_rows(ref, horizon + 1)[: horizon + 1]

@@ -48,7 +48,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, SolverError
+from ..errors import ArgumentError, FileError, KoopocError, SolverError
 from ..files import replaced_folder, sha256, write_text
 from .base import SolveStats, check_call
 from .koopman import KoopmanMPC
@@ -148,15 +148,15 @@ def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once
     """
     why = why_not_exportable(mpc)
     if why:
-        raise KoopocError(f"controller: cannot export as C: {why}")
+        raise ArgumentError(f"controller: cannot export as C: {why}")
     if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise KoopocError(f"name: expected a C prefix of lower case letters, digits and '_', a letter first, at most "
-                          f"40 characters, got {name!r}")
+        raise ArgumentError(f"name: expected a C prefix of lower case letters, digits and '_', a letter first, at most "
+                            f"40 characters, got {name!r}")
     if daqp_setup not in DAQP_SETUPS:
-        raise KoopocError(f"daqp_setup: expected one of {list(DAQP_SETUPS)}, got {daqp_setup!r}")
+        raise ArgumentError(f"daqp_setup: expected one of {list(DAQP_SETUPS)}, got {daqp_setup!r}")
     if daqp_setup == "once" and mpc.solver_options:
-        raise KoopocError(f"daqp_setup: 'once' runs daqp with its default settings, and this controller sets the "
-                          f"solver options {sorted(mpc.solver_options)}; export with daqp_setup='every_step'")
+        raise ArgumentError(f"daqp_setup: 'once' runs daqp with its default settings, and this controller sets the "
+                            f"solver options {sorted(mpc.solver_options)}; export with daqp_setup='every_step'")
     daqp = daqp_files()
     step = mpc.condensed_step()
     sizes = _sizes(mpc, step)
@@ -212,7 +212,7 @@ def build(folder, *, target: str = "all", timeout: float = 600.0) -> Path:
     """
     folder = Path(folder)
     if not (folder / MANIFEST).is_file():
-        raise KoopocError(f"{folder}: expected a folder written by export_c (no {MANIFEST})")
+        raise FileError(f"{folder}: expected a folder written by export_c (no {MANIFEST})")
     if shutil.which("make") is None or shutil.which("cc") is None:
         raise KoopocError("build: expected `make` and a C compiler `cc` on PATH, found "
                           f"make={shutil.which('make')}, cc={shutil.which('cc')}")
@@ -257,10 +257,10 @@ class CController:
             sizes = manifest["sizes"]
             self.nx, self.nu, self.horizon = int(sizes["nx"]), int(sizes["nu"]), int(sizes["horizon"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise KoopocError(f"{folder}: expected a folder written by export_c ({type(exc).__name__}: {exc})") from None
+            raise FileError(f"{folder}: expected a folder written by export_c ({type(exc).__name__}: {exc})") from None
         self.program = folder / "example"
         if not self.program.is_file():
-            raise KoopocError(f"{self.program}: not built; run make -C {folder} (or koopoc.mpc.export_c.build)")
+            raise FileError(f"{self.program}: not built; run make -C {folder} (or koopoc.mpc.export_c.build)")
         self._process, self.stats = None, None
         self.reset()
 

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, as_bounds
+from ..errors import ArgumentError, as_array, as_bounds
 from .base import SolveStats, check_reference, weight_matrix
 from .koopman import as_lifted
 
@@ -50,18 +50,18 @@ class LiftedLQR:
 
         model = as_lifted(model)
         if getattr(model, "N", None) is not None:
-            raise KoopocError("model: LiftedLQR needs a linear model y+ = A y + B u; this one is bilinear")
+            raise ArgumentError("model: LiftedLQR needs a linear model y+ = A y + B u; this one is bilinear")
         self.model, self.nx, self.nu = model, model.nx, model.nu
         R = weight_matrix(R, model.nu, "R")
         if Q_lifted is None:
             if model.C is None:
-                raise KoopocError("model: LiftedLQR needs a linear read-out C, or pass Q_lifted")
+                raise ArgumentError("model: LiftedLQR needs a linear read-out C, or pass Q_lifted")
             Q_lifted = model.C.T @ weight_matrix(Q, model.nx, "Q") @ model.C + eps * np.eye(model.k)
         Q_lifted = weight_matrix(Q_lifted, model.k, "Q_lifted")
         try:
             K, _, _ = control.dlqr(model.A, model.B, Q_lifted, R)
         except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as exc:
-            raise KoopocError(f"model: no stabilising LQR gain for (A, B) ({exc})") from None
+            raise ArgumentError(f"model: no stabilising LQR gain for (A, B) ({exc})") from None
         self.K = np.asarray(K)
         self.u_min, self.u_max = as_bounds(u_min, u_max, model.nu, "input")
         self.stats = None
@@ -124,4 +124,4 @@ def relifted_cost_to_go(model, x_e, u_e, Q, R) -> np.ndarray:
     try:
         return np.asarray(control.dare(A, B, Q, R)[0])
     except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as exc:
-        raise KoopocError(f"x_e, u_e: the model linearised there has no stabilising LQR ({exc})") from None
+        raise ArgumentError(f"x_e, u_e: the model linearised there has no stabilising LQR ({exc})") from None

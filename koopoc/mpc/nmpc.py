@@ -7,7 +7,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from ..errors import ArgumentError, KoopocError, as_array, as_bounds, check_choice, check_positive
+from ..errors import ArgumentError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
 from ..plants.blackbox import require_equations
 from .base import SolveStats, angle_window_near, check_call, shift_one_step, tracking_error, weight_matrix
@@ -94,7 +94,7 @@ class NMPC:
         if output_bounds is not None:
             h, y_min, y_max = output_bounds
             if not isinstance(h, ca.Function) or h.n_in() != 1 or h.size1_in(0) != nx:
-                raise KoopocError(f"output_bounds: expected (Function h(x) of the {nx} states, y_min, y_max), got {h!r}")
+                raise ArgumentError(f"output_bounds: expected (Function h(x) of the {nx} states, y_min, y_max), got {h!r}")
             self.output_bounds = (h, *as_bounds(y_min, y_max, h.size1_out(0), "output"))
         self._solve = self._build(max_iter, dict(ipopt_options or {}), verbose)
         self.reset()
@@ -156,8 +156,8 @@ class NMPC:
         fn(z(self.nx), z((self.nx, self.horizon + 1)), z((self.nu, self.horizon)), z(self.nu),
            z((self.nx, self.horizon + 1)), z((self.nu, self.horizon)))
         if fn.stats().get("return_status") == "Invalid_Option":
-            raise KoopocError(f"ipopt_options: IPOPT rejected one of {sorted(ipopt_options)} "
-                              "(unknown name or invalid value)")
+            raise ArgumentError(f"ipopt_options: IPOPT rejected one of {sorted(ipopt_options)} "
+                                "(unknown name or invalid value)")
 
     def reset(self, u_previous=None) -> None:
         """Forget the warm start; the previous input (what ``R_delta`` starts from) becomes

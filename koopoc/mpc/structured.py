@@ -44,7 +44,7 @@ import logging
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, check_choice
+from ..errors import ArgumentError, KoopocError, check_choice
 from .base import angle_window_near
 
 log = logging.getLogger(__name__)
@@ -143,10 +143,10 @@ class StructuredQP:
         check_choice(cost, "cost", ("state", "lifted"))
         check_choice(slack, "slack", ("per_step", "per_bound"))
         if getattr(model, "N", None) is not None:
-            raise KoopocError("model: the structured QP takes a linear lifted model; this one is bilinear")
+            raise ArgumentError("model: the structured QP takes a linear lifted model; this one is bilinear")
         constrained = np.asarray(constrained, dtype=int)
         if model.C is None and (cost == "state" or constrained.size):
-            raise KoopocError("model: cost='state' and state constraints need a linear read-out C")
+            raise ArgumentError("model: cost='state' and state constraints need a linear read-out C")
         self.model, self.N, self.nx, self.nu, self.cost = model, int(horizon), model.nx, model.nu, cost
         self.angles = tuple(model.angles)
         problem = _multistage(model, self.N, Q=Q, R=R, Q_terminal=Q_terminal, R_delta=R_delta, Q_lifted=Q_lifted,

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError, SolverError, check_positive
+from ..errors import ArgumentError, FileError, KoopocError, SolverError, check_positive
 from ..koopman import load
 from .control.schedule_mpc import ScheduleMPC
 from .names import DISCHARGE, SUCTION, StationNames, of_kind, pressure_rows, stations_of
@@ -161,7 +161,7 @@ def models_by_lineup(model_folder) -> dict:
     several; several must share states, inputs, dt and historian tags, one per line-up."""
     folders = [Path(model_folder)] if isinstance(model_folder, (str, os.PathLike)) else [Path(f) for f in model_folder]
     if not folders:
-        raise KoopocError("model_folder: expected a model folder or a list of them, got an empty list")
+        raise ArgumentError("model_folder: expected a model folder or a list of them, got an empty list")
     out = {}
     for folder in folders:
         model = load(folder)
@@ -170,15 +170,15 @@ def models_by_lineup(model_folder) -> dict:
             first_folder, first, first_card = next(iter(out.values()))
             for what in ("state_names", "input_names", "dt"):
                 if getattr(model, what) != getattr(first, what):
-                    raise KoopocError(f"model_folder: {folder} has {what} {getattr(model, what)}, {first_folder} has "
-                                      f"{getattr(first, what)}; models given together must differ only in their line-up")
+                    raise ArgumentError(f"model_folder: {folder} has {what} {getattr(model, what)}, {first_folder} has "
+                                        f"{getattr(first, what)}; models given together must differ only in their line-up")
             if card.get("tags") != first_card.get("tags"):
-                raise KoopocError(f"model_folder: {folder} reads other historian tags than {first_folder}; models "
-                                  "given together must read the same historian")
+                raise ArgumentError(f"model_folder: {folder} reads other historian tags than {first_folder}; models "
+                                    "given together must read the same historian")
         lineup = tuple(sorted(card.get("data", {}).get("historian", {}).get("lineup") or model.input_names))
         if lineup in out:
-            raise KoopocError(f"model_folder: {out[lineup][0]} and {folder} were both learned for running {list(lineup)}; "
-                              "give one model per line-up")
+            raise ArgumentError(f"model_folder: {out[lineup][0]} and {folder} were both learned for running {list(lineup)}; "
+                                "give one model per line-up")
         out[lineup] = (folder, model, card)
     return out
 
@@ -229,17 +229,17 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     check_positive(max_age, "max_age")
     check_positive(min_history, "min_history", integer=True)
     if not pressure_margin >= 0:
-        raise KoopocError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
+        raise ArgumentError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
     by_lineup = models_by_lineup(model_folder)
     folder, model, card = next(iter(by_lineup.values()))
     tags = tags if tags is not None else card.get("tags")
     if tags is None:
-        raise KoopocError(f"model: {folder} has no card with the historian tags; pass tags=")
+        raise FileError(f"model: {folder} has no card with the historian tags; pass tags=")
     needed = set(model.state_names) | set(model.input_names)
     tags = {t: n for t, n in tags.items() if n in needed}
     missing = sorted(needed - set(tags.values()))
     if missing:
-        raise KoopocError(f"tags: no historian tag is mapped to {missing}, which the model needs")
+        raise ArgumentError(f"tags: no historian tag is mapped to {missing}, which the model needs")
     data = read(historian, states=list(model.state_names), inputs=list(model.input_names), tags=tags, dt=model.dt,
                 min_steps=1, time=time_column, time_zone=time_zone)
     pieces = data.meta["historian"]["pieces"]
@@ -271,7 +271,7 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
     folder, model, card = by_lineup[in_force]
     limits = limits if limits is not None else card.get("limits")
     if limits is None:
-        raise KoopocError(f"model: {folder} has no card with the operating limits; pass limits=")
+        raise FileError(f"model: {folder} has no card with the operating limits; pass limits=")
     if not isinstance(schedule, Schedule):
         schedule = Schedule.from_csv(schedule, now=now_ts)
     N = 60 if horizon is None else int(horizon)
@@ -288,9 +288,9 @@ def advise(model_folder, historian, schedule, *, now=None, tags=None, limits=Non
                       f"line carries with stations {running} running: at most {w['achievable_m3h']:.0f} m3/h "
                       "(the model's estimate)", stacklevel=2)
     if np.max(targets) > capacity * 1.001:
-        raise KoopocError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
-                          f"limits, {pressure_margin:g} kPa inside them within the horizon, with stations {running} "
-                          f"running: at most {capacity:.0f} m3/h (the model's estimate)")
+        raise ArgumentError(f"schedule: a target of {np.max(targets):.0f} m3/h is above what the line carries within its "
+                            f"limits, {pressure_margin:g} kPa inside them within the horizon, with stations {running} "
+                            f"running: at most {capacity:.0f} m3/h (the model's estimate)")
     mpc = ScheduleMPC(model, N, f_min=limits["f_min"], f_max=limits["f_max"], maop=limits["maop"],
                       min_suction=limits["min_suction"], running=running, pressure_margin=pressure_margin,
                       **(options or {}))

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ..errors import KoopocError, check_positive
+from ..errors import ArgumentError, KoopocError, check_positive
 
 
 @dataclass(frozen=True)
@@ -107,11 +107,11 @@ def common_frequency(line, flow, running=None) -> Dispatch:
     speeds = lambda c: np.where(mask, c, 0.0)
     imbalance = lambda c: float(line.head_imbalance(speeds(c), flow))
     if imbalance(hi) < 0:
-        raise KoopocError(f"flow: {flow:.1f} m3/h is above what stations {_names(line, mask)} deliver at "
-                          f"their common maximum {hi} Hz ({_max_flow(line, speeds(hi)):.1f} m3/h)")
+        raise ArgumentError(f"flow: {flow:.1f} m3/h is above what stations {_names(line, mask)} deliver at "
+                            f"their common maximum {hi} Hz ({_max_flow(line, speeds(hi)):.1f} m3/h)")
     if imbalance(lo) > 0:
-        raise KoopocError(f"flow: {flow:.1f} m3/h is below what stations {_names(line, mask)} deliver at "
-                          f"their common minimum {lo} Hz ({_max_flow(line, speeds(lo)):.1f} m3/h)")
+        raise ArgumentError(f"flow: {flow:.1f} m3/h is below what stations {_names(line, mask)} deliver at "
+                            f"their common minimum {lo} Hz ({_max_flow(line, speeds(lo)):.1f} m3/h)")
     return _operating_point(line, speeds(brentq(imbalance, lo, hi, xtol=1e-10)), flow)
 
 
@@ -160,9 +160,9 @@ def optimal(line, flow, *, lineups=None) -> Dispatch:
             best = (f, power)
     if best is None:
         low, high = deliverable_range(line)
-        raise KoopocError(f"flow: no line-up delivers {flow:.1f} m3/h within the MAOP ({line.maop} kPa) "
-                          f"and the minimum suction ({line.min_suction} kPa); the line delivers "
-                          f"{low:.1f} to {high:.1f} m3/h")
+        raise ArgumentError(f"flow: no line-up delivers {flow:.1f} m3/h within the MAOP ({line.maop} kPa) "
+                            f"and the minimum suction ({line.min_suction} kPa); the line delivers "
+                            f"{low:.1f} to {high:.1f} m3/h")
     return _operating_point(line, best[0], flow, tried)
 
 
@@ -205,8 +205,8 @@ def optimal_energy(line, flows, *, dt: float = 1.0, resolution: float = 10.0, ca
     check_positive(resolution, "resolution")
     flows = np.asarray(flows, dtype=float).reshape(-1)
     if flows.size == 0 or not np.all(np.isfinite(flows)) or np.any(flows <= 0):
-        raise KoopocError(f"flows: expected positive finite flows (m3/h), got {flows.size} values with "
-                          f"minimum {flows.min() if flows.size else None}")
+        raise ArgumentError(f"flows: expected positive finite flows (m3/h), got {flows.size} values with "
+                            f"minimum {flows.min() if flows.size else None}")
     low, high = flows.min(), flows.max()     # the record's own ends: no optimum beyond what it delivered
     inside = np.arange(np.ceil(low / resolution), np.floor(high / resolution) + 1) * resolution
     grid = np.unique(np.concatenate([[low], inside, [high]]))
@@ -242,8 +242,8 @@ def deliverable_range(line, running=None) -> tuple[float, float]:
         flows = [_extreme_flow(line, mask, sense) for mask in masks]
         flows = [q for q in flows if q is not None]
         if not flows:
-            raise KoopocError(f"running: stations {running or 'in any line-up'} deliver no flow within the "
-                              "pressure limits")
+            raise ArgumentError(f"running: stations {running or 'in any line-up'} deliver no flow within the "
+                                "pressure limits")
         ends.append(min(flows) if sense > 0 else max(flows))
     return ends[0], ends[1]
 
@@ -361,7 +361,7 @@ def running_mask(line, running) -> np.ndarray:
     running = [running] if isinstance(running, str) else list(running)
     unknown = [r for r in running if r not in names]
     if unknown or not running:
-        raise KoopocError(f"running: expected a non-empty list of station names from {names}, got {running}")
+        raise ArgumentError(f"running: expected a non-empty list of station names from {names}, got {running}")
     return np.array([n in running for n in names])
 
 

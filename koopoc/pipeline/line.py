@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
+from ..errors import ArgumentError, as_array, check_positive
 from ..plant import Plant
 from .names import DELIVERY_FLOW, LINE_POWER, StationNames, segment_flows
 
@@ -87,12 +87,12 @@ class Station:
                       "rated_frequency"):
             check_positive(getattr(self, field), f"Station {self.name}: {field}")
         if not self.rated_head < self.shutoff_head:
-            raise KoopocError(f"Station {self.name}: rated_head must be below shutoff_head "
-                              f"({self.shutoff_head} m), got {self.rated_head} m")
+            raise ArgumentError(f"Station {self.name}: rated_head must be below shutoff_head "
+                                f"({self.shutoff_head} m), got {self.rated_head} m")
         if not self.best_efficiency <= 1:
-            raise KoopocError(f"Station {self.name}: best_efficiency must be <= 1, got {self.best_efficiency}")
+            raise ArgumentError(f"Station {self.name}: best_efficiency must be <= 1, got {self.best_efficiency}")
         if not self.f_min < self.f_max:
-            raise KoopocError(f"Station {self.name}: f_min must be below f_max ({self.f_max} Hz), got {self.f_min}")
+            raise ArgumentError(f"Station {self.name}: f_min must be below f_max ({self.f_max} Hz), got {self.f_min}")
 
     @property
     def names(self) -> StationNames:
@@ -183,8 +183,8 @@ class Pipeline(Plant):
                  min_suction: float = 300.0, integrator: str = "rk4", substeps: int = 2, name: str = "pipeline"):
         stations, segments = tuple(stations), tuple(segments)
         if not stations or len(stations) != len(segments):
-            raise KoopocError(f"segments: expected one segment downstream of each of the {len(stations)} "
-                              f"stations, got {len(segments)}")
+            raise ArgumentError(f"segments: expected one segment downstream of each of the {len(stations)} "
+                                f"stations, got {len(segments)}")
         for value, field in ((diameter, "diameter"), (roughness, "roughness"), (density, "density"),
                              (viscosity, "viscosity"), (wave_speed, "wave_speed"),
                              (drive_time_constant, "drive_time_constant"), (bypass_loss, "bypass_loss"),
@@ -345,7 +345,7 @@ class Pipeline(Plant):
         """``x`` (nx,) or (T, nx) as checked rows (T, nx)."""
         X = np.atleast_2d(as_array(x, "x"))
         if X.shape[1] != self.nx:
-            raise KoopocError(f"x: expected {self.nx} states per row, got shape {X.shape}")
+            raise ArgumentError(f"x: expected {self.nx} states per row, got shape {X.shape}")
         return X
 
     def check_speeds(self, f, field: str = "f") -> np.ndarray:
@@ -365,8 +365,8 @@ class Pipeline(Plant):
         f = as_array(f, field, (self.n_stations,))
         for st, value in zip(self.stations, f):
             if value != 0 and not st.f_min <= value <= st.f_max:
-                raise KoopocError(f"{field}: station {st.name} must run within [{st.f_min}, {st.f_max}] Hz "
-                                  f"or be stopped (0), got {value} Hz")
+                raise ArgumentError(f"{field}: station {st.name} must run within [{st.f_min}, {st.f_max}] Hz "
+                                    f"or be stopped (0), got {value} Hz")
         return f
 
     def steady_heads(self, f, flow):
@@ -421,8 +421,8 @@ class Pipeline(Plant):
         f = self.check_speeds(f)
         imbalance = lambda q: float(self.head_imbalance(f, q))
         if imbalance(0.0) <= 0:
-            raise KoopocError(f"f: at speeds {f.tolist()} Hz the stations cannot lift the line against its "
-                              "elevation and terminal pressure: no forward flow")
+            raise ArgumentError(f"f: at speeds {f.tolist()} Hz the stations cannot lift the line against its "
+                                "elevation and terminal pressure: no forward flow")
         upper = 1000.0
         while imbalance(upper) > 0:
             upper *= 2

@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from ..errors import KoopocError
+from ..errors import ArgumentError
 
 #: The line's delivery flow (m^3/h) and total shaft power (kW), and their historian tags.
 DELIVERY_FLOW, LINE_POWER = "delivery_flow", "power"
@@ -78,7 +78,7 @@ class StationNames:
 
     def __post_init__(self):
         if not isinstance(self.station, str) or not self.station.strip() or self.station != self.station.strip():
-            raise KoopocError(f"station: expected a non-empty name without surrounding spaces, got {self.station!r}")
+            raise ArgumentError(f"station: expected a non-empty name without surrounding spaces, got {self.station!r}")
 
     def _name(self, kind: str) -> str:
         return _PREFIX[kind] + self.station
@@ -166,7 +166,7 @@ def of_kind(names, kind: str) -> list[str]:
     ['Pd_HS', 'Pd_WR']
     """
     if kind not in KINDS:
-        raise KoopocError(f"kind: expected one of {list(KINDS)}, got {kind!r}")
+        raise ArgumentError(f"kind: expected one of {list(KINDS)}, got {kind!r}")
     return [n for n in names if (s := signal(n)) is not None and s.kind == kind]
 
 
@@ -190,12 +190,12 @@ def stations_of(input_names, field: str = "model") -> tuple[StationNames, ...]:
     >>> stations_of(["f_HS", "Pd_GL"])
     Traceback (most recent call last):
     ...
-    koopoc.errors.KoopocError: model: expected inputs named f_<station>, got ['f_HS', 'Pd_GL']
+    koopoc.errors.ArgumentError: model: expected inputs named f_<station>, got ['f_HS', 'Pd_GL']
     """
     names = list(input_names)
     parsed = [signal(n) for n in names]
     if not all(s is not None and s.kind == SETPOINT for s in parsed):
-        raise KoopocError(f"{field}: expected inputs named f_<station>, got {names}")
+        raise ArgumentError(f"{field}: expected inputs named f_<station>, got {names}")
     return tuple(StationNames(s.station) for s in parsed)
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import KoopocError, as_array, check_positive
+from ..errors import ArgumentError, FileError, KoopocError, as_array, check_positive
 from ..mpc.base import SolveStats
 from .names import DISCHARGE, SUCTION, of_kind, pressure_rows, signal
 
@@ -42,9 +42,9 @@ class Schedule:
         times = as_array(self.times, "times", (None,))
         flows = as_array(self.flows, "flows", (len(times),))
         if len(times) == 0 or times[0] != 0 or np.any(np.diff(times) <= 0):
-            raise KoopocError(f"times: expected increasing change times starting at 0, got {times.tolist()}")
+            raise ArgumentError(f"times: expected increasing change times starting at 0, got {times.tolist()}")
         if np.any(flows <= 0):
-            raise KoopocError(f"flows: expected positive flows (m3/h), got {flows.tolist()}")
+            raise ArgumentError(f"flows: expected positive flows (m3/h), got {flows.tolist()}")
         object.__setattr__(self, "times", times)
         object.__setattr__(self, "flows", flows)
 
@@ -87,20 +87,20 @@ class Schedule:
         try:
             df = pd.read_csv(path)
         except Exception as exc:
-            raise KoopocError(f"{path}: could not read the schedule ({type(exc).__name__}: {exc})") from None
+            raise FileError(f"{path}: could not read the schedule ({type(exc).__name__}: {exc})") from None
         for col in (time, flow):
             if col not in df.columns:
-                raise KoopocError(f"{path}: expected a column {col!r}, got columns {list(df.columns)}")
+                raise FileError(f"{path}: expected a column {col!r}, got columns {list(df.columns)}")
         if len(df) == 0:
-            raise KoopocError(f"{path}: expected at least one row (time, flow), got only the header")
+            raise FileError(f"{path}: expected at least one row (time, flow), got only the header")
         raw = df[time]
         seconds = pd.to_numeric(raw, errors="coerce")
         if seconds.isna().any():
             stamps = pd.to_datetime(raw, utc=True, errors="coerce", format="ISO8601")
             if stamps.isna().any():
                 row = int(np.flatnonzero(stamps.isna().to_numpy())[0])
-                raise KoopocError(f"{path}: column {time!r}, row {row}: expected seconds or an ISO 8601 "
-                                  f"timestamp, got {raw.iloc[row]!r}")
+                raise FileError(f"{path}: column {time!r}, row {row}: expected seconds or an ISO 8601 "
+                                f"timestamp, got {raw.iloc[row]!r}")
             origin = stamps.iloc[0] if now is None else pd.Timestamp(now)
             if origin.tzinfo is None:
                 origin = origin.tz_localize("UTC")
@@ -110,19 +110,19 @@ class Schedule:
         flows = pd.to_numeric(df[flow], errors="coerce")
         if flows.isna().any():
             row = int(np.flatnonzero(flows.isna().to_numpy())[0])
-            raise KoopocError(f"{path}: column {flow!r}, row {row}: expected a flow in m3/h, got {df[flow].iloc[row]!r}")
+            raise FileError(f"{path}: column {flow!r}, row {row}: expected a flow in m3/h, got {df[flow].iloc[row]!r}")
         seconds, flows = seconds.to_numpy(dtype=float), flows.to_numpy(dtype=float)
         back = np.flatnonzero(np.diff(seconds) <= 0)
         if back.size:    # sorting would guess which of two rows the planner meant; say where instead
             row = int(back[0]) + 1
-            raise KoopocError(f"{path}: column {time!r}, row {row}: expected the changes in time order, got "
-                              f"{raw.iloc[row]!r} at or before the row above ({raw.iloc[row - 1]!r})")
+            raise FileError(f"{path}: column {time!r}, row {row}: expected the changes in time order, got "
+                            f"{raw.iloc[row]!r} at or before the row above ({raw.iloc[row - 1]!r})")
         if now is None:
             return cls(seconds, flows)
         current = np.flatnonzero(seconds <= 0)
         if current.size == 0:
-            raise KoopocError(f"{path}: the schedule starts at {raw.iloc[0]}, after now ({now}); it must say "
-                              "what flow holds now")
+            raise FileError(f"{path}: the schedule starts at {raw.iloc[0]}, after now ({now}); it must say "
+                            "what flow holds now")
         first = int(current[-1])
         return cls(np.concatenate([[0.0], seconds[first + 1:]]), flows[first:])
 
@@ -292,7 +292,7 @@ def run_schedule(line, controller, schedule: Schedule, x0, duration: float, *, c
     check_positive(control_interval, "control_interval", integer=True)
     dt = getattr(controller, "dt", None)
     if dt is not None and abs(float(dt) - control_interval) > 1e-9:
-        raise KoopocError(f"control_interval: the controller works at {dt:g} s (its model's dt), got {control_interval} s")
+        raise ArgumentError(f"control_interval: the controller works at {dt:g} s (its model's dt), got {control_interval} s")
     fine = line.with_dt(1.0)
     x = as_array(x0, "x0", (line.nx,))
     steps = int(round(control_interval))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import KoopocError, check_positive
+from ..errors import ArgumentError, KoopocError, check_positive
 from .control.rule import CommonFrequencyPI
 from .dispatch import common_frequency, deliverable_range, optimal
 from .line import Pipeline
@@ -69,7 +69,7 @@ class Historian:
         elif path.suffix == ".parquet":
             self.frame.to_parquet(path, index=False)
         else:
-            raise KoopocError(f"path: expected a .csv or .parquet file name, got {path.name!r}")
+            raise ArgumentError(f"path: expected a .csv or .parquet file name, got {path.name!r}")
         return path
 
 

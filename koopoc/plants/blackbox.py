@@ -9,15 +9,15 @@ import math
 
 import numpy as np
 
-from ..errors import KoopocError, as_angle_indices, as_array, as_bounds, as_names, check_positive
+from ..errors import ArgumentError, as_angle_indices, as_array, as_bounds, as_names, check_positive
 
 __all__ = ["BlackBox"]
 
 
-def _no_equations(plant, what: str) -> KoopocError:
-    return KoopocError(f"plant: {what} needs the plant's equations (a kp.Plant with CasADi dynamics), got "
-                       f"{type(plant).__name__} {plant.name!r}, which has only a step function; learn a model "
-                       f"from its data and control it with kp.KoopmanMPC")
+def _no_equations(plant, what: str) -> ArgumentError:
+    return ArgumentError(f"plant: {what} needs the plant's equations (a kp.Plant with CasADi dynamics), got "
+                         f"{type(plant).__name__} {plant.name!r}, which has only a step function; learn a model "
+                         f"from its data and control it with kp.KoopmanMPC")
 
 
 class BlackBox:
@@ -71,21 +71,21 @@ class BlackBox:
                  state_names=None, input_names=None, state_units=None, input_units=None, u_min=None,
                  u_max=None, x_min=None, x_max=None, angles=(), name: str = "black box"):
         if not callable(step):
-            raise KoopocError(f"step: expected a callable step(x, u) -> x_next, got {type(step).__name__}")
+            raise ArgumentError(f"step: expected a callable step(x, u) -> x_next, got {type(step).__name__}")
         if batch_step is not None and not callable(batch_step):
-            raise KoopocError(f"batch_step: expected None or a callable batch_step(X, U) -> X_next, got "
-                              f"{type(batch_step).__name__}")
+            raise ArgumentError(f"batch_step: expected None or a callable batch_step(X, U) -> X_next, got "
+                                f"{type(batch_step).__name__}")
         if not isinstance(vectorized, (bool, np.bool_)):
-            raise KoopocError(f"vectorized: expected True or False, got {vectorized!r}")
+            raise ArgumentError(f"vectorized: expected True or False, got {vectorized!r}")
         if vectorized and batch_step is not None:
-            raise KoopocError("vectorized, batch_step: expected one way to step batches, got both "
-                              "(vectorized=True says step itself takes batches)")
+            raise ArgumentError("vectorized, batch_step: expected one way to step batches, got both "
+                                "(vectorized=True says step itself takes batches)")
         check_positive(nx, "nx", integer=True)
         if isinstance(nu, bool) or not isinstance(nu, (int, np.integer)) or nu < 0:
-            raise KoopocError(f"nu: expected an integer >= 0, got {nu!r}")
+            raise ArgumentError(f"nu: expected an integer >= 0, got {nu!r}")
         check_positive(dt, "dt")
         if not isinstance(name, str):
-            raise KoopocError(f"name: expected a string, got {type(name).__name__}")
+            raise ArgumentError(f"name: expected a string, got {type(name).__name__}")
         self._step, self.vectorized = step, bool(vectorized)
         self._batch = step if vectorized else batch_step
         self.nx, self.nu, self.dt, self.name = int(nx), int(nu), float(dt), name
@@ -115,15 +115,15 @@ class BlackBox:
         try:
             arr = np.asarray(out, dtype=float)
         except (TypeError, ValueError) as exc:
-            raise KoopocError(f"{field}: expected the next state as numbers of shape {shape}, got "
-                              f"{type(out).__name__} ({exc})") from None
+            raise ArgumentError(f"{field}: expected the next state as numbers of shape {shape}, got "
+                                f"{type(out).__name__} ({exc})") from None
         if arr.shape != shape:
             # (nx, 1) or (1, nx) for (nx,) are the same numbers; any other shape is a wrong answer
             same = arr.size == math.prod(shape) and \
                 tuple(d for d in arr.shape if d != 1) == tuple(d for d in shape if d != 1)
             if not same:
-                raise KoopocError(f"{field}: expected the next state of shape {shape} (nx={self.nx}), got shape "
-                                  f"{arr.shape}")
+                raise ArgumentError(f"{field}: expected the next state of shape {shape} (nx={self.nx}), got shape "
+                                    f"{arr.shape}")
             arr = arr.reshape(shape)
         return arr
 
@@ -147,8 +147,8 @@ class BlackBox:
             nxt = self._one(x, u)
             if not np.all(np.isfinite(nxt)):
                 j = int(np.flatnonzero(~np.isfinite(nxt))[0])
-                raise KoopocError(f"step: expected a finite next state, got {nxt[j]} in {self.state_names[j]} "
-                                  f"(index {j}) from x = {x.tolist()}, u = {u.tolist()}")
+                raise ArgumentError(f"step: expected a finite next state, got {nxt[j]} in {self.state_names[j]} "
+                                    f"(index {j}) from x = {x.tolist()}, u = {u.tolist()}")
             x = nxt
         return x
 
@@ -264,8 +264,8 @@ class BlackBox:
         ratio = dt / (self.dt / self.multiple)
         k = int(round(ratio))
         if k < 1 or abs(ratio - k) > 1e-9 * max(ratio, 1.0):
-            raise KoopocError(f"dt: a black-box plant steps at {self.dt / self.multiple:g} s; expected a whole "
-                              f"multiple of it, got {dt:g} s")
+            raise ArgumentError(f"dt: a black-box plant steps at {self.dt / self.multiple:g} s; expected a whole "
+                                f"multiple of it, got {dt:g} s")
         other = object.__new__(type(self))
         other.__dict__.update(self.__dict__)
         other.multiple, other.dt = k, float(dt)
@@ -285,4 +285,4 @@ def require_equations(plant, what: str) -> None:
         return
     if getattr(plant, "has_equations", True) is False:
         raise _no_equations(plant, what)
-    raise KoopocError(f"plant: {what} needs a kp.Plant (CasADi dynamics), got {type(plant).__name__}")
+    raise ArgumentError(f"plant: {what} needs a kp.Plant (CasADi dynamics), got {type(plant).__name__}")

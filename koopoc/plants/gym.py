@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import KoopocError, MissingExtra, as_array, check_choice
+from ..errors import ArgumentError, MissingExtra, as_array, check_choice
 from .blackbox import BlackBox
 
 __all__ = ["Gymnasium"]
@@ -108,28 +108,28 @@ class Gymnasium(BlackBox):
                  name: str | None = None):
         gym = _gymnasium()
         if make_kwargs is not None and not isinstance(make_kwargs, dict):
-            raise KoopocError(f"make_kwargs: expected a dict, got {type(make_kwargs).__name__}")
+            raise ArgumentError(f"make_kwargs: expected a dict, got {type(make_kwargs).__name__}")
         if isinstance(env, str):
             try:
                 env = gym.make(env, **(make_kwargs or {}))
             except gym.error.Error as exc:
-                raise KoopocError(f"env: gymnasium could not make {env!r} ({exc})") from None
+                raise ArgumentError(f"env: gymnasium could not make {env!r} ({exc})") from None
         elif make_kwargs:
-            raise KoopocError("make_kwargs: expected none with an environment already made, got "
-                              f"{sorted(make_kwargs)}")
+            raise ArgumentError("make_kwargs: expected none with an environment already made, got "
+                                f"{sorted(make_kwargs)}")
         if not isinstance(env, gym.Env):
-            raise KoopocError(f"env: expected an environment id or a gymnasium.Env, got {type(env).__name__}")
+            raise ArgumentError(f"env: expected an environment id or a gymnasium.Env, got {type(env).__name__}")
         if not isinstance(env.action_space, gym.spaces.Box):
-            raise KoopocError(f"env: expected a continuous (Box) action space, got {env.action_space}")
+            raise ArgumentError(f"env: expected a continuous (Box) action space, got {env.action_space}")
         if (get_state is None) != (set_state is None):
-            raise KoopocError("get_state, set_state: expected both or neither, got "
-                              f"{'get_state' if set_state is None else 'set_state'} alone")
+            raise ArgumentError("get_state, set_state: expected both or neither, got "
+                                f"{'get_state' if set_state is None else 'set_state'} alone")
         if get_state is None:
             check_choice(state, "state", STATES)
         elif not (callable(get_state) and callable(set_state)):
-            raise KoopocError("get_state, set_state: expected callables get_state(env) -> x and set_state(env, x)")
+            raise ArgumentError("get_state, set_state: expected callables get_state(env) -> x and set_state(env, x)")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+            raise ArgumentError(f"seed: expected a non-negative integer, got {seed!r}")
         self.env = env
         self.env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
         self.state_kind = "custom" if get_state is not None else state
@@ -144,11 +144,11 @@ class Gymnasium(BlackBox):
         own = _env_dt(env)
         if dt is None:
             if own is None:
-                raise KoopocError(f"dt: {self.env_id} states no step length (its unwrapped environment has "
-                                  "neither dt nor tau); pass dt=... in seconds per env.step")
+                raise ArgumentError(f"dt: {self.env_id} states no step length (its unwrapped environment has "
+                                    "neither dt nor tau); pass dt=... in seconds per env.step")
             dt = own
         elif own is not None and not np.isclose(float(dt), own, rtol=1e-9, atol=0.0):
-            raise KoopocError(f"dt: expected {self.env_id}'s own step length {own:g} s, got {dt!r}")
+            raise ArgumentError(f"dt: expected {self.env_id}'s own step length {own:g} s, got {dt!r}")
 
         nu = int(np.prod(self._action_shape))
         if self.state_kind == "observation" and x_min is None and x_max is None:
@@ -164,7 +164,7 @@ class Gymnasium(BlackBox):
         """The plant's state once the environment has stepped or reset to observation ``obs``."""
         x = obs if self.state_kind == "observation" else self._get(self.env)
         if isinstance(x, dict):
-            raise KoopocError(f"state: {self.env_id}'s observation is a dict; pass get_state/set_state")
+            raise ArgumentError(f"state: {self.env_id}'s observation is a dict; pass get_state/set_state")
         return as_array(np.array(x, dtype=float).reshape(-1), f"{self.env_id} state", (None,))
 
     def _check_observation_is_state(self, obs) -> None:
@@ -175,10 +175,10 @@ class Gymnasium(BlackBox):
         except (TypeError, ValueError):
             same = False
         if not same:
-            raise KoopocError(f"state: expected {self.env_id}'s observation to be its whole state "
-                              "env.unwrapped.state, got "
-                              f"{'no such attribute' if internal is None else 'an observation that differs from it'}; "
-                              "pass state='internal' or get_state/set_state")
+            raise ArgumentError(f"state: expected {self.env_id}'s observation to be its whole state "
+                                "env.unwrapped.state, got "
+                                f"{'no such attribute' if internal is None else 'an observation that differs from it'}; "
+                                "pass state='internal' or get_state/set_state")
 
     def _env_step(self, x, u) -> np.ndarray:
         # the environment already is in the state it last returned: setting it again from that
@@ -200,7 +200,7 @@ class Gymnasium(BlackBox):
             The environment's reset seed.
         """
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise KoopocError(f"seed: expected a non-negative integer, got {seed!r}")
+            raise ArgumentError(f"seed: expected a non-negative integer, got {seed!r}")
         obs, _ = self.env.reset(seed=int(seed))
         self._last = self._state_after(obs).copy()
         return self._last.copy()

@@ -7,7 +7,7 @@ import logging
 
 import numpy as np
 
-from ...errors import KoopocError, as_array, check_positive
+from ...errors import ArgumentError, KoopocError, as_array, check_positive
 from ..names import stations_of
 from .schedule_mpc import ScheduleMPC, line_options
 
@@ -62,15 +62,15 @@ class LineupScheduleMPC:
     def __init__(self, models: dict, lineup_for, horizon: int, *, f_min, f_max, shed_hold: int = 5,
                  shed_limit: int = 60, **options):
         if not models:
-            raise KoopocError("models: expected at least one line-up with its model, got none")
+            raise ArgumentError("models: expected at least one line-up with its model, got none")
         if options.get("du_max") is not None:
-            raise KoopocError(f"du_max: a line-up switch caps a station at its minimum speed at once, which a rate "
-                              f"limit forbids; expected None, got {options['du_max']}")
+            raise ArgumentError(f"du_max: a line-up switch caps a station at its minimum speed at once, which a rate "
+                                f"limit forbids; expected None, got {options['du_max']}")
         check_positive(shed_hold, "shed_hold", integer=True)
         check_positive(shed_limit, "shed_limit", integer=True)
         inputs = {tuple(m.input_names) for m in models.values()}
         if len(inputs) != 1:
-            raise KoopocError(f"models: expected the same inputs for every line-up's model, got {sorted(inputs)}")
+            raise ArgumentError(f"models: expected the same inputs for every line-up's model, got {sorted(inputs)}")
         self.stations = tuple(s.station for s in stations_of(inputs.pop(), "models"))
         self.controllers = {}
         for lineup, model in models.items():
@@ -78,7 +78,7 @@ class LineupScheduleMPC:
             self.controllers[key] = ScheduleMPC(model, horizon, running=list(key), f_min=f_min, f_max=f_max, **options)
         dts = {c.dt for c in self.controllers.values()}
         if len(dts) != 1:
-            raise KoopocError(f"models: expected one sampling time for every line-up's model, got {sorted(dts)}")
+            raise ArgumentError(f"models: expected one sampling time for every line-up's model, got {sorted(dts)}")
         first = next(iter(self.controllers.values()))
         self.f_min, self.f_max = as_array(f_min, "f_min", (first.nu,)), as_array(f_max, "f_max", (first.nu,))
         self.dt, self.horizon, self.lineup_for = dts.pop(), int(horizon), lineup_for
@@ -113,7 +113,7 @@ class LineupScheduleMPC:
     def _ordered(self, lineup, field: str) -> tuple:
         unknown = [s for s in lineup if s not in self.stations]
         if unknown or not lineup:
-            raise KoopocError(f"{field}: expected line-ups of stations {list(self.stations)}, got {list(lineup)}")
+            raise ArgumentError(f"{field}: expected line-ups of stations {list(self.stations)}, got {list(lineup)}")
         return tuple(s for s in self.stations if s in lineup)
 
     def reset(self) -> None:
@@ -255,7 +255,7 @@ def dispatch_lineups(line, resolution: float = 5.0, margin: float = 0.0):
 
     check_positive(resolution, "resolution")
     if margin < 0:
-        raise KoopocError(f"margin: expected kPa >= 0, got {margin}")
+        raise ArgumentError(f"margin: expected kPa >= 0, got {margin}")
     if margin:
         line = line.replaced(maop=line.maop - margin, min_suction=line.min_suction + margin)
     table: dict = {}

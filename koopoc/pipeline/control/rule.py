@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from ..dispatch import running_mask
-from ...errors import KoopocError, check_positive
+from ...errors import ArgumentError, check_positive
 from ...mpc.base import SolveStats, check_reference
 
 
@@ -60,8 +60,8 @@ class CommonFrequencyPI:
         self.f_low = max(s.f_min for s, on in zip(line.stations, self.mask) if on)
         self.f_high = min(s.f_max for s, on in zip(line.stations, self.mask) if on)
         if initial_frequency is not None and not self.f_low <= initial_frequency <= self.f_high:
-            raise KoopocError(f"initial_frequency: expected within [{self.f_low}, {self.f_high}] Hz, got "
-                              f"{initial_frequency}")
+            raise ArgumentError(f"initial_frequency: expected within [{self.f_low}, {self.f_high}] Hz, got "
+                                f"{initial_frequency}")
         self.gain, self.integral_time, self.initial_frequency = gain, integral_time, initial_frequency
         self.reset()
 
@@ -75,7 +75,7 @@ class CommonFrequencyPI:
             Hz to start from.
         """
         if frequency is not None and not self.f_low <= frequency <= self.f_high:
-            raise KoopocError(f"frequency: expected within [{self.f_low}, {self.f_high}] Hz, got {frequency}")
+            raise ArgumentError(f"frequency: expected within [{self.f_low}, {self.f_high}] Hz, got {frequency}")
         self.stats, self._f, self._error = None, None, None
         self._restart = frequency
 

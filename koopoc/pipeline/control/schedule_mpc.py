@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...errors import KoopocError, as_array, check_positive
+from ...errors import ArgumentError, as_array, check_positive
 from ...mpc.koopman import KoopmanMPC, as_lifted
 from ..names import pressure_rows, stations_of
 
@@ -79,11 +79,11 @@ class ScheduleMPC:
         model = as_lifted(model)
         names = list(model.state_names)
         if "delivery_flow" not in names:
-            raise KoopocError(f"model: expected a state named 'delivery_flow', got states {names}")
+            raise ArgumentError(f"model: expected a state named 'delivery_flow', got states {names}")
         check_positive(flow_weight, "flow_weight")
         check_positive(move_weight, "move_weight")
         if spread_weight < 0:
-            raise KoopocError(f"spread_weight: expected a weight >= 0, got {spread_weight}")
+            raise ArgumentError(f"spread_weight: expected a weight >= 0, got {spread_weight}")
         stations = [s.station for s in stations_of(model.input_names, "model")]
         self.model, self.names, self.measure = model, names, measure
         self.flow = names.index("delivery_flow")
@@ -94,7 +94,7 @@ class ScheduleMPC:
         x_min = np.full(model.nx, -np.inf)
         x_max = np.full(model.nx, np.inf)
         if pressure_margin < 0:
-            raise KoopocError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
+            raise ArgumentError(f"pressure_margin: expected kPa >= 0, got {pressure_margin}")
         discharge, suction = pressure_rows(names, origin=stations[0])     # the origin's suction is its tank's
         x_max[discharge] = maop - pressure_margin
         x_min[suction] = min_suction + pressure_margin
@@ -107,7 +107,7 @@ class ScheduleMPC:
                               du_max=du_max, x_min=x_min, x_max=x_max, move_blocks=move_blocks,
                               slack="per_bound", solver=solver)
         if not 0 <= bias_gain <= 1:
-            raise KoopocError(f"bias_gain: expected a value in [0, 1], got {bias_gain}")
+            raise ArgumentError(f"bias_gain: expected a value in [0, 1], got {bias_gain}")
         self.horizon, self.nu, self.running, self.bias_gain = int(horizon), nu, on, float(bias_gain)
         if integral_time is not None:
             check_positive(integral_time, "integral_time")
@@ -181,8 +181,8 @@ class ScheduleMPC:
             The controller handing over.
         """
         if other.model is not self.model:
-            raise KoopocError(f"other: expected a controller on the same model (states {self.names}), got one on "
-                              f"another model (states {list(other.model.state_names)})")
+            raise ArgumentError(f"other: expected a controller on the same model (states {self.names}), got one on "
+                                f"another model (states {list(other.model.state_names)})")
         self.reset(setpoints=other.mpc._u_prev)
         self.bias, self.correction, self._predicted = other.bias.copy(), other.correction, other._predicted
 
@@ -236,7 +236,7 @@ def running_mask(stations, running) -> np.ndarray:
     running = list(stations) if running is None else list(running)
     unknown = [r for r in running if r not in stations]
     if unknown or not running:
-        raise KoopocError(f"running: expected station names from {list(stations)}, got {running}")
+        raise ArgumentError(f"running: expected station names from {list(stations)}, got {running}")
     return np.array([s in running for s in stations])
 
 
