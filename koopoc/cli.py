@@ -316,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     adv.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
     adv.add_argument("--pressure-margin", type=T.number(0.0),
-                     help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.pipeline.advisor.PRESSURE_MARGIN, "
+                     help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.defaults.PRESSURE_MARGIN, "
                           "problems/pipeline.py's margin)")
     adv.add_argument("--out", default="advice", type=T.out_folder, help="folder for advice.csv, advice.json, advice.png")
     adv.set_defaults(func=_cmd_advise)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping
 
+from .defaults import QP_SOLVER
 from .errors import ArgumentError, FileError
 
 
@@ -228,7 +229,7 @@ class MPCSpec:
     # Koopman MPC's state bounds tightened by this much per state: a learned model's prediction
     # errs, and the true plant must stay within the bounds themselves
     koopman_state_margin: tuple | None = None
-    solver: str = "daqp"
+    solver: str = QP_SOLVER
     use_input_reference: bool = False
     nmpc_initial_guess: object = "rollout"
 

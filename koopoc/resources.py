@@ -14,6 +14,7 @@ import os
 import sys
 from pathlib import Path
 
+from .defaults import CACHE_ENV, CACHE_FOLDER
 from .errors import KoopocError
 
 
@@ -33,7 +34,7 @@ def problems_dir() -> Path:
 
 def cache_dir() -> Path:
     """The data cache's folder (see the module docstring); not created here."""
-    if os.environ.get("KOOPOC_CACHE"):
-        return Path(os.environ["KOOPOC_CACHE"])
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
     base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
-    return base / "koopoc"
+    return base / CACHE_FOLDER

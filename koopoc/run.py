@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from . import __version__, analysis
 from .data import Trajectories
+from .defaults import DATA_CACHE
 from .errors import ArgumentError, FileError, as_array, as_bounds
 from .files import new_run_folder, save_figure
 from .koopman import EDMD, learner_class, load
@@ -34,7 +35,7 @@ DEEP = "Deep Koopman"
 def cached_data(problem: Problem, multiple: int, cache=None, progress: bool = False) -> Trajectories:
     """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``
     (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
-    cache = cache_dir() / "data" if cache is None else cache
+    cache = cache_dir() / DATA_CACHE if cache is None else cache
     params = problem.data_params(multiple)
     plant = problem.plant_at(multiple)
     key = json.dumps([problem.name, problem.data.generator.__name__, problem.dt * multiple, problem.data.seed,

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from .defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from .koopman import load
 from .koopman.folder import record_files
 from .koopman.evaluate import baseline_comparison, koopman_loss, prediction_errors
@@ -47,8 +48,8 @@ def train_and_ship(problem: Problem, multiple: int, folder, *, seed: int | None 
     wall = time.perf_counter() - start
     before_refit = None
     if problem.model.refit:
-        before_refit = model_metrics(deep.to_lifted(), test, training.get("num_shifts", 7),
-                                     training.get("num_shifts_middle", 7))
+        before_refit = model_metrics(deep.to_lifted(), test, training.get("num_shifts", NUM_SHIFTS),
+                                     training.get("num_shifts_middle", NUM_SHIFTS_MIDDLE))
         deep = deep.refit(fit_train)
     folder = Path(deep.save(folder))
     comparison = baseline_comparison(load(folder), train, test, horizons=BASELINE_HORIZONS, label="Deep Koopman")
@@ -69,7 +70,8 @@ def write_card(folder, problem: Problem, multiple: int, splits, *, settings: dic
     metrics are recomputed here on the test split of ``splits`` (train, val, test)."""
     folder = Path(folder)
     train, val, test = splits
-    Sp, T = settings["training"].get("num_shifts", 7), settings["training"].get("num_shifts_middle", 7)
+    training = settings["training"]
+    Sp, T = training.get("num_shifts", NUM_SHIFTS), training.get("num_shifts_middle", NUM_SHIFTS_MIDDLE)
     card = {
         "problem": problem.name, "dt": problem.dt * multiple, "interval_multiple": multiple,
         "data": {"generator": problem.data.generator.__name__, "params": problem.data_params(multiple),

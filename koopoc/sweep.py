@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from .errors import ArgumentError, FileError, KoopocError, TrainingError, check_positive
 from .problem import Problem, load_problem
 
@@ -193,7 +194,8 @@ class TrialObjective:
         data = cached_data(problem, 1)
         self.train, self.val, _ = data.split(problem.data.split, seed=problem.data.seed)
         reference = problem.model.training
-        self.reference_shifts = (reference.get("num_shifts", 7), reference.get("num_shifts_middle", 7))
+        self.reference_shifts = (reference.get("num_shifts", NUM_SHIFTS),
+                                 reference.get("num_shifts_middle", NUM_SHIFTS_MIDDLE))
 
     def __call__(self, trial):
         import time

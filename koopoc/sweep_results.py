@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
+from .defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from .errors import ArgumentError, FileError
 from .files import moved_aside, replaced_folder, save_figure
 from .koopman.folder import is_model_folder
@@ -33,7 +34,8 @@ def trial_rows(study, problem) -> list[dict]:
                      "training_error": a.get("training_error", math.nan),
                      "control_error": a.get("control_error", math.nan),
                      "passed": a.get("passed"), "cases_passed": a.get("cases_passed", ""),
-                     "num_shifts": merged.get("num_shifts", 7), "num_shifts_middle": merged.get("num_shifts_middle", 7),
+                     "num_shifts": merged.get("num_shifts", NUM_SHIFTS),
+                     "num_shifts_middle": merged.get("num_shifts_middle", NUM_SHIFTS_MIDDLE),
                      "latent_size": a.get("latent_size", math.nan), "wall_time_s": a.get("wall_time_s", math.nan),
                      "note": _note(t)})
     return rows

@@ -32,7 +32,7 @@ problem = kp.PipelineProblem(
     # validation days (50 kPa, GL): the model's pressures are right to about that
     # integral_time: the flow integral that removes what the offset estimate leaves (5 control intervals)
     mpc=dict(horizon=60, move_blocks=12, flow_weight=1e-2, move_weight=1.0, spread_weight=1.0, bias_gain=0.3,
-             pressure_margin=150.0, integral_time=300.0),
+             pressure_margin=kp.defaults.PRESSURE_MARGIN, integral_time=300.0),
     # the dispatch optimum stops NB at 650-850 m3/h and SF near 900: a model for each of those
     # line-ups, learned from a fortnight of operators who follow a line-up table
     lineups=((("HS", "WR", "GL", "SF"), "models/pipeline-without-NB"),

@@ -14,6 +14,7 @@ import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..defaults import IPOPT_QUIET
 from ..errors import ArgumentError, SolverError, as_array, as_bounds, check_positive
 
 logger = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ class _Solver:
             raise ArgumentError(f"cost: expected cost(X, U) to return a scalar casadi expression, got "
                                 f"{type(J).__name__} of shape {getattr(J, 'shape', None)}")
         opti.minimize(J)
-        opts = {"print_level": 0, "sb": "yes", "max_iter": 500}
+        opts = {**IPOPT_QUIET, "max_iter": 500}
         opts.update(ipopt_options)
         opti.solver("ipopt", {"expand": expand, "print_time": False}, opts)
         self.opti, self.X, self.U = opti, X, U

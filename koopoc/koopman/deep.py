@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from ..data.delay import delay_embed, delay_size
+from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, as_angle_indices, as_array, check_choice, check_positive
 from . import export as _export, losses as _losses, train as _train
 
@@ -513,7 +514,7 @@ class DeepKoopman:
                             input_form=input_form, equilibria=equilibria, val=self.embedded(val),
                             rollout_horizon=rollout_horizon)
 
-    def loss_terms(self, data, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1=1.0, a2=0.0,
+    def loss_terms(self, data, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1=1.0, a2=0.0,
                    a3=1e-5) -> dict:
         """The eq. 3.26 loss terms on all windows of ``data``, in float64, as floats.
 

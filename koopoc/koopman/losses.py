@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import torch
 
+from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, check_positive
 from .evaluate import MAX_ROLLOUT_HORIZON, rollout_horizon, rollout_windows  # noqa: F401 (here for training)
 
@@ -121,7 +122,7 @@ def _parts(net, X, U, Sp, T, R=0):
             recon_err.abs().max(), pred_err[:, 0].abs().max(), roll)
 
 
-def koopman_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0,
+def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0,
                    a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0) -> LossTerms:
     """Eqs. 3.26-3.29 on a batch of windows, differentiable.
 
@@ -157,7 +158,7 @@ def koopman_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7
 
 
 @torch.no_grad()
-def evaluate_losses(net, X, U, *, num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0,
+def evaluate_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0,
                     a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0,
                     chunk: int = 8192) -> LossTerms:
     """:func:`koopman_losses` over many windows in chunks, without gradients; the same numbers as

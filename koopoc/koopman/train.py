@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, KoopocError, TrainingError, check_choice, check_positive
 from .edmd import bilinear_terms, equality_constrained, equilibrium_arrays
 from .losses import TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
@@ -93,7 +94,7 @@ class _Validation:
 
 
 def fit(model, train, val=None, *, epochs: int = 200, batch_size: int = 128, lr: float = 1e-3,
-        num_shifts: int = 7, num_shifts_middle: int = 7, a1: float = 1.0, a2: float = 0.0,
+        num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0, a2: float = 0.0,
         a3: float = 1e-5, rollout_shifts: int | None = None, a4: float = 1.0, recon_epochs: int = 2,
         patience: int = 20, lr_schedule: str = "plateau",
         grad_clip: float | None = 1.0, time_limit: float | None = DEFAULT_TIME_LIMIT, select: str = "rollout",

@@ -7,6 +7,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from ..defaults import IPOPT_QUIET
 from ..errors import ArgumentError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
 from ..plants.blackbox import require_equations
@@ -135,7 +136,9 @@ class NMPC:
                 if np.isfinite(y_max[i]):
                     opti.subject_to(Y[i, :] <= y_max[i])
         opti.minimize(cost)
-        ipopt = {"max_iter": max_iter, "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
+        ipopt = {"max_iter": max_iter, **IPOPT_QUIET, "linear_solver": "mumps"}
+        if verbose:
+            ipopt["print_level"] = 5
         ipopt.update(ipopt_options)
         opts = {"expand": True, "print_time": verbose, "error_on_fail": False,
                 "ipopt": ipopt}

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..defaults import PRESSURE_MARGIN
 from ..errors import ArgumentError, FileError, KoopocError, SolverError, check_positive
 from ..koopman import load
 from .control.schedule_mpc import ScheduleMPC
 from .names import DISCHARGE, SUCTION, StationNames, of_kind, pressure_rows, stations_of
 from .schedule import Schedule
-
-PRESSURE_MARGIN = 150.0     # kPa, problems/pipeline.py's: three times the shipped model's worst one-step RMS discharge error
 
 
 @dataclass(frozen=True)

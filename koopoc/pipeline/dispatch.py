@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
+from ..defaults import IPOPT_QUIET
 from ..errors import ArgumentError, KoopocError, check_positive
 
 
@@ -305,7 +306,7 @@ def _solve_lineup(line, flow, mask, sense=-1.0):
         opti.minimize(power / 1e3)
     start = _starting_speeds(line, flow, mask, lo, hi)
     opti.set_initial(fr, start)
-    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "max_iter": 200, "tol": 1e-10})
+    opti.solver("ipopt", {"print_time": False}, {**IPOPT_QUIET, "max_iter": 200, "tol": 1e-10})
     try:
         sol = opti.solve()
     except RuntimeError:

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 from .. import __version__
 from ..data.historian import by_lineup, read, timestamps
+from ..defaults import DATA_CACHE, NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import KoopocError
 from ..files import new_run_folder
 from ..koopman import load
@@ -39,7 +40,7 @@ def historian_frame(problem: PipelineProblem, cache=None):
     ``cache`` (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
     import pandas as pd
 
-    cache = cache_dir() / "data" if cache is None else cache
+    cache = cache_dir() / DATA_CACHE if cache is None else cache
     spec = problem.historian
     if spec.path is not None:
         path = Path(spec.path)
@@ -104,7 +105,7 @@ def train_model(problem: PipelineProblem, folder, *, progress: bool = True, comm
     train, val, test = historian_splits(problem)
     spec = problem.model
     training = dict(spec.training)
-    Sp, T = training.get("num_shifts", 7), training.get("num_shifts_middle", 7)
+    Sp, T = training.get("num_shifts", NUM_SHIFTS), training.get("num_shifts_middle", NUM_SHIFTS_MIDDLE)
     start = time.perf_counter()
     deep = DeepKoopman(train.nx, train.nu, **spec.deep).fit(train, val, progress=progress, **training)
     wall = time.perf_counter() - start

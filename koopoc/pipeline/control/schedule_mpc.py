@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...defaults import QP_SOLVER
 from ...errors import ArgumentError, as_array, check_positive
 from ...mpc.koopman import KoopmanMPC, as_lifted
 from ..names import pressure_rows, stations_of
@@ -75,7 +76,7 @@ class ScheduleMPC:
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, du_max=None, measure=None,
                  flow_column: int | None = None, move_blocks=None, bias_gain: float = 0.3,
                  pressure_margin: float = 0.0, integral_time: float | None = None, integral_band: float = 0.05,
-                 solver: str = "daqp"):
+                 solver: str = QP_SOLVER):
         model = as_lifted(model)
         names = list(model.state_names)
         if "delivery_flow" not in names:
