@@ -264,3 +264,21 @@ def test_gymnasium_internal_state_steps_the_environments_equations():
     # Pendulum-v1: thdot' = thdot + (3 g / (2 l) sin th + 3 / (m l^2) u) dt, clipped to 8; th' = th + thdot' dt
     new_thdot = thdot + (3 * 10.0 / 2 * np.sin(th) + 3.0 * u) * 0.05
     np.testing.assert_allclose(pend.step([th, thdot], [u]), [th + new_thdot * 0.05, new_thdot], rtol=1e-12)
+
+
+def test_the_shipped_mountaincar_controller_reaches_the_goal_from_starts_the_task_does_not_have():
+    pytest.importorskip("gymnasium")
+    from koopoc.problem import load_problem
+    from koopoc.run import shipped_controllers
+
+    problem = load_problem("mountaincar")
+    label, _ = problem.model.controllers[1]
+    mpc = shipped_controllers(problem, 1)[label]       # loaded from its folder: no training, no torch
+    assert mpc.prediction == "relifted" and mpc.horizon == problem.mpc.horizon
+    car = problem.plant_at(1)
+    ref = np.tile(problem.task.target, (121, 1))
+    for seed in (5, 6):                                  # the task's cases are seeds 0-4
+        res = kp.simulate(car, mpc, car.reset(seed), ref, steps=120)
+        k = problem.task.reached(res.x)
+        assert k is not None and k < 100, (seed, k)      # the energy-pumping rule takes 106-109 from 0-4
+        assert all(s.success for s in res.stats[:k])
