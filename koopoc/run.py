@@ -61,7 +61,10 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
     shipped = problem.model.shipped.get(multiple)
     if problem.model.deep:
         use_shipped = bool(shipped) and not retrain and Path(shipped, "model.json").exists()
-        if problem.model.bilinear_refit or not use_shipped:
+        n_members = 1 + len(problem.model.ensemble_seeds)
+        refit_label = f"{DEEP}, bilinear refit" + (f", average of {n_members}" if n_members > 1 else "")
+        refitted = problem.model.bilinear_refit and refit_label not in skip   # not where its controller is shipped
+        if refitted or not use_shipped:
             DeepKoopman = learner_class()   # torch only when a model is trained or refitted
         seeds = (None, *problem.model.ensemble_seeds)
         fit_train = problem.model.augmented(train)     # what the lifts train and refit on
@@ -81,9 +84,7 @@ def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrai
                 main = folder / "models" / f"{problem.name}-x{multiple}"
                 folders.append(deep.save(main if s is None else member_folder(main, s)))
         models[DEEP] = load(folders[0])
-        n_members = 1 + len(problem.model.ensemble_seeds)
-        refit_label = f"{DEEP}, bilinear refit" + (f", average of {n_members}" if n_members > 1 else "")
-        if problem.model.bilinear_refit and refit_label not in skip:
+        if refitted:
             # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
             # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
             equilibria = problem.model.equilibria or None

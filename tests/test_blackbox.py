@@ -282,3 +282,17 @@ def test_the_shipped_mountaincar_controller_reaches_the_goal_from_starts_the_tas
         k = problem.task.reached(res.x)
         assert k is not None and k < 100, (seed, k)      # the energy-pumping rule takes 106-109 from 0-4
         assert all(s.success for s in res.stats[:k])
+
+
+def test_the_mountaincar_models_need_no_torch_where_the_refits_controller_is_shipped(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    import koopoc.run as run
+    from koopoc.problem import load_problem
+
+    problem = load_problem("mountaincar")
+    monkeypatch.setattr(run, "learner_class", lambda: pytest.fail("torch was asked for"))
+    car = problem.plant_at(1)
+    data = kp.data.random_excitation(car, 12, 40, x0_low=[-1.2, -0.07], x0_high=[0.6, 0.07], hold=20, seed=0)
+    shipped = run.shipped_controllers(problem, 1)
+    models = run.fit_models(problem, 1, data, data, tmp_path, False, False, skip=set(shipped))
+    assert sorted(models) == ["DMDc", "Deep Koopman", "RBF EDMD"] and list(shipped) == [problem.model.controllers[1][0]]
