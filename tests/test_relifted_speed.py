@@ -133,6 +133,23 @@ def test_the_compiled_prediction_equals_casadi_s(name):
     _check_against_reference(fast, reference, model)
 
 
+@needs_kernel
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_the_compiled_jacobians_hold_over_a_horizon_past_the_layers_width(name):
+    """The kernel's slope buffer is one value per horizon step (and input), not one per layer
+    unit: a re-lifted MPC at horizons above ~64 wrote past it and crashed (found at N = 80 on the
+    mountain car)."""
+    model = MODELS[name]
+    fast, reference = NetworkReliftedPrediction(model, compiled=True), ReliftedPrediction(model, 150)
+    x0, U = _plan(model, n=150, seed=5)
+    U = 0.2 * U                                     # a bounded 150-step plan
+    X = reference.rollout(x0, U)
+    assert np.all(np.isfinite(X))
+    for (A_f, B_f), (A_r, B_r) in zip(fast.jacobians_along(X, U), reference.jacobians_along(X, U)):
+        np.testing.assert_allclose(A_f, A_r, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(B_f, B_r, rtol=0, atol=ATOL)
+
+
 def _check_against_reference(fast, reference, model):
     x0, U = _plan(model)
     X = reference.rollout(x0, U)

@@ -422,7 +422,8 @@ static void advance(const net_t *n, const double *z, const double *u, double *x_
 
 int relift_work_size(const int *ip, int steps) {
     int m = (steps * (1 + ip[NT]) + 7) / 8 * 8;
-    return 2 * ip[MAXW] * (m > 1 ? m : 1) + ip[NZ] + ip[MAXW] * 2;
+    int rollout = ip[NZ] + ip[MAXW] * 2, jacobians = m + ip[MAXW];   /* relift_jacobians: slope (m), f */
+    return 2 * ip[MAXW] * (m > 1 ? m : 1) + (rollout > jacobians ? rollout : jacobians);
 }
 
 /* X (N + 1, nx): x0 and the states along U (N, nu) */
@@ -481,7 +482,7 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
     parse(ip, dp, &n);
     /* m: the rows' stride, padded to whole tiles of block_gemm (the pad columns stay zero) */
     int nx = n.nx, nu = n.nu, nt = n.nt, nf = n.nf, m = (N * (1 + nt) + 7) / 8 * 8;
-    double *G = work, *H = work + n.maxw * m, *slope = H + n.maxw * m, *f = slope + n.maxw;
+    double *G = work, *H = work + n.maxw * m, *slope = H + n.maxw * m, *f = slope + m;
     memset(G, 0, sizeof(double) * nf * m);
     for (int s = 0; s < N; ++s) {
         const double *x = X + s * nx;
