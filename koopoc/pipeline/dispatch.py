@@ -16,6 +16,7 @@ The operator's own rule, one common frequency for all running stations, is :func
 from __future__ import annotations
 
 import itertools
+import weakref
 from dataclasses import dataclass
 
 import casadi as ca
@@ -276,37 +277,16 @@ def _solve_lineup(line, flow, mask, sense=-1.0):
     minimum (sense 1) or maximum (sense -1).
     Returns (speeds or None, power or None, status); a solution is kept only when IPOPT succeeded
     and the steady state at its speeds meets the limits."""
-    running = np.flatnonzero(mask)
-    lo = np.array([line.stations[i].f_min for i in running])
-    hi = np.array([line.stations[i].f_max for i in running])
-    opti = ca.Opti()
-    fr = opti.variable(len(running))
-    speeds = ca.vertcat(*[fr[list(running).index(i)] if on else 0 for i, on in enumerate(mask)])
-    q = opti.variable() if flow is None else flow
-    heads, gains = line.steady_heads(speeds, q)
-    terminal = line.head_imbalance(speeds, q)
-    opti.subject_to(terminal == 0)
-    opti.subject_to(opti.bounded(lo, fr, hi))
-    kpm = line._kpa_per_m
-    for j, st in enumerate(line.stations):
-        suction = (heads[j] - st.elevation) * kpm
-        limits = [(suction + gains[j] * kpm) / line.maop <= 1] + ([suction / line.min_suction >= 1] if j else [])
-        for limit in limits:
-            if ca.MX(limit).is_constant():  # a stopped station's pressures at a fixed flow
-                if not float(ca.evalf(limit)):
-                    return None, None, f"pressure limit at {st.name} broken whatever the speeds"
-            else:
-                opti.subject_to(limit)
-    power = sum(line.pump_power(line.stations[i], speeds[i], q / 3600.0) for i in running)
+    nlp = _lineup_nlp(line, mask, flow is not None, sense)
+    running, lo, hi, opti, fr, q = nlp["running"], nlp["lo"], nlp["hi"], nlp["opti"], nlp["fr"], nlp["q"]
+    if flow is not None:
+        opti.set_value(q, flow)
+    for name, holds in nlp["fixed_limits"]:     # a stopped station's pressures, set by the flow alone
+        if not float(holds(0.0 if flow is None else flow)):
+            return None, None, f"pressure limit at {name} broken whatever the speeds"
     if flow is None:
-        opti.subject_to(q >= 0)
-        opti.minimize(sense * q / 100.0)
         opti.set_initial(q, 500.0)
-    else:
-        opti.minimize(power / 1e3)
-    start = _starting_speeds(line, flow, mask, lo, hi)
-    opti.set_initial(fr, start)
-    opti.solver("ipopt", {"print_time": False}, {**IPOPT_QUIET, "max_iter": 200, "tol": 1e-10})
+    opti.set_initial(fr, _starting_speeds(line, flow, mask, lo, hi))
     try:
         sol = opti.solve()
     except RuntimeError:
@@ -319,7 +299,51 @@ def _solve_lineup(line, flow, mask, sense=-1.0):
     q_value = flow if flow is not None else float(sol.value(q))
     if not _meets_limits(line, f, q_value):
         return None, None, "limits not met at the solution"
-    return f, float(sol.value(power)), opti.stats()["return_status"]
+    return f, float(sol.value(nlp["power"])), opti.stats()["return_status"]
+
+
+_NLPS = weakref.WeakKeyDictionary()   # line -> {(line-up, flow fixed?, sense): its NLP}, built once
+
+
+def _lineup_nlp(line, mask, fixed, sense):
+    """One line-up's NLP, built on first use and kept with the line: the flow a parameter (set by
+    each solve) when ``fixed``, else a variable whose minimum (sense 1) or maximum (-1) is sought.
+    A pressure limit that the speeds cannot move (a stopped station's at a fixed flow) is no
+    constraint: it is kept as a Function of the flow, checked before each solve."""
+    key = (tuple(bool(m) for m in mask), fixed, None if fixed else sense)
+    built = _NLPS.setdefault(line, {})
+    if key in built:
+        return built[key]
+    running = np.flatnonzero(mask)
+    lo = np.array([line.stations[i].f_min for i in running])
+    hi = np.array([line.stations[i].f_max for i in running])
+    opti = ca.Opti()
+    fr = opti.variable(len(running))
+    speeds = ca.vertcat(*[fr[list(running).index(i)] if on else 0 for i, on in enumerate(mask)])
+    q = opti.parameter() if fixed else opti.variable()
+    heads, gains = line.steady_heads(speeds, q)
+    terminal = line.head_imbalance(speeds, q)
+    opti.subject_to(terminal == 0)
+    opti.subject_to(opti.bounded(lo, fr, hi))
+    kpm = line._kpa_per_m
+    fixed_limits = []
+    for j, st in enumerate(line.stations):
+        suction = (heads[j] - st.elevation) * kpm
+        limits = [(suction + gains[j] * kpm) / line.maop <= 1] + ([suction / line.min_suction >= 1] if j else [])
+        for limit in limits:
+            if not ca.depends_on(limit, fr) and not (not fixed and ca.depends_on(limit, q)):
+                fixed_limits.append((st.name, ca.Function("limit", [q], [limit])))
+            else:
+                opti.subject_to(limit)
+    power = sum(line.pump_power(line.stations[i], speeds[i], q / 3600.0) for i in running)
+    if fixed:
+        opti.minimize(power / 1e3)
+    else:
+        opti.subject_to(q >= 0)
+        opti.minimize(sense * q / 100.0)
+    opti.solver("ipopt", {"print_time": False}, {**IPOPT_QUIET, "max_iter": 200, "tol": 1e-10})
+    built[key] = dict(running=running, lo=lo, hi=hi, opti=opti, fr=fr, q=q, power=power, fixed_limits=fixed_limits)
+    return built[key]
 
 
 def _meets_limits(line, f, flow) -> bool:

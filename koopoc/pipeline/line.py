@@ -230,6 +230,7 @@ class Pipeline(Plant):
                              + (LINE_POWER,))
         self.output_units = ("m3/h",) + ("kPa",) * (2 * n) + ("kW",) * (n + 1)
         self.h = ca.Function("h", [x], [self._outputs(x)], ["x"], ["y"])
+        self._imbalance = None  # head_imbalance on numbers, built on first use
         self.flow_index = n - 1  # the delivery flow in the state
         self.speed_slice = slice(2 * n - 1, 3 * n - 1)  # the drive speeds in the state
 
@@ -391,17 +392,24 @@ class Pipeline(Plant):
 
     def head_imbalance(self, f, flow):
         """The terminal's head from :meth:`steady_heads` minus its held head (m); zero at equilibrium,
-        decreasing in ``flow``.
+        decreasing in ``flow``. A CasADi expression for symbolic ``f`` or ``flow``; for numbers, a
+        float from one call of the same expression built once as a Function (the root searches of
+        :meth:`steady_state` and the dispatch call it thousands of times).
 
         Parameters
         ----------
         f : array_like, shape (n_stations,)
             Speed set points, Hz (0 = stopped).
         flow : float
-            m^3/s.
+            m^3/h, as :meth:`steady_heads` takes it.
         """
-        heads, _ = self.steady_heads(f, flow)
-        return heads[-1] - self._node_heads(ca.DM.zeros(self.nx))[-1]
+        if isinstance(f, (ca.SX, ca.MX)) or isinstance(flow, (ca.SX, ca.MX)):
+            heads, _ = self.steady_heads(f, flow)
+            return heads[-1] - self._node_heads(ca.DM.zeros(self.nx))[-1]
+        if self._imbalance is None:
+            fs, qs = ca.SX.sym("f", self.n_stations), ca.SX.sym("flow")
+            self._imbalance = ca.Function("head_imbalance", [fs, qs], [self.head_imbalance(fs, qs)])
+        return float(self._imbalance(np.reshape(np.asarray(f, dtype=float), -1), float(flow)))
 
     def steady_state(self, f) -> np.ndarray:
         """The equilibrium state at speed set points ``f`` (Hz; 0 = stopped): every segment carries
