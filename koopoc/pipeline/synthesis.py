@@ -21,7 +21,7 @@ from .dispatch import common_frequency, deliverable_range, optimal
 from .line import Pipeline
 from .names import DISCHARGE, FLOW, POWER, SETPOINT, SUCTION, pipeline_tags, signal
 
-SYNTHESIS_VERSION = 3  # bumped whenever the same seed would give another record (cache keys use it)
+SYNTHESIS_VERSION = 4  # bumped whenever the same seed would give another record (cache keys use it)
 
 
 NOISE = {FLOW: 1.5, SUCTION: 4.0, DISCHARGE: 6.0, POWER: 8.0}  # sensor standard deviations
@@ -194,6 +194,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
             u = np.clip(common + trim, [s.f_min for s in line.stations], [s.f_max for s in line.stations])
         return u
 
+    simulate = _chunk_simulator(line, steps)
     X, U, targets = [], [], []
     for c in range(chunks):
         t = c * steps
@@ -218,7 +219,7 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
         else:
             u = operators(t, x)
         U_chunk = np.tile(u, (steps, 1))
-        X_chunk = line.simulate(x, U_chunk)
+        X_chunk = simulate(x, U_chunk)
         X.append(X_chunk[:-1])
         U.append(U_chunk)
         targets.append(np.full(steps, target))
@@ -243,6 +244,22 @@ def synthesize(line=None, *, hours: float = 24.0, seed: int = 0, start="2026-03-
     if path is not None:
         record.write(path)
     return record
+
+
+def _chunk_simulator(line, steps: int):
+    """``line.simulate(x, U)`` for U (steps, nu), the same rollout Function evaluated in place on
+    fixed arrays (a third of the time of a call that converts its arguments and result)."""
+    buffer, evaluate = line.rollout_function(steps).buffer()
+    x_in, u_in, x_out = np.zeros(line.nx), np.zeros((steps, line.nu)), np.zeros((steps, line.nx))
+    for i, a in enumerate((x_in, u_in)):   # row-major (steps, n) is CasADi's column-major (n, steps)
+        buffer.set_arg(i, memoryview(a))
+    buffer.set_res(0, memoryview(x_out))
+
+    def simulate(x, U, buffer=buffer):   # the buffer lives as long as this function
+        x_in[:], u_in[:] = x, U
+        evaluate()
+        return np.vstack([x_in, x_out])
+    return simulate
 
 
 def _common_flow(line, pick) -> float:
