@@ -27,20 +27,12 @@ def test_the_main_problems_ship_models():
             assert all((root / member_folder(folder, s) / "card.json").exists() for s in spec.ensemble_seeds), name
 
 
-@pytest.fixture(scope="module")
-def historian_cache(tmp_path_factory):
-    """One cache for the pipeline models: their historian is regenerated once, not per model."""
-    return tmp_path_factory.mktemp("historian")
-
-
-@pytest.fixture(scope="module")
-def data_cache(tmp_path_factory):
-    """One cache for the problems' data: models of one problem (an ensemble's members) share it."""
-    return tmp_path_factory.mktemp("data")
-
-
 @pytest.mark.parametrize("folder", MODELS, ids=[p.name for p in MODELS])
-def test_card_metrics_hold(folder, data_cache, historian_cache):
+def test_card_metrics_hold(folder):
+    """The data come from the session's own cache (tests/conftest.py), filled by whichever test of
+    this session generated them first with the same generator, settings and seed: the models of
+    one problem (an ensemble's members, a problem's intervals) and the other tests that run the
+    shipped problems share one generation."""
     card = json.loads((folder / "card.json").read_text())
     problem = load_problem(card["problem"])
     model = kp.load(folder)
@@ -52,13 +44,13 @@ def test_card_metrics_hold(folder, data_cache, historian_cache):
         lineup = card["data"]["historian"]["lineup"]
         if lineup:
             problem = problem.for_lineup([s.station for s in kp.pipeline.names.stations_of(lineup)])
-        _, val, test = historian_splits(problem, cache=historian_cache)
+        _, val, test = historian_splits(problem)
         training = card["settings"]["training"]
         for name, data in (("val", val), ("test", test)):
             loss = koopman_loss(model, data, training["num_shifts"], training["num_shifts_middle"])
             np.testing.assert_allclose(loss["total"], card["metrics"][name]["total"], rtol=1e-6)
         return
-    data = cached_data(problem, card["interval_multiple"], cache=data_cache)
+    data = cached_data(problem, card["interval_multiple"])
     test = data.split(problem.data.split, seed=problem.data.seed)[2]
     assert len(test) == card["data"]["n_test"]
     training = card["settings"]["training"]

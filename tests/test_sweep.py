@@ -20,13 +20,17 @@ from koopoc.sweep_results import best_trial, pareto_set, rank_correlation
 
 pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
 
+# one pass over the windows an epoch (min_epoch_batches=0) unless a test needs a long trial: what
+# these tests check is the study's bookkeeping, not the fit, and the default 100 batches an epoch
+# was most of each trial's time
 TINY = '''
 import koopoc as kp
 problem = kp.Problem(
     name="tiny", plant=kp.plants.DubinsCar, dt=0.01,
     data=kp.DataSpec(kp.data.dubins_bezier, params={{"n_traj": 10, "n_points": 60}}, seed=0),
     model=kp.ModelSpec(deep={{"num_real": 2, "num_complex_pairs": 1, "widths": (8,)}},
-                       training={{"epochs": {epochs}, "batch_size": 64, "patience": 100}}, refit=True),
+                       training={{"epochs": {epochs}, "batch_size": 64, "patience": 100, "min_epoch_batches": {batches}}},
+                       refit=True),
     mpc=kp.MPCSpec(horizon=5, Q=(100.0, 100.0, 10.0, 10.0), R=(1e-2, 1e-2), use_input_reference=True),
     task=kp.TrackingTask(n_references=1, mae_max=0.05),
     search_space={{"num_shifts": (1, 4), "num_shifts_middle": (1, 4), "num_real": (1, 3),
@@ -40,9 +44,9 @@ def tiny(tmp_path, monkeypatch):
     """A tiny problem file in a fresh working folder (its data cache and runs/ land there)."""
     monkeypatch.chdir(tmp_path)
 
-    def write(epochs=2):
+    def write(epochs=2, batches=0):
         path = tmp_path / f"tiny{epochs}.py"
-        path.write_text(TINY.format(epochs=epochs))
+        path.write_text(TINY.format(epochs=epochs, batches=batches))
         return str(path)
     return write
 
@@ -72,7 +76,8 @@ def test_trial_settings_sends_each_name_to_model_or_fit(tiny):
     problem = load_problem(tiny())
     deep, training = trial_settings(problem, {"num_real": 3, "widths": (4,), "lr": 5e-3, "num_shifts": 2})
     assert deep["num_real"] == 3 and deep["widths"] == (4,) and deep["num_complex_pairs"] == 1
-    assert training == {"epochs": 2, "batch_size": 64, "patience": 100, "lr": 5e-3, "num_shifts": 2}
+    assert training == {"epochs": 2, "batch_size": 64, "patience": 100, "min_epoch_batches": 0, "lr": 5e-3,
+                        "num_shifts": 2}
     with pytest.raises(KoopocError, match="'colour' is neither"):
         trial_settings(problem, {"colour": 1})
 
@@ -121,7 +126,7 @@ def test_two_workers_share_one_study_and_a_rerun_resumes(tiny):
 
 
 def test_a_killed_worker_leaves_a_failed_trial_and_the_rerun_completes(tiny):
-    problem_file = tiny(epochs=400)
+    problem_file = tiny(epochs=400, batches=100)      # trials that run until they are killed
     config = SweepConfig(problem=problem_file, trials=2, heartbeat=1, export="best", progress=False)
     cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "2", "--heartbeat", "1", "--quiet"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -149,7 +154,7 @@ def test_sweep_refuses_bad_objectives_and_empty_space(tiny, capsys):
     assert main(["sweep", tiny(), "--objectives", "training"]) == 2
     assert "objectives" in capsys.readouterr().err
     path = tiny().replace("tiny2", "nospace")
-    open(path, "w").write(TINY.format(epochs=2).split("    search_space")[0] + ")\n")
+    open(path, "w").write(TINY.format(epochs=2, batches=0).split("    search_space")[0] + ")\n")
     assert main(["sweep", path, "--trials", "1"]) == 2
     assert "no search_space" in capsys.readouterr().err
 
@@ -196,7 +201,7 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_workers_die_with_a_killed_parent_and_the_rerun_reports_no_running_trial(tiny):
-    problem_file = tiny(epochs=400)
+    problem_file = tiny(epochs=400, batches=100)      # trials that run until they are killed
     config = SweepConfig(problem=problem_file, trials=4, workers=2, heartbeat=1, export="best", progress=False)
     cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "4", "--workers", "2",
            "--heartbeat", "1", "--quiet"]
