@@ -16,7 +16,6 @@ The operator's own rule, one common frequency for all running stations, is :func
 from __future__ import annotations
 
 import itertools
-import weakref
 from dataclasses import dataclass
 
 import casadi as ca
@@ -302,16 +301,19 @@ def _solve_lineup(line, flow, mask, sense=-1.0):
     return f, float(sol.value(nlp["power"])), opti.stats()["return_status"]
 
 
-_NLPS = weakref.WeakKeyDictionary()   # line -> {(line-up, flow fixed?, sense): its NLP}, built once
+_NLPS: dict = {}   # (line's steady-state data, line-up, flow fixed?, sense) -> its NLP, built once a process
 
 
 def _lineup_nlp(line, mask, fixed, sense):
-    """One line-up's NLP, built on first use and kept with the line: the flow a parameter (set by
-    each solve) when ``fixed``, else a variable whose minimum (sense 1) or maximum (-1) is sought.
-    A pressure limit that the speeds cannot move (a stopped station's at a fixed flow) is no
-    constraint: it is kept as a Function of the flow, checked before each solve."""
+    """One line-up's NLP, built on first use and kept for every line with the same stations,
+    segments and parameters (what the steady state depends on; the sampling time does not): the
+    flow a parameter (set by each solve) when ``fixed``, else a variable whose minimum (sense 1)
+    or maximum (-1) is sought. A pressure limit that the speeds cannot move (a stopped station's
+    at a fixed flow) is no constraint: it is kept as a Function of the flow, checked before each
+    solve."""
+    key = (type(line), line.stations, line.segments, tuple(sorted(line.params.items())))
+    built = _NLPS.setdefault(key, {})
     key = (tuple(bool(m) for m in mask), fixed, None if fixed else sense)
-    built = _NLPS.setdefault(line, {})
     if key in built:
         return built[key]
     running = np.flatnonzero(mask)
