@@ -342,8 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "CasADi's generated conic does")
     exp.set_defaults(func=_cmd_export_c)
 
-    conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 (CasADi Function files) in the "
-                          "current, data-only format; reads those files, so use it only on folders you trust")
+    conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 in the current, data-only "
+                          "format, from its weights or dictionary and C (its CasADi files are never read)")
     conv.add_argument("folder", nargs="+", help="model folders to convert in place")
     conv.set_defaults(func=_cmd_convert_model)
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import koopoc as kp
+from koopoc.koopman.folder import convert_legacy
 
 
 def quadratic_lift_model():
@@ -139,17 +140,27 @@ def test_a_planted_casadi_library_is_refused_and_never_runs(planted):
     assert ran.returncode == 0 and marker.exists()
 
 
-def test_convert_legacy_keeps_the_model_and_drops_the_casadi_files(tmp_path):
-    folder = tmp_path / "old"
+def _as_format_1(model, folder):
+    """``model`` written as koopoc wrote folders of format 1: its lift and read-out as CasADi
+    Function files beside matrices.npz and a header naming format_version 1."""
     folder.mkdir()
-    m = quadratic_lift_model()
-    m.lift_function.save(str(folder / "lift.casadi"))
-    m.decode_function.save(str(folder / "decode.casadi"))
-    np.savez(folder / "matrices.npz", A=m.A, B=m.B, C=m.C, x_mean=m.x_mean, x_std=m.x_std)
-    (folder / "notes.txt").write_text("kept")
+    model.lift_function.save(str(folder / "lift.casadi"))
+    model.decode_function.save(str(folder / "decode.casadi"))
+    np.savez(folder / "matrices.npz", A=model.A, B=model.B, C=model.C, x_mean=model.x_mean, x_std=model.x_std)
     (folder / "model.json").write_text(json.dumps({
-        "format": "koopoc.LiftedModel", "format_version": 1, "kind": "lifted", "dt": 0.1, "nx": 1, "nu": 1,
-        "k": 2, "state_names": ["p"], "input_names": ["u"], "angles": [], "info": {}}))
+        "format": "koopoc.LiftedModel", "format_version": 1, "kind": model.kind, "dt": model.dt, "nx": model.nx,
+        "nu": model.nu, "k": model.k, "state_names": list(model.state_names),
+        "input_names": list(model.input_names), "angles": list(model.angles), "info": model.info}))
+    return folder
+
+
+def test_convert_legacy_keeps_the_model_and_drops_the_casadi_files(tmp_path):
+    rng = np.random.default_rng(0)
+    X = np.cumsum(rng.normal(scale=0.1, size=(3, 30, 1)), axis=1)
+    data = kp.Trajectories([x for x in X], [rng.normal(size=(29, 1)) for _ in X], dt=0.1)
+    m = kp.EDMD(kp.dictionaries.Polynomial(3)).fit(data)
+    folder = _as_format_1(m, tmp_path / "old")
+    (folder / "notes.txt").write_text("kept")
     from koopoc.cli import main
 
     assert main(["convert-model", str(folder)]) == 0
@@ -158,6 +169,18 @@ def test_convert_legacy_keeps_the_model_and_drops_the_casadi_files(tmp_path):
     U = np.linspace(-1, 1, 6)[:, None]
     np.testing.assert_allclose(loaded.predict([0.4], U), m.predict([0.4], U), rtol=1e-15)
     assert json.loads((folder / "model.json").read_text())["lift"]["form"] == "expression"
+
+
+def test_convert_legacy_never_reads_the_casadi_files(planted, tmp_path):
+    folder, marker = planted
+    # a lift known only from its CasADi files is refused, and the planted library never runs
+    with pytest.raises(kp.KoopocError, match="exists only in its CasADi files.*save the model again"):
+        convert_legacy(folder)
+    assert not marker.exists()
+    custom = _as_format_1(quadratic_lift_model(), tmp_path / "custom")
+    with pytest.raises(kp.KoopocError, match="lift exists only in its CasADi files"):
+        convert_legacy(custom)
+    assert (custom / "lift.casadi").exists()           # refused: the folder is left as it was
 
 
 @pytest.mark.parametrize("name", ["matrices.npz", "model.json"])

@@ -14,7 +14,8 @@ Every file listed in the header is checked against its hash before it is read, s
 half-written folder is refused naming the file. Folders of format 1 kept their lift and read-out
 as serialised CasADi Functions, which can carry compiled code that runs when they are read
 (``jit_serialize="embed"``); they are refused, and :func:`convert_legacy` (``koopoc
-convert-model FOLDER``) turns a folder you trust into the current format once.
+convert-model FOLDER``) turns one into the current format once, from its data alone (the
+network's weights or the EDMD dictionary's config, and C), never reading the CasADi files.
 """
 from __future__ import annotations
 
@@ -229,13 +230,28 @@ def read(folder) -> LiftedModel:
 
 
 def convert_legacy(folder) -> Path:
-    """Rewrite a format-1 folder you trust in the current format, in place.
+    """Rewrite a format-1 folder in the current format, in place, from its data alone.
 
-    This reads its serialised CasADi Functions (``casadi.Function.load``), which runs any compiled
-    code they carry: use it only on folders you made or trust. The lift is then kept as its
-    network's weights or as an expression tape, the CasADi files are dropped, and every other
-    file is kept and hashed.
+    A format-1 folder kept its lift and read-out as serialised CasADi Functions, which can carry
+    compiled code that runs when they are read; they are never read here. The lift is rebuilt
+    from what the folder records as data: a Deep Koopman network's weights (``lift_network``) or
+    an EDMD dictionary's config (``info["dictionary"]``, fitted centres included), and the
+    read-out from C. A folder whose lift or read-out exists only in its CasADi files (a custom
+    dictionary, a decoder network) is refused: save it again from the code that made it. The
+    CasADi files are dropped and every other file is kept and hashed.
+
+    Parameters
+    ----------
+    folder : path-like
+        A format-1 model folder.
+
+    Returns
+    -------
+    Path
+        ``folder``, now in the current format.
     """
+    from .dictionaries import from_config
+
     folder = Path(folder)
     path = folder / MODEL_FILE
     try:
@@ -247,15 +263,27 @@ def convert_legacy(folder) -> Path:
                         f"{header.get('format') if isinstance(header, dict) else None!r} version "
                         f"{header.get('format_version') if isinstance(header, dict) else None!r}")
     mats = _arrays(folder)
+    only_in_casadi = (f"{folder}: its {{}} exists only in its CasADi files, which koopoc does not read (they can "
+                      "carry compiled code); save the model again from the code that made it")
+    info = header.get("info") if isinstance(header.get("info"), dict) else {}
+    dictionary = info.get("dictionary")
     try:
-        fns = [ca.Function.load(str(folder / name)) for name in LEGACY_FILES]
-    except RuntimeError as exc:
-        raise FileError(f"{folder}: cannot read its CasADi files ({str(exc).splitlines()[0]})") from None
-    network = DenseLift.from_saved(header["lift_network"], mats) if "lift_network" in header else None
-    model = LiftedModel(fns[0], fns[1], mats["A"], mats["B"], mats.get("C"), dt=header["dt"], N=mats.get("N"),
-                        state_names=header["state_names"], input_names=header["input_names"],
-                        angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
-                        kind=header["kind"], info=header.get("info"), lift_network=network)
+        if "lift_network" in header:
+            network = DenseLift.from_saved(header["lift_network"], mats)
+            lift = network.function()
+        elif isinstance(dictionary, dict) and dictionary.get("type") not in (None, "custom"):
+            network, lift = None, from_config(dictionary).function(header["nx"], "lift")
+        else:
+            raise FileError(only_in_casadi.format("lift"))
+        if "C" not in mats:
+            raise FileError(only_in_casadi.format("read-out (a decoder, no C)"))
+        decode, _ = _function({"form": "linear"}, "decode", mats, mats, path)
+        model = LiftedModel(lift, decode, mats["A"], mats["B"], mats["C"], dt=header["dt"], N=mats.get("N"),
+                            state_names=header["state_names"], input_names=header["input_names"],
+                            angles=header["angles"], x_mean=mats.get("x_mean"), x_std=mats.get("x_std"),
+                            kind=header["kind"], info=header.get("info"), lift_network=network)
+    except KeyError as exc:
+        raise FileError(f"{folder}: missing array or field {exc}") from None
     kept = [p for p in folder.iterdir() if p.is_file() and p.name not in (MODEL_FILE, MATRICES_FILE, *LEGACY_FILES)]
     with replaced_folder(folder, replaceable=lambda f: True) as tmp:
         for p in kept:
