@@ -348,6 +348,8 @@ def test_edmd_fit_equals_the_casadi_lift_and_lstsq_route(make, regularization, i
     assert np.abs(got - W).max() <= 1e-8 * np.abs(W).max()
     assert model.info["regression_rank"] == rank
     assert model.info["train_one_step_mse"] == pytest.approx(np.mean((T - Z @ W) ** 2), rel=1e-8)
+    scaling = data.scaling()    # read from the fit's channel-major arrays, bit for bit the data's own
+    assert np.array_equal(model.x_mean, scaling.x_mean) and np.array_equal(model.x_std, scaling.x_std)
     if model.info["readout"] == "regression":
         Y_all = _casadi_features(dic, np.concatenate(data.x_list))
         C_ref = reference_least_squares(Y_all, np.concatenate(data.x_list))[0].T

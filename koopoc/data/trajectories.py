@@ -90,6 +90,33 @@ class Scaling:
             raise ArgumentError(f"scaling: expected the x_ and the u_ statistics of one length each, got {sizes}")
         return cls(**values)
 
+    @classmethod
+    def of_samples(cls, X, U) -> "Scaling":
+        """The statistics of the state samples X (n, nx) and input samples U (m, nu).
+
+        Read channel by channel along memory: arrays stored channel-major (Fortran order, as
+        ``EDMD.fit`` keeps its tall arrays) are read in place, others copied once.
+
+        Parameters
+        ----------
+        X : ndarray (n, nx)
+            State samples.
+        U : ndarray (m, nu)
+            Input samples.
+
+        Returns
+        -------
+        Scaling
+        """
+        def stats(A):
+            A = np.ascontiguousarray(A.T)    # one channel a row: the reductions run along memory (10-30x faster)
+            mean, std = A.mean(axis=1), A.std(axis=1)
+            std = np.where(std <= 1e-12 * np.abs(A).max(axis=1, initial=0.0), 1.0, std)
+            return mean, std, A.min(axis=1, initial=np.inf), A.max(axis=1, initial=-np.inf)
+
+        (xm, xs, xlo, xhi), (um, us, ulo, uhi) = stats(np.asarray(X, dtype=float)), stats(np.asarray(U, dtype=float))
+        return cls(xm, xs, um, us, xlo, xhi, ulo, uhi)
+
 
 class Trajectories:
     """Sampled trajectories x[0..T_i], u[0..T_i-1] of one plant at a fixed sampling time.
@@ -369,15 +396,7 @@ class Trajectories:
         """Mean, std, min, max per channel over all samples; a std of 0 becomes 1 (see `Scaling`)."""
         if self.nu and self.n_samples == 0:
             raise ArgumentError("u: expected at least one input sample for scaling, got none (all T_i = 0)")
-
-        def stats(A):
-            A = np.ascontiguousarray(A.T)    # one channel a row: the reductions run along memory (10-30x faster)
-            mean, std = A.mean(axis=1), A.std(axis=1)
-            std = np.where(std <= 1e-12 * np.abs(A).max(axis=1, initial=0.0), 1.0, std)
-            return mean, std, A.min(axis=1, initial=np.inf), A.max(axis=1, initial=-np.inf)
-
-        (xm, xs, xlo, xhi), (um, us, ulo, uhi) = stats(np.concatenate(self._x)), stats(np.concatenate(self._u))
-        return Scaling(xm, xs, um, us, xlo, xhi, ulo, uhi)
+        return Scaling.of_samples(np.concatenate(self._x), np.concatenate(self._u))
 
     # -- files --------------------------------------------------------------------------------
     @staticmethod

@@ -22,10 +22,10 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from ..data.trajectories import Trajectories
+from ..data.trajectories import Scaling, Trajectories
 from ..errors import ArgumentError, check_choice
 from .base import LiftedModel
-from .dictionaries import Delay, Dictionary
+from .dictionaries import Delay, Dictionary, Identity
 
 logger = logging.getLogger(__name__)
 
@@ -159,9 +159,11 @@ def _residual_products(Z, T, W, *, gram: bool = True, squares: bool = False):
     n, q = T.shape
     ZtR, ss = np.zeros((Z.shape[1], q)), 0.0
     step = max(1024, 2**18 // max(1, Z.shape[1] + q))
+    block = np.empty((min(step, n), q))    # one buffer for every block: no fresh pages after the first
     for lo in range(0, n, step):
         Zb = Z[lo:lo + step]
-        R = T[lo:lo + step] - Zb @ W
+        R = block[:len(Zb)]
+        np.subtract(T[lo:lo + step], np.matmul(Zb, W, out=R), out=R)
         if gram:
             ZtR += Zb.T @ R
         if squares:
@@ -398,11 +400,19 @@ class EDMD:
             raise ArgumentError(f"dictionary: {self.dictionary!r} on {nx} states has {k:,} features, more than "
                                 f"EDMD fits ({MAX_FEATURES:,}: the regression's k^2 memory and the lift's size); "
                                 "choose a smaller degree or fewer centres")
-        X_all = np.concatenate(train.x_list)
+        # the tall arrays are kept channel-major (Fortran order): the scaling reads them in place and
+        # the regressors' copies move contiguous runs. Their fresh pages, not the products, were most
+        # of a DMDc fit's time.
+        X_all = np.empty((nx, sum(map(len, train.x_list)))).T
+        start = 0
+        for x in train.x_list:
+            X_all[start:start + len(x)] = x
+            start += len(x)
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)
         k = lift.size1_out(0)
-        Y_all = self._features(X_all, k)
+        # the identity's features are the states themselves: no copy of the tall array
+        Y_all = X_all if isinstance(self.dictionary, Identity) else self._features(X_all, k)
         if not np.all(np.isfinite(Y_all)):
             raise ArgumentError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         U_all = np.concatenate(train.u_list)
@@ -428,7 +438,7 @@ class EDMD:
             readout, C = "exact", np.hstack([np.eye(nx), np.zeros((nx, k - nx))])
         y = ca.SX.sym("y", k)
         decode = ca.Function("decode", [y], [ca.mtimes(ca.DM(C), y)], ["y"], ["x"])
-        scaling = train.scaling()
+        scaling = Scaling.of_samples(X_all, Z[:, k:k + U_all.shape[1]])
         info = {"dictionary": self.dictionary.config(), "regularization": self.regularization,
                 "input_form": self.input_form, "equilibria": held,
                 "readout": readout, "n_transitions": int(Z.shape[0]), "regression_rank": rank,
