@@ -2,9 +2,12 @@
 
 The network lifts x to y, advances y+ = A y + B u with constant matrices (or, in the bilinear
 input form, y+ = A y + B u + sum_i u_i N_i y), and reads x back out.
-Training lives in ``train.py``, the losses in ``losses.py``, the torch -> CasADi export and the
-model folder in ``export.py``. Importing this module imports torch; ``import koopoc`` does not
-(``kp.DeepKoopman`` is resolved lazily), so saved models serve MPC without torch.
+The model owns its settings, the data's scaling and names, and its network (``deepnet.py``);
+training is the trainer's (``train.py``: :class:`~koopoc.koopman.train.Trainer`), the
+least-squares refit ``refit.py``'s, the losses ``losses.py``'s, the torch -> CasADi export and
+the model folder ``export.py``'s. They use the model through its public methods only, and this
+module is the only one that imports them all. Importing it imports torch; ``import koopoc`` does
+not (``kp.DeepKoopman`` is resolved lazily), so saved models serve MPC without torch.
 """
 from __future__ import annotations
 
@@ -13,219 +16,19 @@ import logging
 
 import numpy as np
 import torch
-from torch import nn
 
 from ..data.delay import delay_embed, delay_size
 from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, as_angle_indices, as_array, check_choice, check_positive
-from . import export as _export, losses as _losses, train as _train
+from . import export as _export, losses as _losses, refit as _refit
+from .deepnet import ACTIVATIONS, KoopmanNet
+from .train import Trainer, TrainOptions
 
 logger = logging.getLogger(__name__)
-
-ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
-
-
-def _mlp(sizes, activation: str) -> nn.Sequential:
-    """Linear layers between ``sizes`` with ``activation`` after all but the last (a linear output)."""
-    layers = [nn.Linear(n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:])]
-    between = [[layer, ACTIVATIONS[activation]()] for layer in layers[:-1]]
-    return nn.Sequential(*[m for pair in between for m in pair], layers[-1])
-
-
-def inverse_tanh(v):  # inverse of tanh and of sigmoid, for starting values of bounded parameters
-    return np.arctanh(np.clip(v, -1 + 1e-6, 1 - 1e-6))
-
-
-def logit(v):
-    return np.log(np.clip(v, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(v, 1e-6, 1 - 1e-6))
-
 
 #: The most weights an encoder may have: beyond it one epoch on a CPU takes hours and the
 #: network's memory grows past a workstation's.
 MAX_WEIGHTS = 20_000_000
-
-
-class KoopmanNet(nn.Module):
-    """The torch module: features -> encoder -> y, y+ = A y + B (u / u_std), decoder or C.
-
-    Buffers ``x_mean``, ``x_std``, ``u_std`` hold the scaling (see DeepKoopman's Notes).
-    """
-
-    def __init__(self, nx, nu, angles, num_real, num_complex_pairs, widths, activation,
-                 include_state, stable, rho_max, input_form="linear", encoder_states=None):
-        super().__init__()
-        self.nx, self.nu, self.angles = nx, nu, tuple(angles)
-        # the states the encoder sees standardised (all by default; see DeepKoopman's ignorable)
-        self.encoder_states = tuple(range(nx)) if encoder_states is None else tuple(encoder_states)
-        self.num_real, self.num_complex_pairs = num_real, num_complex_pairs
-        self.include_state, self.stable, self.rho_max = include_state, stable, rho_max
-        self.m = num_real + 2 * num_complex_pairs
-        self.k = self.m + (nx if include_state else 0)
-        for name, n in (("x_mean", nx), ("x_std", nx), ("u_std", nu)):
-            self.register_buffer(name, torch.zeros(n) if name == "x_mean" else torch.ones(n))
-        n_features = len(self.encoder_states) + 2 * len(self.angles)
-        self.encoder = _mlp([n_features, *widths, self.m], activation)
-        # A state-inclusive lift reads x out exactly through C; a decoder network would only make
-        # the model's prediction differ from what the MPC's linear read-out sees.
-        self.decoder = None if include_state else _mlp([self.m, *reversed(widths), nx], activation)
-        # Eigenvalue parameters; under stable=True they pass through bounded maps, under "auto"
-        # they are the eigenvalues themselves, clipped (see `eigen_parts` and `project_`).
-        bounded = stable in (True, "auto")
-        lam = np.linspace(0.8, 0.99, num_real) * (rho_max if bounded else 1.0)
-        mu = np.linspace(0.9, 0.99, num_complex_pairs) * (rho_max if bounded else 1.0)
-        omega = np.linspace(0.05, 0.5, num_complex_pairs)
-        self.real_param = nn.Parameter(torch.tensor(inverse_tanh(lam / rho_max) if stable is True else lam))
-        self.radius_param = nn.Parameter(torch.tensor(logit(mu / rho_max) if stable is True else mu))
-        self.angle_param = nn.Parameter(torch.tensor(omega))
-        if include_state:
-            self.state_param = nn.Parameter(torch.full((nx,), float(inverse_tanh(0.99))) if stable is True else torch.eye(nx))
-            self.A_xz = nn.Parameter(torch.zeros(nx, self.m))
-        # The states the encoder does not see (ignorable ones, periodic angles) enter y+ only as
-        # x_i+ = x_i + ...: their columns of A are identity columns and of N_i zero, so shifting
-        # them (by anything, or by 2 pi) shifts the prediction alike. 1 marks a free column of y.
-        free = torch.ones(self.k)
-        free[[i for i in range(nx) if i not in self.encoder_states] if include_state else []] = 0.0
-        self.register_buffer("free_columns", free, persistent=False)
-        self.B = nn.Parameter((torch.rand(self.k, nu) * 2 - 1) * 0.1)
-        # bilinear: full N_i, starting at zero (the linear model), so training adds what the data asks for
-        self.N = nn.Parameter(torch.zeros(nu, self.k, self.k)) if input_form == "bilinear" else None
-        self.register_parameter("A_dense", None)  # set by a dense least-squares refit; replaces the structured A
-        self.register_buffer("C_readout", None)  # least-squares read-out x = C y of a phi-only lift, on request
-        self.float()
-
-    # -- dynamics -----------------------------------------------------------------------------
-    def eigen_parts(self):
-        """(real eigenvalues, complex radii mu, complex angles omega) as tensors."""
-        if self.stable is True:
-            return (self.rho_max * torch.tanh(self.real_param), self.rho_max * torch.sigmoid(self.radius_param),
-                    self.angle_param)
-        if self.stable == "auto":
-            # clipped rather than squashed: a limit cycle's modes sit at modulus 1, where tanh and
-            # the sigmoid pass a thousandth of the gradient at 0.999 (`project_` keeps the
-            # parameters inside, so the clip passes the gradient)
-            rho = self.rho_max
-            return self.real_param.clamp(-rho, rho), self.radius_param.clamp(-rho, rho), self.angle_param
-        return self.real_param, self.radius_param, self.angle_param
-
-    @torch.no_grad()
-    def project_(self) -> None:
-        """Under ``stable="auto"``, move the parameters into the bounds the forward pass applies
-        (eigenvalues clipped to rho_max, A_xx's or a dense A's free block scaled to spectral radius
-        rho_max), so that the bounded values are the parameters themselves and their
-        gradients pass: projected gradient descent, called after each optimiser step."""
-        if self.stable != "auto":
-            return
-        rho = self.rho_max
-        self.real_param.clamp_(-rho, rho)
-        self.radius_param.clamp_(-rho, rho)
-        if self.include_state:
-            self.state_param.copy_(self._bounded(self.state_param, self.free_columns[:self.nx], keep=True))
-        if self.A_dense is not None:
-            self.A_dense.copy_(self._bounded(self.A_dense, self.free_columns.to(self.A_dense.dtype), keep=True))
-
-    def K(self) -> torch.Tensor:
-        """The block-diagonal K(lambda) (m, m): real blocks lambda_i, then mu [[cos, sin], [-sin, cos]]."""
-        lam, mu, om = self.eigen_parts()
-        K = torch.zeros(self.m, self.m, dtype=lam.dtype, device=lam.device)
-        r = self.num_real
-        idx = torch.arange(r, device=lam.device)
-        K[idx, idx] = lam
-        i = r + 2 * torch.arange(self.num_complex_pairs, device=lam.device)
-        c, s = mu * torch.cos(om), mu * torch.sin(om)
-        K[i, i], K[i, i + 1], K[i + 1, i], K[i + 1, i + 1] = c, s, -s, c
-        return K
-
-    def A_xx(self) -> torch.Tensor:
-        if self.stable is True:
-            return torch.diag(self.rho_max * torch.tanh(self.state_param))
-        free = self.free_columns[:self.nx]
-        if self.stable == "auto":
-            return self._bounded(self.state_param, free)
-        return self.state_param * free + torch.eye(self.nx, dtype=free.dtype, device=free.device) * (1 - free)
-
-    def _bounded(self, M, free, keep: bool = False) -> torch.Tensor:
-        """M with its free columns (``free`` 1) scaled so that the free block M[f, f] has spectral
-        radius at most rho_max, and the other columns identity columns (the integrators).
-
-        The identity columns make the matrix block-triangular after a permutation, so its
-        eigenvalues are 1 (once per integrator) and those of the free block: scaling the free
-        columns bounds exactly the eigenvalues that are learned. The factor is computed without
-        gradient (a projection in the forward pass): eigenvalue derivatives are undefined where
-        eigenvalues repeat, as at the identity A_xx starts from. ``keep``: the fixed columns keep
-        M's values instead of becoming identity columns (for writing the parameter back).
-        """
-        f = torch.nonzero(free).flatten()
-        scale = torch.ones((), dtype=M.dtype, device=M.device)
-        if len(f):
-            with torch.no_grad():
-                rho = torch.linalg.eigvals(M.detach()[f][:, f].double().cpu()).abs().max().item()
-            if rho > self.rho_max:
-                scale = scale * (self.rho_max / rho)
-        fixed = M if keep else torch.eye(len(free), dtype=M.dtype, device=M.device)
-        return M * free * scale + fixed * (1 - free)
-
-    def N_masked(self) -> torch.Tensor | None:
-        """The bilinear N_i with the columns of unseen states zero (see ``free_columns``)."""
-        return None if self.N is None else self.N * self.free_columns
-
-    def A(self) -> torch.Tensor:
-        """The lifted dynamics (k, k): K, or [[A_xx, A_xz], [0, K]] for a state-inclusive lift."""
-        if self.A_dense is not None:    # trained further after a dense refit, it keeps the unseen columns
-            free = self.free_columns.to(self.A_dense.dtype)
-            if self.stable == "auto":      # fit's own refit, kept within the bound, trained further
-                return self._bounded(self.A_dense, free)
-            return self.A_dense * free + torch.diag(1 - free)
-        if not self.include_state:
-            return self.K()
-        zeros = torch.zeros(self.m, self.nx, dtype=self.A_xz.dtype, device=self.A_xz.device)
-        return torch.cat([torch.cat([self.A_xx(), self.A_xz], 1), torch.cat([zeros, self.K()], 1)], 0)
-
-    def step(self, y, u, A=None):
-        """y+ = A y + B (u / u_std) (+ sum_i (u_i / u_std_i) N_i y) for batches y (n, k), u (n, nu)
-        in physical units."""
-        A = self.A() if A is None else A
-        v = u / self.u_std
-        out = y @ A.T + v @ self.B.T
-        if self.N is not None:
-            out = out + torch.einsum("ni,ikl,nl->nk", v, self.N_masked(), y)
-        return out
-
-    # -- lift and read-out --------------------------------------------------------------------
-    def standardise(self, x):
-        return (x - self.x_mean) / self.x_std
-
-    def features(self, x):
-        """Encoder input: the standardised encoder states, then sin and cos of the (physical)
-        angle states."""
-        parts = [self.standardise(x)[..., list(self.encoder_states)]]
-        if self.angles:
-            a = x[..., list(self.angles)]
-            parts += [torch.sin(a), torch.cos(a)]
-        return torch.cat(parts, -1)
-
-    def encode(self, x):
-        """y = [x / x_std; phi(x)] (state-inclusive) or y = phi(x)."""
-        phi = self.encoder(self.features(x))
-        # The state rows are x / x_std, not centred: x = C y must stay linear (no offset).
-        return torch.cat([x / self.x_std, phi], -1) if self.include_state else phi
-
-    def decode_standardised(self, y):
-        """The standardised state (x - x_mean) / x_std read out of y (the losses compare these)."""
-        if self.include_state:
-            return y[..., :self.nx] - self.x_mean / self.x_std
-        return self.decoder(y)
-
-    def decode(self, y):
-        return self.x_mean + self.x_std * self.decode_standardised(y)
-
-    def weight_penalty(self):
-        """||W||^2: the sum of squared weight matrices (not biases) of encoder and decoder."""
-        mods = list(self.encoder) + (list(self.decoder) if self.decoder is not None else [])
-        return sum((m.weight ** 2).sum() for m in mods if isinstance(m, nn.Linear))
-
-    def set_scaling(self, x_mean, x_std, u_std):
-        for name, v in (("x_mean", x_mean), ("x_std", x_std), ("u_std", u_std)):
-            getattr(self, name).copy_(torch.tensor(np.array(v, dtype=float), dtype=getattr(self, name).dtype))
 
 
 class DeepKoopman:
@@ -307,6 +110,21 @@ class DeepKoopman:
     observed : sequence of int or str, optional
         With ``delays``: the measured states of the data, by index or name (nx of them), when
         the data hold more than the observations (default: all of them).
+
+    Attributes
+    ----------
+    config : dict
+        The settings above, as JSON values (what :meth:`save` writes and ``load`` rebuilds from).
+    net : KoopmanNet or None
+        The torch network itself (not a copy): built at construction when the angles are given
+        as indices, otherwise by the first fit; the trainer trains it in place.
+    dt, scaling, state_names, input_names, data_angles
+        Taken from the training data by the first fit (:meth:`prepare`); None (``()`` for
+        ``data_angles``) before.
+    history : list of dict
+        One record per training epoch, written by the trainer.
+    fit_info : dict
+        What the last fit or refit did (see :class:`koopoc.koopman.train.TrainOptions`).
 
     Notes
     -----
@@ -395,7 +213,7 @@ class DeepKoopman:
         self.history: list[dict] = []
         self.fit_info: dict = {}
         if angles is not None and all(isinstance(a, (int, np.integer)) for a in [*angles, *ignorable]):
-            self._build(*self._encoder_inputs(self._angle_indices(angles, None), None))  # names wait for the data's
+            self.build_network(*self._encoder_inputs(self._angle_indices(angles, None), None))  # names wait for the data's
 
     nx = property(lambda self: delay_size(self.config["nx"], self.config["nu"], self.config.get("delays", 1)),
                   doc="The lift's input dimension: the state's, or with delays the delay vector's.")
@@ -419,13 +237,116 @@ class DeepKoopman:
                                 f"{names} ignorable or a periodic angle")
         return trig, states
 
-    def _build(self, angles, encoder_states) -> None:
+    # -- the surface the trainer, the refit and the export use -----------------------------------
+    def build_network(self, angles, encoder_states) -> KoopmanNet:
+        """Replace ``net`` with a fresh network from the settings, initialised from the model's
+        seed (the caller's torch RNG is left as it was).
+
+        Parameters
+        ----------
+        angles : sequence of int
+            The states the encoder sees as (sin, cos).
+        encoder_states : sequence of int
+            The states the encoder sees standardised.
+
+        Returns
+        -------
+        KoopmanNet
+            The new ``net``.
+        """
         c = self.config
-        with torch.random.fork_rng(devices=[]):  # seed the init without touching the caller's RNG
+        with torch.random.fork_rng(devices=[]):
             torch.manual_seed(c["seed"])
             self.net = KoopmanNet(self.nx, c["nu"], angles, c["num_real"], c["num_complex_pairs"],
                                   c["widths"], c["activation"], c["include_state"], c["stable"], c["rho_max"],
                                   c.get("input_form", "linear"), encoder_states)
+        return self.net
+
+    def prepare(self, train) -> KoopmanNet:
+        """Make the model ready to train on ``train``: on the first fit, build the network for the
+        data's angles and names (unless the one built at construction already fits them) and
+        take the data's scaling, dt, names and angles; a fitted model keeps its own and
+        continues from its weights.
+
+        Parameters
+        ----------
+        train : Trajectories
+            The training data (checked by :meth:`check_data`).
+
+        Returns
+        -------
+        KoopmanNet
+            ``net``, the network to train in place.
+        """
+        if self.dt is not None:
+            return self.net
+        wanted = self.config["angles"]
+        angles = self._angle_indices(train.angles if wanted is None else wanted, train.state_names)
+        inputs = self._encoder_inputs(angles, train.state_names)
+        if self.net is None or (self.net.angles, self.net.encoder_states) != inputs:
+            self.build_network(*inputs)
+        s = train.scaling()
+        self.net.set_scaling(s.x_mean, s.x_std, s.u_std)
+        self.scaling, self.dt = s, train.dt
+        self.state_names, self.input_names = train.state_names, train.input_names
+        self.data_angles = train.angles
+        return self.net
+
+    def check_data(self, data, field: str) -> None:
+        """Raise a koopoc error naming ``field`` unless ``data`` are Trajectories of the model's
+        sizes (and, once fitted, its dt).
+
+        Parameters
+        ----------
+        data : Trajectories
+            The data to check (already embedded, for a model with ``delays``).
+        field : str
+            The argument's name in the message.
+        """
+        from ..data import Trajectories
+
+        if not isinstance(data, Trajectories):
+            raise ArgumentError(f"{field}: expected koopoc Trajectories, got {type(data).__name__}")
+        if (data.nx, data.nu) != (self.nx, self.nu):
+            raise ArgumentError(f"{field}: expected data with nx={self.nx}, nu={self.nu} (the model's), "
+                                f"got nx={data.nx}, nu={data.nu}")
+        if self.dt is not None and abs(data.dt - self.dt) > 1e-12 * self.dt:
+            raise ArgumentError(f"{field}: expected dt={self.dt} (the model's), got {data.dt}")
+
+    def require_fitted(self) -> KoopmanNet:
+        """``net`` itself (not a copy), after checking that the model is fitted or loaded.
+
+        Returns
+        -------
+        KoopmanNet
+        """
+        return self._require_net(fitted=True)
+
+    def with_network(self, net: KoopmanNet, *, config: dict | None = None, fit_info: dict | None = None) -> "DeepKoopman":
+        """A new model that shares this one's data record (dt, scaling, names) and copies its
+        history, with the network ``net`` (and ``config``, ``fit_info`` where given); this
+        model is not changed. The refits build their results this way.
+
+        Parameters
+        ----------
+        net : KoopmanNet
+            The new model's network.
+        config : dict, optional
+            Its settings (default: this model's).
+        fit_info : dict, optional
+            Its fit record (default: this model's).
+
+        Returns
+        -------
+        DeepKoopman
+        """
+        new = copy.copy(self)
+        new.net, new.history = net, list(self.history)
+        if config is not None:
+            new.config = config
+        if fit_info is not None:
+            new.fit_info = fit_info
+        return new
 
     def _require_net(self, fitted: bool = False) -> KoopmanNet:
         if self.net is None or (fitted and self.dt is None):
@@ -437,7 +358,7 @@ class DeepKoopman:
         """Lifted dimension."""
         return self.config["num_real"] + 2 * self.config["num_complex_pairs"] + (self.nx if self.include_state else 0)
 
-    # -- learning (implementations in train.py) ------------------------------------------------
+    # -- learning (the trainer in train.py, the refit in refit.py) -----------------------------
     def embedded(self, data):
         """``data`` as the network sees it: the delay-vector Trajectories of its observations when
         ``delays`` > 1 (data already of the delay vector's size pass unchanged), else ``data``.
@@ -461,7 +382,8 @@ class DeepKoopman:
         return delay_embed(data, c["delays"], c.get("observed"))
 
     def fit(self, train, val=None, **options) -> "DeepKoopman":
-        """Train on ``train`` (validated on ``val``); see :func:`koopoc.koopman.train.fit` for options.
+        """Train in place on ``train`` (validated on ``val``) and return this model:
+        ``Trainer(TrainOptions(**options)).fit(self, train, val)`` on the embedded data.
 
         Parameters
         ----------
@@ -470,22 +392,22 @@ class DeepKoopman:
         val : Trajectories, optional
             Validation data (best epoch, early stopping, the kept refit).
         **options
-            Training settings (``epochs``, ``lr``, ``num_shifts``, ``time_limit``, ...): the keyword
-            arguments of :func:`koopoc.koopman.train.fit`.
+            Training settings (``epochs``, ``lr``, ``num_shifts``, ``time_limit``, ...): the
+            fields of :class:`koopoc.koopman.train.TrainOptions`, where each is documented.
 
         Returns
         -------
         DeepKoopman
             This model, trained.
         """
-        return _train.fit(self, self.embedded(train), self.embedded(val), **options)
+        return Trainer(TrainOptions(**options)).fit(self, self.embedded(train), self.embedded(val))
 
     def refit(self, data, *, keep_eigen_form: bool = True, readout: bool = False, ridge: float = 1e-8,
               input_form: str | None = None, equilibria=None, val=None, rollout_horizon=None) -> "DeepKoopman":
         """A new model with A and B (and N) refitted by least squares on the learned lift (this one
         unchanged); ``input_form="bilinear"`` turns a linear model bilinear; with ``val`` the refit
         is kept only if its rollout error on ``val`` is not worse. See
-        :func:`koopoc.koopman.train.refit`.
+        :func:`koopoc.koopman.refit.refit`.
 
         Parameters
         ----------
@@ -510,7 +432,7 @@ class DeepKoopman:
         -------
         DeepKoopman
         """
-        return _train.refit(self, self.embedded(data), keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
+        return _refit.refit(self, self.embedded(data), keep_eigen_form=keep_eigen_form, readout=readout, ridge=ridge,
                             input_form=input_form, equilibria=equilibria, val=self.embedded(val),
                             rollout_horizon=rollout_horizon)
 
@@ -601,33 +523,39 @@ class DeepKoopman:
         X = torch.stack(out, 1).numpy()
         return X if batched else X[0]
 
+    # The matrices are read from the network's parameters cast to float64, not from a copy of
+    # the network: the same values as torch_module()'s, without copying the encoder.
     @property
     def A(self) -> np.ndarray:
         """Lifted dynamics (k, k), float64."""
         with torch.no_grad():
-            return self.torch_module().A().numpy()
+            return self._require_net().A(torch.float64).numpy()
 
     @property
     def B(self) -> np.ndarray:
         """Input matrix (k, nu) for physical inputs (B / u_std), float64."""
-        net = self.torch_module()
-        return (net.B / net.u_std).detach().numpy()
+        net = self._require_net()
+        with torch.no_grad():
+            return (net.read("B", torch.float64) / net.read("u_std", torch.float64)).numpy()
 
     @property
     def N(self) -> np.ndarray | None:
         """Bilinear input matrices (nu, k, k) for physical inputs (N_i / u_std_i), float64; None
         for the linear form."""
-        net = self.torch_module()
-        return None if net.N is None else (net.N_masked() / net.u_std[:, None, None]).detach().numpy()
+        net = self._require_net()
+        if net.N is None:
+            return None
+        with torch.no_grad():
+            return (net.N_masked(torch.float64) / net.read("u_std", torch.float64)[:, None, None]).numpy()
 
     @property
     def C(self) -> np.ndarray | None:
         """Linear read-out x = C y: [diag(x_std) 0] when state-inclusive, else the least-squares C
         of ``refit(..., readout=True)`` or None."""
-        net = self.torch_module()
+        net = self._require_net()
         if self.include_state:
-            return np.hstack([np.diag(net.x_std.numpy()), np.zeros((self.nx, net.m))])
-        return None if net.C_readout is None else net.C_readout.numpy().copy()
+            return np.hstack([np.diag(net.read("x_std", torch.float64).numpy()), np.zeros((self.nx, net.m))])
+        return None if net.C_readout is None else net.read("C_readout", torch.float64).numpy().copy()
 
     def eigenvalues(self) -> np.ndarray:
         """Discrete-time eigenvalues of A (complex); log(eig) / dt gives continuous-time ones."""

@@ -77,7 +77,7 @@ def to_lifted(model, symbolic: str = "MX") -> LiftedModel:
     >>> model.to_lifted()
     LiftedModel(kind='deep_koopman', nx=4, nu=2, k=8, dt=0.01, linear_readout=True)
     """
-    model._require_net(fitted=True)
+    model.require_fitted()
     net = model.torch_module(torch.float64)
     info = {"config": model.config, "training": model.fit_info,
             "k": net.k, "encoder_angles": list(net.angles),
@@ -118,7 +118,7 @@ def _json_safe(obj):
 def save(model, folder) -> Path:
     """Write the LiftedModel files plus config.json, weights.pt, scaling.json, history.json, all
     hashed in model.json, replacing an earlier model in ``folder`` whole."""
-    net = model._require_net(fitted=True)
+    net = model.require_fitted()
     folder = Path(folder)
     lifted = model.to_lifted()
     config = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": model.config, "dt": model.dt,
@@ -160,7 +160,7 @@ def load(cls, folder):
         settings = dict(config["settings"])
         model = cls(**{**settings, "angles": None})
         model.config["angles"] = settings["angles"]
-        model._build(tuple(config["encoder_angles"]), tuple(config.get("encoder_states", range(model.nx))))
+        model.build_network(tuple(config["encoder_angles"]), tuple(config.get("encoder_states", range(model.nx))))
         model.dt, model.data_angles = float(config["dt"]), tuple(config["data_angles"])
         model.state_names, model.input_names = tuple(config["state_names"]), tuple(config["input_names"])
         model.fit_info = dict(config.get("fit_info") or {})

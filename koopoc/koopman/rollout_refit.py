@@ -1,6 +1,6 @@
 """Rollout refit: the state rows of re-lifted bilinear models fitted on their multi-step error.
 
-A least-squares refit (:func:`koopoc.koopman.train.refit`) fits one step ahead. A controller
+A least-squares refit (:func:`koopoc.koopman.refit.refit`) fits one step ahead. A controller
 that predicts by *re-lifting* (``prediction="relifted"``: x_{j+1} = D (A y_j + B u_j +
 sum_i u_ij N_i y_j), y_j = lift(x_j)) feeds each prediction back through the lift, so what it
 needs is the error of that recursion over its horizon, the simulation (output) error of system
@@ -25,7 +25,6 @@ on ``val`` is not larger than before (``fit_info["rollout_refit"]`` says which a
 """
 from __future__ import annotations
 
-import copy
 import time
 
 import numpy as np
@@ -205,10 +204,8 @@ def rollout_refit(members, data, *, horizon: int = 20, stride: int = 10, equilib
     info.update(kept=bool(keep), reason="" if keep else why, wall_time_s=time.perf_counter() - start)
     out = []
     for member, net, r in zip(members, nets, rows):
-        new = copy.copy(member)
-        new.net = net.requires_grad_(True)
+        net.requires_grad_(True)
         if keep:
-            r.write(new.net)
-        new.history, new.fit_info = list(member.history), {**member.fit_info, "rollout_refit": dict(info)}
-        out.append(new)
+            r.write(net)
+        out.append(member.with_network(net, fit_info={**member.fit_info, "rollout_refit": dict(info)}))
     return out
