@@ -1,5 +1,6 @@
 """The package's layout rules: no module imports another module's private name, and no import
-circle among koopoc's modules (imports inside functions, which run late, are left out)."""
+circle among koopoc's modules, counting every import: at the top, inside functions (which run
+late but still make the two modules depend on each other) and under ``if TYPE_CHECKING``."""
 import ast
 from pathlib import Path
 
@@ -39,17 +40,32 @@ def test_no_module_imports_another_modules_private_name():
     assert not offenders, offenders
 
 
-def test_no_import_circle_among_the_modules():
+def _graph() -> dict:
+    """{module: the koopoc modules it imports}, every import counted (a package's own
+    submodules left out)."""
     modules = {_module_name(p) for p in PACKAGE.rglob("*.py")}
     graph: dict = {m: set() for m in modules}
-    for importer, source, names, top in _imports():
-        if not top or not source.startswith("koopoc"):
+    for importer, source, names, _ in _imports():
+        if not source.startswith("koopoc"):
             continue
         targets = [f"{source}.{n}" for n in names if f"{source}.{n}" in modules] or [source]
         graph[importer].update(t for t in targets if t in modules and t != importer)
     # a package's __init__ importing its own submodules is how packages work: only module <-> module counts
     for m in modules:
         graph[m] = {t for t in graph[m] if not (m.startswith(t + ".") or t.startswith(m + "."))}
+    return graph
+
+
+def test_the_graph_counts_imports_inside_functions():
+    graph = _graph()
+    # rollout_refit imports DeepKoopman (and so torch) only when it checks its members
+    assert "koopoc.koopman.deep" in graph["koopoc.koopman.rollout_refit"]
+    assert "koopoc.koopman.train" in graph["koopoc.koopman.deep"]
+
+
+def test_no_import_circle_among_the_modules():
+    graph = _graph()
+    modules = set(graph)
     state, cycles = {}, []
 
     def visit(m, stack):

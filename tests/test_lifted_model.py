@@ -238,7 +238,7 @@ def test_saving_over_a_model_replaces_it_whole_and_refuses_other_folders(tmp_pat
 
 
 def test_an_interrupted_save_leaves_the_old_model(tmp_path, monkeypatch):
-    from koopoc.koopman import folder as model_folder
+    from koopoc.koopman import writer
 
     m = quadratic_lift_model()
     folder = m.save(tmp_path / "m")
@@ -248,7 +248,7 @@ def test_an_interrupted_save_leaves_the_old_model(tmp_path, monkeypatch):
         (tmp / "matrices.npz").write_bytes(b"half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(model_folder, "write_into", broken)
+    monkeypatch.setattr(writer, "write_into", broken)
     with pytest.raises(KeyboardInterrupt):
         m.save(folder)
     assert (folder / "matrices.npz").read_bytes() == before

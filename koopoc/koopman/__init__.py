@@ -1,9 +1,10 @@
 """Lifted linear models: the common LiftedModel, and the learners that produce it."""
 from ..errors import MissingExtra
 from . import dictionaries, estimate, evaluate
-from .base import LiftedModel, load
+from .base import LiftedModel
 from .edmd import EDMD
 from .estimate import KalmanFilter
+from .folder import load
 
 __all__ = ["DeepKoopman", "EDMD", "KalmanFilter", "LiftedModel", "dictionaries", "estimate", "evaluate", "load"]
 

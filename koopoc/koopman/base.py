@@ -8,7 +8,7 @@ one way hanging and the other way upright).
 
 ``lift`` and ``decode`` are CasADi Functions that include the state scaling, so a model serves
 MPC (and is saved and loaded) without torch: learners (EDMD, DeepKoopman) build a
-:class:`LiftedModel`; :func:`load` gives one back from its folder.
+:class:`LiftedModel`; :func:`koopoc.koopman.folder.load` (``kp.load``) gives one back from its folder.
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ArgumentError, as_angle_indices, as_array, as_names, check_positive
+from . import writer
 
 
 class LiftedModel:
@@ -234,10 +235,8 @@ class LiftedModel:
         -------
         Path
         """
-        from . import folder as model_folder
-
-        with model_folder.replacing(folder) as tmp:
-            model_folder.write_into(self, tmp)
+        with writer.replacing(folder) as tmp:
+            writer.write_into(self, tmp)
         return Path(folder)
 
     def __repr__(self) -> str:
@@ -245,23 +244,3 @@ class LiftedModel:
         return (f"LiftedModel(kind={self.kind!r}, nx={self.nx}, nu={self.nu}, k={self.k}, dt={self.dt}, "
                 f"linear_readout={self.C is not None}{form})")
 
-
-def load(folder) -> LiftedModel:
-    """Load a saved model folder as a :class:`LiftedModel` (numpy and CasADi only, no torch).
-
-    Nothing in the folder is run: the lift and read-out are rebuilt from arrays and declared
-    structure, and every file is checked against the SHA-256 recorded at save. A missing,
-    edited, truncated or incompatible folder raises KoopocError naming the file.
-
-    Parameters
-    ----------
-    folder : str or Path
-        A folder written by ``save``.
-
-    Returns
-    -------
-    LiftedModel
-    """
-    from . import folder as model_folder
-
-    return model_folder.read(folder)

@@ -26,6 +26,7 @@ from ..data.trajectories import Scaling, Trajectories
 from ..errors import ArgumentError, check_choice
 from .base import LiftedModel
 from .dictionaries import Delay, Dictionary, Identity
+from .residual import one_step_mse
 
 logger = logging.getLogger(__name__)
 
@@ -447,8 +448,6 @@ class EDMD:
                             input_names=train.input_names, angles=train.angles, x_mean=scaling.x_mean,
                             x_std=scaling.x_std, kind="edmd", info=info)
         if val is not None:
-            from .evaluate import one_step_mse
-
             model.info["val_one_step_mse"] = one_step_mse(model, val)
         logger.info("EDMD %r: k=%d, %d transitions, rank %d/%d, train one-step MSE %.3g", self.dictionary, k,
                     Z.shape[0], rank, Z.shape[1], info["train_one_step_mse"])

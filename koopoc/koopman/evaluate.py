@@ -16,9 +16,12 @@ import operator
 import numpy as np
 
 from ..data.trajectories import Trajectories
-from ..errors import ArgumentError, check_choice, check_positive
+from ..errors import ArgumentError, check_positive
 from ..mpc.base import wrap_angle
 from .base import LiftedModel
+from .dictionaries import Identity, ThinPlateRBF
+from .edmd import EDMD
+from .residual import check_model_data, one_step_mse
 
 __all__ = ["MAX_ROLLOUT_HORIZON", "baseline_comparison", "errors_table", "koopman_loss", "one_step_mse",
            "open_loop_errors", "prediction_errors", "rollout_error", "rollout_horizon", "rollout_windows"]
@@ -93,15 +96,6 @@ def rollout_windows(data, horizon: int):
     return X0, U, X, mask
 
 
-def _check(model, data) -> None:
-    if not isinstance(model, LiftedModel):
-        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
-    if not isinstance(data, Trajectories):
-        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
-    if (data.nx, data.nu) != (model.nx, model.nu):
-        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (as the model), got nx={data.nx}, nu={data.nu}")
-
-
 def _lift_windows(model: LiftedModel, X: np.ndarray) -> np.ndarray:
     """lift of every state of windows X (n, m, nx) -> (n, m, k)."""
     n, m, nx = X.shape
@@ -145,7 +139,7 @@ def prediction_errors(model: LiftedModel, data: Trajectories, horizons=(1, 5, 10
     >>> errs = prediction_errors(model, test, horizons=(1, 10, 50))      # doctest: +SKIP
     >>> print(errors_table(errs))                                         # doctest: +SKIP
     """
-    _check(model, data)
+    check_model_data(model, data)
     check_positive(stride, "stride", integer=True)
     try:
         hs = [operator.index(h) for h in np.atleast_1d(np.asarray(horizons, dtype=object))]
@@ -239,7 +233,7 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     --------
     >>> koopman_loss(model, test, num_shifts=7, num_shifts_middle=7)["total"]    # doctest: +SKIP
     """
-    _check(model, data)
+    check_model_data(model, data)
     check_positive(num_shifts, "num_shifts", integer=True)
     check_positive(num_shifts_middle, "num_shifts_middle", integer=True)
     check_positive(stride, "stride", integer=True)
@@ -268,47 +262,6 @@ def koopman_loss(model: LiftedModel, data: Trajectories, num_shifts: int, num_sh
     inf = float(np.max(np.abs(recon_err)) + np.max(np.abs(first_pred_err)))
     return {"recon": recon, "pred": pred, "lin": lin, "inf": inf,
             "total": float(a1 * (recon + pred) + lin + a2 * inf), "n_windows": int(n)}
-
-
-def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "elements") -> float:
-    """Squared one-step error in the lifted space, ||lift(x_{t+1}) - A lift(x_t) - B u_t||^2
-    (with the bilinear term for a bilinear model).
-
-    Over all transitions of ``data``: ``reduction="elements"`` averages over transitions and
-    the k lifted components (the "mean squared error" of a regression library);
-    ``"samples"`` sums over the components and averages over transitions, thesis eq. 4.3 read
-    literally (k times the first). The value is in the model's lifted coordinates, so it
-    compares models only with the same lift.
-
-    Parameters
-    ----------
-    model : LiftedModel
-        The model (a DeepKoopman through its ``to_lifted()``).
-    data : Trajectories
-        The data it is judged on.
-    reduction : {"elements", "samples"}, default "elements"
-        Average over transitions and lifted components, or sum over the components.
-
-    Returns
-    -------
-    float
-
-    Examples
-    --------
-    >>> one_step_mse(model, val)                                          # doctest: +SKIP
-    """
-    _check(model, data)
-    check_choice(reduction, "reduction", {"elements", "samples"})
-    if data.n_samples == 0:
-        raise ArgumentError("data: expected at least one transition, got none")
-    total, count = 0.0, 0
-    for x, u in data:
-        if len(u) == 0:
-            continue
-        Y = model.lift(x)
-        e = Y[1:] - model.advance(Y[:-1], u)
-        total, count = total + float(np.sum(e**2)), count + len(u)
-    return total / count / (model.k if reduction == "elements" else 1)
 
 
 def rollout_error(model: LiftedModel, data: Trajectories, horizon: int | None = None) -> dict:
@@ -341,7 +294,7 @@ def rollout_error(model: LiftedModel, data: Trajectories, horizon: int | None = 
     --------
     >>> rollout_error(model, val)["mse"]                                  # doctest: +SKIP
     """
-    _check(model, data)
+    check_model_data(model, data)
     H = rollout_horizon(data, horizon)
     X0, U, X, mask = rollout_windows(data, H)
     Y, total = model.lift(X0), 0.0
@@ -381,7 +334,7 @@ def open_loop_errors(model: LiftedModel, data: Trajectories, horizons, stride: i
         ``relative`` and ``rmse`` (lists, one per horizon), ``diverged_at`` (the first step whose
         lifted state is not finite, or None) and ``n_windows``.
     """
-    _check(model, data)
+    check_model_data(model, data)
     check_positive(stride, "stride", integer=True)
     horizons = list(horizons)
     if not horizons or horizons != sorted(set(horizons)) or horizons[0] < 1:
@@ -451,11 +404,8 @@ def baseline_comparison(model, train: Trajectories, test: Trajectories, *, horiz
     >>> print(result["verdict"])                                           # doctest: +SKIP
     Deep Koopman loses at 300 steps to RBF EDMD: relative error 0.41 against 0.3 (RBF EDMD).
     """
-    from .dictionaries import Identity, ThinPlateRBF
-    from .edmd import EDMD
-
     lifted = model.to_lifted() if hasattr(model, "to_lifted") and not isinstance(model, LiftedModel) else model
-    _check(lifted, test)
+    check_model_data(lifted, test)
     if not isinstance(train, Trajectories):
         raise ArgumentError(f"train: expected koopoc Trajectories, got {type(train).__name__}")
     if (train.nx, train.nu) != (lifted.nx, lifted.nu):

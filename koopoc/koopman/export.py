@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from ..errors import ArgumentError, FileError, KoopocError, as_names, check_choice, check_positive
-from . import folder as model_folder
+from . import folder as model_folder, writer
 from .base import LiftedModel
 from .network import DenseLift, casadi_activation
 
@@ -125,12 +125,12 @@ def save(model, folder) -> Path:
               "state_names": list(model.state_names), "input_names": list(model.input_names),
               "data_angles": list(model.data_angles), "encoder_angles": list(net.angles),
               "encoder_states": list(net.encoder_states), "fit_info": _json_safe(model.fit_info)}
-    with model_folder.replacing(folder) as tmp:
+    with writer.replacing(folder) as tmp:
         (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2))
         torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, tmp / WEIGHTS_FILE)
         (tmp / SCALING_FILE).write_text(json.dumps(model.scaling.to_dict(), indent=1))
         (tmp / HISTORY_FILE).write_text(json.dumps(_json_safe(model.history), indent=1))
-        model_folder.write_into(lifted, tmp)
+        writer.write_into(lifted, tmp)
     return folder
 
 

@@ -10,6 +10,9 @@ history.json; a shipped model: its card). Loading runs nothing from the folder:
   kept as an expression tape (:mod:`koopoc.koopman.tape`), which can hold arithmetic only;
 - a linear read-out x = C y is rebuilt from C.
 
+This module reads, checks and converts folders and :func:`load` builds the model;
+:mod:`koopoc.koopman.writer` writes them (``save``), knowing the model only by its attributes, so
+that :mod:`koopoc.koopman.base` saves through it without importing this module back.
 Every file listed in the header is checked against its hash before it is read, so an edited or
 half-written folder is refused naming the file. Folders of format 1 kept their lift and read-out
 as serialised CasADi Functions, which can carry compiled code that runs when they are read
@@ -32,72 +35,12 @@ from ..files import replaced_folder, sha256, write_text
 from . import tape
 from .base import LiftedModel
 from .network import DenseLift
+from .writer import FORMAT, FORMAT_VERSION, MATRICES_FILE, MODEL_FILE, write_into
+from .writer import is_model_folder  # noqa: F401 (part of the folder's API: callers import it from here)
 
-FORMAT, FORMAT_VERSION = "koopoc.LiftedModel", 2
-MODEL_FILE, MATRICES_FILE = "model.json", "matrices.npz"
 LEGACY_FILES = ("lift.casadi", "decode.casadi")
 _HEX = re.compile(r"^[0-9a-f]{64}$")
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-
-
-def _linear_readout(model: LiftedModel) -> bool:
-    """Is decode(y) = C y (to rounding) at a spread of points? Then C alone rebuilds it."""
-    if model.C is None:
-        return False
-    Y = np.random.default_rng(0).normal(size=(8, model.k)) * 10.0 ** np.arange(-2, 2, 0.5)[:, None]
-    exact = Y @ model.C.T
-    return bool(np.allclose(model.decode(Y), exact, rtol=1e-12, atol=1e-12 * np.abs(exact).max()))
-
-
-def write_into(model: LiftedModel, folder) -> Path:
-    """Write ``model``'s files into the existing ``folder``, then model.json last, with the hash
-    of every file already there (so write a learner's own files first)."""
-    folder = Path(folder)
-    arrays = {"A": model.A, "B": model.B, "x_mean": model.x_mean, "x_std": model.x_std}
-    arrays.update({name: value for name, value in (("C", model.C), ("N", model.N)) if value is not None})
-    if model.lift_network is not None:
-        lift = {"form": "network", **model.lift_network.header()}
-        arrays.update(model.lift_network.arrays())
-    else:
-        lift = {"form": "expression", **_tape(model.lift_function, "lift", arrays)}
-    decode = {"form": "linear"} if _linear_readout(model) else \
-        {"form": "expression", **_tape(model.decode_function, "decode", arrays)}
-    np.savez(folder / MATRICES_FILE, **arrays)
-    from .. import __version__
-
-    header = {"format": FORMAT, "format_version": FORMAT_VERSION, "koopoc_version": __version__,
-              "kind": model.kind, "dt": model.dt, "nx": model.nx, "nu": model.nu, "k": model.k,
-              "state_names": list(model.state_names), "input_names": list(model.input_names),
-              "angles": list(model.angles), "lift": lift, "decode": decode, "info": model.info,
-              "files": {p.name: sha256(p) for p in sorted(folder.iterdir()) if p.name != MODEL_FILE}}
-    try:
-        text = json.dumps(header, indent=2, allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise ArgumentError(f"info: expected JSON-serialisable, finite values ({exc})") from None
-    write_text(folder / MODEL_FILE, text)
-    return folder
-
-
-def _tape(fn: ca.Function, key: str, arrays: dict) -> dict:
-    header, rows, constants = tape.to_arrays(fn)
-    arrays[f"{key}_tape_rows"], arrays[f"{key}_tape_constants"] = rows, constants
-    return header
-
-
-def is_model_folder(folder: Path) -> bool:
-    """A folder koopoc may replace: it holds a koopoc model header and plain files only."""
-    try:
-        header = json.loads((folder / MODEL_FILE).read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(header, dict) and header.get("format") == FORMAT and \
-        all(p.is_file() and not p.is_symlink() for p in folder.iterdir())
-
-
-def replacing(folder):
-    """A context manager yielding a temporary folder that replaces ``folder`` whole on success;
-    ``folder`` must be absent, empty or a koopoc model folder (nothing else is overwritten)."""
-    return replaced_folder(folder, replaceable=is_model_folder)
 
 
 def record_files(folder, names) -> None:
@@ -201,8 +144,22 @@ def _function(spec: dict, key: str, arrays: dict, model_arrays: dict, where: Pat
                     f"{' or linear' if key == 'decode' else ''}, got {form!r}")
 
 
-def read(folder) -> LiftedModel:
-    """The :class:`LiftedModel` saved in ``folder`` (see the module docstring)."""
+def load(folder) -> LiftedModel:
+    """Load a saved model folder as a :class:`LiftedModel` (numpy and CasADi only, no torch).
+
+    Nothing in the folder is run: the lift and read-out are rebuilt from arrays and declared
+    structure, and every file is checked against the SHA-256 recorded at save. A missing,
+    edited, truncated or incompatible folder raises KoopocError naming the file.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder written by ``save``.
+
+    Returns
+    -------
+    LiftedModel
+    """
     folder = _as_folder(folder)
     header = verified_header(folder)
     path = folder / MODEL_FILE

@@ -1,0 +1,73 @@
+"""The one-step error of a lifted model in its own lifted space (thesis eq. 4.3).
+
+The figure EDMD reports for its training and validation data and one of the figures of
+:mod:`koopoc.koopman.evaluate` (which shows it as ``evaluate.one_step_mse``). It lives below both:
+evaluating a model against EDMD baselines needs EDMD, and EDMD's fit needs this figure.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..data.trajectories import Trajectories
+from ..errors import ArgumentError, check_choice
+from .base import LiftedModel
+
+
+def check_model_data(model, data) -> None:
+    """Raise a koopoc error unless ``model`` is a LiftedModel and ``data`` Trajectories of its
+    sizes: the check every figure of :mod:`koopoc.koopman.evaluate` starts with.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model to be judged.
+    data : Trajectories
+        The data it is judged on.
+    """
+    if not isinstance(model, LiftedModel):
+        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
+    if not isinstance(data, Trajectories):
+        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
+    if (data.nx, data.nu) != (model.nx, model.nu):
+        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (as the model), got nx={data.nx}, nu={data.nu}")
+
+
+def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "elements") -> float:
+    """Squared one-step error in the lifted space, ||lift(x_{t+1}) - A lift(x_t) - B u_t||^2
+    (with the bilinear term for a bilinear model).
+
+    Over all transitions of ``data``: ``reduction="elements"`` averages over transitions and
+    the k lifted components (the "mean squared error" of a regression library);
+    ``"samples"`` sums over the components and averages over transitions, thesis eq. 4.3 read
+    literally (k times the first). The value is in the model's lifted coordinates, so it
+    compares models only with the same lift.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (a DeepKoopman through its ``to_lifted()``).
+    data : Trajectories
+        The data it is judged on.
+    reduction : {"elements", "samples"}, default "elements"
+        Average over transitions and lifted components, or sum over the components.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> one_step_mse(model, val)                                          # doctest: +SKIP
+    """
+    check_model_data(model, data)
+    check_choice(reduction, "reduction", {"elements", "samples"})
+    if data.n_samples == 0:
+        raise ArgumentError("data: expected at least one transition, got none")
+    total, count = 0.0, 0
+    for x, u in data:
+        if len(u) == 0:
+            continue
+        Y = model.lift(x)
+        e = Y[1:] - model.advance(Y[:-1], u)
+        total, count = total + float(np.sum(e**2)), count + len(u)
+    return total / count / (model.k if reduction == "elements" else 1)
