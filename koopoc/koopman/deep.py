@@ -322,7 +322,8 @@ class DeepKoopman:
         """
         return self._require_net(fitted=True)
 
-    def with_network(self, net: KoopmanNet, *, config: dict | None = None, fit_info: dict | None = None) -> "DeepKoopman":
+    def with_network(self, net: KoopmanNet, *, config: dict | None = None,
+                     fit_info: dict | None = None) -> "DeepKoopman":
         """A new model that shares this one's data record (dt, scaling, names) and copies its
         history, with the network ``net`` (and ``config``, ``fit_info`` where given); this
         model is not changed. The refits build their results this way.

@@ -44,7 +44,15 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
 def record_files(folder, names) -> None:
-    """Add the hashes of files written after the model (e.g. its card) to model.json."""
+    """Add the hashes of files written after the model (e.g. its card) to model.json.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A model folder whose files are as saved.
+    names : sequence of str
+        The files in it to add.
+    """
     folder = Path(folder)
     header = verified_header(folder)
     header["files"].update({name: sha256(folder / name) for name in names})
@@ -99,7 +107,18 @@ def _as_folder(folder) -> Path:
 
 def verified_header(folder) -> dict:
     """model.json of ``folder``, its fields' types checked and every file it lists checked
-    against its recorded SHA-256."""
+    against its recorded SHA-256.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A model folder.
+
+    Returns
+    -------
+    dict
+        The header.
+    """
     folder = _as_folder(folder)
     header = _read_header(folder)
     _check_types(header, folder / MODEL_FILE)

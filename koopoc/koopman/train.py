@@ -50,10 +50,6 @@ def _state(net) -> dict:
     return {k: v.detach().clone() for k, v in net.state_dict().items()}
 
 
-def _is_weight(v) -> bool:
-    return isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and bool(np.isfinite(v)) and v >= 0
-
-
 @dataclasses.dataclass(frozen=True)
 class TrainOptions:
     """The settings of a training run: the keyword options of ``DeepKoopman.fit``, checked once.
@@ -122,8 +118,8 @@ class TrainOptions:
         stopping ended training after 300 optimiser steps, in 84 s of a 480 s budget.
     refit : {"auto", True, False}
         After training, refit A and B densely by least squares on the learned lift
-        (:func:`refit` with ``keep_eigen_form=False``). "auto" (default): keep the refit only
-        when its rollout error on the validation data is not larger and, under
+        (:func:`koopoc.koopman.refit.refit` with ``keep_eigen_form=False``). "auto" (default):
+        keep the refit only when its rollout error on the validation data is not larger and, under
         ``stable="auto"``, its learned eigenvalues are within rho_max (``fit_info["refit"]``
         says whether it was kept, with both errors and the spectral radius); True: always keep
         it (the model is then ``stable=False``, as any least-squares refit); False: no refit.
@@ -149,8 +145,9 @@ class TrainOptions:
     Raises
     ------
     KoopocError
-        Bad options (when the options are made) or data; a loss or gradient that is not finite (the best state so far is
-        restored first and the history kept).
+        Bad options (when the options are made) or data (when training starts); a loss or
+        gradient that is not finite (the best state so far is restored first and the history
+        kept).
 
     Notes
     -----

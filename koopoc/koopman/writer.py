@@ -32,7 +32,20 @@ def _linear_readout(model) -> bool:
 
 def write_into(model, folder) -> Path:
     """Write ``model``'s files into the existing ``folder``, then model.json last, with the hash
-    of every file already there (so write a learner's own files first)."""
+    of every file already there (so write a learner's own files first).
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model (read through its attributes: sizes, names, dt, A, B, C, N, scaling, lift,
+        decode, ``lift_network``, kind, info).
+    folder : Path
+        An existing folder, usually the temporary one of :func:`replacing`.
+
+    Returns
+    -------
+    Path
+    """
     folder = Path(folder)
     arrays = {"A": model.A, "B": model.B, "x_mean": model.x_mean, "x_std": model.x_std}
     arrays.update({name: value for name, value in (("C", model.C), ("N", model.N)) if value is not None})
@@ -66,7 +79,17 @@ def _tape(fn: ca.Function, key: str, arrays: dict) -> dict:
 
 
 def is_model_folder(folder: Path) -> bool:
-    """A folder koopoc may replace: it holds a koopoc model header and plain files only."""
+    """A folder koopoc may replace: it holds a koopoc model header and plain files only.
+
+    Parameters
+    ----------
+    folder : Path
+        The folder to look at.
+
+    Returns
+    -------
+    bool
+    """
     try:
         header = json.loads((folder / MODEL_FILE).read_text())
     except (OSError, ValueError):
@@ -77,5 +100,11 @@ def is_model_folder(folder: Path) -> bool:
 
 def replacing(folder):
     """A context manager yielding a temporary folder that replaces ``folder`` whole on success;
-    ``folder`` must be absent, empty or a koopoc model folder (nothing else is overwritten)."""
+    ``folder`` must be absent, empty or a koopoc model folder (nothing else is overwritten).
+
+    Parameters
+    ----------
+    folder : str or Path
+        The model folder to write.
+    """
     return replaced_folder(folder, replaceable=is_model_folder)
