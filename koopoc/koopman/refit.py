@@ -69,10 +69,10 @@ def refit(model, data, *, keep_eigen_form: bool = True, readout: bool = False, r
     ridge : float
         Ridge weight, relative to the mean squared regressor (0: plain least squares). Learned
         features are often nearly collinear, and plain least squares then puts huge weights on
-        their differences (|A_xz| ~ 4e4 on a Dubins model): the one-step fit improves while the
+        their differences (``|A_xz|`` ~ 4e4 on a Dubins model): the one-step fit improves while the
         multi-step rollout, which feeds those weights predicted rather than true features, can
         get far worse (7-step error 4000x worse in the eigen form there). The default 1e-8 kept
-        |A_xz| below 1 and improved the 1-, 7- and 100-step errors on that model; check on
+        ``|A_xz|`` below 1 and improved the 1-, 7- and 100-step errors on that model; check on
         validation data.
     equilibria : sequence of (x_e, u_e), optional
         Hold each lift(x_e) fixed under u_e exactly, as :class:`koopoc.EDMD` does
