@@ -11,6 +11,7 @@ import torch
 import koopoc as kp
 from koopoc.koopman import train as train_module
 from koopoc.koopman.losses import evaluate_losses, koopman_losses
+from koopoc.koopman.refit import free_spectral_radius
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -320,6 +321,22 @@ def cartpole_runs():
     plant = kp.plants.CartPole(dt=0.05)
     return kp.data.random_excitation(plant, 12, 15, x0_low=[-0.8, -1, -np.pi, -5], x0_high=[0.8, 1, np.pi, 5],
                                      seed=3)
+
+
+@pytest.mark.parametrize("input_form", [None, "bilinear"])
+def test_a_refit_of_a_stable_auto_model_is_saved_and_loaded_unbounded(cartpole_runs, tmp_path, input_form):
+    # the refit is plain least squares (stable=False); its settings must say so, or a loaded
+    # copy bounds A again (this data's dense refit has a free spectral radius above 1)
+    model = kp.DeepKoopman(4, 1, num_real=2, num_complex_pairs=2, widths=(12,), seed=1).fit(
+        cartpole_runs, epochs=2, min_epoch_batches=0, refit=False)
+    new = model.refit(cartpole_runs, keep_eigen_form=False, input_form=input_form)
+    assert new.config["stable"] is False and new.net.stable is False
+    assert new.config["input_form"] == (input_form or "linear")
+    assert free_spectral_radius(new) > 1
+    back = kp.DeepKoopman.load(new.save(tmp_path / "m"))
+    np.testing.assert_array_equal(back.A, new.A)
+    if input_form == "bilinear":
+        np.testing.assert_array_equal(back.N, new.N)
 
 
 @pytest.mark.parametrize("input_form", ["linear", "bilinear"])

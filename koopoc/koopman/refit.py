@@ -158,7 +158,7 @@ def _refit(model, data, *, keep_eigen_form, readout, ridge, input_form, equilibr
         config = {**config, "stable": False}
         net.stable = False
     if input_form is not None:
-        config = {**model.config, "input_form": input_form}
+        config = {**config, "input_form": input_form}
         net.N = torch.nn.Parameter(torch.zeros(net.nu, net.k, net.k, dtype=torch.float64)) \
             if input_form == "bilinear" else None
     new = model.with_network(net, config=config, fit_info={**model.fit_info, "refit": {
