@@ -323,6 +323,27 @@ def cartpole_runs():
                                      seed=3)
 
 
+def test_the_matrices_are_read_without_copying_the_network(dubins, monkeypatch):
+    import copy
+
+    train, _ = dubins
+    model = small(input_form="bilinear").fit(train, epochs=1, refit=False, min_epoch_batches=0)
+    net = model.torch_module()      # a float64 copy, made before copying is forbidden
+    with torch.no_grad():
+        expected = {"A": net.A().numpy(), "B": (net.B / net.u_std).numpy(),
+                    "N": (net.N_masked() / net.u_std[:, None, None]).numpy()}
+
+    def no_copy(*args, **kwargs):
+        raise AssertionError("the network was copied")
+
+    monkeypatch.setattr(copy, "deepcopy", no_copy)
+    A, B, N, C = model.A, model.B, model.N, model.C
+    assert A.dtype == B.dtype == N.dtype == C.dtype == np.float64
+    assert next(model.net.parameters()).dtype == torch.float32         # as trained
+    for name, value in (("A", A), ("B", B), ("N", N)):                  # as the float64 copy computes them
+        np.testing.assert_array_equal(value, expected[name], err_msg=name)
+
+
 @pytest.mark.parametrize("input_form", [None, "bilinear"])
 def test_a_refit_of_a_stable_auto_model_is_saved_and_loaded_unbounded(cartpole_runs, tmp_path, input_form):
     # the refit is plain least squares (stable=False); its settings must say so, or a loaded

@@ -81,3 +81,16 @@ def test_no_import_circle_among_the_modules():
         if m not in state:
             visit(m, [m])
     assert not cycles, cycles
+
+
+def test_the_trainer_refits_and_export_use_the_models_public_surface():
+    # what trains, refits or exports a DeepKoopman reads and sets no private attribute of another
+    # object (the model's, its network's): the model's public methods are the contract
+    offenders = []
+    for name in ("train", "refit", "rollout_refit", "export"):
+        path = PACKAGE / "koopman" / f"{name}.py"
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__") \
+                    and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+                offenders.append(f"{name}.py:{node.lineno}: .{node.attr}")
+    assert not offenders, offenders
