@@ -5,5 +5,6 @@ from .base import SolveStats
 from .koopman import KoopmanMPC
 from .lqr import LiftedLQR
 from .nmpc import NMPC
+from .options import MPCOptions
 
-__all__ = ["KoopmanMPC", "LiftedLQR", "NMPC", "SolveStats"]
+__all__ = ["KoopmanMPC", "LiftedLQR", "MPCOptions", "NMPC", "SolveStats"]

@@ -43,6 +43,26 @@ class SolveStats:
     success: bool
 
 
+def as_lifted(model):
+    """``model`` as a LiftedModel: a learner that exports one (``to_lifted()``) gives it.
+
+    Parameters
+    ----------
+    model : LiftedModel or a learner with ``to_lifted()``
+        What a Koopman controller is given.
+
+    Returns
+    -------
+    LiftedModel
+    """
+    if hasattr(model, "to_lifted"):
+        model = model.to_lifted()
+    for attr in ("lift_function", "A", "B", "nx", "nu", "k"):
+        if not hasattr(model, attr):
+            raise ArgumentError(f"model: expected a koopoc LiftedModel (lift, A, B, C), got {type(model).__name__}")
+    return model
+
+
 def weight_matrix(W, n: int, field: str) -> np.ndarray:
     """A symmetric positive semidefinite n x n weight from a scalar, a diagonal (n,) or a matrix."""
     W = as_array(W, field)

@@ -6,8 +6,7 @@ import time
 import numpy as np
 
 from ..errors import ArgumentError, as_array, as_bounds
-from .base import SolveStats, check_reference, weight_matrix
-from .koopman import as_lifted
+from .base import SolveStats, as_lifted, check_reference, weight_matrix
 
 
 class LiftedLQR:

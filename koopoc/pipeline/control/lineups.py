@@ -151,7 +151,7 @@ class LineupScheduleMPC:
 
     def _setpoints(self, x) -> np.ndarray:
         """The set points in force: the drive speeds measured, else those applied last."""
-        return self.measure(x)[1] if self.measure is not None else self._current.mpc._u_prev
+        return self.measure(x)[1] if self.measure is not None else self._current.mpc.u_previous
 
     def _wanted(self, flow: float) -> tuple:
         """The table's line-up for ``flow``; the one in force where the table's has no model."""

@@ -10,7 +10,8 @@ import numpy as np
 
 from ...defaults import QP_SOLVER
 from ...errors import ArgumentError, as_array, check_positive
-from ...mpc.koopman import KoopmanMPC, as_lifted
+from ...mpc.base import as_lifted
+from ...mpc.koopman import KoopmanMPC
 from ..names import pressure_rows, stations_of
 
 
@@ -184,7 +185,7 @@ class ScheduleMPC:
         if other.model is not self.model:
             raise ArgumentError(f"other: expected a controller on the same model (states {self.names}), got one on "
                                 f"another model (states {list(other.model.state_names)})")
-        self.reset(setpoints=other.mpc._u_prev)
+        self.reset(setpoints=other.mpc.u_previous)
         self.bias, self.correction, self._predicted = other.bias.copy(), other.correction, other._predicted
 
     def __call__(self, x, reference, u_reference=None) -> np.ndarray:
@@ -229,7 +230,7 @@ class ScheduleMPC:
     @property
     def plan(self):
         """The set points planned at the last call, (horizon, nu)."""
-        return self.mpc._plan
+        return self.mpc.plan
 
 
 def running_mask(stations, running) -> np.ndarray:
