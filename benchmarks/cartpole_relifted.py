@@ -153,7 +153,7 @@ def main() -> None:
     for k, N, path in itertools.product(iterations, horizons, args.path):
         mpc_spec = dataclasses.replace(m, sqp_iterations=k, horizon=N)
         controller = build(dataclasses.replace(problem, mpc=mpc_spec), plant, bilinear, path)
-        if path == "compiled" and not controller._sqp.dynamics.compiled:
+        if path == "compiled" and not controller.engine.sqp.dynamics.compiled:
             print("the C kernel did not build here: 'compiled' runs in numpy (see the log)")
         results[f"Koopman MPC, {k} QP(s), N = {N}, {path}"] = run_cases(problem, plant, controller, cases)
     nmpc = kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max,

@@ -241,11 +241,11 @@ def build_table(model, horizons, symbolic: bool):
             build_s = time.perf_counter() - start
             with one_blas_thread():     # as the constructor runs it
                 start = time.perf_counter()
-                mpc._condensed_matrices()
+                mpc.engine.qp_matrices()
                 numeric_s = time.perf_counter() - start
             start = time.perf_counter()
-            mpc._step(x, np.zeros((model.nx, N + 1)), np.zeros((model.nu, N)), np.zeros(model.nu), np.zeros(mpc._n_z),
-                      np.zeros(model.nx))
+            mpc.condensed_step()["function"](x, np.zeros((model.nx, N + 1)), np.zeros((model.nu, N)), np.zeros(model.nu),
+                                             np.zeros(mpc.engine.n_z), np.zeros(model.nx))
             first_s = time.perf_counter() - start
             ref = np.tile([1.0, 1.0, 0.3, 1.0], (N + 1, 1))
             steps = []

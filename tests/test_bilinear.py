@@ -128,7 +128,7 @@ def test_a_failed_sqp_step_is_counted_and_the_shifted_plan_applied():
     mpc = _mpc(_identity_model(), state_constraints="hard")
     ref = np.tile([0.4, 0.0], (16, 1))
     first = mpc(np.array([-0.3, 0.2]), ref)
-    plan = mpc._plan.copy()
+    plan = mpc.plan.copy()
     u = mpc(np.array([5.0, 3.0]), ref)              # x far outside |x1| <= 0.5: hard bounds infeasible
     assert not mpc.stats.success and mpc.stats.iterations == 0
     assert np.allclose(u, plan[1]) and np.all(np.abs(first) <= 1)
@@ -137,7 +137,7 @@ def test_a_failed_sqp_step_is_counted_and_the_shifted_plan_applied():
 def test_a_plan_along_which_the_model_overflows_is_a_failed_solve_not_a_nan_input():
     model = _identity_model(N=np.array([[[60.0, 0.0], [0.0, 60.0]]]))
     mpc = kp.KoopmanMPC(model, 200, Q=[1.0, 0.1], R=0.01, u_min=-1, u_max=1)
-    mpc._plan = np.ones((200, 1))                     # 61^200 overflows along this plan
+    mpc.engine.plan = np.ones((200, 1))                     # 61^200 overflows along this plan
     u = mpc(np.array([0.3, 0.2]), np.zeros(2))
     assert not mpc.stats.success and "non-finite" in mpc.stats.status
     assert np.allclose(u, 1.0)                        # the shifted previous plan, applied
@@ -206,7 +206,7 @@ def test_sqp_feedback_gains_over_a_long_horizon_are_the_infinite_horizon_lqr():
     mpc = kp.KoopmanMPC(_identity_model(N=np.zeros_like(N)), 300, Q=[1.0, 0.1], Q_terminal=Q_N, R=0.01)
     mpc(np.array([-0.3, 0.2]), np.zeros(2))
     K_lqr, _, _ = control.dlqr(A, B, np.diag([1.0, 0.1]), 0.01)
-    K = mpc._sqp.feedback_gains()
+    K = mpc.engine.sqp.feedback_gains()
     assert np.allclose(K[0], -K_lqr, atol=1e-8)
     # one step from the end only the terminal weight is ahead
     assert np.allclose(K[-1], -np.linalg.solve(0.01 + B.T @ Q_N @ B, B.T @ Q_N @ A), atol=1e-12)
@@ -216,7 +216,7 @@ def test_sqp_feedback_gains_solve_the_time_varying_lq_problem_from_every_step():
     rng = np.random.default_rng(3)
     H = 6
     mpc = kp.KoopmanMPC(_two_input_model(), H, Q=[1.0, 0.5, 2.0], Q_terminal=[4.0, 1.0, 3.0], R=[0.1, 0.3])
-    sqp = mpc._sqp
+    sqp = mpc.engine.sqp
     sqp.linearisation = [(A2 + 0.3 * rng.normal(size=(3, 3)), B2 + 0.3 * rng.normal(size=(3, 2))) for _ in range(H)]
     K = sqp.feedback_gains()
     for j in range(H):            # min sum_t |y_t+1|^2_W_t + |u_t|^2_R over t = j..H-1, by batch least squares
@@ -242,16 +242,16 @@ def _warm_starts(model, x_next, **kw):
     mpc = _mpc(model, **kw)
     ref = np.tile([0.4, 0.0], (16, 1))
     mpc(np.array([-0.3, 0.2]), ref)
-    x_next = x_next(mpc._plan[0])
-    tracked = mpc._initial_plan(x_next, ref[1:], np.zeros((15, 1)))
-    cost = lambda U: mpc._sqp.cost(x_next, U, ref[1:], np.zeros((15, 1)), mpc._u_prev)
+    x_next = x_next(mpc.plan[0])
+    tracked = mpc.engine.initial_plan(x_next, ref[1:], np.zeros((15, 1)))
+    cost = lambda U: mpc.engine.sqp.cost(x_next, U, ref[1:], np.zeros((15, 1)), mpc.u_previous)
     return mpc, tracked, cost, x_next
 
 
 def test_tracked_warm_start_is_the_shifted_plan_where_the_model_was_right():
     x0 = np.array([-0.3, 0.2])
     mpc, tracked, _, _ = _warm_starts(_identity_model(), lambda u: A @ x0 + B @ u + u[0] * (N[0] @ x0))
-    assert np.allclose(tracked, shift_one_step(mpc._plan), atol=1e-12)
+    assert np.allclose(tracked, shift_one_step(mpc.plan), atol=1e-12)
 
 
 def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
@@ -259,11 +259,11 @@ def test_tracked_warm_start_follows_the_old_plan_where_replaying_it_would_not():
     x0 = np.array([-0.3, 0.2])
     mpc, tracked, cost, x_next = _warm_starts(model, lambda u: UNSTABLE @ x0 + B @ u + u[0] * (N[0] @ x0)
                                               + [0.05, -0.05])
-    shifted = shift_one_step(mpc._plan)
+    shifted = shift_one_step(mpc.plan)
     assert np.all(np.abs(tracked) <= 1 + 1e-9) and not np.allclose(tracked, shifted)
     assert cost(tracked) < cost(shifted)
-    expected = mpc._sqp.predict(mpc._plan_states[1], shifted)     # the old plan, from where it expected to be
-    gap = lambda U: np.abs(mpc._sqp.predict(x_next, U)[-1] - expected[-1]).max()
+    expected = mpc.engine.sqp.predict(mpc.engine.plan_states[1], shifted)     # the old plan, from where it expected to be
+    gap = lambda U: np.abs(mpc.engine.sqp.predict(x_next, U)[-1] - expected[-1]).max()
     assert gap(tracked) < 0.2 * gap(shifted)                      # back on the old plan by the horizon's end
 
 
@@ -272,8 +272,8 @@ def test_tracked_warm_start_keeps_the_rate_limit():
     x0 = np.array([-0.3, 0.2])
     mpc, tracked, _, _ = _warm_starts(model, lambda u: UNSTABLE @ x0 + B @ u + u[0] * (N[0] @ x0) + [0.2, -0.2],
                                    du_max=0.15)
-    assert not np.allclose(tracked, shift_one_step(mpc._plan))          # the feedback acted
-    assert np.all(np.abs(np.diff(np.vstack([mpc._u_prev, tracked]), axis=0)) <= 0.15 + 1e-12)
+    assert not np.allclose(tracked, shift_one_step(mpc.plan))          # the feedback acted
+    assert np.all(np.abs(np.diff(np.vstack([mpc.u_previous, tracked]), axis=0)) <= 0.15 + 1e-12)
 
 
 def test_tracked_sqp_swings_up_a_cartpole_on_a_model_five_percent_off():
@@ -371,7 +371,7 @@ def test_a_semi_definite_input_weight_does_not_break_the_tracked_start():
     for _ in range(3):          # with Q = 0, R + B'PB = R is singular in the warm start's Riccati
         u = mpc(x, ref)
         assert mpc.stats.success and np.all(np.isfinite(u))
-        assert all(np.all(np.isfinite(K)) for K in mpc._sqp.feedback_gains())
+        assert all(np.all(np.isfinite(K)) for K in mpc.engine.sqp.feedback_gains())
         x = A2 @ x + B2 @ u + np.einsum("i,ikl,l->k", u, N2, x)
 
 

@@ -5,22 +5,22 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.mpc.koopman import _quiet_c_stdout
+from koopoc.mpc.engines import CondensedMPC, OptiProblem
 
 
 def symbolic_matrices(mpc):
     """The QP matrices as the symbolic build made them (the reference): CasADi differentiates the
-    ``Opti`` problem of ``mpc._build_opti`` (H, G constant; gradient and constraint offset affine
+    ``Opti`` problem of ``OptiProblem`` (H, G constant; gradient and constraint offset affine
     in the parameters, J p + c)."""
-    mpc._build_opti()
-    opti, z = mpc._opti, mpc._opti.x
-    zeros = [0] * len(mpc._params)
-    H, G = (ca.sparsify(M) for M in ca.Function("m", list(mpc._params), [ca.hessian(opti.f, z)[0],
-                                                                         ca.jacobian(opti.g, z)])(*zeros))
-    P = ca.vertcat(*[ca.vec(v) for v in mpc._params])
+    problem = OptiProblem(mpc.model, mpc.options)
+    opti, z, params = problem.opti, problem.opti.x, problem.params
+    zeros = [0] * len(params)
+    H, G = (ca.sparsify(M) for M in ca.Function("m", list(params), [ca.hessian(opti.f, z)[0],
+                                                                    ca.jacobian(opti.g, z)])(*zeros))
+    P = ca.vertcat(*[ca.vec(v) for v in params])
     affine = ca.vertcat(ca.substitute(ca.gradient(opti.f, z), z, ca.DM.zeros(z.numel())),
                         ca.substitute(opti.g, z, ca.DM.zeros(z.numel())))
-    J, c = (ca.sparsify(M) for M in ca.Function("a", list(mpc._params), [ca.jacobian(affine, P), affine])(*zeros))
+    J, c = (ca.sparsify(M) for M in ca.Function("a", list(params), [ca.jacobian(affine, P), affine])(*zeros))
     return H, G, J, c, ca.evalf(opti.lbg), ca.evalf(opti.ubg)
 
 
@@ -64,8 +64,7 @@ def controller(options, N=15, matrices=None):
     angles = kw.pop("angles", ())
     mpc = kp.KoopmanMPC(random_model(angles=angles), N, qp_form="condensed", **kw)
     if matrices is not None:
-        with _quiet_c_stdout():
-            mpc._compile(mpc.solver_options, matrices(mpc))
+        mpc.engine = CondensedMPC(mpc.model, mpc.options, matrices=matrices(mpc))
         mpc.reset()
     return mpc
 
@@ -82,7 +81,7 @@ def assert_close(new, old, field):
 @pytest.mark.parametrize("name", CONFIGS)
 def test_the_numeric_qp_is_the_symbolic_one(name):
     mpc = controller(CONFIGS[name])
-    new = mpc._condensed_matrices()
+    new = mpc.engine.qp_matrices()
     old = symbolic_matrices(mpc)
     for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), new, old):
         assert_close(a, b, field)
@@ -91,8 +90,9 @@ def test_the_numeric_qp_is_the_symbolic_one(name):
     x, ref = rng.normal(size=3) * 0.3, rng.normal(size=(3, mpc.horizon + 1)) * 0.3
     u_ref, u_prev, offset = rng.normal(size=(2, mpc.horizon)) * 0.1, rng.normal(size=2) * 0.1, rng.normal(size=3) * 0.01
     reference = controller(CONFIGS[name], matrices=lambda _: old)
-    for field, a, b in zip(("g", "lba", "uba"), mpc._qp_data(x, ref, u_ref, u_prev, offset),
-                           reference._qp_data(x, ref, u_ref, u_prev, offset)):
+    qp_data = (c.condensed_step()["qp_data"] for c in (mpc, reference))
+    for field, a, b in zip(("g", "lba", "uba"), next(qp_data)(x, ref, u_ref, u_prev, offset),
+                           next(qp_data)(x, ref, u_ref, u_prev, offset)):
         assert_close(a, b, field)
 
 
@@ -117,7 +117,7 @@ def test_the_dubins_model_and_its_heading():
     options = {"u_min": [-2.0, -1.0], "u_max": [2.0, 1.0], "du_max": [0.5, 0.5], "R_delta": 1e-3,
                    "x_min": [-np.inf, -np.inf, -np.inf, -0.5], "x_max": [np.inf, np.inf, np.inf, 2.0], "move_blocks": 8}
     mpc = kp.KoopmanMPC(model, 16, [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2], qp_form="condensed", **options)
-    for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
+    for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc.engine.qp_matrices(), symbolic_matrices(mpc)):
         assert_close(a, b, field)
 
 
@@ -126,12 +126,12 @@ def test_one_and_two_steps_and_an_unstable_model(N):
     for name in ("soft per bound, blocks, rates", "full weights, angle"):
         options = dict(CONFIGS[name], **({"move_blocks": N} if "move_blocks" in CONFIGS[name] else {}))
         mpc = controller(options, N=N)
-        for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
+        for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc.engine.qp_matrices(), symbolic_matrices(mpc)):
             assert_close(a, b, field)
     x = ca.SX.sym("x", 2)
     f = ca.Function("f", [x], [x])
     unstable = kp.LiftedModel(f, f, A=[[1.1, 0.2], [0.0, 1.05]], B=[[0.0], [0.1]], C=np.eye(2), dt=0.1)
     mpc = kp.KoopmanMPC(unstable, 12 * N, Q=1.0, R=0.1, u_min=-1, u_max=1, x_min=[-1, -1], x_max=[1, 1], R_delta=0.1,
                         du_max=0.1, move_blocks=3, qp_form="condensed")
-    for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc._condensed_matrices(), symbolic_matrices(mpc)):
+    for field, a, b in zip(("H", "G", "J", "c", "lbg", "ubg"), mpc.engine.qp_matrices(), symbolic_matrices(mpc)):
         assert_close(a, b, field)

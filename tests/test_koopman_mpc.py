@@ -65,7 +65,7 @@ def test_move_blocks_hold_the_inputs_and_one_block_per_step_is_the_plain_problem
     x0 = np.array([0.2, -0.1])
     blocked = kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=[5, 5, 10], **kw)
     blocked(x0, REF)
-    plan = blocked._plan[:, 0]
+    plan = blocked.plan[:, 0]
     assert np.ptp(plan[:5]) == 0 and np.ptp(plan[5:10]) == 0 and np.ptp(plan[10:]) == 0 and np.ptp(plan) > 0
     plain = kp.KoopmanMPC(lifted_oscillator(), 20, **kw)
     np.testing.assert_allclose(kp.KoopmanMPC(lifted_oscillator(), 20, move_blocks=20, **kw)(x0, REF), plain(x0, REF),
@@ -93,7 +93,7 @@ def test_infeasible_qp_is_counted_and_the_shifted_plan_applied():
                         x_min=[-0.05, -np.inf], x_max=[0.05, np.inf], state_constraints="hard")
     mpc(np.zeros(2), np.zeros((6, 2)))
     assert mpc.stats.success
-    plan = mpc._plan.copy()
+    plan = mpc.plan.copy()
     u = mpc(np.array([0.5, 0.5]), np.zeros((6, 2)))     # no input this small keeps |x1| <= 0.05
     assert not mpc.stats.success
     np.testing.assert_allclose(u, plan[1])
@@ -176,7 +176,7 @@ def test_a_turning_angle_window_stays_continuous():
 
 
 def test_a_horizon_past_the_limit_is_refused_and_a_slow_build_is_announced(caplog):
-    from koopoc.mpc.koopman import MAX_HORIZON
+    from koopoc.mpc.options import MAX_HORIZON
 
     x = ca.SX.sym("x", 1)
     f = ca.Function("f", [x], [x])

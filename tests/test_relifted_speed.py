@@ -204,8 +204,8 @@ def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_path
     monkeypatch.setenv("KOOPOC_COMPILE", "0")
     paths["numpy"] = _mpc(model)
     monkeypatch.delenv("KOOPOC_COMPILE")
-    assert not paths["numpy"]._sqp.dynamics.compiled
-    assert paths["compiled"]._sqp.dynamics.compiled == (prediction.kernel_library()[0] is not None)
+    assert not paths["numpy"].engine.sqp.dynamics.compiled
+    assert paths["compiled"].engine.sqp.dynamics.compiled == (prediction.kernel_library()[0] is not None)
     plant = ReliftedPrediction(model, 1)
     x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
     bounded, u_last = 0, np.zeros(model.nu)
@@ -319,9 +319,9 @@ def test_the_qp_without_state_rows_is_taken_only_where_it_is_the_full_qp_s_solut
                     x_max=[0.6, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
                     state_constraints=state_constraints)
     fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
-    always_full._sqp._free = None
+    always_full.engine.sqp._free = None
     used = {"free": 0, "full": 0}
-    solve_free, solve_full = fast._sqp._solve_free, fast._sqp._full.solve
+    solve_free, solve_full = fast.engine.sqp._solve_free, fast.engine.sqp._full.solve
 
     def free(*args):
         step, stats = solve_free(*args)
@@ -331,7 +331,7 @@ def test_the_qp_without_state_rows_is_taken_only_where_it_is_the_full_qp_s_solut
     def full():
         used["full"] += 1
         return solve_full()
-    fast._sqp._solve_free, fast._sqp._full.solve = free, full
+    fast.engine.sqp._solve_free, fast.engine.sqp._full.solve = free, full
     plant = ReliftedPrediction(model, 1)
     x, ref = np.array([0.0, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
     for _ in range(12):

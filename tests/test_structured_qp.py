@@ -70,7 +70,7 @@ def test_auto_solves_the_upright_cartpole_at_n60_structured():
         mpc.reset()
         mpc(x0, ref)
         assert mpc.stats.success
-        np.testing.assert_allclose(mpc._plan, expected, atol=1e-6)
+        np.testing.assert_allclose(mpc.plan, expected, atol=1e-6)
     # and it holds the pole up on the nonlinear plant, every QP solved, the force within its bound
     mpc.reset()
     upright = np.array([0.0, 0.0, np.pi, 0.0])
@@ -92,7 +92,7 @@ def test_the_condensed_qp_of_the_upright_cartpole_at_n60_is_flagged_and_wrong():
     for x0, expected in zip(STARTS, reference_plans(model, 60)):
         mpc.reset()
         mpc(x0, np.zeros((61, 4)))
-        errors.append(np.max(np.abs(mpc._plan - expected)) if mpc.stats.success else np.inf)
+        errors.append(np.max(np.abs(mpc.plan - expected)) if mpc.stats.success else np.inf)
     assert min(errors) > 1e-3
 
 
@@ -133,10 +133,10 @@ def test_both_forms_give_the_same_inputs_on_a_stable_model(options):
         u_c = condensed(x, REF[k: k + 21], u_ref, offset=offset)
         u_s = structured(x, REF[k: k + 21], u_ref, offset=offset)
         assert condensed.stats.success and structured.stats.success
-        np.testing.assert_allclose(structured._plan, condensed._plan, atol=1e-6)
+        np.testing.assert_allclose(structured.plan, condensed.plan, atol=1e-6)
         np.testing.assert_allclose(u_s, u_c, atol=1e-6)
-        saturated += np.any(np.isclose(np.abs(condensed._plan), 0.4, atol=1e-7))
-        predicted = model.predict(x, condensed._plan)[1:] + (0 if offset is None else offset)
+        saturated += np.any(np.isclose(np.abs(condensed.plan), 0.4, atol=1e-7))
+        predicted = model.predict(x, condensed.plan)[1:] + (0 if offset is None else offset)
         beyond += np.any(np.abs(predicted) > np.array(kw["x_max"]) + 1e-6)
         x = (model.A @ model.lift(x) + model.B @ u_c)[:2]
     assert 0 < saturated
@@ -150,12 +150,12 @@ def test_the_warm_start_is_the_solution_shifted_and_a_failure_applies_the_shifte
                         x_max=[0.05, np.inf], state_constraints="hard", R_delta=0.1, qp_form="structured")
     mpc(np.zeros(2), np.zeros((6, 2)))
     assert mpc.stats.success
-    plan = mpc._plan.copy()
-    np.testing.assert_allclose(mpc._structured.plan(mpc._z), shift_one_step(plan))
+    plan = mpc.plan.copy()
+    np.testing.assert_allclose(mpc.engine.qp.plan(mpc.engine.z), shift_one_step(plan))
     u = mpc(np.array([0.5, 0.5]), np.zeros((6, 2)))     # no input this small keeps |x1| <= 0.05
     assert not mpc.stats.success
     np.testing.assert_allclose(u, plan[1])
-    np.testing.assert_allclose(mpc._plan, shift_one_step(plan))
+    np.testing.assert_allclose(mpc.plan, shift_one_step(plan))
 
 
 def test_predictions_far_larger_than_their_data():
@@ -176,7 +176,7 @@ def test_predictions_far_larger_than_their_data():
     for N, first in ((20, "ended with 1)"), (25, "ended with 2)")):
         mpc, _ = solve(N)
         assert mpc.stats.success and "second try" in mpc.stats.status and first in mpc.stats.status
-        np.testing.assert_allclose(mpc._plan, -0.01, atol=1e-6)
+        np.testing.assert_allclose(mpc.plan, -0.01, atol=1e-6)
     mpc, u = solve(30)
     assert not mpc.stats.success and "second try" in mpc.stats.status
     np.testing.assert_array_equal(u, [0.0])
@@ -200,8 +200,8 @@ def test_the_structured_solution_does_not_depend_on_the_units(units):
     plain(x0, REF[:21])
     converted(s * x0, s * REF[:21])
     assert plain.stats.success and converted.stats.success
-    assert np.any(np.isclose(np.abs(plain._plan), 0.4))          # the input bounds are reached
-    np.testing.assert_allclose(converted._plan, plain._plan, atol=1e-6)
+    assert np.any(np.isclose(np.abs(plain.plan), 0.4))          # the input bounds are reached
+    np.testing.assert_allclose(converted.plan, plain.plan, atol=1e-6)
 
 
 def test_auto_chooses_by_the_condition_number(caplog):
