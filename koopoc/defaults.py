@@ -41,7 +41,7 @@ DATA_CACHE = "data"
 QP_SOLVER = "daqp"
 #: The QP solvers of the Koopman MPCs, each with koopoc's options for it: qpOASES silent; OSQP
 #: silent and to tolerances of 1e-10 (its own are 1e-3), near the active-set solvers' solutions.
-#: Read-only at every level; :func:`koopoc.mpc.options.solver_options` gives a plain copy merged
+#: Read-only at every level; :func:`koopoc.mpc.options.merged_solver_options` gives a plain copy merged
 #: with a caller's.
 QP_SOLVERS = MappingProxyType({
     "daqp": MappingProxyType({}),

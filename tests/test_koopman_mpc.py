@@ -201,3 +201,70 @@ def test_given_the_plant_koopman_mpc_takes_its_bounds_as_nmpc_does():
     assert np.isinf(kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0).u_max).all()    # no plant: unbounded
     with pytest.raises(kp.KoopocError, match="dt: expected"):
         kp.KoopmanMPC(model, horizon=5, Q=[1, 1, 1, 1], R=1.0, plant=kp.plants.CartPole(dt=0.01))
+
+
+def test_the_front_hands_each_model_to_its_engine_and_keeps_its_settings_frozen():
+    import dataclasses
+
+    from koopoc.defaults import QP_SOLVERS
+    from koopoc.mpc import MPCOptions
+    from koopoc.mpc.engines import CondensedMPC, RiccatiMPC, SequentialMPC, StructuredMPC
+
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    bilinear = kp.LiftedModel(f, f, np.eye(2), [[0.0], [0.1]], np.eye(2), dt=0.1, N=np.zeros((1, 2, 2)))
+    Q = np.array([10.0, 1.0])
+    cases = [(lifted_oscillator(), {}, CondensedMPC, "condensed", None),
+             (lifted_oscillator(), {"qp_form": "structured"}, StructuredMPC, "structured", None),
+             (bilinear, {"u_max": 1.0}, SequentialMPC, "condensed", "qp"),
+             (bilinear, {"prediction": "relifted"}, RiccatiMPC, "condensed", "riccati")]
+    for model, kw, engine, form, gauss_newton in cases:
+        mpc = kp.KoopmanMPC(model, 5, Q=Q, R=0.1, **kw)
+        assert type(mpc.engine) is engine and (mpc.qp_form, mpc.gauss_newton) == (form, gauss_newton)
+        assert isinstance(mpc.options, MPCOptions) and mpc.horizon == mpc.options.horizon == 5
+        u = mpc(np.array([0.1, 0.0]), np.zeros((6, 2)))
+        assert mpc.stats.success and np.array_equal(mpc.u_previous, u) and np.array_equal(mpc.plan[0], u)
+        mpc.reset(u_previous=[0.3])
+        assert mpc.plan is None and mpc.stats is None and mpc.u_previous.tolist() == [0.3]
+    with pytest.raises(AttributeError, match="Q: the settings of a KoopmanMPC are fixed"):
+        mpc.Q = np.eye(2)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        mpc.options.horizon = 3
+    with pytest.raises(ValueError, match="read-only"):
+        mpc.options.Q[0, 0] = 5.0
+    assert Q.flags.writeable and mpc.Q[0, 0] == 10.0          # the caller's array is copied, not frozen
+    osqp = kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, solver="osqp", solver_options={"print_problem": False})
+    assert osqp.solver_options == {"osqp": dict(QP_SOLVERS["osqp"]["osqp"]), "print_problem": False}
+    with pytest.raises(TypeError):
+        osqp.solver_options["osqp"] = {}
+    assert dict(QP_SOLVERS["qpoases"]) == {"printLevel": "none"}
+
+
+def test_every_refusal_of_the_front_is_an_argument_error_and_a_failed_reference_solve_a_solver_error():
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [x])
+    bilinear = kp.LiftedModel(f, f, np.eye(2), [[0.0], [0.1]], np.eye(2), dt=0.1, N=np.zeros((1, 2, 2)))
+    for model, kw, match in [
+            (lifted_oscillator(), {"move_blocks": [5, 5]}, "move_blocks: expected positive block lengths"),
+            (lifted_oscillator(), {"du_max": -1.0}, r"du_max: expected values >= 0"),
+            (lifted_oscillator(include_c=False), {"cost": "lifted", "x_max": [1.0, 1.0]}, "model: cost='state' and "
+                                                                                         "state constraints need"),
+            (lifted_oscillator(), {"prediction": "relifted", "cost": "lifted"}, "cost: prediction='relifted' tracks"),
+            (bilinear, {"move_blocks": 2}, "move_blocks, slack: available on linear models"),
+            (bilinear, {"qp_form": "structured"}, "qp_form: 'structured' is available on linear models"),
+            (bilinear, {"gauss_newton": "riccati", "prediction": "relifted", "u_max": 1.0},
+             "gauss_newton: 'riccati' solves the unconstrained re-lifted problem"),
+            (lifted_oscillator(), {"jit": "yes"}, "jit: expected True or False"),
+            (lifted_oscillator(), {"horizon": 1001}, "horizon: expected at most 1000 steps")]:
+        kw = {"horizon": 20, **kw}
+        with pytest.raises(kp.ArgumentError, match=match):
+            kp.KoopmanMPC(model, Q=1.0, R=0.1, **kw)
+    sqp = kp.KoopmanMPC(bilinear, 5, Q=1.0, R=0.1, u_min=-0.01, u_max=0.01, x_min=[-0.05, -1], x_max=[0.05, 1],
+                        state_constraints="hard")
+    with pytest.raises(kp.ArgumentError, match="controller: a condensed QP step exists for linear models"):
+        sqp.condensed_step()
+    with pytest.raises(kp.ArgumentError, match="offset: available with cost='state' on linear models"):
+        sqp(np.zeros(2), np.zeros((6, 2)), offset=[0.1, 0.0])
+    with pytest.raises(kp.SolverError, match=r"^solve_with_opti: ipopt did not solve the reference problem "
+                                             r"\(Infeasible_Problem_Detected\)$"):
+        sqp.solve_with_opti([0.5, 0.5], np.zeros((6, 2)))

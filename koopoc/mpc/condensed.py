@@ -12,7 +12,7 @@ and the tracking Hessian's blocks H_ij = sum_{k > max(i, j)} M_(k-1-i)' W_k M_(k
 sums along its diagonals, so the work is O(N^2) small blocks (plus N products of k x k matrices),
 which is the size of the condensed QP itself. CasADi then only sees constant matrices.
 
-What is computed is the QP the ``Opti`` formulation of :meth:`KoopmanMPC._build_opti` gives, row
+What is computed is the QP the ``Opti`` formulation of :class:`koopoc.mpc.engines.OptiProblem` gives, row
 for row (tests/test_condensed_qp.py compares the two):
 
     min_z 1/2 z' H z + g' z   s.t.  lbg <= G z + o <= ubg,   [g; o] = J p + c

@@ -33,7 +33,7 @@ import tempfile
 import casadi as ca
 import numpy as np
 
-from ..errors import KoopocError
+from ..errors import ArgumentError, KoopocError
 from ..koopman.network import ReadOutLift
 
 log = logging.getLogger(__name__)
@@ -138,7 +138,7 @@ class NetworkReliftedPrediction:
 
     def __init__(self, model, compiled="auto"):
         if compiled not in ("auto", True, False):
-            raise KoopocError(f"compiled: expected 'auto', True or False, got {compiled!r}")
+            raise ArgumentError(f"compiled: expected 'auto', True or False, got {compiled!r}")
         network, nx, nu, C = model.lift_network, model.nx, model.nu, model.C
         N = np.zeros((nu, model.k, model.k)) if model.N is None else model.N
         self.readout = ReadOutLift(network, np.vstack([C @ model.A, *(C @ n for n in N)]))
@@ -927,7 +927,7 @@ class _Kernel:
             target = slots.arrays[name]
             value = np.asarray(value, dtype=float)
             if value.shape != target.shape:
-                raise KoopocError(f"{name}: expected shape {target.shape}, got {value.shape}")
+                raise ArgumentError(f"{name}: expected shape {target.shape}, got {value.shape}")
             target[...] = value
         return slots
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ...errors import SolverError
+
 
 class OptiProblem:
     """The problem of a Koopman MPC as an ``Opti`` problem, with its parameters.
@@ -116,6 +118,11 @@ class OptiProblem:
         Returns
         -------
         ndarray, shape (nu,)
+
+        Raises
+        ------
+        SolverError
+            Where the solver fails (the reference has no fallback).
         """
         o, opti = self.options, self.opti
         if not self._solver_set:
@@ -133,5 +140,14 @@ class OptiProblem:
         opti.set_value(offset_p, offset)
         if start is not None:
             opti.set_initial(self.U, start.T)
-        solution = opti.solve()
+        try:
+            solution = opti.solve()
+        except RuntimeError as exc:      # CasADi's message is many lines; the status says what failed
+            try:
+                status = opti.stats().get("return_status")
+            except RuntimeError:
+                status = None
+            status = status or str(exc).strip().splitlines()[-1].strip()
+            solver = "ipopt" if self.nonlinear else o.solver
+            raise SolverError(f"solve_with_opti: {solver} did not solve the reference problem ({status})") from None
         return np.asarray(solution.value(self.U)).reshape(self.model.nu, o.horizon)[:, 0]
