@@ -40,7 +40,7 @@ from koopoc.report import plain_table
 from koopoc.run import cached_data, koopman_mpc, task_passed
 
 PI = np.pi
-EXTRA_CASES = (     # the cases beyond the problem's six that the README reports
+EXTRA_CASES = (     # the cases beyond the problem's six that docs/guide/cartpole.rst reports
     ("swing-up x*=0.5 from rest", [0.0, 0.0, 0.0, 0.0], [0.5, 0.0, PI, 0.0]),
     ("swing-up x*=-1 from rest", [0.0, 0.0, 0.0, 0.0], [-1.0, 0.0, PI, 0.0]),
     ("swing-up x*=-0.5 from x=0.5", [0.5, 0.0, 0.0, 0.0], [-0.5, 0.0, PI, 0.0]),

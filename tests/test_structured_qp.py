@@ -187,7 +187,7 @@ def test_the_structured_solution_does_not_depend_on_the_units(units):
     """States in other units (values ``units`` times larger), weights converted: the same plan, to
     1e-6 (seen: 3e-11). The QP is equilibrated once and scaled by each step's data, so HPIPM's
     absolute tolerances and its stand-in for infinity follow the units. (At 1e3 the plan's last
-    inputs were 4e-6 off: a limit of the scaling, stated in the README.)"""
+    inputs were 4e-6 off: a limit of the scaling, stated in docs/structured-qp.rst.)"""
     model, s = stable_model(), units
     x, y = ca.SX.sym("x", 2), ca.SX.sym("y", 3)
     lift = ca.Function("lift", [x], [ca.vertcat(x, x[0] ** 2 / s)])
