@@ -183,7 +183,7 @@ def test_a_horizon_past_the_limit_is_refused_and_a_slow_build_is_announced(caplo
     model = kp.LiftedModel(f, f, A=[[0.9]], B=[[0.1]], C=[[1.0]], dt=0.1)
     with pytest.raises(kp.KoopocError, match=f"horizon: expected at most {MAX_HORIZON}"):
         kp.KoopmanMPC(model, horizon=100_000, Q=1.0, R=1.0)
-    with caplog.at_level("WARNING", logger="koopoc.mpc.koopman"):
+    with caplog.at_level("WARNING", logger="koopoc.mpc.engines.condensed_step"):
         kp.KoopmanMPC(model, horizon=201, Q=1.0, R=1.0, qp_form="condensed")
     assert "201 input variables" in caplog.text
 

@@ -19,10 +19,10 @@ from ..defaults import QP_SOLVER
 from ..errors import ArgumentError, as_array
 from .base import as_lifted, check_call
 from .engines import CondensedMPC, RiccatiMPC, SequentialMPC, StructuredMPC, why_not_riccati
-from .options import MAX_HORIZON, MPCOptions
+from .options import MPCOptions
 from .structured import choose_qp_form
 
-__all__ = ["MAX_HORIZON", "KoopmanMPC", "as_lifted", "choose_engine"]
+__all__ = ["KoopmanMPC", "choose_engine"]
 
 
 def choose_engine(model, options: MPCOptions):
