@@ -247,8 +247,7 @@ def test_every_refusal_of_the_front_is_an_argument_error_and_a_failed_reference_
     for model, kw, match in [
             (lifted_oscillator(), {"move_blocks": [5, 5]}, "move_blocks: expected positive block lengths"),
             (lifted_oscillator(), {"du_max": -1.0}, r"du_max: expected values >= 0"),
-            (lifted_oscillator(include_c=False), {"cost": "lifted", "x_max": [1.0, 1.0]}, "model: cost='state' and "
-                                                                                         "state constraints need"),
+            (lifted_oscillator(include_c=False), {"cost": "lifted", "x_max": [1.0, 1.0]}, "model: cost='state' and state"),
             (lifted_oscillator(), {"prediction": "relifted", "cost": "lifted"}, "cost: prediction='relifted' tracks"),
             (bilinear, {"move_blocks": 2}, "move_blocks, slack: available on linear models"),
             (bilinear, {"qp_form": "structured"}, "qp_form: 'structured' is available on linear models"),

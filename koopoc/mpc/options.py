@@ -219,7 +219,7 @@ class MPCOptions:
               slack_weight: float = 1e4, solver: str = QP_SOLVER, solver_options: dict | None = None,
               sqp_iterations: int = 1, warm_start: str = "tracked", prediction: str = "lifted", move_blocks=None,
               slack: str = "per_step", qp_form: str = "auto", gauss_newton: str = "auto", jit: bool = False,
-              plant=None) -> "MPCOptions":
+              plant=None) -> MPCOptions:
         """The settings of :class:`koopoc.KoopmanMPC` (its parameters, the same names) checked
         against ``model``, a LiftedModel.
 

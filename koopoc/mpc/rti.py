@@ -13,7 +13,8 @@ call), rolls F out from the measured state, linearises it along the rollout
 step the sequence of QPs (``sqp.py``) takes with one QP a step when nothing bounds it, at the cost
 of one compiled call instead of a condensed QP built in numpy: about 0.1 ms a step on the Dubins
 car's car-feature lift (N = 20) against 8-13 ms. It applies only where there are no input, rate
-or state bounds and no input-rate weight; :class:`KoopmanMPC` chooses it then (``gauss_newton``).
+or state bounds and no input-rate weight; :class:`koopoc.KoopmanMPC` chooses it then (``gauss_newton``,
+the engine :class:`~koopoc.mpc.engines.RiccatiMPC`).
 """
 from __future__ import annotations
 

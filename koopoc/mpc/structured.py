@@ -109,8 +109,9 @@ def choose_qp_form(qp_form: str, condition: float | None) -> str:
 class StructuredQP:
     """The multistage QP of a linear lifted model, compiled once, solved by HPIPM each step.
 
-    The arguments are those of :class:`koopoc.KoopmanMPC`, already checked there (weights as
-    matrices, bounds as arrays with +-inf where unbounded); ``constrained`` are the indices of the
+    The arguments are those of :class:`koopoc.KoopmanMPC`, already checked into its
+    :class:`~koopoc.mpc.MPCOptions` (weights as matrices, bounds as arrays with +-inf where
+    unbounded; :class:`~koopoc.mpc.engines.StructuredMPC` passes them); ``constrained`` are the indices of the
     states with a finite bound, ``soft`` says whether their bounds carry slacks, laid out per step
     or per bound (``slack``), and ``block_of`` gives each step's input block (move blocking).
 
