@@ -1,4 +1,5 @@
-"""What every controller shares: the call protocol, solve statistics, weights, wrapped errors.
+"""What every controller shares: the call protocol, solve statistics, weights, wrapped errors,
+the lifted-model check and a quiet stdout for C solvers.
 
 The protocol, followed by every koopoc controller and expected by :func:`koopoc.simulate`::
 
@@ -12,6 +13,9 @@ Row r_0 of the reference belongs to the current time (the time of x); ``u_refere
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from dataclasses import dataclass
 
 import casadi as ca
@@ -41,6 +45,20 @@ class SolveStats:
     iterations: int
     status: str
     success: bool
+
+
+@contextlib.contextmanager
+def quiet_c_stdout():
+    """qpOASES prints its licence banner from C when a solver is created; send it to /dev/null."""
+    sys.stdout.flush()
+    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def as_lifted(model):

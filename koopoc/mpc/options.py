@@ -16,7 +16,7 @@ import numpy as np
 
 from ..defaults import QP_SOLVER, QP_SOLVERS
 from ..errors import ArgumentError, as_bounds, check_choice, check_positive
-from .base import weight_matrix
+from .base import quiet_c_stdout, weight_matrix
 from .prediction import PREDICTIONS
 from .structured import QP_FORMS
 
@@ -81,7 +81,8 @@ def check_conic_options(solver: str, options: dict) -> None:
         Its options.
     """
     try:
-        ca.conic("options_check", solver, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, options)
+        with quiet_c_stdout():     # qpOASES prints its banner when one is made
+            ca.conic("options_check", solver, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, options)
     except RuntimeError as exc:
         first = next((line for line in str(exc).splitlines() if line.strip()), str(exc))
         raise ArgumentError(f"solver_options: {solver} does not take {sorted(options)}: "

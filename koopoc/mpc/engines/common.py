@@ -7,28 +7,10 @@ the previous plan shifted by one step, else the input nearest zero within the bo
 """
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
-
 import numpy as np
 
-from ..base import angle_window_near, shift_one_step
+from ..base import angle_window_near, quiet_c_stdout, shift_one_step
 from .opti import OptiProblem
-
-
-@contextlib.contextmanager
-def quiet_c_stdout():
-    """qpOASES prints its licence banner from C when a solver is created; send it to /dev/null."""
-    sys.stdout.flush()
-    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 class Engine:

@@ -17,11 +17,11 @@ import casadi as ca
 import numpy as np
 
 from ...koopman.edmd import one_blas_thread
-from ..base import SolveStats, angle_window_near, shift_one_step
+from ..base import SolveStats, angle_window_near, quiet_c_stdout, shift_one_step
 from ..condensed import condense, to_dm
 from ..options import SLOW_BUILD_VARIABLES
 from ..structured import hessian_condition
-from .common import Engine, quiet_c_stdout
+from .common import Engine
 
 log = logging.getLogger(__name__)
 

@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from ..base import SolveStats, shift_one_step
+from ..base import SolveStats, quiet_c_stdout, shift_one_step
 from ..prediction import LiftedPrediction, relifted_prediction
 from ..sqp import SequentialQP
-from .common import Engine, quiet_c_stdout
+from .common import Engine
 
 log = logging.getLogger(__name__)
 
