@@ -38,6 +38,18 @@ def choose_engine(model, options: MPCOptions):
     Returns
     -------
     Engine
+
+    Examples
+    --------
+    >>> import casadi as ca, koopoc as kp
+    >>> x = ca.SX.sym("x", 1)
+    >>> f = ca.Function("lift", [x], [x])
+    >>> linear = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1)
+    >>> bilinear = kp.LiftedModel(f, f, A=[[1.0]], B=[[0.1]], C=[[1.0]], dt=0.1, N=[[[0.1]]])
+    >>> [type(kp.KoopmanMPC(m, horizon=5, Q=1.0, R=1e-3, **kw).engine).__name__ for m, kw in
+    ...  [(linear, {}), (linear, {"qp_form": "structured"}), (bilinear, {"u_max": 1.0}),
+    ...   (bilinear, {"prediction": "relifted"})]]
+    ['CondensedMPC', 'StructuredMPC', 'SequentialMPC', 'RiccatiMPC']
     """
     if getattr(model, "N", None) is not None or options.prediction == "relifted":
         why_not = why_not_riccati(options)
