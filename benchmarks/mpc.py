@@ -11,12 +11,13 @@ Latency is the wall time of the whole controller call as the closed loop sees it
 Python overhead), median and p95 over the steps of a closed-loop run. Without ``--model`` (or when
 the folder does not exist) the lifted model is Polynomial(3) EDMD fitted on the training split.
 
-The C table exports the daqp controller (``kp.export_c``, both daqp setups), builds it with the
+The C table exports the daqp controller (``kp.export_c``: daqp set up once with and without its
+warm start, and set up every step), builds it with the
 system compiler and runs it in the closed loop on the car, with and without input bounds, the
 Python controller asked at the same states: the C step's own wall time (measured inside the C
 program around ``NAME_step``; between two C steps the Python controller runs, as other work would
 in a real controller), the same steps replayed back to back (caches warm), the Python call's time,
-and the largest difference of their inputs.
+daqp's mean active-set iterations a step, and the largest difference of their inputs.
 
 ``--build-times`` times the ``KoopmanMPC`` build (condensed, daqp) by horizon on the model, bare
 and with input, rate and soft state bounds: the whole constructor, its numeric condensation
@@ -103,23 +104,24 @@ def back_to_back(program, samples):
     process at once: one step after the other, its code and data kept in the caches."""
     text = "\n".join(" ".join(repr(float(v)) for v in row) for row in samples) + "\n"
     done = subprocess.run([str(program)], input=text, capture_output=True, text=True, check=True)
-    return np.array([float(line.split()[-1]) for line in done.stdout.splitlines()]) * 1e-9
+    return np.array([float(line.split()[-2]) for line in done.stdout.splitlines()]) * 1e-9
 
 
 def c_table(model, plant, x_ref, u_ref, steps, N=20):
     """The exported C controller beside the Python one, in one closed loop each (see the docstring)."""
     head = ("controller (daqp)", "input bounds", "build [s]", "C step median [us]", "C step p95 [us]",
             "back to back median [us]", "Python call median [us]", "Python / C", "steps at a bound",
-            "max |u_C - u_Python|")
+            "daqp iterations a step", "max |u_C - u_Python|")
     rows = [head]
     with tempfile.TemporaryDirectory() as scratch:
         for bounds, kw in (("none", {}), ("|omega| <= 5, |a| <= 2.5", {"u_min": [-5.0, -2.5], "u_max": [5.0, 2.5]})):
             mpc = kp.KoopmanMPC(model, N, Q, R, solver="daqp", **kw)
-            for setup in ("once", "every_step"):
+            for setup, warm_start in (("once", True), ("once", False), ("every_step", False)):
                 start = time.perf_counter()
-                folder = build(kp.export_c(mpc, Path(scratch) / f"{setup}-{len(kw)}", daqp_setup=setup))
+                folder = build(kp.export_c(mpc, Path(scratch) / f"{setup}-{warm_start}-{len(kw)}", daqp_setup=setup,
+                                           warm_start=warm_start))
                 build_s = time.perf_counter() - start
-                c_times, py_times, diff, at_bound, x = [], [], 0.0, 0, np.array(x_ref[0], float)
+                c_times, py_times, iterations, diff, at_bound, x = [], [], [], 0.0, 0, np.array(x_ref[0], float)
                 samples = []
                 mpc.reset()
                 with CController(folder) as c:
@@ -128,6 +130,7 @@ def c_table(model, plant, x_ref, u_ref, steps, N=20):
                         samples.append(np.concatenate([x, ref.ravel(), u_window.ravel()]))
                         u = c(x, ref, u_window)
                         c_times.append(c.stats.time)
+                        iterations.append(c.stats.iterations)
                         begin = time.perf_counter()
                         u_py = mpc(x, ref, u_window)
                         py_times.append(time.perf_counter() - begin)
@@ -137,10 +140,12 @@ def c_table(model, plant, x_ref, u_ref, steps, N=20):
                         x = plant.step(x, u)
                 c_med, py_med = np.median(c_times) * 1e6, np.median(py_times) * 1e6
                 warm = np.median(back_to_back(c.program, samples)) * 1e6
-                rows.append((f"C, daqp set up {setup.replace('_', ' ')}", bounds, f"{build_s:.1f}", f"{c_med:.1f}",
+                label = f"C, daqp set up {setup.replace('_', ' ')}" + (", warm start" if warm_start else "")
+                rows.append((label, bounds, f"{build_s:.1f}", f"{c_med:.1f}",
                              f"{np.percentile(c_times, 95) * 1e6:.1f}", f"{warm:.1f}", f"{py_med:.0f}",
                              f"{py_med / c_med:.1f}x",
-                             str(at_bound) if kw else "-", f"{diff:.1e}"))
+                             str(at_bound) if kw else "-",
+                             f"{np.mean(iterations):.2f}" if min(iterations) >= 0 else "-", f"{diff:.1e}"))
     return rows
 
 

@@ -71,6 +71,30 @@ def test_the_c_controller_gives_the_python_inputs_with_bounds_active(car_edmd, t
 
 
 @needs_cc
+def test_the_warm_start_gives_the_cold_starts_inputs_in_fewer_iterations(car_edmd, tmp_path):
+    """daqp's warm start (the last solved step's working set) against the cold start: the same
+    inputs, to rounding, and fewer active-set iterations over a closed loop whose speed bound binds
+    for many steps on end."""
+    mpc = kp.KoopmanMPC(car_edmd, N, Q=Q, R=R, u_min=[-1.0, -1.0], u_max=[1.0, 1.0])
+    runs = {}
+    for warm in (True, False):
+        folder = build(kp.export_c(mpc, tmp_path / f"warm-{warm}", name=f"warm_{int(warm)}", warm_start=warm))
+        assert json.loads((folder / "export.json").read_text())["warm_start"] is warm
+        plant, x, U, iterations = kp.plants.DubinsCar(dt=DT), np.asarray(X0, float), [], []
+        ref = circle(STEPS)
+        with CController(folder) as c:
+            for k in range(STEPS):
+                U.append(c(x, ref[k: k + N + 1]))
+                assert c.stats.success
+                iterations.append(c.stats.iterations)
+                x = plant.step(x, U[-1])
+        runs[warm] = np.array(U), np.array(iterations)
+    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=0, atol=1e-9)
+    assert (runs[False][1] >= 1).all()
+    assert runs[True][1].sum() < runs[False][1].sum()
+
+
+@needs_cc
 def test_rate_bounds_soft_state_bounds_move_blocks_and_fallbacks_match(car_edmd, tmp_path):
     """Input rate bounds and weight, soft state bounds with one slack per bound, blocked inputs,
     the shifted warm start and the blocks' plan in C as in Python. A speed measured far past hard
@@ -132,6 +156,10 @@ def test_what_cannot_be_exported_is_refused_with_the_reason(car_edmd, tmp_path):
         kp.export_c(mpc, tmp_path / "c", name="Koopman-MPC")
     with pytest.raises(kp.KoopocError, match="daqp_setup: expected one of"):
         kp.export_c(mpc, tmp_path / "c", daqp_setup="sometimes")
+    with pytest.raises(kp.KoopocError, match="warm_start: daqp_setup='every_step' runs CasADi's daqp interface"):
+        kp.export_c(mpc, tmp_path / "c", daqp_setup="every_step", warm_start=True)
+    with pytest.raises(kp.KoopocError, match="warm_start: expected True, False or None, got 1"):
+        kp.export_c(mpc, tmp_path / "c", warm_start=1)
     tuned = kp.KoopmanMPC(car_edmd, 5, Q=Q, R=R, solver_options={"daqp": {}})
     with pytest.raises(kp.KoopocError, match="daqp_setup: 'once' runs daqp with its default settings"):
         kp.export_c(tuned, tmp_path / "c")

@@ -8,14 +8,20 @@ the parameters, and the QP of constant Hessian H and constraint matrix G. With
 ``daqp_setup="once"`` (default) daqp is set up on H and G in ``init`` and each step only writes the
 gradient and bounds (no allocation, no factorisation in a step); with ``"every_step"`` the C is
 CasADi's code of the very step Function the Python controller calls, whose daqp interface sets
-daqp up anew in each step. Either way daqp starts each solve from an empty working set: CasADi's
-daqp interface does not hand daqp the starting point (the shifted previous solution) it is given,
-from Python or in C. The C around it keeps what the Python controller keeps between calls (the
-previous input, the plan) and applies the same fallback when a QP fails, so both give the same
-inputs. ::
+daqp up anew in each step. Set up once, daqp warm-starts by default (``warm_start=True``): each
+search begins from the working set the last solved step ended with, whose constraints, on the same
+sides, are activated before the solve. The QP is strictly convex, so the solution is the one a cold
+start finds, to rounding; on the Dubins model at N = 20 with input bounds binding in 88 of 300
+steps, daqp's iterations fell from 5.8 to 1.3 a step and the step from 27.1 to 18.8 µs back to back
+(``benchmarks/mpc.py --only-c``, load 5.4), the inputs within 5e-14 of the Python controller's.
+Set up every step there is no warm start: CasADi's daqp interface does not hand daqp the starting
+point (the shifted previous solution) it is given, from Python or in C. The C around it keeps what
+the Python controller keeps between calls (the previous input, the plan) and applies the same
+fallback when a QP fails, so both give the same inputs. ::
 
     DIR/
-      NAME.h, NAME.c                 the interface: NAME_init / NAME_step / NAME_reset / NAME_free
+      NAME.h, NAME.c                 the interface: NAME_init / NAME_step / NAME_plan / NAME_qp_iterations /
+                                     NAME_reset / NAME_free
       NAME_casadi.h, NAME_casadi.c   CasADi's generated code: the QP's data ("once") or the whole step
       example.c                      a controller process: numbers in on stdin, inputs out
       Makefile                       libNAME.a and the example, with the system C compiler
@@ -54,7 +60,7 @@ from .base import SolveStats, check_call
 from .koopman import KoopmanMPC
 
 MANIFEST = "export.json"
-FORMAT, FORMAT_VERSION = "koopoc.CController", 1
+FORMAT, FORMAT_VERSION = "koopoc.CController", 2   # 2: the example also writes daqp's iterations
 #: daqp as the casadi wheel ships it: headers under include/daqp, a static library beside casadi's own.
 DAQP_HEADERS, DAQP_LIBRARY, DAQP_LICENSE = "include/daqp", "libdaqpstat.a", "include/licenses/daqp-external/LICENSE"
 _NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
@@ -109,7 +115,8 @@ def daqp_files() -> dict:
 DAQP_SETUPS = ("once", "every_step")
 
 
-def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once") -> Path:
+def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once",
+             warm_start: bool | None = None) -> Path:
     """Write ``mpc``'s control step as C, with its interface, a Makefile and daqp, into ``out_dir``.
 
     Parameters
@@ -130,6 +137,13 @@ def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once
         is allocated in a step. "every_step": CasADi generates the whole step Function the
         Python controller calls, whose daqp interface sets daqp up (factorises H, allocates its
         work space) in every step. Both give the Python controller's inputs.
+    warm_start : bool, optional
+        With ``daqp_setup="once"`` (default there: True): each step's search starts from the working set of the last
+        solved step (daqp's warm start: those constraints, on the same sides, are activated before
+        the solve) instead of an empty one. The QP is strictly convex, so the solution is the same
+        to rounding; only the number of active-set iterations changes. After a failed solve, a
+        ``reset`` or ``init`` the search starts empty. ``"every_step"`` has none (CasADi's
+        generated daqp interface starts empty), so True is refused there.
 
     Returns
     -------
@@ -154,6 +168,13 @@ def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once
                             f"40 characters, got {name!r}")
     if daqp_setup not in DAQP_SETUPS:
         raise ArgumentError(f"daqp_setup: expected one of {list(DAQP_SETUPS)}, got {daqp_setup!r}")
+    if warm_start is None:
+        warm_start = daqp_setup == "once"
+    if not isinstance(warm_start, bool):
+        raise ArgumentError(f"warm_start: expected True, False or None, got {warm_start!r}")
+    if warm_start and daqp_setup != "once":
+        raise ArgumentError("warm_start: daqp_setup='every_step' runs CasADi's daqp interface, which starts every "
+                            "solve from an empty working set; warm_start=True needs daqp_setup='once'")
     if daqp_setup == "once" and mpc.solver_options:
         raise ArgumentError(f"daqp_setup: 'once' runs daqp with its default settings, and this controller sets the "
                             f"solver options {sorted(mpc.solver_options)}; export with daqp_setup='every_step'")
@@ -164,7 +185,7 @@ def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once
     with replaced_folder(out_dir, replaceable=lambda f: (f / MANIFEST).is_file()) as tmp:
         generated = step["qp_data"] if daqp_setup == "once" else step["function"]
         casadi_fn = _generate(generated, f"{name}_casadi", tmp)
-        values = _values(mpc, step, name, sizes, casadi_fn, daqp_setup)
+        values = _values(mpc, step, name, sizes, casadi_fn, daqp_setup, warm_start)
         for template, target in ((_HEADER, f"{name}.h"), (_SOURCE, f"{name}.c"), (_EXAMPLE, "example.c"),
                                  (_MAKEFILE, "Makefile"), (_README, "README.md")):
             write_text(tmp / target, _fill(template, values))
@@ -174,6 +195,7 @@ def export_c(mpc, out_dir, *, name: str = "koopman_mpc", daqp_setup: str = "once
         shutil.copy2(daqp["license"], tmp / "daqp" / "LICENSE")
         files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file())
         manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "name": name, "daqp_setup": daqp_setup,
+                    "warm_start": warm_start,
                     "sizes": sizes, "controller": _settings(mpc), "casadi_version": ca.__version__,
                     "sha256": {f: sha256(tmp / f) for f in files}}
         write_text(tmp / MANIFEST, json.dumps(manifest, indent=2, allow_nan=False))
@@ -230,7 +252,8 @@ def build(folder, *, target: str = "all", timeout: float = 600.0) -> Path:
 class CController:
     """A built export's ``example`` program as a koopoc controller: each call writes x and the
     reference windows to the process and reads the input back, so ``kp.simulate`` drives the C
-    controller as it drives the Python one. ``stats.time`` is the C step's own wall time.
+    controller as it drives the Python one. ``stats.time`` is the C step's own wall time and
+    ``stats.iterations`` daqp's active-set iterations in it (-1 where the export cannot tell).
 
     Parameters
     ----------
@@ -254,10 +277,14 @@ class CController:
         folder = Path(folder)
         try:
             manifest = json.loads((folder / MANIFEST).read_text())
+            version = manifest["format_version"]
             sizes = manifest["sizes"]
             self.nx, self.nu, self.horizon = int(sizes["nx"]), int(sizes["nu"]), int(sizes["horizon"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise FileError(f"{folder}: expected a folder written by export_c ({type(exc).__name__}: {exc})") from None
+        if version != FORMAT_VERSION:
+            raise FileError(f"{folder}: expected an export of format_version {FORMAT_VERSION}, got {version!r} "
+                            "(written by another koopoc); export the controller again")
         self.program = folder / "example"
         if not self.program.is_file():
             raise FileError(f"{self.program}: not built; run make -C {folder} (or koopoc.mpc.export_c.build)")
@@ -287,12 +314,14 @@ class CController:
         self._process.stdin.write(" ".join(repr(float(v)) for v in numbers) + "\n")
         self._process.stdin.flush()
         line = self._process.stdout.readline().split()
-        if len(line) != self.nu + 2:
-            raise KoopocError(f"{self.program}: expected 'status u... step_ns' back, got {' '.join(line)!r}")
-        status, u, ns = int(line[0]), np.array([float(v) for v in line[1: 1 + self.nu]]), float(line[-1])
+        if len(line) != self.nu + 3:
+            raise KoopocError(f"{self.program}: expected 'status u... step_ns qp_iterations' back, got "
+                              f"{' '.join(line)!r}")
+        status, u = int(line[0]), np.array([float(v) for v in line[1: 1 + self.nu]])
+        ns, iterations = float(line[-2]), int(line[-1])
         if status < 0:
             raise SolverError(f"x, reference, u_reference: the C controller refused them (status {status})")
-        self.stats = SolveStats(ns * 1e-9, -1, "solved" if status == 0 else "fallback", status == 0)
+        self.stats = SolveStats(ns * 1e-9, iterations, "solved" if status == 0 else "fallback", status == 0)
         return u
 
     def close(self) -> None:
@@ -354,7 +383,7 @@ def _c_array(values, kind: str = "double") -> str:
     return ", ".join("INFINITY" if v == np.inf else "-INFINITY" if v == -np.inf else repr(float(v)) for v in values)
 
 
-def _values(mpc, step, name: str, sizes: dict, casadi_fn: str, daqp_setup: str) -> dict:
+def _values(mpc, step, name: str, sizes: dict, casadi_fn: str, daqp_setup: str, warm_start: bool) -> dict:
     model = mpc.model
     names = lambda seq: ", ".join(seq)
     bounds = lambda lo, hi: ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(lo, hi))
@@ -372,6 +401,7 @@ def _values(mpc, step, name: str, sizes: dict, casadi_fn: str, daqp_setup: str) 
         "U_MIN": _c_array(mpc.u_min), "U_MAX": _c_array(mpc.u_max),
         "H_DENSE": _c_array(H.ravel(order="F")), "G_DENSE": _c_array(G.ravel(order="C")) if G.size else "0.0",
         "G_SIZE": max(G.size, 1), "CASADI_FN": casadi_fn, "DAQP_SETUP": daqp_setup,
+        "WARM_START": int(warm_start),
         "CASADI": ca.__version__, "REF_LEN": sizes["nx"] * (sizes["horizon"] + 1),
         "UREF_LEN": sizes["nu"] * sizes["horizon"],
     }
@@ -450,6 +480,10 @@ int @NAME@_step(@NAME@_t *mpc, const double *x, const double *reference, const d
 /* The plan of the last step, @UNAME@_HORIZON x @UNAME@_NU values row by row (u_0 first), or NULL
  * before the first solved step. Valid until the next step, reset or free. */
 const double *@NAME@_plan(const @NAME@_t *mpc);
+
+/* daqp's active-set iterations in the last step's solve; -1 where they are not known (an export
+ * with daqp_setup every_step, whose daqp call is CasADi's). */
+int @NAME@_qp_iterations(const @NAME@_t *mpc);
 
 /* Forget the warm start and the plan; the previous input becomes u_previous (NULL: zeros). */
 void @NAME@_reset(@NAME@_t *mpc, const double *u_previous);
@@ -550,6 +584,10 @@ int @NAME@_step(@NAME@_t *mpc, const double *x, const double *reference, const d
     return ok ? @UNAME@_SOLVED : @UNAME@_FALLBACK;
 }
 
+int @NAME@_qp_iterations(const @NAME@_t *mpc) {
+@QP_ITERATIONS@
+}
+
 const double *@NAME@_plan(const @NAME@_t *mpc) {
     return mpc && mpc->has_plan ? mpc->plan : NULL;
 }
@@ -565,8 +603,9 @@ void @NAME@_free(@NAME@_t *mpc) {
 # -- daqp set up once: H and G are constant, so its factorisation is made in init ------------------
 _ONCE = {
     "QP_NOTE": ("daqp is set up once, in init (H and G are constant): each step writes the QP's gradient "
-                "and bounds\n * and solves from an empty working set, as CasADi's daqp interface does "
-                "after setting daqp up\n * anew; no memory is allocated in a step."),
+                "and bounds\n * and solves, from the last solved step's working set when exported with "
+                "warm_start (@WARM_START@ here),\n * else from an empty one as CasADi's daqp interface does; "
+                "no memory is allocated in a step."),
     "QP_INCLUDE": "#include <daqp/api.h>\n#include <daqp/auxiliary.h>\n#include <daqp/utils.h>\n",
     "QP_CONSTANTS": r"""#define S_NA @N_CON@
 #define S_M (S_NZ + S_NA)
@@ -574,7 +613,8 @@ _ONCE = {
 static const double H_dense[S_NZ * S_NZ] = {@H_DENSE@};
 static const double G_dense[@G_SIZE@] = {@G_DENSE@};
 """,
-    "QP_MEMBERS": r"""    double H[S_NZ * S_NZ];
+    "QP_MEMBERS": r"""    int warm;                /* sense holds the last solved step's working set */
+    double H[S_NZ * S_NZ];
     double G[@G_SIZE@];
     double g[S_NZ];
     double lower[S_M];       /* the variables' bounds (none), then lba */
@@ -615,7 +655,7 @@ static const double G_dense[@G_SIZE@] = {@G_DENSE@};
         mpc->result.x = mpc->z;
         mpc->result.lam = mpc->lam;
     }""",
-    "QP_RESET": "",
+    "QP_RESET": "    mpc->warm = 0;",
     "QP_SOLVE": r"""    int i;
     mpc->arg[0] = x;
     mpc->arg[1] = reference;     /* row by row (N+1) x NX is CasADi's column-major NX x (N+1) */
@@ -626,23 +666,31 @@ static const double G_dense[@G_SIZE@] = {@G_DENSE@};
     mpc->res[1] = mpc->lower + S_NZ;
     mpc->res[2] = mpc->upper + S_NZ;
     if (@CASADI_FN@(mpc->arg, mpc->res, mpc->iw, mpc->w, 0)) return 0;
-    /* a cold start, as daqp set up anew starts: equal bounds are equality constraints */
-    for (i = 0; i < S_M; ++i)
-        mpc->work.sense[i] = mpc->zero_row[i] ? IMMUTABLE
-                             : mpc->lower[i] == mpc->upper[i] ? ACTIVE + IMMUTABLE : 0;
+    /* equal bounds are equality constraints, zero rows immutable, as daqp's setup marks them. A cold
+     * start clears every other row; a warm start leaves the rows the last solved step ended with
+     * active (on the side it left them, daqp's LOWER bit) active, so the search begins there */
+    for (i = 0; i < S_M; ++i) {
+        if (mpc->zero_row[i]) mpc->work.sense[i] = IMMUTABLE;
+        else if (mpc->lower[i] == mpc->upper[i]) mpc->work.sense[i] = ACTIVE + IMMUTABLE;
+        else if (!mpc->warm || (mpc->work.sense[i] & IMMUTABLE)) mpc->work.sense[i] = 0;
+    }
     if (update_ldp(UPDATE_v + UPDATE_d, &mpc->work) < 0) return 0;
     reset_daqp_workspace(&mpc->work);
     if (activate_constraints(&mpc->work) < 0) return 0;
     daqp_solve(&mpc->result, &mpc->work);
+    mpc->warm = @WARM_START@ && mpc->result.exitflag == EXIT_OPTIMAL;
     return mpc->result.exitflag == EXIT_OPTIMAL;""",
     "QP_SOLVED": "",
+    "QP_ITERATIONS": "    return mpc ? mpc->result.iter : -1;",
     "MEMORY_NOTE": ("@NAME@_init allocates the controller and daqp's work space and factorises the QP's "
                     "constant Hessian; a step allocates nothing."),
     "WARM_NOTE": ("daqp was set up once, in `@NAME@_init`, on the QP's constant Hessian and constraint "
-                  "matrix; each step writes the gradient and bounds and solves from an empty working set, "
-                  "as daqp set up anew does (the inputs agree with the Python controller's to rounding). "
-                  "CasADi's daqp interface, which the Python controller uses, passes daqp no starting point: "
-                  "the shifted solution it is given is not used, so none is kept here."),
+                  "matrix; each step writes the gradient and bounds and solves. Exported with warm_start "
+                  "(@WARM_START@ here: 1 on, 0 off), the search starts from the working set the last solved "
+                  "step ended with (daqp's warm start: those constraints, on the same sides, activated "
+                  "before the solve); otherwise, and after `@NAME@_reset`, a failed step or `@NAME@_init`, "
+                  "from an empty one, as CasADi's daqp interface (which the Python controller uses) always "
+                  "does. The QP is strictly convex, so either start gives the same solution to rounding."),
     "CASADI_NOTE": "the lift and the QP's gradient and bound maps",
     "QP_FREE": r"""    free_daqp_workspace(&mpc->work);
     free_daqp_ldp(&mpc->work);""",
@@ -676,14 +724,16 @@ static const int shift[S_NZ] = {@SHIFT@};
     "WARM_NOTE": ("The last solution moved one step on is passed to the QP as its starting point `x0`, as "
                   "from Python; CasADi's daqp interface (from Python and in this C alike) does not hand it "
                   "to daqp, which starts every solve from an empty working set."),
+    "QP_ITERATIONS": "    (void) mpc;\n    return -1;",
     "QP_FREE": "",
 }
 
 _EXAMPLE = r"""/* example.c: @NAME@ as a controller process. It reads, for every sample, the numbers
  *     x (@NX@)  reference (@REF_LEN@: r_0 ... r_@HORIZON@, row by row)  u_reference (@UREF_LEN@, row by row)
  * from stdin (whitespace separated) and writes one line
- *     status u_0 ... u_@NU@-1 step_ns
- * to stdout: the step's return value, the input (%.17g, exact) and the step's wall time in ns.
+ *     status u_0 ... u_@NU@-1 step_ns qp_iterations
+ * to stdout: the step's return value, the input (%.17g, exact), the step's wall time in ns and
+ * daqp's iterations in it (-1 where not known).
  * It ends at the end of its input (exit 0), or at a number it cannot read (exit 2).
  *
  *     make && ./example < samples.txt
@@ -733,7 +783,7 @@ int main(void) {
         elapsed = seconds() - start;
         printf("%d", status);
         for (i = 0; i < NU; ++i) printf(" %.17g", u[i]);
-        printf(" %.0f\n", elapsed * 1e9);
+        printf(" %.0f %d\n", elapsed * 1e9, @NAME@_qp_iterations(mpc));
         fflush(stdout);
     }
 }
@@ -796,6 +846,7 @@ machine that exported this folder) and daqp's licence.
 double u[@UNAME@_NU];
 int status = @NAME@_step(mpc, x, reference, u_reference, offset, u);
 const double *plan = @NAME@_plan(mpc);         /* @UNAME@_HORIZON x @UNAME@_NU, or NULL */
+int iterations = @NAME@_qp_iterations(mpc);    /* daqp's, in the last step (-1: not known) */
 @NAME@_reset(mpc, u_previous);                 /* before a new run */
 @NAME@_free(mpc);
 ```
@@ -822,11 +873,12 @@ one thread at a time.
 ## The example
 
 `./example` reads, per sample, x, the reference and u_reference (numbers separated by white space)
-on stdin and writes `status u... step_ns` per sample, so any process can drive it through a pipe.
+on stdin and writes `status u... step_ns qp_iterations` per sample, so any process can drive it
+through a pipe.
 
 ## Files
 
 `@NAME@.h` / `@NAME@.c` (the interface), `@NAME@_casadi.c` / `.h` (generated by CasADi:
 @CASADI_NOTE@), `example.c`, `Makefile`, `daqp/`, `export.json` (the settings exported, the daqp
-setup (`@DAQP_SETUP@`) and the SHA-256 of every file).
+setup (`@DAQP_SETUP@`), the warm start (`@WARM_START@`) and the SHA-256 of every file).
 """
