@@ -2,7 +2,7 @@
 from . import analysis, data, defaults, plants
 from .data import Trajectories
 from .errors import ArgumentError, FileError, KoopocError, MissingExtra, SolverError, TrainingError
-from .koopman import EDMD, KalmanFilter, LiftedModel, dictionaries, load
+from .koopman import EDMD, DelayObserver, KalmanFilter, LiftedModel, dictionaries, load
 from .mpc import KoopmanMPC, NMPC
 from .mpc.artifact import load_controller, save_controller
 from .mpc.export_c import export_c
@@ -12,7 +12,7 @@ from .problem import (DataSpec, HistorianSpec, ModelSpec, MPCSpec, PipelineProbl
 from .simulate import ClosedLoopResult, simulate
 
 __version__ = "0.1.0"
-__all__ = ["ArgumentError", "ClosedLoopResult", "DataSpec", "DeepKoopman", "EDMD", "FileError", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel", "MissingExtra",
+__all__ = ["ArgumentError", "ClosedLoopResult", "DataSpec", "DeepKoopman", "DelayObserver", "EDMD", "FileError", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel", "MissingExtra",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "SolverError", "TrackingTask", "TrainingError", "Trajectories",
            "analysis", "data", "defaults", "dictionaries", "export_c", "load", "load_controller", "pipeline", "plants", "save_controller",
            "simulate"]

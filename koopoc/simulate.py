@@ -56,8 +56,9 @@ class ClosedLoopResult:
     measurements : ndarray, shape (steps, p), optional
         On a run on measurements (``simulate(..., measurement=..., noise_std=...)``): the noisy
         measurement o_k of each x_k that the controller or its estimator was shown.
-    estimates : ndarray, shape (steps, nx), optional
-        The estimator's x_hat_k (None without an estimator).
+    estimates : ndarray, shape (steps, nx) or (steps, nz), optional
+        The estimator's x_hat_k (None without an estimator); in the estimator's own coordinates
+        where it has them (a :class:`koopoc.DelayObserver`'s delay vectors, nz entries).
 
     Examples
     --------
@@ -162,8 +163,9 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
     over all states and samples, the figure the pass criteria use. A diverged run
     (``diverged`` true) is measured over the samples it ran, up to and including the first one
     outside its envelope (``diverged_step``, at ``diverged_time`` seconds), of the
-    ``requested_steps`` it was asked for. A run with an estimator adds
-    ``estimate_rmse_per_state``, the root mean square of x_hat_k - x_k.
+    ``requested_steps`` it was asked for. A run with an estimator of the plant's state adds
+    ``estimate_rmse_per_state``, the root mean square of x_hat_k - x_k (not one whose estimates
+    are in coordinates of its own, as a delay vector).
     """
     err = np.abs(result.error)
     times = np.array([s.time for s in result.stats]) * 1e3 if result.stats else np.zeros(1)
@@ -193,7 +195,7 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
 
 def _estimate_metrics(result: ClosedLoopResult) -> dict:
     """The estimator's error x_hat_k - x_k (angles wrapped), RMS over the run, per state."""
-    if result.estimates is None or len(result.estimates) == 0:
+    if result.estimates is None or len(result.estimates) == 0 or result.estimates.shape[1] != result.x.shape[1]:
         return {}
     n = len(result.estimates)
     err = tracking_error(result.estimates, result.x[:n], result.angles)
@@ -269,7 +271,7 @@ def _default_names(names, prefix: str) -> bool:
     return all(re.fullmatch(f"{prefix}{i}", str(n)) for i, n in enumerate(names))
 
 
-def check_consistent(plant, controller) -> None:
+def check_consistent(plant, controller, *, whose: str = "the plant's") -> None:
     """Refuse a controller whose own model does not describe ``plant``.
 
     The controller's ``model`` (as :class:`koopoc.KoopmanMPC` keeps it) and its ``plant`` (as
@@ -278,6 +280,18 @@ def check_consistent(plant, controller) -> None:
     either side has only koopoc's placeholders (x0, x1, ... / u0, u1, ...). State names are not
     compared for a controller that reads the plant's state through a map of its own (a ``measure``
     that is not None, as :class:`koopoc.pipeline.ScheduleMPC` may).
+
+    Parameters
+    ----------
+    plant : Plant or object with ``dt``, ``state_names``, ``input_names``
+        What the controller acts on; any of the three may be missing (then not compared).
+    controller : object
+        A controller with ``model`` or ``plant`` (and optionally ``measure``); one with
+        neither passes.
+    whose : str
+        Names the side whose state names are compared in the message (``"the plant's"``;
+        ``simulate`` says ``"the estimator's"`` for a controller on an estimator's own
+        coordinates).
 
     Raises
     ------
@@ -302,7 +316,7 @@ def check_consistent(plant, controller) -> None:
             if mine is None or theirs is None or _default_names(mine, prefix) or _default_names(theirs, prefix):
                 continue
             if tuple(map(str, mine)) != tuple(map(str, theirs)):
-                raise ArgumentError(f"{name}: expected {where}'s to be the plant's {tuple(map(str, theirs))}, "
+                raise ArgumentError(f"{name}: expected {where}'s to be {whose} {tuple(map(str, theirs))}, "
                                     f"got {tuple(map(str, mine))}")
 
 
@@ -348,7 +362,12 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         Turns measurements into the state the controller acts on, as
         :class:`koopoc.KalmanFilter` does: ``reset()``, ``x_hat = update(o_k)`` before the
         controller's call, ``predict(u_k)`` after it. Required when fewer than all states are
-        measured; without one, the controller gets the (noisy) measured state.
+        measured; without one, the controller gets the (noisy) measured state. An estimator
+        whose state is in coordinates of its own, as :class:`koopoc.DelayObserver`'s delay
+        vector, says so with ``state_names`` (its coordinates) and ``reference(window,
+        u_reference)``: the controller then gets its state and each reference window mapped
+        by it, and its model is checked against those names instead of the plant's; the
+        result's reference and metrics stay in the plant's states.
     progress : bool
         Show a progress bar.
 
@@ -393,7 +412,11 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         raise ArgumentError(f"reference: expected shape (T, {nx}) (one column per state), got {ref.shape}")
     steps = ref.shape[0] - 1 if steps is None else steps
     check_positive(steps, "steps", integer=True)
-    check_consistent(plant, controller)
+    own = _own_coordinates(estimator)
+    if own is None:
+        check_consistent(plant, controller)
+    else:
+        check_consistent(_Coordinates(plant, own), controller, whose="the estimator's")
     horizon = int(horizon)
     ref = pad_rows(ref, steps + horizon + 1)
     bounds = _envelope(envelope, x, ref[: steps + 1])
@@ -403,7 +426,7 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         if u_reference.ndim != 2 or (nu is not None and u_reference.shape[1] != nu):
             raise ArgumentError(f"u_reference: expected shape (T, {nu}), got {u_reference.shape}")
         u_reference = pad_rows(u_reference, steps + horizon)
-    observe = _observer(plant, nx, measurement, noise_std, seed, estimator)
+    observe = _observer(plant, nx, measurement, noise_std, seed, estimator, own)
     if hasattr(controller, "reset"):
         controller.reset()
     if estimator is not None:
@@ -412,10 +435,13 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
         window = ref[k: k + horizon + 1]
         seen = x if observe is None else observe(x)
-        if u_reference is None:
+        u_window = None if u_reference is None else u_reference[k: k + max(horizon, 1)]
+        if own is not None:
+            window = np.asarray(estimator.reference(window, u_window), dtype=float)
+        if u_window is None:
             u = controller(seen, window)
         else:
-            u = controller(seen, window, u_reference=u_reference[k: k + max(horizon, 1)])
+            u = controller(seen, window, u_reference=u_window)
         u = np.asarray(u, dtype=float).reshape(-1)
         if estimator is not None:
             estimator.predict(u)
@@ -445,8 +471,8 @@ class _Observer:
     """What the controller's side sees each step: o_k = H x_k + v_k, then the estimator's x_hat_k
     (or, without one, o_k itself, which is then the whole state)."""
 
-    def __init__(self, H, std, seed, estimator):
-        self.H, self.std, self.estimator = H, std, estimator
+    def __init__(self, H, std, seed, estimator, size):
+        self.H, self.std, self.estimator, self.size = H, std, estimator, size
         self.rng = np.random.default_rng(seed)
         self.measurements, self.estimates = [], []
 
@@ -456,14 +482,35 @@ class _Observer:
         if self.estimator is None:
             return o
         x_hat = np.asarray(self.estimator.update(o), dtype=float).reshape(-1)
-        if x_hat.shape != x.shape or not np.all(np.isfinite(x_hat)):
-            raise KoopocError(f"estimator.update: expected a finite state estimate of {x.shape[0]} values, got "
+        if x_hat.shape != (self.size,) or not np.all(np.isfinite(x_hat)):
+            raise KoopocError(f"estimator.update: expected a finite state estimate of {self.size} values, got "
                               f"{x_hat.tolist()}")
         self.estimates.append(x_hat)
         return x_hat
 
 
-def _observer(plant, nx: int, measurement, noise_std, seed, estimator) -> _Observer | None:
+class _Coordinates:
+    """The plant as a controller on an estimator's own coordinates sees it: the plant's ``dt`` and
+    inputs, the estimator's state names (what :func:`check_consistent` compares)."""
+
+    def __init__(self, plant, state_names):
+        self.dt, self.input_names, self.state_names = getattr(plant, "dt", None), getattr(plant, "input_names", None), \
+            state_names
+
+
+def _own_coordinates(estimator) -> tuple[str, ...] | None:
+    """The state names of an estimator whose state is not the plant's (one with ``reference``),
+    else None."""
+    if estimator is None or not callable(getattr(estimator, "reference", None)):
+        return None
+    names = getattr(estimator, "state_names", None)
+    if names is None or isinstance(names, str) or len(names) == 0:
+        raise ArgumentError(f"estimator: one with reference() gives the controller a state of its own and must name "
+                            f"it in state_names, got {names!r} on {type(estimator).__name__}")
+    return tuple(map(str, names))
+
+
+def _observer(plant, nx: int, measurement, noise_std, seed, estimator, own=None) -> _Observer | None:
     """The measurement and estimation step ``simulate`` asks for, checked; None for the plain loop."""
     from .koopman.estimate import measurement_matrix
 
@@ -485,9 +532,14 @@ def _observer(plant, nx: int, measurement, noise_std, seed, estimator) -> _Obser
             if not callable(getattr(estimator, name, None)):
                 raise ArgumentError(f"estimator: expected reset(), update(o) -> x_hat and predict(u), got "
                                     f"{type(estimator).__name__} without {name}")
-        own = getattr(estimator, "H", None)
-        if own is not None and np.shape(own)[0] != p:
+        its_H = getattr(estimator, "H", None)
+        if its_H is not None and np.shape(its_H)[0] != p:
             raise ArgumentError(f"estimator: expected a filter of the {p} measured values, got one of "
-                                f"{np.shape(own)[0]}")
-        check_consistent(plant, estimator)
-    return _Observer(H, np.broadcast_to(std, (p,)).astype(float), int(seed), estimator)
+                                f"{np.shape(its_H)[0]}")
+        if own is not None and (np.shape(its_H) != H.shape or not np.allclose(its_H, H)):
+            raise ArgumentError(f"estimator: expected one built on the measurement simulate is given, H = "
+                                f"{H.tolist()}, got H = {None if its_H is None else np.asarray(its_H).tolist()}")
+        if own is None:
+            check_consistent(plant, estimator)
+    return _Observer(H, np.broadcast_to(std, (p,)).astype(float), int(seed), estimator,
+                     nx if own is None else len(own))

@@ -3,10 +3,10 @@ from ..errors import MissingExtra
 from . import dictionaries, estimate, evaluate
 from .base import LiftedModel
 from .edmd import EDMD
-from .estimate import KalmanFilter
+from .estimate import DelayObserver, KalmanFilter
 from .folder import load
 
-__all__ = ["DeepKoopman", "EDMD", "KalmanFilter", "LiftedModel", "dictionaries", "estimate", "evaluate", "load"]
+__all__ = ["DeepKoopman", "DelayObserver", "EDMD", "KalmanFilter", "LiftedModel", "dictionaries", "estimate", "evaluate", "load"]
 
 
 def learner_class():

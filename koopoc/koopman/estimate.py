@@ -30,6 +30,11 @@ Kalman filter.
 In closed loop (``koopoc.simulate(..., measurement=..., estimator=...)``) each step is
 ``x_hat = filter.update(o_k)``, then the controller acts on x_hat, then ``filter.predict(u_k)``.
 
+A time-delay model (:class:`koopoc.koopman.dictionaries.Delay`, ``DeepKoopman(delays=...)``)
+needs no filter: its state is the delay vector z_k of the last measurements and inputs, which
+:class:`DelayObserver` assembles in the same loop. Its state is not the plant's, so it also maps
+the reference, given in the plant's states, to delay coordinates (:meth:`DelayObserver.reference`).
+
 Examples
 --------
 >>> import numpy as np, koopoc as kp
@@ -49,12 +54,12 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from ..data.delay import observed_indices
+from ..data.delay import delay_names, delay_vector, observed_indices
 from ..data.trajectories import Trajectories
-from ..errors import ArgumentError, KoopocError, as_array
+from ..errors import ArgumentError, KoopocError, as_array, check_positive
 from .base import LiftedModel
 
-__all__ = ["KalmanFilter", "measurement_matrix", "one_step_residuals", "residual_covariance"]
+__all__ = ["DelayObserver", "KalmanFilter", "measurement_matrix", "one_step_residuals", "residual_covariance"]
 
 
 def measurement_matrix(measurement, nx: int, state_names=None) -> np.ndarray:
@@ -415,3 +420,159 @@ class KalmanFilter:
     def __repr__(self) -> str:
         kind = "steady-state" if self.steady_state else ("extended" if self.model.C is None else "time-varying")
         return f"KalmanFilter({kind}, k={self.model.k}, measured={self.n_measurements} of {self.model.nx} states)"
+
+
+class DelayObserver:
+    """The state of a time-delay model, z_k = [o_k, ..., o_{k-d+1}, u_{k-1}, ..., u_{k-d+1}]
+    (:mod:`koopoc.data.delay`), assembled in closed loop from the measurements and the inputs
+    applied: the estimator of ``koopoc.simulate`` for a controller on a delay model.
+
+    Nothing is estimated: z_k is the recorded history itself, noise included, as the delay model
+    saw it in training. Before ``delays`` measurements have arrived, the history is filled with
+    the first measurement and the input ``u0``, the history of a plant at rest there (exact for a
+    start at rest under u0, an error of the missing motion otherwise).
+
+    Its state is in coordinates of its own, so it also maps the reference: ``simulate`` gives the
+    controller :meth:`reference` of each window of the plant's reference, and checks the
+    controller's model against :attr:`state_names` (not the plant's names).
+
+    Parameters
+    ----------
+    plant : Plant or object with ``nx``, ``nu`` and optionally ``state_names``, ``input_names``
+        The plant whose states are measured: its state names resolve ``measurement`` and name the
+        delay vector's entries (:func:`koopoc.data.delay_names`).
+    measurement : sequence of int or str, or array_like (p, nx)
+        What is measured, as ``simulate``'s ``measurement`` (:func:`measurement_matrix`): the
+        same states, in the order the delay model's ``observed`` put them.
+    delays : int
+        d >= 1, the measurements in the delay vector (the ``delays`` of the model's lift).
+    u0 : array_like (nu,), optional
+        The input taken as applied before the first step (default zeros), for the history's
+        fill and for the past inputs of :meth:`reference`.
+
+    Attributes
+    ----------
+    H : ndarray (p, nx)
+    delays : int
+    state_names : tuple of str
+        The delay vector's entries, the names a delay model fitted on ``kp.data.delay_embed``
+        of the plant's Trajectories has (a measurement given as a matrix names its rows
+        ``o0``, ``o1``, ...).
+    z : ndarray (d p + (d - 1) nu,) or None
+        The latest delay vector; None before the first :meth:`update`.
+
+    Examples
+    --------
+    >>> import numpy as np, koopoc as kp
+    >>> plant = kp.plants.BlackBox(lambda x, u: x + 0.1 * np.array([x[1], u[0]]), nx=2, nu=1, dt=0.1,
+    ...                            state_names=("p", "v"), input_names=("F",))
+    >>> obs = kp.DelayObserver(plant, ["p"], delays=2)
+    >>> obs.state_names
+    ('p', 'p[k-1]', 'F[k-1]')
+    >>> obs.reset(); obs.update([1.0]).tolist()
+    [1.0, 1.0, 0.0]
+    >>> obs.predict([0.5]); obs.update([1.2]).tolist()
+    [1.2, 1.0, 0.5]
+    """
+
+    def __init__(self, plant, measurement, delays: int, *, u0=None):
+        nx, nu = getattr(plant, "nx", None), getattr(plant, "nu", None)
+        for field, value in (("nx", nx), ("nu", nu)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (1 if field == "nx" else 0):
+                raise ArgumentError(f"plant: expected a plant with integer {field} (a kp.Plant or BlackBox), got "
+                                    f"{type(plant).__name__} with {field}={value!r}")
+        names = getattr(plant, "state_names", None)
+        self.H = measurement_matrix(measurement, int(nx), names)
+        check_positive(delays, "delays", integer=True)
+        self.delays, self.nu = int(delays), int(nu)
+        self.u0 = np.zeros(self.nu) if u0 is None else as_array(np.reshape(u0, -1), "u0", (self.nu,))
+        picked = [np.flatnonzero(row) for row in self.H]
+        if names is not None and all(len(i) == 1 and row[i[0]] == 1.0 for i, row in zip(picked, self.H)):
+            observed = [str(names[int(i[0])]) for i in picked]
+        else:
+            observed = [f"o{j}" for j in range(len(self.H))]
+        inputs = getattr(plant, "input_names", None) or [f"u{j}" for j in range(self.nu)]
+        self.state_names = delay_names(observed, [str(n) for n in inputs], self.delays)
+        self.reset()
+
+    @property
+    def n_measurements(self) -> int:
+        return self.H.shape[0]
+
+    def reset(self) -> None:
+        """Forget the history: the next :meth:`update` starts it again."""
+        self._observations, self._inputs, self.z = [], [], None
+
+    def update(self, measurement) -> np.ndarray:
+        """Add the measurement o_k (p,) and return the delay vector z_k.
+
+        Parameters
+        ----------
+        measurement : array_like (p,)
+            The measured values, in the order of ``H``'s rows.
+
+        Returns
+        -------
+        ndarray (d p + (d - 1) nu,)
+            z_k in :func:`koopoc.data.delay_vector`'s layout (also :attr:`z`).
+        """
+        o = as_array(np.reshape(measurement, -1), "measurement", (self.n_measurements,))
+        d = self.delays
+        if not self._observations:      # no history yet: that of a plant at rest at o_0 under u0
+            self._observations = [o] * d
+            self._inputs = [self.u0] * (d - 1)
+        else:
+            self._observations = (self._observations + [o])[-d:]
+        self.z = delay_vector(np.array(self._observations), np.array(self._inputs).reshape(d - 1, self.nu))
+        return self.z
+
+    def predict(self, u) -> None:
+        """Record the input u_k applied after the latest :meth:`update`.
+
+        Parameters
+        ----------
+        u : array_like (nu,)
+            The input applied; it enters the next delay vector as u_{k-1}.
+        """
+        u = as_array(np.reshape(u, -1), "u", (self.nu,))
+        if self.delays > 1:
+            self._inputs = (self._inputs + [u])[-(self.delays - 1):]
+
+    def reference(self, window, u_reference=None) -> np.ndarray:
+        """A reference window in the plant's states (rows r_k ... r_{k+N}) in delay coordinates.
+
+        Row j is the delay vector of the measured references H r_{k+j}, H r_{k+j-1}, ...,
+        H r_{k+j-d+1} and the reference inputs between them. Rows before the window's first
+        repeat it, and the past inputs are ``u_reference``'s rows (before its first, its first)
+        or, without it, ``u0``. A constant reference gives the delay vector of a plant resting
+        there; weights of zero on the delayed entries make the controller track o_k alone.
+
+        Parameters
+        ----------
+        window : array_like (N + 1, nx)
+            Reference rows in the plant's states.
+        u_reference : array_like (M, nu), optional
+            The inputs known to produce the reference, row j from the window's first row on.
+
+        Returns
+        -------
+        ndarray (N + 1, d p + (d - 1) nu)
+        """
+        R = as_array(window, "window", (None, self.H.shape[1]))
+        O = R @ self.H.T
+        n, d = len(O), self.delays
+        if u_reference is None:
+            Ur = np.tile(self.u0, (n, 1))
+        else:
+            Ur = as_array(np.reshape(u_reference, (-1, self.nu)), "u_reference", (None, self.nu))
+            if len(Ur) == 0:
+                raise ArgumentError(f"u_reference: expected at least one row of {self.nu} inputs, got none")
+        rows = []
+        for j in range(n):
+            past = [O[max(j - i, 0)] for i in range(d - 1, -1, -1)]
+            inputs = [Ur[min(max(j - i, 0), len(Ur) - 1)] for i in range(d - 1, 0, -1)]
+            rows.append(delay_vector(np.array(past), np.array(inputs).reshape(d - 1, self.nu)))
+        return np.array(rows)
+
+    def __repr__(self) -> str:
+        return f"DelayObserver(delays={self.delays}, measured={self.n_measurements}, states={self.state_names})"
