@@ -59,6 +59,8 @@ class ClosedLoopResult:
     estimates : ndarray, shape (steps, nx) or (steps, nz), optional
         The estimator's x_hat_k (None without an estimator); in the estimator's own coordinates
         where it has them (a :class:`koopoc.DelayObserver`'s delay vectors, nz entries).
+    estimate_names : tuple of str, optional
+        The names of those coordinates; None when the estimates are of the plant's states.
 
     Examples
     --------
@@ -85,6 +87,7 @@ class ClosedLoopResult:
     requested_steps: int | None = None
     measurements: np.ndarray | None = None
     estimates: np.ndarray | None = None
+    estimate_names: tuple[str, ...] | None = None
     metrics: dict = field(init=False)
 
     def __post_init__(self):
@@ -195,7 +198,7 @@ def closed_loop_metrics(result: ClosedLoopResult) -> dict:
 
 def _estimate_metrics(result: ClosedLoopResult) -> dict:
     """The estimator's error x_hat_k - x_k (angles wrapped), RMS over the run, per state."""
-    if result.estimates is None or len(result.estimates) == 0 or result.estimates.shape[1] != result.x.shape[1]:
+    if result.estimates is None or len(result.estimates) == 0 or result.estimate_names is not None:
         return {}
     n = len(result.estimates)
     err = tracking_error(result.estimates, result.x[:n], result.angles)
@@ -464,7 +467,7 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         u_reference=None if u_reference is None else u_reference[:n],
         diverged_step=diverged_step, envelope=bounds, requested_steps=int(steps),
         measurements=None if observe is None else np.array(observe.measurements),
-        estimates=None if estimator is None else np.array(observe.estimates))
+        estimates=None if estimator is None else np.array(observe.estimates), estimate_names=own)
 
 
 class _Observer:

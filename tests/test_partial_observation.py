@@ -161,7 +161,7 @@ def test_the_delay_observer_shows_the_controller_the_delay_embedding_of_what_was
     np.testing.assert_array_equal(seen[1], [o[1], o[0], o[0], res.u[0, 0], 0.0])
     # the reference reaches the controller in delay coordinates; the result's stays the plant's
     assert ctrl.windows[0].shape == (3, 5) and res.reference.shape == (16, 2)
-    assert "estimate_rmse_per_state" not in res.metrics
+    assert "estimate_rmse_per_state" not in res.metrics and res.estimate_names == obs.state_names
     # a reset starts the history again: the same seed gives the same run
     again = kp.simulate(plant, WindowRecorder(), [1.0, -0.5], np.zeros((16, 2)), measurement=["p"], noise_std=0.05,
                         seed=3, estimator=obs)
