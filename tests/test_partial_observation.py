@@ -137,7 +137,7 @@ class WindowRecorder(Recorder):
         super().reset()
         self.windows = []
 
-    def __call__(self, x, window):
+    def __call__(self, x, window, u_reference=None):
         self.windows.append(np.array(window))
         return super().__call__(x, window)
 
@@ -166,6 +166,14 @@ def test_the_delay_observer_shows_the_controller_the_delay_embedding_of_what_was
     again = kp.simulate(plant, WindowRecorder(), [1.0, -0.5], np.zeros((16, 2)), measurement=["p"], noise_std=0.05,
                         seed=3, estimator=obs)
     np.testing.assert_array_equal(again.estimates, res.estimates)
+    # with u_reference, each window's past inputs are its rows: row 2 of the window at step k holds
+    # u_ref[k + 1], u_ref[k]
+    u_ref = np.arange(20.0).reshape(20, 1)
+    ctrl = WindowRecorder()
+    kp.simulate(plant, ctrl, [1.0, -0.5], np.zeros((16, 2)), u_reference=u_ref, measurement=["p"], noise_std=0.05,
+                seed=3, estimator=obs)
+    for k in (0, 5):
+        np.testing.assert_array_equal(ctrl.windows[k][2, 3:], [k + 1, k])
 
 
 def test_the_reference_in_delay_coordinates():
