@@ -16,10 +16,13 @@ upright over the last of 5 s. Three controllers, each Koopman MPC (N = 20) with 
   no rate and the same controller does not hold the pendulum; d = 2 and 3 do.
 
 Unlike the cart-pole's position (examples/07), the pendulum's whole state is observable from its
-angle, so the angle alone is enough for the task.
+angle, so the angle alone is enough for the task. With --deep, Deep Koopman delay models
+(DeepKoopman(1, 1, delays=d), default training settings, 1-2 minutes each) run beside them.
 
-    .venv/bin/python examples/08_angle_only.py
+    .venv/bin/python examples/08_angle_only.py [--deep]
 """
+import sys
+
 import casadi as ca
 import numpy as np
 from _common import size
@@ -36,12 +39,18 @@ pendulum = kp.Plant(ca.vertcat(x[1], g / l * ca.sin(x[0]) - b * x[1] + u[0]), dt
 # circle is no model of the upright pendulum
 data = kp.data.random_excitation(pendulum, size(300, 150), 15, x0_low=[-0.6, -1.5], x0_high=[0.6, 1.5],
                                  u_low=-5, u_high=5, hold=3, seed=0)
-train, _ = data.split((0.8, 0.2), seed=0)
+train, held_out = data.split((0.8, 0.2), seed=0)
 noise = 0.01
-# what a sensor of the angle alone records: the angle with its noise (another seed than the loop's)
-rng = np.random.default_rng(100)
-angles = kp.Trajectories([xs[:, :1] + noise * rng.standard_normal((len(xs), 1)) for xs in train.x_list],
-                         train.u_list, train.dt, state_names=("theta",), input_names=train.input_names)
+
+
+def angle_only(runs, seed):
+    """What a sensor of the angle alone records: the angle with its noise (other seeds than the loop's)."""
+    rng = np.random.default_rng(seed)
+    return kp.Trajectories([xs[:, :1] + noise * rng.standard_normal((len(xs), 1)) for xs in runs.x_list],
+                           runs.u_list, runs.dt, state_names=("theta",), input_names=runs.input_names)
+
+
+angles = angle_only(train, 100)
 
 lift = kp.dictionaries.Polynomial(1, include_constant=False)
 full = kp.EDMD(lift, equilibria=[(np.zeros(2), [0.0])], regularization=1e-9).fit(train)
@@ -60,9 +69,13 @@ for i, x0 in enumerate(starts):
         rows.append(("Kalman filter, angle only", i, seed,
                      kp.simulate(pendulum, mpc, x0, upright, measurement=["theta"], noise_std=noise, seed=seed,
                                  estimator=kf)))
-for d in (1, 2, 3):
-    # the data's only state is the angle: the delay lift needs no `observed`
-    model = kp.EDMD(kp.dictionaries.Delay(d, lift), regularization=1e-9).fit(angles)
+# the data's only state is the angle: the delay lift needs no `observed`
+delay_models = [(f"delay coordinates, d={d}", d,
+                 kp.EDMD(kp.dictionaries.Delay(d, lift), regularization=1e-9).fit(angles)) for d in (1, 2, 3)]
+if "--deep" in sys.argv[1:]:
+    delay_models += [(f"Deep Koopman delay, d={d}", d, kp.DeepKoopman(1, 1, num_real=4, num_complex_pairs=4, delays=d)
+                      .fit(angles, angle_only(held_out, 101))) for d in (2, 3)]
+for label, d, model in delay_models:
     observer = kp.DelayObserver(pendulum, ["theta"], delays=d)
     Q = np.zeros(model.nx)
     Q[0] = 10.0                                    # the current angle, as above; its history informs the plan
@@ -70,7 +83,7 @@ for d in (1, 2, 3):
     delay_mpc = kp.KoopmanMPC(model, 20, Q=Q, R=1e-2, u_min=pendulum.u_min, u_max=pendulum.u_max)
     for i, x0 in enumerate(starts):
         for seed in seeds:
-            rows.append((f"delay coordinates, d={d}", i, seed,
+            rows.append((label, i, seed,
                          kp.simulate(pendulum, delay_mpc, x0, upright, measurement=["theta"], noise_std=noise,
                                      seed=seed, estimator=observer)))
 

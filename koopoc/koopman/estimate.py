@@ -477,8 +477,8 @@ class DelayObserver:
 
     def __init__(self, plant, measurement, delays: int, *, u0=None):
         nx, nu = getattr(plant, "nx", None), getattr(plant, "nu", None)
-        for field, value in (("nx", nx), ("nu", nu)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (1 if field == "nx" else 0):
+        for field, value, least in (("nx", nx, 1), ("nu", nu, 0)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise ArgumentError(f"plant: expected a plant with integer {field} (a kp.Plant or BlackBox), got "
                                     f"{type(plant).__name__} with {field}={value!r}")
         names = getattr(plant, "state_names", None)
