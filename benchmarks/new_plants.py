@@ -23,7 +23,8 @@ For each: data from ``kp.data.random_excitation`` at its defaults (piecewise-con
 10 steps, the plant's whole input range) but for the number and length of the runs and the box
 of starts, chosen for the task; split 90/10 by trajectory (seed 0). Models:
 
-- Deep Koopman: ``kp.DeepKoopman(nx, nu, num_real=4, num_complex_pairs=4).fit(train, val)``.
+- Deep Koopman: ``kp.DeepKoopman(nx, nu).fit(train, val)`` (its default lifted size is 4 real
+  eigenvalues and 4 complex pairs).
   The constructor has no default lifted size; 4 + 4 pairs is benchmarks/learning.py's choice.
   Everything else (epochs, early stopping, the 480 s time budget, the refit, threads) is left at
   its default. Its wall time is the figure against the bar.
@@ -103,7 +104,7 @@ def run(name: str, relifted: bool = False) -> dict:
     print(f"{name}: {len(train)} + {len(val)} runs of {spec['n_steps']} steps ({data.n_samples} transitions), "
           f"load {_load()}", flush=True)
     learners = {
-        "Deep Koopman": lambda: kp.DeepKoopman(plant.nx, plant.nu, num_real=4, num_complex_pairs=4).fit(train, val),
+        "Deep Koopman": lambda: kp.DeepKoopman(plant.nx, plant.nu).fit(train, val),
         "RBF EDMD": lambda: kp.EDMD(kp.dictionaries.ThinPlateRBF(100, seed=0)).fit(train),
     }
     if relifted:

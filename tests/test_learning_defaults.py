@@ -32,6 +32,14 @@ def tiny(nx=2, **kw):
     return kp.DeepKoopman(nx, 1, **{"num_real": 2, "num_complex_pairs": 1, "widths": (16,), **kw})
 
 
+def test_the_default_lifted_size_is_four_real_eigenvalues_and_four_pairs():
+    plant = kp.plants.VanDerPol()
+    data = kp.data.random_excitation(plant, 4, 20, x0_low=-1, x0_high=1, u_low=-1, u_high=1, seed=0)
+    model = kp.DeepKoopman(2, 1, widths=(8,)).fit(data, epochs=1, min_epoch_batches=0)
+    assert (model.config["num_real"], model.config["num_complex_pairs"]) == (4, 4)
+    assert model.A.shape == (2 + 4 + 2 * 4,) * 2      # the state beside the 12 learned features
+
+
 # -- 1. bounded long predictions by default ----------------------------------------------------
 def test_the_default_bounds_every_eigenvalue_by_rho_max(vdp):
     train, val = vdp

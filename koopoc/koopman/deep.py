@@ -40,7 +40,10 @@ class DeepKoopman:
         State and input dimensions (nu = 0 is allowed: an autonomous system).
     num_real, num_complex_pairs : int
         Real eigenvalues and complex-conjugate pairs of K(lambda); the learned lift has
-        m = num_real + 2 * num_complex_pairs features.
+        m = num_real + 2 * num_complex_pairs features. Default 4 and 4 (12 learned features beside
+        the state): the size the learning benchmark measured on seven data sets of five plants
+        of 2-4 states (:doc:`/learning`) and ``benchmarks/new_plants.py`` on two plants koopoc
+        does not ship.
     widths : sequence of int
         Hidden widths of the encoder (the decoder uses them reversed).
     activation : {"relu", "elu", "tanh"}
@@ -148,7 +151,7 @@ class DeepKoopman:
     (6, 4)
     """
 
-    def __init__(self, nx: int, nu: int, *, num_real: int, num_complex_pairs: int, widths=(80, 80),
+    def __init__(self, nx: int, nu: int, *, num_real: int = 4, num_complex_pairs: int = 4, widths=(80, 80),
                  activation: str = "relu", include_state: bool = True, angles=None, periodic_angles: bool = False,
                  ignorable=(), stable="auto", rho_max: float = 1.0, input_form: str = "linear",
                  seed: int = 0, delays: int = 1, observed=None):
