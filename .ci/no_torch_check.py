@@ -9,8 +9,8 @@ import numpy as np
 
 assert importlib.util.find_spec("torch") is None, "this check needs an environment without torch"
 import koopoc as kp  # noqa: E402
-from koopoc.problem import load_problem  # noqa: E402
-from koopoc.run import koopman_mpc  # noqa: E402
+from koopoc.app.problems import load_problem  # noqa: E402
+from koopoc.app.run import koopman_mpc  # noqa: E402
 
 assert not os.path.exists("problems"), "run me outside the checkout"
 problem = load_problem("dubins")                  # found in <prefix>/share/koopoc, not the working folder

@@ -32,7 +32,7 @@ import numpy as np
 import threadpoolctl
 
 import koopoc as kp
-from koopoc.report import plain_table
+from koopoc.app.report import plain_table
 
 Q, R, N = [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2], 20
 CASADI_OPENBLAS = os.path.join(os.path.dirname(casadi.__file__), "libcasadi-tp-openblas.so.0")

@@ -34,10 +34,12 @@ from pathlib import Path
 import numpy as np
 
 import koopoc as kp
+from koopoc.app.cache import cached_data
+from koopoc.app.problems import load_problem
+from koopoc.app.report import plain_table
+from koopoc.app.run import koopman_mpc, task_passed
 from koopoc.koopman.ensemble import average
-from koopoc.problem import load_problem, member_folder
-from koopoc.report import plain_table
-from koopoc.run import cached_data, koopman_mpc, task_passed
+from koopoc.problem import member_folder
 
 PI = np.pi
 EXTRA_CASES = (     # the cases beyond the problem's six that docs/guide/cartpole.rst reports

@@ -35,9 +35,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 import koopoc as kp
+from koopoc.app.report import plain_table
 from koopoc.koopman import edmd as edmd_module
 from koopoc.koopman.evaluate import prediction_errors
-from koopoc.report import plain_table
 
 HORIZONS = (1, 10, 50)
 

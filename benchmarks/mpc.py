@@ -47,11 +47,11 @@ import casadi as ca
 import numpy as np
 
 import koopoc as kp
+from koopoc.app.report import plain_table
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
 from koopoc.koopman.edmd import EDMD, one_blas_thread
 from koopoc.mpc.export_c import CController, build
 from koopoc.mpc.structured import CONDITION_LIMIT
-from koopoc.report import plain_table
 
 Q, R = [100.0, 100.0, 10.0, 10.0], [1e-2, 1e-2]
 

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 import koopoc as kp
-from koopoc.report import plain_table
+from koopoc.app.report import plain_table
 
 
 def nmpc_step_times(plant, nmpc, x0, ref, u_ref=None, repeats=3):

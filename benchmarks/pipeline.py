@@ -16,8 +16,8 @@ import time
 import numpy as np
 
 import koopoc as kp
+from koopoc.app.report import plain_table
 from koopoc.pipeline import Schedule, ScheduleMPC, ScheduleNMPC, run_schedule
-from koopoc.report import plain_table
 
 
 class Timed:

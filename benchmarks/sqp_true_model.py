@@ -22,9 +22,9 @@ import casadi as ca
 import numpy as np
 
 import koopoc as kp
-from koopoc.problem import load_problem
-from koopoc.report import plain_table
-from koopoc.run import task_passed
+from koopoc.app.problems import load_problem
+from koopoc.app.report import plain_table
+from koopoc.app.run import task_passed
 
 
 class TruePlantModel(kp.LiftedModel):

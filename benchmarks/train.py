@@ -15,10 +15,10 @@ import time
 from pathlib import Path
 
 import koopoc as kp
+from koopoc.app.cache import cached_data
+from koopoc.app.problems import load_problem
+from koopoc.app.report import plain_table
 from koopoc.koopman.evaluate import koopman_loss, prediction_errors
-from koopoc.problem import load_problem
-from koopoc.report import plain_table
-from koopoc.run import cached_data
 
 HORIZONS = (1, 10, 50)
 THESIS = {"dubins": 8.7e-5, "cartpole": 7.35e-3}

@@ -117,28 +117,6 @@ def replaced_folder(folder, *, replaceable=lambda old: False):
         shutil.rmtree(moved.parent, ignore_errors=True)
 
 
-def new_run_folder(root, name: str) -> Path:
-    """Create and return ``root/<name>-<YYYYmmdd-HHMMSS>``, made exclusively: when another run
-    took that name in the same second, ``-2``, ``-3``, ... is appended, so no run writes into
-    another's folder."""
-    import time
-
-    root = Path(root)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        for n in range(1, 10_000):
-            folder = root / (f"{name}-{stamp}" if n == 1 else f"{name}-{stamp}-{n}")
-            try:
-                folder.mkdir()
-                return folder
-            except FileExistsError:
-                continue
-    except OSError as exc:
-        raise FileError(f"{root}: cannot make a run folder here ({exc.strerror or exc})") from None
-    raise FileError(f"{root}: 10,000 runs named {name}-{stamp} already; choose another folder")
-
-
 def moved_aside(folder) -> Path:
     """Rename ``folder`` to an unused sibling ``<name>.old-<YYYYmmdd-HHMMSS>[-n]`` and return it."""
     import time

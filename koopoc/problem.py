@@ -4,18 +4,16 @@ A problem file (``problems/dubins.py``) is a short Python file that defines ``pr
 
     problem = kp.Problem(name="dubins", plant=kp.plants.DubinsCar, data=kp.DataSpec(...), ...)
 
-``koopoc run dubins`` finds the shipped file by name; ``koopoc run path/to/mine.py`` runs yours.
+``koopoc run dubins`` finds the shipped file by name; ``koopoc run path/to/mine.py`` runs yours
+(the loading is the application's, :func:`koopoc.app.problems.load_problem`).
 """
 from __future__ import annotations
 
-import importlib.util
-import traceback
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable, Mapping
 
 from .defaults import QP_SOLVER
-from .errors import ArgumentError, FileError
+from .errors import ArgumentError
 
 
 @dataclass(frozen=True)
@@ -432,9 +430,14 @@ class Problem:
 
     Examples
     --------
-    >>> from koopoc.problem import load_problem
-    >>> load_problem("dubins").mpc.horizon
-    20
+    >>> import koopoc as kp
+    >>> problem = kp.Problem(name="car", plant=kp.plants.DubinsCar, dt=0.01,
+    ...                      data=kp.DataSpec(kp.data.dubins_bezier, params={"n_traj": 10, "n_points": 100}),
+    ...                      model=kp.ModelSpec(baselines=(("DMDc", kp.dictionaries.Identity),)),
+    ...                      mpc=kp.MPCSpec(horizon=20, Q=(100.0, 100.0, 10.0, 10.0), R=(1e-2, 1e-2)),
+    ...                      task=kp.TrackingTask(n_references=2))
+    >>> problem.plant_at(5).dt
+    0.05
     """
 
     name: str
@@ -657,57 +660,3 @@ class PipelineProblem:
         """(line-up problem, shipped folder) of every model: the main one, then ``lineups``."""
         main = [(self, self.model.shipped.get(1))]
         return main + [(self.for_lineup(running), folder) for running, folder in self.lineups]
-
-
-
-
-def load_problem(name_or_path) -> "Problem | PipelineProblem":
-    """A shipped problem by name (``dubins``) or a problem file by path; its ``problem`` variable."""
-    from .resources import problems_dir
-
-    if not isinstance(name_or_path, (str, Path)):
-        raise ArgumentError(f"problem: expected a shipped name or a path to a .py file, got {type(name_or_path).__name__}")
-    path = Path(name_or_path)
-    if path.suffix != ".py":
-        path = problems_dir() / f"{name_or_path}.py"
-    if not path.is_file():
-        shipped = sorted(p.stem for p in problems_dir().glob("*.py"))
-        raise ArgumentError(f"problem: expected a shipped name {shipped} or a path to a .py file, got {str(name_or_path)!r}")
-    spec = importlib.util.spec_from_file_location(f"koopoc_problem_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)
-    except SyntaxError as exc:
-        raise FileError(f"{path}:{exc.lineno}: syntax error: {exc.msg}") from None
-    except Exception as exc:    # the problem file's own error: where in it, and what
-        frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename).resolve() == path.resolve()]
-        line = f":{frames[-1].lineno}" if frames else ""
-        raise FileError(f"{path}{line}: the problem file failed ({type(exc).__name__}: {exc})") from None
-    problem = getattr(module, "problem", None)
-    if not isinstance(problem, (Problem, PipelineProblem)):
-        raise FileError(f"{path}: expected a variable `problem = kp.Problem(...)`, got {type(problem).__name__}")
-    return with_model_root(problem, problem_root(path))
-
-
-def problem_root(path) -> Path:
-    """The folder a problem file's relative model paths start from: the one holding its
-    ``problems/`` folder (so ``models/dubins`` of the shipped problems is the installation's), or
-    the file's own folder when it is not in a folder named ``problems``."""
-    folder = Path(path).resolve().parent
-    return folder.parent if folder.name == "problems" else folder
-
-
-def with_model_root(problem, root: Path):
-    """``problem`` with its relative shipped model folders made absolute under ``root``, so no
-    command looks for them in the working directory."""
-    from dataclasses import replace
-
-    def absolute(folder):
-        return None if folder is None else str(Path(root, folder))    # an absolute folder stays as it is
-
-    model = replace(problem.model, shipped={k: absolute(v) for k, v in problem.model.shipped.items()},
-                    controllers={k: (label, absolute(f)) for k, (label, f) in problem.model.controllers.items()})
-    if isinstance(problem, PipelineProblem):
-        return replace(problem, model=model, lineups=tuple((r, absolute(f)) for r, f in problem.lineups))
-    return replace(problem, model=model)
-

@@ -283,8 +283,8 @@ def test_tracked_sqp_swings_up_a_cartpole_on_a_model_five_percent_off():
     import importlib.util
     from pathlib import Path
 
-    from koopoc.problem import load_problem
-    from koopoc.run import task_passed
+    from koopoc.app.problems import load_problem
+    from koopoc.app.run import task_passed
 
     path = Path(__file__).parents[1] / "benchmarks" / "sqp_true_model.py"
     spec = importlib.util.spec_from_file_location("sqp_true_model", path)
@@ -388,7 +388,11 @@ def deep_bilinear_cartpole():
 
 
 def test_the_network_relifted_prediction_equals_the_compiled_one(deep_bilinear_cartpole):
-    from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, relifted_prediction
+    from koopoc.mpc.prediction import (
+        NetworkReliftedPrediction,
+        ReliftedPrediction,
+        relifted_prediction,
+    )
 
     model = deep_bilinear_cartpole
     fast, reference = relifted_prediction(model, 20), ReliftedPrediction(model, 20)

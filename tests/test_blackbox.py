@@ -171,7 +171,7 @@ problem = kp.Problem(
 
 
 def test_koopoc_run_on_a_black_box_problem(tmp_path, monkeypatch, capsys):
-    from koopoc.cli import main
+    from koopoc.app.cli import main
 
     monkeypatch.setenv("KOOPOC_CACHE", str(tmp_path / "cache"))
     path = tmp_path / "pendulum_bb.py"
@@ -268,8 +268,8 @@ def test_gymnasium_internal_state_steps_the_environments_equations():
 
 def test_the_shipped_mountaincar_controller_reaches_the_goal_from_starts_the_task_does_not_have():
     pytest.importorskip("gymnasium")
-    from koopoc.problem import load_problem
-    from koopoc.run import shipped_controllers
+    from koopoc.app.problems import load_problem
+    from koopoc.app.run import shipped_controllers
 
     problem = load_problem("mountaincar")
     label, _ = problem.model.controllers[1]
@@ -286,11 +286,12 @@ def test_the_shipped_mountaincar_controller_reaches_the_goal_from_starts_the_tas
 
 def test_the_mountaincar_models_need_no_torch_where_the_refits_controller_is_shipped(tmp_path, monkeypatch):
     pytest.importorskip("gymnasium")
-    import koopoc.run as run
-    from koopoc.problem import load_problem
+    import koopoc.app.run as run
+    import koopoc.app.training as training
+    from koopoc.app.problems import load_problem
 
     problem = load_problem("mountaincar")
-    monkeypatch.setattr(run, "learner_class", lambda: pytest.fail("torch was asked for"))
+    monkeypatch.setattr(training, "learner_class", lambda: pytest.fail("torch was asked for"))
     car = problem.plant_at(1)
     data = kp.data.random_excitation(car, 12, 40, x0_low=[-1.2, -0.07], x0_high=[0.6, 0.07], hold=20, seed=0)
     shipped = run.shipped_controllers(problem, 1)

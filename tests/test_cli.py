@@ -1,21 +1,23 @@
-"""The koopoc command: help, data generation, one NMPC run, and one-line errors with exit code 2."""
+"""The koopoc command: help, data generation, a run of a problem's NMPC alone, and one-line errors
+with exit code 2."""
 import subprocess
 import sys
 
 import pytest
 
 import koopoc as kp
-from koopoc.cli import main
+from koopoc.app.cli import main
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "koopoc.cli", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "koopoc.app.cli", *args], capture_output=True, text=True)
 
 
 def test_help_lists_the_subcommands():
     out = run("--help")
     assert out.returncode == 0
-    assert "nmpc" in out.stdout and "data" in out.stdout
+    assert all(name in out.stdout for name in ("run", "train", "sweep", "data"))
+    assert "{run," in out.stdout and ",nmpc," not in out.stdout     # NMPC alone: koopoc run --controllers nmpc
 
 
 def test_data_generation_writes_a_loadable_set(tmp_path, capsys):
@@ -37,20 +39,56 @@ def test_bad_value_is_one_line_and_exit_2(tmp_path):
     out = run("data", "dubins-bezier", "--n-traj", "0", "--out", str(tmp_path / "x"))
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "n-traj" in out.stderr
-    assert run("nmpc", "nosuchproblem").returncode == 2
+    assert run("run", "nosuchproblem").returncode == 2
 
 
-def test_nmpc_dubins_writes_a_report(tmp_path, capsys):
-    assert main(["nmpc", "dubins", "--n-references", "1", "--out", str(tmp_path), "--quiet"]) == 0
+# a problem with a Deep Koopman model and an EDMD baseline, whose data are quick to make
+TINY = """
+import koopoc as kp
+problem = kp.Problem(
+    name="tiny", plant=kp.plants.DubinsCar, dt=0.01,
+    data=kp.DataSpec(kp.data.dubins_bezier, params={"n_traj": 10, "n_points": 121}, seed=1),
+    model=kp.ModelSpec(deep={"num_real": 2, "num_complex_pairs": 1, "widths": (8,)}, training={"epochs": 1},
+                       baselines=(("DMDc", kp.dictionaries.Identity),)),
+    mpc=kp.MPCSpec(horizon=10, Q=(100.0, 100.0, 10.0, 10.0), R=(1e-2, 1e-2), use_input_reference=True),
+    task=kp.TrackingTask(n_references=1, mae_max=1e-3),
+)
+"""
+
+
+def test_run_with_the_nmpc_alone_trains_nothing_and_uses_the_problems_settings(tmp_path, capsys, monkeypatch):
+    import koopoc.app.training as training
+
+    monkeypatch.setattr(training, "learner_class", lambda: pytest.fail("a model was trained"))
+    problem = tmp_path / "tiny.py"
+    problem.write_text(TINY)
+    assert main(["run", str(problem), "--controllers", "nmpc", "--out", str(tmp_path / "runs"), "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "1 of 1 runs pass" in out
-    report = next(tmp_path.glob("dubins-nmpc-*/report.md"))
-    assert "NMPC (true model)" in report.read_text()
+    assert "1 of 1 runs pass" in out and "KoopmanMPC" not in out
+    report = next((tmp_path / "runs").glob("tiny-*/report.md")).read_text()
+    assert "NMPC (true model)" in report and "KoopmanMPC" not in report
+    assert '"controllers": [\n    "NMPC (true model)"\n  ]' in report and '"horizon": 10' in report
+    # a model label and a short name select the same controller; the Deep Koopman model stays untrained
+    assert main(["run", str(problem), "--controllers", "DMDc", "--controllers", "edmd", "--out", str(tmp_path / "e"),
+                 "--quiet"]) == 0
+    report = next((tmp_path / "e").glob("tiny-*/report.md")).read_text()
+    assert "KoopmanMPC (DMDc)" in report and "NMPC (true model)" not in report and "Deep Koopman" not in report
+
+
+def test_a_controller_the_problem_has_not_is_refused_in_one_line(tmp_path, capsys):
+    problem = tmp_path / "tiny.py"
+    problem.write_text(TINY)
+    code, err = one_line(capsys, "run", str(problem), "--controllers", "lqr", "--out", str(tmp_path))
+    assert code == 2 and "--controllers: expected one of nmpc, koopman, deep, edmd, model-free" in err
+    assert "'KoopmanMPC (Deep Koopman)', 'KoopmanMPC (DMDc)', 'NMPC (true model)'" in err and "'lqr'" in err
+    code, err = one_line(capsys, "run", str(problem), "--controllers", "model-free", "--out", str(tmp_path))
+    assert code == 2 and "tiny has no model-free controller" in err
+    assert not list(tmp_path.glob("tiny-*"))        # refused before a run folder is made
 
 
 def test_options_that_do_not_apply_are_refused(tmp_path):
-    out = run("nmpc", "cartpole", "--seed", "3")
-    assert out.returncode == 2 and "--seed" in out.stderr
+    out = run("run", "dubins", "--nmpc")
+    assert out.returncode == 2 and "--nmpc: only the pipeline problems take it" in out.stderr
     out = run("data", "dubins-bezier", "--u-low", "-1", "--out", str(tmp_path / "d"))
     assert out.returncode == 2 and "--u-low" in out.stderr
 
@@ -76,11 +114,12 @@ def one_line(capsys, *argv):
 
 @pytest.mark.parametrize("argv, words", [
     (["run", "dubins", "--out", "FILE"], "expected a folder, got the file"),
-    (["nmpc", "dubins", "--out", "FILE/sub"], "not writable"),
+    (["run", "dubins", "--out", "FILE/sub"], "not writable"),
     (["sweep", "dubins", "--study", "../escape"], "without path separators"),
-    (["nmpc", "dubins", "--n-references", "0"], "--n-references"),
-    (["nmpc", "cartpole", "--horizon", "-5"], "--horizon"),
-    (["nmpc", "cartpole", "--horizon", "100000"], "in [1, 1000]"),
+    (["run", "dubins", "--controllers", "nosuch"], "--controllers"),
+    (["nmpc", "cartpole"], "invalid choice"),
+    (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--horizon", "-5"], "--horizon"),
+    (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--horizon", "100000"], "in [1, 1000]"),
     (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--now", "garbage"], "ISO 8601"),
     (["advise", "--model", "m", "--historian", "h", "--schedule", "s", "--pressure-margin", "inf"], "finite"),
     (["data", "dubins-bezier", "--out", "x", "--x0-low", "nan"], "finite"),
@@ -105,7 +144,7 @@ def test_a_broken_problem_file_is_named_with_its_line(tmp_path, capsys):
 
 
 def test_interrupt_and_unexpected_errors_are_one_line(monkeypatch, capsys, tmp_path):
-    import koopoc.cli as cli
+    import koopoc.app.cli as cli
 
     def interrupted(args):
         raise KeyboardInterrupt

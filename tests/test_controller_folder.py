@@ -65,8 +65,8 @@ def test_a_changed_or_bad_controller_folder_is_refused(tmp_path):
 
 
 def test_the_shipped_dubins_controllers_load_and_koopoc_run_uses_them(tmp_path, monkeypatch):
-    from koopoc.problem import load_problem
-    from koopoc.run import shipped_controllers
+    from koopoc.app.problems import load_problem
+    from koopoc.app.run import shipped_controllers
 
     monkeypatch.chdir(tmp_path)                 # found from any working directory
     problem = load_problem("dubins")

@@ -31,8 +31,8 @@ def test_the_losses_default_to_the_loss_windows():
 
 
 def test_the_modules_default_to_them(monkeypatch, tmp_path):
+    from koopoc.app.problems import load_problem
     from koopoc.pipeline.advisor import advise
-    from koopoc.problem import load_problem
 
     assert inspect.signature(advise).parameters["pressure_margin"].default == defaults.PRESSURE_MARGIN
     assert kp.MPCSpec(horizon=5, Q=(1.0,), R=(1.0,)).solver == defaults.QP_SOLVER

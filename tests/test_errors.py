@@ -5,6 +5,7 @@ ArgumentError (also a ValueError), a damaged, changed or incompatible file a Fil
 solve or training a SolverError or TrainingError. The messages are the ones the checks always gave.
 """
 import json
+
 import casadi as ca
 import numpy as np
 import pandas as pd
@@ -163,7 +164,7 @@ def test_no_solved_ocp_is_a_solver_error(monkeypatch):
 
 
 def test_the_command_line_still_prints_every_subclass_in_one_line(tmp_path, capsys):
-    from koopoc.cli import main
+    from koopoc.app.cli import main
 
     (tmp_path / "model.json").write_text("{broken")           # a FileError from convert-model
     assert main(["convert-model", str(tmp_path)]) == 2

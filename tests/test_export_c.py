@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.cli import main
+from koopoc.app.cli import main
 from koopoc.mpc.export_c import CController, build
 
 needs_cc = pytest.mark.skipif(shutil.which("cc") is None or shutil.which("make") is None,

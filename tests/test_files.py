@@ -5,23 +5,26 @@ from pathlib import Path
 
 import pytest
 
+from koopoc.app.folders import run_folder
+from koopoc.app.problems import load_problem
 from koopoc.errors import KoopocError
-from koopoc.files import moved_aside, new_run_folder, replaced_folder, save_figure, write_text
-from koopoc.problem import load_problem
+from koopoc.files import moved_aside, replaced_folder, save_figure, write_text
 
 
 def test_two_runs_in_the_same_second_get_their_own_folders(tmp_path, monkeypatch):
     monkeypatch.setattr("time.strftime", lambda fmt: "20261218-010203")     # one second for all three
-    folders = [new_run_folder(tmp_path / "runs", "dubins") for _ in range(3)]
+    folders = [run_folder(tmp_path / "runs", "dubins") for _ in range(3)]
     assert [f.name for f in folders] == ["dubins-20261218-010203", "dubins-20261218-010203-2",
                                          "dubins-20261218-010203-3"]
     assert all(f.is_dir() and not any(f.iterdir()) for f in folders)
+    with_figures = run_folder(tmp_path / "runs", "dubins", figures=True)
+    assert with_figures.name == "dubins-20261218-010203-4" and os.listdir(with_figures) == ["figures"]
 
 
 def test_a_run_folder_under_a_file_is_a_koopoc_error(tmp_path):
     (tmp_path / "f").write_text("")
     with pytest.raises(KoopocError, match="cannot make a run folder"):
-        new_run_folder(tmp_path / "f", "x")
+        run_folder(tmp_path / "f", "x")
 
 
 def test_replaced_folder_swaps_whole_or_not_at_all(tmp_path):
@@ -78,7 +81,7 @@ def test_a_figure_that_fails_to_render_leaves_the_old_image_and_no_partial_file(
 def test_a_report_names_only_what_was_written_before_it(tmp_path, monkeypatch):
     import numpy as np
 
-    import koopoc.report as report
+    import koopoc.app.report as report
     from koopoc.simulate import ClosedLoopResult
 
     res = ClosedLoopResult(x=np.zeros((3, 1)), u=np.zeros((2, 1)), reference=np.zeros((3, 1)), dt=0.1, stats=(),

@@ -45,7 +45,7 @@ def test_saved_models_serve_without_torch_and_learning_says_what_to_install():
 
 
 def test_the_cli_names_the_extra_in_one_line(tmp_path):
-    code = BLOCK_TORCH + "import sys\nfrom koopoc.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+    code = BLOCK_TORCH + "import sys\nfrom koopoc.app.cli import main\nsys.exit(main(sys.argv[1:]))\n"
     out = subprocess.run([sys.executable, "-c", code, "train", "dubins", "--out", str(tmp_path / "m"), "--quiet"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0

@@ -161,7 +161,7 @@ def test_convert_legacy_keeps_the_model_and_drops_the_casadi_files(tmp_path):
     m = kp.EDMD(kp.dictionaries.Polynomial(3)).fit(data)
     folder = _as_format_1(m, tmp_path / "old")
     (folder / "notes.txt").write_text("kept")
-    from koopoc.cli import main
+    from koopoc.app.cli import main
 
     assert main(["convert-model", str(folder)]) == 0
     assert sorted(p.name for p in folder.iterdir()) == ["matrices.npz", "model.json", "notes.txt"]

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.problem import load_problem
-from koopoc.run import cached_data
-from koopoc.shipping import model_metrics
+from koopoc.app.cache import cached_data
+from koopoc.app.cards import model_metrics
+from koopoc.app.problems import load_problem
 
 pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
 
@@ -40,7 +40,7 @@ def _card_problem(folder):
 
 def _synthesize_historian(folder):
     """In a worker process: the card's historian into the session's cache (KOOPOC_CACHE is inherited)."""
-    from koopoc.pipeline.job import historian_frame
+    from koopoc.app.cache import historian_frame
 
     historian_frame(_card_problem(Path(folder))[1])
 
@@ -73,8 +73,8 @@ def test_card_metrics_hold(folder, request):
     model = kp.load(folder)
     assert model.dt == pytest.approx(card["dt"])
     if isinstance(problem, kp.PipelineProblem):   # learned from a historian, judged on its held-out days
+        from koopoc.app.pipeline_job import historian_splits
         from koopoc.koopman.evaluate import koopman_loss
-        from koopoc.pipeline.job import historian_splits
 
         request.getfixturevalue("pipeline_historians")
         _, val, test = historian_splits(problem)

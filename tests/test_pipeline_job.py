@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 
 import koopoc as kp
-from koopoc.pipeline import job as pipeline_job
-from koopoc.pipeline import advise
-from koopoc.cli import main
+from koopoc.app import pipeline_job
+from koopoc.app.cli import main
 from koopoc.data import historian
+from koopoc.pipeline import advise
 
 pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
 

@@ -9,10 +9,11 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "koopoc"
 
 # Above the core, and so free to import the pipeline: the package itself, the top-level facade
-# (kp.pipeline, loaded on first use) and the application modules (problems, command line, jobs).
-# Every other module, present or future, is core.
-ABOVE_CORE = {"koopoc", "koopoc.cli", "koopoc.cli_types", "koopoc.problem", "koopoc.run", "koopoc.shipping",
-              "koopoc.sweep", "koopoc.sweep_results", "koopoc.demo"}
+# (kp.pipeline, loaded on first use), the problem specs (a PipelineProblem names its stations) and
+# the application layer (koopoc.app: problems, command line, jobs). Every other module, present or
+# future, is core.
+ABOVE_CORE = {"koopoc", "koopoc.problem"}
+APP = "koopoc.app"
 PIPELINE = "koopoc.pipeline"
 # the prefixes of koopoc.pipeline.names: set point, drive speed, suction, discharge, power, segment flow
 PREFIXES = ("f_", "n_", "Ps_", "Pd_", "power_", "Q_")
@@ -48,15 +49,15 @@ def sources(folder: Path):
 
 
 def core_modules():
-    return [p for p in sources(PACKAGE)
-            if module_name(p) not in ABOVE_CORE and not module_name(p).startswith(PIPELINE)]
+    return [p for p in sources(PACKAGE) if module_name(p) not in ABOVE_CORE
+            and not any(module_name(p) == top or module_name(p).startswith(top + ".") for top in (APP, PIPELINE))]
 
 
 def test_the_scan_sees_the_core_and_the_pipeline():
     core = {module_name(p) for p in core_modules()}
     assert {"koopoc.plant", "koopoc.simulate", "koopoc.analysis", "koopoc.mpc.nmpc", "koopoc.data.historian.reading",
             "koopoc.koopman.edmd", "koopoc.plants.dubins"} <= core
-    assert not any(m.startswith(PIPELINE) for m in core)
+    assert not any(m.startswith(PIPELINE) or m.startswith(APP) for m in core)
     # the resolver itself: the pipeline's own relative imports are seen as koopoc.pipeline.*
     names = {target for _, target in imported(PACKAGE / "pipeline" / "control" / "lineups.py")}
     assert {"koopoc.pipeline.names", "koopoc.pipeline.control.schedule_mpc", "koopoc.errors"} <= names

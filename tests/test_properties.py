@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import koopoc as kp
-from koopoc.cli import build_parser
+from koopoc.app.cli import build_parser
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                         HealthCheck.too_slow])
@@ -123,7 +123,7 @@ def test_historian_read_on_generated_frames(cells, times, zone):
 
 @FAST
 @given(argv=st.lists(st.one_of(st.sampled_from(["run", "nmpc", "dubins", "cartpole", "--horizon", "--out", "-5",
-                                                "1e9", "inf", "nan", "--n-references", "0", "advise", "--now",
+                                                "1e9", "inf", "nan", "--controllers", "0", "advise", "--now",
                                                 "--model", "x", "--study", "../a", "sweep", "--workers", "data",
                                                 "excitation", "--n-traj", "train", "--interval"]),
                                 st.text(max_size=4)), max_size=6))

@@ -98,8 +98,9 @@ def test_without_a_compiler_the_step_runs_uncompiled_and_says_so(car, monkeypatc
 def test_the_dubins_problems_controller_tracks_references_it_was_not_fit_on():
     """The problem's car-feature bilinear EDMD, re-lifted with the Riccati step, within the task's
     bound at the coarse interval on references from seeds the problem does not use."""
-    from koopoc.problem import load_problem
-    from koopoc.run import cached_data, koopman_mpc, task_passed
+    from koopoc.app.cache import cached_data
+    from koopoc.app.problems import load_problem
+    from koopoc.app.run import koopman_mpc, task_passed
 
     problem = load_problem("dubins")
     label, dictionary, options = next(b for b in problem.model.baselines if b[0].startswith("car-feature"))

@@ -2,8 +2,9 @@
 import pytest
 
 import koopoc as kp
-from koopoc.problem import load_problem
-from koopoc.run import cached_data, run
+from koopoc.app.cache import cached_data
+from koopoc.app.problems import load_problem
+from koopoc.app.run import run
 
 
 def tiny(tmp_path, **task):
@@ -47,7 +48,7 @@ def test_shipped_problems_load_and_bad_names_fail():
 def test_fit_models_adds_the_bilinear_refit_and_passes_edmd_options(tmp_path, monkeypatch):
     from dataclasses import replace
 
-    from koopoc.run import fit_models
+    from koopoc.app.run import fit_models
 
     monkeypatch.chdir(tmp_path)
     problem = tiny(tmp_path)
@@ -70,8 +71,8 @@ def test_the_problems_bilinear_controller_is_relifted_with_its_terminal_lqr_weig
     import casadi as ca
     import numpy as np
 
+    from koopoc.app.run import koopman_mpc
     from koopoc.mpc.lqr import relifted_cost_to_go
-    from koopoc.run import koopman_mpc
 
     problem = tiny(tmp_path)
     rest = ([0.0, 0.0, 0.0, 1.0], [0.0, 0.0])
@@ -98,7 +99,7 @@ def test_koopman_mpc_keeps_the_problems_margin_inside_the_state_bounds(tmp_path)
     import casadi as ca
     import numpy as np
 
-    from koopoc.run import koopman_mpc
+    from koopoc.app.run import koopman_mpc
 
     problem = tiny(tmp_path)
     problem = replace(problem, mpc=replace(problem.mpc, x_min=(-1.0, -2.0, -np.inf, -np.inf),
@@ -143,8 +144,8 @@ def test_a_symmetry_adds_the_reflected_data_for_the_lifts():
 def test_the_tradeoff_figure_has_one_point_per_controller_and_interval(tmp_path, monkeypatch):
     import numpy as np
 
+    from koopoc.app.run import tradeoff_points
     from koopoc.plotting import plot_tradeoff
-    from koopoc.run import tradeoff_points
 
     monkeypatch.chdir(tmp_path)
     problem = tiny(tmp_path)
@@ -192,7 +193,7 @@ def test_the_tradeoff_figure_marks_diverged_and_failed_controllers():
 def test_a_diverged_run_fails_the_task(tmp_path):
     import numpy as np
 
-    from koopoc.run import task_passed
+    from koopoc.app.run import task_passed
 
     class Nudge:
         """A small constant acceleration: the car creeps off a reference at rest."""

@@ -4,8 +4,9 @@ import json
 import numpy as np
 
 import koopoc as kp
-from koopoc.run import cached_data
-from koopoc.shipping import model_metrics, train_and_ship
+from koopoc.app.cache import cached_data
+from koopoc.app.cards import model_metrics
+from koopoc.app.shipping import train_and_ship
 
 
 def test_train_and_ship_writes_a_card_whose_metrics_hold(tmp_path, monkeypatch):
@@ -16,7 +17,8 @@ def test_train_and_ship_writes_a_card_whose_metrics_hold(tmp_path, monkeypatch):
         model=kp.ModelSpec(deep={"num_real": 2, "num_complex_pairs": 1, "widths": (8,)},
                            training={"num_shifts": 3, "num_shifts_middle": 3, "epochs": 2}, refit=True),
         mpc=kp.MPCSpec(horizon=5, Q=(1.0,) * 4, R=(1.0, 1.0)), task=kp.TrackingTask())
-    card = train_and_ship(problem, 1, tmp_path / "m", progress=False)
+    (folder, card), = train_and_ship(problem, 1, tmp_path / "m", progress=False)
+    assert folder == tmp_path / "m"
     assert (tmp_path / "m" / "CARD.md").read_text().startswith("# Model card: tiny")
     assert json.loads((tmp_path / "m" / "card.json").read_text())["metrics"] == card["metrics"]
     assert card["metrics_before_refit"]["test_loss"] > 0

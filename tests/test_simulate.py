@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 import koopoc as kp
+from koopoc.app.report import Row, markdown_table, text_table, write_report
 from koopoc.mpc import SolveStats
 from koopoc.plotting import save_figures
-from koopoc.report import Row, markdown_table, text_table, write_report
 
 
 class Integrator:

@@ -12,11 +12,11 @@ import uuid
 import optuna
 import pytest
 
-from koopoc.cli import main
+from koopoc.app.cli import main
+from koopoc.app.problems import load_problem
+from koopoc.app.sweep import SweepConfig, open_study, suggest, sweep, trial_settings
+from koopoc.app.sweep_results import best_trial, pareto_set, rank_correlation
 from koopoc.errors import KoopocError
-from koopoc.problem import load_problem
-from koopoc.sweep import SweepConfig, open_study, suggest, sweep, trial_settings
-from koopoc.sweep_results import best_trial, pareto_set, rank_correlation
 
 pytestmark = pytest.mark.slow     # end-to-end: trains, generates data or runs whole jobs
 
@@ -96,7 +96,7 @@ def test_pareto_set_correlation_and_best_on_known_rows():
 
 
 def test_the_training_curve_reaches_the_pruner(tiny, tmp_path):
-    from koopoc.sweep import TrialObjective
+    from koopoc.app.sweep import TrialObjective
 
     objective = TrialObjective(load_problem(tiny(epochs=5)), tmp_path / "sweep", ("control",))
     study = optuna.create_study(pruner=optuna.pruners.ThresholdPruner(upper=1e-12))   # prunes any loss
@@ -128,7 +128,7 @@ def test_two_workers_share_one_study_and_a_rerun_resumes(tiny):
 def test_a_killed_worker_leaves_a_failed_trial_and_the_rerun_completes(tiny):
     problem_file = tiny(epochs=400, batches=100)      # trials that run until they are killed
     config = SweepConfig(problem=problem_file, trials=2, heartbeat=1, export="best", progress=False)
-    cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "2", "--heartbeat", "1", "--quiet"]
+    cmd = [sys.executable, "-m", "koopoc.app.cli", "sweep", problem_file, "--trials", "2", "--heartbeat", "1", "--quiet"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 120
@@ -203,7 +203,7 @@ def _alive(pid: int) -> bool:
 def test_workers_die_with_a_killed_parent_and_the_rerun_reports_no_running_trial(tiny):
     problem_file = tiny(epochs=400, batches=100)      # trials that run until they are killed
     config = SweepConfig(problem=problem_file, trials=4, workers=2, heartbeat=1, export="best", progress=False)
-    cmd = [sys.executable, "-m", "koopoc.cli", "sweep", problem_file, "--trials", "4", "--workers", "2",
+    cmd = [sys.executable, "-m", "koopoc.app.cli", "sweep", problem_file, "--trials", "4", "--workers", "2",
            "--heartbeat", "1", "--quiet"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -243,7 +243,7 @@ def test_a_damaged_study_beside_its_trials_is_refused(tiny):
 
 
 def test_export_moves_an_old_model_aside_and_refuses_other_folders(tiny, tmp_path):
-    from koopoc.sweep_results import export_best
+    from koopoc.app.sweep_results import export_best
 
     config = SweepConfig(problem=tiny(), trials=1, export="best", progress=False)
     path, results = sweep(config)

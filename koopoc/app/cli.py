@@ -1,4 +1,4 @@
-"""The ``koopoc`` command: the main job (run), model training, NMPC baselines, data generation.
+"""The ``koopoc`` command: the main job (run), model training, sweeps, data generation.
 
 Bad input ends the command with exit code 2 and a one-line reason on stderr.
 """
@@ -9,42 +9,26 @@ import logging
 import sys
 from dataclasses import replace
 
+from ..errors import KoopocError
 from . import cli_types as T
-from .errors import KoopocError
 
 PLANTS = ("dubins", "cartpole", "vanderpol")
+CONTROLLERS_HELP = (
+    "compare only these controllers (repeatable; default: every one of the problem's). A name is a label of the "
+    "report (e.g. 'NMPC (true model)'), the model a Koopman MPC plans on (e.g. 'DMDc'), or one of: nmpc (NMPC on "
+    "the true model, with the problem's horizon and weights), koopman (Koopman MPC on every model), deep (on the "
+    "Deep Koopman models), edmd (on the EDMD baselines), model-free (the problem's baseline controllers); for the "
+    "pipeline: rule, koopman, nmpc. A model no chosen controller plans on is neither trained nor fitted")
 
 
 def _plant(name: str):
-    from . import plants
+    from .. import plants
 
     return {"dubins": plants.DubinsCar, "cartpole": plants.CartPole, "vanderpol": plants.VanDerPol}[name]()
 
 
-def _cmd_nmpc(args) -> int:
-    from .demo import DEMOS
-    from .report import text_table
-
-    config_type, run = DEMOS[args.problem]
-    config = config_type()
-    changes = {k: v for k, v in (("horizon", args.horizon), ("n_references", args.n_references),
-                                 ("seed", args.seed), ("targets", args.targets)) if v is not None}
-    allowed = {"dubins": {"horizon", "n_references", "seed"}, "cartpole": {"horizon", "targets"}}[args.problem]
-    for option in set(changes) - allowed:
-        raise KoopocError(f"--{option.replace('_', '-')}: not an option of `koopoc nmpc {args.problem}`")
-    if "targets" in changes:
-        changes["targets"] = tuple(changes["targets"])
-    config = replace(config, **changes)
-    path, rows = run(config, out=args.out, progress=not args.quiet)
-    print(text_table(rows))
-    passed = sum(bool(r.passed) for r in rows)
-    print(f"\n{passed} of {len(rows)} runs pass.")
-    print(f"report: {path}")
-    return 0
-
-
 def _run_pipeline(problem, args) -> int:
-    from .pipeline.job import run
+    from .pipeline_job import run
 
     if args.schedule:
         labels = [s.label for s in problem.scenarios]
@@ -52,7 +36,8 @@ def _run_pipeline(problem, args) -> int:
         if unknown:
             raise KoopocError(f"--schedule: {problem.name} has no schedule {unknown[0]!r}; it has {labels}")
         problem = replace(problem, scenarios=tuple(s for s in problem.scenarios if s.label in args.schedule))
-    path, results = run(problem, out=args.out, retrain=args.train, nmpc=args.nmpc, progress=not args.quiet)
+    path, results = run(problem, out=args.out, retrain=args.train, nmpc=args.nmpc, progress=not args.quiet,
+                        controllers=args.controllers)
     for label, runs in results.items():
         for name, result in runs.items():
             m = result.metrics
@@ -64,7 +49,8 @@ def _run_pipeline(problem, args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .problem import PipelineProblem, load_problem
+    from ..problem import PipelineProblem
+    from .problems import load_problem
     from .report import text_table
     from .run import run
 
@@ -74,7 +60,7 @@ def _cmd_run(args) -> int:
     for option in ("nmpc", "schedule"):
         if getattr(args, option):
             raise KoopocError(f"--{option}: only the pipeline problems take it, not `koopoc run {args.problem}`")
-    path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet)
+    path, rows = run(problem, out=args.out, retrain=args.train, progress=not args.quiet, controllers=args.controllers)
     print(text_table(rows))
     print(f"\n{sum(bool(r.passed) for r in rows)} of {len(rows)} runs pass.")
     print(f"report: {path}")
@@ -82,13 +68,14 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    from .problem import PipelineProblem, load_problem, member_folder
+    from ..problem import PipelineProblem
+    from .problems import load_problem
     from .shipping import train_and_ship
 
     problem = load_problem(args.problem)
     out = args.out or problem.model.shipped.get(args.interval) or f"models/{problem.name}-x{args.interval}"
     if isinstance(problem, PipelineProblem):   # the main model, then one per extra line-up
-        from .pipeline.job import train_model
+        from .pipeline_job import train_model
 
         for i, (lineup_problem, shipped) in enumerate(problem.models()):
             folder = out if i == 0 else shipped or f"models/{problem.name}-{'-'.join(lineup_problem.running)}"
@@ -99,8 +86,7 @@ def _cmd_train(args) -> int:
         return 0
     command = f"koopoc train {args.problem} --interval {args.interval} --out {out}"
     # the model, then each ensemble member beside it (one command rebuilds them all)
-    for seed, folder in [(None, out), *[(s, member_folder(out, s)) for s in problem.model.ensemble_seeds]]:
-        card = train_and_ship(problem, args.interval, folder, seed=seed, progress=not args.quiet, command=command)
+    for folder, card in train_and_ship(problem, args.interval, out, progress=not args.quiet, command=command):
         m = card["metrics"]
         print(f"test loss {m['test_loss']:.3e}; prediction MAE " +
               ", ".join(f"h={h}: {v:.2e}" for h, v in m["prediction_mae"].items()))
@@ -130,7 +116,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_data(args) -> int:
-    from . import data
+    from .. import data
 
     plant = _plant(args.plant) if args.plant else None
     only_excitation = {"x0_low": args.x0_low, "x0_high": args.x0_high, "u_low": args.u_low, "u_high": args.u_high}
@@ -145,7 +131,7 @@ def _cmd_data(args) -> int:
         traj = data.dubins_bezier(plant, n_traj=args.n_traj, n_points=n_points, seed=args.seed,
                                   progress=not args.quiet)
     elif args.generator == "cartpole-ocp":
-        from .plants import CartPole
+        from ..plants import CartPole
 
         traj = data.ocp_sample(plant or CartPole(), args.n_traj, horizon_time=5.0,
                                sample_boundary=data.cartpole_swingup_boundary, seed=args.seed,
@@ -168,7 +154,7 @@ def _cmd_data(args) -> int:
 
 
 def _cmd_advise(args) -> int:
-    from .pipeline.advisor import advise
+    from ..pipeline.advisor import advise
 
     advice = advise(args.model, args.historian, args.schedule, now=args.now, max_age=args.max_age,
                     horizon=args.horizon, lineup=args.lineup.split(",") if args.lineup else None,
@@ -185,7 +171,7 @@ def _cmd_advise(args) -> int:
 
 
 def _cmd_ship_controller(args) -> int:
-    from .problem import load_problem
+    from .problems import load_problem
     from .run import ship_controller
 
     problem = load_problem(args.problem)
@@ -201,10 +187,16 @@ def _export_c_controller(args):
     """The KoopmanMPC that ``koopoc export-c`` writes: a controller folder's, or the problem's on a model."""
     from pathlib import Path
 
-    from .koopman import load
-    from .mpc.artifact import CONTROLLER_FILE, MODEL_FOLDER, controller_settings, load_controller
-    from .mpc.export_c import BILINEAR_REFUSAL
-    from .problem import PipelineProblem, load_problem
+    from ..koopman import load
+    from ..mpc.artifact import (
+        CONTROLLER_FILE,
+        MODEL_FOLDER,
+        controller_settings,
+        load_controller,
+    )
+    from ..mpc.export_c import BILINEAR_REFUSAL
+    from ..problem import PipelineProblem
+    from .problems import load_problem
     from .run import koopman_mpc
 
     folder = Path(args.model)
@@ -234,7 +226,7 @@ def _export_c_controller(args):
 
 
 def _cmd_export_c(args) -> int:
-    from .mpc.export_c import export_c
+    from ..mpc.export_c import export_c
 
     mpc = _export_c_controller(args)
     out = export_c(mpc, args.out, name=args.name, daqp_setup=args.daqp_setup)
@@ -246,7 +238,7 @@ def _cmd_export_c(args) -> int:
 
 
 def _cmd_convert_model(args) -> int:
-    from .koopman.folder import convert_legacy
+    from ..koopman.folder import convert_legacy
 
     for folder in args.folder:
         convert_legacy(folder)
@@ -264,7 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("problem", help="a shipped problem (dubins, cartpole, pipeline) or the path of a problem file")
     run.add_argument("--out", default="runs", type=T.out_folder, help="folder for the run's report (default: runs)")
     run.add_argument("--train", action="store_true", help="train the Deep Koopman model instead of loading the shipped one")
-    run.add_argument("--nmpc", action="store_true", help="pipeline: also NMPC on the line's equations (slow: ~1 s a step)")
+    run.add_argument("--controllers", action="extend", nargs="+", metavar="NAME", help=CONTROLLERS_HELP)
+    run.add_argument("--nmpc", action="store_true", help="pipeline: also NMPC on the line's equations (slow: ~1 s a "
+                     "step); the same as --controllers rule koopman nmpc")
     run.add_argument("--schedule", action="append", metavar="LABEL",
                      help="pipeline: run only this schedule of the problem (repeatable; default all)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -292,16 +286,6 @@ def build_parser() -> argparse.ArgumentParser:
                     "silent for twice that is marked failed")
     sw.add_argument("--quiet", action="store_true", help="no progress bars")
     sw.set_defaults(func=_cmd_sweep)
-
-    nmpc = sub.add_parser("nmpc", help="NMPC on the true model: Dubins tracking or cart-pole swing-up")
-    nmpc.add_argument("problem", choices=("dubins", "cartpole"))
-    nmpc.add_argument("--out", default="runs", type=T.out_folder, help="folder for the run's report (default: runs)")
-    nmpc.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="prediction horizon N (default: 20 Dubins, 60 cart-pole)")
-    nmpc.add_argument("--n-references", type=T.integer(1, 1000), help="Dubins: held-out trajectories to track (default 5)")
-    nmpc.add_argument("--seed", type=int, help="Dubins: data and split seed (default 0)")
-    nmpc.add_argument("--targets", type=T.number(), nargs="+", help="cart-pole: target cart positions (default 0 1)")
-    nmpc.add_argument("--quiet", action="store_true", help="no progress bars")
-    nmpc.set_defaults(func=_cmd_nmpc)
 
     adv = sub.add_parser("advise", help="pipeline: recommended speed set points for the next horizon (advisory only)")
     adv.add_argument("--model", required=True, nargs="+",

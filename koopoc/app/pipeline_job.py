@@ -3,57 +3,30 @@ the model learned from it (shipped or trained), and the operator rule against Ko
 true line for each schedule, beside the steady dispatch optimum, in one report."""
 from __future__ import annotations
 
-import hashlib
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from typing import TYPE_CHECKING
-
-from .. import __version__
 from ..data.historian import by_lineup, read, timestamps
-from ..defaults import DATA_CACHE, NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import KoopocError
-from ..files import new_run_folder
 from ..koopman import load
 from ..koopman.evaluate import koopman_loss
-from ..koopman.folder import record_files
-from ..resources import cache_dir
-from .control.lineups import LineupScheduleMPC, dispatch_lineups
-from .control.rule import CommonFrequencyPI
-from .control.schedule_mpc import ScheduleMPC
-from .control.schedule_nmpc import ScheduleNMPC
-from .dispatch import common_frequency, optimal, optimal_energy
-from .names import pipeline_tags, stations_of
-from .schedule import Schedule, run_schedule
-from .synthesis import SYNTHESIS_VERSION, synthesize
+from ..pipeline.control.lineups import LineupScheduleMPC, dispatch_lineups
+from ..pipeline.control.rule import CommonFrequencyPI
+from ..pipeline.control.schedule_mpc import ScheduleMPC
+from ..pipeline.control.schedule_nmpc import ScheduleNMPC
+from ..pipeline.dispatch import common_frequency, optimal, optimal_energy
+from ..pipeline.names import pipeline_tags, stations_of
+from ..pipeline.schedule import Schedule, run_schedule
+from ..problem import PipelineProblem
+from .cache import historian_frame
+from .cards import shifts, training_record, write_card
+from .folders import run_folder
+from .selection import PIPELINE_GROUPS, choose
+from .training import train_lifts
 
-if TYPE_CHECKING:      # the problem specs are the application's; the job only reads their fields
-    from ..problem import PipelineProblem
-
-
-
-def historian_frame(problem: PipelineProblem, cache=None):
-    """The problem's historian as a frame: read from its path, or synthesized once and kept in
-    ``cache`` (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
-    import pandas as pd
-
-    cache = cache_dir() / DATA_CACHE if cache is None else cache
-    spec = problem.historian
-    if spec.path is not None:
-        path = Path(spec.path)
-        return pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path, dtype=str, keep_default_na=False)
-    line = problem.line(1.0)
-    key = json.dumps([problem.name, spec.hours, spec.seed, sorted(spec.synthesize.items()), repr(line),
-                      [repr(s) for s in line.stations], line.params, __version__, SYNTHESIS_VERSION], default=str)
-    path = Path(cache) / f"{problem.name}-historian-{hashlib.sha1(key.encode()).hexdigest()[:12]}.parquet"
-    if path.exists():
-        return pd.read_parquet(path)
-    record = synthesize(line, hours=spec.hours, seed=spec.seed, **spec.synthesize)
-    record.write(path)
-    return record.frame
+RULE, KOOPMAN, NMPC_LABEL = "operator rule (common-frequency PI)", "Koopman MPC", "NMPC (the line's equations)"
 
 
 def historian_splits(problem: PipelineProblem, cache=None):
@@ -96,30 +69,23 @@ def operating_limits(line) -> dict:
 
 
 def train_model(problem: PipelineProblem, folder, *, progress: bool = True, command: str = "") -> dict:
-    """Train the problem's Deep Koopman model on the historian's training days, refit it if the
-    problem says so, save it to ``folder`` with a model card; return the card."""
-    from ..koopman import learner_class
-
-    DeepKoopman = learner_class()
-
+    """Train the problem's Deep Koopman model on the historian's training days (the one training
+    path, :func:`koopoc.app.training.train_lifts`), refit it (dense) if the problem says so, save
+    it to ``folder`` with a model card; return the card."""
     train, val, test = historian_splits(problem)
     spec = problem.model
     training = dict(spec.training)
-    Sp, T = training.get("num_shifts", NUM_SHIFTS), training.get("num_shifts_middle", NUM_SHIFTS_MIDDLE)
-    start = time.perf_counter()
-    deep = DeepKoopman(train.nx, train.nu, **spec.deep).fit(train, val, progress=progress, **training)
-    wall = time.perf_counter() - start
-    as_trained = {name: koopman_loss(deep.to_lifted(), d, Sp, T) for name, d in (("val", val), ("test", test))}
-    if spec.refit:
-        deep = deep.refit(train, keep_eigen_form=False)
-    folder = Path(deep.save(folder))
-    model = load(folder)
+    Sp, T = shifts(training)
+    lift, = train_lifts(spec, train, val, folder, training=training, refit_options={"keep_eigen_form": False},
+                        progress=progress, keep_as_trained=True)
+    as_trained = {name: koopman_loss(lift.as_trained, d, Sp, T) for name, d in (("val", val), ("test", test))}
+    model = load(lift.folder)
     card = {
         "problem": problem.name, "dt": problem.historian.dt,
         "data": {"historian": {k: v for k, v in vars(problem.historian).items()},
                  "samples": {"train": train.n_samples, "val": val.n_samples, "test": test.n_samples}},
         "settings": {"model": dict(spec.deep), "training": training, "refit": spec.refit},
-        "training": {"wall_time_s": wall, **{k: v for k, v in deep.fit_info.items() if isinstance(v, (int, float, str))}},
+        "training": training_record(lift.wall_time_s, lift.model.fit_info),
         "metrics": {name: koopman_loss(model, d, Sp, T) for name, d in (("val", val), ("test", test))},
         "metrics_as_trained": as_trained,
         "scaling": "states standardised by the training days' mean and standard deviation, as in training",
@@ -127,54 +93,47 @@ def train_model(problem: PipelineProblem, folder, *, progress: bool = True, comm
         "tags": historian_tags(problem),
         "rebuild": command or f"koopoc train {problem.name} --out {folder}",
     }
-    (folder / "card.json").write_text(json.dumps(card, indent=2, default=str))
-    (folder / "CARD.md").write_text(_card_markdown(card))
-    record_files(folder, ["card.json", "CARD.md"])
-    return card
+    return write_card(lift.folder, card)
 
 
-def _card_markdown(card: dict) -> str:
-    m, t = card["metrics"], card["metrics_as_trained"]
-    h = card["data"]["historian"]
-    fmt = lambda d: f"{d['total']:.4f} (pred {d['pred']:.4f}, lin {d['lin']:.4f})"  # noqa: E731
-    return "\n".join([
-        f"# Model card: {card['problem']} Deep Koopman from the historian, dt = {card['dt']:g} s", "",
-        f"Rebuild: `{card['rebuild']}`", "",
-        "## Data", "",
-        f"A {h['hours']:g} h historian synthesized with seed {h['seed']} (`kp.pipeline.synthesize`"
-        + "".join(f", {k}={v!r}" for k, v in sorted((h.get("synthesize") or {}).items())) + "), read with "
-        f"`kp.data.historian.read` at {h['dt']:g} s; whole days in time order: {h['days'][0]} train, {h['days'][1]} "
-        f"validation, {h['days'][2]} test; only the stretches running line-up {h['lineup'] or h['inputs']}. "
-        f"Samples: {card['data']['samples']}.", "",
-        f"States: {h['states']}; inputs: {h['inputs']}.", "",
-        "## Settings", "", f"model: `{card['settings']['model']}`", "", f"training: `{card['settings']['training']}`",
-        f"; least-squares refit of A and B (dense) on the learned lift: {card['settings']['refit']}", "",
-        "## Metrics (eq. 3.26 without the weight penalty; " + card["scaling"] + ")", "",
-        f"- validation days: {fmt(m['val'])}; test days: {fmt(m['test'])}",
-        f"- the network as trained, before the refit: validation {fmt(t['val'])}, test {fmt(t['test'])}",
-        f"- training: {card['training']['wall_time_s']:.0f} s wall time on this machine, stopped by "
-        f"{card['training'].get('stopped')}, best epoch {card['training'].get('best_epoch')}", ""])
+def controller_labels(nmpc: bool = True) -> dict:
+    """{label: kind} of the controllers a pipeline run can compare (NMPC only with ``nmpc``)."""
+    return {RULE: "rule", KOOPMAN: "koopman", **({NMPC_LABEL: "nmpc"} if nmpc else {})}
 
 
-def controllers(problem: PipelineProblem, models: dict, line, *, nmpc: bool = False) -> dict:
+def schedule_controllers(problem: PipelineProblem, models: dict, line, *, nmpc: bool = False, selected=None) -> dict:
     """The operator rule and the Koopman schedule MPC, both at the model's dt: on the one model, or,
     with models for several line-ups ({running stations: model}), across line-ups from the
     dispatch table; with ``nmpc``, also NMPC on the line's own equations at the same interval,
-    horizon and weights (every station running)."""
+    horizon and weights (every station running). With ``selected`` (labels), only those
+    (:func:`select_controllers`)."""
+    wanted = (lambda label: label != NMPC_LABEL or nmpc) if selected is None else (lambda label: label in selected)
     dt = int(round(problem.historian.dt))
     options = dict(problem.mpc)
     horizon = options.pop("horizon")
-    if len(models) == 1:
-        koopman = ScheduleMPC.for_line(next(iter(models.values())), line, horizon, **options)
-    else:
-        table = dispatch_lineups(line, margin=options.get("pressure_margin", 0.0))
-        koopman = LineupScheduleMPC.for_line(models, line, horizon, table, **options)
-    out = {"operator rule (common-frequency PI)": CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule),
-           "Koopman MPC": koopman}
-    if nmpc:
+    out = {}
+    if wanted(RULE):
+        out[RULE] = CommonFrequencyPI(line.with_dt(float(dt)), dt=float(dt), **problem.rule)
+    if wanted(KOOPMAN):
+        if len(models) == 1:
+            out[KOOPMAN] = ScheduleMPC.for_line(next(iter(models.values())), line, horizon, **options)
+        else:
+            table = dispatch_lineups(line, margin=options.get("pressure_margin", 0.0))
+            out[KOOPMAN] = LineupScheduleMPC.for_line(models, line, horizon, table, **options)
+    if wanted(NMPC_LABEL):
         weights = {k: options[k] for k in ("flow_weight", "move_weight", "spread_weight") if k in options}
-        out["NMPC (the line's equations)"] = ScheduleNMPC(line, horizon, dt=float(dt), **weights)
+        out[NMPC_LABEL] = ScheduleNMPC(line, horizon, dt=float(dt), **weights)
     return out
+
+
+def select_controllers(problem: PipelineProblem, names=None, *, nmpc: bool = False) -> list[str] | None:
+    """The controller labels that ``names`` (``--controllers``: ``rule``, ``koopman``, ``nmpc`` or
+    labels) select, with NMPC added by ``nmpc``; None (the rule and Koopman MPC, and NMPC with
+    ``nmpc``) without names."""
+    if not names:
+        return None
+    chosen = choose(names, controller_labels(), PIPELINE_GROUPS, problem.name)
+    return [label for label in controller_labels() if label in chosen or (nmpc and label == NMPC_LABEL)]
 
 
 def steady_references(line, flow: float) -> dict:
@@ -187,14 +146,18 @@ def steady_references(line, flow: float) -> dict:
     return out
 
 
-def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bool = False, progress: bool = True):
+def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bool = False, progress: bool = True,
+        controllers=None):
     """The whole job; returns (report path, results {scenario: {controller: ScheduleRun}}).
-    ``nmpc`` adds NMPC on the line's equations (about a second per step at a 60-step horizon)."""
-    from .plotting import schedule_figures
+    ``nmpc`` adds NMPC on the line's equations (about a second per step at a 60-step horizon);
+    ``controllers`` names the controllers to compare instead (:func:`select_controllers`), and the
+    models are loaded or trained only where Koopman MPC is among them."""
+    from ..pipeline.plotting import schedule_figures
 
-    folder = new_run_folder(out, problem.name)
+    selected = select_controllers(problem, controllers, nmpc=nmpc)
+    folder = run_folder(out, problem.name)
     models, cards = {}, {}
-    for i, (lineup_problem, shipped) in enumerate(problem.models()):
+    for i, (lineup_problem, shipped) in enumerate(problem.models() if selected is None or KOOPMAN in selected else ()):
         if retrain or not shipped or not Path(shipped, "model.json").exists():
             model_folder = folder / ("model" if i == 0 else f"model-{i}")
             train_model(lineup_problem, model_folder, progress=progress)
@@ -211,7 +174,7 @@ def run(problem: PipelineProblem, out="runs", *, retrain: bool = False, nmpc: bo
         results[scenario.label] = {name: run_schedule(line, c, schedule, x0, scenario.duration,
                                                       control_interval=int(round(problem.historian.dt)),
                                                       preview=scenario.preview, progress=progress)
-                                   for name, c in controllers(problem, models, line, nmpc=nmpc).items()}
+                                   for name, c in schedule_controllers(problem, models, line, nmpc=nmpc, selected=selected).items()}
         figures += schedule_figures(folder, scenario.label, results[scenario.label], line)
     report = _report(problem, cards, results, figures)
     (folder / "report.md").write_text(report)

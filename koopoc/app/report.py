@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import write_text
-from .simulate import ClosedLoopResult
+from ..files import write_text
+from ..simulate import ClosedLoopResult
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,6 @@
 EDMD baselines in closed loop on the true plant, and one report."""
 from __future__ import annotations
 
-import hashlib
-import inspect
 import json
 import logging
 import tempfile
@@ -13,95 +11,78 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from . import __version__, analysis
-from .data import Trajectories
-from .defaults import DATA_CACHE
-from .errors import ArgumentError, FileError, as_array, as_bounds
-from .files import new_run_folder, save_figure
-from .koopman import EDMD, learner_class, load
-from .koopman.ensemble import average
-from .mpc import KoopmanMPC, NMPC
-from .mpc.artifact import load_controller, save_controller
-from .mpc.lqr import relifted_cost_to_go
-from .plotting import TradeoffPoint, plot_tradeoff, save_figures
-from .plant import Plant
-from .problem import GoalTask, Problem, SetpointTask, TrackingTask, member_folder
+from .. import analysis
+from ..errors import ArgumentError, KoopocError, as_array, as_bounds
+from ..files import save_figure
+from ..koopman import EDMD
+from ..mpc import NMPC, KoopmanMPC
+from ..mpc.artifact import load_controller, save_controller
+from ..mpc.lqr import relifted_cost_to_go
+from ..plant import Plant
+from ..plotting import TradeoffPoint, plot_tradeoff, save_figures
+from ..problem import GoalTask, Problem, SetpointTask, TrackingTask
+from ..simulate import simulate
+from .cache import cached_data
+from .cards import controller_card
+from .folders import run_folder
 from .report import Row, write_report
-from .resources import cache_dir
-from .simulate import simulate
+from .selection import PROBLEM_GROUPS, choose
+from .training import DEEP, deep_labels, deep_models
 
 log = logging.getLogger(__name__)
-DEEP = "Deep Koopman"
-def cached_data(problem: Problem, multiple: int, cache=None, progress: bool = False) -> Trajectories:
-    """The problem's data at ``multiple`` times its dt, generated once and kept in ``cache``
-    (default: the data cache, :func:`koopoc.resources.cache_dir`)."""
-    cache = cache_dir() / DATA_CACHE if cache is None else cache
-    params = problem.data_params(multiple)
-    plant = problem.plant_at(multiple)
-    key = json.dumps([problem.name, problem.data.generator.__name__, problem.dt * multiple, problem.data.seed,
-                      sorted(params.items()), repr(plant), plant.u_min, plant.u_max, plant.x_min, plant.x_max,
-                      __version__], default=str)
-    path = Path(cache) / f"{problem.name}-x{multiple}-{hashlib.sha1(key.encode()).hexdigest()[:12]}"
-    if path.with_suffix(".json").exists():
-        return Trajectories.load(path)
-    if "progress" in inspect.signature(problem.data.generator).parameters:
-        params["progress"] = progress
-    data = problem.data.generator(plant, seed=problem.data.seed, **params)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data.save(path)
-    return data
+NMPC_LABEL = "NMPC (true model)"
+
+
+def koopman_label(model_label: str) -> str:
+    """The report's label of Koopman MPC on the model ``model_label``."""
+    return f"KoopmanMPC ({model_label})"
 
 
 def fit_models(problem: Problem, multiple: int, train, val, folder: Path, retrain: bool, progress: bool,
-               skip=()) -> dict:
+               skip=(), only=None) -> dict:
     """The Deep Koopman model (shipped, or trained now and saved under ``folder``), its bilinear
     refit when the problem asks for one (averaged over the ensemble's members when it has them),
-    and the EDMD baselines, as LiftedModels keyed by label."""
+    both from :mod:`koopoc.app.training`, and the EDMD baselines, as LiftedModels keyed by label.
+    A label in ``skip`` (a shipped controller's) is not fitted; with ``only`` (a collection of
+    labels), only those are."""
+    wanted = [label for label in model_labels(problem) if label not in skip and (only is None or label in only)]
     models = {}
-    shipped = problem.model.shipped.get(multiple)
-    if problem.model.deep:
-        use_shipped = bool(shipped) and not retrain and Path(shipped, "model.json").exists()
-        n_members = 1 + len(problem.model.ensemble_seeds)
-        refit_label = f"{DEEP}, bilinear refit" + (f", average of {n_members}" if n_members > 1 else "")
-        refitted = problem.model.bilinear_refit and refit_label not in skip   # not where its controller is shipped
-        if refitted or not use_shipped:
-            DeepKoopman = learner_class()   # torch only when a model is trained or refitted
-        seeds = (None, *problem.model.ensemble_seeds)
-        fit_train = problem.model.augmented(train)     # what the lifts train and refit on
-        if use_shipped:
-            folders = [Path(shipped if s is None else member_folder(shipped, s)) for s in seeds]
-            for f in folders[1:]:
-                if not (f / "model.json").exists():
-                    raise FileError(f"{f}: the ensemble member is missing (expected it beside {shipped}; "
-                                    f"`koopoc train {problem.name}` trains them all)")
-        else:
-            plant, folders = problem.plant_at(multiple), []
-            for s in seeds:
-                deep = DeepKoopman(plant.nx, plant.nu, **problem.model.deep_settings(s))
-                deep.fit(fit_train, problem.model.augmented(val), progress=progress, **problem.training_at(multiple))
-                if problem.model.refit:
-                    deep = deep.refit(fit_train)
-                main = folder / "models" / f"{problem.name}-x{multiple}"
-                folders.append(deep.save(main if s is None else member_folder(main, s)))
-        models[DEEP] = load(folders[0])
-        if refitted:
-            # dense A: with full N_i the eigenvalue form buys nothing, and on the cart-pole it let
-            # A + 2 N reach a spectral radius of 2.5 (1.2 dense), which overflows a 60-step rollout
-            equilibria = problem.model.equilibria or None
-            refits = [DeepKoopman.load(f).refit(fit_train, input_form="bilinear", keep_eigen_form=False,
-                                                equilibria=equilibria) for f in folders]
-            if problem.model.rollout_refit is not None:
-                from .koopman.rollout_refit import rollout_refit   # torch, as the refits above
-
-                refits = rollout_refit(refits, fit_train, equilibria=equilibria, val=problem.model.augmented(val),
-                                       **problem.model.rollout_refit)
-                log.info("rollout refit: %s", refits[0].fit_info["rollout_refit"])
-            refits = [r.to_lifted() for r in refits]
-            models[refit_label] = refits[0] if len(refits) == 1 else average(refits)
+    deep = [label for label in deep_labels(problem.model) if label in wanted]
+    if deep:
+        fitted = deep_models(problem, multiple, train, val, folder, retrain=retrain, progress=progress,
+                             skip=set(deep_labels(problem.model)) - set(deep))
+        models.update({label: fitted[label] for label in deep})
     for label, dictionary, *options in problem.model.baselines:
-        if label not in skip:
+        if label in wanted:
             models[label] = EDMD(dictionary(), **(options[0] if options else {})).fit(train)
     return models
+
+
+def model_labels(problem: Problem) -> list[str]:
+    """The labels of every model the problem's Koopman MPCs plan on: the Deep Koopman models,
+    then the EDMD baselines."""
+    return [*deep_labels(problem.model), *(label for label, *_ in problem.model.baselines)]
+
+
+def controller_labels(problem: Problem, plant) -> dict:
+    """{label: kind} of the controllers a run of ``problem`` compares on ``plant``: Koopman MPC on
+    each model (kind ``deep`` or ``edmd``), NMPC on the true model where the plant has equations
+    (``nmpc``), and the problem's baseline controllers (``model-free``)."""
+    labels = {koopman_label(label): "deep" for label in deep_labels(problem.model)}
+    labels.update({koopman_label(label): "edmd" for label, *_ in problem.model.baselines})
+    if isinstance(plant, Plant):
+        labels[NMPC_LABEL] = "nmpc"
+    labels.update({label: "model-free" for label, _ in problem.baseline_controllers})
+    return labels
+
+
+def select_controllers(problem: Problem, names=None) -> list[str] | None:
+    """The controller labels that ``names`` (``--controllers``) select for a run of ``problem``
+    (:func:`koopoc.app.selection.choose`); None (every controller) without names."""
+    if not names:
+        return None
+    return choose(names, controller_labels(problem, problem.plant_at(problem.task.intervals[0])), PROBLEM_GROUPS,
+                  problem.name)
 
 
 def _bounds(problem: Problem, plant) -> dict:
@@ -158,34 +139,33 @@ def ship_controller(problem: Problem, multiple: int, *, progress: bool = False) 
         raise ArgumentError(f"interval: {problem.name} ships controllers at multiples {sorted(problem.model.controllers)}, "
                             f"not {multiple}")
     label, folder = problem.model.controllers[multiple]
+    if label not in model_labels(problem):
+        raise ArgumentError(f"controllers: {problem.name} fits no model labelled {label!r}; it fits "
+                            f"{sorted(model_labels(problem))}")
     plant = problem.plant_at(multiple)
     train, val, _ = cached_data(problem, multiple, progress=progress).split(problem.data.split, seed=problem.data.seed)
     with tempfile.TemporaryDirectory() as scratch:
-        models = fit_models(problem, multiple, train, val, Path(scratch), False, progress)
-    if label not in models:
-        raise ArgumentError(f"controllers: {problem.name} fits no model labelled {label!r}; it fits {sorted(models)}")
+        model = fit_models(problem, multiple, train, val, Path(scratch), False, progress, only={label})[label]
     command = f"koopoc ship-controller {problem.name} --interval {multiple}"
-    save_controller(folder, models[label], description=f"{problem.name}, dt = {plant.dt:g} s: Koopman MPC on "
-                    f"{label}. Rebuild: {command}", **koopman_mpc_settings(problem, plant, models[label]))
-    (Path(folder) / "CARD.md").write_text(
-        f"# Controller card: {problem.name}, dt = {plant.dt:g} s\n\nKoopman MPC on the model {label!r}, with the "
-        f"problem's settings (`problems/{problem.name}.py`), loaded by `kp.load_controller` without torch or data.\n\n"
-        f"Rebuild: `{command}`\n\nIts closed-loop figures: `koopoc run {problem.name}`.\n")
+    save_controller(folder, model, description=f"{problem.name}, dt = {plant.dt:g} s: Koopman MPC on "
+                    f"{label}. Rebuild: {command}", **koopman_mpc_settings(problem, plant, model))
+    (Path(folder) / "CARD.md").write_text(controller_card(problem, plant.dt, label, command))
     return Path(folder)
 
 
-def _controllers(problem: Problem, plant, models: dict, shipped: dict | None = None) -> dict:
+def _controllers(problem: Problem, plant, models: dict, shipped: dict | None = None, selected=None) -> dict:
     """Koopman MPC on every model (the shipped controllers as loaded), NMPC on the true model
     where the plant has equations (a black-box plant has none), and the problem's baseline
-    controllers."""
+    controllers; only those in ``selected`` (labels) when given."""
     m, bounds = problem.mpc, _bounds(problem, plant)
-    out = {f"KoopmanMPC ({label})": koopman_mpc(problem, plant, model) for label, model in models.items()}
-    out.update({f"KoopmanMPC ({label})": controller for label, controller in (shipped or {}).items()})
-    if isinstance(plant, Plant):
-        out["NMPC (true model)"] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem),
-                                        **bounds)
+    wanted = lambda label: selected is None or label in selected  # noqa: E731
+    out = {koopman_label(label): koopman_mpc(problem, plant, model) for label, model in models.items()}
+    out.update({koopman_label(label): controller for label, controller in (shipped or {}).items()})
+    if isinstance(plant, Plant) and wanted(NMPC_LABEL):
+        out[NMPC_LABEL] = NMPC(plant, m.horizon, initial_guess=m.nmpc_initial_guess, **_weights(problem), **bounds)
     for label, factory in problem.baseline_controllers:
-        out[label] = factory(plant)
+        if wanted(label):
+            out[label] = factory(plant)
     return out
 
 
@@ -225,6 +205,22 @@ def task_passed(problem: Problem, result) -> bool:
     last = int(round(task.hold_seconds / result.dt))     # the steps whose states holds_over_last judges
     return result.holds_over_last(task.tolerance, task.hold_seconds) and \
         all(s.success for s in result.stats[len(result.stats) - last:])
+
+
+def closed_loop_error(problem: Problem, model, references) -> tuple[float, int, int]:
+    """(mean MAE over the task's cases, cases passed, cases) of the problem's Koopman MPC on
+    ``model``, on the true plant at the data's dt; tracking tasks take ``references``."""
+    plant = problem.plant_at(1)
+    controller = koopman_mpc(problem, plant, model)
+    maes, n_passed, n = [], 0, 0
+    for _, x0, ref, u_ref, steps in task_cases(problem, references, plant, 1):
+        result = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
+        maes.append(result.metrics["mae"])
+        n_passed += bool(task_passed(problem, result))
+        n += 1
+    if not n:
+        raise KoopocError("task: no closed-loop case to run (too few references?)")
+    return float(np.mean(maes)), n_passed, n
 
 
 def goal_metrics(task: GoalTask, result) -> dict:
@@ -312,7 +308,7 @@ def verdicts(rows: list[Row]) -> str:
         groups.setdefault(r.case.split(", ")[0], {}).setdefault(r.controller, []).append(r)
     lines = []
     for interval, by_controller in groups.items():
-        deep = by_controller.get(f"KoopmanMPC ({DEEP})")
+        deep = by_controller.get(koopman_label(DEEP))
         deep_mae = np.mean([r.result.metrics["mae"] for r in deep]) if deep else None
         for controller, rs in by_controller.items():
             n_pass, mae = sum(bool(r.passed) for r in rs), np.mean([r.result.metrics["mae"] for r in rs])
@@ -325,23 +321,32 @@ def verdicts(rows: list[Row]) -> str:
             if diverged:
                 text += (f", diverged in {len(diverged)} of {len(rs)} cases (first at t = {min(diverged):.2f} s; "
                          f"MAE over the steps it ran)")
-            if deep_mae is not None and controller != f"KoopmanMPC ({DEEP})":
+            if deep_mae is not None and controller != koopman_label(DEEP):
                 text += f" ({mae / deep_mae:.2g} times the Deep Koopman model's)"
             lines.append(text + ".")
     return "\n".join(lines)
 
 
-def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True):
-    """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows)."""
-    folder = new_run_folder(out, problem.name)
-    (folder / "figures").mkdir()
+def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True, controllers=None):
+    """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows).
+    ``controllers``: the names of the controllers to compare (``--controllers``,
+    :func:`select_controllers`; default every one); a model no chosen controller plans on is not
+    fitted, and data are generated only where a model is fitted or the task tracks references."""
+    selected = select_controllers(problem, controllers)
+    folder = run_folder(out, problem.name, figures=True)
     rows, figures = [], []
     for multiple in problem.task.intervals:
         plant = problem.plant_at(multiple)
-        data = cached_data(problem, multiple, progress=progress)
-        train, val, test = data.split(problem.data.split, seed=problem.data.seed)
-        shipped = shipped_controllers(problem, multiple, retrain)
-        models = fit_models(problem, multiple, train, val, folder, retrain, progress, skip=set(shipped))
+        shipped = {label: c for label, c in shipped_controllers(problem, multiple, retrain).items()
+                   if selected is None or koopman_label(label) in selected}
+        to_fit = [label for label in model_labels(problem) if label not in shipped
+                  and (selected is None or koopman_label(label) in selected)]
+        train = val = test = None
+        if to_fit or isinstance(problem.task, TrackingTask):
+            data = cached_data(problem, multiple, progress=progress)
+            train, val, test = data.split(problem.data.split, seed=problem.data.seed)
+        models = fit_models(problem, multiple, train, val, folder, retrain, progress, skip=set(shipped),
+                            only=to_fit) if to_fit else {}
         tag = f"dt={plant.dt:g}"
         for label, model in [*models.items(), *((label, c.model) for label, c in shipped.items())]:
             fig = analysis.plot_eigenvalues(model)
@@ -349,11 +354,11 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
             path = folder / "figures" / f"{tag}_eigenvalues_{slug}.png"
             save_figure(fig, path)
             figures.append(path)
-        controllers = _controllers(problem, plant, models, shipped)
+        compared = _controllers(problem, plant, models, shipped, selected)
         cases = list(task_cases(problem, test, plant, multiple))
         for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
             results = {}
-            for label, controller in controllers.items():
+            for label, controller in compared.items():
                 res = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
                 results[label] = res
                 rows.append(Row(f"{tag}, {case}", label, res, task_passed(problem, res)))
@@ -363,6 +368,8 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     settings = {"problem": problem.name, "description": problem.description, "mpc": asdict(problem.mpc),
                 "task": asdict(problem.task), "data": {"generator": problem.data.generator.__name__,
                                                        "params": dict(problem.data.params), "seed": problem.data.seed}}
+    if selected is not None:
+        settings["controllers"] = selected
     tradeoff = tradeoff_figure(problem, rows, folder / "figures" / "tradeoff.png").relative_to(folder).as_posix()
     bound = ", below the dashed line within the task's bound" if isinstance(problem.task, TrackingTask) else ""
     summary = (f"{problem.description}\n\n## Summary\n\n{summary_table(rows)}\n\n"

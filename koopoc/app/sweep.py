@@ -2,19 +2,19 @@
 and 4.2.1: a low training error does not predict good control), on an Optuna study.
 
 Each trial draws network and training settings from the problem's ``search_space``, trains the
-Deep Koopman model (the problem's ``sweep_training`` budget), runs the problem's closed-loop task
-on the *validation* references and records both errors. The study lives in a storage that many
+Deep Koopman model with them as ``koopoc run`` trains it (one training path,
+:mod:`koopoc.app.training`; the problem's ``sweep_training`` budget), runs the problem's
+closed-loop task on the *validation* references and records both errors. The study lives in a storage that many
 processes can share: SQLite in the sweep folder by default, or any database URL Optuna takes
 (PostgreSQL, MySQL), so workers on many machines join one study by giving the same URL and study
 name. Workers keep a heartbeat: a trial whose worker died is marked failed by the next worker (or
 run) that opens the study, and running the same command again resumes the study until the
 requested number of trials has finished. The results (tables, Pareto set, rank correlation,
-figures, the best model exported with its card) are in :mod:`koopoc.sweep_results`.
+figures, the best model exported with its card) are in :mod:`koopoc.app.sweep_results`.
 """
 from __future__ import annotations
 
 import contextlib
-import inspect
 import logging
 import math
 import multiprocessing
@@ -24,9 +24,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
-from .errors import ArgumentError, FileError, KoopocError, TrainingError, check_positive
-from .problem import Problem, load_problem
+from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
+from ..errors import (
+    ArgumentError,
+    FileError,
+    KoopocError,
+    TrainingError,
+    check_positive,
+)
+from ..problem import Problem
+from . import sweep_results
+from .cache import cached_data
+from .problems import load_problem
+from .run import closed_loop_error
+from .training import DEEP, judged_label, lift_settings, lifted_models, train_lifts
 
 log = logging.getLogger(__name__)
 OBJECTIVES = ("control", "training")
@@ -156,39 +167,25 @@ def suggest(trial, space) -> dict:
 
 def trial_settings(problem: Problem, params: dict) -> tuple[dict, dict]:
     """(DeepKoopman settings, fit settings) of a trial: the problem's, then the sweep's training
-    budget, then the drawn parameters, each sent where its name belongs."""
-    from .koopman.train import fit
-
-    deep_names = set(inspect.signature(_deep_class().__init__).parameters) - {"self", "nx", "nu"}
-    fit_names = set(inspect.signature(fit).parameters) - {"model", "train", "val"}
-    deep, training = dict(problem.model.deep), {**problem.model.training, **problem.sweep_training}
-    for name, value in params.items():
-        if name in deep_names:
-            deep[name] = value
-        elif name in fit_names:
-            training[name] = value
-        else:
-            raise ArgumentError(f"search_space: {name!r} is neither a DeepKoopman nor a fit setting")
-    return deep, training
-
-
-def _deep_class():
-    from .koopman import learner_class
-
-    return learner_class()
+    budget, then the drawn parameters, each sent where its name belongs
+    (:func:`koopoc.app.training.lift_settings`)."""
+    return lift_settings(problem, 1, params, training=problem.sweep_training)
 
 
 class TrialObjective:
-    """Train, refit (if the problem does), save under ``folder/trials/<n>`` and run the task on the
-    validation references; record both errors, pass/fail and timings as trial attributes.
+    """Train the problem's model as ``koopoc run`` does (:mod:`koopoc.app.training`: the lift and
+    its ensemble members, on the data and its mirror image, refitted, saved under
+    ``folder/trials/<n>``), with the trial's settings; run the task on the validation references
+    with Koopman MPC on the model the problem's controller of record plans on
+    (:func:`koopoc.app.training.judged_label`: its bilinear refit where that is the controller of
+    record, else the lift); record both errors, pass/fail and timings as trial attributes.
 
-    The training error (reported to the pruner each epoch, and the second objective) is the
-    eq. 3.26 loss without the weight penalty on the validation split at the problem's own
-    num_shifts and num_shifts_middle, so that trials drawing other values stay comparable."""
+    The training error (reported to the pruner each epoch of the lift's training, and the second
+    objective) is the eq. 3.26 loss without the weight penalty on the validation split at the
+    problem's own num_shifts and num_shifts_middle, so that trials drawing other values stay
+    comparable."""
 
     def __init__(self, problem: Problem, folder: Path, objectives: tuple):
-        from .run import cached_data
-
         self.problem, self.folder, self.objectives = problem, Path(folder), objectives
         self.plant = problem.plant_at(1)
         data = cached_data(problem, 1)
@@ -203,9 +200,8 @@ class TrialObjective:
         import optuna
         import torch
 
-        from .koopman import load
-        from .koopman.evaluate import koopman_loss
-        from .koopman.losses import evaluate_losses
+        from ..koopman.evaluate import koopman_loss
+        from ..koopman.losses import evaluate_losses
 
         start = time.perf_counter()
         deep, training = trial_settings(self.problem, suggest(trial, self.problem.search_space))
@@ -215,9 +211,8 @@ class TrialObjective:
         # trial trains with (a longer Sp or T alone makes a trial's own loss larger)
         Sp, T = self.reference_shifts
         Xv, Uv = (torch.tensor(a, dtype=torch.float32) for a in self.val.windows(max(Sp, T)))
-        model = _deep_class()(self.plant.nx, self.plant.nu, **deep)
 
-        def report(record):
+        def report(model, record):
             if prune and record["phase"] == "total":
                 device = next(model.net.parameters()).device
                 with torch.no_grad():
@@ -227,13 +222,16 @@ class TrialObjective:
                 if trial.should_prune():
                     raise optuna.TrialPruned(f"pruned at epoch {record['epoch']}")
 
-        model.fit(self.train, self.val, callback=report, **training)
-        if self.problem.model.refit:
-            model = model.refit(self.train)
+        lifts = train_lifts(self.problem.model, self.train, self.val, self.folder / "trials" / f"{trial.number:04d}",
+                            deep=deep, training=training, callback=report)
+        judged = judged_label(self.problem)
+        models = lifted_models(self.problem, [lift.folder for lift in lifts], self.train, self.val,
+                               bilinear=judged != DEEP)
         trial.set_user_attr("training_time_s", time.perf_counter() - start)
-        lifted = load(model.save(self.folder / "trials" / f"{trial.number:04d}"))
+        lifted = models[DEEP]
         training_error = koopman_loss(lifted, self.val, Sp, T)["total"]
-        control_error, n_passed, n_cases = closed_loop_error(self.problem, lifted, self.val)
+        control_error, n_passed, n_cases = closed_loop_error(self.problem, models[judged], self.val)
+        trial.set_user_attr("judged_model", judged)
         trial.set_user_attr("training_error", training_error)
         trial.set_user_attr("control_error", control_error)
         trial.set_user_attr("passed", n_passed == n_cases)
@@ -243,25 +241,6 @@ class TrialObjective:
         if not (math.isfinite(control_error) and math.isfinite(training_error)):
             raise TrainingError(f"trial {trial.number}: non-finite error (control {control_error}, training {training_error})")
         return control_error if prune else (control_error, training_error)
-
-
-def closed_loop_error(problem: Problem, model, references) -> tuple[float, int, int]:
-    """(mean MAE over the task's cases, cases passed, cases) of the problem's Koopman MPC on
-    ``model``, on the true plant at the data's dt; tracking tasks take ``references``."""
-    from .run import koopman_mpc, task_cases, task_passed
-    from .simulate import simulate
-
-    plant = problem.plant_at(1)
-    controller = koopman_mpc(problem, plant, model)
-    maes, n_passed, n = [], 0, 0
-    for _, x0, ref, u_ref, steps in task_cases(problem, references, plant, 1):
-        result = simulate(plant, controller, x0, ref, steps=steps, u_reference=u_ref)
-        maes.append(result.metrics["mae"])
-        n_passed += bool(task_passed(problem, result))
-        n += 1
-    if not n:
-        raise KoopocError("task: no closed-loop case to run (too few references?)")
-    return float(np.mean(maes)), n_passed, n
 
 
 def _jsonable(settings: dict) -> dict:
@@ -333,11 +312,8 @@ def _work(config: SweepConfig, index: int, n_trials: int, parent: int | None = N
 
 
 def sweep(config: SweepConfig):
-    """Run (or resume) the sweep; return (report path, results) from :mod:`koopoc.sweep_results`."""
+    """Run (or resume) the sweep; return (report path, results) from :mod:`koopoc.app.sweep_results`."""
     import optuna
-
-    from . import sweep_results
-    from .run import cached_data
 
     problem = load_problem(config.problem)
     if not problem.search_space:

@@ -13,10 +13,15 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from .defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
-from .errors import ArgumentError, FileError
-from .files import moved_aside, replaced_folder, save_figure
-from .koopman.folder import is_model_folder
+from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
+from ..errors import ArgumentError, FileError
+from ..files import moved_aside, replaced_folder, save_figure
+from ..koopman.folder import is_model_folder
+from ..problem import member_folder
+from .cache import cached_data
+from .cards import problem_card, training_record, write_card
+from .run import closed_loop_error
+from .training import DEEP, judged_label, lifted_models
 
 log = logging.getLogger(__name__)
 
@@ -125,29 +130,32 @@ def trials_table(rows: list[dict], names: list[str]) -> str:
 
 
 def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, dict]:
-    """Copy the best trial's model to ``config.export`` (default models/<problem>-sweep), judge it
-    on the task's *test* references and write its card."""
-    from .koopman import load
-    from .run import cached_data
-    from .shipping import write_card
-    from .sweep import closed_loop_error
-
+    """Copy the best trial's model (and its ensemble members beside it) to ``config.export``
+    (default models/<problem>-sweep), judge it on the task's *test* references as the trials were
+    judged, and write its card."""
     shipped = problem.model.shipped.get(1)      # beside the problem's shipped model, not in the working directory
     target = Path(config.export or Path(shipped or "models/x").parent / f"{problem.name}-sweep")
     if target.resolve().is_relative_to(folder.resolve()) or folder.resolve().is_relative_to(target.resolve()):
         raise ArgumentError(f"--export: {target} lies inside the sweep's own folder {folder} (or holds it); "
                             "export to a folder outside it")
-    if target.exists():    # an earlier model is kept, moved aside; anything else is not touched
-        if not target.is_dir() or not is_model_folder(target):
-            raise FileError(f"--export: {target} exists and is not a koopoc model folder; not overwriting it")
-        aside = moved_aside(target)
-        log.warning("--export: the earlier model in %s was moved aside to %s", target, aside)
-    with replaced_folder(target) as tmp:
-        for file in (folder / "trials" / f"{row['number']:04d}").iterdir():
-            shutil.copy2(file, tmp / file.name)
+    trial_folder = folder / "trials" / f"{row['number']:04d}"
+    pairs = [(trial_folder, target)] + [(Path(member_folder(trial_folder, s)), Path(member_folder(target, s)))
+                                        for s in problem.model.ensemble_seeds]
+    for _, copy in pairs:
+        if copy.exists() and (not copy.is_dir() or not is_model_folder(copy)):
+            raise FileError(f"--export: {copy} exists and is not a koopoc model folder; not overwriting it")
+    for source, copy in pairs:
+        if copy.exists():    # an earlier model is kept, moved aside; anything else is not touched
+            aside = moved_aside(copy)
+            log.warning("--export: the earlier model in %s was moved aside to %s", copy, aside)
+        with replaced_folder(copy) as tmp:
+            for file in source.iterdir():
+                shutil.copy2(file, tmp / file.name)
     data = cached_data(problem, 1)
     splits = data.split(problem.data.split, seed=problem.data.seed)
-    error, n_passed, n = closed_loop_error(problem, load(target), splits[2])
+    judged = judged_label(problem)
+    model = lifted_models(problem, [copy for _, copy in pairs], splits[0], splits[1], bilinear=judged != DEEP)
+    error, n_passed, n = closed_loop_error(problem, model[judged], splits[2])
     trial = study.trials[row["number"]]
     settings = trial.user_attrs["settings"]
     options = "".join(f" --{flag} {value}" for flag, value in (("storage", config.storage),
@@ -155,13 +163,12 @@ def export_best(config, problem, study, row: dict, folder: Path) -> tuple[Path, 
     command = (f"koopoc sweep {config.problem} --trials {config.trials} --workers {config.workers} "
                f"--study {study.study_name} --seed {config.seed}{options}, trial {row['number']}")
     fit_info = json.loads((target / "config.json").read_text()).get("fit_info", {})
-    card = write_card(target, problem, 1, splits, command=command,
-                      settings={**settings, "refit": problem.model.refit},
-                      training_info={"wall_time_s": trial.user_attrs.get("training_time_s"),
-                                     **{k: v for k, v in fit_info.items() if isinstance(v, (int, float, str))}},
-                      extra={"sweep": {"study": study.study_name, "trial": row["number"],
-                                       "validation_closed_loop_error": row["control_error"],
-                                       "test_closed_loop_error": error, "test_cases_passed": f"{n_passed} of {n}"}})
+    card = write_card(target, problem_card(
+        target, problem, 1, splits, command=command, settings={**settings, "refit": problem.model.refit},
+        training=training_record(trial.user_attrs.get("training_time_s"), fit_info),
+        extra={"sweep": {"study": study.study_name, "trial": row["number"],
+                         "validation_closed_loop_error": row["control_error"],
+                         "test_closed_loop_error": error, "test_cases_passed": f"{n_passed} of {n}"}}))
     return target, card
 
 

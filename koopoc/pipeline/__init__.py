@@ -9,9 +9,10 @@ against delivery schedules.
   the line's equations, and the operators' PI rule.
 - :mod:`~koopoc.pipeline.schedule`: a controller against a delivery schedule on the true line.
 - :mod:`~koopoc.pipeline.advisor`: recommended set points from a model, the historian and a schedule.
-- :mod:`~koopoc.pipeline.job`: ``koopoc run pipeline`` and ``koopoc train pipeline`` (imported on use).
 
-The core (plants, data, koopman, mpc, simulate, analysis) never imports this package.
+The core (plants, data, koopman, mpc, simulate, analysis) never imports this package; the jobs
+``koopoc run pipeline`` and ``koopoc train pipeline`` are the application's
+(:mod:`koopoc.app.pipeline_job`).
 
 Examples
 --------
