@@ -99,6 +99,20 @@ def test_schedule_names_a_pipeline_schedule():
     assert "'low and high'" in out.stderr
     out = run("run", "dubins", "--schedule", "low and high")
     assert out.returncode == 2 and "--schedule: only the pipeline problems take it" in out.stderr
+    out = run("run", "pipeline", "--controllers", "lqr")
+    assert out.returncode == 2 and "--controllers: expected one of rule, koopman, nmpc or a controller of pipeline" \
+        in out.stderr
+
+
+def test_a_pipeline_run_selects_its_controllers_by_short_name_or_label():
+    from koopoc.app.pipeline_job import KOOPMAN, NMPC_LABEL, RULE, select_controllers
+    from koopoc.app.problems import load_problem
+
+    problem = load_problem("pipeline")
+    assert select_controllers(problem) is None and select_controllers(problem, nmpc=True) is None
+    assert select_controllers(problem, ["nmpc"]) == [NMPC_LABEL]
+    assert select_controllers(problem, ["koopman"], nmpc=True) == [KOOPMAN, NMPC_LABEL]
+    assert select_controllers(problem, [RULE, "KOOPMAN"]) == [RULE, KOOPMAN]
 
 
 def one_line(capsys, *argv):
