@@ -4,6 +4,7 @@ import ast
 from pathlib import Path
 
 import pytest
+from test_app_layer import imports_of, module_name     # one import resolver for both layer tests
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "koopoc"
@@ -17,31 +18,6 @@ APP = "koopoc.app"
 PIPELINE = "koopoc.pipeline"
 # the prefixes of koopoc.pipeline.names: set point, drive speed, suction, discharge, power, segment flow
 PREFIXES = ("f_", "n_", "Ps_", "Pd_", "power_", "Q_")
-
-
-def module_name(path: Path) -> str:
-    parts = path.relative_to(ROOT).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def imported(path: Path) -> list[tuple[int, str]]:
-    """Every module an ``import`` in ``path`` names, relative imports resolved, with its line; for
-    ``from X import a, b`` both X and X.a, X.b (``from koopoc import pipeline`` imports a module)."""
-    name = module_name(path)
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    out = []
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
-            out += [(node.lineno, alias.name) for alias in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = package.split(".")
-            if node.level:
-                base = base[:len(base) - node.level + 1]
-                target = ".".join(base + ([node.module] if node.module else []))
-            else:
-                target = node.module
-            out += [(node.lineno, target)] + [(node.lineno, f"{target}.{alias.name}") for alias in node.names]
-    return out
 
 
 def sources(folder: Path):
@@ -59,12 +35,12 @@ def test_the_scan_sees_the_core_and_the_pipeline():
             "koopoc.koopman.edmd", "koopoc.plants.dubins"} <= core
     assert not any(m.startswith(PIPELINE) or m.startswith(APP) for m in core)
     # the resolver itself: the pipeline's own relative imports are seen as koopoc.pipeline.*
-    names = {target for _, target in imported(PACKAGE / "pipeline" / "control" / "lineups.py")}
+    names = {target for _, target in imports_of(PACKAGE / "pipeline" / "control" / "lineups.py")}
     assert {"koopoc.pipeline.names", "koopoc.pipeline.control.schedule_mpc", "koopoc.errors"} <= names
 
 
 def test_no_core_module_imports_the_pipeline():
-    offenders = [f"{p.relative_to(ROOT)}:{line}: {target}" for p in core_modules() for line, target in imported(p)
+    offenders = [f"{p.relative_to(ROOT)}:{line}: {target}" for p in core_modules() for line, target in imports_of(p)
                  if target == PIPELINE or target.startswith(PIPELINE + ".")]
     assert offenders == [], "the core imports koopoc.pipeline:\n" + "\n".join(offenders)
 
