@@ -196,6 +196,11 @@ def test_command_line(tmp_path, capsys):
     assert "exported:" in capsys.readouterr().out
     manifest = json.loads((out / "export.json").read_text())
     assert manifest["controller"]["model_kind"] == "deep_koopman" and manifest["sizes"]["k"] == 34
+    assert manifest["warm_start"] is True
+    cold = tmp_path / "dubins-c-cold"
+    assert main(["export-c", "models/dubins", "--problem", "dubins", "--cold-start", "--out", str(cold)]) == 0
+    assert json.loads((cold / "export.json").read_text())["warm_start"] is False
+    capsys.readouterr()
     for argv, message in [
         (["export-c", "models/dubins", "--out", str(tmp_path / "a")], "--problem: models/dubins is a model folder"),
         (["export-c", "models/dubins-controller", "--out", str(tmp_path / "b")], "its model is bilinear"),
@@ -203,7 +208,13 @@ def test_command_line(tmp_path, capsys):
          "is a controller folder"),
         (["export-c", "models/dubins", "--problem", "dubins", "--name", "9lives", "--out", str(tmp_path / "c")],
          "name: expected a C prefix"),
+        (["export-c", "models/dubins", "--problem", "dubins", "--daqp-setup", "every_step", "--cold-start", "--out",
+          str(tmp_path / "d")], None),
     ]:
+        if message is None:     # --cold-start beside every_step asks for what that setup does anyway
+            assert main(argv) == 0
+            capsys.readouterr()
+            continue
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err

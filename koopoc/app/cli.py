@@ -229,7 +229,8 @@ def _cmd_export_c(args) -> int:
     from ..mpc.export_c import export_c
 
     mpc = _export_c_controller(args)
-    out = export_c(mpc, args.out, name=args.name, daqp_setup=args.daqp_setup)
+    out = export_c(mpc, args.out, name=args.name, daqp_setup=args.daqp_setup,
+                   warm_start=False if args.cold_start else None)
     sizes = mpc.qp_size
     print(f"exported: {out} ({mpc.model.kind} model, {mpc.model.k} lifted states, horizon {mpc.horizon}, "
           f"{sizes['variables']} QP variables, {sizes['constraints']} constraints)")
@@ -324,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--daqp-setup", choices=("once", "every_step"), default="once",
                      help="daqp set up once in init on the constant QP matrices (default), or in every step as "
                           "CasADi's generated conic does")
+    exp.add_argument("--cold-start", action="store_true",
+                     help="with daqp set up once: start every solve from an empty working set instead of the last "
+                          "solved step's (the warm start, default there; every_step has none)")
     exp.set_defaults(func=_cmd_export_c)
 
     conv = sub.add_parser("convert-model", help="rewrite a model folder of format 1 in the current, data-only "
