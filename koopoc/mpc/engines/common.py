@@ -56,6 +56,26 @@ class Engine:
         """
         self.plan, self.stats, self.u_prev = None, None, u_previous
 
+    def step(self, x, ref, u_ref, offset) -> np.ndarray:
+        """One call: the input to apply (the arguments checked by the caller).
+
+        Parameters
+        ----------
+        x : ndarray, shape (nx,)
+            The state.
+        ref : ndarray, shape (N + 1, nx)
+            The reference rows.
+        u_ref : ndarray, shape (N, nu)
+            The input reference.
+        offset : ndarray, shape (nx,)
+            The output offset (zeros where the engine takes none).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
+        raise NotImplementedError
+
     def fallback(self) -> np.ndarray:
         """The input of a failed call: the plan shifted by one step (kept as the plan), else the
         input nearest zero within the bounds.

@@ -146,34 +146,12 @@ class CondensedMPC(Engine):
         return np.concatenate(out + [z[start:]])
 
     def reset(self, u_previous: np.ndarray) -> None:
-        """Forget the plan and the warm start; ``u_previous`` becomes the input in force.
-
-        Parameters
-        ----------
-        u_previous : ndarray, shape (nu,)
-            The input in force.
-        """
+        # Forget the plan and the warm start; ``u_previous`` becomes the input in force
         super().reset(u_previous)
         self.z = np.zeros(self.n_z)
 
     def step(self, x, ref, u_ref, offset) -> np.ndarray:
-        """One call: the input to apply (the arguments checked by the caller).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-        offset : ndarray, shape (nx,)
-            The output offset.
-
-        Returns
-        -------
-        ndarray, shape (nu,)
-        """
+        # the input to apply (the arguments checked by the caller)
         start = time.perf_counter()
         # column-major (nx, N+1) is the row-major (N+1, nx) reference: r_0, r_1, ...
         for arg, value in zip(self._args, (x, ref.ravel(), u_ref.ravel(), self.u_prev, self.z, offset)):

@@ -53,34 +53,12 @@ class StructuredMPC(Engine):
         self.z = np.zeros(self.n_z)
 
     def reset(self, u_previous: np.ndarray) -> None:
-        """Forget the plan and the warm start; ``u_previous`` becomes the input in force.
-
-        Parameters
-        ----------
-        u_previous : ndarray, shape (nu,)
-            The input in force.
-        """
+        # Forget the plan and the warm start; ``u_previous`` becomes the input in force
         super().reset(u_previous)
         self.z = np.zeros(self.n_z)
 
     def step(self, x, ref, u_ref, offset) -> np.ndarray:
-        """One call: the input to apply (the arguments checked by the caller).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-        offset : ndarray, shape (nx,)
-            The output offset.
-
-        Returns
-        -------
-        ndarray, shape (nu,)
-        """
+        # the input to apply (the arguments checked by the caller)
         start = time.perf_counter()
         z, st = self.qp.solve(x, ref, u_ref, self.u_prev, self.z, offset)
         elapsed = time.perf_counter() - start

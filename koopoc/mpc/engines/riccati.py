@@ -68,45 +68,15 @@ class RiccatiMPC(Engine):
         self.qp_size = {"variables": o.horizon * self.nu, "constraints": 0}
 
     def opti_start(self, x, ref, u_ref) -> np.ndarray:
-        """The plan the step starts from: the previous one shifted, else the input reference
-        clipped to the bounds.
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-
-        Returns
-        -------
-        ndarray, shape (N, nu)
-        """
+        # The plan the step starts from: the previous one shifted, else the input reference clipped to the
+        # bounds
         if self.plan is None:
             return np.clip(u_ref, self.options.u_min, self.options.u_max)
         return shift_one_step(self.plan)
 
     def step(self, x, ref, u_ref, offset=None) -> np.ndarray:
-        """One call: one Riccati step from the shifted plan, the input to apply (the arguments
-        checked by the caller; ``offset`` is not taken by this engine).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-        offset : None
-            Unused (zero).
-
-        Returns
-        -------
-        ndarray, shape (nu,)
-        """
+        # one Riccati step from the shifted plan, the input to apply (the arguments checked by the caller;
+        # ``offset`` is not taken by this engine)
         start = time.perf_counter()
         target = self.reference_near(x, ref)[1:]
         U = u_ref.copy() if self.plan is None else shift_one_step(self.plan)

@@ -57,13 +57,7 @@ class SequentialMPC(Engine):
         self.plan_states = None
 
     def reset(self, u_previous: np.ndarray) -> None:
-        """Forget the plan and its states; ``u_previous`` becomes the input in force.
-
-        Parameters
-        ----------
-        u_previous : ndarray, shape (nu,)
-            The input in force.
-        """
+        # Forget the plan and its states; ``u_previous`` becomes the input in force
         super().reset(u_previous)
         self.plan_states = None
 
@@ -108,42 +102,12 @@ class SequentialMPC(Engine):
         return self.sqp.warm_start(y0, self.plan, self.plan_states, target, u_ref, self.u_prev)
 
     def opti_start(self, x, ref, u_ref) -> np.ndarray:
-        """The plan the SQP would start from (:meth:`initial_plan`).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-
-        Returns
-        -------
-        ndarray, shape (N, nu)
-        """
+        # The plan the SQP would start from (:meth:`initial_plan`)
         return self.initial_plan(self.sqp.dynamics.lift(x), self.target(x, ref), u_ref)
 
     def step(self, x, ref, u_ref, offset=None) -> np.ndarray:
-        """One call: ``sqp_iterations`` QPs at most, the input to apply (the arguments checked by
-        the caller; ``offset`` is not taken by this engine).
-
-        Parameters
-        ----------
-        x : ndarray, shape (nx,)
-            The state.
-        ref : ndarray, shape (N + 1, nx)
-            The reference rows.
-        u_ref : ndarray, shape (N, nu)
-            The input reference.
-        offset : None
-            Unused (zero).
-
-        Returns
-        -------
-        ndarray, shape (nu,)
-        """
+        # ``sqp_iterations`` QPs at most, the input to apply (the arguments checked by the caller; ``offset``
+        # is not taken by this engine)
         start = time.perf_counter()
         target = self.target(x, ref)
         y0 = self.sqp.dynamics.lift(x)
