@@ -137,7 +137,8 @@ def test_bad_input():
     # an unknown solver option is one line naming it, whatever the QP form (issue 16)
     for form in ("condensed", "structured"):
         with pytest.raises(kp.KoopocError, match=r"solver_options: daqp does not take \['bogus'\]") as err:
-            kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, qp_form=form, solver_options={"bogus": 1})
+            kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, qp_form=form,
+                          solver_options={"error_on_fail": False, "bogus": 1})     # the known one is not named
         assert "\n" not in str(err.value)
     with pytest.raises(kp.KoopocError, match="solver_options: expected a dict"):
         kp.KoopmanMPC(lifted_oscillator(), 5, Q=1.0, R=1.0, solver_options=[("daqp", {})])

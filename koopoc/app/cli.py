@@ -10,6 +10,7 @@ import sys
 from dataclasses import replace
 
 from ..errors import KoopocError
+from ..mpc.options import MAX_HORIZON
 from . import cli_types as T
 
 PLANTS = ("dubins", "cartpole", "vanderpol")
@@ -298,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     adv.add_argument("--time-column", default="time", help="the historian's time column (default: time)")
     adv.add_argument("--time-zone", help="IANA zone of historian times written without one, e.g. Europe/Berlin or UTC")
     adv.add_argument("--max-age", type=T.number(0.0, strict=True), default=300.0, help="seconds the newest clean sample may be old")
-    adv.add_argument("--horizon", type=T.integer(1, T.MAX_HORIZON), help="control intervals planned (default 60)")
+    adv.add_argument("--horizon", type=T.integer(1, MAX_HORIZON), help="control intervals planned (default 60)")
     adv.add_argument("--lineup", help="running stations, comma separated (default: those whose set point is not 0)")
     adv.add_argument("--pressure-margin", type=T.number(0.0),
                      help="kPa the plan keeps inside the MAOP and the minimum suction (default: koopoc.defaults.PRESSURE_MARGIN, "

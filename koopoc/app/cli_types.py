@@ -8,9 +8,6 @@ import os
 from datetime import datetime
 from pathlib import Path
 
-#: The longest prediction horizon the command line accepts: a condensed QP's build grows with N^2
-#: and its solve with N^3; beyond this a plan is no longer a real-time controller.
-MAX_HORIZON = 1000
 
 
 def integer(low: int, high: int | None = None):

@@ -420,7 +420,8 @@ class Custom(Dictionary):
 
     Set ``includes_state=True`` only when the first nx features are exactly x. A Custom
     dictionary cannot be rebuilt from its config (that would mean storing code); a saved model
-    keeps its lift as a CasADi Function all the same.
+    keeps its lift all the same, as an expression tape (its arithmetic as data, rebuilt without
+    running code from the folder: :doc:`/model-folders`).
 
     Parameters
     ----------
@@ -600,7 +601,7 @@ def from_config(config: dict) -> Dictionary:
             return Polynomial(config["degree"], config["include_constant"])
         if kind == "custom":
             raise ArgumentError(f"config: a Custom dictionary ({config.get('name')!r}) cannot be rebuilt from JSON; "
-                                "pass the callable again, or load the saved model, whose lift is a CasADi Function")
+                                "pass the callable again, or load the saved model, whose lift is kept as an expression tape")
         rbf = ThinPlateRBF(config["n_centers"], config["seed"], config["include_state"],
                            centers=config["centers_from"], standardize=config["standardize"])
     except KeyError as exc:

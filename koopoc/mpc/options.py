@@ -85,8 +85,10 @@ def check_conic_options(solver: str, options: dict) -> None:
             ca.conic("options_check", solver, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, options)
     except RuntimeError as exc:
         first = next((line for line in str(exc).splitlines() if line.strip()), str(exc))
-        raise ArgumentError(f"solver_options: {solver} does not take {sorted(options)}: "
-                            f"{first.split(': ', 1)[-1].strip()}") from None
+        detail = first.split(": ", 1)[-1].strip()       # CasADi's "Unknown option: NAME" names the one it refused
+        unknown = detail.split("Unknown option: ", 1)[1].strip() if "Unknown option: " in detail else None
+        refused = [unknown] if unknown in options else sorted(options)
+        raise ArgumentError(f"solver_options: {solver} does not take {refused}: {detail}") from None
 
 
 def block_index(move_blocks, horizon: int) -> np.ndarray:
