@@ -134,6 +134,7 @@ def test_bad_model_names_the_field():
         analysis.controllability_rank(linear_model(np.eye(2), np.eye(2)), tol=-1.0)
 
 
+@pytest.mark.slow
 def test_analysis_accepts_a_learner_as_koopman_mpc_does():
     data = kp.data.dubins_bezier(n_traj=2, n_points=30, seed=0)
     deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,)).fit(data, epochs=1)

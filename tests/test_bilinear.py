@@ -70,6 +70,7 @@ def test_bilinear_edmd_recovers_the_system_exactly():
     assert one_step_mse(model, _bilinear_data(seed=1)) < 1e-24
 
 
+@pytest.mark.slow
 def test_deep_bilinear_model_exports_exactly_and_its_refit_fits_at_least_as_well():
     data = kp.data.dubins_bezier(n_traj=4, n_points=60, seed=0)
     deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,), input_form="bilinear").fit(data, epochs=2)
@@ -86,6 +87,7 @@ def test_deep_bilinear_model_exports_exactly_and_its_refit_fits_at_least_as_well
     assert linear.N is None                                                  # refit leaves the original alone
 
 
+@pytest.mark.slow
 def test_deep_bilinear_model_round_trips_through_its_folder(tmp_path):
     data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
     deep = kp.DeepKoopman(4, 2, num_real=2, num_complex_pairs=1, widths=(8,), input_form="bilinear").fit(data, epochs=1)
@@ -276,6 +278,7 @@ def test_tracked_warm_start_keeps_the_rate_limit():
     assert np.all(np.abs(np.diff(np.vstack([mpc.u_previous, tracked]), axis=0)) <= 0.15 + 1e-12)
 
 
+@pytest.mark.slow
 def test_tracked_sqp_swings_up_a_cartpole_on_a_model_five_percent_off():
     """The real-time iteration at N = 30 on the plant's own equations, but with the pole 5 % heavy,
     applied to the true plant (``benchmarks/sqp_true_model.py --mass-error 0.05 --horizon 30``,

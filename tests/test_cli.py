@@ -56,6 +56,7 @@ problem = kp.Problem(
 """
 
 
+@pytest.mark.slow
 def test_run_with_the_nmpc_alone_trains_nothing_and_uses_the_problems_settings(tmp_path, capsys, monkeypatch):
     import koopoc.app.training as training
 
@@ -93,6 +94,7 @@ def test_options_that_do_not_apply_are_refused(tmp_path):
     assert out.returncode == 2 and "--u-low" in out.stderr
 
 
+@pytest.mark.slow
 def test_schedule_names_a_pipeline_schedule():
     out = run("run", "pipeline", "--schedule", "no such schedule")
     assert out.returncode == 2 and "--schedule: pipeline has no schedule 'no such schedule'; it has [" in out.stderr

@@ -64,6 +64,7 @@ def test_a_changed_or_bad_controller_folder_is_refused(tmp_path):
         kp.load_controller(tmp_path)
 
 
+@pytest.mark.slow
 def test_the_shipped_dubins_controllers_load_and_koopoc_run_uses_them(tmp_path, monkeypatch):
     from koopoc.app.problems import load_problem
     from koopoc.app.run import shipped_controllers
@@ -89,6 +90,7 @@ np.save(sys.argv[1], res.x); print(res.metrics["failed_solves"])
 
 
 @pytest.mark.parametrize("target", [0.5, -0.5])    # targets the cart-pole problem does not have
+@pytest.mark.slow
 def test_the_shipped_cartpole_controller_swings_up_from_another_folder_without_torch(tmp_path, target):
     import subprocess
     import sys

@@ -291,6 +291,7 @@ def test_refit_does_not_worsen_the_one_step_training_error(dubins, include_state
 
 
 # -- the judged criterion: Lusch et al. 2018 discrete spectrum ---------------------------------
+@pytest.mark.slow
 def test_lusch_discrete_spectrum_eigenvalues():
     """x1' = mu x1, x2' = lambda (x2 - x1^2): the learned log(eig)/dt within 5% of (mu, lambda).
 

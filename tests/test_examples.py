@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow     # end-to-end: each example script runs whole
+
 EXAMPLES = sorted(Path(__file__).resolve().parent.parent.joinpath("examples").glob("[0-9]*.py"))
 
 

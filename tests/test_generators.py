@@ -124,6 +124,7 @@ def test_ocp_boundary_conditions_match_sampler(swingups):
         assert np.abs(x[0] - x0).max() < 1e-6 and np.abs(x[-1] - xT).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_ocp_workers_and_seeds(cartpole, swingups):
     par = ocp_sample(cartpole, 4, horizon_time=5.0, n_intervals=100,
                      sample_boundary=cartpole_swingup_boundary, seed=0, workers=2)

@@ -199,6 +199,7 @@ def test_by_lineup_splits_where_a_station_stops_or_starts():
     assert list(historian.by_lineup(data, min_steps=16)) == [("f_A", "f_B", "f_C")]
 
 
+@pytest.mark.slow
 def test_operators_with_a_lineup_table_stop_stations_where_the_dispatch_does():
     record = kp.pipeline.synthesize(hours=6.0, seed=2, schedule_hours=(1.0, 1.5), lineup_table=True, faults=False)
     changes = [f for f in record.faults if f["kind"] == "lineup"]

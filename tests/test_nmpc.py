@@ -65,6 +65,7 @@ def test_dubins_recovers_from_an_offset_start():
 
 
 @pytest.mark.parametrize("target", [0.0, 1.0])
+@pytest.mark.slow
 def test_cartpole_swing_up_from_rest(target):
     pole = kp.plants.CartPole(dt=0.05)
     nmpc = kp.NMPC(pole, 60, Q=[10, 1, 10, 1], R=1e-2)

@@ -148,6 +148,7 @@ def brute_force_power(line, flow, grid=1201):
     return min(powers)
 
 
+@pytest.mark.slow
 def test_optimal_dispatch_matches_a_brute_force_search():
     line = two_station_line()
     low, high = kp.pipeline.dispatch.deliverable_range(line)
@@ -160,6 +161,7 @@ def test_optimal_dispatch_matches_a_brute_force_search():
         kp.pipeline.dispatch.optimal(line, 0.9 * low)
 
 
+@pytest.mark.slow
 def test_optimal_dispatch_beats_the_rule_and_keeps_the_limits(line):
     for flow in (700.0, 950.0):
         best = kp.pipeline.dispatch.optimal(line, flow)
@@ -174,6 +176,7 @@ def test_optimal_dispatch_beats_the_rule_and_keeps_the_limits(line):
     assert kp.pipeline.dispatch.max_flow(line) == pytest.approx(1060, rel=0.01)
 
 
+@pytest.mark.slow
 def test_optimal_energy_sums_the_optimum_over_the_record(line):
     # on the grid the sum is exact: 30 min at 800 and 30 min at 900 m3/h
     flows = np.r_[np.full(1800, 800.0), np.full(1800, 900.0)]
@@ -234,6 +237,7 @@ def test_dispatch_lineups_is_the_optimum_line_up_on_a_grid(line):
     assert table(702.0) == table(700.0)                        # the same grid point: looked up once
 
 
+@pytest.mark.slow
 def test_dispatch_lineups_runs_every_station_beyond_what_the_limits_allow(line):
     from koopoc.pipeline import dispatch_lineups
 

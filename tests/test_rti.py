@@ -95,6 +95,7 @@ def test_without_a_compiler_the_step_runs_uncompiled_and_says_so(car, monkeypatc
     assert not rti.compiled and rti.compile_note == "no C compiler (gcc or cc) on PATH"
 
 
+@pytest.mark.slow
 def test_the_dubins_problems_controller_tracks_references_it_was_not_fit_on():
     """The problem's car-feature bilinear EDMD, re-lifted with the Riccati step, within the task's
     bound at the coarse interval on references from seeds the problem does not use."""

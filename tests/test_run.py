@@ -16,6 +16,7 @@ def tiny(tmp_path, **task):
         task=kp.TrackingTask(n_references=1, intervals=(1, 2), mae_max=1e-3, **task))
 
 
+@pytest.mark.slow
 def test_run_writes_a_report_with_every_controller(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     path, rows = run(tiny(tmp_path), out=tmp_path / "runs", progress=False)
@@ -141,6 +142,7 @@ def test_a_symmetry_adds_the_reflected_data_for_the_lifts():
 
 
 # -- the accuracy-against-speed figure (issue 17 item 5) --------------------------------------
+@pytest.mark.slow
 def test_the_tradeoff_figure_has_one_point_per_controller_and_interval(tmp_path, monkeypatch):
     import numpy as np
 

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 
 import koopoc as kp
 from koopoc.app.cache import cached_data
@@ -9,6 +10,7 @@ from koopoc.app.cards import model_metrics
 from koopoc.app.shipping import train_and_ship
 
 
+@pytest.mark.slow
 def test_train_and_ship_writes_a_card_whose_metrics_hold(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     problem = kp.Problem(
