@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/new_plants.py --table [--out runs/new_plants]
 
 The issue's bar: "on a new plant of 2-4 states, the default settings learn a model good enough for
-its closed-loop task within 5 minutes on 2 cores". Two plants, each with a closed-loop task:
+its closed-loop task within 5 minutes on 2 cores". Two plants, three closed-loop tasks:
 
 - ``pendulum-v1``: gymnasium's Pendulum-v1 through ``kp.plants.Gymnasium`` (a black box: only
   env.step; its internal state [th, thdot], th = 0 upright, an angle, |u| <= 2, dt = 0.05 s;
@@ -24,9 +24,7 @@ For each: data from ``kp.data.random_excitation`` at its defaults (piecewise-con
 of starts, chosen for the task; split 90/10 by trajectory (seed 0). Models:
 
 - Deep Koopman: ``kp.DeepKoopman(nx, nu).fit(train, val)`` (its default lifted size is 4 real
-  eigenvalues and 4 complex pairs).
-  The constructor has no default lifted size; 4 + 4 pairs is benchmarks/learning.py's choice.
-  Everything else (epochs, early stopping, the 480 s time budget, the refit, threads) is left at
+  eigenvalues and 4 complex pairs, the size benchmarks/learning.py runs at). Everything else (epochs, early stopping, the 480 s time budget, the refit, threads) is left at
   its default. Its wall time is the figure against the bar.
 - RBF EDMD: ``kp.EDMD(kp.dictionaries.ThinPlateRBF(100, seed=0)).fit(train)``.
 

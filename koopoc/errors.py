@@ -17,7 +17,7 @@ class KoopocError(ValueError):
     """
 
 
-class ArgumentError(KoopocError, ValueError):
+class ArgumentError(KoopocError):
     """A bad argument: the wrong type, shape or range, NaN or inf, or an option koopoc does not know.
 
     The message names the field, what was expected and what was seen. Also a ``ValueError``, as

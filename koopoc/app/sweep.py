@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import (
     ArgumentError,
     FileError,
@@ -35,6 +34,7 @@ from ..errors import (
 from ..problem import Problem
 from . import sweep_results
 from .cache import cached_data
+from .cards import shifts
 from .problems import load_problem
 from .run import closed_loop_error
 from .training import DEEP, judged_label, lift_settings, lifted_models, train_lifts
@@ -190,9 +190,7 @@ class TrialObjective:
         self.plant = problem.plant_at(1)
         data = cached_data(problem, 1)
         self.train, self.val, _ = data.split(problem.data.split, seed=problem.data.seed)
-        reference = problem.model.training
-        self.reference_shifts = (reference.get("num_shifts", NUM_SHIFTS),
-                                 reference.get("num_shifts_middle", NUM_SHIFTS_MIDDLE))
+        self.reference_shifts = shifts(problem.model.training)
 
     def __call__(self, trial):
         import time

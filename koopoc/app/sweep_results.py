@@ -13,13 +13,12 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
-from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, FileError
 from ..files import moved_aside, replaced_folder, save_figure
 from ..koopman.folder import is_model_folder
 from ..problem import member_folder
 from .cache import cached_data
-from .cards import problem_card, training_record, write_card
+from .cards import problem_card, shifts, training_record, write_card
 from .run import closed_loop_error
 from .training import DEEP, judged_label, lifted_models
 
@@ -35,12 +34,12 @@ def trial_rows(study, problem) -> list[dict]:
         a = t.user_attrs
         settings = a.get("settings", {})
         merged = {**problem.model.training, **problem.sweep_training, **settings.get("training", {})}
+        num_shifts, num_shifts_middle = shifts(merged)
         rows.append({"number": t.number, "state": t.state.name, "params": dict(t.params),
                      "training_error": a.get("training_error", math.nan),
                      "control_error": a.get("control_error", math.nan),
                      "passed": a.get("passed"), "cases_passed": a.get("cases_passed", ""),
-                     "num_shifts": merged.get("num_shifts", NUM_SHIFTS),
-                     "num_shifts_middle": merged.get("num_shifts_middle", NUM_SHIFTS_MIDDLE),
+                     "num_shifts": num_shifts, "num_shifts_middle": num_shifts_middle,
                      "latent_size": a.get("latent_size", math.nan), "wall_time_s": a.get("wall_time_s", math.nan),
                      "note": _note(t)})
     return rows

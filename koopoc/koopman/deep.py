@@ -41,9 +41,9 @@ class DeepKoopman:
     num_real, num_complex_pairs : int
         Real eigenvalues and complex-conjugate pairs of K(lambda); the learned lift has
         m = num_real + 2 * num_complex_pairs features. Default 4 and 4 (12 learned features beside
-        the state): the size the learning benchmark measured on seven data sets of five plants
-        of 2-4 states (:doc:`/learning`) and ``benchmarks/new_plants.py`` on two plants koopoc
-        does not ship.
+        the state): the size the learning benchmark runs at on seven data sets of five plants of
+        2-4 states (:doc:`/learning`; sizes were not compared there, beyond 8 and 8 on one) and
+        ``benchmarks/new_plants.py`` on two plants koopoc does not ship.
     widths : sequence of int
         Hidden widths of the encoder (the decoder uses them reversed).
     activation : {"relu", "elu", "tanh"}

@@ -189,7 +189,10 @@ class Identity(Dictionary):
         return x
 
     def evaluate(self, X) -> np.ndarray:
-        return _states(X).copy()
+        # the features are the states: a read-only view, not a copy of a tall array
+        Y = _states(X).view()
+        Y.flags.writeable = False
+        return Y
 
     def config(self) -> dict:
         return {"type": "identity"}

@@ -25,7 +25,7 @@ from scipy.linalg import cho_factor, cho_solve
 from ..data.trajectories import Scaling, Trajectories
 from ..errors import ArgumentError, check_choice
 from .base import LiftedModel
-from .dictionaries import Delay, Dictionary, Identity
+from .dictionaries import Delay, Dictionary
 from .residual import one_step_mse
 
 logger = logging.getLogger(__name__)
@@ -404,16 +404,11 @@ class EDMD:
         # the tall arrays are kept channel-major (Fortran order): the scaling reads them in place and
         # the regressors' copies move contiguous runs. Their fresh pages, not the products, were most
         # of a DMDc fit's time.
-        X_all = np.empty((nx, sum(map(len, train.x_list)))).T
-        start = 0
-        for x in train.x_list:
-            X_all[start:start + len(x)] = x
-            start += len(x)
+        X_all = np.concatenate(train.x_list, out=np.empty((nx, sum(map(len, train.x_list)))).T)
         self.dictionary.fit(X_all)
         lift = self.lift_function(nx)
         k = lift.size1_out(0)
-        # the identity's features are the states themselves: no copy of the tall array
-        Y_all = X_all if isinstance(self.dictionary, Identity) else self._features(X_all, k)
+        Y_all = self._features(X_all, k)
         if not np.all(np.isfinite(Y_all)):
             raise ArgumentError(f"dictionary: the lifted training states contain NaN or inf ({self.dictionary!r})")
         U_all = np.concatenate(train.u_list)

@@ -58,6 +58,7 @@ from ..data.delay import delay_names, delay_vector, observed_indices
 from ..data.trajectories import Trajectories
 from ..errors import ArgumentError, KoopocError, as_array, check_positive
 from .base import LiftedModel
+from .residual import check_transitions, one_step_residuals
 
 __all__ = ["DelayObserver", "KalmanFilter", "measurement_matrix", "one_step_residuals", "residual_covariance"]
 
@@ -95,59 +96,6 @@ def measurement_matrix(measurement, nx: int, state_names=None) -> np.ndarray:
     except KoopocError as exc:
         raise ArgumentError(str(exc).replace("observed:", "measurement:", 1)) from None
     return np.eye(nx)[list(rows)]
-
-
-def _transitions(model: LiftedModel, data: Trajectories):
-    if not isinstance(model, LiftedModel):
-        raise ArgumentError(f"model: expected a koopoc LiftedModel, got {type(model).__name__}")
-    if not isinstance(data, Trajectories):
-        raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
-    if (data.nx, data.nu) != (model.nx, model.nu):
-        hint = " (for a time-delay model, pass its dictionary's embed(data))" if data.nx != model.nx else ""
-        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (the model's), got nx={data.nx}, "
-                            f"nu={data.nu}{hint}")
-    if data.n_samples == 0:
-        raise ArgumentError("data: expected at least one transition (x_t, u_t, x_t+1), got none")
-    return data
-
-
-def one_step_residuals(model: LiftedModel, data: Trajectories) -> np.ndarray:
-    """r_t = lift(x_{t+1}) - A lift(x_t) - B u_t [- sum_i u_t,i N_i lift(x_t)] for every
-    transition of ``data``, trajectory after trajectory: (n_transitions, k).
-
-    Parameters
-    ----------
-    model : LiftedModel
-        The lifted model (a DeepKoopman's ``to_lifted()``); its ``advance`` gives the
-        prediction, with the bilinear terms when it has them.
-    data : Trajectories
-        Transitions in the model's own states and inputs (``nx`` and ``nu`` the model's; for a
-        time-delay model, its dictionary's ``embed(data)``), with at least one transition.
-
-    Returns
-    -------
-    ndarray (n_transitions, k)
-        One row r_t per transition, the rows of each trajectory in time order, trajectory after
-        trajectory.
-
-    Raises
-    ------
-    KoopocError
-        When ``model`` is not a LiftedModel, ``data`` not Trajectories, their dimensions differ,
-        or ``data`` holds no transition.
-
-    Examples
-    --------
-    >>> one_step_residuals(model, data).shape                              # doctest: +SKIP
-    (600, 2)
-    """
-    _transitions(model, data)
-    out = []
-    for x, u in data:
-        if len(u):
-            Y = model.lift(x)
-            out.append(Y[1:] - model.advance(Y[:-1], u))
-    return np.concatenate(out)
 
 
 def residual_covariance(model: LiftedModel, data: Trajectories) -> np.ndarray:
@@ -256,7 +204,7 @@ class KalmanFilter:
             raise ArgumentError("data, process_cov: expected exactly one (the residuals' data or the covariance W), "
                                 f"got {'both' if data is not None else 'neither'}")
         if data is not None:
-            self.W = residual_covariance(model, _transitions(model, data))
+            self.W = residual_covariance(model, check_transitions(model, data))
         else:
             W = as_array(process_cov, "process_cov", (k, k))
             if not np.allclose(W, W.T, rtol=1e-10, atol=1e-14 * max(1.0, np.abs(W).max())) \

@@ -29,7 +29,71 @@ def check_model_data(model, data) -> None:
     if not isinstance(data, Trajectories):
         raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     if (data.nx, data.nu) != (model.nx, model.nu):
-        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (as the model), got nx={data.nx}, nu={data.nu}")
+        hint = " (for a time-delay model, pass its dictionary's embed(data))" if data.nx != model.nx else ""
+        raise ArgumentError(f"data: expected nx={model.nx}, nu={model.nu} (the model's), got nx={data.nx}, "
+                            f"nu={data.nu}{hint}")
+
+
+def check_transitions(model, data) -> Trajectories:
+    """``data`` after :func:`check_model_data`, refused where it holds no transition.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The model.
+    data : Trajectories
+        Its data.
+
+    Returns
+    -------
+    Trajectories
+        ``data``.
+    """
+    check_model_data(model, data)
+    if data.n_samples == 0:
+        raise ArgumentError("data: expected at least one transition (x_t, u_t, x_t+1), got none")
+    return data
+
+
+def _residual_blocks(model, data):
+    """The one-step residuals of each trajectory with a transition, in order."""
+    for x, u in check_transitions(model, data):
+        if len(u):
+            Y = model.lift(x)
+            yield Y[1:] - model.advance(Y[:-1], u)
+
+
+def one_step_residuals(model: LiftedModel, data: Trajectories) -> np.ndarray:
+    """r_t = lift(x_{t+1}) - A lift(x_t) - B u_t [- sum_i u_t,i N_i lift(x_t)] for every
+    transition of ``data``, trajectory after trajectory: (n_transitions, k).
+
+    Parameters
+    ----------
+    model : LiftedModel
+        The lifted model (a DeepKoopman's ``to_lifted()``); its ``advance`` gives the
+        prediction, with the bilinear terms when it has them.
+    data : Trajectories
+        Transitions in the model's own states and inputs (``nx`` and ``nu`` the model's; for a
+        time-delay model, its dictionary's ``embed(data)``), with at least one transition.
+
+    Returns
+    -------
+    ndarray (n_transitions, k)
+        One row r_t per transition, the rows of each trajectory in time order, trajectory after
+        trajectory.
+
+    Raises
+    ------
+    KoopocError
+        When ``model`` is not a LiftedModel, ``data`` not Trajectories, their dimensions differ,
+        or ``data`` holds no transition.
+
+    Examples
+    --------
+    >>> one_step_residuals(model, data).shape                              # doctest: +SKIP
+    (600, 2)
+    """
+    return np.concatenate(list(_residual_blocks(model, data)))
 
 
 def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "elements") -> float:
@@ -59,15 +123,8 @@ def one_step_mse(model: LiftedModel, data: Trajectories, *, reduction: str = "el
     --------
     >>> one_step_mse(model, val)                                          # doctest: +SKIP
     """
-    check_model_data(model, data)
     check_choice(reduction, "reduction", {"elements", "samples"})
-    if data.n_samples == 0:
-        raise ArgumentError("data: expected at least one transition, got none")
     total, count = 0.0, 0
-    for x, u in data:
-        if len(u) == 0:
-            continue
-        Y = model.lift(x)
-        e = Y[1:] - model.advance(Y[:-1], u)
-        total, count = total + float(np.sum(e**2)), count + len(u)
+    for e in _residual_blocks(model, data):
+        total, count = total + float(np.sum(e**2)), count + len(e)
     return total / count / (model.k if reduction == "elements" else 1)

@@ -50,10 +50,6 @@ class CondensedQP:
         Their constant part.
     lbg, ubg : ndarray, shape (n_g,)
         Constraint bounds on G z + offset (-inf / inf where unbounded).
-    n_blocks : int
-        Input blocks (z starts with their n_blocks * nu inputs).
-    slack_shape : tuple of int
-        (constrained states, slack columns: N per step, 1 per bound), (0, 0) without slacks.
     """
 
     H: sp.csc_matrix
@@ -62,8 +58,6 @@ class CondensedQP:
     c: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    n_blocks: int
-    slack_shape: tuple
 
 
 def to_dm(M) -> ca.DM:
@@ -334,5 +328,4 @@ def condense(A, B, C, N: int, block_of, *, nx: int, output, W, W_terminal, R, R_
     J = sp.vstack([J_grad] + blocks_J, format="csc")
     c_con, lbg, ubg = (np.concatenate([np.asarray(p[i], float) for p in parts]) if parts else np.zeros(0)
                        for i in range(3))
-    return CondensedQP(H=H, G=G, J=J, c=np.r_[c_grad, c_con], lbg=lbg, ubg=ubg, n_blocks=n_blocks,
-                       slack_shape=(nc, n_slack_cols) if n_s else (0, 0))
+    return CondensedQP(H=H, G=G, J=J, c=np.r_[c_grad, c_con], lbg=lbg, ubg=ubg)

@@ -7,9 +7,11 @@ the previous plan shifted by one step, else the input nearest zero within the bo
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
-from ..base import angle_window_near, quiet_c_stdout, shift_one_step
+from ..base import SolveStats, angle_window_near, quiet_c_stdout, shift_one_step
 from .opti import OptiProblem
 
 
@@ -75,6 +77,38 @@ class Engine:
         ndarray, shape (nu,)
         """
         raise NotImplementedError
+
+    def applied(self, plan, elapsed: float, iterations: int, status: str, failure: str) -> np.ndarray:
+        """End a call: keep ``plan`` and apply its first input, or, where ``plan`` is None, log
+        ``failure`` and apply :meth:`fallback`; record the input in force and the call's statistics.
+
+        Parameters
+        ----------
+        plan : ndarray (N, nu) or None
+            The call's plan, None where it failed.
+        elapsed : float
+            The call's time [s].
+        iterations : int
+            The solver's iterations (-1 where it does not say).
+        status : str
+            The solver's status.
+        failure : str
+            What failed, for the log (``"QP"``, ...).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+        """
+        if plan is not None:
+            self.plan = plan
+            u = plan[0]
+        else:
+            logging.getLogger(type(self).__module__).info(
+                "Koopman MPC %s failed (%s); applying the shifted previous plan", failure, status)
+            u = self.fallback()
+        self.u_prev = u
+        self.stats = SolveStats(elapsed, iterations, status, plan is not None)
+        return u.copy()
 
     def fallback(self) -> np.ndarray:
         """The input of a failed call: the plan shifted by one step (kept as the plan), else the

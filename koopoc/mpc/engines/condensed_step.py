@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from ...koopman.edmd import one_blas_thread
-from ..base import SolveStats, angle_window_near, quiet_c_stdout, shift_one_step
+from ..base import angle_window_near, quiet_c_stdout, shift_one_step
 from ..condensed import condense, to_dm
 from ..options import SLOW_BUILD_VARIABLES
 from ..structured import hessian_condition
@@ -163,18 +163,12 @@ class CondensedMPC(Engine):
             st = {"success": False, "return_status": str(exc).strip().splitlines()[-1]}
         z = self._res[0].copy()
         elapsed = time.perf_counter() - start
-        ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
-        if ok:
+        plan = None
+        if st.get("success", False) and np.all(np.isfinite(z)):
             n_blocks = self.options.n_blocks
-            self.plan = z[: self.nu * n_blocks].reshape(n_blocks, self.nu)[self.options.block_of]
+            plan = z[: self.nu * n_blocks].reshape(n_blocks, self.nu)[self.options.block_of]
             self.z = z[self._shift]
-            u = self.plan[0]
-        else:
-            log.info("Koopman MPC QP failed (%s); applying the shifted previous plan", st.get("return_status"))
-            u = self.fallback()
-        self.u_prev = u
-        self.stats = SolveStats(elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), ok)
-        return u.copy()
+        return self.applied(plan, elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), "QP")
 
     def condensed_step(self) -> dict:
         """The compiled step (see :meth:`koopoc.KoopmanMPC.condensed_step`).

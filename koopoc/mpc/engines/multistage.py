@@ -6,16 +6,12 @@ step solves the multistage QP of :class:`~koopoc.mpc.structured.StructuredQP`.
 """
 from __future__ import annotations
 
-import logging
 import time
 
 import numpy as np
 
-from ..base import SolveStats
 from ..structured import StructuredQP
 from .common import Engine
-
-log = logging.getLogger(__name__)
 
 
 class StructuredMPC(Engine):
@@ -62,13 +58,7 @@ class StructuredMPC(Engine):
         start = time.perf_counter()
         z, st = self.qp.solve(x, ref, u_ref, self.u_prev, self.z, offset)
         elapsed = time.perf_counter() - start
-        ok = bool(st.get("success", False)) and np.all(np.isfinite(z))
-        if ok:
-            self.plan, self.z = self.qp.plan(z), self.qp.shifted(z)
-            u = self.plan[0]
-        else:
-            log.info("Koopman MPC QP failed (%s); applying the shifted previous plan", st.get("return_status"))
-            u = self.fallback()
-        self.u_prev = u
-        self.stats = SolveStats(elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), ok)
-        return u.copy()
+        plan = None
+        if st.get("success", False) and np.all(np.isfinite(z)):
+            plan, self.z = self.qp.plan(z), self.qp.shifted(z)
+        return self.applied(plan, elapsed, int(st.get("iter_count", -1)), str(st.get("return_status", "unknown")), "QP")

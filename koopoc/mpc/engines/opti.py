@@ -11,6 +11,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ...defaults import IPOPT_QUIET
 from ...errors import SolverError
 
 
@@ -127,7 +128,7 @@ class OptiProblem:
         o, opti = self.options, self.opti
         if not self._solver_set:
             if self.nonlinear:
-                opti.solver("ipopt", {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12, "ipopt.sb": "yes"})
+                opti.solver("ipopt", {"print_time": False}, {**IPOPT_QUIET, "tol": 1e-12})
             else:
                 opti.solver(o.solver, dict(o.solver_options, error_on_fail=True))
             self._solver_set = True

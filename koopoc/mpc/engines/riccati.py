@@ -7,16 +7,13 @@ previous plan shifted by one step, and takes it whole.
 """
 from __future__ import annotations
 
-import logging
 import time
 
 import numpy as np
 
-from ..base import SolveStats, shift_one_step
+from ..base import shift_one_step
 from ..rti import ReliftedRiccati
 from .common import Engine
-
-log = logging.getLogger(__name__)
 
 
 def why_not_riccati(options) -> str:
@@ -68,26 +65,16 @@ class RiccatiMPC(Engine):
         self.qp_size = {"variables": o.horizon * self.nu, "constraints": 0}
 
     def opti_start(self, x, ref, u_ref) -> np.ndarray:
-        # The plan the step starts from: the previous one shifted, else the input reference clipped to the
-        # bounds
-        if self.plan is None:
-            return np.clip(u_ref, self.options.u_min, self.options.u_max)
-        return shift_one_step(self.plan)
+        # the plan the step starts from: the previous one shifted, else the input reference (this engine
+        # has no input bounds: why_not_riccati refuses them)
+        return u_ref.copy() if self.plan is None else shift_one_step(self.plan)
 
     def step(self, x, ref, u_ref, offset=None) -> np.ndarray:
         # one Riccati step from the shifted plan, the input to apply (the arguments checked by the caller;
         # ``offset`` is not taken by this engine)
         start = time.perf_counter()
         target = self.reference_near(x, ref)[1:]
-        U = u_ref.copy() if self.plan is None else shift_one_step(self.plan)
-        U, _ = self.rti.step(x, U, target, u_ref)
+        U, _ = self.rti.step(x, self.opti_start(x, ref, u_ref), target, u_ref)
         ok = bool(np.all(np.isfinite(U)))
-        if ok:
-            self.plan = U
-            u = U[0]
-        else:
-            log.info("Koopman MPC (Riccati step) gave a non-finite plan; applying the shifted previous plan")
-            u = self.fallback()
-        self.u_prev = u
-        self.stats = SolveStats(time.perf_counter() - start, 1, "riccati" if ok else "non-finite plan", ok)
-        return u.copy()
+        return self.applied(U if ok else None, time.perf_counter() - start, 1, "riccati" if ok else "non-finite plan",
+                            "Riccati step")

@@ -8,17 +8,14 @@ step and tracked from the new state (``warm_start="tracked"``), or replayed as i
 """
 from __future__ import annotations
 
-import logging
 import time
 
 import numpy as np
 
-from ..base import SolveStats, quiet_c_stdout, shift_one_step
+from ..base import quiet_c_stdout, shift_one_step
 from ..prediction import LiftedPrediction, relifted_prediction
 from ..sqp import SequentialQP
 from .common import Engine
-
-log = logging.getLogger(__name__)
 
 
 class SequentialMPC(Engine):
@@ -114,14 +111,5 @@ class SequentialMPC(Engine):
         U = self.initial_plan(y0, target, u_ref)
         U, done, status = self.sqp.solve(y0, U, target, u_ref, self.u_prev, self.options.sqp_iterations)
         ok = done > 0
-        if ok:
-            self.plan = U
-            self.plan_states = self.sqp.predict(y0, U) if self.options.warm_start == "tracked" else None
-            u = U[0]
-        else:
-            log.info("Koopman MPC (bilinear) QP failed (%s); applying the shifted previous plan", status)
-            u = self.fallback()
-            self.plan_states = None
-        self.u_prev = u
-        self.stats = SolveStats(time.perf_counter() - start, done, status, ok)
-        return u.copy()
+        self.plan_states = self.sqp.predict(y0, U) if ok and self.options.warm_start == "tracked" else None
+        return self.applied(U if ok else None, time.perf_counter() - start, done, status, "(bilinear) QP")
