@@ -119,6 +119,43 @@ def angle_window_near(x_angle, window_angles):
     return np.concatenate([[first], first + np.cumsum(steps)])
 
 
+def tracked_reference_row(i: int, x, row, angles, x_min, x_max):
+    """Row i of the reference window a controller tracks: an angle's moved to the branch nearest
+    the state (:func:`angle_window_near`), any other state's projected onto its bounds
+    [x_min_i, x_max_i]. A reference outside the controller's own state bounds cannot be held;
+    tracked as given it pulls the plan against the constraint for good, and a model that predicts
+    the constrained state imprecisely then hunts along it (the learned cart-pole controller with
+    its cart bound tightened to 0.98 m and x* = 1: a limit cycle of +-0.12 m/s with the input
+    saturating, against a rest at 0.98 m when it tracks the projection). Works on numpy rows and
+    CasADi row expressions.
+
+    Parameters
+    ----------
+    i : int
+        The state's index.
+    x : array_like or casadi expression, shape (nx,)
+        The state now.
+    row : ndarray or casadi expression
+        The reference's values of state i over the window (r_0 .. r_N).
+    angles : sequence of int
+        Indices of the angle states.
+    x_min, x_max : ndarray, shape (nx,)
+        The controller's state bounds (-inf, inf for none).
+
+    Returns
+    -------
+    ndarray or casadi expression, like ``row``
+    """
+    if i in angles:
+        return angle_window_near(x[i], row)
+    low, high = float(x_min[i]), float(x_max[i])
+    if low == -np.inf and high == np.inf:
+        return row
+    if isinstance(row, (ca.SX, ca.MX, ca.DM)):
+        return ca.fmin(ca.fmax(row, low), high)
+    return np.clip(row, low, high)
+
+
 def tracking_error(x, r, angles=()):
     """x - r with the angle components wrapped; numpy or CasADi, column or row layout alike."""
     e = x - r

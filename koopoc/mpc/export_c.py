@@ -3,7 +3,7 @@ interface around it, and the daqp library it links, in one folder that builds wi
 
 The code is generated from the Functions :class:`koopoc.KoopmanMPC` itself evaluates
 (:meth:`KoopmanMPC.condensed_step`), not from a second formulation: the lift of x, the angle
-references moved near the state, the condensed QP's gradient and bounds as constant sparse maps of
+references moved near the state and the others projected onto the state bounds, the condensed QP's gradient and bounds as constant sparse maps of
 the parameters, and the QP of constant Hessian H and constraint matrix G. With
 ``daqp_setup="once"`` (default) daqp is set up on H and G in ``init`` and each step only writes the
 gradient and bounds (no allocation, no factorisation in a step); with ``"every_step"`` the C is
@@ -862,7 +862,8 @@ int iterations = @NAME@_qp_iterations(mpc);    /* daqp's, in the last step (-1: 
 `@NAME@_step` returns `@UNAME@_SOLVED` (0), `@UNAME@_FALLBACK` (1: the QP failed and `u` is the
 previous plan moved one step on, as the Python controller does) or `@UNAME@_BAD_INPUT` (-1: a NULL
 or non-finite argument; nothing changed). Angle references may be given on any branch: the step
-moves them to the one nearest the state.
+moves them to the one nearest the state. A reference outside the state bounds is tracked at them
+(projected onto the bounds), as by the Python controller.
 
 Between steps the controller keeps the previous input (the start of the input rate terms) and
 the last plan. @WARM_NOTE@

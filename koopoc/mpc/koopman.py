@@ -92,7 +92,10 @@ class KoopmanMPC:
 
     Q and R weigh physical states and inputs, as in :class:`koopoc.NMPC`, so both are compared on
     one cost. Angle references are moved to the branch (multiple of 2 pi) nearest the current
-    state, so angle errors are wrapped. Bounds left out mean unbounded.
+    state, so angle errors are wrapped. A reference outside the state bounds is tracked at them:
+    each bounded state's reference is projected onto [x_min, x_max] (the target nearest it that
+    the controller may hold; a plan pulled against a bound for good, on a model that predicts the
+    bounded state imprecisely, hunts along it). Bounds left out mean unbounded.
 
     Parameters
     ----------

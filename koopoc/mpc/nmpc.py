@@ -11,7 +11,7 @@ from ..defaults import IPOPT_QUIET
 from ..errors import ArgumentError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
 from ..plants.blackbox import require_equations
-from .base import SolveStats, angle_window_near, check_call, shift_one_step, tracking_error, weight_matrix
+from .base import SolveStats, check_call, shift_one_step, tracked_reference_row, tracking_error, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -28,8 +28,10 @@ class NMPC:
            + sum_{k=0..N-1} ||u_k - u_ref,k||^2_R + ||u_k - u_{k-1}||^2_R_delta
         s.t. x_0 = x,  x_{k+1} = F(x_k, u_k),  u_min <= u_k <= u_max,  x_min <= x_k <= x_max (k >= 1)
 
-    where F is the plant's discretisation at its dt, angle errors are wrapped into (-pi, pi], and
-    u_{-1} is the input applied at the previous call. The problem is written with ``casadi.Opti``
+    where F is the plant's discretisation at its dt, angle errors are wrapped into (-pi, pi], r_k
+    is the reference row with every bounded state projected onto [x_min, x_max] (a reference
+    outside the bounds is tracked at them, as by :class:`koopoc.KoopmanMPC`), and u_{-1} is the
+    input applied at the previous call. The problem is written with ``casadi.Opti``
     and compiled with ``expand=True`` into one Function (``to_function``).
 
     Parameters
@@ -192,10 +194,8 @@ class NMPC:
             U = np.clip(self.initial_guess.T, self.u_min[:, None], self.u_max[:, None])
         elif self.initial_guess == "zeros":
             return np.tile(x[:, None], (1, self.horizon + 1)), np.zeros((self.nu, self.horizon))
-        elif self.initial_guess == "reference":
+        elif self.initial_guess == "reference":      # the window as tracked: angles near x already
             X = ref.T.copy()
-            for i in self.angles:
-                X[i] = angle_window_near(x[i], X[i])
             X[:, 0] = x
             return X, U
         return self.plant.simulate(x, U.T).T, U
@@ -218,6 +218,8 @@ class NMPC:
         ndarray, shape (nu,)
         """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
+        ref = np.column_stack([tracked_reference_row(i, x, ref[:, i], self.angles, self.x_min, self.x_max)
+                               for i in range(self.nx)])
         X0, U0 = self._guess(x, ref, u_ref)
         start = time.perf_counter()
         X, U = self._solve(x, ref.T, u_ref.T, self._u_prev, X0, U0)

@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ArgumentError, KoopocError, check_choice
-from .base import angle_window_near
+from .base import tracked_reference_row
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +150,7 @@ class StructuredQP:
             raise ArgumentError("model: cost='state' and state constraints need a linear read-out C")
         self.model, self.N, self.nx, self.nu, self.cost = model, int(horizon), model.nx, model.nu, cost
         self.angles = tuple(model.angles)
+        self.x_min, self.x_max = np.asarray(x_min, dtype=float), np.asarray(x_max, dtype=float)
         problem = _multistage(model, self.N, Q=Q, R=R, Q_terminal=Q_terminal, R_delta=R_delta, Q_lifted=Q_lifted,
                               cost=cost, u_min=u_min, u_max=u_max, du_max=du_max, constrained=constrained,
                               x_min=x_min, x_max=x_max, soft=soft, slack=slack, slack_weight=slack_weight,
@@ -194,7 +195,7 @@ class StructuredQP:
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
         offset, z_guess, at_least = ca.MX.sym("offset", nx), ca.MX.sym("z_guess", n_z), ca.MX.sym("at_least")
-        ref_near = ca.vertcat(*[angle_window_near(x[i], ref[i, :]) if i in self.angles else ref[i, :]
+        ref_near = ca.vertcat(*[tracked_reference_row(i, x, ref[i, :], self.angles, self.x_min, self.x_max)
                                 for i in range(nx)])
         lifted = m.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(m.k, N + 1)
         p_value = ca.vertcat(*[ca.vec(p) for p in (m.lift_function(x), ref_near, lifted, u_ref, u_prev, offset)])

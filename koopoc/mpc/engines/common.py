@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from ..base import SolveStats, angle_window_near, quiet_c_stdout, shift_one_step
+from ..base import SolveStats, quiet_c_stdout, shift_one_step, tracked_reference_row
 from .opti import OptiProblem
 
 
@@ -124,7 +124,8 @@ class Engine:
         return np.clip(np.zeros(self.nu), self.options.u_min, self.options.u_max)
 
     def reference_near(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """``ref`` with each angle column moved to the branch nearest x's angle.
+        """``ref`` as tracked: each angle column moved to the branch nearest x's angle, every other
+        column projected onto the state bounds (:func:`koopoc.mpc.base.tracked_reference_row`).
 
         Parameters
         ----------
@@ -137,10 +138,9 @@ class Engine:
         -------
         ndarray, shape (N + 1, nx)
         """
-        ref_near = ref.copy()
-        for i in self.angles:
-            ref_near[:, i] = angle_window_near(x[i], ref[:, i])
-        return ref_near
+        o = self.options
+        return np.column_stack([tracked_reference_row(i, x, ref[:, i], self.angles, o.x_min, o.x_max)
+                                for i in range(ref.shape[1])])
 
     def opti_start(self, x, ref, u_ref):
         """Where the Opti reference solve starts (None: the solver's own start, as for a QP).
