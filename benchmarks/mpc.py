@@ -49,7 +49,8 @@ import numpy as np
 import koopoc as kp
 from koopoc.app.report import plain_table
 from koopoc.koopman.dictionaries import Polynomial, ThinPlateRBF
-from koopoc.koopman.edmd import EDMD, one_blas_thread
+from koopoc import one_blas_thread
+from koopoc.koopman.edmd import EDMD
 from koopoc.mpc.export_c import CController, build
 from koopoc.mpc.structured import CONDITION_LIMIT
 

@@ -1,5 +1,6 @@
 """koopoc: learn linear models of controlled nonlinear plants in a lifted space, control with convex MPC."""
 from . import analysis, data, defaults, plants
+from .blas import one_blas_thread
 from .data import Trajectories
 from .errors import ArgumentError, FileError, KoopocError, MissingExtra, SolverError, TrainingError
 from .koopman import EDMD, DelayObserver, KalmanFilter, LiftedModel, dictionaries, load
@@ -14,7 +15,7 @@ from .simulate import ClosedLoopResult, simulate
 __version__ = "0.1.0"
 __all__ = ["ArgumentError", "ClosedLoopResult", "DataSpec", "DeepKoopman", "DelayObserver", "EDMD", "FileError", "KalmanFilter", "KoopmanMPC", "KoopocError", "LiftedModel", "MissingExtra",
            "HistorianSpec", "MPCSpec", "ModelSpec", "NMPC", "PipelineProblem", "Plant", "Problem", "ScheduleScenario", "SetpointTask", "SolverError", "TrackingTask", "TrainingError", "Trajectories",
-           "analysis", "data", "defaults", "dictionaries", "export_c", "load", "load_controller", "pipeline", "plants", "save_controller",
+           "analysis", "data", "defaults", "dictionaries", "export_c", "load", "load_controller", "one_blas_thread", "pipeline", "plants", "save_controller",
            "simulate"]
 
 

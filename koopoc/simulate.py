@@ -6,6 +6,7 @@ that blows up ends in finite numbers instead of running on to 1e300.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -13,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm.auto import tqdm
 
+from .blas import one_blas_thread
 from .errors import ArgumentError, KoopocError, as_array, as_bounds, check_positive
 from .mpc.base import SolveStats, pad_rows, tracking_error
 
@@ -325,7 +327,7 @@ def check_consistent(plant, controller, *, whose: str = "the plant's") -> None:
 
 def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_reference=None,
              envelope=ENVELOPE_MULTIPLE, measurement=None, noise_std=0.0, seed: int = 0, estimator=None,
-             progress: bool = False) -> ClosedLoopResult:
+             progress: bool = False, single_blas_thread: bool = True) -> ClosedLoopResult:
     """Run ``controller`` in closed loop on ``plant`` from ``x0``.
 
     Parameters
@@ -373,6 +375,10 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
         result's reference and metrics stay in the plant's states.
     progress : bool
         Show a progress bar.
+    single_blas_thread : bool
+        Run the loop with numpy's and scipy's BLAS on one thread (default; :func:`koopoc.one_blas_thread`):
+        a controller's per-step products are too small to gain from threads, and on a busy
+        machine threads stall them. False leaves the libraries' own thread counts.
 
     Returns
     -------
@@ -435,29 +441,30 @@ def simulate(plant, controller, x0, reference, steps: int | None = None, *, u_re
     if estimator is not None:
         estimator.reset()
     xs, us, stats, diverged_step = [x], [], [], None
-    for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
-        window = ref[k: k + horizon + 1]
-        seen = x if observe is None else observe(x)
-        u_window = None if u_reference is None else u_reference[k: k + max(horizon, 1)]
-        if own is not None:
-            window = np.asarray(estimator.reference(window, u_window), dtype=float)
-        if u_window is None:
-            u = controller(seen, window)
-        else:
-            u = controller(seen, window, u_reference=u_window)
-        u = np.asarray(u, dtype=float).reshape(-1)
-        if estimator is not None:
-            estimator.predict(u)
-        x = np.asarray(plant.step(x, u), dtype=float).reshape(nx)
-        if not np.all(np.isfinite(x)):
-            raise KoopocError(f"plant.step: returned a non-finite state {x} at step {k} (input {u})")
-        xs.append(x)
-        us.append(u)
-        if getattr(controller, "stats", None) is not None:
-            stats.append(controller.stats)
-        if bounds is not None and not np.all((bounds[0] <= x) & (x <= bounds[1])):
-            diverged_step = k + 1
-            break
+    with one_blas_thread() if single_blas_thread else contextlib.nullcontext():
+        for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
+            window = ref[k: k + horizon + 1]
+            seen = x if observe is None else observe(x)
+            u_window = None if u_reference is None else u_reference[k: k + max(horizon, 1)]
+            if own is not None:
+                window = np.asarray(estimator.reference(window, u_window), dtype=float)
+            if u_window is None:
+                u = controller(seen, window)
+            else:
+                u = controller(seen, window, u_reference=u_window)
+            u = np.asarray(u, dtype=float).reshape(-1)
+            if estimator is not None:
+                estimator.predict(u)
+            x = np.asarray(plant.step(x, u), dtype=float).reshape(nx)
+            if not np.all(np.isfinite(x)):
+                raise KoopocError(f"plant.step: returned a non-finite state {x} at step {k} (input {u})")
+            xs.append(x)
+            us.append(u)
+            if getattr(controller, "stats", None) is not None:
+                stats.append(controller.stats)
+            if bounds is not None and not np.all((bounds[0] <= x) & (x <= bounds[1])):
+                diverged_step = k + 1
+                break
     n = len(xs) - 1
     return ClosedLoopResult(
         x=np.array(xs), u=np.array(us), reference=ref[: n + 1], dt=float(getattr(plant, "dt", 1.0)),

@@ -9,7 +9,8 @@ import pytest
 import koopoc as kp
 from koopoc.errors import KoopocError
 from koopoc.koopman.edmd import (GRAM_COND_MAX, GRAM_CORRECT_ABOVE, equality_constrained, least_squares,
-                                 one_blas_thread, regression_rank)
+                                 regression_rank)
+from koopoc.blas import one_blas_thread
 from koopoc.koopman.evaluate import errors_table, koopman_loss, one_step_mse, prediction_errors
 
 D = kp.dictionaries

@@ -294,3 +294,32 @@ def test_a_controller_without_the_protocols_horizon_or_a_plant_without_step_is_r
         kp.simulate("car", bare, ref[0], ref)
     with pytest.raises(kp.KoopocError, match="controller: expected a callable"):
         kp.simulate(plant, 5, ref[0], ref)
+
+
+def test_the_loop_runs_on_one_blas_thread_and_restores_the_count():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+
+    def blas_threads():
+        return [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]
+
+    class Recording(Proportional):
+        def __call__(self, x, reference, u_reference=None):
+            self.threads = blas_threads()
+            return super().__call__(x, reference, u_reference)
+
+    before = blas_threads()
+    controller = Recording(1.0)
+    kp.simulate(Integrator(), controller, [0.0], np.ones((5, 1)))
+    assert controller.threads and all(n == 1 for n in controller.threads) and blas_threads() == before
+    kp.simulate(Integrator(), controller, [0.0], np.ones((5, 1)), single_blas_thread=False)
+    assert controller.threads == before
+
+
+def test_the_report_says_where_the_relifted_prediction_ran_and_the_load():
+    from koopoc.app.report import machine_note
+
+    fell_back = machine_note(1.5, True, {"no C compiler found (neither cc nor gcc on the path)": 2})
+    assert "predicted in numpy, not in its compiled C kernel" in fell_back and "neither cc nor gcc" in fell_back
+    assert "load average of 1.5 at the start" in fell_back and "one BLAS thread" in fell_back
+    assert "compiled C kernel." in machine_note(0.3, True, {})
+    assert "kernel" not in machine_note(0.3, False, {"ignored: no re-lifted controller ran": 1})

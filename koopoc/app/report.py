@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,6 +100,38 @@ def diverged_section(rows: list[Row]) -> str:
     return ("## Diverged runs\n\nThese runs left the envelope around their reference, were stopped there and count "
             "as failed; their metrics cover the samples up to and including the first one outside.\n\n"
             + "\n".join(lines))
+
+
+def machine_note(load_before: float, relifted: bool, fallbacks: dict) -> str:
+    """What a reader needs to read the report's step times: the machine's cores and load average
+    over the run, the one BLAS thread of the closed loops, and, where a re-lifted Koopman MPC ran,
+    whether its prediction ran in the compiled C kernel or fell back to numpy (and why).
+
+    Parameters
+    ----------
+    load_before : float
+        The one-minute load average when the run started (``os.getloadavg()[0]``).
+    relifted : bool
+        Whether a Koopman MPC with ``prediction="relifted"`` was among the controllers.
+    fallbacks : dict
+        Why a re-lifted prediction built during the run fell back to numpy, and how often (the
+        run's share of ``koopoc.mpc.prediction.COMPILE_FALLBACKS``); empty when none did.
+
+    Returns
+    -------
+    str
+        Markdown, one paragraph.
+    """
+    note = (f"Step times were measured on {os.cpu_count()} cores at a load average of {load_before:.1f} at the "
+            f"start and {os.getloadavg()[0]:.1f} at the end; every closed loop ran with one BLAS thread "
+            f"(`kp.one_blas_thread`). Compare step times as ratios within this run.")
+    if relifted and fallbacks:
+        reasons = "; ".join(sorted(fallbacks))
+        note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reasons}): "
+                 f"its steps are several times slower than with a C compiler (`cc`/`gcc`, or `$CC`) on the path.")
+    elif relifted:
+        note += " The re-lifted Koopman MPC predicted in its compiled C kernel."
+    return note
 
 
 def write_report(folder, title: str, rows: list[Row], *, settings: dict, figures: list[Path],

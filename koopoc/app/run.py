@@ -2,8 +2,10 @@
 EDMD baselines in closed loop on the true plant, and one report."""
 from __future__ import annotations
 
+import collections
 import json
 import logging
+import os
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
@@ -18,6 +20,7 @@ from ..koopman import EDMD
 from ..mpc import NMPC, KoopmanMPC
 from ..mpc.artifact import load_controller, save_controller
 from ..mpc.lqr import relifted_cost_to_go
+from ..mpc.prediction import COMPILE_FALLBACKS
 from ..plant import Plant
 from ..plotting import TradeoffPoint, plot_tradeoff, save_figures
 from ..problem import GoalTask, Problem, SetpointTask, TrackingTask
@@ -25,7 +28,7 @@ from ..simulate import simulate
 from .cache import cached_data
 from .cards import controller_card
 from .folders import run_folder
-from .report import Row, write_report
+from .report import Row, machine_note, write_report
 from .selection import PROBLEM_GROUPS, choose
 from .training import DEEP, deep_labels, deep_models
 
@@ -334,7 +337,8 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     fitted, and data are generated only where a model is fitted or the task tracks references."""
     selected = select_controllers(problem, controllers)
     folder = run_folder(out, problem.name, figures=True)
-    rows, figures = [], []
+    rows, figures, load_before, relifted = [], [], os.getloadavg()[0], False
+    fallbacks_before = collections.Counter(COMPILE_FALLBACKS)
     for multiple in problem.task.intervals:
         plant = problem.plant_at(multiple)
         shipped = {label: c for label, c in shipped_controllers(problem, multiple, retrain).items()
@@ -355,6 +359,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
             save_figure(fig, path)
             figures.append(path)
         compared = _controllers(problem, plant, models, shipped, selected)
+        relifted |= any(getattr(c, "prediction", None) == "relifted" for c in compared.values())
         cases = list(task_cases(problem, test, plant, multiple))
         for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
             results = {}
@@ -377,6 +382,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
                f"Tracking error against median step time, one point per controller and interval "
                f"([{tradeoff}]({tradeoff})): lower is more accurate, further left faster{bound}; open markers "
                f"failed a case, red crosses diverged in one.\n\n"
+               f"{machine_note(load_before, relifted, COMPILE_FALLBACKS - fallbacks_before)}\n\n"
                f"## Where each controller succeeds or fails\n\n{verdicts(rows)}")
     if isinstance(problem.task, GoalTask):
         summary += (f"\n\n## Reaching the goal\n\nA case passes when the state enters the goal set "

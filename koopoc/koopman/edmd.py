@@ -12,7 +12,7 @@ y+ = A y + B u + sum_i u_i N_i y (regressors [phi(x_t), u_t, u_t,i phi(x_t)]). T
 The fit itself stays in numpy: the training states are lifted with the dictionary's
 ``evaluate`` (plain array arithmetic for Identity, Polynomial and ThinPlateRBF; the CasADi
 Function mapped over the states for Custom), and :func:`least_squares` solves on the small Gram
-matrix unless the regressors are ill-conditioned, on one BLAS thread (:func:`one_blas_thread`).
+matrix unless the regressors are ill-conditioned, on one BLAS thread (:func:`koopoc.one_blas_thread`).
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
+from ..blas import one_blas_thread
 from ..data.trajectories import Scaling, Trajectories
 from ..errors import ArgumentError, check_choice
 from .base import LiftedModel
@@ -31,7 +32,7 @@ from .residual import one_step_mse
 logger = logging.getLogger(__name__)
 
 __all__ = ["EDMD", "GRAM_COND_MAX", "GRAM_CORRECT_ABOVE", "bilinear_terms", "equality_constrained",
-           "equilibrium_arrays", "least_squares", "one_blas_thread", "regression_rank", "split_bilinear"]
+           "equilibrium_arrays", "least_squares", "regression_rank", "split_bilinear"]
 INPUT_FORMS = ("linear", "bilinear")
 
 
@@ -60,34 +61,12 @@ GRAM_COND_MAX = 1e6
 # (above), so the correction step, two more products with the tall Z, is skipped.
 GRAM_CORRECT_ABOVE = 1e3
 
-_controller = None
-
-
-def one_blas_thread():
-    """A context in which BLAS (OpenBLAS, MKL, ...) runs on one thread, through threadpoolctl.
-
-    The regressions here are tall and thin (tens of thousands of rows, tens to hundreds of
-    columns). Multithreaded OpenBLAS gains little on them and, on a machine whose cores are
-    busy, stalls: a Gram product that takes 4-12 ms on one thread took 0.2-3.5 s with two
-    threads on a loaded 2-core machine (dsyrk; dgemm and the SVD of ``lstsq`` likewise).
-    The price: on an idle many-core machine a much larger regression (millions of rows,
-    hundreds of columns) would finish sooner threaded. The limit covers the BLAS libraries
-    loaded at the first call, is process-wide while the context lasts, and is restored on exit.
-    """
-    global _controller
-    if _controller is None:
-        from threadpoolctl import ThreadpoolController
-
-        _controller = ThreadpoolController()
-    return _controller.limit(limits=1, user_api="blas")
-
-
 def least_squares(Z, T, regularization: float = 0.0) -> tuple[np.ndarray, int]:
     """W = argmin ||Z W - T||_F^2 + regularization ||W||_F^2, and the numerical rank of Z.
 
     The columns of Z are scaled to unit norm (Zs = Z / norms; the penalty stays on the unscaled
     W, so it becomes regularization ||Ws / norms||^2 on the scaled coordinates Ws). Two routes,
-    both on one BLAS thread (:func:`one_blas_thread`):
+    both on one BLAS thread (:func:`koopoc.one_blas_thread`):
 
     - the Gram route, when the scaled regressors (with the penalty, the stacked system
       [Zs; sqrt(regularization) diag(1 / norms)]) have a condition number of at most
@@ -176,7 +155,7 @@ def _scaled_gram(Z, regularization: float = 0.0):
     """(norms, penalty, G, cond) of Z (n, p), p >= 1: the column norms (0 read as 1), the diagonal
     regularization / norms^2 that the penalty adds, the Gram matrix G of the column-scaled Z plus
     that diagonal, and the condition number of the scaled (stacked) regressors, sqrt(cond(G)),
-    inf when G is not numerically positive definite. Call under :func:`one_blas_thread`."""
+    inf when G is not numerically positive definite. Call under :func:`koopoc.one_blas_thread`."""
     if not np.all(np.isfinite(Z)):
         raise ArgumentError("Z: expected finite values in the regressors, got NaN or inf")
     G = Z.T @ Z
