@@ -1,6 +1,8 @@
 """koopoc sweep: parameter draws, results (Pareto set, rank correlation), shared storage with two
 workers, kill and resume, and a real PostgreSQL server when CI provides one."""
 import contextlib
+import datetime
+import logging
 import math
 import os
 import signal
@@ -14,7 +16,7 @@ import pytest
 
 from koopoc.app.cli import main
 from koopoc.app.problems import load_problem
-from koopoc.app.sweep import SweepConfig, open_study, suggest, sweep, trial_settings
+from koopoc.app.sweep import SweepConfig, fail_stale_trials, open_study, suggest, sweep, trial_settings
 from koopoc.app.sweep_results import best_trial, pareto_set, rank_correlation
 from koopoc.errors import KoopocError
 
@@ -148,6 +150,67 @@ def test_a_killed_worker_leaves_a_failed_trial_and_the_rerun_completes(tiny):
     _, states = _states(config)
     assert states.count("FAIL") == 1 and states.count("COMPLETE") == 2 and "RUNNING" not in states
     assert states[0] == "FAIL"                          # the killed one, kept in the study
+
+
+def _running_trial(study, age_s):
+    """Add a RUNNING trial that started ``age_s`` seconds ago, with no heartbeat; return it."""
+    trial = optuna.trial.create_trial(state=optuna.trial.TrialState.RUNNING)
+    trial.datetime_start = datetime.datetime.now() - datetime.timedelta(seconds=age_s)
+    study.add_trial(trial)
+    return study.get_trials(deepcopy=False)[-1]
+
+
+def _stale_study(path, **storage_kwargs):
+    """A study on a SQLite RDB storage with a 60 s heartbeat (grace 120 s) and four RUNNING trials:
+    0 dead before its first heartbeat, 1 long-running with a recent heartbeat, 2 just asked (no
+    heartbeat yet), 3 with a heartbeat an hour old."""
+    import sqlalchemy
+
+    storage = optuna.storages.RDBStorage(f"sqlite:///{path}", heartbeat_interval=60, **storage_kwargs)
+    study = optuna.create_study(storage=storage, study_name="stale", load_if_exists=True)
+    _running_trial(study, age_s=600)
+    storage.record_heartbeat(_running_trial(study, age_s=600)._trial_id)
+    _running_trial(study, age_s=5)
+    silent = _running_trial(study, age_s=600)
+    storage.record_heartbeat(silent._trial_id)
+    with storage.engine.begin() as connection:
+        connection.execute(sqlalchemy.text("UPDATE trial_heartbeats SET heartbeat = datetime('now', '-1 hour') "
+                                           "WHERE trial_id = :id"), {"id": silent._trial_id})
+    return study
+
+
+def _stored_states(path):
+    study = optuna.load_study(study_name="stale", storage=optuna.storages.RDBStorage(f"sqlite:///{path}"))
+    return [t.state.name for t in study.get_trials(deepcopy=False)]
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_fail_stale_trials_fails_a_trial_that_never_sent_a_heartbeat_and_spares_live_ones(tmp_path):
+    path = tmp_path / "study.db"
+    # a longer grace period set on the storage is the one used: 600 s is within 1000 s
+    lenient = _stale_study(path, grace_period=1000)
+    assert fail_stale_trials(lenient) == []
+    assert _stored_states(path) == ["RUNNING", "RUNNING", "RUNNING", "FAIL"]       # Optuna's rule: 1 h > 1000 s
+    study = optuna.load_study(study_name="stale",
+                              storage=optuna.storages.RDBStorage(f"sqlite:///{path}", heartbeat_interval=60))
+    assert fail_stale_trials(study) == [0]                # 600 s old, no heartbeat, grace 2 x 60 s
+    assert _stored_states(path) == ["FAIL", "RUNNING", "RUNNING", "FAIL"]
+    assert fail_stale_trials(study) == []                 # once is enough; the live ones stay running
+    assert _stored_states(path) == ["FAIL", "RUNNING", "RUNNING", "FAIL"]
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_fail_stale_trials_leaves_heartbeatless_trials_where_optunas_internals_differ(tmp_path, monkeypatch,
+                                                                                    caplog):
+    from optuna.storages._rdb import models
+
+    path = tmp_path / "study.db"
+    study = _stale_study(path)
+    monkeypatch.delattr(models, "TrialHeartbeatModel")
+    with caplog.at_level(logging.WARNING, logger="koopoc.app.sweep"):
+        assert fail_stale_trials(study) == []
+    assert "cannot read the trials' heartbeats" in caplog.text
+    assert _stored_states(path) == ["RUNNING", "RUNNING", "RUNNING", "FAIL"]       # Optuna's own rule still ran
 
 
 def test_sweep_refuses_bad_objectives_and_empty_space(tiny, capsys):

@@ -142,6 +142,106 @@ def n_finished(study) -> int:
     return len(study.get_trials(deepcopy=False, states=finished_states()))
 
 
+def fail_stale_trials(study) -> list[int]:
+    """Mark failed the running trials whose worker is dead; return their numbers.
+
+    Optuna's :func:`optuna.storages.fail_stale_trials` fails a running trial whose last heartbeat
+    is older than the storage's grace period (``grace_period``, by default twice the heartbeat
+    interval), but passes over a running trial with no heartbeat at all: a worker killed between
+    ``study.ask()`` and its heartbeat thread's first record leaves such a trial, which nothing
+    would ever fail. This fails those too once their ``datetime_start`` is older than the same
+    grace period (a live worker records its first heartbeat as the trial starts). A trial with a
+    recent heartbeat, or one started within the grace period, is left alone, so live workers on
+    other machines sharing the storage keep theirs (``datetime_start`` is read on the clock of
+    the machine that started the trial, so the clocks of machines sharing a study must agree to
+    well within the grace period). Without heartbeats (or where Optuna's internals differ from
+    those checked, see :func:`_numbers_with_heartbeat`) only Optuna's own rule applies.
+
+    Parameters
+    ----------
+    study : optuna.study.Study
+        An open study on an RDB storage (SQLite file or database URL) with heartbeats.
+
+    Returns
+    -------
+    list of int
+        The numbers of the trials failed for lack of any heartbeat (those Optuna's rule failed
+        are not listed).
+    """
+    import datetime
+    import warnings
+
+    import optuna
+
+    with warnings.catch_warnings():    # "experimental", as Optuna's own optimize loop says when it calls it
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)       # RUNNING trials whose heartbeat stopped
+    running = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,))
+    if not running:
+        return []
+    # read the trials before their heartbeats: a heartbeat recorded in between spares its trial
+    found = _numbers_with_heartbeat(study, [t.number for t in running])
+    if found is None:
+        return []
+    grace_s, beating = found
+    now = datetime.datetime.now(datetime.timezone.utc)
+    failed = []
+    for trial in running:
+        if trial.number in beating or trial.datetime_start is None:
+            continue
+        # Optuna stores datetime_start in UTC and hands it back as naive local time: compare aware
+        age_s = (now - trial.datetime_start.astimezone(datetime.timezone.utc)).total_seconds()
+        if age_s <= grace_s:
+            continue
+        try:
+            study.tell(trial.number, state=optuna.trial.TrialState.FAIL, skip_if_finished=True)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            continue        # another process finished or failed it in the meantime
+        log.warning("trial %d: running for %.0f s without a single heartbeat (its worker died as it started); "
+                    "marked failed", trial.number, age_s)
+        failed.append(trial.number)
+    return failed
+
+
+def _numbers_with_heartbeat(study, numbers: list[int]) -> tuple[float, set[int]] | None:
+    """(grace period in s, those of ``numbers`` that have a heartbeat record) for the study; None
+    where heartbeats are off, and None with a warning logged where Optuna's internals are not
+    those this was checked against or the database cannot be read.
+
+    Private Optuna API, kept to this one function: Optuna has no public way to ask whether a
+    trial has a heartbeat record (:class:`~optuna.trial.FrozenTrial` does not carry it), so this
+    reads the ``trial_heartbeats`` table through Optuna's SQLAlchemy model
+    (``optuna.storages._rdb.models``) and the RDBStorage behind ``study._storage`` (wrapped in
+    ``_CachedStorage``); the grace period is computed as ``RDBStorage._get_stale_trial_ids``
+    does (``grace_period``, else twice ``heartbeat_interval``). Checked against Optuna 5.1.0
+    with SQLAlchemy 2.1 only; another version whose internals differ gets the warning, not a
+    wrong answer, unless it keeps these names with another meaning.
+    """
+    try:
+        import sqlalchemy
+        import sqlalchemy.exc
+    except ImportError:        # no SQLAlchemy: no RDB storage either
+        return None
+    try:
+        from optuna.storages._rdb import models
+
+        storage = study._storage
+        storage = getattr(storage, "_backend", storage)       # _CachedStorage -> RDBStorage
+        interval = storage.get_heartbeat_interval()
+        if interval is None:
+            return None         # heartbeats off: a trial's age says nothing about its worker
+        grace_s = float(storage.grace_period or 2 * interval)
+        trial, beat = models.TrialModel, models.TrialHeartbeatModel
+        query = (sqlalchemy.select(trial.number).join(beat, beat.trial_id == trial.trial_id)
+                 .where(trial.study_id == study._study_id, trial.number.in_(numbers)))
+        with storage.engine.connect() as connection:
+            return grace_s, {int(n) for n in connection.execute(query).scalars()}
+    except (ImportError, AttributeError, TypeError, sqlalchemy.exc.SQLAlchemyError) as exc:
+        log.warning("cannot read the trials' heartbeats (%s: %s); running trials that never sent one are "
+                    "left as they are", type(exc).__name__, exc)
+        return None
+
+
 # -- one trial -----------------------------------------------------------------------------
 def suggest(trial, space) -> dict:
     """Draw one setting per ``space`` entry: (low, high) of ints -> an int, of floats -> a float
@@ -311,8 +411,6 @@ def _work(config: SweepConfig, index: int, n_trials: int, parent: int | None = N
 
 def sweep(config: SweepConfig):
     """Run (or resume) the sweep; return (report path, results) from :mod:`koopoc.app.sweep_results`."""
-    import optuna
-
     problem = load_problem(config.problem)
     if not problem.search_space:
         raise ArgumentError(f"{problem.name}: the problem has no search_space to sweep")
@@ -322,7 +420,7 @@ def sweep(config: SweepConfig):
     if config.storage is None:
         check_study_file(folder)
     study = open_study(config, problem)
-    optuna.storages.fail_stale_trials(study)     # trials of dead workers (heartbeat lost) -> failed
+    fail_stale_trials(study)     # trials of dead workers (heartbeat lost, or never sent) -> failed
     cached_data(problem, 1, progress=config.progress)     # once, before workers race for the cache
     remaining = max(config.trials - n_finished(study), 0)
     quotas = [remaining // config.workers + (i < remaining % config.workers) for i in range(config.workers)]
@@ -342,5 +440,5 @@ def sweep(config: SweepConfig):
         if bad:
             log.warning("%d sweep workers exited with codes %s", len(bad), bad)
     study = open_study(config, problem)
-    optuna.storages.fail_stale_trials(study)     # none of a dead worker's trials reaches the report as RUNNING
+    fail_stale_trials(study)     # none of a dead worker's trials reaches the report as RUNNING
     return sweep_results.write(config, problem, study, folder)
