@@ -61,9 +61,15 @@ def reference_plans(model, N):
                                         np.array(x0)) for x0 in STARTS]
 
 
-def test_auto_solves_the_upright_cartpole_at_n60_structured():
+def test_auto_solves_the_upright_cartpole_at_n60_structured(monkeypatch):
     model, plant = upright_cartpole()
     N, ref = 60, np.zeros((61, 4))
+    from koopoc.mpc.engines import CondensedMPC
+
+    def never(*args):
+        raise AssertionError("the condensed QP was compiled, though 'auto' did not choose it")
+
+    monkeypatch.setattr(CondensedMPC, "_compile", never)      # decided on the matrices alone
     mpc = kp.KoopmanMPC(model, N, **CARTPOLE)
     assert mpc.qp_form == "structured" and mpc.hessian_condition > CONDITION_LIMIT
     for x0, expected in zip(STARTS, reference_plans(model, N)):

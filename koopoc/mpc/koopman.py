@@ -18,7 +18,7 @@ import numpy as np
 from ..defaults import QP_SOLVER
 from ..errors import ArgumentError, as_array
 from .base import as_lifted, check_call
-from .engines import CondensedMPC, RiccatiMPC, SequentialMPC, StructuredMPC, why_not_riccati
+from .engines import CondensedMPC, RiccatiMPC, SequentialMPC, StructuredMPC, condensed_qp, why_not_riccati
 from .options import MPCOptions
 from .structured import choose_qp_form
 
@@ -59,10 +59,11 @@ def choose_engine(model, options: MPCOptions):
         if options.gauss_newton == "riccati" or (options.gauss_newton == "auto" and not why_not):
             return RiccatiMPC(model, options)
         return SequentialMPC(model, options)
-    condensed = None if options.qp_form == "structured" else CondensedMPC(model, options)
-    condition = None if condensed is None else condensed.hessian_condition
+    if options.qp_form == "structured":
+        return StructuredMPC(model, options)
+    matrices, condition = condensed_qp(model, options)      # compiled only where chosen
     if choose_qp_form(options.qp_form, condition) == "condensed":
-        return condensed
+        return CondensedMPC(model, options, matrices, condition)
     return StructuredMPC(model, options, hessian_condition=condition)
 
 

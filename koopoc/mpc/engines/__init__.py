@@ -13,10 +13,11 @@ Every engine shares :class:`Engine`'s state (the plan, the input in force, the l
 and fallback, and the ``Opti`` reference problem (:class:`OptiProblem`).
 """
 from .common import Engine
-from .condensed_step import CondensedMPC
+from .condensed_step import CondensedMPC, condensed_qp
 from .multistage import StructuredMPC
 from .opti import OptiProblem
 from .riccati import RiccatiMPC, why_not_riccati
 from .sequential import SequentialMPC
 
-__all__ = ["CondensedMPC", "Engine", "OptiProblem", "RiccatiMPC", "SequentialMPC", "StructuredMPC", "why_not_riccati"]
+__all__ = ["CondensedMPC", "Engine", "OptiProblem", "RiccatiMPC", "SequentialMPC", "StructuredMPC", "condensed_qp",
+           "why_not_riccati"]

@@ -26,6 +26,43 @@ from .common import Engine
 log = logging.getLogger(__name__)
 
 
+def condensed_qp(model, options) -> tuple[tuple, float]:
+    """The condensed QP of :class:`~koopoc.mpc.engines.opti.OptiProblem`, computed with numpy
+    (``koopoc.mpc.condensed``), and its Hessian's condition number: what ``qp_form="auto"``
+    decides on before anything is compiled.
+
+    Parameters
+    ----------
+    model : LiftedModel
+        Linear (no N), predicted in the lifted space.
+    options : MPCOptions
+        The checked settings.
+
+    Returns
+    -------
+    matrices : tuple of casadi.DM
+        H, G, the affine maps J, c of the parameters to [gradient; constraint offset], lbg, ubg.
+    condition : float
+        The condition number of H.
+    """
+    o = options
+    if o.cost == "state":
+        output, stage, terminal = model.C, o.Q, o.Q_terminal
+    else:
+        output, stage, terminal = np.eye(model.k), o.Q_lifted, o.Q_lifted
+    # small dense products and an eigendecomposition: a second BLAS thread gains nothing on
+    # them and, on a busy 2-core machine, stalls (eigvalsh of the N = 200 Dubins Hessian:
+    # 4.2 s on two threads at load 6, 0.03 s on one)
+    with one_blas_thread():
+        qp = condense(model.A, model.B, model.C, o.horizon, o.block_of, nx=model.nx, output=output, W=stage,
+                      W_terminal=terminal, R=o.R, R_delta=o.R_delta, u_min=o.u_min, u_max=o.u_max,
+                      du_max=o.du_max, constrained=o.constrained, x_min=o.x_min, x_max=o.x_max,
+                      soft=o.soft, per_step=o.slack == "per_step", slack_weight=o.slack_weight,
+                      state_cost=o.cost == "state")
+        matrices = to_dm(qp.H), to_dm(qp.G), to_dm(qp.J), ca.DM(qp.c), ca.DM(qp.lbg), ca.DM(qp.ubg)
+        return matrices, hessian_condition(matrices[0])
+
+
 class CondensedMPC(Engine):
     """The condensed QP of a linear lifted model, compiled once, solved by ``options.solver``.
 
@@ -37,8 +74,10 @@ class CondensedMPC(Engine):
         The checked settings.
     matrices : tuple of casadi.DM, optional
         The QP (H, G, J, c, lbg, ubg: min 1/2 z'H z + g'z s.t. lbg <= G z + o <= ubg with
-        [g; o] = J p + c) to compile instead of :meth:`qp_matrices` (a test passes those of the
+        [g; o] = J p + c) to compile instead of :func:`condensed_qp`'s (a test passes those of the
         symbolic build).
+    condition : float, optional
+        Their Hessian's condition number, where the caller has it (else computed).
 
     Attributes
     ----------
@@ -48,7 +87,7 @@ class CondensedMPC(Engine):
         The next call's starting point: the last solution shifted by one step.
     """
 
-    def __init__(self, model, options, matrices: tuple | None = None):
+    def __init__(self, model, options, matrices: tuple | None = None, condition: float | None = None):
         super().__init__(model, options)
         N, nu = self.horizon, self.nu
         if N * nu > SLOW_BUILD_VARIABLES:
@@ -59,39 +98,29 @@ class CondensedMPC(Engine):
         n_con = options.constrained.size if options.soft else 0
         self._slack_shape = (n_con, N if options.slack == "per_step" else 1) if n_con else (0, 0)
         with quiet_c_stdout():     # solver instances (and qpOASES's banner) are made here
-            self._compile(matrices)
+            self._compile(matrices, condition)
         self.z = np.zeros(self.n_z)
 
     def qp_matrices(self) -> tuple:
-        """The QP of :class:`~koopoc.mpc.engines.opti.OptiProblem` condensed with numpy
-        (``koopoc.mpc.condensed``): H, G, the affine maps J, c of the parameters to
-        [gradient; constraint offset], lbg and ubg, as DM.
+        """The QP this engine compiles, as :func:`condensed_qp` gives it for its model and options.
 
         Returns
         -------
         tuple of casadi.DM
+            H, G, J, c, lbg, ubg.
         """
-        o, m = self.options, self.model
-        if o.cost == "state":
-            output, stage, terminal = m.C, o.Q, o.Q_terminal
-        else:
-            output, stage, terminal = np.eye(m.k), o.Q_lifted, o.Q_lifted
-        qp = condense(m.A, m.B, m.C, self.horizon, o.block_of, nx=self.nx, output=output, W=stage,
-                      W_terminal=terminal, R=o.R, R_delta=o.R_delta, u_min=o.u_min, u_max=o.u_max,
-                      du_max=o.du_max, constrained=o.constrained, x_min=o.x_min, x_max=o.x_max,
-                      soft=o.soft, per_step=o.slack == "per_step", slack_weight=o.slack_weight,
-                      state_cost=o.cost == "state")
-        return to_dm(qp.H), to_dm(qp.G), to_dm(qp.J), ca.DM(qp.c), ca.DM(qp.lbg), ca.DM(qp.ubg)
+        return condensed_qp(self.model, self.options)[0]
 
-    def _compile(self, matrices) -> None:
-        """The compiled step on ``matrices`` (default :meth:`qp_matrices`)."""
+    def _compile(self, matrices, condition) -> None:
+        """The compiled step on ``matrices`` (default :func:`condensed_qp`'s)."""
         o = self.options
-        # small dense products and an eigendecomposition: a second BLAS thread gains nothing on
-        # them and, on a busy 2-core machine, stalls (eigvalsh of the N = 200 Dubins Hessian:
-        # 4.2 s on two threads at load 6, 0.03 s on one)
-        with one_blas_thread():
-            H_num, G_num, J_num, c_num, lbg, ubg = self.qp_matrices() if matrices is None else matrices
-            self.hessian_condition = hessian_condition(H_num)
+        if matrices is None:
+            matrices, condition = condensed_qp(self.model, o)
+        elif condition is None:
+            with one_blas_thread():
+                condition = hessian_condition(matrices[0])
+        H_num, G_num, J_num, c_num, lbg, ubg = matrices
+        self.hessian_condition = condition
         n_z = H_num.shape[0]
         qp = ca.conic("koopman_qp", o.solver, {"h": H_num.sparsity(), "a": G_num.sparsity()},
                       dict(error_on_fail=False, **o.solver_options))
