@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import ArgumentError, KoopocError
 from ..koopman.network import ReadOutLift
+from .fallback import NumpyKernel
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +145,7 @@ class NetworkReliftedPrediction:
         self.readout = ReadOutLift(network, np.vstack([C @ model.A, *(C @ n for n in N)]))
         self.CB = C @ model.B
         self.k, self.nu, self.C = nx, nu, np.eye(nx)
-        self.kernel, self.compiled = None, False
+        self.kernel, self.compiled, self.fallback = None, False, None
         if compiled is not False:
             library, reason = kernel_library()
             if library is None and compiled is True:
@@ -155,53 +156,36 @@ class NetworkReliftedPrediction:
                     "re-lifted prediction in numpy: the C kernel is not available (%s)", reason)
             else:
                 self.kernel, self.compiled = _Kernel(library, self.readout, self.CB), True
+        if self.kernel is None:
+            self.fallback = NumpyKernel(self.readout, self.CB)
 
     def lift(self, x) -> np.ndarray:
         return np.asarray(x, dtype=float)
 
-    def _advance(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
-        z = z.reshape(self.nu + 1, self.k)
-        return z[0] + self.CB @ u + u @ z[1:]
+    def _route(self):
+        """The C kernel, else the numpy one: the same calls."""
+        return self.kernel if self.kernel is not None else self.fallback
 
     def step(self, x, u) -> np.ndarray:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        if self.kernel is not None:
-            return self.kernel.rollout(x, u[None])[1]
-        return self._advance(self.readout.value_one(x), u)
+        return self._route().rollout(x, u[None])[1]
 
     def rollout(self, x0, U) -> np.ndarray:
-        U = np.asarray(U, dtype=float)
-        if self.kernel is not None:
-            return self.kernel.rollout(np.asarray(x0, dtype=float), U)
-        X = np.empty((len(U) + 1, self.k))
-        X[0] = x0
-        for t in range(len(U)):
-            X[t + 1] = self._advance(self.readout.value_one(X[t]), U[t])
-        return X
+        return self._route().rollout(np.asarray(x0, dtype=float), np.asarray(U, dtype=float))
 
     def tracked_rollout(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
         """The plan U (N, nu) tracked from x0 by u_t = clip(U_t + K_t (x_t - targets_t)) with
         ``gains`` K (N, nu, k), within the input bounds and, where ``du_max`` is given, the rate
         limit from ``u_prev``: (the inputs applied (N, nu), the states (N + 1, k)). The reference
         is :func:`tracked_rollout`, which this equals to rounding."""
-        if self.kernel is None:
-            return tracked_rollout(self.step, x0, U, gains, targets, u_min, u_max, du_max, u_prev)
-        return self.kernel.tracked(np.asarray(x0, dtype=float), U, gains, targets, u_min, u_max, du_max, u_prev)
+        return self._route().tracked(np.asarray(x0, dtype=float), U, gains, targets, u_min, u_max, du_max, u_prev)
 
     def jacobians_along(self, X, U) -> list[tuple[np.ndarray, np.ndarray]]:
         return list(zip(*self.jacobian_arrays(X, U)))
 
     def jacobian_arrays(self, X, U) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`jacobians_along` as two arrays, A (N, k, k) and B (N, k, nu)."""
-        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
-        if self.kernel is not None:
-            return self.kernel.jacobians(X, U)
-        n, nx, nu = len(U), self.k, self.nu
-        z, dz = self.readout.jacobian(X[:n])
-        w = np.hstack([np.ones((n, 1)), U])                 # x+ = sum_i w_i z_i + C B u
-        A = np.einsum("ni,nixc->nxc", w, dz.reshape(n, nu + 1, nx, nx))
-        B = self.CB[None] + z.reshape(n, nu + 1, nx)[:, 1:].transpose(0, 2, 1)
-        return A, B
+        return self._route().jacobians(np.asarray(X, dtype=float), np.asarray(U, dtype=float))
 
 
 def tracked_rollout(step, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
