@@ -95,6 +95,7 @@ class NumpyKernel:
                 self._layers.append(("blocks", layer, None, source[:hidden[i - 1]], out))
         self._hidden = [self._h[i][:w] for i, w in enumerate(hidden)]
         self._n_enc, self._n_ang = n_enc, n_ang
+        self._batches = {}
 
     def _activate(self, h: np.ndarray, t: np.ndarray) -> None:
         """activation(h) in place; t is scratch of h's size."""
@@ -171,13 +172,304 @@ class NumpyKernel:
             np.dot(weights[t], z, out=X[t + 1])
         return tracked.copy(), X
 
+    def _batch(self, N: int) -> dict:
+        """The Jacobians' arrays for plans of N steps: each layer's input G (width + 1, m), m =
+        N (1 + nt), its first N columns the steps' values and then nt tangents a step (one per
+        state the encoder sees), its last row 1 on the values and 0 on the tangents (the bias
+        in the product); the encoder states' tangents are constant, set here."""
+        if N not in self._batches:
+            readout, nt = self.readout, len(self.readout.tangent_states)
+            m, ne = N * (1 + nt), self._n_enc
+            widths = [len(self._g) - (self.nx if len(self._layers) == 1 else 0)] + \
+                [len(h) + 1 for h in self._hidden]
+            G = [np.zeros((w, m)) for w in widths]
+            for g in G:
+                g[-1, :N] = 1.0
+            tangents = G[0][:, N:].reshape(-1, N, nt)
+            for p, i in enumerate(self._enc):
+                tangents[p, :, readout.tangent_states.index(i)] = 1.0
+            self._batches[N] = {"G": G, "Z": np.empty((readout.nz, m)), "slope": [np.empty((len(h), N))
+                                                                                 for h in self._hidden]}
+        return self._batches[N]
+
     def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
-        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U (N, nu)."""
+        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U (N, nu): forward
+        through the layers, every step's value and tangents in one product a layer."""
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
-        n, nx, nu = len(U), self.nx, self.nu
+        N, nx, nu = len(U), self.nx, self.nu
+        readout, nt, ne, na = self.readout, len(self.readout.tangent_states), self._n_enc, self._n_ang
+        batch = self._batch(N)
+        G, Z = batch["G"], batch["Z"]
+        X = X[:N]
+        G0 = G[0]
+        G0[:ne, :N] = X[:, self._enc].T
+        angles = X[:, self._ang].T
+        G0[ne:ne + na, :N], G0[ne + na:ne + 2 * na, :N] = np.sin(angles), np.cos(angles)
+        tangents = G0[:, N:].reshape(-1, N, nt)
+        for p, i in enumerate(self._ang):
+            q = readout.tangent_states.index(i)
+            tangents[ne + p, :, q], tangents[ne + na + p, :, q] = np.cos(X[:, i]), -np.sin(X[:, i])
+        last = len(self._layers) - 1
         with one_blas_thread():
-            z, dz = self.readout.jacobian(X[:n])
-        w = np.hstack([np.ones((n, 1)), U])                 # x+ = sum_i w_i z_i + C B u
-        A = np.einsum("ni,nixc->nxc", w, dz.reshape(n, nu + 1, nx, nx))
-        B = self.CB[None] + z.reshape(n, nu + 1, nx)[:, 1:].transpose(0, 2, 1)
-        return A, B
+            for i, (kind, W, b, _, _) in enumerate(self._layers):
+                out = Z if i == last else G[i + 1][:-1]
+                source = G[i]
+                if kind == "dense":
+                    cols = self._dense_columns(i, source.shape[0])
+                    np.dot(cols, source, out=out)
+                elif kind == "stacked":
+                    nb, r, c = W.shape
+                    np.matmul(W, source[:-1].reshape(nb, c, -1), out=out.reshape(nb, r, -1))
+                    out[:, :N] += b.reshape(-1, 1)
+                else:
+                    out[:] = W.apply(source[:-1]) + np.outer(W.b, source[-1])
+                if i < last:
+                    slope = batch["slope"][i]
+                    self._activate_with_slope(out[:, :N], slope)
+                    out[:, N:].reshape(-1, N, nt)[...] *= slope[:, :, None]
+        # x+ = sum_i w_i z_i, w = [1, u], the input rows z_i holding C B e_i (the folded bias)
+        values = Z[:, :N] + readout.state_term @ X.T
+        w = np.hstack([np.ones((N, 1)), U])
+        A = np.einsum("ti,irc->trc", w, readout.state_term.reshape(nu + 1, nx, nx))
+        A[:, :, readout.tangent_states] += np.einsum("ti,irtq->trq", w, Z[:, N:].reshape(nu + 1, nx, N, nt))
+        return A, values.reshape(nu + 1, nx, N)[1:].transpose(2, 1, 0).copy()
+
+    def _dense_columns(self, i: int, n_in: int) -> np.ndarray:
+        """Layer i's folded weights for the batch's input [h, 1]: without the state's columns,
+        which the batch adds outside (the last layer's [h, x, 1] of a rollout)."""
+        key = ("columns", i)
+        if key not in self._batches:
+            W = self._layers[i][1]
+            self._batches[key] = W if W.shape[1] == n_in else np.ascontiguousarray(
+                np.hstack([W[:, :n_in - 1], W[:, -1:]]))
+        return self._batches[key]
+
+    def _activate_with_slope(self, h: np.ndarray, slope: np.ndarray) -> None:
+        """activation(h) in place, its derivative at h into slope."""
+        if self.activation == "elu":    # the slope is exp(h) = ELU(h) + 1 where h <= 0, else 1
+            np.minimum(h, 0.0, out=slope)
+            np.expm1(slope, out=slope)
+            np.maximum(h, slope, out=h)
+            slope += 1.0
+        elif self.activation == "relu":
+            np.greater(h, 0.0, out=slope)
+            np.maximum(h, 0.0, out=h)
+        else:
+            np.tanh(h, out=h)
+            np.multiply(h, h, out=slope)
+            np.subtract(1.0, slope, out=slope)
+
+
+# -- the sequence of QPs' small algebra in CasADi --------------------------------------------------
+class _InPlace:
+    """A CasADi Function evaluated in place (buffer API): ``inputs`` and ``outputs`` are numpy
+    arrays bound to its arguments and results, ``evaluate()`` runs it."""
+
+    def __init__(self, function: ca.Function):
+        self.function = function
+        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        self._buffer, self.evaluate = function.buffer()
+        for i, a in enumerate(self.inputs):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.outputs):
+            self._buffer.set_res(i, memoryview(r))
+
+
+def _rows(flat, t: int, rows: int, cols: int):
+    """The t-th (rows, cols) matrix of a C-ordered stack of them, flattened in ``flat``."""
+    n = rows * cols
+    return ca.reshape(flat[t * n:(t + 1) * n], cols, rows).T
+
+
+def _flat(M):
+    """A matrix's entries in C order, as one dense column."""
+    return ca.vec(ca.densify(M).T)
+
+
+_functions: dict = {}
+
+
+def _cached(key, build):
+    if key not in _functions:
+        _functions[key] = _InPlace(build())
+    return _functions[key]
+
+
+def _condenser(N: int, k: int, nu: int) -> ca.Function:
+    A, B = ca.SX.sym("A", N * k * k), ca.SX.sym("B", N * k * nu)
+    blocks, M = [], ca.SX(k, 0)
+    for t in range(N):
+        At, Bt = _rows(A, t, k, k), _rows(B, t, k, nu)
+        M = ca.horzcat(ca.mtimes(At, M) if t else M, Bt)        # d y_{t+1} / d (u_0 .. u_t)
+        blocks.append(_flat(ca.horzcat(M, ca.SX(k, (N - t - 1) * nu))))
+    return ca.Function("condense", [A, B], [ca.vertcat(*blocks)])
+
+
+def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """M (N, k, N nu), M[t] = d y_{t+1} / d U, from A (N, k, k) and B (N, k, nu), in a CasADi
+    Function built once for each (N, k, nu) (the C kernel's ``sqp_condense``).
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, k, k)
+        d y_{t+1} / d y_t.
+    B : ndarray, shape (N, k, nu)
+        d y_{t+1} / d u_t.
+
+    Returns
+    -------
+    ndarray, shape (N, k, N nu)
+    """
+    N, k, nu = B.shape
+    f = _cached(("condense", N, k, nu), lambda: _condenser(N, k, nu))
+    f.inputs[0][:], f.inputs[1][:] = A.ravel(), B.ravel()
+    f.evaluate()
+    return f.outputs[0].reshape(N, k, N * nu).copy()
+
+
+def _riccati(N: int, k: int, nu: int) -> ca.Function:
+    A, B, Q, R = ca.SX.sym("A", N * k * k), ca.SX.sym("B", N * k * nu), ca.SX.sym("Q", N * k * k), \
+        ca.SX.sym("R", nu * nu)
+    Rm = _rows(R, 0, nu, nu)
+    P, gains, pivots = _rows(Q, N - 1, k, k), [None] * N, []
+    for t in reversed(range(N)):
+        At, Bt = _rows(A, t, k, k), _rows(B, t, k, nu)
+        PB = ca.mtimes(P, Bt)
+        S, b = Rm + ca.mtimes(Bt.T, PB), ca.mtimes(PB.T, At)
+        L = [[None] * nu for _ in range(nu)]       # S = L L', as the C kernel factors it
+        for i in range(nu):
+            for q in range(i + 1):
+                a = S[i, q] - sum((L[i][j] * L[q][j] for j in range(q)), ca.SX(0))
+                if i == q:
+                    pivots.append(a)
+                    L[i][i] = ca.sqrt(a)
+                else:
+                    L[i][q] = a / L[q][q]
+        K = ca.SX(nu, k)
+        for c in range(k):      # K_t[:, c] = -S^{-1} b[:, c]
+            y = [None] * nu
+            for i in range(nu):
+                y[i] = (b[i, c] - sum((L[i][j] * y[j] for j in range(i)), ca.SX(0))) / L[i][i]
+            for i in reversed(range(nu)):
+                y[i] = (y[i] - sum((L[j][i] * y[j] for j in range(i + 1, nu)), ca.SX(0))) / L[i][i]
+            for i in range(nu):
+                K[i, c] = -y[i]
+        gains[t] = K
+        P2 = ca.mtimes(At.T, ca.mtimes(P, At) + ca.mtimes(PB, K))
+        if t:
+            P = 0.5 * (P2 + P2.T) + _rows(Q, t - 1, k, k)
+    return ca.Function("riccati", [A, B, Q, R], [ca.vertcat(*[_flat(K) for K in gains]), ca.vertcat(*pivots)])
+
+
+def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+    """The time-varying LQR gains K (N, nu, k) of (A_t, B_t) with stage weights Q (N, k, k) and
+    R, in a CasADi Function built once for each (N, k, nu) (the C kernel's ``sqp_riccati``); None
+    where some R + B'PB is not positive definite (the caller then takes its least-squares route).
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, k, k)
+    B : ndarray, shape (N, k, nu)
+    Q : ndarray, shape (N, k, k)
+        The weights on y_{t+1}.
+    R : ndarray, shape (nu, nu)
+
+    Returns
+    -------
+    ndarray, shape (N, nu, k), or None
+    """
+    N, k, nu = B.shape
+    f = _cached(("riccati", N, k, nu), lambda: _riccati(N, k, nu))
+    for slot, a in zip(f.inputs, (A, B, Q, R)):
+        slot[:] = np.ravel(a)
+    f.evaluate()
+    if not np.all(f.outputs[1] > 0):
+        return None
+    return f.outputs[0].reshape(N, nu, k).copy()
+
+
+class CasadiCost:
+    """The sequence of QPs' nonlinear cost in a CasADi Function, for fixed weights and bounds
+    (:meth:`koopoc.mpc.sqp.SequentialQP.cost` is the reference; the C kernel's ``sqp_cost``).
+
+    Parameters
+    ----------
+    N : int
+        The horizon.
+    output : ndarray, shape (nz, k)
+        What the tracking term reads from y.
+    weights : ndarray, shape (N, nz, nz)
+    angles : sequence of int
+        Output components whose errors are wrapped to (-pi, pi].
+    R : ndarray, shape (nu, nu)
+    R_delta : ndarray, shape (nu, nu), or None
+    C_con : ndarray, shape (nc, k)
+        The constrained rows.
+    x_lo, x_hi : ndarray, shape (nc,)
+    soft : bool
+        Whether the constraints are soft (their violations penalised).
+    slack_weight : float
+    """
+
+    def __init__(self, N, output, weights, angles, R, R_delta, C_con, x_lo, x_hi, soft, slack_weight):
+        nz, k = output.shape
+        nu = R.shape[0]
+        C_con = np.asarray(C_con, dtype=float).reshape(-1, k)
+        lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), (len(C_con),)) for b in (x_lo, x_hi))
+        Y, U = ca.SX.sym("Y", (N + 1) * k), ca.SX.sym("U", N * nu)
+        ref, u_ref, u_prev = ca.SX.sym("ref", N * nz), ca.SX.sym("u_ref", N * nu), ca.SX.sym("u_prev", nu)
+        identity = output.shape[0] == output.shape[1] and np.array_equal(output, np.eye(nz))
+        J = ca.SX(0)
+        for t in range(N):
+            y = Y[(t + 1) * k:(t + 2) * k]
+            e = (y if identity else ca.mtimes(ca.DM(output), y)) - ref[t * nz:(t + 1) * nz]
+            for a in angles:
+                e[a] = ca.atan2(ca.sin(e[a]), ca.cos(e[a]))
+            J += ca.dot(e, ca.mtimes(ca.DM(weights[t]), e))
+            du = U[t * nu:(t + 1) * nu] - u_ref[t * nu:(t + 1) * nu]
+            J += ca.dot(du, ca.mtimes(ca.DM(R), du))
+            if R_delta is not None:
+                rate = U[t * nu:(t + 1) * nu] - (U[(t - 1) * nu:t * nu] if t else u_prev)
+                J += ca.dot(rate, ca.mtimes(ca.DM(R_delta), rate))
+            if soft and len(C_con):
+                c = ca.mtimes(ca.DM(C_con), y)
+                v = ca.fmax(c - ca.DM(hi), 0) + ca.fmax(ca.DM(lo) - c, 0)
+                J += slack_weight * ca.sum1(v * v + v)
+        self._f = _InPlace(ca.Function("sqp_cost", [Y, U, ref, u_ref, u_prev], [J]))
+        self.N = N
+
+    @classmethod
+    def build(cls, N, output, *args):
+        """The cost, or None where the model has more than ``SMALL_STATE`` states (numpy's code
+        then runs: the Function's size grows with the states, its gain shrinks).
+
+        Parameters
+        ----------
+        N : int
+        output : ndarray, shape (nz, k)
+        *args
+            The rest of :class:`CasadiCost`'s parameters.
+        """
+        from .prediction import SMALL_STATE
+
+        return cls(N, output, *args) if output.shape[1] <= SMALL_STATE else None
+
+    def __call__(self, Y, U, reference, u_reference, u_prev) -> float:
+        """The cost of the plan U with states Y; inf where a state is not finite.
+
+        Parameters
+        ----------
+        Y : ndarray, shape (N + 1, k)
+        U : ndarray, shape (N, nu)
+        reference : ndarray, shape (N, nz)
+        u_reference : ndarray, shape (N, nu)
+        u_prev : ndarray, shape (nu,)
+        """
+        if not np.all(np.isfinite(Y)):
+            return np.inf
+        f = self._f
+        for slot, a in zip(f.inputs, (Y, U, reference, u_reference, u_prev)):
+            slot[:] = np.ravel(a)
+        f.evaluate()
+        return float(f.outputs[0][0])

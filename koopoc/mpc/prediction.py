@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import ArgumentError, KoopocError
 from ..koopman.network import ReadOutLift
+from . import fallback
 from .fallback import NumpyKernel
 
 log = logging.getLogger(__name__)
@@ -782,11 +783,14 @@ for large k."""
 
 def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
     """M (N, k, N nu) with M[t] = d y_{t+1} / d U from A (N, k, k) and B (N, k, nu), in the C
-    kernel; None where it is not built or k exceeds ``SMALL_STATE``."""
+    kernel, else in CasADi (:func:`koopoc.mpc.fallback.condense`); None where k exceeds
+    ``SMALL_STATE``."""
     library = kernel_library()[0]
     N, k, nu = B.shape
-    if library is None or k > SMALL_STATE:
+    if k > SMALL_STATE:
         return None
+    if library is None:
+        return fallback.condense(np.asarray(A, dtype=float), np.asarray(B, dtype=float))
     A, B = np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(B, dtype=float)
     M = np.empty((N, k, N * nu))
     library.sqp_condense(N, k, nu, _pointer(A), _pointer(B), _pointer(M))
@@ -855,12 +859,15 @@ def gauss_newton_terms(G, W, e, nu: int, R2, H, g) -> bool:
 
 def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
     """The time-varying LQR gains K (N, nu, k) of (A_t, B_t) with stage weights Q (N, k, k) and R,
-    in the C kernel (:meth:`koopoc.mpc.sqp.SequentialQP.feedback_gains` is the reference); None
-    where it is not built, k exceeds ``SMALL_STATE``, or some R + B'PB is not positive definite."""
+    in the C kernel, else in CasADi (:func:`koopoc.mpc.fallback.riccati_gains`;
+    :meth:`koopoc.mpc.sqp.SequentialQP.feedback_gains` is the reference); None where k exceeds
+    ``SMALL_STATE`` or some R + B'PB is not positive definite."""
     library = kernel_library()[0]
     N, k, nu = B.shape
-    if library is None or k > SMALL_STATE:
+    if k > SMALL_STATE:
         return None
+    if library is None:
+        return fallback.riccati_gains(A, B, Q, R)
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (A, B, Q, R)]
     K, work = np.empty((N, nu, k)), np.empty(3 * k * k + 2 * k * nu + 2 * nu * nu + nu * k)
     if library.sqp_riccati(N, k, nu, *[_pointer(a) for a in arrays], _pointer(K), _pointer(work)):

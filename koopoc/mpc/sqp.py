@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
+from .fallback import CasadiCost
 from .prediction import CompiledCost, condense, gauss_newton_terms, riccati_gains, tracked_rollout
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
@@ -177,8 +178,8 @@ class SequentialQP:
         self._u_lo, self._u_hi = np.tile(u_min, N), np.tile(u_max, N)
         self._x_lo, self._x_hi = np.tile(self.x_lo, N), np.tile(self.x_hi, N)
         self._identity_output = output.shape == (self.k, self.k) and np.array_equal(output, np.eye(self.k))
-        self._compiled_cost = CompiledCost.build(output, weights, self.angles, R, R_delta, self.C_con, self.x_lo,
-                                                 self.x_hi, soft, slack_weight)
+        cost_terms = (weights, self.angles, R, R_delta, self.C_con, self.x_lo, self.x_hi, soft, slack_weight)
+        self._compiled_cost = CompiledCost.build(output, *cost_terms) or CasadiCost.build(horizon, output, *cost_terms)
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
