@@ -174,9 +174,10 @@ class NumpyKernel:
 
     def _batch(self, N: int) -> dict:
         """The Jacobians' arrays for plans of N steps: each layer's input G (width + 1, m), m =
-        N (1 + nt), its first N columns the steps' values and then nt tangents a step (one per
-        state the encoder sees), its last row 1 on the values and 0 on the tangents (the bias
-        in the product); the encoder states' tangents are constant, set here."""
+        N (1 + nt), its first N columns the steps' values, then N for each state the encoder sees
+        (its tangents; in blocks of N, so that scaling them by the activation's slope runs along
+        rows), its last row 1 on the values and 0 on the tangents (the bias in the product); the
+        encoder states' tangents are constant, set here."""
         if N not in self._batches:
             readout, nt = self.readout, len(self.readout.tangent_states)
             m, ne = N * (1 + nt), self._n_enc
@@ -185,9 +186,9 @@ class NumpyKernel:
             G = [np.zeros((w, m)) for w in widths]
             for g in G:
                 g[-1, :N] = 1.0
-            tangents = G[0][:, N:].reshape(-1, N, nt)
+            tangents = G[0][:, N:].reshape(-1, nt, N)
             for p, i in enumerate(self._enc):
-                tangents[p, :, readout.tangent_states.index(i)] = 1.0
+                tangents[p, readout.tangent_states.index(i)] = 1.0
             self._batches[N] = {"G": G, "Z": np.empty((readout.nz, m)), "slope": [np.empty((len(h), N))
                                                                                  for h in self._hidden]}
         return self._batches[N]
@@ -205,10 +206,10 @@ class NumpyKernel:
         G0[:ne, :N] = X[:, self._enc].T
         angles = X[:, self._ang].T
         G0[ne:ne + na, :N], G0[ne + na:ne + 2 * na, :N] = np.sin(angles), np.cos(angles)
-        tangents = G0[:, N:].reshape(-1, N, nt)
+        tangents = G0[:, N:].reshape(-1, nt, N)
         for p, i in enumerate(self._ang):
             q = readout.tangent_states.index(i)
-            tangents[ne + p, :, q], tangents[ne + na + p, :, q] = np.cos(X[:, i]), -np.sin(X[:, i])
+            tangents[ne + p, q], tangents[ne + na + p, q] = G0[ne + na + p, :N], -G0[ne + p, :N]
         last = len(self._layers) - 1
         with one_blas_thread():
             for i, (kind, W, b, _, _) in enumerate(self._layers):
@@ -226,12 +227,12 @@ class NumpyKernel:
                 if i < last:
                     slope = batch["slope"][i]
                     self._activate_with_slope(out[:, :N], slope)
-                    out[:, N:].reshape(-1, N, nt)[...] *= slope[:, :, None]
+                    out[:, N:].reshape(-1, nt, N)[...] *= slope[:, None, :]
         # x+ = sum_i w_i z_i, w = [1, u], the input rows z_i holding C B e_i (the folded bias)
         values = Z[:, :N] + readout.state_term @ X.T
         w = np.hstack([np.ones((N, 1)), U])
         A = np.einsum("ti,irc->trc", w, readout.state_term.reshape(nu + 1, nx, nx))
-        A[:, :, readout.tangent_states] += np.einsum("ti,irtq->trq", w, Z[:, N:].reshape(nu + 1, nx, N, nt))
+        A[:, :, readout.tangent_states] += np.einsum("ti,irqt->trq", w, Z[:, N:].reshape(nu + 1, nx, nt, N))
         return A, values.reshape(nu + 1, nx, N)[1:].transpose(2, 1, 0).copy()
 
     def _dense_columns(self, i: int, n_in: int) -> np.ndarray:
@@ -304,6 +305,23 @@ def _condenser(N: int, k: int, nu: int) -> ca.Function:
         M = ca.horzcat(ca.mtimes(At, M) if t else M, Bt)        # d y_{t+1} / d (u_0 .. u_t)
         blocks.append(_flat(ca.horzcat(M, ca.SX(k, (N - t - 1) * nu))))
     return ca.Function("condense", [A, B], [ca.vertcat(*blocks)])
+
+
+def prepare(N: int, k: int, nu: int) -> None:
+    """Build :func:`condense`'s and :func:`riccati_gains`' Functions for (N, k, nu) now (a few
+    tenths of a second), not in a controller's first step.
+
+    Parameters
+    ----------
+    N : int
+        The horizon.
+    k : int
+        The states.
+    nu : int
+        The inputs.
+    """
+    _cached(("condense", N, k, nu), lambda: _condenser(N, k, nu))
+    _cached(("riccati", N, k, nu), lambda: _riccati(N, k, nu))
 
 
 def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -438,22 +456,6 @@ class CasadiCost:
                 J += slack_weight * ca.sum1(v * v + v)
         self._f = _InPlace(ca.Function("sqp_cost", [Y, U, ref, u_ref, u_prev], [J]))
         self.N = N
-
-    @classmethod
-    def build(cls, N, output, *args):
-        """The cost, or None where the model has more than ``SMALL_STATE`` states (numpy's code
-        then runs: the Function's size grows with the states, its gain shrinks).
-
-        Parameters
-        ----------
-        N : int
-        output : ndarray, shape (nz, k)
-        *args
-            The rest of :class:`CasadiCost`'s parameters.
-        """
-        from .prediction import SMALL_STATE
-
-        return cls(N, output, *args) if output.shape[1] <= SMALL_STATE else None
 
     def __call__(self, Y, U, reference, u_reference, u_prev) -> float:
         """The cost of the plan U with states Y; inf where a state is not finite.

@@ -35,7 +35,6 @@ import numpy as np
 
 from ..errors import ArgumentError, KoopocError
 from ..koopman.network import ReadOutLift
-from . import fallback
 from .fallback import NumpyKernel
 
 log = logging.getLogger(__name__)
@@ -781,16 +780,14 @@ the C kernel: numpy's per-call overhead is most of these products at k = 4, and 
 for large k."""
 
 
-def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
+def condense(A: np.ndarray, B: np.ndarray, library="auto") -> np.ndarray | None:
     """M (N, k, N nu) with M[t] = d y_{t+1} / d U from A (N, k, k) and B (N, k, nu), in the C
-    kernel, else in CasADi (:func:`koopoc.mpc.fallback.condense`); None where k exceeds
-    ``SMALL_STATE``."""
-    library = kernel_library()[0]
+    kernel (``library``; "auto": :func:`kernel_library`'s); None where it is not built or k
+    exceeds ``SMALL_STATE``."""
+    library = kernel_library()[0] if library == "auto" else library
     N, k, nu = B.shape
-    if k > SMALL_STATE:
+    if library is None or k > SMALL_STATE:
         return None
-    if library is None:
-        return fallback.condense(np.asarray(A, dtype=float), np.asarray(B, dtype=float))
     A, B = np.ascontiguousarray(A, dtype=float), np.ascontiguousarray(B, dtype=float)
     M = np.empty((N, k, N * nu))
     library.sqp_condense(N, k, nu, _pointer(A), _pointer(B), _pointer(M))
@@ -841,12 +838,12 @@ class CompiledCost:
                                      a["u_prev"], Cc, lo, hi, self.soft, self.slack_weight, a["e"])
 
 
-def gauss_newton_terms(G, W, e, nu: int, R2, H, g) -> bool:
+def gauss_newton_terms(G, W, e, nu: int, R2, H, g, library="auto") -> bool:
     """Into H[:n, :n] (a column-major view) and g[:n], n = N nu: R2 + 2 sum_t G_t' W_t G_t and
     2 sum_t G_t' W_t e_t, for the condensed sensitivities G (N, nz, n) of the tracked outputs, in
-    the C kernel; False (nothing written) where it is not built. The reference is the numpy code
-    of :meth:`koopoc.mpc.sqp.SequentialQP.iterate`."""
-    library = kernel_library()[0]
+    the C kernel (``library``; "auto": :func:`kernel_library`'s); False (nothing written) where
+    it is not built. The reference is the numpy code of :meth:`koopoc.mpc.sqp.SequentialQP.iterate`."""
+    library = kernel_library()[0] if library == "auto" else library
     N, nz, n = G.shape
     if library is None or not H.flags.f_contiguous or H.shape[0] < n or n != N * nu:
         return False
@@ -857,17 +854,15 @@ def gauss_newton_terms(G, W, e, nu: int, R2, H, g) -> bool:
     return True
 
 
-def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, library="auto") -> np.ndarray | None:
     """The time-varying LQR gains K (N, nu, k) of (A_t, B_t) with stage weights Q (N, k, k) and R,
-    in the C kernel, else in CasADi (:func:`koopoc.mpc.fallback.riccati_gains`;
-    :meth:`koopoc.mpc.sqp.SequentialQP.feedback_gains` is the reference); None where k exceeds
-    ``SMALL_STATE`` or some R + B'PB is not positive definite."""
-    library = kernel_library()[0]
+    in the C kernel (``library``; "auto": :func:`kernel_library`'s;
+    :meth:`koopoc.mpc.sqp.SequentialQP.feedback_gains` is the reference); None where it is not
+    built, k exceeds ``SMALL_STATE``, or some R + B'PB is not positive definite."""
+    library = kernel_library()[0] if library == "auto" else library
     N, k, nu = B.shape
-    if k > SMALL_STATE:
+    if library is None or k > SMALL_STATE:
         return None
-    if library is None:
-        return fallback.riccati_gains(A, B, Q, R)
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (A, B, Q, R)]
     K, work = np.empty((N, nu, k)), np.empty(3 * k * k + 2 * k * nu + 2 * nu * nu + nu * k)
     if library.sqp_riccati(N, k, nu, *[_pointer(a) for a in arrays], _pointer(K), _pointer(work)):

@@ -40,8 +40,9 @@ import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
-from .fallback import CasadiCost
-from .prediction import CompiledCost, condense, gauss_newton_terms, riccati_gains, tracked_rollout
+from . import fallback, prediction
+from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_library, riccati_gains,
+                         tracked_rollout)
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
 
@@ -178,8 +179,16 @@ class SequentialQP:
         self._u_lo, self._u_hi = np.tile(u_min, N), np.tile(u_max, N)
         self._x_lo, self._x_hi = np.tile(self.x_lo, N), np.tile(self.x_hi, N)
         self._identity_output = output.shape == (self.k, self.k) and np.array_equal(output, np.eye(self.k))
+        # where the small dense algebra runs, chosen once (a C kernel built later, or KOOPOC_COMPILE
+        # set later, changes nothing here): the C kernel, else CasADi, numpy for many states
+        self._library = kernel_library()[0]
+        small = self.k <= prediction.SMALL_STATE
+        self.algebra = ("C" if self._library is not None else "CasADi") if small else "numpy"
         cost_terms = (weights, self.angles, R, R_delta, self.C_con, self.x_lo, self.x_hi, soft, slack_weight)
-        self._compiled_cost = CompiledCost.build(output, *cost_terms) or CasadiCost.build(horizon, output, *cost_terms)
+        self._compiled_cost = CompiledCost.build(output, *cost_terms) if self._library is not None else \
+            (fallback.CasadiCost(horizon, output, *cost_terms) if small else None)
+        if self.algebra == "CasADi":
+            fallback.prepare(horizon, self.k, self.nu)
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
@@ -205,7 +214,8 @@ class SequentialQP:
             arrays = getattr(self.dynamics, "jacobian_arrays", None)
             self.linearisation = Linearisation(*arrays(Y, U)) if arrays is not None else \
                 self.dynamics.jacobians_along(Y, U)
-            M = condense(*_stacked(self.linearisation))
+            A, B = _stacked(self.linearisation)
+            M = fallback.condense(A, B) if self.algebra == "CasADi" else condense(A, B, self._library)
             if M is not None:
                 return M
             M = np.zeros((N, self.k, N * nu))
@@ -218,7 +228,9 @@ class SequentialQP:
     def feedback_gains(self) -> list[np.ndarray]:
         """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
         output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
-        compiled = riccati_gains(*_stacked(self.linearisation), self._stage, self.R)
+        A, B = _stacked(self.linearisation)
+        compiled = fallback.riccati_gains(A, B, self._stage, self.R) if self.algebra == "CasADi" else \
+            riccati_gains(A, B, self._stage, self.R, self._library)
         if compiled is not None:
             return list(compiled)
         K = [np.zeros((self.nu, self.k))] * self.N
@@ -321,7 +333,7 @@ class SequentialQP:
         u = U.ravel()
         du_ref = u - u_reference.ravel()
         H, g = self.H, self._qp_in["g"]
-        if not gauss_newton_terms(G, self.weights, e, nu, self._R2_blocks, H, g):
+        if not gauss_newton_terms(G, self.weights, e, nu, self._R2_blocks, H, g, self._library):
             WG = self.weights @ G
             n_out = G.shape[1]
             H[:n_du, :n_du] = 2 * (G.reshape(N * n_out, n_du).T @ WG.reshape(N * n_out, n_du)) + self._R2_blocks
