@@ -38,6 +38,16 @@ def one_blas_thread():
     return _blas()
 
 
+def _nan_max(a: float, b: float) -> float:
+    """max(a, b), NaN where either is (``numpy.maximum``'s)."""
+    return a if a != a or a >= b else b
+
+
+def _nan_min(a: float, b: float) -> float:
+    """min(a, b), NaN where either is (``numpy.minimum``'s)."""
+    return a if a != a or a <= b else b
+
+
 class NumpyKernel:
     """A folded network (:class:`ReadOutLift`) and C B packed for rollouts one state at a time in
     numpy, with the calls of the C kernel (``rollout``, ``tracked``, ``jacobians``).
@@ -71,7 +81,7 @@ class NumpyKernel:
         self._h = [np.empty(w + 1) for w in hidden[:-1]] + ([np.empty(hidden[-1] + nx + 1)] if hidden else [])
         for h in self._h:
             h[-1] = 1.0
-        self._t = [np.empty(w) for w in hidden]
+        self._t, self._zeros = [np.empty(w) for w in hidden], [np.zeros(w) for w in hidden]
         self._z = np.empty(readout.nz)
         self._state = self._h[-1][hidden[-1]:-1] if hidden else self._g[n_enc + 2 * n_ang:-1]
         self._layers = []       # (kind, weights, bias or None, input, output)
@@ -97,14 +107,15 @@ class NumpyKernel:
         self._n_enc, self._n_ang = n_enc, n_ang
         self._batches = {}
 
-    def _activate(self, h: np.ndarray, t: np.ndarray) -> None:
-        """activation(h) in place; t is scratch of h's size."""
+    def _activate(self, h: np.ndarray, t: np.ndarray, zeros: np.ndarray) -> None:
+        """activation(h) in place; t is scratch of h's size, zeros as many zeros (against an
+        array, not the scalar 0, a call takes two thirds of the time)."""
         if self.activation == "elu":    # expm1(h) >= h: the max is h for h > 0, expm1(h) below
-            np.minimum(h, 0.0, out=t)
+            np.minimum(h, zeros, out=t)
             np.expm1(t, out=t)
             np.maximum(h, t, out=h)
         elif self.activation == "relu":
-            np.maximum(h, 0.0, out=h)
+            np.maximum(h, zeros, out=h)
         else:
             np.tanh(h, out=h)
 
@@ -130,7 +141,7 @@ class NumpyKernel:
             else:
                 out[:] = W.apply(source[:, None])[:, 0] + W.b
             if i < last:
-                self._activate(self._hidden[i], self._t[i])
+                self._activate(self._hidden[i], self._t[i], self._zeros[i])
         return self._z
 
     def rollout(self, x0, U) -> np.ndarray:
@@ -149,7 +160,7 @@ class NumpyKernel:
         """:func:`koopoc.mpc.prediction.tracked_rollout` on this network: (inputs applied, states)."""
         U, gains = np.asarray(U, dtype=float), np.asarray(gains, dtype=float)
         n, nu = len(U), self.nu
-        offsets = U - np.einsum("tij,tj->ti", gains, np.asarray(targets, dtype=float)[:n])    # U_t - K_t T_t
+        targets = np.asarray(targets, dtype=float)[:n]
         X, weights = np.empty((n + 1, self.nx)), np.ones((n, nu + 1))
         X[0] = x0
         tracked = weights[:, 1:]
@@ -158,10 +169,14 @@ class NumpyKernel:
             np.broadcast_to(np.asarray(u_max, dtype=float), (nu,))
         du = None if du_max is None else np.broadcast_to(np.asarray(du_max, dtype=float), (nu,))
         u_last = np.asarray(u_prev, dtype=float)
+        if nu == 1:     # in Python floats: a third of a step's numpy calls
+            self._tracked_one_input(X, weights, U[:, 0].tolist(), gains[:, 0], targets, float(u_min[0]),
+                                    float(u_max[0]), None if du is None else float(du[0]), float(u_last[0]), z)
+            return tracked.copy(), X
         for t in range(n):
             u = tracked[t]
-            np.dot(gains[t], X[t], out=u)
-            u += offsets[t]
+            np.dot(gains[t], X[t] - targets[t], out=u)
+            u += U[t]
             if du is None:      # np.clip's order: the lower bound first, NaN kept
                 np.minimum(np.maximum(u, u_min, out=u), u_max, out=u)
             else:
@@ -171,6 +186,17 @@ class NumpyKernel:
             self._value(X[t])
             np.dot(weights[t], z, out=X[t + 1])
         return tracked.copy(), X
+
+    def _tracked_one_input(self, X, weights, U, gains, targets, u_min, u_max, du, u_last, z) -> None:
+        """:meth:`tracked` for one input, the clipping in floats as numpy's (NaN propagated)."""
+        for t in range(len(U)):
+            lo, hi = u_min, u_max
+            if du is not None:
+                lo, hi = _nan_max(lo, u_last - du), _nan_min(hi, u_last + du)
+            u = _nan_min(_nan_max(U[t] + float(np.dot(gains[t], X[t] - targets[t])), lo), hi)
+            weights[t, 1] = u_last = u
+            self._value(X[t])
+            np.dot(weights[t], z, out=X[t + 1])
 
     def _batch(self, N: int) -> dict:
         """The Jacobians' arrays for plans of N steps: each layer's input G (width + 1, m), m =
