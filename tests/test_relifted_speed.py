@@ -12,7 +12,7 @@ import koopoc as kp
 from koopoc.errors import KoopocError
 from koopoc.koopman.ensemble import average
 from koopoc.koopman.network import DenseLift, ReadOutLift, dense_blocks
-from koopoc.mpc import prediction
+from koopoc.mpc import fallback, prediction
 from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, tracked_rollout
 from koopoc.mpc.sqp import _least_squares
 
@@ -57,6 +57,10 @@ def _models():
     scaling = dict(x_mean=np.zeros(4), x_std=np.array([0.6, 0.6, 2.4, 4.8]))
     out["average of two"] = average([_model(_network(rng, **scaling), rng), _model(_network(rng, **scaling), rng)])
     out["linear"] = _model(_network(rng), rng, bilinear=False)
+    other = np.random.default_rng(8)        # layers the numpy fallback runs block by block, or none hidden
+    out["average, unequal widths"] = average([_model(_network(other, widths=(8, 6), **scaling), other),
+                                              _model(_network(other, **scaling), other)])
+    out["one layer"] = _model(_network(other, widths=()), other)
     return out
 
 
@@ -204,7 +208,7 @@ def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_path
     monkeypatch.setenv("KOOPOC_COMPILE", "0")
     paths["numpy"] = _mpc(model)
     monkeypatch.delenv("KOOPOC_COMPILE")
-    assert not paths["numpy"].engine.sqp.dynamics.compiled
+    assert not paths["numpy"].engine.sqp.dynamics.compiled and paths["numpy"].engine.sqp.algebra == "CasADi"
     assert paths["compiled"].engine.sqp.dynamics.compiled == (prediction.kernel_library()[0] is not None)
     plant = ReliftedPrediction(model, 1)
     x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
@@ -396,3 +400,180 @@ def test_the_compiled_gauss_newton_terms_equal_numpy_s(nu):
     np.testing.assert_allclose(H[:n, :n], R2 + 2 * G.reshape(-1, n).T @ WG.reshape(-1, n), rtol=1e-13, atol=1e-12)
     np.testing.assert_allclose(g[:n], 2 * WG.reshape(-1, n).T @ e.ravel(), rtol=1e-13, atol=1e-12)
     assert np.all(np.isnan(H[n:, :])) and np.all(np.isnan(H[:, n:])) and np.all(np.isnan(g[n:]))   # nothing else
+
+
+# -- the fallback without a C compiler (koopoc.mpc.fallback) ---------------------------------------
+def test_the_numpy_fallback_runs_each_kind_of_layer():
+    """Dense layers, a stacked ensemble's equal diagonal blocks (one batched product), unequal
+    blocks (one product each) and a network without a hidden layer: each kind the fallback runs
+    is among the models that every test above checks against the reference."""
+    kinds = {name: [layer[0] for layer in NetworkReliftedPrediction(model, compiled=False).fallback._layers]
+             for name, model in MODELS.items()}
+    assert kinds["elu, nu=1"] == ["dense", "dense", "dense"]
+    assert kinds["average of two"] == ["dense", "stacked", "dense"]
+    assert kinds["average, unequal widths"] == ["dense", "blocks", "dense"]
+    assert kinds["one layer"] == ["dense"]
+
+
+@pytest.mark.parametrize("name", ["elu, nu=2", "tanh, nu=1", "average of two", "average, unequal widths"])
+def test_the_numpy_jacobians_hold_over_a_long_horizon(name):
+    model = MODELS[name]
+    fast, reference = NetworkReliftedPrediction(model, compiled=False), ReliftedPrediction(model, 150)
+    x0, U = _plan(model, n=150, seed=5)
+    U = 0.2 * U
+    X = reference.rollout(x0, U)
+    assert np.all(np.isfinite(X))
+    np.testing.assert_allclose(fast.rollout(x0, U), X, rtol=0, atol=ATOL)
+    for (A_f, B_f), (A_r, B_r) in zip(fast.jacobians_along(X, U), reference.jacobians_along(X, U)):
+        np.testing.assert_allclose(A_f, A_r, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(B_f, B_r, rtol=0, atol=ATOL)
+
+
+def test_the_numpy_rollout_overflows_to_non_finite_states_without_an_error():
+    """An overflowing state reaches the angle's sin and cos as inf (math.sin raises on it): the
+    rollout and the tracked rollout go on non-finite, as the C kernel's do."""
+    model = MODELS["tanh, nu=1"]
+    huge = kp.LiftedModel(model.lift_function, model.decode_function, model.A * 1e80, model.B, model.C,
+                          dt=model.dt, N=model.N, angles=model.angles, lift_network=model.lift_network)
+    fast = NetworkReliftedPrediction(huge, compiled=False)
+    x0, U = _plan(model, n=8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        X = fast.rollout(x0, U)
+        tracked, X_t = fast.tracked_rollout(x0, U, np.zeros((8, 1, 4)), X[1:], np.full(1, -1.0), np.full(1, 1.0),
+                                            None, np.zeros(1))
+    assert np.isfinite(X[1]).all() and not np.isfinite(X).all() and not np.isfinite(X_t).all()
+
+
+@pytest.mark.parametrize("nu", [1, 2])
+def test_the_casadi_condensing_and_riccati_recursion_equal_numpy_s(nu, monkeypatch):
+    """Without the C kernel the sequence of QPs condenses and runs its Riccati recursion in
+    CasADi: against its numpy code (SMALL_STATE = 0)."""
+    from koopoc.mpc.sqp import SequentialQP
+
+    rng = np.random.default_rng(11)
+    N, k = 9, 4
+    A, B = rng.normal(scale=0.6, size=(N, k, k)), rng.normal(size=(N, k, nu))
+    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, k)) for _ in range(N)])
+
+    class Fixed:
+        k, C = 4, np.eye(4)
+
+        def __init__(self):
+            self.nu = nu
+
+        def jacobians_along(self, Y, U):
+            return list(zip(A, B))
+
+    def sqp():
+        return SequentialQP(Fixed(), N, np.eye(k), weights, (), 0.1 * np.eye(nu), None, np.full(nu, -1.0),
+                            np.full(nu, 1.0), None, np.array([], dtype=int), np.full(k, -np.inf),
+                            np.full(k, np.inf), True, 1e4, "daqp", {})
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    casadi = sqp()
+    assert casadi.algebra == "CasADi"
+    M = casadi.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
+    K = casadi.feedback_gains()
+    monkeypatch.setattr(prediction, "SMALL_STATE", 0)
+    reference = sqp()
+    assert reference.algebra == "numpy"
+    np.testing.assert_allclose(M, reference.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu))), rtol=0,
+                               atol=1e-12)
+    for K_c, K_r in zip(K, reference.feedback_gains()):
+        np.testing.assert_allclose(K_c, K_r, rtol=0, atol=1e-10)
+
+
+def test_the_casadi_riccati_recursion_leaves_a_semi_definite_problem_to_least_squares():
+    N, k = 4, 4
+    A, B, Q = np.tile(np.eye(k), (N, 1, 1)), np.zeros((N, k, 1)), np.tile(np.eye(k), (N, 1, 1))
+    assert fallback.riccati_gains(A, B, Q, np.zeros((1, 1))) is None      # R + B'PB = 0
+    assert fallback.riccati_gains(A, B + 1.0, Q, np.zeros((1, 1))) is not None
+
+
+@pytest.mark.parametrize("case", ["state output, soft", "lifted output, rate weight, hard"])
+def test_the_casadi_cost_equals_numpy_s(case, monkeypatch):
+    """The nonlinear cost without the C kernel, in CasADi, against its numpy code (the cases of
+    the compiled cost's test)."""
+    from koopoc.mpc.sqp import SequentialQP
+
+    rng = np.random.default_rng(13)
+    N, k, nu = 7, 5, 2
+    output = np.eye(k)[:4] if case.startswith("lifted") else np.eye(k)
+    nz = output.shape[0]
+    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, nz)) for _ in range(N)])
+    R, R_delta = np.diag([0.1, 0.2]), (np.diag([0.3, 0.05]) if "rate" in case else None)
+
+    class Dynamics:
+        C = np.eye(k)
+
+        def __init__(self):
+            self.k, self.nu = k, nu
+
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
+                       np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
+                       "hard" not in case, 1e3, "daqp", {})
+    assert isinstance(sqp._compiled_cost, fallback.CasadiCost)
+    Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
+    reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
+    expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
+    assert sqp._cost(Y, U, reference, u_reference, u_prev) == pytest.approx(expected, rel=1e-13)
+    Y[3, 1] = np.inf
+    assert sqp._cost(Y, U, reference, u_reference, u_prev) == np.inf == sqp._numpy_cost(Y, U, reference,
+                                                                                        u_reference, u_prev)
+
+
+@needs_kernel
+def test_a_controller_built_without_the_kernel_stays_on_its_fallback(monkeypatch):
+    """Where the small algebra runs is chosen when the controller is built: one built under
+    KOOPOC_COMPILE=0 keeps CasADi's routines after the variable is gone, and the compiled
+    controller keeps C's."""
+    model = MODELS["elu, nu=1"]
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    without = _mpc(model)
+    monkeypatch.delenv("KOOPOC_COMPILE")
+    with_kernel = _mpc(model)
+    calls = []
+    for name in ("condense", "riccati_gains"):
+        monkeypatch.setattr(fallback, name, (lambda f, n: lambda *a: calls.append(n) or f(*a))(getattr(fallback, name),
+                                                                                             name))
+    x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
+    for _ in range(2):
+        np.testing.assert_allclose(without(x, ref), with_kernel(x, ref), rtol=0, atol=1e-7)
+    assert without.engine.sqp.algebra == "CasADi" and with_kernel.engine.sqp.algebra == "C"
+    assert isinstance(without.engine.sqp._compiled_cost, fallback.CasadiCost)
+    assert isinstance(with_kernel.engine.sqp._compiled_cost, prediction.CompiledCost)
+    assert {"condense", "riccati_gains"} <= set(calls)
+    n_calls = len(calls)
+    with_kernel(x, ref)
+    assert len(calls) == n_calls        # the compiled controller called none of them
+
+
+@pytest.mark.parametrize("name", ["elu, nu=2", "relu, nu=1", "tanh, nu=1", "average, unequal widths", "one layer"])
+def test_the_numpy_jacobians_along_its_own_rollouts_reuse_them_and_stay_right(name, monkeypatch):
+    """Along one of its last rollouts (plain or tracked) the fallback pushes only the tangents,
+    with that rollout's activations; along a plan whose record is gone, the whole batch: the
+    reference's Jacobians either way."""
+    model = MODELS[name]
+    fast, reference = NetworkReliftedPrediction(model, compiled=False), ReliftedPrediction(model, 12)
+    kernel, routes = fast.fallback, []
+    for route in ("_tangents_along", "_full_batch"):
+        monkeypatch.setattr(kernel, route, (lambda f, r: lambda *a: routes.append(r) or f(*a))(getattr(kernel, route),
+                                                                                             route))
+    x0, U = _plan(model)
+    rng = np.random.default_rng(6)
+    gains = rng.normal(scale=0.5, size=(len(U), model.nu, 4))
+
+    def check(X, route):
+        del routes[:]
+        for (A_f, B_f), (A_r, B_r) in zip(fast.jacobians_along(X, U), reference.jacobians_along(X, U)):
+            np.testing.assert_allclose(A_f, A_r, rtol=0, atol=ATOL)
+            np.testing.assert_allclose(B_f, B_r, rtol=0, atol=ATOL)
+        assert routes == [route]
+    X = fast.rollout(x0, U)
+    X_t = fast.tracked_rollout(x0, U, gains, X[1:], np.full(model.nu, -1.0), np.full(model.nu, 1.2), None,
+                               np.zeros(model.nu))[1]
+    check(X, "_tangents_along")
+    check(X_t, "_tangents_along")
+    for i in range(fallback.RECORDS):       # X's record is overwritten
+        fast.rollout(x0, 0.5 * U + 0.1 * i)
+    check(X, "_full_batch")

@@ -23,19 +23,8 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..errors import ArgumentError
+from ..koopman.edmd import one_blas_thread
 from ..koopman.network import ReadOutLift
-
-_blas = None
-
-
-def one_blas_thread():
-    """BLAS on one thread while the context lasts (:func:`koopoc.koopman.edmd.one_blas_thread`)."""
-    global _blas
-    if _blas is None:
-        from ..koopman.edmd import one_blas_thread as limit
-        _blas = limit
-    return _blas()
 
 
 def _nan_max(a: float, b: float) -> float:
@@ -46,6 +35,12 @@ def _nan_max(a: float, b: float) -> float:
 def _nan_min(a: float, b: float) -> float:
     """min(a, b), NaN where either is (``numpy.minimum``'s)."""
     return a if a != a or a <= b else b
+
+
+RECORDS = 4
+"""Rollouts whose activations :class:`NumpyKernel` keeps for the Jacobians along them: a step's
+warm start rolls out two plans and linearises about either, then each QP about its line
+search's last trial."""
 
 
 class NumpyKernel:
@@ -78,34 +73,43 @@ class NumpyKernel:
         cb_rows = np.concatenate([np.zeros(nx), self.CB.T.ravel()])
         self._g = np.zeros(n_enc + 2 * n_ang + (nx if n_layers == 1 else 0) + 1)
         self._g[-1] = 1.0
-        self._h = [np.empty(w + 1) for w in hidden[:-1]] + ([np.empty(hidden[-1] + nx + 1)] if hidden else [])
-        for h in self._h:
-            h[-1] = 1.0
+        self._hidden_widths = hidden
         self._t, self._zeros = [np.empty(w) for w in hidden], [np.zeros(w) for w in hidden]
-        self._z = np.empty(readout.nz)
-        self._state = self._h[-1][hidden[-1]:-1] if hidden else self._g[n_enc + 2 * n_ang:-1]
-        self._layers = []       # (kind, weights, bias or None, input, output)
+        self._layers = []       # (kind, weights, bias or None): what a step computes
+        self._tangent_weights = []      # what the Jacobians' tangents go through: no bias, no state term
         for i, layer in enumerate(layers):
-            source = self._g if i == 0 else self._h[i - 1]
-            out = self._z if i == n_layers - 1 else self._h[i][:hidden[i]]
+            n_in = len(self._g) - 1 - (nx if n_layers == 1 else 0) if i == 0 else hidden[i - 1]
             if i == n_layers - 1:
                 W = first if i == 0 else layer.W
                 bias = first_bias if i == 0 else layer.b
-                self._layers.append(("dense", np.hstack([W, readout.state_term, (bias + cb_rows)[:, None]]),
-                                     None, source, out))
+                self._layers.append(("dense", np.hstack([W, readout.state_term, (bias + cb_rows)[:, None]]), None))
+                self._tangent_weights.append(np.ascontiguousarray(W[:, :n_in]))
             elif i == 0:
-                self._layers.append(("dense", np.hstack([first, first_bias[:, None]]), None, source, out))
+                self._layers.append(("dense", np.hstack([first, first_bias[:, None]]), None))
+                self._tangent_weights.append(first)
             elif layer.stacked is not None:
                 nb, r, c = layer.stacked.shape
-                self._layers.append(("stacked", layer.stacked, layer.b.reshape(nb, r, 1),
-                                     source[:hidden[i - 1]].reshape(nb, c, 1), out.reshape(nb, r, 1)))
+                self._layers.append(("stacked", layer.stacked, layer.b.reshape(nb, r, 1)))
+                self._tangent_weights.append(layer.stacked)
             elif layer.dense:
-                self._layers.append(("dense", np.hstack([layer.W, layer.b[:, None]]), None, source, out))
+                self._layers.append(("dense", np.hstack([layer.W, layer.b[:, None]]), None))
+                self._tangent_weights.append(layer.W)
             else:
-                self._layers.append(("blocks", layer, None, source[:hidden[i - 1]], out))
-        self._hidden = [self._h[i][:w] for i, w in enumerate(hidden)]
+                self._layers.append(("blocks", layer, None))
+                self._tangent_weights.append(layer)
         self._n_enc, self._n_ang = n_enc, n_ang
         self._batches = {}
+        self._records, self._next_record = {}, 0
+
+    def _record(self, N: int) -> "_Record":
+        """The next of ``RECORDS`` rollouts' buffers (oldest first) for N steps."""
+        slot = self._next_record
+        self._next_record = (slot + 1) % RECORDS
+        if (slot, N) not in self._records:
+            self._records[(slot, N)] = _Record(self, N)
+        record = self._records[(slot, N)]
+        record.X = None
+        return record
 
     def _activate(self, h: np.ndarray, t: np.ndarray, zeros: np.ndarray) -> None:
         """activation(h) in place; t is scratch of h's size, zeros as many zeros (against an
@@ -119,8 +123,9 @@ class NumpyKernel:
         else:
             np.tanh(h, out=h)
 
-    def _value(self, x: np.ndarray) -> np.ndarray:
-        """z (nz,) for one state x (nx,), C B folded into the input rows; a view of a buffer."""
+    def _value(self, x: np.ndarray, step: tuple) -> None:
+        """z (nz,) for one state x (nx,), C B folded into the input rows, into ``step``'s buffers
+        (a :class:`_Record`'s views for one step)."""
         g, ne, na = self._g, self._n_enc, self._n_ang
         for p, i in enumerate(self._enc):
             g[p] = x[i]
@@ -130,9 +135,9 @@ class NumpyKernel:
                 g[ne + p], g[ne + na + p] = math.sin(a), math.cos(a)
             except ValueError:      # an overflowed state: the prediction goes on non-finite, as numpy's
                 g[ne + p] = g[ne + na + p] = math.nan
-        self._state[:] = x
-        last = len(self._layers) - 1
-        for i, (kind, W, b, source, out) in enumerate(self._layers):
+        state, views = step[0], step[1]
+        state[:] = x
+        for i, ((kind, W, b), (source, out, hidden)) in enumerate(zip(self._layers, views)):
             if kind == "dense":
                 np.dot(W, source, out=out)
             elif kind == "stacked":
@@ -140,9 +145,8 @@ class NumpyKernel:
                 out += b
             else:
                 out[:] = W.apply(source[:, None])[:, 0] + W.b
-            if i < last:
-                self._activate(self._hidden[i], self._t[i], self._zeros[i])
-        return self._z
+            if hidden is not None:
+                self._activate(hidden, self._t[i], self._zeros[i])
 
     def rollout(self, x0, U) -> np.ndarray:
         """X (N + 1, nx): x0 and the states along U (N, nu)."""
@@ -150,10 +154,11 @@ class NumpyKernel:
         X = np.empty((len(U) + 1, self.nx))
         X[0] = x0
         weights = np.hstack([np.ones((len(U), 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
-        z = self._z.reshape(self.nu + 1, self.nx)
-        for t in range(len(U)):
-            self._value(X[t])
-            np.dot(weights[t], z, out=X[t + 1])
+        record = self._record(len(U))
+        for t, step in enumerate(record.steps):
+            self._value(X[t], step)
+            np.dot(weights[t], step[2], out=X[t + 1])
+        record.X = X.copy()
         return X
 
     def tracked(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
@@ -164,16 +169,18 @@ class NumpyKernel:
         X, weights = np.empty((n + 1, self.nx)), np.ones((n, nu + 1))
         X[0] = x0
         tracked = weights[:, 1:]
-        z = self._z.reshape(nu + 1, self.nx)
+        record = self._record(n)
         u_min, u_max = np.broadcast_to(np.asarray(u_min, dtype=float), (nu,)), \
             np.broadcast_to(np.asarray(u_max, dtype=float), (nu,))
         du = None if du_max is None else np.broadcast_to(np.asarray(du_max, dtype=float), (nu,))
         u_last = np.asarray(u_prev, dtype=float)
         if nu == 1:     # in Python floats: a third of a step's numpy calls
             self._tracked_one_input(X, weights, U[:, 0].tolist(), gains[:, 0], targets, float(u_min[0]),
-                                    float(u_max[0]), None if du is None else float(du[0]), float(u_last[0]), z)
+                                    float(u_max[0]), None if du is None else float(du[0]), float(u_last[0]),
+                                    record.steps)
+            record.X = X.copy()
             return tracked.copy(), X
-        for t in range(n):
+        for t, step in enumerate(record.steps):
             u = tracked[t]
             np.dot(gains[t], X[t] - targets[t], out=u)
             u += U[t]
@@ -183,87 +190,127 @@ class NumpyKernel:
                 np.minimum(np.maximum(u, np.maximum(u_min, u_last - du), out=u),
                            np.minimum(u_max, u_last + du), out=u)
             u_last = u
-            self._value(X[t])
-            np.dot(weights[t], z, out=X[t + 1])
+            self._value(X[t], step)
+            np.dot(weights[t], step[2], out=X[t + 1])
+        record.X = X.copy()
         return tracked.copy(), X
 
-    def _tracked_one_input(self, X, weights, U, gains, targets, u_min, u_max, du, u_last, z) -> None:
+    def _tracked_one_input(self, X, weights, U, gains, targets, u_min, u_max, du, u_last, steps) -> None:
         """:meth:`tracked` for one input, the clipping in floats as numpy's (NaN propagated)."""
-        for t in range(len(U)):
+        for t, step in enumerate(steps):
             lo, hi = u_min, u_max
             if du is not None:
                 lo, hi = _nan_max(lo, u_last - du), _nan_min(hi, u_last + du)
             u = _nan_min(_nan_max(U[t] + float(np.dot(gains[t], X[t] - targets[t])), lo), hi)
             weights[t, 1] = u_last = u
-            self._value(X[t])
-            np.dot(weights[t], z, out=X[t + 1])
+            self._value(X[t], step)
+            np.dot(weights[t], step[2], out=X[t + 1])
 
     def _batch(self, N: int) -> dict:
-        """The Jacobians' arrays for plans of N steps: each layer's input G (width + 1, m), m =
-        N (1 + nt), its first N columns the steps' values, then N for each state the encoder sees
+        """The Jacobians' arrays for plans of N steps. Each layer's input G (width + 1, m), m =
+        N (1 + nt): its first N columns the steps' values, then N for each state the encoder sees
         (its tangents; in blocks of N, so that scaling them by the activation's slope runs along
-        rows), its last row 1 on the values and 0 on the tangents (the bias in the product); the
+        rows), its last row 1 on the values and 0 on the tangents (the bias in the product). The
         encoder states' tangents are constant, set here."""
         if N not in self._batches:
             readout, nt = self.readout, len(self.readout.tangent_states)
-            m, ne = N * (1 + nt), self._n_enc
+            m = N * (1 + nt)
             widths = [len(self._g) - (self.nx if len(self._layers) == 1 else 0)] + \
-                [len(h) + 1 for h in self._hidden]
+                [w + 1 for w in self._hidden_widths]
             G = [np.zeros((w, m)) for w in widths]
             for g in G:
                 g[-1, :N] = 1.0
             tangents = G[0][:, N:].reshape(-1, nt, N)
             for p, i in enumerate(self._enc):
                 tangents[p, readout.tangent_states.index(i)] = 1.0
-            self._batches[N] = {"G": G, "Z": np.empty((readout.nz, m)), "slope": [np.empty((len(h), N))
-                                                                                 for h in self._hidden]}
+            self._batches[N] = {"G": G, "Z": np.empty((readout.nz, m)),
+                                "slope": [np.empty((w, N)) for w in self._hidden_widths]}
         return self._batches[N]
 
-    def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
-        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U (N, nu): forward
-        through the layers, every step's value and tangents in one product a layer."""
-        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
-        N, nx, nu = len(U), self.nx, self.nu
-        readout, nt, ne, na = self.readout, len(self.readout.tangent_states), self._n_enc, self._n_ang
-        batch = self._batch(N)
-        G, Z = batch["G"], batch["Z"]
-        X = X[:N]
-        G0 = G[0]
+    def _angle_tangents(self, X: np.ndarray, G0: np.ndarray, N: int) -> None:
+        """The encoder's input at the N states X into G0's value columns, and the tangents of
+        its sin and cos features (the encoder states' are constant)."""
+        ne, na, nt = self._n_enc, self._n_ang, len(self.readout.tangent_states)
         G0[:ne, :N] = X[:, self._enc].T
         angles = X[:, self._ang].T
         G0[ne:ne + na, :N], G0[ne + na:ne + 2 * na, :N] = np.sin(angles), np.cos(angles)
         tangents = G0[:, N:].reshape(-1, nt, N)
         for p, i in enumerate(self._ang):
-            q = readout.tangent_states.index(i)
+            q = self.readout.tangent_states.index(i)
             tangents[ne + p, q], tangents[ne + na + p, q] = G0[ne + na + p, :N], -G0[ne + p, :N]
-        last = len(self._layers) - 1
+
+    def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
+        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U (N, nu): forward
+        through the layers, every step's value and tangents in one product a layer. Where X is
+        one of the last ``RECORDS`` rollouts (the SQP linearises about the plan it just rolled
+        out), its values and activations are that rollout's, and only the tangents are pushed."""
+        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
+        N, nx, nu = len(U), self.nx, self.nu
+        readout, nt = self.readout, len(self.readout.tangent_states)
+        X = X[:N]
+        record = next((r for r in self._records.values() if r.N == N and r.X is not None
+                       and np.array_equal(r.X[:N], X)), None)
         with one_blas_thread():
-            for i, (kind, W, b, _, _) in enumerate(self._layers):
-                out = Z if i == last else G[i + 1][:-1]
-                source = G[i]
-                if kind == "dense":
-                    cols = self._dense_columns(i, source.shape[0])
-                    np.dot(cols, source, out=out)
-                elif kind == "stacked":
-                    nb, r, c = W.shape
-                    np.matmul(W, source[:-1].reshape(nb, c, -1), out=out.reshape(nb, r, -1))
-                    out[:, :N] += b.reshape(-1, 1)
-                else:
-                    out[:] = W.apply(source[:-1]) + np.outer(W.b, source[-1])
-                if i < last:
-                    slope = batch["slope"][i]
-                    self._activate_with_slope(out[:, :N], slope)
-                    out[:, N:].reshape(-1, nt, N)[...] *= slope[:, None, :]
+            Z, values = self._tangents_along(record, X, N) if record is not None else self._full_batch(X, N)
         # x+ = sum_i w_i z_i, w = [1, u], the input rows z_i holding C B e_i (the folded bias)
-        values = Z[:, :N] + readout.state_term @ X.T
         w = np.hstack([np.ones((N, 1)), U])
         A = np.einsum("ti,irc->trc", w, readout.state_term.reshape(nu + 1, nx, nx))
-        A[:, :, readout.tangent_states] += np.einsum("ti,irqt->trq", w, Z[:, N:].reshape(nu + 1, nx, nt, N))
+        A[:, :, readout.tangent_states] += np.einsum("ti,irqt->trq", w, Z.reshape(nu + 1, nx, nt, N))
         return A, values.reshape(nu + 1, nx, N)[1:].transpose(2, 1, 0).copy()
 
+    def _full_batch(self, X: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the tangents of z (nz, nt N), z (nz, N)) at the states X, values and tangents together."""
+        batch = self._batch(N)
+        G, Z = batch["G"], batch["Z"]
+        self._angle_tangents(X, G[0], N)
+        nt, last = len(self.readout.tangent_states), len(self._layers) - 1
+        for i, (kind, W, b) in enumerate(self._layers):
+            out, source = (Z if i == last else G[i + 1][:-1]), G[i]
+            if kind == "dense":
+                np.dot(self._dense_columns(i, source.shape[0]), source, out=out)
+            elif kind == "stacked":
+                nb, r, c = W.shape
+                np.matmul(W, source[:-1].reshape(nb, c, -1), out=out.reshape(nb, r, -1))
+                out[:, :N] += b.reshape(-1, 1)
+            else:
+                out[:] = W.apply(source[:-1]) + np.outer(W.b, source[-1])
+            if i < last:
+                slope = batch["slope"][i]
+                self._activate_with_slope(out[:, :N], slope)
+                out[:, N:].reshape(-1, nt, N)[...] *= slope[:, None, :]
+        return Z[:, N:], Z[:, :N] + self.readout.state_term @ X.T
+
+    def _tangents_along(self, record: "_Record", X: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_full_batch` for a recorded rollout: its z and activations, the tangents alone."""
+        batch = self._batch(N)
+        G0 = batch["G"][0]
+        self._angle_tangents(X, G0, N)
+        nt, last = len(self.readout.tangent_states), len(self._layers) - 1
+        T = G0[:-1, N:]
+        for i, (kind, W) in enumerate(zip((k for k, _, _ in self._layers), self._tangent_weights)):
+            if kind == "dense":
+                T = W @ T
+            elif kind == "stacked":
+                nb, r, c = W.shape
+                T = np.matmul(W, T.reshape(nb, c, -1)).reshape(nb * r, -1)
+            else:
+                T = W.apply(T)
+            if i < last:
+                T.reshape(-1, nt, N)[...] *= self._slope(record.hidden[i][:N, :self._hidden_widths[i]].T)[:, None, :]
+        return T, record.Z[:N].T
+
+    def _slope(self, a: np.ndarray) -> np.ndarray:
+        """The activation's derivative from its values a: exp(h) = ELU(h) + 1 where h <= 0 (the
+        batch's own slope), 1 above; h > 0 where ReLU(h) > 0; 1 - tanh(h)^2."""
+        if self.activation == "elu":
+            return np.minimum(a + 1.0, 1.0)
+        if self.activation == "relu":
+            return (a > 0).astype(float)
+        return 1.0 - a * a
+
     def _dense_columns(self, i: int, n_in: int) -> np.ndarray:
-        """Layer i's folded weights for the batch's input [h, 1]: without the state's columns,
-        which the batch adds outside (the last layer's [h, x, 1] of a rollout)."""
+        """Layer i's folded weights for the batch's input [h, 1]: without the state's columns of
+        the last layer's (its input [h, x, 1] in a rollout), which the batch adds outside."""
         key = ("columns", i)
         if key not in self._batches:
             W = self._layers[i][1]
@@ -285,6 +332,38 @@ class NumpyKernel:
             np.tanh(h, out=h)
             np.multiply(h, h, out=slope)
             np.subtract(1.0, slope, out=slope)
+
+
+class _Record:
+    """One rollout's buffers for N steps, kept for the Jacobians along it: each hidden layer's
+    activations (N, width + 1), the last with the state too (its input [h, x, 1]), z (N, nz),
+    the states (``X``, set when the rollout is done), and each step's views of them
+    ``(state, [(input, output, activation or None) a layer], z as (1 + nu, nx))``."""
+
+    def __init__(self, kernel: NumpyKernel, N: int):
+        nx, widths = kernel.nx, kernel._hidden_widths
+        self.N, self.X = N, None
+        self.hidden = [np.empty((N, w + 1)) for w in widths[:-1]] + ([np.empty((N, widths[-1] + nx + 1))]
+                                                                    if widths else [])
+        for h in self.hidden:
+            h[:, -1] = 1.0
+        self.Z = np.empty((N, kernel.readout.nz))
+        self.steps = []
+        g = kernel._g
+        for t in range(N):
+            state = self.hidden[-1][t, widths[-1]:-1] if widths else g[len(g) - 1 - nx:-1]
+            views = []
+            for i, (kind, W, _) in enumerate(kernel._layers):
+                last = i == len(kernel._layers) - 1
+                source = g if i == 0 else self.hidden[i - 1][t]
+                out = self.Z[t] if last else self.hidden[i][t, :widths[i]]
+                if kind == "stacked":
+                    nb, r, c = W.shape
+                    source, out = source[:widths[i - 1]].reshape(nb, c, 1), out.reshape(nb, r, 1)
+                elif kind == "blocks":
+                    source = source[:widths[i - 1]]
+                views.append((source, out, None if last else self.hidden[i][t, :widths[i]]))
+            self.steps.append((state, views, self.Z[t].reshape(kernel.nu + 1, nx)))
 
 
 # -- the sequence of QPs' small algebra in CasADi --------------------------------------------------
