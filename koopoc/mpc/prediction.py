@@ -16,9 +16,14 @@ kernel compiled once a process with the system's C compiler (``cc``/``gcc``, or 
 the network with the read-out folded into its last layer and its block-diagonal layers (a
 stacked ensemble) multiplied block by block; the same library holds the sequence of QPs' small
 dense algebra (condensing, the warm start's Riccati recursion, the nonlinear cost). Where no
-compiler builds it, the same folded network runs in numpy, and the reason is logged and
-counted (``COMPILE_FALLBACKS``). Figures: ``benchmarks/cartpole_relifted.py --path compiled
-numpy casadi``.
+compiler builds it (or ``KOOPOC_COMPILE=0``), the reason is logged and counted
+(``COMPILE_FALLBACKS``) and :mod:`koopoc.mpc.fallback` runs the same computation: the folded
+network in numpy on buffers allocated once, the small algebra in CasADi Functions evaluated in
+place (the sequence of QPs says which it took: ``SequentialQP.algebra``). Both give the
+reference's numbers to rounding (tests/test_relifted_speed.py). On the shipped cart-pole
+controller's swing-up the fallback's median step is about twice the kernel's in the same run
+(it was five to seventy times, its Jacobians on every BLAS thread). Figures:
+``benchmarks/cartpole_relifted.py --path compiled numpy casadi``.
 """
 from __future__ import annotations
 
@@ -125,7 +130,8 @@ class NetworkReliftedPrediction:
 
     Rollouts, the tracked rollout of the warm start and the Jacobians run in a small C kernel
     compiled once a process (``compiled``, module docstring of :mod:`koopoc.mpc.prediction`), else
-    in numpy: the rollout one state at a time, the Jacobians all steps of a plan in one batch.
+    in numpy (:class:`koopoc.mpc.fallback.NumpyKernel`: the rollout one state at a time, the
+    Jacobians all steps of a plan in one batch).
 
     Parameters
     ----------
@@ -134,7 +140,8 @@ class NetworkReliftedPrediction:
     compiled : {"auto", True, False}
         The C kernel where it builds ("auto": else numpy, the reason logged and counted in
         ``COMPILE_FALLBACKS``), required (True: a KoopocError where it does not build), or numpy
-        (False). ``self.compiled`` says which runs.
+        (False). ``self.compiled`` says which runs: ``self.kernel`` is the C kernel, else None and
+        ``self.fallback`` the numpy one.
     """
 
     def __init__(self, model, compiled="auto"):
@@ -153,7 +160,8 @@ class NetworkReliftedPrediction:
             if library is None:
                 COMPILE_FALLBACKS[reason] += 1      # every prediction built; the warning once a reason
                 (log.warning if COMPILE_FALLBACKS[reason] == 1 else log.debug)(
-                    "re-lifted prediction in numpy: the C kernel is not available (%s)", reason)
+                    "re-lifted prediction in numpy, the QPs' small algebra in CasADi (koopoc.mpc.fallback): "
+                    "the C kernel is not available (%s)", reason)
             else:
                 self.kernel, self.compiled = _Kernel(library, self.readout, self.CB), True
         if self.kernel is None:
@@ -707,7 +715,8 @@ double sqp_cost(int N, int k, int nz, int nu, int nc, const double *Y, const dou
 """
 
 COMPILE_FALLBACKS: collections.Counter = collections.Counter()
-"""Why the re-lifted prediction fell back to numpy, and how often (one count a prediction built)."""
+"""Why the re-lifted prediction fell back to :mod:`koopoc.mpc.fallback`, and how often (one count
+a prediction built)."""
 
 _ACTIVATION_CODES = {"relu": 0, "elu": 1, "tanh": 2}
 _library = None

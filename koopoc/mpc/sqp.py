@@ -29,8 +29,9 @@ its step is taken where it keeps them all, when it is the full QP's (the dropped
 and slacks are zero there). Rollouts and costs are kept for the plans a step asks for again (the
 warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
 SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
-the C kernel of ``koopoc.mpc.prediction``, numpy where it is not built; each is tested against
-its numpy code (tests/test_relifted_speed.py).
+the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.fallback``) where it
+is not built, as chosen when the SequentialQP is built (``algebra``); each is tested against its
+numpy code (tests/test_relifted_speed.py), which runs for more states.
 """
 from __future__ import annotations
 
@@ -131,6 +132,10 @@ class SequentialQP:
     (the linear QP can only move the reference branch; here the residual is nonlinear anyway, and
     the wrap lets the prediction reach the target from either side); ``constrained`` rows of C
     carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
+    ``algebra`` says where the condensing and the warm start's Riccati recursion run: "C" (the
+    kernel of :mod:`koopoc.mpc.prediction`), "CasADi" (:mod:`koopoc.mpc.fallback`, where the kernel
+    is not built) or "numpy" (more than ``SMALL_STATE`` states); the nonlinear cost runs in C
+    wherever the kernel is built, else in CasADi up to ``SMALL_STATE`` states, else in numpy.
     """
 
     def __init__(self, dynamics, horizon: int, output: np.ndarray, weights: np.ndarray, angles, R: np.ndarray,
