@@ -577,3 +577,14 @@ def test_the_numpy_jacobians_along_its_own_rollouts_reuse_them_and_stay_right(na
     for i in range(fallback.RECORDS):       # X's record is overwritten
         fast.rollout(x0, 0.5 * U + 0.1 * i)
     check(X, "_full_batch")
+
+
+def test_the_casadi_condensing_and_riccati_recursion_leave_large_problems_to_numpy():
+    """Past ``CONDENSE_MAX`` and ``RICCATI_MAX_STATES`` numpy's loops are the faster: None, and
+    the sequence of QPs runs its own code."""
+    k = fallback.RICCATI_MAX_STATES + 1
+    N = fallback.CONDENSE_MAX // (k * k) + 1
+    A, B = np.zeros((N, k, k)), np.zeros((N, k, 1))
+    assert fallback.condense(A, B) is None
+    assert fallback.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.eye(1)) is None
+    assert fallback.condense(A[:1, :2, :2], B[:1, :2]) is not None

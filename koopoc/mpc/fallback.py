@@ -412,9 +412,19 @@ def _condenser(N: int, k: int, nu: int) -> ca.Function:
     return ca.Function("condense", [A, B], [ca.vertcat(*blocks)])
 
 
+CONDENSE_MAX = 1600
+"""Up to this N k^2 nu the condensing runs in CasADi, else in numpy: CasADi's virtual machine
+takes about 5 ns an operation and the condensing N^2 k^2 nu / 2 multiply-adds, numpy's loop about
+8 us a step (at N = 30, 80, 150 with k = 4, 2, 4 and N = 60 with k = 8: 0.05 against 0.3 ms at
+N k^2 nu = 480, 2.0 against 1.3 ms at 2400)."""
+RICCATI_MAX_STATES = 8
+"""Up to this many states the Riccati recursion runs in CasADi, else in numpy: some 2 k^3
+operations a step, at k = 8 a quarter of numpy's time, at k = 16 three times it."""
+
+
 def prepare(N: int, k: int, nu: int) -> None:
-    """Build :func:`condense`'s and :func:`riccati_gains`' Functions for (N, k, nu) now (a few
-    tenths of a second), not in a controller's first step.
+    """Build the Functions :func:`condense` and :func:`riccati_gains` use for (N, k, nu) now (a
+    few tenths of a second), not in a controller's first step.
 
     Parameters
     ----------
@@ -425,13 +435,16 @@ def prepare(N: int, k: int, nu: int) -> None:
     nu : int
         The inputs.
     """
-    _cached(("condense", N, k, nu), lambda: _condenser(N, k, nu))
-    _cached(("riccati", N, k, nu), lambda: _riccati(N, k, nu))
+    if N * k * k * nu <= CONDENSE_MAX:
+        _cached(("condense", N, k, nu), lambda: _condenser(N, k, nu))
+    if k <= RICCATI_MAX_STATES:
+        _cached(("riccati", N, k, nu), lambda: _riccati(N, k, nu))
 
 
-def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
     """M (N, k, N nu), M[t] = d y_{t+1} / d U, from A (N, k, k) and B (N, k, nu), in a CasADi
-    Function built once for each (N, k, nu) (the C kernel's ``sqp_condense``).
+    Function built once for each (N, k, nu) (the C kernel's ``sqp_condense``); None above
+    ``CONDENSE_MAX``, where numpy's loop is faster.
 
     Parameters
     ----------
@@ -442,9 +455,11 @@ def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    ndarray, shape (N, k, N nu)
+    ndarray, shape (N, k, N nu), or None
     """
     N, k, nu = B.shape
+    if N * k * k * nu > CONDENSE_MAX:
+        return None
     f = _cached(("condense", N, k, nu), lambda: _condenser(N, k, nu))
     f.inputs[0][:], f.inputs[1][:] = A.ravel(), B.ravel()
     f.evaluate()
@@ -488,7 +503,8 @@ def _riccati(N: int, k: int, nu: int) -> ca.Function:
 def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
     """The time-varying LQR gains K (N, nu, k) of (A_t, B_t) with stage weights Q (N, k, k) and
     R, in a CasADi Function built once for each (N, k, nu) (the C kernel's ``sqp_riccati``); None
-    where some R + B'PB is not positive definite (the caller then takes its least-squares route).
+    where some R + B'PB is not positive definite (the caller then takes its least-squares route)
+    or k exceeds ``RICCATI_MAX_STATES`` (numpy's recursion is faster).
 
     Parameters
     ----------
@@ -503,6 +519,8 @@ def riccati_gains(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) ->
     ndarray, shape (N, nu, k), or None
     """
     N, k, nu = B.shape
+    if k > RICCATI_MAX_STATES:
+        return None
     f = _cached(("riccati", N, k, nu), lambda: _riccati(N, k, nu))
     for slot, a in zip(f.inputs, (A, B, Q, R)):
         slot[:] = np.ravel(a)

@@ -134,7 +134,8 @@ class SequentialQP:
     carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
     ``algebra`` says where the condensing and the warm start's Riccati recursion run: "C" (the
     kernel of :mod:`koopoc.mpc.prediction`), "CasADi" (:mod:`koopoc.mpc.fallback`, where the kernel
-    is not built) or "numpy" (more than ``SMALL_STATE`` states); the nonlinear cost runs in C
+    is not built; each in numpy where that is faster, above its ``CONDENSE_MAX`` and
+    ``RICCATI_MAX_STATES``) or "numpy" (more than ``SMALL_STATE`` states); the nonlinear cost runs in C
     wherever the kernel is built, else in CasADi up to ``SMALL_STATE`` states, else in numpy.
     """
 
