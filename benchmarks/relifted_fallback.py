@@ -15,9 +15,10 @@ route's median and p90 step (wall time, and the calling thread's CPU time), the 
 median to the first route's, and the largest difference of its inputs from the first route's.
 ``--parts`` prints, for each route, the time a step spends in the rollouts, the warm start's
 tracked rollout, the Jacobians, the condensing, the Riccati recursion, the nonlinear cost and
-the QPs (each part timed around its call). The legacy route's BLAS threads, when it has more
-than one, slow every route in the process: run it beside one other route, or with
-``OPENBLAS_NUM_THREADS=1``.
+the QPs (each part timed around its call). The controllers are called in this script's own
+loop, not in ``kp.simulate`` (which runs its loop on one BLAS thread): as a user's loop calls
+them. The legacy route's BLAS threads, when it has more than one, then slow every route in the
+process: run it beside one other route, or with ``OPENBLAS_NUM_THREADS=1``.
 """
 from __future__ import annotations
 

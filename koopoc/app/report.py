@@ -128,7 +128,9 @@ def machine_note(load_before: float, relifted: bool, fallbacks: dict) -> str:
     if relifted and fallbacks:
         reasons = "; ".join(sorted(fallbacks))
         note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reasons}): "
-                 f"its steps are several times slower than with a C compiler (`cc`/`gcc`, or `$CC`) on the path.")
+                 f"its network ran in numpy and its QPs' small algebra in CasADi (`koopoc.mpc.fallback`), and its "
+                 f"steps are slower than with a C compiler (`cc`/`gcc`, or `$CC`) on the path (on the cart-pole, "
+                 f"about twice).")
     elif relifted:
         note += " The re-lifted Koopman MPC predicted in its compiled C kernel."
     return note

@@ -23,7 +23,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..koopman.edmd import one_blas_thread
+from ..blas import one_blas_thread
 from ..koopman.network import ReadOutLift
 
 
