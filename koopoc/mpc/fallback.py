@@ -100,6 +100,7 @@ class NumpyKernel:
         self._n_enc, self._n_ang = n_enc, n_ang
         self._batches = {}
         self._records, self._next_record = {}, 0
+        self._g_state = self._g[len(self._g) - 1 - nx:-1] if n_layers == 1 else None
 
     def _record(self, N: int) -> "_Record":
         """The next of ``RECORDS`` rollouts' buffers (oldest first) for N steps."""
@@ -108,7 +109,7 @@ class NumpyKernel:
         if (slot, N) not in self._records:
             self._records[(slot, N)] = _Record(self, N)
         record = self._records[(slot, N)]
-        record.X = None
+        record.done = False
         return record
 
     def _activate(self, h: np.ndarray, t: np.ndarray, zeros: np.ndarray) -> None:
@@ -123,10 +124,10 @@ class NumpyKernel:
         else:
             np.tanh(h, out=h)
 
-    def _value(self, x: np.ndarray, step: tuple) -> None:
-        """z (nz,) for one state x (nx,), C B folded into the input rows, into ``step``'s buffers
-        (a :class:`_Record`'s views for one step)."""
-        g, ne, na = self._g, self._n_enc, self._n_ang
+    def _value(self, step: tuple) -> None:
+        """z (nz,) for a step's state (nx,), C B folded into the input rows, into the step's
+        buffers (a :class:`_Record`'s)."""
+        x, g, ne, na = step[0], self._g, self._n_enc, self._n_ang
         for p, i in enumerate(self._enc):
             g[p] = x[i]
         for p, i in enumerate(self._ang):
@@ -135,9 +136,9 @@ class NumpyKernel:
                 g[ne + p], g[ne + na + p] = math.sin(a), math.cos(a)
             except ValueError:      # an overflowed state: the prediction goes on non-finite, as numpy's
                 g[ne + p] = g[ne + na + p] = math.nan
-        state, views = step[0], step[1]
-        state[:] = x
-        for i, ((kind, W, b), (source, out, hidden)) in enumerate(zip(self._layers, views)):
+        if self._g_state is not None:
+            self._g_state[:] = x
+        for i, ((kind, W, b), (source, out, hidden)) in enumerate(zip(self._layers, step[1])):
             if kind == "dense":
                 np.dot(W, source, out=out)
             elif kind == "stacked":
@@ -151,38 +152,38 @@ class NumpyKernel:
     def rollout(self, x0, U) -> np.ndarray:
         """X (N + 1, nx): x0 and the states along U (N, nu)."""
         U = np.asarray(U, dtype=float)
-        X = np.empty((len(U) + 1, self.nx))
-        X[0] = x0
         weights = np.hstack([np.ones((len(U), 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
         record = self._record(len(U))
+        record.states[0] = x0
         for t, step in enumerate(record.steps):
-            self._value(X[t], step)
-            np.dot(weights[t], step[2], out=X[t + 1])
-        record.X = X.copy()
-        return X
+            self._value(step)
+            np.dot(weights[t], step[2], step[3])
+        record.done = True
+        return record.states.copy()
 
     def tracked(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
         """:func:`koopoc.mpc.prediction.tracked_rollout` on this network: (inputs applied, states)."""
         U, gains = np.asarray(U, dtype=float), np.asarray(gains, dtype=float)
         n, nu = len(U), self.nu
         targets = np.asarray(targets, dtype=float)[:n]
-        X, weights = np.empty((n + 1, self.nx)), np.ones((n, nu + 1))
-        X[0] = x0
+        weights = np.ones((n, nu + 1))
         tracked = weights[:, 1:]
         record = self._record(n)
+        X = record.states
+        X[0] = x0
         u_min, u_max = np.broadcast_to(np.asarray(u_min, dtype=float), (nu,)), \
             np.broadcast_to(np.asarray(u_max, dtype=float), (nu,))
         du = None if du_max is None else np.broadcast_to(np.asarray(du_max, dtype=float), (nu,))
         u_last = np.asarray(u_prev, dtype=float)
         if nu == 1:     # in Python floats: a third of a step's numpy calls
-            self._tracked_one_input(X, weights, U[:, 0].tolist(), gains[:, 0], targets, float(u_min[0]),
+            self._tracked_one_input(weights, U[:, 0].tolist(), gains[:, 0], targets, float(u_min[0]),
                                     float(u_max[0]), None if du is None else float(du[0]), float(u_last[0]),
                                     record.steps)
-            record.X = X.copy()
-            return tracked.copy(), X
+            record.done = True
+            return tracked.copy(), X.copy()
         for t, step in enumerate(record.steps):
             u = tracked[t]
-            np.dot(gains[t], X[t] - targets[t], out=u)
+            np.dot(gains[t], step[0] - targets[t], out=u)
             u += U[t]
             if du is None:      # np.clip's order: the lower bound first, NaN kept
                 np.minimum(np.maximum(u, u_min, out=u), u_max, out=u)
@@ -190,21 +191,21 @@ class NumpyKernel:
                 np.minimum(np.maximum(u, np.maximum(u_min, u_last - du), out=u),
                            np.minimum(u_max, u_last + du), out=u)
             u_last = u
-            self._value(X[t], step)
-            np.dot(weights[t], step[2], out=X[t + 1])
-        record.X = X.copy()
-        return tracked.copy(), X
+            self._value(step)
+            np.dot(weights[t], step[2], step[3])
+        record.done = True
+        return tracked.copy(), X.copy()
 
-    def _tracked_one_input(self, X, weights, U, gains, targets, u_min, u_max, du, u_last, steps) -> None:
+    def _tracked_one_input(self, weights, U, gains, targets, u_min, u_max, du, u_last, steps) -> None:
         """:meth:`tracked` for one input, the clipping in floats as numpy's (NaN propagated)."""
         for t, step in enumerate(steps):
             lo, hi = u_min, u_max
             if du is not None:
                 lo, hi = _nan_max(lo, u_last - du), _nan_min(hi, u_last + du)
-            u = _nan_min(_nan_max(U[t] + float(np.dot(gains[t], X[t] - targets[t])), lo), hi)
+            u = _nan_min(_nan_max(U[t] + float(np.dot(gains[t], step[0] - targets[t])), lo), hi)
             weights[t, 1] = u_last = u
-            self._value(X[t], step)
-            np.dot(weights[t], step[2], out=X[t + 1])
+            self._value(step)
+            np.dot(weights[t], step[2], step[3])
 
     def _batch(self, N: int) -> dict:
         """The Jacobians' arrays for plans of N steps. Each layer's input G (width + 1, m), m =
@@ -248,8 +249,8 @@ class NumpyKernel:
         N, nx, nu = len(U), self.nx, self.nu
         readout, nt = self.readout, len(self.readout.tangent_states)
         X = X[:N]
-        record = next((r for r in self._records.values() if r.N == N and r.X is not None
-                       and np.array_equal(r.X[:N], X)), None)
+        record = next((r for r in self._records.values() if r.N == N and r.done
+                       and np.array_equal(r.states[:N], X)), None)
         with one_blas_thread():
             Z, values = self._tangents_along(record, X, N) if record is not None else self._full_batch(X, N)
         # x+ = sum_i w_i z_i, w = [1, u], the input rows z_i holding C B e_i (the folded bias)
@@ -336,22 +337,25 @@ class NumpyKernel:
 
 class _Record:
     """One rollout's buffers for N steps, kept for the Jacobians along it: each hidden layer's
-    activations (N, width + 1), the last with the state too (its input [h, x, 1]), z (N, nz),
-    the states (``X``, set when the rollout is done), and each step's views of them
-    ``(state, [(input, output, activation or None) a layer], z as (1 + nu, nx))``."""
+    activations (N, width + 1), the last with the state too (its input [h, x, 1], N + 1 rows:
+    each step's advance writes the next state where the next step reads it), z (N, nz), the
+    states ``states`` (N + 1, nx; a view of the last layer's inputs), ``done`` once the rollout
+    is, and each step's ``(its state, [(input, output, activation or None) a layer], z as
+    (1 + nu, nx), the next state)``."""
 
     def __init__(self, kernel: NumpyKernel, N: int):
         nx, widths = kernel.nx, kernel._hidden_widths
-        self.N, self.X = N, None
-        self.hidden = [np.empty((N, w + 1)) for w in widths[:-1]] + ([np.empty((N, widths[-1] + nx + 1))]
+        self.N, self.done = N, False
+        self.hidden = [np.empty((N, w + 1)) for w in widths[:-1]] + ([np.empty((N + 1, widths[-1] + nx + 1))]
                                                                     if widths else [])
         for h in self.hidden:
             h[:, -1] = 1.0
+        # without a hidden layer the state is part of the first layer's input, shared by the steps
+        self.states = self.hidden[-1][:, widths[-1]:-1] if widths else np.empty((N + 1, nx))
         self.Z = np.empty((N, kernel.readout.nz))
         self.steps = []
         g = kernel._g
         for t in range(N):
-            state = self.hidden[-1][t, widths[-1]:-1] if widths else g[len(g) - 1 - nx:-1]
             views = []
             for i, (kind, W, _) in enumerate(kernel._layers):
                 last = i == len(kernel._layers) - 1
@@ -363,7 +367,7 @@ class _Record:
                 elif kind == "blocks":
                     source = source[:widths[i - 1]]
                 views.append((source, out, None if last else self.hidden[i][t, :widths[i]]))
-            self.steps.append((state, views, self.Z[t].reshape(kernel.nu + 1, nx)))
+            self.steps.append((self.states[t], views, self.Z[t].reshape(kernel.nu + 1, nx), self.states[t + 1]))
 
 
 # -- the sequence of QPs' small algebra in CasADi --------------------------------------------------
