@@ -140,7 +140,7 @@ class NumpyKernel:
             self._g_state[:] = x
         for i, ((kind, W, b), (source, out, hidden)) in enumerate(zip(self._layers, step[1])):
             if kind == "dense":
-                np.dot(W, source, out=out)
+                W.dot(source, out)      # the method: np.dot's dispatch is a third of the call
             elif kind == "stacked":
                 np.matmul(W, source, out=out)
                 out += b
@@ -157,7 +157,7 @@ class NumpyKernel:
         record.states[0] = x0
         for t, step in enumerate(record.steps):
             self._value(step)
-            np.dot(weights[t], step[2], step[3])
+            weights[t].dot(step[2], step[3])
         record.done = True
         return record.states.copy()
 
@@ -183,7 +183,7 @@ class NumpyKernel:
             return tracked.copy(), X.copy()
         for t, step in enumerate(record.steps):
             u = tracked[t]
-            np.dot(gains[t], step[0] - targets[t], out=u)
+            gains[t].dot(step[0] - targets[t], u)
             u += U[t]
             if du is None:      # np.clip's order: the lower bound first, NaN kept
                 np.minimum(np.maximum(u, u_min, out=u), u_max, out=u)
@@ -192,7 +192,7 @@ class NumpyKernel:
                            np.minimum(u_max, u_last + du), out=u)
             u_last = u
             self._value(step)
-            np.dot(weights[t], step[2], step[3])
+            weights[t].dot(step[2], step[3])
         record.done = True
         return tracked.copy(), X.copy()
 
@@ -202,10 +202,10 @@ class NumpyKernel:
             lo, hi = u_min, u_max
             if du is not None:
                 lo, hi = _nan_max(lo, u_last - du), _nan_min(hi, u_last + du)
-            u = _nan_min(_nan_max(U[t] + float(np.dot(gains[t], step[0] - targets[t])), lo), hi)
+            u = _nan_min(_nan_max(U[t] + float(gains[t].dot(step[0] - targets[t])), lo), hi)
             weights[t, 1] = u_last = u
             self._value(step)
-            np.dot(weights[t], step[2], step[3])
+            weights[t].dot(step[2], step[3])
 
     def _batch(self, N: int) -> dict:
         """The Jacobians' arrays for plans of N steps. Each layer's input G (width + 1, m), m =
