@@ -1,20 +1,30 @@
 """The re-lifted prediction and the sequence of QPs' small algebra where the C kernel of
-:mod:`koopoc.mpc.prediction` is not built (no C compiler, or ``KOOPOC_COMPILE=0``).
+:mod:`koopoc.mpc.prediction` is not built (no C compiler, or ``KOOPOC_COMPILE=0``): the same
+computation, the same numbers to rounding (tests/test_relifted_speed.py).
 
-A rollout is sequential: each state is the network of the one before, so it runs one state at a
-time whatever the route, and with the cart-pole's 240-unit layers the per-call cost of numpy (about
-a microsecond a call) is most of a step. :class:`NumpyKernel` makes a step a dozen calls on
-arrays allocated once: the biases, the state's term and C B are folded into the layers' products
-(each layer's input carries a trailing 1, the last one the state too), ELU is
-``max(h, expm1(min(h, 0)))`` (three calls, the same values), and the Jacobians of a plan are one
-batch, each layer one product over every step and tangent, on one BLAS thread (a product that
-size is threaded by OpenBLAS, and on a busy machine the threads' waits were most of the step).
+The network, in numpy (:class:`NumpyKernel`). A rollout is sequential, each state the network of
+the one before, so it runs one state at a time, and on the cart-pole's 240-unit layers numpy's
+cost a call (about a microsecond) is most of a step. A step is a dozen calls on buffers allocated
+once: the standardisation, the biases, the state's term and C B are folded into the layers'
+products (each layer's input carries a trailing 1, the last one the state too), ELU is
+``max(h, expm1(min(h, 0)))`` (three calls, the same values), and each step writes its next state
+where the next step reads it. The Jacobians along a plan are one batch, each layer one product
+over every step and tangent, on one BLAS thread (OpenBLAS threads a product that size, and on a
+loaded machine its threads' waits made a step of the former fallback 230 ms where it took 11 ms
+on one thread); along one of the last ``RECORDS`` rollouts, which is where the sequence of QPs
+linearises, that rollout's activations and outputs are reused and only the tangents pushed
+through (half the batch's time).
 
-The QPs' small dense algebra (condensing, the warm start's Riccati recursion, the nonlinear cost)
-runs in CasADi SX Functions evaluated in place (CasADi's buffer API): for a few states each is a
-few thousand scalar operations, which CasADi's virtual machine runs in tens of microseconds where
-numpy's dozens of small calls take hundreds. Figures: ``benchmarks/cartpole_relifted.py --path
-compiled numpy``.
+The small algebra, in CasADi. Condensing, the warm start's Riccati recursion and the nonlinear
+cost run in SX Functions evaluated in place (CasADi's buffer API): for a few states each is a few
+thousand scalar operations, which CasADi's virtual machine runs in tens of microseconds where
+numpy's dozens of small calls took hundreds; numpy's code runs where it is the faster
+(``CONDENSE_MAX``, ``RICCATI_MAX_STATES``).
+
+On the shipped cart-pole controller's swing-up the fallback's median step is about twice the
+kernel's in the same run (2.0-2.1 times at load 0.7-1.5); the rollouts are half of it, five times
+the kernel's: numpy's floor of a call a layer operation. Figures: ``benchmarks/relifted_fallback.py
+[--parts]``, ``benchmarks/cartpole_relifted.py --path compiled numpy``.
 """
 from __future__ import annotations
 
