@@ -37,6 +37,11 @@ from ..blas import one_blas_thread
 from ..koopman.network import ReadOutLift
 
 
+def _apply_blocks(layer, source: np.ndarray, out: np.ndarray) -> None:
+    """out = W h + b for a layer of unequal dense blocks (a ``ReadOutLift`` layer)."""
+    out[:] = layer.apply(source[:, None])[:, 0] + layer.b
+
+
 def _nan_max(a: float, b: float) -> float:
     """max(a, b), NaN where either is (``numpy.maximum``'s)."""
     return a if a != a or a >= b else b
@@ -111,6 +116,7 @@ class NumpyKernel:
         self._batches = {}
         self._records, self._next_record = {}, 0
         self._g_state = self._g[len(self._g) - 1 - nx:-1] if n_layers == 1 else None
+        self._step = self._step_function()
 
     def _record(self, N: int) -> "_Record":
         """The next of ``RECORDS`` rollouts' buffers (oldest first) for N steps."""
@@ -122,42 +128,45 @@ class NumpyKernel:
         record.done = False
         return record
 
-    def _activate(self, h: np.ndarray, t: np.ndarray, zeros: np.ndarray) -> None:
-        """activation(h) in place; t is scratch of h's size, zeros as many zeros (against an
-        array, not the scalar 0, a call takes two thirds of the time)."""
-        if self.activation == "elu":    # expm1(h) >= h: the max is h for h > 0, expm1(h) below
-            np.minimum(h, zeros, out=t)
-            np.expm1(t, out=t)
-            np.maximum(h, t, out=h)
-        elif self.activation == "relu":
-            np.maximum(h, zeros, out=h)
-        else:
-            np.tanh(h, out=h)
+    def _step_function(self):
+        """One step, z (nz,) for the state x (nx,), C B folded into the input rows, as a Python
+        function ``step(x, views)`` of the state and a :class:`_Record` step's views (each
+        layer's input, output and activation, flattened), its calls written out for this
+        network's layers: a loop over the layers that chose each call was a sixth of the step."""
+        ne, na, last = self._n_enc, self._n_ang, len(self._layers) - 1
+        names = {"g": self._g, "g_state": self._g_state, "sin": math.sin, "cos": math.cos, "nan": math.nan,
+                 "minimum": np.minimum, "maximum": np.maximum, "expm1": np.expm1, "tanh": np.tanh,
+                 "matmul": np.matmul, "add": np.add, "apply_blocks": _apply_blocks}
 
-    def _value(self, step: tuple) -> None:
-        """z (nz,) for a step's state (nx,), C B folded into the input rows, into the step's
-        buffers (a :class:`_Record`'s)."""
-        x, g, ne, na = step[0], self._g, self._n_enc, self._n_ang
-        for p, i in enumerate(self._enc):
-            g[p] = x[i]
-        for p, i in enumerate(self._ang):
-            a = float(x[i])
-            try:
-                g[ne + p], g[ne + na + p] = math.sin(a), math.cos(a)
-            except ValueError:      # an overflowed state: the prediction goes on non-finite, as numpy's
-                g[ne + p] = g[ne + na + p] = math.nan
+        def bound(value, name: str) -> str:
+            names[name] = value
+            return name
+        lines = ["def step(x, views):", "    " + ", ".join(f"s{i}, o{i}, h{i}" for i in range(last + 1)) + " = views"]
+        lines += [f"    g[{p}] = x[{i}]" for p, i in enumerate(self._enc)]
+        for p, i in enumerate(self._ang):   # an overflowed state: the prediction goes on non-finite, as numpy's
+            lines += [f"    a = float(x[{i}])", "    try:", f"        g[{ne + p}], g[{ne + na + p}] = sin(a), cos(a)",
+                      "    except ValueError:", f"        g[{ne + p}] = g[{ne + na + p}] = nan"]
         if self._g_state is not None:
-            self._g_state[:] = x
-        for i, ((kind, W, b), (source, out, hidden)) in enumerate(zip(self._layers, step[1])):
-            if kind == "dense":
-                W.dot(source, out)      # the method: np.dot's dispatch is a third of the call
+            lines.append("    g_state[:] = x")
+        for i, (kind, W, b) in enumerate(self._layers):
+            w = bound(W, f"W{i}")
+            if kind == "dense":     # the method: np.dot's dispatch is a third of the call
+                lines.append(f"    {w}.dot(s{i}, o{i})")
             elif kind == "stacked":
-                np.matmul(W, source, out=out)
-                out += b
+                lines += [f"    matmul({w}, s{i}, out=o{i})", f"    add(o{i}, {bound(b, f'b{i}')}, out=o{i})"]
             else:
-                out[:] = W.apply(source[:, None])[:, 0] + W.b
-            if hidden is not None:
-                self._activate(hidden, self._t[i], self._zeros[i])
+                lines.append(f"    apply_blocks({w}, s{i}, o{i})")
+            if i == last:
+                continue
+            # against zeros, not the scalar 0: a third less a call; for ELU, expm1(h) >= h, so the
+            # max is h for h > 0 and expm1(h) below
+            t, zeros = bound(self._t[i], f"t{i}"), bound(self._zeros[i], f"zeros{i}")
+            lines += {"elu": [f"    minimum(h{i}, {zeros}, out={t})", f"    expm1({t}, out={t})",
+                              f"    maximum(h{i}, {t}, out=h{i})"],
+                      "relu": [f"    maximum(h{i}, {zeros}, out=h{i})"],
+                      "tanh": [f"    tanh(h{i}, out=h{i})"]}[self.activation]
+        exec("\n".join(lines), names)      # the source is built above from the layers' kinds alone
+        return names["step"]
 
     def rollout(self, x0, U) -> np.ndarray:
         """X (N + 1, nx): x0 and the states along U (N, nu)."""
@@ -165,9 +174,10 @@ class NumpyKernel:
         weights = np.hstack([np.ones((len(U), 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
         record = self._record(len(U))
         record.states[0] = x0
-        for t, step in enumerate(record.steps):
-            self._value(step)
-            weights[t].dot(step[2], step[3])
+        step = self._step
+        for t, (x, views, z, x_next) in enumerate(record.steps):
+            step(x, views)
+            weights[t].dot(z, x_next)
         record.done = True
         return record.states.copy()
 
@@ -191,9 +201,10 @@ class NumpyKernel:
                                     record.steps)
             record.done = True
             return tracked.copy(), X.copy()
-        for t, step in enumerate(record.steps):
+        step = self._step
+        for t, (x, views, z, x_next) in enumerate(record.steps):
             u = tracked[t]
-            gains[t].dot(step[0] - targets[t], u)
+            gains[t].dot(x - targets[t], u)
             u += U[t]
             if du is None:      # np.clip's order: the lower bound first, NaN kept
                 np.minimum(np.maximum(u, u_min, out=u), u_max, out=u)
@@ -201,21 +212,22 @@ class NumpyKernel:
                 np.minimum(np.maximum(u, np.maximum(u_min, u_last - du), out=u),
                            np.minimum(u_max, u_last + du), out=u)
             u_last = u
-            self._value(step)
-            weights[t].dot(step[2], step[3])
+            step(x, views)
+            weights[t].dot(z, x_next)
         record.done = True
         return tracked.copy(), X.copy()
 
     def _tracked_one_input(self, weights, U, gains, targets, u_min, u_max, du, u_last, steps) -> None:
         """:meth:`tracked` for one input, the clipping in floats as numpy's (NaN propagated)."""
-        for t, step in enumerate(steps):
+        step = self._step
+        for t, (x, views, z, x_next) in enumerate(steps):
             lo, hi = u_min, u_max
             if du is not None:
                 lo, hi = _nan_max(lo, u_last - du), _nan_min(hi, u_last + du)
-            u = _nan_min(_nan_max(U[t] + float(gains[t].dot(step[0] - targets[t])), lo), hi)
+            u = _nan_min(_nan_max(U[t] + float(gains[t].dot(x - targets[t])), lo), hi)
             weights[t, 1] = u_last = u
-            self._value(step)
-            weights[t].dot(step[2], step[3])
+            step(x, views)
+            weights[t].dot(z, x_next)
 
     def _batch(self, N: int) -> dict:
         """The Jacobians' arrays for plans of N steps. Each layer's input G (width + 1, m), m =
@@ -350,8 +362,8 @@ class _Record:
     activations (N, width + 1), the last with the state too (its input [h, x, 1], N + 1 rows:
     each step's advance writes the next state where the next step reads it), z (N, nz), the
     states ``states`` (N + 1, nx; a view of the last layer's inputs), ``done`` once the rollout
-    is, and each step's ``(its state, [(input, output, activation or None) a layer], z as
-    (1 + nu, nx), the next state)``."""
+    is, and each step's ``(its state, (input, output, activation or None) of every layer in
+    one tuple, z as (1 + nu, nx), the next state)``."""
 
     def __init__(self, kernel: NumpyKernel, N: int):
         nx, widths = kernel.nx, kernel._hidden_widths
@@ -376,8 +388,9 @@ class _Record:
                     source, out = source[:widths[i - 1]].reshape(nb, c, 1), out.reshape(nb, r, 1)
                 elif kind == "blocks":
                     source = source[:widths[i - 1]]
-                views.append((source, out, None if last else self.hidden[i][t, :widths[i]]))
-            self.steps.append((self.states[t], views, self.Z[t].reshape(kernel.nu + 1, nx), self.states[t + 1]))
+                views += [source, out, None if last else self.hidden[i][t, :widths[i]]]
+            self.steps.append((self.states[t], tuple(views), self.Z[t].reshape(kernel.nu + 1, nx),
+                               self.states[t + 1]))
 
 
 # -- the sequence of QPs' small algebra in CasADi --------------------------------------------------
