@@ -588,3 +588,18 @@ def test_the_casadi_condensing_and_riccati_recursion_leave_large_problems_to_num
     assert fallback.condense(A, B) is None
     assert fallback.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.eye(1)) is None
     assert fallback.condense(A[:1, :2, :2], B[:1, :2]) is not None
+
+
+def test_a_copy_of_the_numpy_fallback_rolls_out_on_its_own_buffers():
+    """The fallback's step function holds only what it reads (weights, zeros); a deep copy of
+    the prediction writes into the copy's buffers, and the original's rollouts stay its own."""
+    import copy
+
+    model = MODELS["average of two"]
+    fast = NetworkReliftedPrediction(model, compiled=False)
+    x0, U = _plan(model)
+    X = fast.rollout(x0, U)
+    twin = copy.deepcopy(fast)
+    np.testing.assert_array_equal(twin.rollout(x0, 0.5 * U), fast.rollout(x0, 0.5 * U))
+    np.testing.assert_array_equal(twin.rollout(x0, U), X)
+    assert not np.shares_memory(twin.fallback._g, fast.fallback._g)

@@ -130,18 +130,22 @@ class NumpyKernel:
 
     def _step_function(self):
         """One step, z (nz,) for the state x (nx,), C B folded into the input rows, as a Python
-        function ``step(x, views)`` of the state and a :class:`_Record` step's views (each
+        function ``step(x, views)`` of the state and a :class:`_Record` step's buffers (the
+        features, the state's place among them or None, each activation's scratch, then each
         layer's input, output and activation, flattened), its calls written out for this
         network's layers: a loop over the layers that chose each call was a sixth of the step."""
         ne, na, last = self._n_enc, self._n_ang, len(self._layers) - 1
-        names = {"g": self._g, "g_state": self._g_state, "sin": math.sin, "cos": math.cos, "nan": math.nan,
+        # only what the step reads is bound here (weights, biases, zeros, functions); what it writes
+        # (the features g, the scratch t_i and the step's own buffers) comes in ``views``
+        names = {"sin": math.sin, "cos": math.cos, "nan": math.nan,
                  "minimum": np.minimum, "maximum": np.maximum, "expm1": np.expm1, "tanh": np.tanh,
                  "matmul": np.matmul, "add": np.add, "apply_blocks": _apply_blocks}
 
         def bound(value, name: str) -> str:
             names[name] = value
             return name
-        lines = ["def step(x, views):", "    " + ", ".join(f"s{i}, o{i}, h{i}" for i in range(last + 1)) + " = views"]
+        lines = ["def step(x, views):", "    " + ", ".join(["g", "g_state"] + [f"t{i}" for i in range(last)] +
+                                                       [f"s{i}, o{i}, h{i}" for i in range(last + 1)]) + " = views"]
         lines += [f"    g[{p}] = x[{i}]" for p, i in enumerate(self._enc)]
         for p, i in enumerate(self._ang):   # an overflowed state: the prediction goes on non-finite, as numpy's
             lines += [f"    a = float(x[{i}])", "    try:", f"        g[{ne + p}], g[{ne + na + p}] = sin(a), cos(a)",
@@ -160,7 +164,7 @@ class NumpyKernel:
                 continue
             # against zeros, not the scalar 0: a third less a call; for ELU, expm1(h) >= h, so the
             # max is h for h > 0 and expm1(h) below
-            t, zeros = bound(self._t[i], f"t{i}"), bound(self._zeros[i], f"zeros{i}")
+            t, zeros = f"t{i}", bound(self._zeros[i], f"zeros{i}")
             lines += {"elu": [f"    minimum(h{i}, {zeros}, out={t})", f"    expm1({t}, out={t})",
                               f"    maximum(h{i}, {t}, out=h{i})"],
                       "relu": [f"    maximum(h{i}, {zeros}, out=h{i})"],
@@ -362,8 +366,9 @@ class _Record:
     activations (N, width + 1), the last with the state too (its input [h, x, 1], N + 1 rows:
     each step's advance writes the next state where the next step reads it), z (N, nz), the
     states ``states`` (N + 1, nx; a view of the last layer's inputs), ``done`` once the rollout
-    is, and each step's ``(its state, (input, output, activation or None) of every layer in
-    one tuple, z as (1 + nu, nx), the next state)``."""
+    is, and each step's ``(its state, the buffers it writes (the kernel's features and scratch,
+    then input, output and activation or None of every layer) in one tuple, z as (1 + nu, nx),
+    the next state)``."""
 
     def __init__(self, kernel: NumpyKernel, N: int):
         nx, widths = kernel.nx, kernel._hidden_widths
@@ -378,7 +383,7 @@ class _Record:
         self.steps = []
         g = kernel._g
         for t in range(N):
-            views = []
+            views = [g, kernel._g_state, *kernel._t]
             for i, (kind, W, _) in enumerate(kernel._layers):
                 last = i == len(kernel._layers) - 1
                 source = g if i == 0 else self.hidden[i - 1][t]
