@@ -202,6 +202,7 @@ def _mpc(model, horizon=10):
 def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_paths(name, monkeypatch):
     """Ten closed-loop steps on the model's own re-lifted step, the cart's bound and the rate limit
     in play: every path's input the reference path's (CasADi's lift and Jacobians) to 1e-7."""
+    monkeypatch.delenv("KOOPOC_COMPILE", raising=False)     # "compiled" wherever a compiler is found
     model = MODELS[name]
     reference = _mpc(_without_network(model))
     paths = {"compiled": _mpc(model)}
@@ -225,6 +226,7 @@ def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_path
 
 
 def test_without_a_compiler_the_prediction_runs_in_numpy_and_says_why(monkeypatch, caplog):
+    monkeypatch.delenv("KOOPOC_COMPILE", raising=False)     # the compiler's absence, not the variable, says why
     model = MODELS["elu, nu=1"]
     monkeypatch.setattr(prediction, "_library", None)       # build again, with no compiler to be found
     monkeypatch.setenv("CC", "koopoc-no-such-compiler")
@@ -246,6 +248,7 @@ def test_a_compiler_that_fails_is_a_fallback_with_its_message(monkeypatch):
     if false is None:
         pytest.skip("no 'false' program to stand in for a failing compiler")
     monkeypatch.setattr(prediction, "_library", None)
+    monkeypatch.delenv("KOOPOC_COMPILE", raising=False)
     monkeypatch.setenv("CC", false)
     library, reason = prediction.kernel_library()
     assert library is None and "failed" in reason
