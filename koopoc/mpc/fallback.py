@@ -5,15 +5,15 @@ computation, the same numbers to rounding (tests/test_relifted_speed.py).
 The network, in numpy (:class:`NumpyKernel`). A rollout is sequential, each state the network of
 the one before, so it runs one state at a time, and on the cart-pole's 240-unit layers numpy's
 cost a call (about a microsecond) is most of a step. A step is a dozen calls on buffers allocated
-once: the standardisation, the biases, the state's term and C B are folded into the layers'
-products (each layer's input carries a trailing 1, the last one the state too), ELU is
-``max(h, expm1(min(h, 0)))`` (three calls, the same values), and each step writes its next state
-where the next step reads it. The Jacobians along a plan are one batch, each layer one product
-over every step and tangent, on one BLAS thread (OpenBLAS threads a product that size, and on a
-loaded machine its threads' waits made a step of the former fallback 230 ms where it took 11 ms
-on one thread); along one of the last ``RECORDS`` rollouts, which is where the sequence of QPs
-linearises, that rollout's activations and outputs are reused and only the tangents pushed
-through (half the batch's time).
+once, written out as one Python function for the network's layers: the standardisation, the
+biases, the state's term and C B are folded into the layers' products (each layer's input
+carries a trailing 1, the last one the state too), ELU is ``max(h, expm1(min(h, 0)))`` (three
+calls, the same values), and each step writes its next state where the next step reads it. The
+Jacobians along a plan are one batch, each layer one product over every step and tangent, on one
+BLAS thread (OpenBLAS threads a product that size, and on a loaded machine its threads' waits
+made a step of the former fallback 113-230 ms where it took 11-15 ms on one thread); along one
+of the last ``RECORDS`` rollouts, which is where the sequence of QPs linearises, that rollout's
+activations and outputs are reused and only the tangents pushed through (half the batch's time).
 
 The small algebra, in CasADi. Condensing, the warm start's Riccati recursion and the nonlinear
 cost run in SX Functions evaluated in place (CasADi's buffer API): for a few states each is a few
@@ -21,10 +21,11 @@ thousand scalar operations, which CasADi's virtual machine runs in tens of micro
 numpy's dozens of small calls took hundreds; numpy's code runs where it is the faster
 (``CONDENSE_MAX``, ``RICCATI_MAX_STATES``).
 
-On the shipped cart-pole controller's swing-up the fallback's median step is about twice the
-kernel's in the same run (2.0-2.1 times at load 0.7-1.5); the rollouts are half of it, five times
-the kernel's: numpy's floor of a call a layer operation. Figures: ``benchmarks/relifted_fallback.py
-[--parts]``, ``benchmarks/cartpole_relifted.py --path compiled numpy``.
+On the shipped cart-pole controller's swing-up the fallback's median step is 1.8 times the
+kernel's in the same run (6.1-6.4 ms against 3.4-3.6 ms at load 1.7; the former fallback's 3.3
+times with one BLAS thread); its rollouts are two fifths of it and 3.5 times the kernel's, at
+numpy's floor of a call an operation. Figures: ``benchmarks/relifted_fallback.py [--parts]``,
+``benchmarks/cartpole_relifted.py --path compiled numpy``.
 """
 from __future__ import annotations
 

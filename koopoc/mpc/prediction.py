@@ -21,9 +21,10 @@ compiler builds it (or ``KOOPOC_COMPILE=0``), the reason is logged and counted
 network in numpy on buffers allocated once, the small algebra in CasADi Functions evaluated in
 place (the sequence of QPs says which it took: ``SequentialQP.algebra``). Both give the
 reference's numbers to rounding (tests/test_relifted_speed.py). On the shipped cart-pole
-controller's swing-up the fallback's median step is about twice the kernel's in the same run
-(it was five to seventy times, its Jacobians on every BLAS thread). Figures:
-``benchmarks/cartpole_relifted.py --path compiled numpy casadi``.
+controller's swing-up the fallback's median step is 1.8 times the kernel's in the same run (the
+former numpy fallback's 3.3 times on one BLAS thread, 14 times on two on a loaded machine).
+Figures: ``benchmarks/relifted_fallback.py``, ``benchmarks/cartpole_relifted.py --path compiled
+numpy casadi``.
 """
 from __future__ import annotations
 
