@@ -23,7 +23,7 @@ numpy's dozens of small calls took hundreds; numpy's code runs where it is the f
 
 On the shipped cart-pole controller's swing-up the fallback's median step is 1.8 times the
 kernel's in the same run (6.1-6.4 ms against 3.4-3.6 ms at load 1.7; the former fallback's 3.3
-times with one BLAS thread); its rollouts are two fifths of it and 3.5 times the kernel's, at
+times with one BLAS thread); its rollouts are two fifths of it and 3.7 times the kernel's, at
 numpy's floor of a call an operation. Figures: ``benchmarks/relifted_fallback.py [--parts]``,
 ``benchmarks/cartpole_relifted.py --path compiled numpy``.
 """
