@@ -174,7 +174,13 @@ class NumpyKernel:
         return names["step"]
 
     def rollout(self, x0, U) -> np.ndarray:
-        """X (N + 1, nx): x0 and the states along U (N, nu)."""
+        """X (N + 1, nx): x0 and the states along U.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+        U : ndarray, shape (N, nu)
+        """
         U = np.asarray(U, dtype=float)
         weights = np.hstack([np.ones((len(U), 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
         record = self._record(len(U))
@@ -187,7 +193,21 @@ class NumpyKernel:
         return record.states.copy()
 
     def tracked(self, x0, U, gains, targets, u_min, u_max, du_max, u_prev) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`koopoc.mpc.prediction.tracked_rollout` on this network: (inputs applied, states)."""
+        """:func:`koopoc.mpc.prediction.tracked_rollout` on this network: (inputs applied, states).
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+        U : ndarray, shape (N, nu)
+            The plan tracked.
+        gains : ndarray, shape (N, nu, nx)
+        targets : ndarray, shape (N, nx) or longer
+            The states the gains track (the first N rows read).
+        u_min, u_max : ndarray, shape (nu,)
+        du_max : ndarray, shape (nu,), or None
+            The rate limit from ``u_prev``, or none.
+        u_prev : ndarray, shape (nu,)
+        """
         U, gains = np.asarray(U, dtype=float), np.asarray(gains, dtype=float)
         n, nu = len(U), self.nu
         targets = np.asarray(targets, dtype=float)[:n]
@@ -268,10 +288,18 @@ class NumpyKernel:
             tangents[ne + p, q], tangents[ne + na + p, q] = G0[ne + na + p, :N], -G0[ne + p, :N]
 
     def jacobians(self, X, U) -> tuple[np.ndarray, np.ndarray]:
-        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U (N, nu): forward
-        through the layers, every step's value and tangents in one product a layer. Where X is
-        one of the last ``RECORDS`` rollouts (the SQP linearises about the plan it just rolled
-        out), its values and activations are that rollout's, and only the tangents are pushed."""
+        """A (N, nx, nx) and B (N, nx, nu) at the first N rows of X, with U: forward through the
+        layers, every step's value and tangents in one product a layer. Where X is one of the
+        last ``RECORDS`` rollouts (the SQP linearises about the plan it just rolled out), its
+        values and activations are that rollout's, and only the tangents are pushed.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N + 1, nx) or (N, nx)
+            The states.
+        U : ndarray, shape (N, nu)
+            The inputs.
+        """
         X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
         N, nx, nu = len(U), self.nx, self.nu
         readout, nt = self.readout, len(self.readout.tangent_states)
