@@ -606,3 +606,28 @@ def test_a_copy_of_the_numpy_fallback_rolls_out_on_its_own_buffers():
     np.testing.assert_array_equal(twin.rollout(x0, 0.5 * U), fast.rollout(x0, 0.5 * U))
     np.testing.assert_array_equal(twin.rollout(x0, U), X)
     assert not np.shares_memory(twin.fallback._g, fast.fallback._g)
+
+
+@needs_kernel
+def test_the_kernel_builds_under_the_cache_where_the_temporary_folder_cannot_load_it(monkeypatch, tmp_path):
+    """A /tmp mounted noexec: the library compiles there but does not load; the build tries a
+    private folder under koopoc's cache, loads from it, and leaves no folder behind."""
+    import ctypes
+
+    real, tried = ctypes.CDLL, []
+
+    def noexec_tmp(path, *args, **kwargs):
+        tried.append(path)
+        if not str(path).startswith(str(tmp_path)):
+            raise OSError(f"{path}: failed to map segment from shared object")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setenv("KOOPOC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(prediction.ctypes, "CDLL", noexec_tmp)
+    library, reason = prediction._build_library()
+    assert library is not None and reason == "" and len(tried) == 2
+    assert not str(tried[0]).startswith(str(tmp_path)) and str(tried[1]).startswith(str(tmp_path / "cache"))
+    assert list((tmp_path / "cache").iterdir()) == []         # the private folder removed once loaded
+    monkeypatch.setattr(prediction.ctypes, "CDLL", lambda path, *a, **k: (_ for _ in ()).throw(OSError("noexec")))
+    library, reason = prediction._build_library()
+    assert library is None and reason.count("did not load") == 2

@@ -76,7 +76,8 @@ class NumpyKernel:
         self.readout, self.nx, self.nu, self.CB = readout, nx, nu, np.asarray(CB, dtype=float)
         self.activation = readout.activation
         n_enc, n_ang = len(net.encoder_states), len(net.angles)
-        self._enc, self._ang = list(net.encoder_states), list(net.angles)
+        # integers, checked: they are written into the step's generated source below
+        self._enc, self._ang = [int(i) for i in net.encoder_states], [int(i) for i in net.angles]
         layers, n_layers = readout.layers, len(readout.layers)
         hidden = [layer.W.shape[0] for layer in layers[:-1]]
         # the first layer reads g = [x_enc, sin, cos, 1], the standardisation and its bias folded

@@ -41,6 +41,7 @@ import numpy as np
 
 from ..errors import ArgumentError, KoopocError
 from ..koopman.network import ReadOutLift
+from ..resources import cache_dir
 from .fallback import NumpyKernel
 
 log = logging.getLogger(__name__)
@@ -727,7 +728,16 @@ def kernel_library():
     """The compiled kernel (a ctypes library, built once a process) and '' or, when it did not
     build, None and the reason. ``$KOOPOC_COMPILE=0`` turns it off; ``$CC`` names the compiler
     (default: cc, else gcc on the path). It is compiled into a private temporary folder that is
-    removed once the library is loaded: nothing compiled is read from anywhere else."""
+    removed once the library is loaded: nothing compiled is read from anywhere else. The folder is
+    made in the system's temporary folder, or, where a library does not load from there (a /tmp
+    mounted noexec), in koopoc's cache (:func:`koopoc.resources.cache_dir`).
+
+    Returns
+    -------
+    library : ctypes.CDLL or None
+    reason : str
+        Why it did not build; '' when it did.
+    """
     global _library
     if os.environ.get("KOOPOC_COMPILE", "1").strip() == "0":
         return None, "turned off by KOOPOC_COMPILE=0"
@@ -740,28 +750,48 @@ def _build_library():
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not cc or not shutil.which(cc):
         return None, f"no C compiler found ({'CC=' + cc if cc else 'neither cc nor gcc on the path'})"
-    folder = tempfile.mkdtemp(prefix="koopoc-relift-")
-    try:
-        source, library = os.path.join(folder, "relift.c"), os.path.join(folder, "relift.so")
-        with open(source, "w") as f:
-            f.write(KERNEL_SOURCE)
-        reason = ""
-        for flags in (["-O3", "-march=native"], ["-O3"]):     # -march=native is not every compiler's
+    # the system's temporary folder first; where it is mounted noexec (a compiled library there
+    # does not load), a private folder made the same way under koopoc's cache
+    reasons = []
+    for parent in (None, cache_dir()):
+        try:
+            if parent is not None:
+                parent.mkdir(parents=True, exist_ok=True)
+            folder = tempfile.mkdtemp(prefix="koopoc-relift-", dir=parent)
+        except OSError as exc:
+            reasons.append(f"no private folder in {parent or tempfile.gettempdir()} ({exc})")
+            continue
+        try:
+            library, reason, loaded = _compile_in(cc, folder)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        if library is not None or not loaded:
+            return library, reason      # built, or the compiler failed (another folder cannot help)
+        reasons.append(reason)
+    return None, "; ".join(reasons)
+
+
+def _compile_in(cc: str, folder: str):
+    """(library or None, reason, whether a failure was the load's only) for the kernel compiled in
+    ``folder``."""
+    source, library = os.path.join(folder, "relift.c"), os.path.join(folder, "relift.so")
+    with open(source, "w") as f:
+        f.write(KERNEL_SOURCE)
+    reason = ""
+    for flags in (["-O3", "-march=native"], ["-O3"]):     # -march=native is not every compiler's
+        try:
+            done = subprocess.run([cc, *flags, "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC",
+                                   source, "-o", library, "-lm"], capture_output=True, text=True, timeout=120)
+        except (OSError, subprocess.SubprocessError) as exc:
+            return None, f"{cc} did not run ({exc})", False
+        if done.returncode == 0:
             try:
-                done = subprocess.run([cc, *flags, "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC",
-                                       source, "-o", library, "-lm"], capture_output=True, text=True, timeout=120)
-            except (OSError, subprocess.SubprocessError) as exc:
-                return None, f"{cc} did not run ({exc})"
-            if done.returncode == 0:
-                try:
-                    return _bind(ctypes.CDLL(library)), ""
-                except OSError as exc:
-                    return None, f"the compiled kernel did not load ({exc})"
-            lines = (done.stderr or done.stdout).strip().splitlines()
-            reason = f"{cc} {' '.join(flags)} failed: {lines[-1] if lines else f'exit status {done.returncode}'}"
-        return None, reason
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
+                return _bind(ctypes.CDLL(library)), "", True
+            except OSError as exc:
+                return None, f"the compiled kernel did not load from {folder} ({exc})", True
+        lines = (done.stderr or done.stdout).strip().splitlines()
+        reason = f"{cc} {' '.join(flags)} failed: {lines[-1] if lines else f'exit status {done.returncode}'}"
+    return None, reason, False
 
 
 def _bind(library):
