@@ -272,13 +272,17 @@ def test_least_squares_is_numpy_s_minimum_norm_solution():
                                rtol=1e-12, atol=1e-14)
 
 
-@needs_kernel
+@pytest.mark.parametrize("route", ["C", "CasADi"])
 @pytest.mark.parametrize("nu", [1, 2])
-def test_the_compiled_condensing_and_riccati_recursion_equal_numpy_s(nu, monkeypatch):
-    """The sequence of QPs' sensitivities and warm-start gains, in C, against its numpy code (the
-    C routines turned off)."""
+def test_the_condensing_and_riccati_recursion_in_c_and_in_casadi_equal_numpy_s(route, nu, monkeypatch):
+    """The sequence of QPs' sensitivities and warm-start gains, in the C kernel and, without it, in
+    CasADi, against its numpy code (SMALL_STATE = 0)."""
     from koopoc.mpc.sqp import SequentialQP
 
+    if route == "C" and prediction.kernel_library()[0] is None:
+        pytest.skip(f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+    if route == "CasADi":
+        monkeypatch.setenv("KOOPOC_COMPILE", "0")
     rng = np.random.default_rng(11)
     N, k = 9, 4
     A, B = rng.normal(scale=0.6, size=(N, k, k)), rng.normal(size=(N, k, nu))
@@ -297,11 +301,13 @@ def test_the_compiled_condensing_and_riccati_recursion_equal_numpy_s(nu, monkeyp
         return SequentialQP(Fixed(), N, np.eye(k), weights, (), 0.1 * np.eye(nu), None, np.full(nu, -1.0),
                             np.full(nu, 1.0), None, np.array([], dtype=int), np.full(k, -np.inf),
                             np.full(k, np.inf), True, 1e4, "daqp", {})
-    compiled = sqp()
-    M = compiled.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
-    K = compiled.feedback_gains()
+    fast = sqp()
+    assert fast.algebra == route
+    M = fast.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
+    K = fast.feedback_gains()
     monkeypatch.setattr(prediction, "SMALL_STATE", 0)      # the numpy route
     reference = sqp()
+    assert reference.algebra == "numpy"
     np.testing.assert_allclose(M, reference.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu))), rtol=0,
                                atol=1e-12)
     for K_c, K_r in zip(K, reference.feedback_gains()):
@@ -445,44 +451,6 @@ def test_the_numpy_rollout_overflows_to_non_finite_states_without_an_error():
         tracked, X_t = fast.tracked_rollout(x0, U, np.zeros((8, 1, 4)), X[1:], np.full(1, -1.0), np.full(1, 1.0),
                                             None, np.zeros(1))
     assert np.isfinite(X[1]).all() and not np.isfinite(X).all() and not np.isfinite(X_t).all()
-
-
-@pytest.mark.parametrize("nu", [1, 2])
-def test_the_casadi_condensing_and_riccati_recursion_equal_numpy_s(nu, monkeypatch):
-    """Without the C kernel the sequence of QPs condenses and runs its Riccati recursion in
-    CasADi: against its numpy code (SMALL_STATE = 0)."""
-    from koopoc.mpc.sqp import SequentialQP
-
-    rng = np.random.default_rng(11)
-    N, k = 9, 4
-    A, B = rng.normal(scale=0.6, size=(N, k, k)), rng.normal(size=(N, k, nu))
-    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, k)) for _ in range(N)])
-
-    class Fixed:
-        k, C = 4, np.eye(4)
-
-        def __init__(self):
-            self.nu = nu
-
-        def jacobians_along(self, Y, U):
-            return list(zip(A, B))
-
-    def sqp():
-        return SequentialQP(Fixed(), N, np.eye(k), weights, (), 0.1 * np.eye(nu), None, np.full(nu, -1.0),
-                            np.full(nu, 1.0), None, np.array([], dtype=int), np.full(k, -np.inf),
-                            np.full(k, np.inf), True, 1e4, "daqp", {})
-    monkeypatch.setenv("KOOPOC_COMPILE", "0")
-    casadi = sqp()
-    assert casadi.algebra == "CasADi"
-    M = casadi.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
-    K = casadi.feedback_gains()
-    monkeypatch.setattr(prediction, "SMALL_STATE", 0)
-    reference = sqp()
-    assert reference.algebra == "numpy"
-    np.testing.assert_allclose(M, reference.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu))), rtol=0,
-                               atol=1e-12)
-    for K_c, K_r in zip(K, reference.feedback_gains()):
-        np.testing.assert_allclose(K_c, K_r, rtol=0, atol=1e-10)
 
 
 def test_the_casadi_riccati_recursion_leaves_a_semi_definite_problem_to_least_squares():
