@@ -571,7 +571,8 @@ def test_a_copy_of_the_numpy_fallback_rolls_out_on_its_own_buffers():
     x0, U = _plan(model)
     X = fast.rollout(x0, U)
     twin = copy.deepcopy(fast)
-    np.testing.assert_array_equal(twin.rollout(x0, 0.5 * U), fast.rollout(x0, 0.5 * U))
+    for scale in np.linspace(0.2, 0.9, fallback.RECORDS + 2):     # past the records made before the copy
+        np.testing.assert_array_equal(twin.rollout(x0, scale * U), fast.rollout(x0, scale * U))
     np.testing.assert_array_equal(twin.rollout(x0, U), X)
     assert not np.shares_memory(twin.fallback._g, fast.fallback._g)
 

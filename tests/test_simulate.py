@@ -318,8 +318,21 @@ def test_the_loop_runs_on_one_blas_thread_and_restores_the_count():
 def test_the_report_says_where_the_relifted_prediction_ran_and_the_load():
     from koopoc.app.report import machine_note
 
-    fell_back = machine_note(1.5, True, {"no C compiler found (neither cc nor gcc on the path)": 2})
+    fell_back = machine_note(1.5, {"fallback", "kernel"}, "no C compiler found (neither cc nor gcc on the path)")
     assert "predicted in numpy, not in its compiled C kernel" in fell_back and "neither cc nor gcc" in fell_back
     assert "load average of 1.5 at the start" in fell_back and "one BLAS thread" in fell_back
-    assert "compiled C kernel." in machine_note(0.3, True, {})
-    assert "kernel" not in machine_note(0.3, False, {"ignored: no re-lifted controller ran": 1})
+    assert "compiled C kernel." in machine_note(0.3, {"kernel"})
+    assert "kernel" not in machine_note(0.3, set(), "ignored: no network re-lifted")
+
+
+def test_the_report_finds_the_path_each_controller_re_lifted_on(monkeypatch):
+    """The shipped cart-pole controller re-lifts its network in the kernel, or in the fallback
+    when the kernel is off; the linear Koopman MPC and NMPC re-lift nothing."""
+    from koopoc.app.run import network_path
+
+    shipped = kp.load_controller("models/cartpole-controller")
+    assert network_path(shipped) == ("kernel" if kp.mpc.prediction.kernel_library()[0] is not None else "fallback")
+    monkeypatch.setenv("KOOPOC_COMPILE", "0")
+    assert network_path(kp.load_controller("models/cartpole-controller")) == "fallback"
+    assert network_path(kp.NMPC(kp.plants.CartPole(dt=0.05), 5, Q=1.0, R=1.0)) is None
+    assert network_path(Proportional(1.0)) is None

@@ -102,20 +102,20 @@ def diverged_section(rows: list[Row]) -> str:
             + "\n".join(lines))
 
 
-def machine_note(load_before: float, relifted: bool, fallbacks: dict) -> str:
+def machine_note(load_before: float, network_paths: set, reason: str = "") -> str:
     """What a reader needs to read the report's step times: the machine's cores and load average
-    over the run, the one BLAS thread of the closed loops, and, where a re-lifted Koopman MPC ran,
-    whether its prediction ran in the compiled C kernel or fell back to numpy (and why).
+    over the run, the one BLAS thread of the closed loops, and, where a Koopman MPC re-lifted a
+    network lift, whether that ran in the compiled C kernel or in the fallback (and why).
 
     Parameters
     ----------
     load_before : float
         The one-minute load average when the run started (``os.getloadavg()[0]``).
-    relifted : bool
-        Whether a Koopman MPC with ``prediction="relifted"`` was among the controllers.
-    fallbacks : dict
-        Why a re-lifted prediction built during the run fell back to numpy, and how often (the
-        run's share of ``koopoc.mpc.prediction.COMPILE_FALLBACKS``); empty when none did.
+    network_paths : set of str
+        Where the controllers' re-lifted network predictions ran: "kernel" (the compiled C
+        kernel), "fallback" (``koopoc.mpc.fallback``); empty where none re-lifted a network.
+    reason : str
+        Why the kernel is not built (``koopoc.mpc.prediction.kernel_library``), for "fallback".
 
     Returns
     -------
@@ -125,13 +125,12 @@ def machine_note(load_before: float, relifted: bool, fallbacks: dict) -> str:
     note = (f"Step times were measured on {os.cpu_count()} cores at a load average of {load_before:.1f} at the "
             f"start and {os.getloadavg()[0]:.1f} at the end; every closed loop ran with one BLAS thread "
             f"(`kp.one_blas_thread`). Compare step times as ratios within this run.")
-    if relifted and fallbacks:
-        reasons = "; ".join(sorted(fallbacks))
-        note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reasons}): "
+    if "fallback" in network_paths:
+        note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reason}): "
                  f"its network ran in numpy and its QPs' small algebra in CasADi (`koopoc.mpc.fallback`), and its "
                  f"steps are slower than with a C compiler (`cc`/`gcc`, or `$CC`) on the path (on the cart-pole, "
                  f"about twice).")
-    elif relifted:
+    elif "kernel" in network_paths:
         note += " The re-lifted Koopman MPC predicted in its compiled C kernel."
     return note
 

@@ -2,7 +2,6 @@
 EDMD baselines in closed loop on the true plant, and one report."""
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import os
@@ -20,7 +19,7 @@ from ..koopman import EDMD
 from ..mpc import NMPC, KoopmanMPC
 from ..mpc.artifact import load_controller, save_controller
 from ..mpc.lqr import relifted_cost_to_go
-from ..mpc.prediction import COMPILE_FALLBACKS
+from ..mpc.prediction import NetworkReliftedPrediction, kernel_library
 from ..plant import Plant
 from ..plotting import TradeoffPoint, plot_tradeoff, save_figures
 from ..problem import GoalTask, Problem, SetpointTask, TrackingTask
@@ -330,6 +329,15 @@ def verdicts(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def network_path(controller) -> str | None:
+    """Where ``controller`` re-lifts a network lift: "kernel" (the compiled C kernel), "fallback"
+    (``koopoc.mpc.fallback``), or None where it does not (another prediction or controller)."""
+    dynamics = getattr(getattr(getattr(controller, "engine", None), "sqp", None), "dynamics", None)
+    if not isinstance(dynamics, NetworkReliftedPrediction):
+        return None
+    return "kernel" if dynamics.compiled else "fallback"
+
+
 def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool = True, controllers=None):
     """Run ``problem``'s task; write ``runs/<name>-<timestamp>/report.md``; return (path, rows).
     ``controllers``: the names of the controllers to compare (``--controllers``,
@@ -337,8 +345,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     fitted, and data are generated only where a model is fitted or the task tracks references."""
     selected = select_controllers(problem, controllers)
     folder = run_folder(out, problem.name, figures=True)
-    rows, figures, load_before, relifted = [], [], os.getloadavg()[0], False
-    fallbacks_before = collections.Counter(COMPILE_FALLBACKS)
+    rows, figures, load_before, network_paths = [], [], os.getloadavg()[0], set()
     for multiple in problem.task.intervals:
         plant = problem.plant_at(multiple)
         shipped = {label: c for label, c in shipped_controllers(problem, multiple, retrain).items()
@@ -359,7 +366,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
             save_figure(fig, path)
             figures.append(path)
         compared = _controllers(problem, plant, models, shipped, selected)
-        relifted |= any(getattr(c, "prediction", None) == "relifted" for c in compared.values())
+        network_paths |= {network_path(c) for c in compared.values()} - {None}
         cases = list(task_cases(problem, test, plant, multiple))
         for ci, (case, x0, ref, u_ref, steps) in enumerate(tqdm(cases, desc=f"{problem.name} {tag}", disable=not progress)):
             results = {}
@@ -382,7 +389,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
                f"Tracking error against median step time, one point per controller and interval "
                f"([{tradeoff}]({tradeoff})): lower is more accurate, further left faster{bound}; open markers "
                f"failed a case, red crosses diverged in one.\n\n"
-               f"{machine_note(load_before, relifted, COMPILE_FALLBACKS - fallbacks_before)}\n\n"
+               f"{machine_note(load_before, network_paths, kernel_library()[1])}\n\n"
                f"## Where each controller succeeds or fails\n\n{verdicts(rows)}")
     if isinstance(problem.task, GoalTask):
         summary += (f"\n\n## Reaching the goal\n\nA case passes when the state enters the goal set "

@@ -120,6 +120,13 @@ class NumpyKernel:
         self._g_state = self._g[len(self._g) - 1 - nx:-1] if n_layers == 1 else None
         self._step = self._step_function()
 
+    def __deepcopy__(self, memo):
+        # built anew: a record's buffers are views into one another (a layer's output is the next
+        # one's input), which an attribute-by-attribute copy would cut apart
+        import copy
+
+        return NumpyKernel(copy.deepcopy(self.readout, memo), self.CB.copy())
+
     def _record(self, N: int) -> "_Record":
         """The next of ``RECORDS`` rollouts' buffers (oldest first) for N steps."""
         slot = self._next_record

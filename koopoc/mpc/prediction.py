@@ -22,7 +22,8 @@ network in numpy on buffers allocated once, the small algebra in CasADi Function
 place (the sequence of QPs says which it took: ``SequentialQP.algebra``). Both give the
 reference's numbers to rounding (tests/test_relifted_speed.py). On the shipped cart-pole
 controller's swing-up the fallback's median step is 1.8 times the kernel's in the same run (the
-former numpy fallback's 3.3 times on one BLAS thread, 14 times on two on a loaded machine).
+former numpy fallback's 3.3 times on one BLAS thread; on two, on a loaded machine, it took
+113-230 ms a step).
 Figures: ``benchmarks/relifted_fallback.py``, ``benchmarks/cartpole_relifted.py --path compiled
 numpy casadi``.
 """
@@ -762,18 +763,18 @@ def _build_library():
             reasons.append(f"no private folder in {parent or tempfile.gettempdir()} ({exc})")
             continue
         try:
-            library, reason, loaded = _compile_in(cc, folder)
+            library, reason, compiled = _compile_in(cc, folder)
         finally:
             shutil.rmtree(folder, ignore_errors=True)
-        if library is not None or not loaded:
+        if library is not None or not compiled:
             return library, reason      # built, or the compiler failed (another folder cannot help)
         reasons.append(reason)
     return None, "; ".join(reasons)
 
 
 def _compile_in(cc: str, folder: str):
-    """(library or None, reason, whether a failure was the load's only) for the kernel compiled in
-    ``folder``."""
+    """(library or None, reason, whether it compiled: a failure then was the load's alone) for the
+    kernel compiled in ``folder``."""
     source, library = os.path.join(folder, "relift.c"), os.path.join(folder, "relift.so")
     with open(source, "w") as f:
         f.write(KERNEL_SOURCE)
