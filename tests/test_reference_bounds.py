@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import koopoc as kp
-from koopoc.mpc.base import tracked_reference_row
+from koopoc.mpc.base import tracked_reference
 
 N = 15
 
@@ -63,16 +63,18 @@ def test_nmpc_tracks_the_projection_too():
     np.testing.assert_allclose(u, kp.NMPC(plant, N, **kw)(x0, projected), rtol=0, atol=1e-7)
 
 
-def test_a_reference_row_is_projected_and_an_angle_moved_near_the_state_in_numpy_and_casadi():
-    low, high = np.array([-1.0, -np.inf, 0.0]), np.array([1.0, np.inf, np.inf])
+def test_a_reference_window_is_moved_near_the_state_then_projected_in_numpy_and_casadi():
+    """State 0 bounded on both sides, state 1 free, state 2 an angle bounded above: the angle is
+    moved to the state's branch first and then clipped (its bound is on the unwrapped angle)."""
+    low, high = np.array([-1.0, -np.inf, 0.0]), np.array([1.0, np.inf, 2 * np.pi + 0.1])
     x = np.array([0.0, 0.0, 2 * np.pi + 0.1])
-    rows = {0: np.array([-3.0, 0.5, 2.0]), 1: np.array([-9.0, 9.0, 0.0]), 2: np.array([0.0, 0.2, 0.4])}
-    expected = {0: [-1.0, 0.5, 1.0], 1: [-9.0, 9.0, 0.0], 2: [2 * np.pi, 2 * np.pi + 0.2, 2 * np.pi + 0.4]}
-    for i, row in rows.items():
-        np.testing.assert_allclose(tracked_reference_row(i, x, row, (2,), low, high), expected[i], atol=1e-12)
-        symbolic = ca.MX.sym("r", 1, 3)
-        f = ca.Function("f", [symbolic], [tracked_reference_row(i, ca.DM(x), symbolic, (2,), low, high)])
-        np.testing.assert_allclose(np.asarray(f(row)).ravel(), expected[i], atol=1e-12)
+    ref = np.column_stack([[-3.0, 0.5, 2.0], [-9.0, 9.0, 0.0], [0.0, 0.2, 0.4]])       # rows in time
+    expected = np.column_stack([[-1.0, 0.5, 1.0], [-9.0, 9.0, 0.0], [2 * np.pi, 2 * np.pi + 0.1, 2 * np.pi + 0.1]])
+    np.testing.assert_allclose(tracked_reference(x, ref, (2,), low, high), expected, atol=1e-12)
+    symbolic = ca.MX.sym("r", 3, 3)                                                     # columns in time
+    f = ca.Function("f", [symbolic], [tracked_reference(ca.DM(x), symbolic, (2,), low, high)])
+    np.testing.assert_allclose(np.asarray(f(ref.T)).T, expected, atol=1e-12)
+    assert np.array_equal(tracked_reference(x, ref, (), np.full(3, -np.inf), np.full(3, np.inf)), ref)
 
 
 @pytest.mark.slow

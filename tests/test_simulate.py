@@ -308,6 +308,8 @@ def test_the_loop_runs_on_one_blas_thread_and_restores_the_count():
             return super().__call__(x, reference, u_reference)
 
     before = blas_threads()
+    if not before:
+        pytest.skip("threadpoolctl finds no BLAS library here")
     controller = Recording(1.0)
     kp.simulate(Integrator(), controller, [0.0], np.ones((5, 1)))
     assert controller.threads and all(n == 1 for n in controller.threads) and blas_threads() == before

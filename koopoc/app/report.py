@@ -102,7 +102,17 @@ def diverged_section(rows: list[Row]) -> str:
             + "\n".join(lines))
 
 
-def machine_note(load_before: float, network_paths: set, reason: str = "") -> str:
+def load_average() -> float | None:
+    """The one-minute load average, or None where the platform has none (Windows).
+
+    Returns
+    -------
+    float or None
+    """
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+
+
+def machine_note(load_before: float | None, network_paths: set, reason: str = "") -> str:
     """What a reader needs to read the report's step times: the machine's cores and load average
     over the run, the one BLAS thread of the closed loops, and, where a Koopman MPC re-lifted a
     network lift, whether that ran in the compiled C kernel or in the fallback (and why).
@@ -110,7 +120,7 @@ def machine_note(load_before: float, network_paths: set, reason: str = "") -> st
     Parameters
     ----------
     load_before : float
-        The one-minute load average when the run started (``os.getloadavg()[0]``).
+        The one-minute load average when the run started (:func:`load_average`).
     network_paths : set of str
         Where the controllers' re-lifted network predictions ran: "kernel" (the compiled C
         kernel), "fallback" (``koopoc.mpc.fallback``); empty where none re-lifted a network.
@@ -122,8 +132,10 @@ def machine_note(load_before: float, network_paths: set, reason: str = "") -> st
     str
         Markdown, one paragraph.
     """
-    note = (f"Step times were measured on {os.cpu_count()} cores at a load average of {load_before:.1f} at the "
-            f"start and {os.getloadavg()[0]:.1f} at the end; every closed loop ran with one BLAS thread "
+    load_after = load_average()
+    load = ("(load average unknown)" if load_before is None or load_after is None else
+            f"at a load average of {load_before:.1f} at the start and {load_after:.1f} at the end")
+    note = (f"Step times were measured on {os.cpu_count()} cores {load}; every closed loop ran with one BLAS thread "
             f"(`kp.one_blas_thread`). Compare step times as ratios within this run.")
     if "fallback" in network_paths:
         note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reason}): "

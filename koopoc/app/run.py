@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
@@ -27,7 +26,7 @@ from ..simulate import simulate
 from .cache import cached_data
 from .cards import controller_card
 from .folders import run_folder
-from .report import Row, machine_note, write_report
+from .report import Row, load_average, machine_note, write_report
 from .selection import PROBLEM_GROUPS, choose
 from .training import DEEP, deep_labels, deep_models
 
@@ -345,7 +344,7 @@ def run(problem: Problem, out="runs", *, retrain: bool = False, progress: bool =
     fitted, and data are generated only where a model is fitted or the task tracks references."""
     selected = select_controllers(problem, controllers)
     folder = run_folder(out, problem.name, figures=True)
-    rows, figures, load_before, network_paths = [], [], os.getloadavg()[0], set()
+    rows, figures, load_before, network_paths = [], [], load_average(), set()
     for multiple in problem.task.intervals:
         plant = problem.plant_at(multiple)
         shipped = {label: c for label, c in shipped_controllers(problem, multiple, retrain).items()

@@ -194,7 +194,7 @@ def fail_stale_trials(study) -> list[int]:
         if age_s <= grace_s:
             continue
         try:
-            study.tell(trial.number, state=optuna.trial.TrialState.FAIL, skip_if_finished=True)
+            study.tell(trial.number, state=optuna.trial.TrialState.FAIL, skip_if_finished=False)
         except optuna.exceptions.UpdateFinishedTrialError:
             continue        # another process finished or failed it in the meantime
         log.warning("trial %d: running for %.0f s without a single heartbeat (its worker died as it started); "
@@ -230,7 +230,7 @@ def _numbers_with_heartbeat(study, numbers: list[int]) -> tuple[float, set[int]]
         interval = storage.get_heartbeat_interval()
         if interval is None:
             return None         # heartbeats off: a trial's age says nothing about its worker
-        grace_s = float(storage.grace_period or 2 * interval)
+        grace_s = float(2 * interval if storage.grace_period is None else storage.grace_period)
         trial, beat = models.TrialModel, models.TrialHeartbeatModel
         query = (sqlalchemy.select(trial.number).join(beat, beat.trial_id == trial.trial_id)
                  .where(trial.study_id == study._study_id, trial.number.in_(numbers)))

@@ -119,24 +119,22 @@ def angle_window_near(x_angle, window_angles):
     return np.concatenate([[first], first + np.cumsum(steps)])
 
 
-def tracked_reference_row(i: int, x, row, angles, x_min, x_max):
-    """Row i of the reference window a controller tracks: an angle's moved to the branch nearest
-    the state (:func:`angle_window_near`), any other state's projected onto its bounds
-    [x_min_i, x_max_i]. A reference outside the controller's own state bounds cannot be held;
-    tracked as given it pulls the plan against the constraint for good, and a model that predicts
-    the constrained state imprecisely then hunts along it (the learned cart-pole controller with
-    its cart bound tightened to 0.98 m and x* = 1: a limit cycle of +-0.12 m/s with the input
-    saturating, against a rest at 0.98 m when it tracks the projection). Works on numpy rows and
-    CasADi row expressions.
+def tracked_reference(x, ref, angles, x_min, x_max):
+    """The reference window a controller tracks: each angle's moved to the branch nearest the
+    state (:func:`angle_window_near`), then every bounded state's projected onto its bounds
+    [x_min_i, x_max_i], entry by entry (a box: a ramp that leaves the bounds keeps the speed
+    reference beside the frozen position). A reference outside the controller's own state bounds
+    cannot be held; tracked as given it pulls the plan against the constraint for good, and a
+    model that predicts the constrained state imprecisely then hunts along it (the learned
+    cart-pole controller with its cart bound tightened to 0.98 m and x* = 1: a limit cycle of
+    +-0.12 m/s with the input saturating, against a rest at 0.98 m when it tracks the projection).
 
     Parameters
     ----------
-    i : int
-        The state's index.
     x : array_like or casadi expression, shape (nx,)
         The state now.
-    row : ndarray or casadi expression
-        The reference's values of state i over the window (r_0 .. r_N).
+    ref : ndarray, shape (N + 1, nx), or casadi expression, shape (nx, N + 1)
+        The reference window r_0 .. r_N: rows in time (numpy) or columns in time (CasADi).
     angles : sequence of int
         Indices of the angle states.
     x_min, x_max : ndarray, shape (nx,)
@@ -144,16 +142,22 @@ def tracked_reference_row(i: int, x, row, angles, x_min, x_max):
 
     Returns
     -------
-    ndarray or casadi expression, like ``row``
+    ndarray or casadi expression, like ``ref``
     """
-    if i in angles:
-        return angle_window_near(x[i], row)
-    low, high = float(x_min[i]), float(x_max[i])
-    if low == -np.inf and high == np.inf:
-        return row
-    if isinstance(row, (ca.SX, ca.MX, ca.DM)):
-        return ca.fmin(ca.fmax(row, low), high)
-    return np.clip(row, low, high)
+    low, high = np.asarray(x_min, dtype=float), np.asarray(x_max, dtype=float)
+    bounded = np.isfinite(low) | np.isfinite(high)
+    if isinstance(ref, (ca.SX, ca.MX, ca.DM)):
+        rows = []
+        for i in range(ref.shape[0]):
+            row = angle_window_near(x[i], ref[i, :]) if i in angles else ref[i, :]
+            rows.append(ca.fmin(ca.fmax(row, low[i]), high[i]) if bounded[i] else row)
+        return ca.vertcat(*rows)
+    tracked = np.array(ref, dtype=float)
+    for i in angles:
+        tracked[:, i] = angle_window_near(x[i], tracked[:, i])
+    if bounded.any():
+        np.clip(tracked, low, high, out=tracked)
+    return tracked
 
 
 def tracking_error(x, r, angles=()):

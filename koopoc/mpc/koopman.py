@@ -94,9 +94,9 @@ class KoopmanMPC:
     Q and R weigh physical states and inputs, as in :class:`koopoc.NMPC`, so both are compared on
     one cost. Angle references are moved to the branch (multiple of 2 pi) nearest the current
     state, so angle errors are wrapped. A reference outside the state bounds is tracked at them:
-    each bounded state's reference is projected onto [x_min, x_max] (the target nearest it that
-    the controller may hold; a plan pulled against a bound for good, on a model that predicts the
-    bounded state imprecisely, hunts along it). Bounds left out mean unbounded.
+    each bounded state's reference is projected onto [x_min, x_max], entry by entry (the target
+    nearest it that the controller may hold; a plan pulled against a bound for good, on a model
+    that predicts the bounded state imprecisely, hunts along it; :func:`koopoc.mpc.base.tracked_reference`). Bounds left out mean unbounded.
 
     Parameters
     ----------

@@ -11,7 +11,7 @@ from ..defaults import IPOPT_QUIET
 from ..errors import ArgumentError, as_array, as_bounds, check_choice, check_positive
 from ..plant import Plant
 from ..plants.blackbox import require_equations
-from .base import SolveStats, check_call, shift_one_step, tracked_reference_row, tracking_error, weight_matrix
+from .base import SolveStats, check_call, shift_one_step, tracked_reference, tracking_error, weight_matrix
 
 log = logging.getLogger(__name__)
 
@@ -218,8 +218,7 @@ class NMPC:
         ndarray, shape (nu,)
         """
         x, ref, u_ref = check_call(x, reference, u_reference, self.nx, self.nu, self.horizon)
-        ref = np.column_stack([tracked_reference_row(i, x, ref[:, i], self.angles, self.x_min, self.x_max)
-                               for i in range(self.nx)])
+        ref = tracked_reference(x, ref, self.angles, self.x_min, self.x_max)
         X0, U0 = self._guess(x, ref, u_ref)
         start = time.perf_counter()
         X, U = self._solve(x, ref.T, u_ref.T, self._u_prev, X0, U0)

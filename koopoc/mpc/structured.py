@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ArgumentError, KoopocError, check_choice
-from .base import tracked_reference_row
+from .base import tracked_reference
 
 log = logging.getLogger(__name__)
 
@@ -195,8 +195,7 @@ class StructuredQP:
         x = ca.MX.sym("x", nx)
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
         offset, z_guess, at_least = ca.MX.sym("offset", nx), ca.MX.sym("z_guess", n_z), ca.MX.sym("at_least")
-        ref_near = ca.vertcat(*[tracked_reference_row(i, x, ref[i, :], self.angles, self.x_min, self.x_max)
-                                for i in range(nx)])
+        ref_near = tracked_reference(x, ref, self.angles, self.x_min, self.x_max)
         lifted = m.lift_function.map(N + 1)(ref_near) if self.cost == "lifted" else ca.MX.zeros(m.k, N + 1)
         p_value = ca.vertcat(*[ca.vec(p) for p in (m.lift_function(x), ref_near, lifted, u_ref, u_prev, offset)])
         affine_value = ca.mtimes(J_num, p_value) + c_num

@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from ..base import SolveStats, quiet_c_stdout, shift_one_step, tracked_reference_row
+from ..base import SolveStats, quiet_c_stdout, shift_one_step, tracked_reference
 from .opti import OptiProblem
 
 
@@ -123,9 +123,9 @@ class Engine:
             return self.plan[0]
         return np.clip(np.zeros(self.nu), self.options.u_min, self.options.u_max)
 
-    def reference_near(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """``ref`` as tracked: each angle column moved to the branch nearest x's angle, every other
-        column projected onto the state bounds (:func:`koopoc.mpc.base.tracked_reference_row`).
+    def tracked_reference(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """``ref`` as tracked: each angle column moved to the branch nearest x's angle, then every
+        bounded column projected onto the state bounds (:func:`koopoc.mpc.base.tracked_reference`).
 
         Parameters
         ----------
@@ -138,9 +138,7 @@ class Engine:
         -------
         ndarray, shape (N + 1, nx)
         """
-        o = self.options
-        return np.column_stack([tracked_reference_row(i, x, ref[:, i], self.angles, o.x_min, o.x_max)
-                                for i in range(ref.shape[1])])
+        return tracked_reference(x, ref, self.angles, self.options.x_min, self.options.x_max)
 
     def opti_start(self, x, ref, u_ref):
         """Where the Opti reference solve starts (None: the solver's own start, as for a QP).
@@ -179,4 +177,4 @@ class Engine:
             self._opti = OptiProblem(self.model, self.options, nonlinear=self.gauss_newton is not None)
         start = self.opti_start(x, ref, u_ref)
         with quiet_c_stdout():
-            return self._opti.solve(x, self.reference_near(x, ref), u_ref, self.u_prev, offset, start)
+            return self._opti.solve(x, self.tracked_reference(x, ref), u_ref, self.u_prev, offset, start)

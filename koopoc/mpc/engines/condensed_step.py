@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from ...blas import one_blas_thread
-from ..base import quiet_c_stdout, shift_one_step, tracked_reference_row
+from ..base import quiet_c_stdout, shift_one_step, tracked_reference
 from ..condensed import condense, to_dm
 from ..options import SLOW_BUILD_VARIABLES
 from ..structured import hessian_condition
@@ -129,8 +129,7 @@ class CondensedMPC(Engine):
         ref, u_ref, u_prev = ca.MX.sym("ref", nx, N + 1), ca.MX.sym("u_ref", nu, N), ca.MX.sym("u_prev", nu)
         offset = ca.MX.sym("offset", nx)
         z_guess = ca.MX.sym("z_guess", n_z)
-        ref_near = ca.vertcat(*[tracked_reference_row(i, x, ref[i, :], self.angles, o.x_min, o.x_max)
-                                for i in range(nx)])
+        ref_near = tracked_reference(x, ref, self.angles, o.x_min, o.x_max)
         y0 = self.model.lift_function(x)
         ref_lifted = self.model.lift_function.map(N + 1)(ref_near) if o.cost == "lifted" \
             else ca.MX.zeros(self.model.k, N + 1)

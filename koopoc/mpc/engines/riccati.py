@@ -73,7 +73,7 @@ class RiccatiMPC(Engine):
         # one Riccati step from the shifted plan, the input to apply (the arguments checked by the caller;
         # ``offset`` is not taken by this engine)
         start = time.perf_counter()
-        target = self.reference_near(x, ref)[1:]
+        target = self.tracked_reference(x, ref)[1:]
         U, _ = self.rti.step(x, self.opti_start(x, ref, u_ref), target, u_ref)
         ok = bool(np.all(np.isfinite(U)))
         return self.applied(U if ok else None, time.perf_counter() - start, 1, "riccati" if ok else "non-finite plan",

@@ -72,7 +72,7 @@ class SequentialMPC(Engine):
         -------
         ndarray, shape (N, nx) or (N, k)
         """
-        ref_near = self.reference_near(x, ref)[1:]
+        ref_near = self.tracked_reference(x, ref)[1:]
         return ref_near if self.options.cost == "state" else self.model.lift(ref_near)
 
     def initial_plan(self, y0, target, u_ref) -> np.ndarray:
