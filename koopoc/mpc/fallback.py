@@ -462,6 +462,8 @@ def _flat(M):
     return ca.vec(ca.densify(M).T)
 
 
+# one Function and one set of in-place buffers per shape, shared by every controller of the process:
+# not reentrant (koopoc's controllers are called from one thread at a time)
 _functions: dict = {}
 
 

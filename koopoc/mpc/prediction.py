@@ -859,11 +859,6 @@ class CompiledCost:
                        _pointer(self.lo), _pointer(self.hi)]
         self._slots = {}
 
-    @classmethod
-    def build(cls, *args):
-        library = kernel_library()[0]
-        return None if library is None else cls(library, *args)
-
     def __call__(self, Y, U, reference, u_reference, u_prev) -> float:
         N = len(U)
         if N not in self._slots:

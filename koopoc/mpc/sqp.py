@@ -191,7 +191,7 @@ class SequentialQP:
         small = self.k <= prediction.SMALL_STATE
         self.algebra = ("C" if self._library is not None else "CasADi") if small else "numpy"
         cost_terms = (weights, self.angles, R, R_delta, self.C_con, self.x_lo, self.x_hi, soft, slack_weight)
-        self._compiled_cost = CompiledCost.build(output, *cost_terms) if self._library is not None else \
+        self._compiled_cost = CompiledCost(self._library, output, *cost_terms) if self._library is not None else \
             (fallback.CasadiCost(horizon, output, *cost_terms) if small else None)
         if self.algebra == "CasADi":
             fallback.prepare(horizon, self.k, self.nu)
