@@ -14,7 +14,16 @@ the batch and the components (state components for recon/pred, lifted ones for l
     ||W||^2 = sum of the squared weight matrices of encoder and decoder (biases excluded)
     L       = a1 (L_recon + L_pred) + L_lin + a2 L_inf + a3 ||W||^2          (3.26)
     L_roll  = 1/R  sum_{m=1}^{R}  mean |x_{m+1} - dec(y_m)|^2                 (beside 3.26)
-    L_train = L + a4 L_roll
+    L_train = L + a4 L_roll  (+ a5 L_relift)
+
+Two optional terms (off by default) weigh the lift's consistency: ``lin_scale`` c divides L_lin's
+lifted component j by (s_j + c) / (1 + c), s_j its standard deviation over the batch, and
+
+    L_relift = mean over every 10th m <= S + E of |phi(dec(y_m)) - z_m|^2       (a5, beside 3.26)
+
+compares the rollout's features z_m (continued E = ``relift_extend`` steps past the window, with
+the inputs of the batch's next window) with the encoder's features of its own read-out: a
+prediction that stays a lift of the state it predicts, where no data are.
 
 L_roll is L_pred over R = ``rollout_shifts`` shifts, a long horizon (the whole validation
 horizon by default in ``fit``), added beside eq. 3.26 rather than replacing its Sp: eq. 3.26
@@ -71,6 +80,7 @@ class LossTerms:
     inf_recon: torch.Tensor
     inf_pred: torch.Tensor
     rollout: torch.Tensor = field(default_factory=lambda: torch.tensor(0.0))
+    relift: torch.Tensor = field(default_factory=lambda: torch.tensor(0.0))
 
     def as_floats(self) -> dict:
         return {f.name: float(getattr(self, f.name).detach()) for f in fields(self)}
@@ -89,17 +99,39 @@ def _check_horizons(num_shifts, num_shifts_middle, steps, rollout_shifts=0, a4=0
                             f"{need} steps, got {steps}")
 
 
-def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout=None, a4=0.0) -> LossTerms:
+def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout=None, a4=0.0, relift=None,
+             a5=0.0) -> LossTerms:
     inf = inf_recon + inf_pred
     rollout = torch.zeros((), dtype=pred.dtype) if rollout is None else rollout
-    unregularised = a1 * (recon + pred) + lin + a2 * inf + (a4 * rollout if a4 else 0.0)
+    relift = torch.zeros((), dtype=pred.dtype) if relift is None else relift
+    unregularised = a1 * (recon + pred) + lin + a2 * inf + (a4 * rollout if a4 else 0.0) + (a5 * relift if a5 else 0.0)
     return LossTerms(recon, pred, lin, inf, weights, unregularised + a3 * weights, unregularised,
-                     inf_recon, inf_pred, rollout)
+                     inf_recon, inf_pred, rollout, relift)
 
 
-def _parts(net, X, U, Sp, T, R=0):
+def _relift(net, Y, rollout, U, lin_scale, extend, every):
+    """The re-lift error of the rollout: |phi(x_hat_m) - z_m|^2 on every ``every``-th step of the
+    rollout continued ``extend`` steps past the window with the inputs of the batch's next
+    window, x_hat_m the rollout's read-out and z_m its features (weighted as L_lin)."""
+    b, _, k = rollout.shape
+    A, y, ext = net.A(), rollout[:, -1], [rollout]
+    Ue = torch.roll(U, 1, 0)
+    for m in range(extend):
+        y = net.step(y, Ue[:, m % Ue.shape[1]], A)
+        ext.append(y[:, None])
+    full = torch.cat(ext, 1)[:, every - 1::every]
+    err = net.encode(net.decode(full).reshape(-1, net.nx)).reshape(full.shape) - full
+    if lin_scale is not None:
+        s = Y.detach().reshape(-1, k).std(0)
+        err = err * ((1 + lin_scale) / (s + lin_scale))
+    off = net.nx if net.include_state else 0
+    return (err[..., off:] ** 2).mean()
+
+
+def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relift_every=10):
     """Mean-type terms, the two maxima and L_roll (over R shifts; 0 for R = 0) for one batch of
-    windows X (b, S+1, nx), U (b, S, nu)."""
+    windows X (b, S+1, nx), U (b, S, nu). ``lin_scale`` c: L_lin's component j weighted by
+    ((1 + c) / (s_j + c))^2, s_j the batch's standard deviation of y_j (not differentiated)."""
     b, _, nx = X.shape
     # Only x_1..x_{T+1} are lifted: L_pred compares read-outs of the rollout, so a long Sp costs
     # S small matrix products, not S more passes through the encoder.
@@ -116,14 +148,21 @@ def _parts(net, X, U, Sp, T, R=0):
     recon_err = net.decode_standardised(Y[:, 0]) - Xs[:, 0]
     pred_err = net.decode_standardised(rollout[:, :Sp]) - Xs[:, 1:Sp + 1]  # (b, Sp, nx)
     lin_err = Y[:, 1:T + 1] - rollout[:, :T]                               # (b, T, k)
+    if lin_scale is not None:
+        s = Y.detach().reshape(-1, Y.shape[-1]).std(0)
+        lin_err = lin_err * ((1 + lin_scale) / (s + lin_scale))
+    relift = _relift(net, Y, rollout, U, lin_scale, relift_extend, relift_every) if a5 else \
+        torch.zeros((), dtype=X.dtype, device=X.device)
     # Mean over batch and components at each shift, then over the shifts: with equal weights
     # per shift this is the 1/Sp (1/T) sum of eqs. 3.28-3.29.
     return ((recon_err ** 2).mean(), (pred_err ** 2).mean(), (lin_err ** 2).mean(),
-            recon_err.abs().max(), pred_err[:, 0].abs().max(), roll)
+            recon_err.abs().max(), pred_err[:, 0].abs().max(), roll, relift)
 
 
 def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0,
-                   a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0) -> LossTerms:
+                   a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0,
+                   lin_scale: float | None = None, a5: float = 0.0, relift_extend: int = 0,
+                   relift_every: int = 10) -> LossTerms:
     """Eqs. 3.26-3.29 on a batch of windows, differentiable.
 
     Parameters
@@ -138,6 +177,14 @@ def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle
         The weights of eq. 3.26.
     rollout_shifts, a4 : int, float
         R and the weight of L_roll (module docstring); 0 leaves it out.
+    lin_scale : float, optional
+        c >= 0: L_lin's lifted component j is weighted by ((1 + c) / (s_j + c))^2, s_j its
+        standard deviation over the batch's lifted states (a constant, not differentiated): c = 0
+        divides each by its variance (scale-free), a large c leaves the absolute units (about 1 for
+        the state rows, whose standard deviation is 1). None (default): absolute units.
+    a5, relift_extend, relift_every : float, int, int
+        The weight of L_relift (module docstring; 0, the default, leaves it out), the steps its
+        rollout continues past the window, and the steps between its comparisons.
 
     Returns
     -------
@@ -153,29 +200,33 @@ def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle
     ['inf', 'inf_pred', 'inf_recon']
     """
     _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
-    recon, pred, lin, inf_recon, inf_pred, roll = _parts(net, X, U, num_shifts, num_shifts_middle, rollout_shifts)
-    return _combine(recon, pred, lin, inf_recon, inf_pred, net.weight_penalty(), a1, a2, a3, roll, a4)
+    recon, pred, lin, inf_recon, inf_pred, roll, relift = _parts(net, X, U, num_shifts, num_shifts_middle,
+                                                                 rollout_shifts, lin_scale, a5, relift_extend,
+                                                                 relift_every)
+    return _combine(recon, pred, lin, inf_recon, inf_pred, net.weight_penalty(), a1, a2, a3, roll, a4, relift, a5)
 
 
 @torch.no_grad()
 def evaluate_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0,
                     a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0,
-                    chunk: int = 8192) -> LossTerms:
+                    lin_scale: float | None = None, a5: float = 0.0, relift_extend: int = 0,
+                    relift_every: int = 10, chunk: int = 8192) -> LossTerms:
     """:func:`koopman_losses` over many windows in chunks, without gradients; the same numbers as
     one full batch (means weighted by chunk size, maxima over chunks)."""
     _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
     n = X.shape[0]
     if n == 0:
         raise ArgumentError("X: expected at least one window, got none")
-    sums, maxima = torch.zeros(4, dtype=X.dtype), torch.zeros(2, dtype=X.dtype)
+    sums, maxima = torch.zeros(5, dtype=X.dtype), torch.zeros(2, dtype=X.dtype)
     for start in range(0, n, chunk):
         parts = _parts(net, X[start:start + chunk], U[start:start + chunk], num_shifts, num_shifts_middle,
-                       rollout_shifts)
+                       rollout_shifts, lin_scale, a5, relift_extend, relift_every)
         w = min(chunk, n - start) / n
-        sums += torch.stack([p.to(sums) for p in (*parts[:3], parts[5])]) * w
+        sums += torch.stack([p.to(sums) for p in (*parts[:3], parts[5], parts[6])]) * w
         maxima = torch.maximum(maxima, torch.stack([p.to(maxima) for p in parts[3:5]]))
-    recon, pred, lin, roll = sums
-    return _combine(recon, pred, lin, *maxima, net.weight_penalty().detach().to(sums), a1, a2, a3, roll, a4)
+    recon, pred, lin, roll, relift = sums
+    return _combine(recon, pred, lin, *maxima, net.weight_penalty().detach().to(sums), a1, a2, a3, roll, a4,
+                    relift, a5)
 
 
 

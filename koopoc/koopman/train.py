@@ -141,6 +141,21 @@ class TrainOptions:
         ``phase``, ``val`` loss terms, ``val_rollout``, ...): a sweep reports the curve to its
         pruner this way. An exception it raises stops training and propagates (the network
         keeps its last weights).
+    lin_scale : float, optional
+        c >= 0: each lifted component's L_lin error divided by (s_j + c) / (1 + c), s_j its
+        standard deviation over the batch (:func:`koopoc.koopman.losses.koopman_losses`), a
+        consistency weight between the absolute units (None, default) and the scale-free
+        variance-divided one (c = 0). Measured on the 1,000 x 200 Van der Pol data
+        (:doc:`/learning`): c = 0.1 gave 0.69 at 300 steps against the default's 0.80, and RBF
+        EDMD's 0.44.
+    a5 : float
+        The weight of L_relift (default 0: off): the rollout continued ``relift_extend`` steps past
+        the window (with the inputs of the batch's next window) and, every 10th step, its features
+        compared with the encoder's features of its own read-out,
+        |phi(x_hat_m) - z_m|^2 (weighted as L_lin, ``lin_scale``), so that the prediction stays a
+        lift of the state it predicts beyond the horizon the data cover.
+    relift_extend : int, optional
+        The steps L_relift continues the rollout past the window; default half the window.
 
     Raises
     ------
@@ -192,6 +207,9 @@ class TrainOptions:
     seed: int | None = None
     progress: bool = False
     callback: Callable | None = None
+    lin_scale: float | None = None
+    a5: float = 0.0
+    relift_extend: int | None = None
 
     def __post_init__(self):
         for field in ("epochs", "batch_size", "patience", "num_shifts_middle"):
@@ -207,6 +225,15 @@ class TrainOptions:
             raise ArgumentError(f"rollout_shifts: expected an integer >= 0 or None, got {r!r}")
         if not isinstance(self.a4, (int, float, np.number)) or not np.isfinite(self.a4) or self.a4 < 0:
             raise ArgumentError(f"a4: expected a finite weight >= 0, got {self.a4!r}")
+        c = self.lin_scale
+        if c is not None and (not isinstance(c, (int, float, np.number)) or isinstance(c, bool) or not np.isfinite(c)
+                              or c < 0):
+            raise ArgumentError(f"lin_scale: expected None or a finite number >= 0, got {c!r}")
+        if not isinstance(self.a5, (int, float, np.number)) or not np.isfinite(self.a5) or self.a5 < 0:
+            raise ArgumentError(f"a5: expected a finite weight >= 0, got {self.a5!r}")
+        e = self.relift_extend
+        if e is not None and (not isinstance(e, (int, np.integer)) or isinstance(e, bool) or e < 0):
+            raise ArgumentError(f"relift_extend: expected an integer >= 0 or None, got {e!r}")
         if not (self.refit in (True, False) or self.refit == "auto"):
             raise ArgumentError(f"refit: expected 'auto', True or False, got {self.refit!r}")
         for field in ("a1", "a2", "a3"):
@@ -318,6 +345,10 @@ class Trainer:
         net = model.prepare(train)
         weights = dict(num_shifts=o.num_shifts, num_shifts_middle=o.num_shifts_middle, a1=o.a1, a2=o.a2, a3=o.a3,
                        rollout_shifts=int(rollout_shifts), a4=o.a4)
+        if o.lin_scale is not None:     # the consistency options enter fit_info only when set
+            weights["lin_scale"] = float(o.lin_scale)
+        if o.a5:
+            weights.update(a5=o.a5, relift_extend=int(steps // 2 if o.relift_extend is None else o.relift_extend))
 
         def windows(data, field):
             try:
