@@ -94,9 +94,26 @@ def test_the_options_are_checked_and_enter_fit_info_only_when_set():
     kw = dict(num_real=1, num_complex_pairs=1, widths=(8,))
     fit = dict(epochs=2, min_epoch_batches=0, refit=False, time_limit=None)
     plain = kp.DeepKoopman(4, 2, **kw).fit(train, val, **fit)
-    assert not {"lin_scale", "a5", "relift_extend"} & set(plain.fit_info)
-    model = kp.DeepKoopman(4, 2, **kw).fit(train, val, lin_scale=0.1, a5=1.0, **fit)
-    assert model.fit_info["lin_scale"] == 0.1 and model.fit_info["a5"] == 1.0
+    assert not {"lin_scale", "a5", "relift_extend", "partial_windows"} & set(plain.fit_info)
+    model = kp.DeepKoopman(4, 2, **kw).fit(train, val, lin_scale=0.1, a5=1.0, partial_windows=True, **fit)
+    assert model.fit_info["lin_scale"] == 0.1 and model.fit_info["a5"] == 1.0 and model.fit_info["partial_windows"]
     steps = model.fit_info["rollout_shifts"]
     assert model.fit_info["relift_extend"] == steps // 2
     assert all(h["val"]["relift"] > 0 for h in model.history)
+
+
+def test_partial_windows_cover_every_start_and_l_roll_sees_only_the_steps_that_exist(case):
+    from koopoc.koopman.train import _partial_windows
+    net, X, U = case
+    data = kp.Trajectories(X.numpy()[:2], U.numpy()[:2], dt=0.1)     # two runs of 4 steps
+    Xw, Uw, M = _partial_windows(data, steps=4, stride=1, min_steps=2)
+    assert Xw.shape == (6, 5, 2) and M.sum(1).tolist() == [4, 3, 2] * 2   # starts 0, 1, 2 of each run
+    assert np.array_equal(Xw[1, :4], X.numpy()[0, 1:]) and np.array_equal(Uw[2, 2:], np.zeros((2, 1)))
+    Xw, Uw, M = (torch.as_tensor(a) for a in (Xw, Uw, M))
+    got = koopman_losses(net, Xw, Uw, num_shifts=2, num_shifts_middle=2, rollout_shifts=4, a4=1.0, mask=M)
+    y = rollout(net, net.encode(Xw[:, 0]), Uw)
+    sq = ((net.decode_standardised(y) - net.standardise(Xw[:, 1:])) ** 2).mean(-1)
+    assert float(got.rollout) == pytest.approx(float((sq * M).sum() / M.sum()), rel=1e-12)
+    assert float(got.rollout) != pytest.approx(float(sq.mean()), rel=1e-3)
+    with pytest.raises(kp.ArgumentError, match="partial_windows"):
+        TrainOptions(partial_windows="yes")

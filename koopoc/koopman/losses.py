@@ -128,7 +128,7 @@ def _relift(net, Y, rollout, U, lin_scale, extend, every):
     return (err[..., off:] ** 2).mean()
 
 
-def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relift_every=10):
+def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relift_every=10, mask=None):
     """Mean-type terms, the two maxima and L_roll (over R shifts; 0 for R = 0) for one batch of
     windows X (b, S+1, nx), U (b, S, nu). ``lin_scale`` c: L_lin's component j weighted by
     ((1 + c) / (s_j + c))^2, s_j the batch's standard deviation of y_j (not differentiated)."""
@@ -143,8 +143,12 @@ def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relif
         y = net.step(y, U[:, m], A)
         rollout.append(y)
     rollout = torch.stack(rollout, 1)                                       # y_1..y_S: (b, S, k)
-    roll = ((net.decode_standardised(rollout[:, :R]) - Xs[:, 1:R + 1]) ** 2).mean() if R else \
-        torch.zeros((), dtype=X.dtype, device=X.device)
+    if R and mask is not None:      # windows cut at their trajectory's end: the steps that exist
+        sq = ((net.decode_standardised(rollout[:, :R]) - Xs[:, 1:R + 1]) ** 2).mean(-1)
+        roll = (sq * mask[:, :R]).sum() / mask[:, :R].sum()
+    else:
+        roll = ((net.decode_standardised(rollout[:, :R]) - Xs[:, 1:R + 1]) ** 2).mean() if R else \
+            torch.zeros((), dtype=X.dtype, device=X.device)
     recon_err = net.decode_standardised(Y[:, 0]) - Xs[:, 0]
     pred_err = net.decode_standardised(rollout[:, :Sp]) - Xs[:, 1:Sp + 1]  # (b, Sp, nx)
     lin_err = Y[:, 1:T + 1] - rollout[:, :T]                               # (b, T, k)
@@ -162,7 +166,7 @@ def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relif
 def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle: int = NUM_SHIFTS_MIDDLE, a1: float = 1.0,
                    a2: float = 0.0, a3: float = 1e-5, rollout_shifts: int = 0, a4: float = 0.0,
                    lin_scale: float | None = None, a5: float = 0.0, relift_extend: int = 0,
-                   relift_every: int = 10) -> LossTerms:
+                   relift_every: int = 10, mask=None) -> LossTerms:
     """Eqs. 3.26-3.29 on a batch of windows, differentiable.
 
     Parameters
@@ -185,6 +189,10 @@ def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle
     a5, relift_extend, relift_every : float, int, int
         The weight of L_relift (module docstring; 0, the default, leaves it out), the steps its
         rollout continues past the window, and the steps between its comparisons.
+    mask : torch.Tensor (b, S), optional
+        1 on the steps of each window that its trajectory has, 0 on the padding of a window cut
+        at the trajectory's end (``fit(partial_windows=True)``): L_roll averages the steps that
+        exist. The first max(Sp, T) steps of every window must exist.
 
     Returns
     -------
@@ -202,7 +210,7 @@ def koopman_losses(net, X, U, *, num_shifts: int = NUM_SHIFTS, num_shifts_middle
     _check_horizons(num_shifts, num_shifts_middle, X.shape[1] - 1, rollout_shifts, a4)
     recon, pred, lin, inf_recon, inf_pred, roll, relift = _parts(net, X, U, num_shifts, num_shifts_middle,
                                                                  rollout_shifts, lin_scale, a5, relift_extend,
-                                                                 relift_every)
+                                                                 relift_every, mask)
     return _combine(recon, pred, lin, inf_recon, inf_pred, net.weight_penalty(), a1, a2, a3, roll, a4, relift, a5)
 
 

@@ -156,6 +156,11 @@ class TrainOptions:
         lift of the state it predicts beyond the horizon the data cover.
     relift_extend : int, optional
         The steps L_relift continues the rollout past the window; default half the window.
+    partial_windows : bool
+        Also train on the windows that run past their trajectory's end, cut there: starts every
+        ``window_stride`` steps while max(Sp, T) steps remain, L_roll over the steps that exist
+        (default False: whole windows only, so that with windows as long as the runs each run
+        gives one window from its first state).
 
     Raises
     ------
@@ -210,6 +215,7 @@ class TrainOptions:
     lin_scale: float | None = None
     a5: float = 0.0
     relift_extend: int | None = None
+    partial_windows: bool = False
 
     def __post_init__(self):
         for field in ("epochs", "batch_size", "patience", "num_shifts_middle"):
@@ -234,6 +240,8 @@ class TrainOptions:
         e = self.relift_extend
         if e is not None and (not isinstance(e, (int, np.integer)) or isinstance(e, bool) or e < 0):
             raise ArgumentError(f"relift_extend: expected an integer >= 0 or None, got {e!r}")
+        if not isinstance(self.partial_windows, (bool, np.bool_)):
+            raise ArgumentError(f"partial_windows: expected True or False, got {self.partial_windows!r}")
         if not (self.refit in (True, False) or self.refit == "auto"):
             raise ArgumentError(f"refit: expected 'auto', True or False, got {self.refit!r}")
         for field in ("a1", "a2", "a3"):
@@ -256,6 +264,22 @@ class TrainOptions:
             raise ArgumentError("device: expected 'cpu' or an available 'cuda', got 'cuda' but torch sees no CUDA device")
 
 
+def _partial_windows(data, steps: int, stride: int, min_steps: int):
+    """Windows of ``steps`` steps from every ``stride``-th start with at least ``min_steps`` steps
+    left, those past the trajectory's end padded (its last state, zero input) and masked:
+    X (m, steps+1, nx), U (m, steps, nu), mask (m, steps)."""
+    Xs, Us, Ms = [], [], []
+    for x, u in zip(data.x_list, data.u_list):
+        for s in range(0, len(u) - min_steps + 1, stride):
+            n = min(steps, len(u) - s)
+            X = np.repeat(x[-1:], steps + 1, 0)
+            X[:n + 1] = x[s:s + n + 1]
+            U = np.zeros((steps, u.shape[1]))
+            U[:n] = u[s:s + n]
+            Xs.append(X), Us.append(U), Ms.append(np.arange(steps) < n)
+    return np.stack(Xs), np.stack(Us), np.stack(Ms).astype(float)
+
+
 class _Validation:
     """The per-epoch validation figures: eq. 3.26 on the windows and the open-loop rollout error."""
 
@@ -268,7 +292,8 @@ class _Validation:
         self.angles = tuple(model.data_angles)
 
     def __call__(self, net, weights) -> tuple[dict, float]:
-        v = evaluate_losses(net, self.X, self.U, **weights).as_floats()
+        v = evaluate_losses(net, self.X, self.U, **{k: w for k, w in weights.items()
+                                                    if k != "partial_windows"}).as_floats()
         return v, rollout_mse(net, *self.rollout, angles=self.angles)
 
 
@@ -359,6 +384,11 @@ class Trainer:
                     torch.tensor(U, dtype=torch.float32, device=dev))
 
         Xt, Ut = windows(train, "train")
+        Mt = None
+        if o.partial_windows:
+            Xt, Ut, Mt = (torch.tensor(a, dtype=torch.float32, device=dev)
+                          for a in _partial_windows(train, steps, stride, max(o.num_shifts, o.num_shifts_middle)))
+            weights["partial_windows"] = True
         try:
             validate = _Validation(model, judged, steps, stride, horizon, dev)
         except KoopocError as exc:
@@ -406,7 +436,8 @@ class Trainer:
                     perm = torch.as_tensor(np.concatenate([rng.permutation(n) for _ in range(draws)]), device=dev)
                     for batch, start in enumerate(range(0, len(perm), o.batch_size)):
                         idx = perm[start:start + o.batch_size]
-                        terms = koopman_losses(net, Xt[idx], Ut[idx], **weights)
+                        terms = koopman_losses(net, Xt[idx], Ut[idx], mask=None if Mt is None else Mt[idx],
+                                               **{k: v for k, v in weights.items() if k != "partial_windows"})
                         loss = terms.recon if phase == "recon" else terms.total
                         if not torch.isfinite(loss):
                             fail(f"the {phase} loss became {float(loss.detach())}", epoch, batch)
