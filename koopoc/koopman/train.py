@@ -153,14 +153,16 @@ class TrainOptions:
         the window (with the inputs of the batch's next window) and, every 10th step, its features
         compared with the encoder's features of its own read-out,
         |phi(x_hat_m) - z_m|^2 (weighted as L_lin, ``lin_scale``), so that the prediction stays a
-        lift of the state it predicts beyond the horizon the data cover.
+        lift of the state it predicts beyond the horizon the data cover. Measured on the same
+        data with ``lin_scale=0.1``: 0.65 at 300 steps at weight 1, 0.66 at weight 10.
     relift_extend : int, optional
         The steps L_relift continues the rollout past the window; default half the window.
     partial_windows : bool
         Also train on the windows that run past their trajectory's end, cut there: starts every
         ``window_stride`` steps while max(Sp, T) steps remain, L_roll over the steps that exist
         (default False: whole windows only, so that with windows as long as the runs each run
-        gives one window from its first state).
+        gives one window from its first state). Measured on the same data: 0.83 at 300 steps
+        against the default's 0.80.
 
     Raises
     ------
