@@ -27,10 +27,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import learning as bench  # noqa: E402
+import learning as bench
 
-import koopoc as kp  # noqa: E402
-from koopoc.koopman.refit import free_spectral_radius, refit as ls_refit  # noqa: E402
+import koopoc as kp
+from koopoc.koopman.refit import free_spectral_radius
+from koopoc.koopman.refit import refit as ls_refit
 
 H = (1, 200, 300)
 OUT = Path(__file__).resolve().parents[1] / "runs" / "learning_routes"

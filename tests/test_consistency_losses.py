@@ -91,8 +91,8 @@ def test_the_options_are_checked_and_enter_fit_info_only_when_set():
             TrainOptions(**kwargs)
     data = kp.data.dubins_bezier(n_traj=3, n_points=40, seed=0)
     train, val = data.split((2 / 3, 1 / 3), seed=0)
-    kw = dict(num_real=1, num_complex_pairs=1, widths=(8,))
-    fit = dict(epochs=2, min_epoch_batches=0, refit=False, time_limit=None)
+    kw = {"num_real": 1, "num_complex_pairs": 1, "widths": (8,)}
+    fit = {"epochs": 2, "min_epoch_batches": 0, "refit": False, "time_limit": None}
     plain = kp.DeepKoopman(4, 2, **kw).fit(train, val, **fit)
     assert not {"lin_scale", "a5", "relift_extend", "partial_windows"} & set(plain.fit_info)
     model = kp.DeepKoopman(4, 2, **kw).fit(train, val, lin_scale=0.1, a5=1.0, partial_windows=True, **fit)

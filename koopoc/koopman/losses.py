@@ -22,7 +22,7 @@ lifted component j by (s_j + c) / (1 + c), s_j its standard deviation over the b
     L_relift = mean over every 10th m <= S + E of |phi(dec(y_m)) - z_m|^2       (a5, beside 3.26)
 
 compares the rollout's features z_m (continued E = ``relift_extend`` steps past the window, with
-the inputs of the batch's next window) with the encoder's features of its own read-out: a
+the inputs of the batch's previous window) with the encoder's features of its own read-out: a
 prediction that stays a lift of the state it predicts, where no data are.
 
 L_roll is L_pred over R = ``rollout_shifts`` shifts, a long horizon (the whole validation
@@ -111,9 +111,9 @@ def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout
 
 def _relift(net, Y, rollout, U, lin_scale, extend, every):
     """The re-lift error of the rollout: |phi(x_hat_m) - z_m|^2 on every ``every``-th step of the
-    rollout continued ``extend`` steps past the window with the inputs of the batch's next
+    rollout continued ``extend`` steps past the window with the inputs of the batch's previous
     window, x_hat_m the rollout's read-out and z_m its features (weighted as L_lin)."""
-    b, _, k = rollout.shape
+    k = rollout.shape[-1]
     A, y, ext = net.A(), rollout[:, -1], [rollout]
     Ue = torch.roll(U, 1, 0)
     for m in range(extend):

@@ -150,7 +150,7 @@ class TrainOptions:
         EDMD's 0.44.
     a5 : float
         The weight of L_relift (default 0: off): the rollout continued ``relift_extend`` steps past
-        the window (with the inputs of the batch's next window) and, every 10th step, its features
+        the window (with the inputs of the batch's previous window) and, every 10th step, its features
         compared with the encoder's features of its own read-out,
         |phi(x_hat_m) - z_m|^2 (weighted as L_lin, ``lin_scale``), so that the prediction stays a
         lift of the state it predicts beyond the horizon the data cover. Measured on the same
