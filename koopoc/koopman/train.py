@@ -152,7 +152,7 @@ class TrainOptions:
         The weight of L_relift (default 0: off): the rollout continued ``relift_extend`` steps past
         the window (with the inputs of the batch's previous window) and, every 10th step, its features
         compared with the encoder's features of its own read-out,
-        |phi(x_hat_m) - z_m|^2 (weighted as L_lin, ``lin_scale``), so that the prediction stays a
+        ``|phi(x_hat_m) - z_m|^2`` (weighted as L_lin, ``lin_scale``), so that the prediction stays a
         lift of the state it predicts beyond the horizon the data cover. Measured on the same
         data with ``lin_scale=0.1``: 0.65 at 300 steps at weight 1, 0.66 at weight 10.
     relift_extend : int, optional
