@@ -355,13 +355,18 @@ def test_the_qp_without_state_rows_is_taken_only_where_it_is_the_full_qp_s_solut
     assert used["free"] and used["full"]        # both routes gave steps
 
 
-@needs_kernel
+@pytest.mark.parametrize("route", ["C", "CasADi"])
 @pytest.mark.parametrize("case", ["state output, soft", "lifted output, rate weight, hard"])
-def test_the_compiled_cost_equals_numpy_s(case):
-    """SequentialQP's nonlinear cost in C against its numpy code: wrapped angles, the input, rate
-    and soft-constraint terms, an output other than the identity, a rollout that overflowed."""
+def test_the_compiled_and_the_casadi_cost_equal_numpy_s(case, route, monkeypatch):
+    """SequentialQP's nonlinear cost in C and, without the kernel, in CasADi, against its numpy
+    code: wrapped angles, the input, rate and soft-constraint terms, an output other than the
+    identity, a rollout that overflowed."""
     from koopoc.mpc.sqp import SequentialQP
 
+    if route == "C" and prediction.kernel_library()[0] is None:
+        pytest.skip(f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+    if route == "CasADi":
+        monkeypatch.setenv("KOOPOC_COMPILE", "0")
     rng = np.random.default_rng(13)
     N, k, nu = 7, 5, 2
     output = np.eye(k)[:4] if case.startswith("lifted") else np.eye(k)
@@ -378,7 +383,7 @@ def test_the_compiled_cost_equals_numpy_s(case):
     sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
                        np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
                        "hard" not in case, 1e3, "daqp", {})
-    assert sqp._compiled_cost is not None
+    assert isinstance(sqp._compiled_cost, prediction.CompiledCost if route == "C" else fallback.CasadiCost)
     Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
     reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
     expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
@@ -458,39 +463,6 @@ def test_the_casadi_riccati_recursion_leaves_a_semi_definite_problem_to_least_sq
     A, B, Q = np.tile(np.eye(k), (N, 1, 1)), np.zeros((N, k, 1)), np.tile(np.eye(k), (N, 1, 1))
     assert fallback.riccati_gains(A, B, Q, np.zeros((1, 1))) is None      # R + B'PB = 0
     assert fallback.riccati_gains(A, B + 1.0, Q, np.zeros((1, 1))) is not None
-
-
-@pytest.mark.parametrize("case", ["state output, soft", "lifted output, rate weight, hard"])
-def test_the_casadi_cost_equals_numpy_s(case, monkeypatch):
-    """The nonlinear cost without the C kernel, in CasADi, against its numpy code (the cases of
-    the compiled cost's test)."""
-    from koopoc.mpc.sqp import SequentialQP
-
-    rng = np.random.default_rng(13)
-    N, k, nu = 7, 5, 2
-    output = np.eye(k)[:4] if case.startswith("lifted") else np.eye(k)
-    nz = output.shape[0]
-    weights = np.stack([np.diag(rng.uniform(0.5, 2.0, nz)) for _ in range(N)])
-    R, R_delta = np.diag([0.1, 0.2]), (np.diag([0.3, 0.05]) if "rate" in case else None)
-
-    class Dynamics:
-        C = np.eye(k)
-
-        def __init__(self):
-            self.k, self.nu = k, nu
-
-    monkeypatch.setenv("KOOPOC_COMPILE", "0")
-    sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
-                       np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
-                       "hard" not in case, 1e3, "daqp", {})
-    assert isinstance(sqp._compiled_cost, fallback.CasadiCost)
-    Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
-    reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
-    expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
-    assert sqp._cost(Y, U, reference, u_reference, u_prev) == pytest.approx(expected, rel=1e-13)
-    Y[3, 1] = np.inf
-    assert sqp._cost(Y, U, reference, u_reference, u_prev) == np.inf == sqp._numpy_cost(Y, U, reference,
-                                                                                        u_reference, u_prev)
 
 
 @needs_kernel
