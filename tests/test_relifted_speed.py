@@ -12,7 +12,7 @@ import koopoc as kp
 from koopoc.errors import KoopocError
 from koopoc.koopman.ensemble import average
 from koopoc.koopman.network import DenseLift, ReadOutLift, dense_blocks
-from koopoc.mpc import fallback, prediction
+from koopoc.mpc import casadi_algebra, fallback, prediction
 from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, tracked_rollout
 from koopoc.mpc.sqp import _least_squares
 
@@ -383,7 +383,7 @@ def test_the_compiled_and_the_casadi_cost_equal_numpy_s(case, route, monkeypatch
     sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
                        np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
                        "hard" not in case, 1e3, "daqp", {})
-    assert isinstance(sqp._compiled_cost, prediction.CompiledCost if route == "C" else fallback.CasadiCost)
+    assert isinstance(sqp._compiled_cost, prediction.CompiledCost if route == "C" else casadi_algebra.CasadiCost)
     Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
     reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
     expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
@@ -461,8 +461,8 @@ def test_the_numpy_rollout_overflows_to_non_finite_states_without_an_error():
 def test_the_casadi_riccati_recursion_leaves_a_semi_definite_problem_to_least_squares():
     N, k = 4, 4
     A, B, Q = np.tile(np.eye(k), (N, 1, 1)), np.zeros((N, k, 1)), np.tile(np.eye(k), (N, 1, 1))
-    assert fallback.riccati_gains(A, B, Q, np.zeros((1, 1))) is None      # R + B'PB = 0
-    assert fallback.riccati_gains(A, B + 1.0, Q, np.zeros((1, 1))) is not None
+    assert casadi_algebra.riccati_gains(A, B, Q, np.zeros((1, 1))) is None      # R + B'PB = 0
+    assert casadi_algebra.riccati_gains(A, B + 1.0, Q, np.zeros((1, 1))) is not None
 
 
 @needs_kernel
@@ -477,13 +477,13 @@ def test_a_controller_built_without_the_kernel_stays_on_its_fallback(monkeypatch
     with_kernel = _mpc(model)
     calls = []
     for name in ("condense", "riccati_gains"):
-        monkeypatch.setattr(fallback, name, (lambda f, n: lambda *a: calls.append(n) or f(*a))(getattr(fallback, name),
-                                                                                             name))
+        counted = (lambda f, n: lambda *a: calls.append(n) or f(*a))(getattr(casadi_algebra, name), name)
+        monkeypatch.setattr(casadi_algebra, name, counted)
     x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
     for _ in range(2):
         np.testing.assert_allclose(without(x, ref), with_kernel(x, ref), rtol=0, atol=1e-7)
     assert without.engine.sqp.algebra == "CasADi" and with_kernel.engine.sqp.algebra == "C"
-    assert isinstance(without.engine.sqp._compiled_cost, fallback.CasadiCost)
+    assert isinstance(without.engine.sqp._compiled_cost, casadi_algebra.CasadiCost)
     assert isinstance(with_kernel.engine.sqp._compiled_cost, prediction.CompiledCost)
     assert {"condense", "riccati_gains"} <= set(calls)
     n_calls = len(calls)
@@ -525,12 +525,12 @@ def test_the_numpy_jacobians_along_its_own_rollouts_reuse_them_and_stay_right(na
 def test_the_casadi_condensing_and_riccati_recursion_leave_large_problems_to_numpy():
     """Past ``CONDENSE_MAX`` and ``RICCATI_MAX_STATES`` numpy's loops are the faster: None, and
     the sequence of QPs runs its own code."""
-    k = fallback.RICCATI_MAX_STATES + 1
-    N = fallback.CONDENSE_MAX // (k * k) + 1
+    k = casadi_algebra.RICCATI_MAX_STATES + 1
+    N = casadi_algebra.CONDENSE_MAX // (k * k) + 1
     A, B = np.zeros((N, k, k)), np.zeros((N, k, 1))
-    assert fallback.condense(A, B) is None
-    assert fallback.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.eye(1)) is None
-    assert fallback.condense(A[:1, :2, :2], B[:1, :2]) is not None
+    assert casadi_algebra.condense(A, B) is None
+    assert casadi_algebra.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.eye(1)) is None
+    assert casadi_algebra.condense(A[:1, :2, :2], B[:1, :2]) is not None
 
 
 def test_a_copy_of_the_numpy_fallback_rolls_out_on_its_own_buffers():

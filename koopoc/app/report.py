@@ -139,7 +139,7 @@ def machine_note(load_before: float | None, network_paths: set, reason: str = ""
             f"(`kp.one_blas_thread`). Compare step times as ratios within this run.")
     if "fallback" in network_paths:
         note += (f" **The re-lifted Koopman MPC predicted in numpy, not in its compiled C kernel** ({reason}): "
-                 f"its network ran in numpy and its QPs' small algebra in CasADi (`koopoc.mpc.fallback`), and its "
+                 f"its network ran in numpy and its QPs' small algebra in CasADi (`koopoc.mpc.fallback`, `koopoc.mpc.casadi_algebra`), and its "
                  f"steps are slower than with a C compiler (`cc`/`gcc`, or `$CC`) on the path (on the cart-pole, "
                  f"about twice).")
     elif "kernel" in network_paths:

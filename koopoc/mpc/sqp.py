@@ -29,7 +29,7 @@ its step is taken where it keeps them all, when it is the full QP's (the dropped
 and slacks are zero there). Rollouts and costs are kept for the plans a step asks for again (the
 warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
 SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
-the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.fallback``) where it
+the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.casadi_algebra``) where it
 is not built, as chosen when the SequentialQP is built (``algebra``); each is tested against its
 numpy code (tests/test_relifted_speed.py), which runs for more states.
 """
@@ -41,7 +41,7 @@ import casadi as ca
 import numpy as np
 
 from .base import shift_one_step, wrap_angle
-from . import fallback, prediction
+from . import casadi_algebra, prediction
 from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_library, riccati_gains,
                          tracked_rollout)
 
@@ -133,7 +133,7 @@ class SequentialQP:
     the wrap lets the prediction reach the target from either side); ``constrained`` rows of C
     carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
     ``algebra`` says where the condensing and the warm start's Riccati recursion run: "C" (the
-    kernel of :mod:`koopoc.mpc.prediction`), "CasADi" (:mod:`koopoc.mpc.fallback`, where the kernel
+    kernel of :mod:`koopoc.mpc.prediction`), "CasADi" (:mod:`koopoc.mpc.casadi_algebra`, where the kernel
     is not built; each in numpy where that is faster, above its ``CONDENSE_MAX`` and
     ``RICCATI_MAX_STATES``) or "numpy" (more than ``SMALL_STATE`` states); the nonlinear cost runs in C
     wherever the kernel is built, else in CasADi up to ``SMALL_STATE`` states, else in numpy.
@@ -192,9 +192,9 @@ class SequentialQP:
         self.algebra = ("C" if self._library is not None else "CasADi") if small else "numpy"
         cost_terms = (weights, self.angles, R, R_delta, self.C_con, self.x_lo, self.x_hi, soft, slack_weight)
         self._compiled_cost = CompiledCost(self._library, output, *cost_terms) if self._library is not None else \
-            (fallback.CasadiCost(horizon, output, *cost_terms) if small else None)
+            (casadi_algebra.CasadiCost(horizon, output, *cost_terms) if small else None)
         if self.algebra == "CasADi":
-            fallback.prepare(horizon, self.k, self.nu)
+            casadi_algebra.prepare(horizon, self.k, self.nu)
 
     def predict(self, y0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The rollout Y (N + 1, k) along the plan U (N, nu); non-finite where it overflows. The
@@ -221,7 +221,7 @@ class SequentialQP:
             self.linearisation = Linearisation(*arrays(Y, U)) if arrays is not None else \
                 self.dynamics.jacobians_along(Y, U)
             A, B = _stacked(self.linearisation)
-            M = fallback.condense(A, B) if self.algebra == "CasADi" else condense(A, B, self._library)
+            M = casadi_algebra.condense(A, B) if self.algebra == "CasADi" else condense(A, B, self._library)
             if M is not None:
                 return M
             M = np.zeros((N, self.k, N * nu))
@@ -235,7 +235,7 @@ class SequentialQP:
         """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
         output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
         A, B = _stacked(self.linearisation)
-        compiled = fallback.riccati_gains(A, B, self._stage, self.R) if self.algebra == "CasADi" else \
+        compiled = casadi_algebra.riccati_gains(A, B, self._stage, self.R) if self.algebra == "CasADi" else \
             riccati_gains(A, B, self._stage, self.R, self._library)
         if compiled is not None:
             return list(compiled)
