@@ -109,11 +109,10 @@ def _combine(recon, pred, lin, inf_recon, inf_pred, weights, a1, a2, a3, rollout
                      inf_recon, inf_pred, rollout, relift)
 
 
-def _relift(net, Y, rollout, U, lin_scale, extend, every):
+def _relift(net, rollout, U, scale, extend, every):
     """The re-lift error of the rollout: |phi(x_hat_m) - z_m|^2 on every ``every``-th step of the
     rollout continued ``extend`` steps past the window with the inputs of the batch's previous
-    window, x_hat_m the rollout's read-out and z_m its features (weighted as L_lin)."""
-    k = rollout.shape[-1]
+    window, x_hat_m the rollout's read-out and z_m its features (weighted as L_lin: ``scale``)."""
     A, y, ext = net.A(), rollout[:, -1], [rollout]
     Ue = torch.roll(U, 1, 0)
     for m in range(extend):
@@ -121,9 +120,8 @@ def _relift(net, Y, rollout, U, lin_scale, extend, every):
         ext.append(y[:, None])
     full = torch.cat(ext, 1)[:, every - 1::every]
     err = net.encode(net.decode(full).reshape(-1, net.nx)).reshape(full.shape) - full
-    if lin_scale is not None:
-        s = Y.detach().reshape(-1, k).std(0)
-        err = err * ((1 + lin_scale) / (s + lin_scale))
+    if scale is not None:
+        err = err * scale
     off = net.nx if net.include_state else 0
     return (err[..., off:] ** 2).mean()
 
@@ -152,10 +150,10 @@ def _parts(net, X, U, Sp, T, R=0, lin_scale=None, a5=0.0, relift_extend=0, relif
     recon_err = net.decode_standardised(Y[:, 0]) - Xs[:, 0]
     pred_err = net.decode_standardised(rollout[:, :Sp]) - Xs[:, 1:Sp + 1]  # (b, Sp, nx)
     lin_err = Y[:, 1:T + 1] - rollout[:, :T]                               # (b, T, k)
-    if lin_scale is not None:
-        s = Y.detach().reshape(-1, Y.shape[-1]).std(0)
-        lin_err = lin_err * ((1 + lin_scale) / (s + lin_scale))
-    relift = _relift(net, Y, rollout, U, lin_scale, relift_extend, relift_every) if a5 else \
+    scale = None if lin_scale is None else (1 + lin_scale) / (Y.detach().reshape(-1, Y.shape[-1]).std(0) + lin_scale)
+    if scale is not None:
+        lin_err = lin_err * scale
+    relift = _relift(net, rollout, U, scale, relift_extend, relift_every) if a5 else \
         torch.zeros((), dtype=X.dtype, device=X.device)
     # Mean over batch and components at each shift, then over the shifts: with equal weights
     # per shift this is the 1/Sp (1/T) sum of eqs. 3.28-3.29.

@@ -308,7 +308,8 @@ class ReadOutLift:
         return H.T + X @ self.state_term.T
 
     def value_one(self, x: np.ndarray) -> np.ndarray:
-        """z (nz,) for one state x (nx,), unchecked: the inner loop of a rollout."""
+        """z (nz,) for one state x (nx,), unchecked: the plain reference the re-lifted rollouts
+        (``koopoc.mpc.fallback``, the C kernel) are tested against."""
         net = self.network
         a = x[net.angles]
         h = np.concatenate((((x - net.x_mean) / net.x_std)[net.encoder_states], np.sin(a), np.cos(a)))[:, None]

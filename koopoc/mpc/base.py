@@ -100,6 +100,31 @@ def weight_matrix(W, n: int, field: str) -> np.ndarray:
     return W
 
 
+def in_place(function: ca.Function):
+    """``function`` evaluated in place through CasADi's buffer API (numpy <-> DM conversion costs
+    about 20 us an argument): (the buffer, its ``evaluate``, the numpy arrays bound to the
+    arguments, those bound to the results), each array the non-zeros of its argument or result,
+    column-major.
+
+    Parameters
+    ----------
+    function : casadi.Function
+
+    Returns
+    -------
+    tuple
+        (buffer, evaluate, args, res); ``buffer.stats()`` gives the last evaluation's statistics.
+    """
+    args = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+    res = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+    buffer, evaluate = function.buffer()
+    for i, a in enumerate(args):
+        buffer.set_arg(i, memoryview(a))
+    for i, r in enumerate(res):
+        buffer.set_res(i, memoryview(r))
+    return buffer, evaluate, args, res
+
+
 def wrap_angle(e):
     """Map an angle difference into (-pi, pi]; works on numpy arrays and CasADi expressions."""
     if isinstance(e, (ca.SX, ca.MX, ca.DM)):

@@ -12,6 +12,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .base import in_place
+
 
 class _InPlace:
     """A CasADi Function evaluated in place (buffer API): ``inputs`` and ``outputs`` are numpy
@@ -19,13 +21,7 @@ class _InPlace:
 
     def __init__(self, function: ca.Function):
         self.function = function
-        self.inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
-        self.outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
-        self._buffer, self.evaluate = function.buffer()
-        for i, a in enumerate(self.inputs):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self.outputs):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffer, self.evaluate, self.inputs, self.outputs = in_place(function)
 
 
 def _rows(flat, t: int, rows: int, cols: int):

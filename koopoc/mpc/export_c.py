@@ -3,8 +3,8 @@ interface around it, and the daqp library it links, in one folder that builds wi
 
 The code is generated from the Functions :class:`koopoc.KoopmanMPC` itself evaluates
 (:meth:`KoopmanMPC.condensed_step`), not from a second formulation: the lift of x, the angle
-references moved near the state and the others projected onto the state bounds, the condensed QP's gradient and bounds as constant sparse maps of
-the parameters, and the QP of constant Hessian H and constraint matrix G. With
+references moved near the state and every bounded one projected onto the state bounds, the
+condensed QP's gradient and bounds as constant sparse maps of the parameters, and the QP of constant Hessian H and constraint matrix G. With
 ``daqp_setup="once"`` (default) daqp is set up on H and G in ``init`` and each step only writes the
 gradient and bounds (no allocation, no factorisation in a step); with ``"every_step"`` the C is
 CasADi's code of the very step Function the Python controller calls, whose daqp interface sets

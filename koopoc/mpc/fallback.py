@@ -110,7 +110,7 @@ class NumpyKernel:
                 self._layers.append(("blocks", layer, None))
                 self._tangent_weights.append(layer)
         self._n_enc, self._n_ang = n_enc, n_ang
-        self._batches = {}
+        self._batches, self._columns = {}, {}
         self._records, self._next_record = {}, 0
         self._g_state = self._g[len(self._g) - 1 - nx:-1] if n_layers == 1 else None
         self._step = self._step_function()
@@ -370,12 +370,11 @@ class NumpyKernel:
     def _dense_columns(self, i: int, n_in: int) -> np.ndarray:
         """Layer i's folded weights for the batch's input [h, 1]: without the state's columns of
         the last layer's (its input [h, x, 1] in a rollout), which the batch adds outside."""
-        key = ("columns", i)
-        if key not in self._batches:
+        if i not in self._columns:
             W = self._layers[i][1]
-            self._batches[key] = W if W.shape[1] == n_in else np.ascontiguousarray(
-                np.hstack([W[:, :n_in - 1], W[:, -1:]]))
-        return self._batches[key]
+            self._columns[i] = W if W.shape[1] == n_in else \
+                np.ascontiguousarray(np.hstack([W[:, :n_in - 1], W[:, -1:]]))
+        return self._columns[i]
 
     def _activate_with_slope(self, h: np.ndarray, slope: np.ndarray) -> None:
         """activation(h) in place, its derivative at h into slope."""

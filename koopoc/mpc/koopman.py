@@ -96,7 +96,8 @@ class KoopmanMPC:
     state, so angle errors are wrapped. A reference outside the state bounds is tracked at them:
     each bounded state's reference is projected onto [x_min, x_max], entry by entry (the target
     nearest it that the controller may hold; a plan pulled against a bound for good, on a model
-    that predicts the bounded state imprecisely, hunts along it; :func:`koopoc.mpc.base.tracked_reference`). Bounds left out mean unbounded.
+    that predicts the bounded state imprecisely, hunts along it;
+    :func:`koopoc.mpc.base.tracked_reference`). Bounds left out mean unbounded.
 
     Parameters
     ----------

@@ -19,7 +19,8 @@ dense algebra (condensing, the warm start's Riccati recursion, the nonlinear cos
 compiler builds it (or ``KOOPOC_COMPILE=0``), the reason is logged and counted
 (``COMPILE_FALLBACKS``) and the same computation runs without it: the folded network in numpy
 on buffers allocated once (:mod:`koopoc.mpc.fallback`), the small algebra in CasADi Functions
-evaluated in place (:mod:`koopoc.mpc.casadi_algebra`; the sequence of QPs says which it took: ``SequentialQP.algebra``). Both give the
+evaluated in place (:mod:`koopoc.mpc.casadi_algebra`; the sequence of QPs says which it took:
+``SequentialQP.algebra``). Both give the
 reference's numbers to rounding (tests/test_relifted_speed.py). On the shipped cart-pole
 controller's swing-up the fallback's median step is 1.8 times the kernel's in the same run (the
 former numpy fallback's 3.3 times on one BLAS thread; on two, on a loaded machine, it took
@@ -163,8 +164,8 @@ class NetworkReliftedPrediction:
             if library is None:
                 COMPILE_FALLBACKS[reason] += 1      # every prediction built; the warning once a reason
                 (log.warning if COMPILE_FALLBACKS[reason] == 1 else log.debug)(
-                    "re-lifted prediction in numpy, the QPs' small algebra in CasADi (koopoc.mpc.fallback, koopoc.mpc.casadi_algebra): "
-                    "the C kernel is not available (%s)", reason)
+                    "re-lifted prediction in numpy, the QPs' small algebra in CasADi (koopoc.mpc.fallback, "
+                    "koopoc.mpc.casadi_algebra): the C kernel is not available (%s)", reason)
             else:
                 self.kernel, self.compiled = _Kernel(library, self.readout, self.CB), True
         if self.kernel is None:

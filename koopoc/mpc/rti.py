@@ -24,7 +24,7 @@ import shutil
 import casadi as ca
 import numpy as np
 
-from .base import wrap_angle
+from .base import in_place, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -128,15 +128,8 @@ class ReliftedRiccati:
         self.compiled, self.compile_note = False, "not asked (jit=False)"
         if jit:
             self._step, self.compiled, self.compile_note = _compiled(self._step)
-        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place. A
-        # column-major (n, N) argument is the row-major (N, n) array's memory, so plans pass as they are.
-        self._args = [np.zeros(nx), np.zeros(N * nu), np.zeros(N * nx), np.zeros(N * nu)]
-        self._res = [np.zeros(N * nu), np.zeros((N + 1) * nx)]
-        self._buffer, self._evaluate = self._step.buffer()
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        # a column-major (n, N) argument is the row-major (N, n) array's memory, so plans pass as they are
+        self._buffer, self._evaluate, self._args, self._res = in_place(self._step)
 
     def step(self, x0, U, reference, u_reference) -> tuple[np.ndarray, np.ndarray]:
         """(new plan (N, nu), the rollout it was linearised along (N + 1, nx)) from the state x0, the

@@ -40,7 +40,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-from .base import shift_one_step, wrap_angle
+from .base import in_place, shift_one_step, wrap_angle
 from . import casadi_algebra, prediction
 from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_library, riccati_gains,
                          tracked_rollout)
@@ -58,13 +58,7 @@ class _BufferedQP:
         self.function = ca.conic(name, solver, {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(n_con, nv)},
                                  dict(error_on_fail=False, **options))
         f = self.function
-        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
-        self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
-        self._buffer, self._evaluate = f.buffer()
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffer, self._evaluate, self._args, self._res = in_place(f)
         self.inputs = {n: self._args[i] for i, n in enumerate(f.name_in())}
         self.H = self.inputs["h"].reshape(nv, nv, order="F")
         self.A = self.inputs["a"].reshape(n_con, nv, order="F")

@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ArgumentError, KoopocError, check_choice
-from .base import tracked_reference
+from .base import in_place, tracked_reference
 
 log = logging.getLogger(__name__)
 
@@ -231,14 +231,7 @@ class StructuredQP:
                                  ["x", "ref", "u_ref", "u_prev", "z_guess", "offset", "scale_at_least"],
                                  ["z", "cost", "scale", "reach", "lam_a", "lam_x"])
         self._D = D
-        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
-        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, n_z, nx, 1)]
-        self._res = [np.zeros(n_z), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(gv.numel()), np.zeros(n_z)]
-        self._buffer, self._evaluate = self._step.buffer()
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffer, self._evaluate, self._args, self._res = in_place(self._step)
 
     def solve(self, x, ref, u_ref, u_prev, z_guess, offset) -> tuple[np.ndarray, dict]:
         """One QP: x (nx,), the reference window (N + 1, nx), the input reference (N, nu), the

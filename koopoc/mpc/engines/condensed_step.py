@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from ...blas import one_blas_thread
-from ..base import quiet_c_stdout, shift_one_step, tracked_reference
+from ..base import in_place, quiet_c_stdout, shift_one_step, tracked_reference
 from ..condensed import condense, to_dm
 from ..options import SLOW_BUILD_VARIABLES
 from ..structured import hessian_condition
@@ -149,14 +149,7 @@ class CondensedMPC(Engine):
         self.n_z = n_z
         self._shift = self._shifted(np.arange(n_z))    # the warm start's permutation, once
         self.qp_size = {"variables": n_z, "constraints": G_num.shape[0]}
-        # numpy <-> DM conversion costs ~20 us an argument; the buffer API evaluates in place
-        self._args = [np.zeros(n) for n in (nx, nx * (N + 1), nu * N, nu, n_z, nx)]
-        self._res = [np.zeros(n_z), np.zeros(1)]
-        self._buffer, self._evaluate = self._step.buffer()
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffer, self._evaluate, self._args, self._res = in_place(self._step)
         try:    # the solver allocates its memory on the first evaluation; do it here, quietly
             self._evaluate()
         except RuntimeError:
