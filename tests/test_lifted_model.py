@@ -92,11 +92,13 @@ os.unlink(header)
 '''
 
 
-def _run(*args):
+def _run(*args, cwd):
     import subprocess
     import sys
 
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=120)
+    # CasADi's shell compiler, and loading a file that embeds its library, write the library into
+    # the working directory and leave it there
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
 @pytest.fixture
@@ -110,7 +112,8 @@ def planted(tmp_path):
     marker = tmp_path / "marker"
     folder = tmp_path / "planted"
     folder.mkdir()
-    made = _run("-c", PLANT_JIT, str(marker), str(folder))
+    (tmp_path / "scratch").mkdir()
+    made = _run("-c", PLANT_JIT, str(marker), str(folder), cwd=tmp_path / "scratch")
     assert made.returncode == 0, made.stderr
     assert marker.exists()            # compiling loaded it once: the constructor is live
     marker.unlink()
@@ -136,7 +139,8 @@ def test_a_planted_casadi_library_is_refused_and_never_runs(planted):
         kp.load(folder)
     assert not marker.exists()
     # what the old loader did: reading the file runs the library (so the check above can fail)
-    ran = _run("-c", f"import casadi; casadi.Function.load({str(folder / 'lift.casadi')!r})")
+    ran = _run("-c", f"import casadi; casadi.Function.load({str(folder / 'lift.casadi')!r})",
+               cwd=folder.parent / "scratch")
     assert ran.returncode == 0 and marker.exists()
 
 

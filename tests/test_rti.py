@@ -88,6 +88,33 @@ def test_the_compiled_step_equals_the_virtual_machines(car):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
+def test_compiling_leaves_no_file_in_the_working_directory(car, tmp_path, monkeypatch):
+    """CasADi's shell compiler writes its library into the working directory unless told where;
+    the step builds in a folder of its own, removed with it, and computes what it did uncompiled."""
+    import gc
+    import os
+    import shutil
+
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("needs a C compiler")
+    monkeypatch.chdir(tmp_path)
+    _, model, test = car
+    weights, R = np.stack([np.diag([100.0, 100, 10, 10])] * 4), np.diag([1e-2, 1e-2])
+    plain, compiled = (ReliftedRiccati(model, 4, weights, R, (2,), jit=jit) for jit in (False, True))
+    assert compiled.compiled, compiled.compile_note
+    x_ref, u_ref = test[0]
+    args = (x_ref[3], u_ref[3:7] + 0.01, x_ref[4:8], u_ref[3:7])
+    for a, b in zip(plain.step(*args), compiled.step(*args)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert sorted(os.listdir(tmp_path)) == []
+    build = compiled._build.name
+    assert any(name.startswith("tmp_casadi_compiler_shell") for name in os.listdir(build))
+    del compiled
+    gc.collect()
+    assert not os.path.exists(build)
+    assert sorted(os.listdir(tmp_path)) == []
+
+
 def test_without_a_compiler_the_step_runs_uncompiled_and_says_so(car, monkeypatch):
     _, model, _ = car
     monkeypatch.setattr("shutil.which", lambda name: None)

@@ -156,7 +156,8 @@ class KoopmanMPC:
         ``gauss_newton`` then holds the choice.
     jit : bool
         With the Riccati step: compile it to C with the system's compiler (about 10 s at build,
-        6-9x faster a step); without a compiler it runs uncompiled, logged. See ``rti.py``.
+        6-9x faster a step), built in a temporary folder removed with the controller (never the
+        working directory); without a compiler it runs uncompiled, logged. See ``rti.py``.
     qp_form : {"auto", "condensed", "structured"}
         Linear models: the QP with the lifted states eliminated ("condensed", solved by ``solver``)
         or kept as variables, the dynamics as constraints ("structured", HPIPM; see

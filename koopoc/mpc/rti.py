@@ -19,7 +19,9 @@ the engine :class:`~koopoc.mpc.engines.RiccatiMPC`).
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import tempfile
 
 import casadi as ca
 import numpy as np
@@ -29,17 +31,22 @@ from .base import in_place, wrap_angle
 log = logging.getLogger(__name__)
 
 
-def _compiled(fn: ca.Function) -> tuple[ca.Function, bool, str]:
+def _compiled(fn: ca.Function, directory: str) -> tuple[ca.Function, bool, str]:
     """``fn`` compiled to C (CasADi's JIT through the system compiler), or ``fn`` itself with the
-    reason it could not be."""
+    reason it could not be; the build's files go to ``directory``, which the caller owns and removes."""
     compiler = shutil.which("gcc") or shutil.which("cc")
     if compiler is None:
         note = "no C compiler (gcc or cc) on PATH"
     else:
         try:
+            # The shell compiler writes its C source, object and library into the working directory
+            # unless told where ("directory" must end with a separator). CasADi's own cleanup is off:
+            # it runs when the Function is freed, which at exit can be after the folder is gone, and
+            # then warns "Failed to remove"; the folder takes the files with it instead.
             out = ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()), fn.name_in(), fn.name_out(),
-                              {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                               "jit_options": {"compiler": compiler, "flags": ["-O1"], "verbose": False}})
+                              {"jit": True, "compiler": "shell", "jit_cleanup": False,
+                               "jit_options": {"compiler": compiler, "flags": ["-O1"], "verbose": False,
+                                               "directory": os.path.join(directory, ""), "cleanup": False}})
             out.buffer()       # the library is built and loaded here, so a failure shows now
             return out, True, f"compiled with {compiler} -O1"
         except RuntimeError as exc:
@@ -63,8 +70,9 @@ class ReliftedRiccati:
         States whose errors are wrapped to (-pi, pi].
     jit : bool
         Compile the step to C with the system's compiler (``gcc -O1``, about 10 s at build, then
-        6-9x faster: 0.03 against 0.2 ms on the Dubins car-feature model, N = 20). Without a
-        compiler, or when compiling fails, the step stays CasADi's SX virtual machine, logged and
+        6-9x faster: 0.03 against 0.2 ms on the Dubins car-feature model, N = 20), in a temporary
+        folder of its own removed with this object, so nothing lands in the working directory.
+        Without a compiler, or when compiling fails, the step stays CasADi's SX virtual machine, logged and
         said by ``compiled`` and ``compile_note``.
 
     Examples
@@ -127,7 +135,9 @@ class ReliftedRiccati:
         self._step = ca.Function("relifted_riccati", [x0, U, Rt, Ur], [U_new, ca.horzcat(*X)])
         self.compiled, self.compile_note = False, "not asked (jit=False)"
         if jit:
-            self._step, self.compiled, self.compile_note = _compiled(self._step)
+            # removed with this object (or at exit); the loaded library keeps working once unlinked
+            self._build = tempfile.TemporaryDirectory(prefix="koopoc-jit-")
+            self._step, self.compiled, self.compile_note = _compiled(self._step, self._build.name)
         # a column-major (n, N) argument is the row-major (N, n) array's memory, so plans pass as they are
         self._buffer, self._evaluate, self._args, self._res = in_place(self._step)
 
