@@ -429,6 +429,47 @@ def test_the_numpy_fallback_runs_each_kind_of_layer():
     assert kinds["one layer"] == ["dense"]
 
 
+def _wrongly_shaped_calls(model):
+    """(what is wrong, a call of a prediction with that argument misshaped): each one a shape
+    numpy would broadcast into the fallback's buffers (a (1, 4) state, a scalar bound)."""
+    x0, U = _plan(model, n=5)
+    nu, X = model.nu, np.zeros((6, 4))
+    gains, targets, bounds = np.zeros((5, nu, 4)), np.zeros((5, 4)), (np.full(nu, -1.0), np.full(nu, 1.0))
+
+    def tracked(**change):
+        args = dict(x0=x0, U=U, gains=gains, targets=targets, u_min=bounds[0], u_max=bounds[1], du_max=None,
+                    u_prev=np.zeros(nu))
+        args.update(change)
+        return lambda p: p.tracked_rollout(**args)
+    return [
+        ("x0: expected shape (4,), got (1, 4)", lambda p: p.rollout(x0[None], U)),
+        ("x0: expected shape (4,), got (3,)", lambda p: p.rollout(x0[:3], U)),
+        ("x0: expected shape (4,), got (1, 4)", lambda p: p.step(x0[None], U[0])),
+        (f"U: expected shape (5, {nu}), got (5,)", lambda p: p.rollout(x0, U[:, 0])),
+        ("x0: expected shape (4,), got (1, 4)", tracked(x0=x0[None])),
+        (f"gains: expected shape (5, {nu}, 4), got (5, {nu}, 3)", tracked(gains=gains[:, :, :3])),
+        ("targets: expected shape (5, 4), got (4, 4)", tracked(targets=targets[:4])),
+        (f"u_min: expected shape ({nu},), got ()", tracked(u_min=-1.0)),
+        (f"du_max: expected shape ({nu},), got ()", tracked(du_max=0.5)),
+        (f"u_prev: expected shape ({nu},), got (1, {nu})", tracked(u_prev=np.zeros((1, nu)))),
+        ("X: expected shape (5, 4), got (5, 3)", lambda p: p.jacobian_arrays(X[:, :3], U)),
+        ("X: expected shape (5, 4), got (4, 4)", lambda p: p.jacobian_arrays(X[:4], U)),
+    ]
+
+
+@pytest.mark.parametrize("route", ["numpy", pytest.param("compiled", marks=needs_kernel)])
+def test_a_wrongly_shaped_argument_is_refused_on_both_paths_alike(route):
+    """The C kernel copies each argument into a buffer of its shape and refuses any other; the
+    fallback refuses the same shapes with the same message, where numpy would broadcast them."""
+    model = MODELS["elu, nu=2"]
+    fast = NetworkReliftedPrediction(model, compiled=route == "compiled")
+    assert fast.compiled == (route == "compiled")
+    for message, call in _wrongly_shaped_calls(model):
+        with pytest.raises(kp.errors.ArgumentError) as raised:
+            call(fast)
+        assert str(raised.value) == message
+
+
 @pytest.mark.parametrize("name", ["elu, nu=2", "tanh, nu=1", "average of two", "average, unequal widths"])
 def test_the_numpy_jacobians_hold_over_a_long_horizon(name):
     model = MODELS[name]

@@ -30,7 +30,17 @@ import math
 import numpy as np
 
 from ..blas import one_blas_thread
+from ..errors import ArgumentError
 from ..koopman.network import ReadOutLift
+
+
+def _shaped(name: str, value, shape: tuple) -> np.ndarray:
+    """``value`` as floats of exactly ``shape``, refused as the C kernel refuses it (its message):
+    numpy would broadcast a wrong shape into the buffers, or a scalar bound over the inputs."""
+    value = np.asarray(value, dtype=float)
+    if value.shape != shape:
+        raise ArgumentError(f"{name}: expected shape {shape}, got {value.shape}")
+    return value
 
 
 def _apply_blocks(layer, source: np.ndarray, out: np.ndarray) -> None:
@@ -184,9 +194,10 @@ class NumpyKernel:
         x0 : ndarray, shape (nx,)
         U : ndarray, shape (N, nu)
         """
-        U = np.asarray(U, dtype=float)
-        weights = np.hstack([np.ones((len(U), 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
-        record = self._record(len(U))
+        N = len(U)
+        x0, U = _shaped("x0", x0, (self.nx,)), _shaped("U", U, (N, self.nu))
+        weights = np.hstack([np.ones((N, 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
+        record = self._record(N)
         record.states[0] = x0
         step = self._step
         for t, (x, views, z, x_next) in enumerate(record.steps):
@@ -211,18 +222,17 @@ class NumpyKernel:
             The rate limit from ``u_prev``, or none.
         u_prev : ndarray, shape (nu,)
         """
-        U, gains = np.asarray(U, dtype=float), np.asarray(gains, dtype=float)
-        n, nu = len(U), self.nu
-        targets = np.asarray(targets, dtype=float)[:n]
+        n, nx, nu = len(U), self.nx, self.nu
+        x0, U, gains = _shaped("x0", x0, (nx,)), _shaped("U", U, (n, nu)), _shaped("gains", gains, (n, nu, nx))
+        targets = _shaped("targets", np.asarray(targets)[:n], (n, nx))
+        u_min, u_max, u_last = (_shaped(name, v, (nu,)) for name, v in (("u_min", u_min), ("u_max", u_max),
+                                                                          ("u_prev", u_prev)))
+        du = None if du_max is None else _shaped("du_max", du_max, (nu,))
         weights = np.ones((n, nu + 1))
         tracked = weights[:, 1:]
         record = self._record(n)
         X = record.states
         X[0] = x0
-        u_min, u_max = np.broadcast_to(np.asarray(u_min, dtype=float), (nu,)), \
-            np.broadcast_to(np.asarray(u_max, dtype=float), (nu,))
-        du = None if du_max is None else np.broadcast_to(np.asarray(du_max, dtype=float), (nu,))
-        u_last = np.asarray(u_prev, dtype=float)
         if nu == 1:     # in Python floats: a third of a step's numpy calls
             self._tracked_one_input(weights, U[:, 0].tolist(), gains[:, 0], targets, float(u_min[0]),
                                     float(u_max[0]), None if du is None else float(du[0]), float(u_last[0]),
@@ -303,10 +313,9 @@ class NumpyKernel:
         U : ndarray, shape (N, nu)
             The inputs.
         """
-        X, U = np.asarray(X, dtype=float), np.asarray(U, dtype=float)
         N, nx, nu = len(U), self.nx, self.nu
+        X, U = _shaped("X", np.asarray(X)[:N], (N, nx)), _shaped("U", U, (N, nu))
         readout, nt = self.readout, len(self.readout.tangent_states)
-        X = X[:N]
         record = next((r for r in self._records.values() if r.N == N and r.done
                        and np.array_equal(r.states[:N], X)), None)
         with one_blas_thread():

@@ -912,6 +912,10 @@ def _pointer(a: np.ndarray) -> int:
     return a.ctypes.data
 
 
+_FIELDS = {"X_in": "X", "du": "du_max"}
+"""The arguments whose slot in :class:`_Kernel` has another name than the call's parameter."""
+
+
 class _Kernel:
     """A folded network (:class:`ReadOutLift`) and C B packed for the C kernel, with its calls."""
 
@@ -949,8 +953,8 @@ class _Kernel:
         for name, value in values.items():
             target = slots.arrays[name]
             value = np.asarray(value, dtype=float)
-            if value.shape != target.shape:
-                raise ArgumentError(f"{name}: expected shape {target.shape}, got {value.shape}")
+            if value.shape != target.shape:       # named as the caller passed it
+                raise ArgumentError(f"{_FIELDS.get(name, name)}: expected shape {target.shape}, got {value.shape}")
             target[...] = value
         return slots
 
