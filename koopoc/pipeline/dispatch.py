@@ -371,6 +371,9 @@ def _starting_speeds(line, flow, mask, lo, hi) -> np.ndarray:
 def running_mask(line, running) -> np.ndarray:
     """A boolean per station of ``line``: True for those named in ``running`` (all for None).
 
+    The schedule controllers, which know their stations by name rather than by a line, use
+    ``koopoc.pipeline.control.schedule_mpc.running_mask_of_names``.
+
     Parameters
     ----------
     line : Pipeline

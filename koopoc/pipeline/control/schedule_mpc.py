@@ -92,7 +92,7 @@ class ScheduleMPC:
         self.flow_column = self.flow if flow_column is None else int(flow_column)
         nu = model.nu
         f_min, f_max = as_array(f_min, "f_min", (nu,)), as_array(f_max, "f_max", (nu,))
-        on = running_mask(stations, running)
+        on = running_mask_of_names(stations, running)
         x_min = np.full(model.nx, -np.inf)
         x_max = np.full(model.nx, np.inf)
         if pressure_margin < 0:
@@ -233,8 +233,24 @@ class ScheduleMPC:
         return self.mpc.plan
 
 
-def running_mask(stations, running) -> np.ndarray:
-    """Which of ``stations`` run: all by default, else those named in ``running`` (checked)."""
+def running_mask_of_names(stations, running) -> np.ndarray:
+    """Which of ``stations`` run: all by default, else those named in ``running`` (checked).
+
+    For the schedule controllers, which know their stations by name (a model's set points);
+    :func:`koopoc.pipeline.dispatch.running_mask` is the same for a line's stations, and also
+    takes one name as a str.
+
+    Parameters
+    ----------
+    stations : sequence of str
+        The station names, in the order of the mask.
+    running : sequence of str or None
+        Names of the running stations; None for all.
+
+    Returns
+    -------
+    ndarray of bool
+    """
     running = list(stations) if running is None else list(running)
     unknown = [r for r in running if r not in stations]
     if unknown or not running:

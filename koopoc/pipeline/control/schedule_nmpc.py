@@ -7,7 +7,7 @@ import numpy as np
 
 from ...mpc.nmpc import NMPC
 from ..names import pressure_rows
-from .schedule_mpc import running_mask
+from .schedule_mpc import running_mask_of_names
 
 
 class ScheduleNMPC:
@@ -49,7 +49,7 @@ class ScheduleNMPC:
                  flow_weight: float = 1e-2, move_weight: float = 1.0, spread_weight: float = 1.0, max_iter: int = 100):
         model = line.replaced(dt=float(dt), substeps=substeps)
         names = [s.name for s in line.stations]
-        on = running_mask(names, running)
+        on = running_mask_of_names(names, running)
         Q = np.zeros(line.nx)
         Q[line.flow_index] = flow_weight
         share = np.diag(on.astype(float)) - np.outer(on, on) / on.sum()
