@@ -323,36 +323,44 @@ def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_
 
 
 @pytest.mark.parametrize("state_constraints", ["soft", "hard"])
-def test_the_qp_without_state_rows_is_taken_only_where_it_is_the_full_qp_s_solution(state_constraints):
-    """Where the QP without the state rows keeps them all, its step is the full QP's; elsewhere
-    the full QP is solved. Against a controller that always solves the full QP, over steps where
-    the cart's bound binds and where it does not."""
+def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(state_constraints):
+    """Where the QP without the state rows keeps them all, its step is the full QP's; with soft
+    constraints, where the QP with hard state rows is feasible and no multiplier exceeds the
+    slack weight, its step is too; elsewhere the full QP is solved. Against a controller that
+    always solves the full QP, over steps where the cart's bound binds, where the start lies past
+    it (the slacks needed) and where no bound binds."""
     model = MODELS["elu, nu=1"]
     settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[-0.6, -np.inf, -np.inf, -np.inf],
                     x_max=[0.6, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
                     state_constraints=state_constraints)
     fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
-    always_full.engine.sqp._free = None
-    used = {"free": 0, "full": 0}
-    solve_free, solve_full = fast.engine.sqp._solve_free, fast.engine.sqp._full.solve
+    always_full.engine.sqp._free = always_full.engine.sqp._hard = None
+    assert (fast.engine.sqp._hard is None) == (state_constraints == "hard")
+    used = {"free": 0, "hard": 0, "full": 0}
+    sqp = fast.engine.sqp
+    solve_free, solve_hard, solve_full = sqp._solve_free, sqp._solve_hard, sqp._full.solve
 
-    def free(*args):
-        step, stats = solve_free(*args)
-        used["free"] += step is not None        # the step taken from the QP without state rows
-        return step, stats
+    def counted(name, solve):
+        def smaller(*args):
+            step, stats = solve(*args)
+            used[name] += step is not None        # a step taken from the smaller QP
+            return step, stats
+        return smaller
 
     def full():
         used["full"] += 1
         return solve_full()
-    fast.engine.sqp._solve_free, fast.engine.sqp._full.solve = free, full
+    sqp._solve_free, sqp._solve_hard, sqp._full.solve = counted("free", solve_free), counted("hard", solve_hard), full
     plant = ReliftedPrediction(model, 1)
-    x, ref = np.array([0.0, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
-    for _ in range(12):
-        u = always_full(x, ref)
-        np.testing.assert_allclose(fast(x, ref), u, rtol=0, atol=1e-9)
-        assert fast.stats.success == always_full.stats.success
-        x = plant.step(x, u)
-    assert used["free"] and used["full"]        # both routes gave steps
+    for x, target in (([0.0, 0.0, 2.6, 0.5], 0.0), ([0.3, 0.0, np.pi, 0.0], 0.6), ([0.9, 1.0, np.pi, 0.0], 0.6)):
+        x, ref = np.array(x), np.tile([target, 0.0, np.pi, 0.0], (11, 1))
+        for _ in range(12):
+            u = always_full(x, ref)
+            np.testing.assert_allclose(fast(x, ref), u, rtol=0, atol=1e-9)
+            assert fast.stats.success == always_full.stats.success
+            x = plant.step(x, u)
+    assert used["free"] and used["full"]        # every route gave steps
+    assert used["hard"] if state_constraints == "soft" else not used["hard"]
 
 
 @pytest.mark.parametrize("route", ["C", "CasADi"])

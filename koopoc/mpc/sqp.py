@@ -26,7 +26,11 @@ N = 60 with the pole 1 % heavy, 0 and 6 (``benchmarks/sqp_true_model.py --mass-e
 What a step costs. The QP is evaluated in place (CasADi's buffer API); the QP without the state
 rows and their slacks is solved first where the last full QP left every state row inactive, and
 its step is taken where it keeps them all, when it is the full QP's (the dropped rows' multipliers
-and slacks are zero there). Rollouts and costs are kept for the plans a step asks for again (the
+and slacks are zero there); with soft constraints, the QP with the state rows hard and no slacks
+next, whose step is taken where it is feasible and no row's multiplier exceeds ``slack_weight``,
+when it solves the soft QP with zero slacks (the linear penalty is exact there): where the plan
+rests on a bound (the cart-pole's track end) it takes the place of the soft QP at a quarter of its
+time. Rollouts and costs are kept for the plans a step asks for again (the
 warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
 SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
 the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.casadi_algebra``) where it
@@ -52,7 +56,7 @@ class _BufferedQP:
     """A dense QP through ``casadi.conic``, evaluated in place (buffer API): a call with numpy
     arguments converted each dense H and A to a DM, about two thirds of the call (1.5 ms against
     0.6 ms on the cart-pole's N = 30 QP). ``H`` and ``A`` are column-major views of the solver's
-    arguments, ``inputs`` all of them by name."""
+    arguments, ``inputs`` all of them by name, ``multipliers`` the last solution's of the rows."""
 
     def __init__(self, name: str, solver: str, nv: int, n_con: int, options: dict):
         self.function = ca.conic(name, solver, {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(n_con, nv)},
@@ -62,6 +66,7 @@ class _BufferedQP:
         self.inputs = {n: self._args[i] for i, n in enumerate(f.name_in())}
         self.H = self.inputs["h"].reshape(nv, nv, order="F")
         self.A = self.inputs["a"].reshape(n_con, nv, order="F")
+        self.multipliers = self._res[f.name_out().index("lam_a")]
 
     def solve(self) -> tuple[np.ndarray, dict]:
         """(the solution, the solver's stats); RuntimeError where the solver refuses the QP."""
@@ -162,6 +167,15 @@ class SequentialQP:
         self._try_free = True
         if self._free is not None and n_rate:
             self._free.A[:, :] = self.D
+        # the same QP with the state rows hard and no slacks: where it is feasible and no row's
+        # multiplier exceeds the slack's linear weight, its step with zero slacks solves the soft
+        # QP's KKT conditions (the linear penalty is exact there), at half the variables and a
+        # third of the rows (0.1 against 0.4 ms at the cart-pole's track end, where the free QP fails)
+        self._hard = _BufferedQP("koopman_sqp_qp_hard", solver, self.n_du, n_rate + N * nc, solver_options) \
+            if self.n_s else None
+        self._try_hard = True
+        if self._hard is not None and n_rate:
+            self._hard.A[:n_rate, :] = self.D
         self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
         self._rollouts, self._costs = {}, {}    # the last rollouts and costs: a step asks for each up to four times
         if self.n_s:
@@ -368,6 +382,10 @@ class SequentialQP:
             step, stats = self._solve_free(lo, hi, Gc)
             if step is not None:
                 return self._within_bounds(U + step.reshape(N, nu)), stats
+        if self._hard is not None and self._try_hard:
+            step, stats = self._solve_hard(lo, hi, Gc)
+            if step is not None:
+                return self._within_bounds(U + step.reshape(N, nu)), stats
         try:
             x, stats = self._full.solve()
         except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
@@ -377,6 +395,8 @@ class SequentialQP:
             return None, stats
         if self._free is not None:      # would the QP without state rows have done? Then try it next time
             self._try_free = self._keeps_state_rows(step, lo, hi, Gc)
+        if self._hard is not None:      # and the hard QP, where no slack is used
+            self._try_hard = not np.any(x[n_du:] > 0)
         return self._within_bounds(U + step.reshape(N, nu)), stats
 
     def _within_bounds(self, U: np.ndarray) -> np.ndarray:
@@ -404,6 +424,28 @@ class SequentialQP:
             self._try_free = False
             return None, None
         return step, stats
+
+    def _solve_hard(self, lo, hi, Gc):
+        """The step of the QP with hard state rows where it is the soft QP's (feasible, every
+        state row's multiplier at most ``slack_weight``), else (None, None)."""
+        n_du, n_rate, hard, full = self.n_du, self.n_rate, self._hard.inputs, self._full.inputs
+        self._hard.H[:, :] = self.H[:n_du, :n_du]
+        self._hard.A[n_rate:, :] = Gc
+        hard["g"][:], hard["lbx"][:], hard["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
+        hard["lba"][:n_rate], hard["uba"][:n_rate] = full["lba"][:n_rate], full["uba"][:n_rate]
+        hard["lba"][n_rate:], hard["uba"][n_rate:] = lo, hi
+        try:
+            x, stats = self._hard.solve()
+        except RuntimeError:
+            self._try_hard = False
+            return None, None
+        multipliers = self._hard.multipliers[n_rate:]
+        if not (stats.get("success", False) and np.all(np.isfinite(x))
+                and np.all(np.abs(multipliers) <= self.slack_weight)):
+            self._try_hard = False
+            return None, None
+        self._try_free = not np.any(multipliers)     # no state row active: the free QP would have done
+        return x.copy(), stats
 
     def solve(self, y0, U, reference, u_reference, u_prev, iterations: int) -> tuple[np.ndarray, int, str]:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
