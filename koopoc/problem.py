@@ -187,6 +187,12 @@ class MPCSpec:
         The state weight at k = N (default Q).
     sqp_iterations : int, default 1
         Koopman MPC on a bilinear model: QPs per control step.
+    sqp_linearisations : int, optional
+        How many of them linearise the prediction anew (``KoopmanMPC(sqp_linearisations=...)``;
+        None: all).
+    sqp_tolerance : float, optional
+        Their stopping test, a fraction of each input's range (``KoopmanMPC(sqp_tolerance=...)``;
+        None: KoopmanMPC's default).
     bilinear_prediction : {"lifted", "relifted"}, default "lifted"
         How Koopman MPC predicts on a bilinear model (``KoopmanMPC(prediction=...)``).
     jit : bool, default False
@@ -221,6 +227,8 @@ class MPCSpec:
     R_delta: tuple | None = None
     Q_terminal: tuple | None = None      # the weight at k = N (default Q)
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
+    sqp_linearisations: int | None = None  # ... of which linearise anew (None: all)
+    sqp_tolerance: float | None = None   # ... and stop once a step moves no input by this part of its range
     bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
     jit: bool = False                    # compile Koopman MPC's Riccati step to C (KoopmanMPC(jit=...))
     terminal_lqr_at: tuple | None = None  # re-lifted: Q_terminal = the model's LQR cost-to-go at (x_e, u_e)

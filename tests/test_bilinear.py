@@ -358,6 +358,68 @@ def test_converged_relifted_sqp_matches_ipopt_on_the_relifted_problem(input_form
     assert np.allclose(u_sqp, u_ipopt, atol=1e-6)
 
 
+@pytest.mark.parametrize("input_form", ["linear", "bilinear"])
+def test_a_qp_that_keeps_the_first_linearisation_steps_along_its_sensitivities(input_form):
+    """With sqp_linearisations=1 the second QP of a step keeps the first's sensitivities: its step
+    from the first QP's plan U1 is the unconstrained Gauss-Newton step with sensitivities taken
+    by finite differences of the rollout at the first plan and the residual at U1, shortened by
+    the line search; the prediction is linearised once."""
+    model = _polynomial_model(input_form)
+    x0, ref, n = np.array([0.4, -0.2]), np.zeros((13, 2)), 12
+    one = _relifted_mpc(model, sqp_iterations=1)
+    kept = _relifted_mpc(model, sqp_iterations=2, sqp_linearisations=1)
+    sqp, calls = kept.engine.sqp, []
+    linearise = sqp.sensitivities
+    sqp.sensitivities = lambda Y, U: calls.append(1) or linearise(Y, U)
+    one(x0, ref)
+    kept(x0, ref)
+    assert kept.stats.success and kept.stats.iterations == 2 and len(calls) == 1
+    U0, U1, U2 = np.zeros((n, 1)), one.plan, kept.plan      # the first QP starts from u_ref (0)
+    assert np.abs(U2).max() < 1 - 1e-3 and np.abs(U1).max() < 1 - 1e-3     # no input bound binds
+    rollout, h = (lambda U: sqp.dynamics.rollout(x0, U)[1:]), 1e-6
+    M0 = np.stack([(rollout(U0 + h * e[:, None]) - rollout(U0 - h * e[:, None])) / (2 * h) for e in np.eye(n)],
+                  axis=-1)     # (N, nx, N nu)
+    W, r = sqp.weights, sqp.R[0, 0]
+    hessian = 2 * np.einsum("tik,tij,tjl->kl", M0, W, M0) + 2 * r * np.eye(n)
+    gradient = 2 * np.einsum("tik,tij,tj->k", M0, W, rollout(U1) - ref[1:]) + 2 * r * U1[:, 0]
+    step = -np.linalg.solve(hessian, gradient)
+    alpha = np.dot(U2[:, 0] - U1[:, 0], step) / np.dot(step, step)
+    assert np.log2(alpha) == pytest.approx(round(np.log2(alpha)), abs=1e-4) and alpha < 1 + 1e-6     # 1, 1/2, ...
+    np.testing.assert_allclose(U2[:, 0], U1[:, 0] + alpha * step, rtol=0, atol=1e-6)
+    assert not np.allclose(U2, U1, atol=1e-4)       # the second QP moved the plan
+
+
+def test_the_sequence_of_qps_stops_at_the_first_step_below_its_tolerance_of_the_input_range():
+    model = _polynomial_model("bilinear")
+    x0, ref = np.array([1.0, -0.5]), np.zeros((13, 2))
+    converged, loose = _relifted_mpc(model, sqp_iterations=50), _relifted_mpc(model, sqp_iterations=50,
+                                                                              sqp_tolerance=1e-3)
+    moves = []
+    line_search = loose.engine.sqp.line_search
+
+    def recorded(y0, U, *args):
+        new = line_search(y0, U, *args)
+        moves.append(np.abs(new - U).max())
+        return new
+    loose.engine.sqp.line_search = recorded
+    u, u_loose = converged(x0, ref), loose(x0, ref)
+    assert loose.stats.success and 1 < loose.stats.iterations < converged.stats.iterations
+    range_ = 2.0                                        # u in [-1, 1]
+    assert moves[-1] < 1e-3 * range_ <= min(moves[:-1])
+    assert np.abs(u_loose - u).max() < 1e-3 * range_    # the plan it stopped at is near the converged one
+    for bad in (0.0, -1e-3, np.nan):
+        with pytest.raises(KoopocError, match="sqp_tolerance"):
+            _relifted_mpc(model, sqp_tolerance=bad)
+
+
+def test_sqp_linearisations_is_at_most_the_qps_a_step():
+    model = _polynomial_model()
+    for value, message in ((3, "at most sqp_iterations"), (0, "sqp_linearisations")):
+        with pytest.raises(KoopocError, match=message):
+            _relifted_mpc(model, sqp_iterations=2, sqp_linearisations=value)
+    assert _relifted_mpc(model, sqp_iterations=2).sqp_linearisations == 2
+
+
 def test_relifted_prediction_refuses_what_it_cannot_do():
     with pytest.raises(KoopocError, match="cost"):
         _relifted_mpc(_polynomial_model(), cost="lifted")

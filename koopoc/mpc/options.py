@@ -149,6 +149,10 @@ class MPCOptions:
     block_of : ndarray of int, shape (horizon,)
         The input block of each predicted step (``move_blocks`` resolved).
     sqp_iterations : int
+    sqp_linearisations : int
+        How many of a step's QPs linearise anew (at most ``sqp_iterations``).
+    sqp_tolerance : float
+        The sequence of QPs' stopping test, a fraction of each input's range.
     warm_start : {"tracked", "shifted"}
     prediction : {"lifted", "relifted"}
     qp_form : {"auto", "condensed", "structured"}
@@ -177,6 +181,8 @@ class MPCOptions:
     solver_options: MappingProxyType
     block_of: np.ndarray
     sqp_iterations: int
+    sqp_linearisations: int
+    sqp_tolerance: float
     warm_start: str
     prediction: str
     qp_form: str
@@ -220,9 +226,10 @@ class MPCOptions:
     def check(cls, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None, x_max=None,
               cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None, state_constraints: str = "soft",
               slack_weight: float = 1e4, solver: str = QP_SOLVER, solver_options: dict | None = None,
-              sqp_iterations: int = 1, warm_start: str = "tracked", prediction: str = "lifted", move_blocks=None,
-              slack: str = "per_step", qp_form: str = "auto", gauss_newton: str = "auto", jit: bool = False,
-              plant=None) -> MPCOptions:
+              sqp_iterations: int = 1, sqp_linearisations: int | None = None, sqp_tolerance: float = 1e-10,
+              warm_start: str = "tracked",
+              prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
+              gauss_newton: str = "auto", jit: bool = False, plant=None) -> MPCOptions:
         """The settings of :class:`koopoc.KoopmanMPC` (its parameters, the same names) checked
         against ``model``, a LiftedModel.
 
@@ -250,6 +257,10 @@ class MPCOptions:
             Its options.
         sqp_iterations : int
             Gauss-Newton QPs a step.
+        sqp_linearisations : int, optional
+            How many of them linearise the prediction anew (None: all).
+        sqp_tolerance : float
+            Stop once a QP moves no input by this fraction of its range.
         warm_start : str
             "tracked" or "shifted".
         prediction : str
@@ -304,6 +315,13 @@ class MPCOptions:
             raise ArgumentError("model: cost='state' and state constraints need a linear read-out C; "
                                 "this model has none (use cost='lifted', or a state-inclusive model)")
         check_positive(sqp_iterations, "sqp_iterations", integer=True)
+        if sqp_linearisations is None:
+            sqp_linearisations = sqp_iterations
+        check_positive(sqp_linearisations, "sqp_linearisations", integer=True)
+        if sqp_linearisations > sqp_iterations:
+            raise ArgumentError(f"sqp_linearisations: expected at most sqp_iterations ({sqp_iterations}) QPs that "
+                                f"linearise, got {sqp_linearisations}")
+        check_positive(sqp_tolerance, "sqp_tolerance")
         check_choice(warm_start, "warm_start", WARM_STARTS)
         check_choice(slack, "slack", SLACKS)
         check_choice(prediction, "prediction", PREDICTIONS)
@@ -329,6 +347,6 @@ class MPCOptions:
                    du_max=_frozen(du_max), x_min=_frozen(x_min), x_max=_frozen(x_max), cost=cost,
                    state_constraints=state_constraints, slack_weight=float(slack_weight), slack=slack, solver=solver,
                    solver_options=MappingProxyType(options), block_of=block_of, sqp_iterations=int(sqp_iterations),
-                   warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
+                   sqp_linearisations=int(sqp_linearisations), sqp_tolerance=float(sqp_tolerance), warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
                    jit=bool(jit))
 

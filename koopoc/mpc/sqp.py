@@ -12,6 +12,13 @@ U + a dU with the longest a in 1, 1/2, ... that lowers the nonlinear cost. One i
 warm-started from the previous step's plan, is the real-time iteration; more iterations converge to
 a local solution of the nonlinear problem.
 
+Keeping a linearisation. With ``linearisations`` < ``iterations`` the later QPs of a step keep the
+sensitivities M of the last one linearised and take the residuals, the state rows' values and the
+line search's cost of the current plan: on a re-lifted network the Jacobians are the largest part
+of a QP's time, and a second QP about the same M is a cheap correction (an inexact Newton step:
+repeated, it converges to a plan where the old M's gradient vanishes, near the local solution but
+not at it; the cart-pole keeps one of two).
+
 The warm start. Replaying the previous plan's inputs from the state actually reached diverges from
 that plan wherever the model is unstable (a pendulum near upright, a swing that must arrive with the
 right energy): a small model error moves the start into another, much worse, local solution, where
@@ -177,6 +184,7 @@ class SequentialQP:
         if self._hard is not None and n_rate:
             self._hard.A[:n_rate, :] = self.D
         self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
+        self._sensitivities = None          # M of that linearisation, for the QPs that keep it
         self._rollouts, self._costs = {}, {}    # the last rollouts and costs: a step asks for each up to four times
         if self.n_s:
             self.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(self.n_s)
@@ -191,6 +199,8 @@ class SequentialQP:
         self._rate_gradient = None if R_delta is None else self.D.T @ np.kron(np.eye(N), R_delta)
         self._du_bound = None if du_max is None else np.tile(du_max, N)
         self._u_lo, self._u_hi = np.tile(u_min, N), np.tile(u_max, N)
+        span = np.asarray(u_max, float) - np.asarray(u_min, float)
+        self._input_range = np.where(np.isfinite(span) & (span > 0), span, 1.0)     # the stopping test's units
         self._x_lo, self._x_hi = np.tile(self.x_lo, N), np.tile(self.x_hi, N)
         self._identity_output = output.shape == (self.k, self.k) and np.array_equal(output, np.eye(self.k))
         # where the small dense algebra runs, chosen once (a C kernel built later, or KOOPOC_COMPILE
@@ -333,13 +343,19 @@ class SequentialQP:
             alpha /= 2
         return None
 
-    def iterate(self, y0, U, reference, u_reference, u_prev) -> tuple[np.ndarray | None, dict]:
+    def iterate(self, y0, U, reference, u_reference, u_prev, linearise: bool = True) -> tuple[np.ndarray | None, dict]:
         """One Gauss-Newton QP about the plan U; returns (U + its step, solver stats), or None
-        for the plan when the QP failed."""
+        for the plan when the QP failed. With ``linearise=False`` the QP keeps the sensitivities
+        of the last linearisation (the residuals, state rows and costs are U's)."""
         N, nu, n_du = self.N, self.nu, self.n_du
         Y = self.predict(y0, U)
         finite = np.isfinite(Y).all()
-        M = self.sensitivities(Y, U) if finite else Y
+        if not finite:
+            M = Y
+        elif linearise or self._sensitivities is None:
+            M = self._sensitivities = self.sensitivities(Y, U)
+        else:
+            M = self._sensitivities
         if not (finite and np.isfinite(M).all()):     # the model blew up along the plan
             return None, {"success": False, "return_status": "non-finite prediction along the plan"}
         G = M if self._identity_output else self.output @ M            # (N, n_z, N nu)
@@ -447,14 +463,19 @@ class SequentialQP:
         self._try_free = not np.any(multipliers)     # no state row active: the free QP would have done
         return x.copy(), stats
 
-    def solve(self, y0, U, reference, u_reference, u_prev, iterations: int) -> tuple[np.ndarray, int, str]:
+    def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, linearisations: int | None = None,
+              tolerance: float = 1e-10) -> tuple[np.ndarray, int, str]:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
-        search; stops early when no step lowers the cost or the plan moves less than 1e-10.
-        Returns (plan, QPs solved, status): the status of the last QP solved, or, when the first
-        fails, why it failed."""
+        search, the first ``linearisations`` (default: all) each about its own plan, the later ones
+        with the last linearisation's sensitivities; stops early when no step lowers the cost or
+        the step moves no input by ``tolerance`` times its range (u_max - u_min; 1 where an input
+        is unbounded) or more. Returns (plan, QPs solved, status): the status of the last QP
+        solved, or, when the first fails, why it failed."""
         done, status = 0, "not solved"
-        for _ in range(iterations):
-            new, st = self.iterate(y0, U, reference, u_reference, u_prev)
+        linearisations = iterations if linearisations is None else linearisations
+        self._sensitivities = None
+        for i in range(iterations):
+            new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=i < linearisations)
             if new is None:
                 if not done:
                     status = str(st.get("return_status", "unknown"))
@@ -464,7 +485,7 @@ class SequentialQP:
             new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
             if new is None:     # no step lowers the cost: the plan is (locally) optimal
                 break
-            converged = np.max(np.abs(new - U)) < 1e-10
+            converged = np.max(np.abs(new - U) / self._input_range) < tolerance
             U = new
             if converged:
                 break

@@ -109,7 +109,9 @@ class SequentialMPC(Engine):
         target = self.target(x, ref)
         y0 = self.sqp.dynamics.lift(x)
         U = self.initial_plan(y0, target, u_ref)
-        U, done, status = self.sqp.solve(y0, U, target, u_ref, self.u_prev, self.options.sqp_iterations)
+        o = self.options
+        U, done, status = self.sqp.solve(y0, U, target, u_ref, self.u_prev, o.sqp_iterations, o.sqp_linearisations,
+                                         o.sqp_tolerance)
         ok = done > 0
         self.plan_states = self.sqp.predict(y0, U) if ok and self.options.warm_start == "tracked" else None
         return self.applied(U if ok else None, time.perf_counter() - start, done, status, "(bilinear) QP")
