@@ -4,7 +4,7 @@ robust it is, and issue 17's: its step time).
 
     .venv/bin/python benchmarks/cartpole_relifted.py [--model FOLDER [FOLDER ...]] [--iterations 2]
     .venv/bin/python benchmarks/cartpole_relifted.py --extra --iterations 1 2 --horizon 20 30
-    .venv/bin/python benchmarks/cartpole_relifted.py --extra --iterations 2 3 --linearisations 0 1   # 0: every QP
+    .venv/bin/python benchmarks/cartpole_relifted.py --extra --relinearise-above 0 0.01 --tolerance 1e-10 2.5e-4
     .venv/bin/python benchmarks/cartpole_relifted.py --extra --path compiled numpy    # the two prediction paths
     .venv/bin/python benchmarks/cartpole_relifted.py --train runs/cartpole-seed3 --seed 3   # ~4-5 min
 
@@ -15,8 +15,8 @@ averaged over the lifts given, the re-lifted prediction, the terminal LQR weight
 ``--model`` (default: the shipped ensemble, ``models/cartpole`` and its ``-seed1``, ``-seed2``
 members), beside NMPC on the true model at the problem's horizon, on the problem's six cases and,
 with ``--extra``, six it does not have (other targets and starts, the cart's bound nearer), 8 s
-each on the true plant. Every combination of ``--iterations`` (QPs a step), ``--linearisations``
-(how many of them linearise anew), ``--tolerance`` (their stopping test), ``--horizon`` and ``--path`` (the re-lifted prediction in the compiled C kernel, in numpy, or through CasADi's
+each on the true plant. Every combination of ``--iterations`` (QPs a step), ``--relinearise-above``
+(the move after which the next QP linearises anew), ``--tolerance`` (their stopping test), ``--horizon`` and ``--path`` (the re-lifted prediction in the compiled C kernel, in numpy, or through CasADi's
 lift, ``koopoc.mpc.prediction``) is one Koopman MPC configuration, all in the same run as NMPC.
 It prints, per case, pass, settling time, step median, failed solves and the cart's largest
 excursion, then one row per controller: cases passed, the median step over every step of every
@@ -120,8 +120,9 @@ def main() -> None:
     group.add_argument("--model", metavar="FOLDER", nargs="+", help="the lifts (default: the shipped ensemble)")
     parser.add_argument("--seed", type=int, default=0, help="with --train: initialisation and training seed")
     parser.add_argument("--iterations", type=int, nargs="+", help="QPs a control step (default: the problem's)")
-    parser.add_argument("--linearisations", type=int, nargs="+",
-                        help="how many of a step's QPs linearise anew (default: the problem's; 0: all)")
+    parser.add_argument("--relinearise-above", type=float, nargs="+",
+                        help="a QP linearises anew after a move above this fraction of the force's range "
+                             "(default: the problem's; 0: every QP)")
     parser.add_argument("--tolerance", type=float, nargs="+",
                         help="the QPs' stopping test, a fraction of the force's range (default: the problem's)")
     parser.add_argument("--horizon", type=int, nargs="+", help="Koopman MPC's horizons (default: the problem's)")
@@ -132,13 +133,10 @@ def main() -> None:
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
     iterations, horizons = args.iterations or [m.sqp_iterations], args.horizon or [m.horizon]
-    linearisations = [None if v == 0 else v for v in args.linearisations] if args.linearisations else \
-        [m.sqp_linearisations]
+    relinearise = args.relinearise_above or [m.sqp_relinearise_above]
     for name, values in (("--iterations", iterations), ("--horizon", horizons)):
         if any(v < 1 for v in values):
             parser.error(f"{name}: expected positive integers, got {values}")
-    if any(v is not None and v < 1 for v in linearisations):
-        parser.error(f"--linearisations: expected integers >= 0, got {args.linearisations}")
     train, val, _ = cached_data(problem, 1).split(problem.data.split, seed=problem.data.seed)
     if args.train:
         import torch
@@ -162,13 +160,12 @@ def main() -> None:
           f"lifts {', '.join(map(str, folders))}; {load_text()}")
     results = {}
     tolerances = args.tolerance or [m.sqp_tolerance]
-    for k, lin, tol, N, path in itertools.product(iterations, linearisations, tolerances, horizons, args.path):
-        lin = None if lin is None or lin >= k else lin
-        mpc_spec = dataclasses.replace(m, sqp_iterations=k, sqp_linearisations=lin, sqp_tolerance=tol, horizon=N)
+    for k, lin, tol, N, path in itertools.product(iterations, relinearise, tolerances, horizons, args.path):
+        mpc_spec = dataclasses.replace(m, sqp_iterations=k, sqp_relinearise_above=lin, sqp_tolerance=tol, horizon=N)
         controller = build(dataclasses.replace(problem, mpc=mpc_spec), plant, bilinear, path)
         if path == "compiled" and not controller.engine.sqp.dynamics.compiled:
             print("the C kernel did not build here: 'compiled' runs in numpy (see the log)")
-        linearised = ("" if lin is None else f", {lin} linearised") + ("" if tol is None else f", tol {tol:g}")
+        linearised = ("" if lin is None else f", relinearised above {lin:g}") + ("" if tol is None else f", tol {tol:g}")
         results[f"Koopman MPC, {k} QP(s){linearised}, N = {N}, {path}"] = run_cases(problem, plant, controller, cases)
     nmpc = kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max,
                    x_min=m.x_min, x_max=m.x_max)

@@ -187,9 +187,9 @@ class MPCSpec:
         The state weight at k = N (default Q).
     sqp_iterations : int, default 1
         Koopman MPC on a bilinear model: QPs per control step.
-    sqp_linearisations : int, optional
-        How many of them linearise the prediction anew (``KoopmanMPC(sqp_linearisations=...)``;
-        None: all).
+    sqp_relinearise_above : float, optional
+        After a move below this fraction of the input range, the next QP keeps the sensitivities
+        (``KoopmanMPC(sqp_relinearise_above=...)``; None: KoopmanMPC's default, every QP linearises).
     sqp_tolerance : float, optional
         Their stopping test, a fraction of each input's range (``KoopmanMPC(sqp_tolerance=...)``;
         None: KoopmanMPC's default).
@@ -227,7 +227,7 @@ class MPCSpec:
     R_delta: tuple | None = None
     Q_terminal: tuple | None = None      # the weight at k = N (default Q)
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
-    sqp_linearisations: int | None = None  # ... of which linearise anew (None: all)
+    sqp_relinearise_above: float | None = None  # ... a QP linearises anew after a move above this
     sqp_tolerance: float | None = None   # ... and stop once a step moves no input by this part of its range
     bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
     jit: bool = False                    # compile Koopman MPC's Riccati step to C (KoopmanMPC(jit=...))

@@ -360,14 +360,14 @@ def test_converged_relifted_sqp_matches_ipopt_on_the_relifted_problem(input_form
 
 @pytest.mark.parametrize("input_form", ["linear", "bilinear"])
 def test_a_qp_that_keeps_the_first_linearisation_steps_along_its_sensitivities(input_form):
-    """With sqp_linearisations=1 the second QP of a step keeps the first's sensitivities: its step
+    """After a move below sqp_relinearise_above the next QP keeps the sensitivities: its step
     from the first QP's plan U1 is the unconstrained Gauss-Newton step with sensitivities taken
     by finite differences of the rollout at the first plan and the residual at U1, shortened by
     the line search; the prediction is linearised once."""
     model = _polynomial_model(input_form)
     x0, ref, n = np.array([0.4, -0.2]), np.zeros((13, 2)), 12
     one = _relifted_mpc(model, sqp_iterations=1)
-    kept = _relifted_mpc(model, sqp_iterations=2, sqp_linearisations=1)
+    kept = _relifted_mpc(model, sqp_iterations=2, sqp_relinearise_above=1.0)      # never: no move exceeds the range
     sqp, calls = kept.engine.sqp, []
     linearise = sqp.sensitivities
     sqp.sensitivities = lambda Y, U: calls.append(1) or linearise(Y, U)
@@ -412,12 +412,29 @@ def test_the_sequence_of_qps_stops_at_the_first_step_below_its_tolerance_of_the_
             _relifted_mpc(model, sqp_tolerance=bad)
 
 
-def test_sqp_linearisations_is_at_most_the_qps_a_step():
-    model = _polynomial_model()
-    for value, message in ((3, "at most sqp_iterations"), (0, "sqp_linearisations")):
-        with pytest.raises(KoopocError, match=message):
-            _relifted_mpc(model, sqp_iterations=2, sqp_linearisations=value)
-    assert _relifted_mpc(model, sqp_iterations=2).sqp_linearisations == 2
+def test_sqp_relinearise_above_keeps_the_sensitivities_only_after_a_small_move():
+    model = _polynomial_model("bilinear")
+    x0, ref = np.array([1.0, -0.5]), np.zeros((13, 2))
+    mpc = _relifted_mpc(model, sqp_iterations=50, sqp_relinearise_above=1e-3)
+    sqp, moves, linearised = mpc.engine.sqp, [], []
+    line_search, iterate = sqp.line_search, sqp.iterate
+
+    def recorded(y0, U, *args):
+        new = line_search(y0, U, *args)
+        moves.append(np.abs(new - U).max() / 2.0)       # a fraction of the range of u in [-1, 1]
+        return new
+
+    def iterate_recorded(*args, linearise=True):
+        linearised.append(linearise)
+        return iterate(*args, linearise=linearise)
+    sqp.line_search, sqp.iterate = recorded, iterate_recorded
+    mpc(x0, ref)
+    assert mpc.stats.success and len(linearised) > 2
+    assert linearised == [True] + [m > 1e-3 for m in moves[:-1]][:len(linearised) - 1]
+    assert True in linearised[1:] and False in linearised       # both after some move
+    for bad in (-0.1, 1.5, True, np.nan):
+        with pytest.raises(KoopocError, match="sqp_relinearise_above"):
+            _relifted_mpc(model, sqp_relinearise_above=bad)
 
 
 def test_relifted_prediction_refuses_what_it_cannot_do():

@@ -119,7 +119,7 @@ def koopman_mpc_settings(problem: Problem, plant, model) -> dict:
             raise ArgumentError(f"koopman_state_margin: expected margins >= 0, got {margin}")
         low, high = as_bounds(bounds["x_min"], bounds["x_max"], plant.nx, "state")
         bounds["x_min"], bounds["x_max"] = low + margin, high - margin
-    sqp = {name: value for name, value in (("sqp_linearisations", m.sqp_linearisations),
+    sqp = {name: value for name, value in (("sqp_relinearise_above", m.sqp_relinearise_above),
                                            ("sqp_tolerance", m.sqp_tolerance)) if value is not None}
     return dict(horizon=m.horizon, solver=m.solver, sqp_iterations=m.sqp_iterations, **sqp, prediction=prediction,
                 jit=m.jit, **weights, **bounds)

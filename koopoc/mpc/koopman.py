@@ -134,12 +134,13 @@ class KoopmanMPC:
         condensed about the current plan, the first about the previous step's plan shifted by one
         step (default 1: the real-time iteration). ``stats.iterations`` counts the QPs solved.
         Ignored for a linear model, whose one QP is exact.
-    sqp_linearisations : int, optional
-        How many of a step's ``sqp_iterations`` QPs linearise the prediction anew (its Jacobians
-        along the plan, the largest part of a re-lifted QP's time); the later ones keep the last
-        linearisation, with the residuals, state rows and nonlinear cost of the current plan (an
-        inexact Newton step: it converges to a nearby plan, not the local solution). None
-        (default): every QP. See ``koopoc.mpc.sqp``.
+    sqp_relinearise_above : float
+        A QP after a step's first linearises the prediction anew (its Jacobians along the plan, the
+        largest part of a re-lifted QP's time) only where the QP before it moved some planned
+        input by more than this fraction of its range; otherwise it keeps that QP's sensitivities,
+        with the residuals, state rows and nonlinear cost of the current plan (an inexact Newton
+        step whose sensitivities err in proportion to that move). Default 0: every QP linearises.
+        See ``koopoc.mpc.sqp``.
     sqp_tolerance : float
         The sequence of QPs stops once a QP's step moves no planned input by this fraction of its
         range (u_max - u_min; the input's own units where it is unbounded) or more (default
@@ -206,7 +207,7 @@ class KoopmanMPC:
                  x_max=None, cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None,
                  state_constraints: str = "soft", slack_weight: float = 1e4, solver: str = QP_SOLVER,
                  solver_options: dict | None = None, sqp_iterations: int = 1,
-                 sqp_linearisations: int | None = None, sqp_tolerance: float = 1e-10, warm_start: str = "tracked",
+                 sqp_relinearise_above: float = 0.0, sqp_tolerance: float = 1e-10, warm_start: str = "tracked",
                  prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
                  gauss_newton: str = "auto", jit: bool = False, plant=None):
         model = as_lifted(model)
@@ -214,7 +215,7 @@ class KoopmanMPC:
             model, horizon, Q, R, u_min=u_min, u_max=u_max, du_max=du_max, x_min=x_min, x_max=x_max, cost=cost,
             Q_terminal=Q_terminal, R_delta=R_delta, Q_lifted=Q_lifted, state_constraints=state_constraints,
             slack_weight=slack_weight, solver=solver, solver_options=solver_options, sqp_iterations=sqp_iterations,
-            sqp_linearisations=sqp_linearisations, sqp_tolerance=sqp_tolerance, warm_start=warm_start, prediction=prediction, move_blocks=move_blocks, slack=slack, qp_form=qp_form,
+            sqp_relinearise_above=sqp_relinearise_above, sqp_tolerance=sqp_tolerance, warm_start=warm_start, prediction=prediction, move_blocks=move_blocks, slack=slack, qp_form=qp_form,
             gauss_newton=gauss_newton, jit=jit, plant=plant)
         self.model, self.nx, self.nu, self.angles = model, model.nx, model.nu, model.angles
         self.engine = choose_engine(model, self.options)
@@ -222,7 +223,7 @@ class KoopmanMPC:
 
     # the options' fields, read through (qp_form and gauss_newton: the engine's choice, below)
     (horizon, Q, R, Q_terminal, R_delta, Q_lifted, u_min, u_max, du_max, x_min, x_max, cost, state_constraints,
-     slack_weight, slack, solver, solver_options, block_of, sqp_iterations, sqp_linearisations, sqp_tolerance,
+     slack_weight, slack, solver, solver_options, block_of, sqp_iterations, sqp_relinearise_above, sqp_tolerance,
      warm_start, prediction, jit) = (_Setting() for _ in range(24))
 
     @property

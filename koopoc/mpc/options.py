@@ -149,8 +149,8 @@ class MPCOptions:
     block_of : ndarray of int, shape (horizon,)
         The input block of each predicted step (``move_blocks`` resolved).
     sqp_iterations : int
-    sqp_linearisations : int
-        How many of a step's QPs linearise anew (at most ``sqp_iterations``).
+    sqp_relinearise_above : float
+        The move, a fraction of the input range, above which the next QP linearises anew.
     sqp_tolerance : float
         The sequence of QPs' stopping test, a fraction of each input's range.
     warm_start : {"tracked", "shifted"}
@@ -181,7 +181,7 @@ class MPCOptions:
     solver_options: MappingProxyType
     block_of: np.ndarray
     sqp_iterations: int
-    sqp_linearisations: int
+    sqp_relinearise_above: float
     sqp_tolerance: float
     warm_start: str
     prediction: str
@@ -226,7 +226,7 @@ class MPCOptions:
     def check(cls, model, horizon: int, Q, R, *, u_min=None, u_max=None, du_max=None, x_min=None, x_max=None,
               cost: str = "state", Q_terminal=None, R_delta=None, Q_lifted=None, state_constraints: str = "soft",
               slack_weight: float = 1e4, solver: str = QP_SOLVER, solver_options: dict | None = None,
-              sqp_iterations: int = 1, sqp_linearisations: int | None = None, sqp_tolerance: float = 1e-10,
+              sqp_iterations: int = 1, sqp_relinearise_above: float = 0.0, sqp_tolerance: float = 1e-10,
               warm_start: str = "tracked",
               prediction: str = "lifted", move_blocks=None, slack: str = "per_step", qp_form: str = "auto",
               gauss_newton: str = "auto", jit: bool = False, plant=None) -> MPCOptions:
@@ -257,8 +257,8 @@ class MPCOptions:
             Its options.
         sqp_iterations : int
             Gauss-Newton QPs a step.
-        sqp_linearisations : int, optional
-            How many of them linearise the prediction anew (None: all).
+        sqp_relinearise_above : float
+            A QP linearises anew only after a move above this fraction of the input range.
         sqp_tolerance : float
             Stop once a QP moves no input by this fraction of its range.
         warm_start : str
@@ -315,12 +315,10 @@ class MPCOptions:
             raise ArgumentError("model: cost='state' and state constraints need a linear read-out C; "
                                 "this model has none (use cost='lifted', or a state-inclusive model)")
         check_positive(sqp_iterations, "sqp_iterations", integer=True)
-        if sqp_linearisations is None:
-            sqp_linearisations = sqp_iterations
-        check_positive(sqp_linearisations, "sqp_linearisations", integer=True)
-        if sqp_linearisations > sqp_iterations:
-            raise ArgumentError(f"sqp_linearisations: expected at most sqp_iterations ({sqp_iterations}) QPs that "
-                                f"linearise, got {sqp_linearisations}")
+        if isinstance(sqp_relinearise_above, (bool, np.bool_)) or not isinstance(sqp_relinearise_above, (int, float, np.number)) \
+                or not 0 <= sqp_relinearise_above <= 1:
+            raise ArgumentError(f"sqp_relinearise_above: expected a fraction of the input range in [0, 1], "
+                                f"got {sqp_relinearise_above!r}")
         check_positive(sqp_tolerance, "sqp_tolerance")
         check_choice(warm_start, "warm_start", WARM_STARTS)
         check_choice(slack, "slack", SLACKS)
@@ -347,6 +345,6 @@ class MPCOptions:
                    du_max=_frozen(du_max), x_min=_frozen(x_min), x_max=_frozen(x_max), cost=cost,
                    state_constraints=state_constraints, slack_weight=float(slack_weight), slack=slack, solver=solver,
                    solver_options=MappingProxyType(options), block_of=block_of, sqp_iterations=int(sqp_iterations),
-                   sqp_linearisations=int(sqp_linearisations), sqp_tolerance=float(sqp_tolerance), warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
+                   sqp_relinearise_above=float(sqp_relinearise_above), sqp_tolerance=float(sqp_tolerance), warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
                    jit=bool(jit))
 

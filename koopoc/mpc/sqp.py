@@ -12,12 +12,12 @@ U + a dU with the longest a in 1, 1/2, ... that lowers the nonlinear cost. One i
 warm-started from the previous step's plan, is the real-time iteration; more iterations converge to
 a local solution of the nonlinear problem.
 
-Keeping a linearisation. With ``linearisations`` < ``iterations`` the later QPs of a step keep the
-sensitivities M of the last one linearised and take the residuals, the state rows' values and the
-line search's cost of the current plan: on a re-lifted network the Jacobians are the largest part
-of a QP's time, and a second QP about the same M is a cheap correction (an inexact Newton step:
-repeated, it converges to a plan where the old M's gradient vanishes, near the local solution but
-not at it; the cart-pole keeps one of two).
+Keeping a linearisation. With ``relinearise_above`` > 0, a QP after a step's first keeps the
+sensitivities M of the QP before it where that QP moved no input by more than ``relinearise_above``
+of its range, and takes the residuals, the state rows' values and the line search's cost of the
+current plan: on a re-lifted network the Jacobians are the largest part of a QP's time, and M
+errs in proportion to the move (an inexact Newton step; after a large move the next QP
+linearises anew).
 
 The warm start. Replaying the previous plan's inputs from the state actually reached diverges from
 that plan wherever the model is unstable (a pendulum near upright, a swing that must arrive with the
@@ -463,19 +463,19 @@ class SequentialQP:
         self._try_free = not np.any(multipliers)     # no state row active: the free QP would have done
         return x.copy(), stats
 
-    def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, linearisations: int | None = None,
+    def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, relinearise_above: float = 0.0,
               tolerance: float = 1e-10) -> tuple[np.ndarray, int, str]:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
-        search, the first ``linearisations`` (default: all) each about its own plan, the later ones
-        with the last linearisation's sensitivities; stops early when no step lowers the cost or
+        search, each linearised about its own plan but where the QP before it moved no input by
+        more than ``relinearise_above`` of its range (it keeps that QP's sensitivities then);
+        stops early when no step lowers the cost or
         the step moves no input by ``tolerance`` times its range (u_max - u_min; 1 where an input
         is unbounded) or more. Returns (plan, QPs solved, status): the status of the last QP
         solved, or, when the first fails, why it failed."""
         done, status = 0, "not solved"
-        linearisations = iterations if linearisations is None else linearisations
-        self._sensitivities = None
-        for i in range(iterations):
-            new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=i < linearisations)
+        self._sensitivities, linearise = None, True
+        for _ in range(iterations):
+            new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=linearise)
             if new is None:
                 if not done:
                     status = str(st.get("return_status", "unknown"))
@@ -485,7 +485,8 @@ class SequentialQP:
             new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
             if new is None:     # no step lowers the cost: the plan is (locally) optimal
                 break
-            converged = np.max(np.abs(new - U) / self._input_range) < tolerance
+            move = np.max(np.abs(new - U) / self._input_range)
+            converged, linearise = move < tolerance, move > relinearise_above
             U = new
             if converged:
                 break

@@ -110,7 +110,7 @@ class SequentialMPC(Engine):
         y0 = self.sqp.dynamics.lift(x)
         U = self.initial_plan(y0, target, u_ref)
         o = self.options
-        U, done, status = self.sqp.solve(y0, U, target, u_ref, self.u_prev, o.sqp_iterations, o.sqp_linearisations,
+        U, done, status = self.sqp.solve(y0, U, target, u_ref, self.u_prev, o.sqp_iterations, o.sqp_relinearise_above,
                                          o.sqp_tolerance)
         ok = done > 0
         self.plan_states = self.sqp.predict(y0, U) if ok and self.options.warm_start == "tracked" else None
