@@ -20,8 +20,10 @@ difference is printed), which also gives the time of one 300-step re-lifted roll
 
 Measured on vanderpol (1,000 x 200; relative error at 300 steps, test runs / square wave):
 RBF(100) EDMD latent 0.437 / 0.371, re-lifted 0.0072 / 0.0085; Polynomial(3) latent 0.620 / 0.576,
-re-lifted 0.012 / 0.014; Deep Koopman defaults, seed 0 latent 0.800 / 0.915, re-lifted 0.431 / 0.447;
-seed 1 latent 0.816 / 0.858, re-lifted 0.644 / 0.765.
+re-lifted 0.012 / 0.014; Deep Koopman at its defaults (``DeepKoopman(2, 1, num_real=4, num_complex_pairs=4,
+seed=S).fit(train, val)``), seeds 0-4: latent 0.62-0.86 / 0.73-0.97, re-lifted 0.43-0.64 / 0.43-0.77 (seed 0:
+0.800 / 0.915 latent, 0.431 / 0.447 re-lifted). One 300-step rollout: re-lifted 0.29 ms (deep, C kernel) and 1.7 ms
+(RBF, CasADi), latent LiftedPrediction 1.5-1.8 ms.
 """
 import json
 import sys
