@@ -15,9 +15,11 @@ averaged over the lifts given, the re-lifted prediction, the terminal LQR weight
 ``--model`` (default: the shipped ensemble, ``models/cartpole`` and its ``-seed1``, ``-seed2``
 members), beside NMPC on the true model at the problem's horizon, on the problem's six cases and,
 with ``--extra``, six it does not have (other targets and starts, the cart's bound nearer), 8 s
-each on the true plant. Every combination of ``--iterations`` (QPs a step), ``--relinearise-above``
-(the move after which the next QP linearises anew), ``--tolerance`` (their stopping test), ``--horizon`` and ``--path`` (the re-lifted prediction in the compiled C kernel, in numpy, or through CasADi's
-lift, ``koopoc.mpc.prediction``) is one Koopman MPC configuration, all in the same run as NMPC.
+each on the true plant. Every combination of ``--iterations`` (QPs a step),
+``--relinearise-above`` (the plan's drift after which a QP linearises anew), ``--tolerance``
+(their stopping test), ``--horizon`` and ``--path`` (the re-lifted prediction in the compiled C
+kernel, in numpy, or through CasADi's lift, ``koopoc.mpc.prediction``) is one Koopman MPC
+configuration, all in the same run as NMPC.
 It prints, per case, pass, settling time, step median, failed solves and the cart's largest
 excursion, then one row per controller: cases passed, the median step over every step of every
 case, and its ratio to NMPC's; the machine's load before and after (read ratios, not times, on a
@@ -165,7 +167,8 @@ def main() -> None:
         controller = build(dataclasses.replace(problem, mpc=mpc_spec), plant, bilinear, path)
         if path == "compiled" and not controller.engine.sqp.dynamics.compiled:
             print("the C kernel did not build here: 'compiled' runs in numpy (see the log)")
-        linearised = ("" if lin is None else f", relinearised above {lin:g}") + ("" if tol is None else f", tol {tol:g}")
+        linearised = ("" if lin is None else f", relinearised above {lin:g}") + \
+            ("" if tol is None else f", tol {tol:g}")
         results[f"Koopman MPC, {k} QP(s){linearised}, N = {N}, {path}"] = run_cases(problem, plant, controller, cases)
     nmpc = kp.NMPC(plant, m.horizon, Q=np.diag(m.Q), R=np.diag(m.R), u_min=m.u_min, u_max=m.u_max,
                    x_min=m.x_min, x_max=m.x_max)

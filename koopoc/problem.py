@@ -188,8 +188,9 @@ class MPCSpec:
     sqp_iterations : int, default 1
         Koopman MPC on a bilinear model: QPs per control step.
     sqp_relinearise_above : float, optional
-        After a move below this fraction of the input range, the next QP keeps the sensitivities
-        (``KoopmanMPC(sqp_relinearise_above=...)``; None: KoopmanMPC's default, every QP linearises).
+        A QP keeps the last sensitivities where the plan drifted less than this fraction of the
+        input range since they were taken (``KoopmanMPC(sqp_relinearise_above=...)``; None:
+        KoopmanMPC's default, every QP linearises).
     sqp_tolerance : float, optional
         Their stopping test, a fraction of each input's range (``KoopmanMPC(sqp_tolerance=...)``;
         None: KoopmanMPC's default).

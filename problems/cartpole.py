@@ -65,11 +65,13 @@ problem = kp.Problem(
     ),
     mpc=kp.MPCSpec(horizon=30, Q=(10.0, 1.0, 10.0, 1.0), R=(1e-2,), u_min=(-2.0,), u_max=(2.0,),
                    x_min=(-1.0, -np.inf, -np.inf, -np.inf), x_max=(1.0, np.inf, np.inf, np.inf),
-                   # three QPs a step, stopped once a step moves the force by less than 1 mN (2.5e-4
-                   # of its 4 N range: at rest the first QP's plan is already converged); a QP after
-                   # a move below 40 mN keeps the last Jacobians (the same closed loops, to the
-                   # settling time and excursion printed, on 24 cases: docs/guide/cartpole.rst)
-                   sqp_iterations=3, sqp_tolerance=2.5e-4, sqp_relinearise_above=0.01, bilinear_prediction="relifted", terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0]),
+                   # three QPs a step, stopped once a QP's step moves the force by less than 1 mN
+                   # (2.5e-4 of its 4 N range: at rest the first QP's plan is already converged);
+                   # a QP keeps the last Jacobians while the plan has moved less than 40 mN since
+                   # (the same closed loops, to the settling time and excursion printed, on 24
+                   # cases: docs/guide/cartpole.rst, "Twelfth session")
+                   sqp_iterations=3, sqp_tolerance=2.5e-4, sqp_relinearise_above=0.01, bilinear_prediction="relifted",
+                   terminal_lqr_at=([0.0, 0.0, np.pi, 0.0], [0.0]),
                    koopman_state_margin=(0.02, 0.0, 0.0, 0.0)),
     task=kp.SetpointTask(cases=(
         ("balance x*=0 from theta=pi-0.3", [0.0, 0.0, np.pi - 0.3, 0.0], [0.0, 0.0, np.pi, 0.0]),

@@ -389,50 +389,57 @@ def test_a_qp_that_keeps_the_first_linearisation_steps_along_its_sensitivities(i
     assert not np.allclose(U2, U1, atol=1e-4)       # the second QP moved the plan
 
 
-def test_the_sequence_of_qps_stops_at_the_first_step_below_its_tolerance_of_the_input_range():
+def _recorded_qps(mpc):
+    """The plans each QP of ``mpc`` starts from, whether it linearised, and its step's largest
+    move (before the line search), recorded as they run."""
+    sqp, record = mpc.engine.sqp, []
+    iterate = sqp.iterate
+
+    def recorded(y0, U, *args, linearise=True):
+        new, stats = iterate(y0, U, *args, linearise=linearise)
+        record.append((U.copy(), linearise, np.abs(new - U).max()))
+        return new, stats
+    sqp.iterate = recorded
+    return record
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_the_sequence_of_qps_stops_at_the_first_step_below_its_tolerance_of_the_input_range(bounded):
     model = _polynomial_model("bilinear")
     x0, ref = np.array([1.0, -0.5]), np.zeros((13, 2))
-    converged, loose = _relifted_mpc(model, sqp_iterations=50), _relifted_mpc(model, sqp_iterations=50,
-                                                                              sqp_tolerance=1e-3)
-    moves = []
-    line_search = loose.engine.sqp.line_search
-
-    def recorded(y0, U, *args):
-        new = line_search(y0, U, *args)
-        moves.append(np.abs(new - U).max())
-        return new
-    loose.engine.sqp.line_search = recorded
+    bounds = dict(u_min=-1.5, u_max=2.5) if bounded else {}      # a range of 4, or the input's units
+    mpc = lambda **kw: kp.KoopmanMPC(model, 12, Q=[1.0, 0.1], R=0.05, prediction="relifted",  # noqa: E731
+                                     sqp_iterations=50, **bounds, **kw)
+    converged, loose = mpc(), mpc(sqp_tolerance=1e-3)
+    record = _recorded_qps(loose)
     u, u_loose = converged(x0, ref), loose(x0, ref)
     assert loose.stats.success and 1 < loose.stats.iterations < converged.stats.iterations
-    range_ = 2.0                                        # u in [-1, 1]
-    assert moves[-1] < 1e-3 * range_ <= min(moves[:-1])
-    assert np.abs(u_loose - u).max() < 1e-3 * range_    # the plan it stopped at is near the converged one
+    steps = [step / (4.0 if bounded else 1.0) for _, _, step in record]
+    assert steps[-1] < 1e-3 <= min(steps[:-1])
+    assert np.abs(u_loose - u).max() < 1e-3 * (4.0 if bounded else 1.0)   # near the converged plan
     for bad in (0.0, -1e-3, np.nan):
         with pytest.raises(KoopocError, match="sqp_tolerance"):
             _relifted_mpc(model, sqp_tolerance=bad)
 
 
-def test_sqp_relinearise_above_keeps_the_sensitivities_only_after_a_small_move():
+def test_sqp_relinearise_above_keeps_the_sensitivities_while_the_plan_drifts_less():
+    """A QP linearises where the plan has moved some input by more than the threshold (a fraction
+    of its range) since the last linearisation, and keeps that one's sensitivities otherwise."""
     model = _polynomial_model("bilinear")
     x0, ref = np.array([1.0, -0.5]), np.zeros((13, 2))
-    mpc = _relifted_mpc(model, sqp_iterations=50, sqp_relinearise_above=1e-3)
-    sqp, moves, linearised = mpc.engine.sqp, [], []
-    line_search, iterate = sqp.line_search, sqp.iterate
-
-    def recorded(y0, U, *args):
-        new = line_search(y0, U, *args)
-        moves.append(np.abs(new - U).max() / 2.0)       # a fraction of the range of u in [-1, 1]
-        return new
-
-    def iterate_recorded(*args, linearise=True):
-        linearised.append(linearise)
-        return iterate(*args, linearise=linearise)
-    sqp.line_search, sqp.iterate = recorded, iterate_recorded
+    threshold = 2e-3
+    mpc = _relifted_mpc(model, sqp_iterations=50, sqp_relinearise_above=threshold, sqp_tolerance=1e-8)
+    record = _recorded_qps(mpc)
     mpc(x0, ref)
-    assert mpc.stats.success and len(linearised) > 2
-    assert linearised == [True] + [m > 1e-3 for m in moves[:-1]][:len(linearised) - 1]
-    assert True in linearised[1:] and False in linearised       # both after some move
-    for bad in (-0.1, 1.5, True, np.nan):
+    assert mpc.stats.success and len(record) > 2
+    linearised_at = None
+    for U, linearised, _ in record:
+        expected = linearised_at is None or np.abs(U - linearised_at).max() / 2.0 > threshold   # u in [-1, 1]
+        assert linearised == expected
+        linearised_at = U if linearised else linearised_at
+    flags = [linearised for _, linearised, _ in record]
+    assert True in flags[1:] and False in flags       # both after the first
+    for bad in (-0.1, True, np.nan, "0.1"):
         with pytest.raises(KoopocError, match="sqp_relinearise_above"):
             _relifted_mpc(model, sqp_relinearise_above=bad)
 

@@ -322,21 +322,24 @@ def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_
     assert prediction.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
 
 
-@pytest.mark.parametrize("state_constraints", ["soft", "hard"])
-def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(state_constraints):
+@pytest.mark.parametrize("state_constraints, slack_weight, du_max", [("soft", 1e4, None), ("soft", 10.0, None),
+                                                                   ("soft", 10.0, 0.1), ("hard", 1e4, None)])
+def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(state_constraints, slack_weight,
+                                                                                du_max):
     """Where the QP without the state rows keeps them all, its step is the full QP's; with soft
     constraints, where the QP with hard state rows is feasible and no multiplier exceeds the
     slack weight, its step is too; elsewhere the full QP is solved. Against a controller that
     always solves the full QP, over steps where the cart's bound binds, where the start lies past
-    it (the slacks needed) and where no bound binds."""
+    it (the slacks needed) and where no bound binds; at a low slack weight the hard QP's
+    multipliers exceed it, and with a rate limit its rate rows bind."""
     model = MODELS["elu, nu=1"]
     settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[-0.6, -np.inf, -np.inf, -np.inf],
                     x_max=[0.6, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
-                    state_constraints=state_constraints)
+                    state_constraints=state_constraints, slack_weight=slack_weight, du_max=du_max)
     fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
     always_full.engine.sqp._free = always_full.engine.sqp._hard = None
     assert (fast.engine.sqp._hard is None) == (state_constraints == "hard")
-    used = {"free": 0, "hard": 0, "full": 0}
+    used = {"free": 0, "hard": 0, "full": 0, "hard refused for its multipliers": 0}
     sqp = fast.engine.sqp
     solve_free, solve_hard, solve_full = sqp._solve_free, sqp._solve_hard, sqp._full.solve
 
@@ -344,6 +347,8 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
         def smaller(*args):
             step, stats = solve(*args)
             used[name] += step is not None        # a step taken from the smaller QP
+            if name == "hard" and step is None and sqp._hard._buffer.stats().get("success", False):
+                used["hard refused for its multipliers"] += 1
             return step, stats
         return smaller
 
@@ -360,7 +365,12 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
             assert fast.stats.success == always_full.stats.success
             x = plant.step(x, u)
     assert used["free"] and used["full"]        # every route gave steps
-    assert used["hard"] if state_constraints == "soft" else not used["hard"]
+    if state_constraints == "hard":
+        assert not used["hard"]
+    elif slack_weight < 1e3:        # the binding rows' multipliers exceed it: the soft QP solved instead
+        assert used["hard refused for its multipliers"]
+    else:
+        assert used["hard"]
 
 
 @pytest.mark.parametrize("route", ["C", "CasADi"])

@@ -139,6 +139,8 @@ def test_schedule_mpc_holds_stopped_stations_at_zero():
     assert u[1] == 0.0 and 30.0 <= u[0] <= 60.0
     with pytest.raises(kp.KoopocError, match=r"running: expected station names from \['A', 'B'\]"):
         ScheduleMPC(model, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=0.0, running=["C"])
+    one = ScheduleMPC(model, 10, f_min=[30.0, 30.0], f_max=[60.0, 60.0], maop=1e5, min_suction=-1e5, running="A")
+    np.testing.assert_array_equal(one(np.zeros(3), np.tile([500.0, 0.0, 0.0], (11, 1))), u)   # one name as a str
 
 
 def test_rule_on_the_line_keeps_the_schedule():

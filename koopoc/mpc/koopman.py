@@ -136,16 +136,17 @@ class KoopmanMPC:
         Ignored for a linear model, whose one QP is exact.
     sqp_relinearise_above : float
         A QP after a step's first linearises the prediction anew (its Jacobians along the plan, the
-        largest part of a re-lifted QP's time) only where the QP before it moved some planned
-        input by more than this fraction of its range; otherwise it keeps that QP's sensitivities,
-        with the residuals, state rows and nonlinear cost of the current plan (an inexact Newton
-        step whose sensitivities err in proportion to that move). Default 0: every QP linearises.
-        See ``koopoc.mpc.sqp``.
+        largest part of a re-lifted QP's time) only where the plan has moved some input by more
+        than this fraction of its range (the input's own units where it is unbounded) since the
+        last linearisation; otherwise it keeps that linearisation's sensitivities, with the
+        residuals, state rows and nonlinear cost of the current plan (an inexact Newton step whose
+        sensitivities err in proportion to the drift). Default 0: every QP linearises; inf: only
+        a step's first. See ``koopoc.mpc.sqp``.
     sqp_tolerance : float
-        The sequence of QPs stops once a QP's step moves no planned input by this fraction of its
-        range (u_max - u_min; the input's own units where it is unbounded) or more (default
-        1e-10: to rounding). A few parts in 10,000 of the range skip the QPs that would refine
-        an already converged plan below any actuator's resolution.
+        The sequence of QPs stops once a QP's step (before the line search shortens it) moves no
+        planned input by this fraction of its range (u_max - u_min; the input's own units where it
+        is unbounded) or more (default 1e-10: to rounding). A few parts in 10,000 of the range skip
+        the QPs that would refine an already converged plan below any actuator's resolution.
     warm_start : {"tracked", "shifted"}
         For the sequence of QPs (a bilinear model, or ``prediction="relifted"``), where the first QP
         of a step starts: the previous plan shifted by one
@@ -215,8 +216,9 @@ class KoopmanMPC:
             model, horizon, Q, R, u_min=u_min, u_max=u_max, du_max=du_max, x_min=x_min, x_max=x_max, cost=cost,
             Q_terminal=Q_terminal, R_delta=R_delta, Q_lifted=Q_lifted, state_constraints=state_constraints,
             slack_weight=slack_weight, solver=solver, solver_options=solver_options, sqp_iterations=sqp_iterations,
-            sqp_relinearise_above=sqp_relinearise_above, sqp_tolerance=sqp_tolerance, warm_start=warm_start, prediction=prediction, move_blocks=move_blocks, slack=slack, qp_form=qp_form,
-            gauss_newton=gauss_newton, jit=jit, plant=plant)
+            sqp_relinearise_above=sqp_relinearise_above, sqp_tolerance=sqp_tolerance, warm_start=warm_start,
+            prediction=prediction, move_blocks=move_blocks, slack=slack, qp_form=qp_form, gauss_newton=gauss_newton,
+            jit=jit, plant=plant)
         self.model, self.nx, self.nu, self.angles = model, model.nx, model.nu, model.angles
         self.engine = choose_engine(model, self.options)
         self.reset()

@@ -150,7 +150,7 @@ class MPCOptions:
         The input block of each predicted step (``move_blocks`` resolved).
     sqp_iterations : int
     sqp_relinearise_above : float
-        The move, a fraction of the input range, above which the next QP linearises anew.
+        The drift of the plan, a fraction of the input range, above which a QP linearises anew.
     sqp_tolerance : float
         The sequence of QPs' stopping test, a fraction of each input's range.
     warm_start : {"tracked", "shifted"}
@@ -258,7 +258,7 @@ class MPCOptions:
         sqp_iterations : int
             Gauss-Newton QPs a step.
         sqp_relinearise_above : float
-            A QP linearises anew only after a move above this fraction of the input range.
+            A QP linearises anew only where the plan drifted by more than this fraction of the input range.
         sqp_tolerance : float
             Stop once a QP moves no input by this fraction of its range.
         warm_start : str
@@ -315,10 +315,11 @@ class MPCOptions:
             raise ArgumentError("model: cost='state' and state constraints need a linear read-out C; "
                                 "this model has none (use cost='lifted', or a state-inclusive model)")
         check_positive(sqp_iterations, "sqp_iterations", integer=True)
-        if isinstance(sqp_relinearise_above, (bool, np.bool_)) or not isinstance(sqp_relinearise_above, (int, float, np.number)) \
-                or not 0 <= sqp_relinearise_above <= 1:
-            raise ArgumentError(f"sqp_relinearise_above: expected a fraction of the input range in [0, 1], "
-                                f"got {sqp_relinearise_above!r}")
+        relinearise = sqp_relinearise_above
+        if isinstance(relinearise, (bool, np.bool_)) or not isinstance(relinearise, (int, float, np.number)) \
+                or not relinearise >= 0:
+            raise ArgumentError(f"sqp_relinearise_above: expected a fraction of the input range >= 0 (inf: never), "
+                                f"got {relinearise!r}")
         check_positive(sqp_tolerance, "sqp_tolerance")
         check_choice(warm_start, "warm_start", WARM_STARTS)
         check_choice(slack, "slack", SLACKS)
@@ -345,6 +346,7 @@ class MPCOptions:
                    du_max=_frozen(du_max), x_min=_frozen(x_min), x_max=_frozen(x_max), cost=cost,
                    state_constraints=state_constraints, slack_weight=float(slack_weight), slack=slack, solver=solver,
                    solver_options=MappingProxyType(options), block_of=block_of, sqp_iterations=int(sqp_iterations),
-                   sqp_relinearise_above=float(sqp_relinearise_above), sqp_tolerance=float(sqp_tolerance), warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
+                   sqp_relinearise_above=float(sqp_relinearise_above), sqp_tolerance=float(sqp_tolerance),
+                   warm_start=warm_start, prediction=prediction, qp_form=qp_form, gauss_newton=gauss_newton,
                    jit=bool(jit))
 

@@ -13,17 +13,16 @@ warm-started from the previous step's plan, is the real-time iteration; more ite
 a local solution of the nonlinear problem.
 
 Keeping a linearisation. With ``relinearise_above`` > 0, a QP after a step's first keeps the
-sensitivities M of the QP before it where that QP moved no input by more than ``relinearise_above``
-of its range, and takes the residuals, the state rows' values and the line search's cost of the
-current plan: on a re-lifted network the Jacobians are the largest part of a QP's time, and M
-errs in proportion to the move (an inexact Newton step; after a large move the next QP
-linearises anew).
+sensitivities M of the last linearisation where the plan has moved no input by more than
+``relinearise_above`` of its range since, and takes the residuals, the state rows' values and the
+line search's cost of the current plan: on a re-lifted network the Jacobians are the largest part
+of a QP's time, and M errs in proportion to that drift (an inexact Newton step).
 
 The warm start. Replaying the previous plan's inputs from the state actually reached diverges from
 that plan wherever the model is unstable (a pendulum near upright, a swing that must arrive with the
 right energy): a small model error moves the start into another, much worse, local solution, where
 a few Gauss-Newton steps stay. So the shifted plan is *tracked* instead: u_t = U_t + K_t (y_t - Y_t),
-with K_t the time-varying LQR gains of the last QP's linearisation (the same Jacobians and weights),
+with K_t the time-varying LQR gains of the step's last linearisation (the same Jacobians and weights),
 clipped to the input and rate bounds; the start is whichever of that and the plain shifted plan has
 the lower nonlinear cost. On the cart-pole's own equations with the pole 5 % heavy, one QP a step
 at N = 30, the plain shifted plan fails all six cases and the tracked one passes all six; at
@@ -183,7 +182,7 @@ class SequentialQP:
         self._try_hard = True
         if self._hard is not None and n_rate:
             self._hard.A[:n_rate, :] = self.D
-        self.linearisation = []             # (A_t, B_t) about the plan the last QP started from
+        self.linearisation = []             # (A_t, B_t) about the plan last linearised at
         self._sensitivities = None          # M of that linearisation, for the QPs that keep it
         self._rollouts, self._costs = {}, {}    # the last rollouts and costs: a step asks for each up to four times
         if self.n_s:
@@ -346,7 +345,8 @@ class SequentialQP:
     def iterate(self, y0, U, reference, u_reference, u_prev, linearise: bool = True) -> tuple[np.ndarray | None, dict]:
         """One Gauss-Newton QP about the plan U; returns (U + its step, solver stats), or None
         for the plan when the QP failed. With ``linearise=False`` the QP keeps the sensitivities
-        of the last linearisation (the residuals, state rows and costs are U's)."""
+        of the last linearisation within the current :meth:`solve` (the residuals, state rows and
+        costs are U's); outside one, or before its first, it linearises."""
         N, nu, n_du = self.N, self.nu, self.n_du
         Y = self.predict(y0, U)
         finite = np.isfinite(Y).all()
@@ -424,19 +424,29 @@ class SequentialQP:
         v = Gc @ step
         return bool(np.all(v <= hi) and np.all(v >= lo))
 
-    def _solve_free(self, lo, hi, Gc):
-        """The step of the QP without state rows where it keeps them all, else (None, None)."""
-        n_du, free, full = self.n_du, self._free.inputs, self._full.inputs
-        self._free.H[:, :] = self.H[:n_du, :n_du]
-        free["g"][:], free["lbx"][:], free["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
-        if self.n_rate:
-            free["lba"][:], free["uba"][:] = full["lba"][:self.n_rate], full["uba"][:self.n_rate]
+    def _smaller_qp(self, qp: _BufferedQP, state_rows=None):
+        """``qp`` (the free or the hard QP) given the full QP's Hessian block of the inputs, its
+        gradient, input bounds and rate rows, and ``state_rows`` (Gc, lo, hi) as hard rows after
+        them; solved: (its solution, stats), or (None, None) where the solver failed."""
+        n_du, n_rate, inputs, full = self.n_du, self.n_rate, qp.inputs, self._full.inputs
+        qp.H[:, :] = self.H[:n_du, :n_du]
+        inputs["g"][:], inputs["lbx"][:], inputs["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
+        inputs["lba"][:n_rate], inputs["uba"][:n_rate] = full["lba"][:n_rate], full["uba"][:n_rate]
+        if state_rows is not None:
+            Gc, lo, hi = state_rows
+            qp.A[n_rate:, :], inputs["lba"][n_rate:], inputs["uba"][n_rate:] = Gc, lo, hi
         try:
-            x, stats = self._free.solve()
+            x, stats = qp.solve()
         except RuntimeError:
             return None, None
-        step = x.copy()
-        if not (stats.get("success", False) and np.all(np.isfinite(step)) and self._keeps_state_rows(step, lo, hi, Gc)):
+        if not (stats.get("success", False) and np.all(np.isfinite(x))):
+            return None, None
+        return x.copy(), stats
+
+    def _solve_free(self, lo, hi, Gc):
+        """The step of the QP without state rows where it keeps them all, else (None, None)."""
+        step, stats = self._smaller_qp(self._free)
+        if step is None or not self._keeps_state_rows(step, lo, hi, Gc):
             self._try_free = False
             return None, None
         return step, stats
@@ -444,37 +454,30 @@ class SequentialQP:
     def _solve_hard(self, lo, hi, Gc):
         """The step of the QP with hard state rows where it is the soft QP's (feasible, every
         state row's multiplier at most ``slack_weight``), else (None, None)."""
-        n_du, n_rate, hard, full = self.n_du, self.n_rate, self._hard.inputs, self._full.inputs
-        self._hard.H[:, :] = self.H[:n_du, :n_du]
-        self._hard.A[n_rate:, :] = Gc
-        hard["g"][:], hard["lbx"][:], hard["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
-        hard["lba"][:n_rate], hard["uba"][:n_rate] = full["lba"][:n_rate], full["uba"][:n_rate]
-        hard["lba"][n_rate:], hard["uba"][n_rate:] = lo, hi
-        try:
-            x, stats = self._hard.solve()
-        except RuntimeError:
+        step, stats = self._smaller_qp(self._hard, (Gc, lo, hi))
+        multipliers = self._hard.multipliers[self.n_rate:]
+        if step is None or not np.all(np.abs(multipliers) <= self.slack_weight):
             self._try_hard = False
             return None, None
-        multipliers = self._hard.multipliers[n_rate:]
-        if not (stats.get("success", False) and np.all(np.isfinite(x))
-                and np.all(np.abs(multipliers) <= self.slack_weight)):
-            self._try_hard = False
-            return None, None
-        self._try_free = not np.any(multipliers)     # no state row active: the free QP would have done
-        return x.copy(), stats
+        # no state row active (to a solver's rounding): the free QP would have done, try it next
+        self._try_free = bool(np.all(np.abs(multipliers) <= 1e-9))
+        return step, stats
 
     def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, relinearise_above: float = 0.0,
               tolerance: float = 1e-10) -> tuple[np.ndarray, int, str]:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
-        search, each linearised about its own plan but where the QP before it moved no input by
-        more than ``relinearise_above`` of its range (it keeps that QP's sensitivities then);
-        stops early when no step lowers the cost or
-        the step moves no input by ``tolerance`` times its range (u_max - u_min; 1 where an input
-        is unbounded) or more. Returns (plan, QPs solved, status): the status of the last QP
-        solved, or, when the first fails, why it failed."""
+        search. Each QP linearises about its own plan, but where the plan has moved no input by
+        more than ``relinearise_above`` of its range (u_max - u_min; 1 where an input is
+        unbounded) since the last linearisation, whose sensitivities it keeps. Stops early when
+        no step lowers the cost or a QP's step (before the line search) moves no input by
+        ``tolerance`` of its range or more. Returns (plan, QPs solved, status): the status of the
+        last QP solved, or, when the first fails, why it failed."""
         done, status = 0, "not solved"
-        self._sensitivities, linearise = None, True
+        self._sensitivities, linearised_at = None, None
         for _ in range(iterations):
+            linearise = linearised_at is None or \
+                np.max(np.abs(U - linearised_at) / self._input_range) > relinearise_above
+            linearised_at = U if linearise else linearised_at
             new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=linearise)
             if new is None:
                 if not done:
@@ -482,12 +485,12 @@ class SequentialQP:
                 break
             status = str(st.get("return_status", "unknown"))
             done += 1
+            converged = np.max(np.abs(new - U) / self._input_range) < tolerance
             new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
             if new is None:     # no step lowers the cost: the plan is (locally) optimal
                 break
-            move = np.max(np.abs(new - U) / self._input_range)
-            converged, linearise = move < tolerance, move > relinearise_above
             U = new
             if converged:
                 break
+        self._sensitivities = None          # kept within one solve only
         return U, done, status

@@ -237,21 +237,21 @@ def running_mask_of_names(stations, running) -> np.ndarray:
     """Which of ``stations`` run: all by default, else those named in ``running`` (checked).
 
     For the schedule controllers, which know their stations by name (a model's set points);
-    :func:`koopoc.pipeline.dispatch.running_mask` is the same for a line's stations, and also
-    takes one name as a str.
+    :func:`koopoc.pipeline.dispatch.running_mask` is the same for a line's stations. One name
+    may be given as a str.
 
     Parameters
     ----------
     stations : sequence of str
         The station names, in the order of the mask.
-    running : sequence of str or None
-        Names of the running stations; None for all.
+    running : str, sequence of str or None
+        Names of the running stations (one as a str); None for all.
 
     Returns
     -------
     ndarray of bool
     """
-    running = list(stations) if running is None else list(running)
+    running = list(stations) if running is None else [running] if isinstance(running, str) else list(running)
     unknown = [r for r in running if r not in stations]
     if unknown or not running:
         raise ArgumentError(f"running: expected station names from {list(stations)}, got {running}")
