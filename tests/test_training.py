@@ -92,3 +92,18 @@ def test_a_trials_settings_reach_the_lifts_and_unknown_names_are_refused():
     assert lift_settings(problem, 2)[1]["epochs"] == 4          # training_at: twice the epochs at twice the dt
     with pytest.raises(kp.KoopocError, match="'colour' is neither"):
         lift_settings(problem, 1, {"colour": 1})
+
+
+def test_a_run_that_asks_for_the_lift_alone_trains_no_ensemble_member(tmp_path):
+    """The members only feed the bilinear refit's average: ``koopoc run --train --controllers
+    "Deep Koopman"`` trains the lift alone, the same lift as a run of every controller."""
+    problem = tiny()
+    train, val, _ = cached_data(problem, 1).split(problem.data.split, seed=problem.data.seed)
+    alone = fit_models(problem, 1, train, val, tmp_path / "alone", retrain=True, progress=False, only={DEEP})
+    assert list(alone) == [DEEP]
+    lift = tmp_path / "alone" / "models" / "tiny-x1"
+    assert (lift / "model.json").exists() and not Path(member_folder(lift, 1)).exists()
+    every = fit_models(problem, 1, train, val, tmp_path / "every", retrain=True, progress=False)
+    assert Path(member_folder(tmp_path / "every" / "models" / "tiny-x1", 1)).exists()
+    assert_same_weights(lift, tmp_path / "every" / "models" / "tiny-x1")
+    np.testing.assert_array_equal(alone[DEEP].A, every[DEEP].A)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import inspect
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -262,7 +262,9 @@ def deep_models(problem, multiple: int, train, val, folder, *, retrain: bool = F
     """The Deep Koopman models of ``problem`` at ``multiple`` (:func:`lifted_models`): on its
     shipped lifts, or, with ``retrain`` or none shipped, on lifts trained now
     (:func:`train_lifts`) and saved under ``folder/models/<name>-x<multiple>``; empty when the
-    problem has no Deep Koopman model. A label in ``skip`` (a shipped controller's) is not fitted.
+    problem has no Deep Koopman model. A label in ``skip`` (a shipped controller's, or one not
+    asked for) is not fitted; where that is the bilinear refit, the ensemble's members, which only
+    it averages, are not trained either.
 
     Parameters
     ----------
@@ -282,10 +284,12 @@ def deep_models(problem, multiple: int, train, val, folder, *, retrain: bool = F
     """
     if not problem.model.deep:
         return {}
+    bilinear = refit_label(problem.model) not in skip
     folders = None if retrain else shipped_lifts(problem, multiple)
     if folders is None:
         deep, training = lift_settings(problem, multiple)
-        lifts = train_lifts(problem.model, train, val, Path(folder) / "models" / f"{problem.name}-x{multiple}",
+        spec = problem.model if bilinear else replace(problem.model, ensemble_seeds=())
+        lifts = train_lifts(spec, train, val, Path(folder) / "models" / f"{problem.name}-x{multiple}",
                             deep=deep, training=training, progress=progress)
         folders = [lift.folder for lift in lifts]
-    return lifted_models(problem, folders, train, val, bilinear=refit_label(problem.model) not in skip)
+    return lifted_models(problem, folders, train, val, bilinear=bilinear)
