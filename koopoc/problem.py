@@ -228,7 +228,7 @@ class MPCSpec:
     R_delta: tuple | None = None
     Q_terminal: tuple | None = None      # the weight at k = N (default Q)
     sqp_iterations: int = 1              # Koopman MPC on a bilinear model: QPs per step
-    sqp_relinearise_above: float | None = None  # ... a QP linearises anew after a move above this
+    sqp_relinearise_above: float | None = None  # ... a QP linearises anew once the plan drifted more
     sqp_tolerance: float | None = None   # ... and stop once a step moves no input by this part of its range
     bilinear_prediction: str = "lifted"  # ... and how it predicts: "lifted" or "relifted"
     jit: bool = False                    # compile Koopman MPC's Riccati step to C (KoopmanMPC(jit=...))

@@ -360,14 +360,14 @@ def test_converged_relifted_sqp_matches_ipopt_on_the_relifted_problem(input_form
 
 @pytest.mark.parametrize("input_form", ["linear", "bilinear"])
 def test_a_qp_that_keeps_the_first_linearisation_steps_along_its_sensitivities(input_form):
-    """After a move below sqp_relinearise_above the next QP keeps the sensitivities: its step
+    """While the plan has drifted less than sqp_relinearise_above, a QP keeps the sensitivities: its step
     from the first QP's plan U1 is the unconstrained Gauss-Newton step with sensitivities taken
     by finite differences of the rollout at the first plan and the residual at U1, shortened by
     the line search; the prediction is linearised once."""
     model = _polynomial_model(input_form)
     x0, ref, n = np.array([0.4, -0.2]), np.zeros((13, 2)), 12
     one = _relifted_mpc(model, sqp_iterations=1)
-    kept = _relifted_mpc(model, sqp_iterations=2, sqp_relinearise_above=1.0)      # never: no move exceeds the range
+    kept = _relifted_mpc(model, sqp_iterations=2, sqp_relinearise_above=1.0)   # no drift exceeds the range
     sqp, calls = kept.engine.sqp, []
     linearise = sqp.sensitivities
     sqp.sensitivities = lambda Y, U: calls.append(1) or linearise(Y, U)
@@ -410,13 +410,20 @@ def test_the_sequence_of_qps_stops_at_the_first_step_below_its_tolerance_of_the_
     bounds = dict(u_min=-1.5, u_max=2.5) if bounded else {}      # a range of 4, or the input's units
     mpc = lambda **kw: kp.KoopmanMPC(model, 12, Q=[1.0, 0.1], R=0.05, prediction="relifted",  # noqa: E731
                                      sqp_iterations=50, **bounds, **kw)
-    converged, loose = mpc(), mpc(sqp_tolerance=1e-3)
+    tolerance, range_ = 5e-3, (4.0 if bounded else 1.0)
+    converged, loose, shortened = mpc(), mpc(sqp_tolerance=tolerance), mpc(sqp_tolerance=tolerance)
     record = _recorded_qps(loose)
     u, u_loose = converged(x0, ref), loose(x0, ref)
     assert loose.stats.success and 1 < loose.stats.iterations < converged.stats.iterations
-    steps = [step / (4.0 if bounded else 1.0) for _, _, step in record]
-    assert steps[-1] < 1e-3 <= min(steps[:-1])
-    assert np.abs(u_loose - u).max() < 1e-3 * (4.0 if bounded else 1.0)   # near the converged plan
+    steps = [step / range_ for _, _, step in record]
+    assert steps[-1] < tolerance <= min(steps[:-1])
+    assert np.abs(u_loose - u).max() < tolerance * range_   # near the converged plan
+    # the test reads each QP's own step: a line search that takes a thousandth of every step
+    # leaves the QPs' steps large, and all fifty run
+    line_search = shortened.engine.sqp.line_search
+    shortened.engine.sqp.line_search = lambda y0, U, step, *args: line_search(y0, U, step / 1024, *args)
+    shortened(x0, ref)
+    assert shortened.stats.iterations == 50
     for bad in (0.0, -1e-3, np.nan):
         with pytest.raises(KoopocError, match="sqp_tolerance"):
             _relifted_mpc(model, sqp_tolerance=bad)
@@ -442,6 +449,28 @@ def test_sqp_relinearise_above_keeps_the_sensitivities_while_the_plan_drifts_les
     for bad in (-0.1, True, np.nan, "0.1"):
         with pytest.raises(KoopocError, match="sqp_relinearise_above"):
             _relifted_mpc(model, sqp_relinearise_above=bad)
+
+
+def test_the_drift_rule_on_a_scripted_sequence():
+    """``SequentialQP.solve`` with scripted QPs (each moving every input by a given part of its
+    range) and a line search that takes every step: a QP linearises once the plan has drifted
+    more than ``relinearise_above`` since the last linearisation (not once the last move alone
+    exceeds it), and a QP on kept sensitivities whose step is below the tolerance stops."""
+    sqp = _relifted_mpc(_polynomial_model()).engine.sqp
+    flags, moves = [], []
+
+    def scripted(y0, U, reference, u_reference, u_prev, linearise=True):
+        flags.append(linearise)
+        return U + moves[len(flags) - 1] * 2.0, {"return_status": "scripted"}     # u in [-1, 1]
+    sqp.iterate, sqp.line_search = scripted, lambda y0, U, step, *args: U + step
+    args = (np.zeros(2), np.zeros((12, 1)), np.zeros((12, 2)), np.zeros((12, 1)), np.zeros(1))
+    moves[:] = [0.006] * 4      # 0.6 % a QP: the drift passes 1 % at the third
+    sqp.solve(*args, iterations=4, relinearise_above=0.01, tolerance=1e-10)
+    assert flags == [True, False, True, False]
+    flags.clear()
+    moves[:] = [0.006, 0.0, 0.0, 0.0]   # the kept QP finds no step
+    _, done, _ = sqp.solve(*args, iterations=4, relinearise_above=0.01, tolerance=1e-10)
+    assert flags == [True, False] and done == 2
 
 
 def test_relifted_prediction_refuses_what_it_cannot_do():

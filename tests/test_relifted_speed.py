@@ -356,7 +356,7 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
         used["full"] += 1
         return solve_full()
     sqp._solve_free, sqp._solve_hard, sqp._full.solve = counted("free", solve_free), counted("hard", solve_hard), full
-    plant = ReliftedPrediction(model, 1)
+    plant, applied = ReliftedPrediction(model, 1), []
     for x, target in (([0.0, 0.0, 2.6, 0.5], 0.0), ([0.3, 0.0, np.pi, 0.0], 0.6), ([0.9, 1.0, np.pi, 0.0], 0.6)):
         x, ref = np.array(x), np.tile([target, 0.0, np.pi, 0.0], (11, 1))
         for _ in range(12):
@@ -364,7 +364,10 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
             np.testing.assert_allclose(fast(x, ref), u, rtol=0, atol=1e-9)
             assert fast.stats.success == always_full.stats.success
             x = plant.step(x, u)
+            applied.append(u[0])
     assert used["free"] and used["full"]        # every route gave steps
+    if du_max is not None:                      # the rate rows bound some applied step
+        assert np.max(np.abs(np.diff(applied))) == pytest.approx(du_max, abs=1e-9)
     if state_constraints == "hard":
         assert not used["hard"]
     elif slack_weight < 1e3:        # the binding rows' multipliers exceed it: the soft QP solved instead

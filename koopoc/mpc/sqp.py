@@ -455,7 +455,7 @@ class SequentialQP:
         """The step of the QP with hard state rows where it is the soft QP's (feasible, every
         state row's multiplier at most ``slack_weight``), else (None, None)."""
         step, stats = self._smaller_qp(self._hard, (Gc, lo, hi))
-        multipliers = self._hard.multipliers[self.n_rate:]
+        multipliers = self._hard.multipliers[self.n_rate:] if step is not None else None
         if step is None or not np.all(np.abs(multipliers) <= self.slack_weight):
             self._try_hard = False
             return None, None
@@ -468,29 +468,33 @@ class SequentialQP:
         """Up to ``iterations`` Gauss-Newton QPs from the plan U, each step shortened by the line
         search. Each QP linearises about its own plan, but where the plan has moved no input by
         more than ``relinearise_above`` of its range (u_max - u_min; 1 where an input is
-        unbounded) since the last linearisation, whose sensitivities it keeps. Stops early when
-        no step lowers the cost or a QP's step (before the line search) moves no input by
-        ``tolerance`` of its range or more. Returns (plan, QPs solved, status): the status of the
-        last QP solved, or, when the first fails, why it failed."""
+        unbounded) since the last linearisation, whose sensitivities it keeps. Stops early when no
+        step lowers the cost or a QP's step (before the line search) moves no input by
+        ``tolerance`` of its range or more, on kept sensitivities too: judging such a stop again
+        on a fresh linearisation cost the cart-pole a third more time a step and changed none of
+        its closed loops. Returns (plan, QPs solved, status): the status of the last QP solved,
+        or, when the first fails, why it failed."""
         done, status = 0, "not solved"
         self._sensitivities, linearised_at = None, None
-        for _ in range(iterations):
-            linearise = linearised_at is None or \
-                np.max(np.abs(U - linearised_at) / self._input_range) > relinearise_above
-            linearised_at = U if linearise else linearised_at
-            new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=linearise)
-            if new is None:
-                if not done:
-                    status = str(st.get("return_status", "unknown"))
-                break
-            status = str(st.get("return_status", "unknown"))
-            done += 1
-            converged = np.max(np.abs(new - U) / self._input_range) < tolerance
-            new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
-            if new is None:     # no step lowers the cost: the plan is (locally) optimal
-                break
-            U = new
-            if converged:
-                break
-        self._sensitivities = None          # kept within one solve only
+        try:
+            for _ in range(iterations):
+                linearise = linearised_at is None or \
+                    np.max(np.abs(U - linearised_at) / self._input_range) > relinearise_above
+                linearised_at = U if linearise else linearised_at
+                new, st = self.iterate(y0, U, reference, u_reference, u_prev, linearise=linearise)
+                if new is None:
+                    if not done:
+                        status = str(st.get("return_status", "unknown"))
+                    break
+                status = str(st.get("return_status", "unknown"))
+                done += 1
+                converged = np.max(np.abs(new - U) / self._input_range) < tolerance
+                new = self.line_search(y0, U, new - U, reference, u_reference, u_prev)
+                if new is None:     # no step lowers the cost: the plan is (locally) optimal
+                    break
+                U = new
+                if converged:
+                    break
+        finally:
+            self._sensitivities = None          # kept within one solve only
         return U, done, status
