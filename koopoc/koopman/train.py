@@ -231,14 +231,10 @@ class TrainOptions:
         r = self.rollout_shifts
         if r is not None and (not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 0):
             raise ArgumentError(f"rollout_shifts: expected an integer >= 0 or None, got {r!r}")
-        if not isinstance(self.a4, (int, float, np.number)) or not np.isfinite(self.a4) or self.a4 < 0:
-            raise ArgumentError(f"a4: expected a finite weight >= 0, got {self.a4!r}")
         c = self.lin_scale
         if c is not None and (not isinstance(c, (int, float, np.number)) or isinstance(c, bool) or not np.isfinite(c)
                               or c < 0):
             raise ArgumentError(f"lin_scale: expected None or a finite number >= 0, got {c!r}")
-        if not isinstance(self.a5, (int, float, np.number)) or not np.isfinite(self.a5) or self.a5 < 0:
-            raise ArgumentError(f"a5: expected a finite weight >= 0, got {self.a5!r}")
         e = self.relift_extend
         if e is not None and (not isinstance(e, (int, np.integer)) or isinstance(e, bool) or e < 0):
             raise ArgumentError(f"relift_extend: expected an integer >= 0 or None, got {e!r}")
@@ -246,7 +242,7 @@ class TrainOptions:
             raise ArgumentError(f"partial_windows: expected True or False, got {self.partial_windows!r}")
         if not (self.refit in (True, False) or self.refit == "auto"):
             raise ArgumentError(f"refit: expected 'auto', True or False, got {self.refit!r}")
-        for field in ("a1", "a2", "a3"):
+        for field in ("a1", "a2", "a3", "a4", "a5"):
             v = getattr(self, field)
             if not isinstance(v, (int, float, np.number)) or not np.isfinite(v) or v < 0:
                 raise ArgumentError(f"{field}: expected a finite weight >= 0, got {v!r}")
@@ -294,8 +290,7 @@ class _Validation:
         self.angles = tuple(model.data_angles)
 
     def __call__(self, net, weights) -> tuple[dict, float]:
-        v = evaluate_losses(net, self.X, self.U, **{k: w for k, w in weights.items()
-                                                    if k != "partial_windows"}).as_floats()
+        v = evaluate_losses(net, self.X, self.U, **weights).as_floats()
         return v, rollout_mse(net, *self.rollout, angles=self.angles)
 
 
@@ -390,7 +385,6 @@ class Trainer:
         if o.partial_windows:
             Xt, Ut, Mt = (torch.tensor(a, dtype=torch.float32, device=dev)
                           for a in _partial_windows(train, steps, stride, max(o.num_shifts, o.num_shifts_middle)))
-            weights["partial_windows"] = True
         try:
             validate = _Validation(model, judged, steps, stride, horizon, dev)
         except KoopocError as exc:
@@ -438,8 +432,7 @@ class Trainer:
                     perm = torch.as_tensor(np.concatenate([rng.permutation(n) for _ in range(draws)]), device=dev)
                     for batch, start in enumerate(range(0, len(perm), o.batch_size)):
                         idx = perm[start:start + o.batch_size]
-                        terms = koopman_losses(net, Xt[idx], Ut[idx], mask=None if Mt is None else Mt[idx],
-                                               **{k: v for k, v in weights.items() if k != "partial_windows"})
+                        terms = koopman_losses(net, Xt[idx], Ut[idx], mask=None if Mt is None else Mt[idx], **weights)
                         loss = terms.recon if phase == "recon" else terms.total
                         if not torch.isfinite(loss):
                             fail(f"the {phase} loss became {float(loss.detach())}", epoch, batch)
@@ -519,7 +512,8 @@ class Trainer:
                           "min_epoch_batches": o.min_epoch_batches,
                           "train_time": time.perf_counter() - t0, "time_limit": o.time_limit,
                           "validated_on": "val" if val is not None else "train",
-                          **weights, "batch_size": o.batch_size, "lr": o.lr, "lr_schedule": o.lr_schedule,
+                          **weights, **({"partial_windows": True} if o.partial_windows else {}),
+                          "batch_size": o.batch_size, "lr": o.lr, "lr_schedule": o.lr_schedule,
                           "recon_epochs": recon_epochs, "grad_clip": o.grad_clip, "seed": seed, "device": o.device,
                           "threads": o.threads}
         logger.info("DeepKoopman: %d epochs (%s), best epoch %d by %s, val loss %.3e, rollout error %.3e (H=%d)",

@@ -386,19 +386,17 @@ class NumpyKernel:
         return self._columns[i]
 
     def _activate_with_slope(self, h: np.ndarray, slope: np.ndarray) -> None:
-        """activation(h) in place, its derivative at h into slope."""
-        if self.activation == "elu":    # the slope is exp(h) = ELU(h) + 1 where h <= 0, else 1
+        """activation(h) in place (``slope`` its scratch), then its derivative at h into slope
+        (:meth:`_slope`, from the activation's values)."""
+        if self.activation == "elu":    # max(h, expm1(min(h, 0))), as a step computes it
             np.minimum(h, 0.0, out=slope)
             np.expm1(slope, out=slope)
             np.maximum(h, slope, out=h)
-            slope += 1.0
         elif self.activation == "relu":
-            np.greater(h, 0.0, out=slope)
             np.maximum(h, 0.0, out=h)
         else:
             np.tanh(h, out=h)
-            np.multiply(h, h, out=slope)
-            np.subtract(1.0, slope, out=slope)
+        slope[...] = self._slope(h)
 
 
 class _Record:
