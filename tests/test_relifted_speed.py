@@ -3,6 +3,8 @@ read-out folded into the network, its layers on their dense blocks, the compiled
 numpy fallback give the reference's numbers (CasADi's lift and Jacobians, step-by-step Python),
 and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
 compiler builds it; the fallback is tested by taking the compiler away."""
+import collections
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -49,8 +51,8 @@ def _without_network(model):
 
 
 def _models():
-    """A one-input and a two-input model for each activation, and an average of two (block-diagonal
-    later layers)."""
+    """A one-input and a two-input model for each activation, an average of two (block-diagonal
+    later layers), and layers of odd widths above 32 (each of the C kernel's tiles of rows)."""
     rng = np.random.default_rng(7)
     out = {f"{act}, nu={nu}": _model(_network(rng, act), rng, nu=nu) for act in ("elu", "relu", "tanh")
            for nu in (1, 2)}
@@ -61,6 +63,7 @@ def _models():
     out["average, unequal widths"] = average([_model(_network(other, widths=(8, 6), **scaling), other),
                                               _model(_network(other, **scaling), other)])
     out["one layer"] = _model(_network(other, widths=()), other)
+    out["odd widths"] = _model(_network(other, widths=(45, 39)), other)    # every tile and run of the kernel
     return out
 
 
@@ -322,40 +325,52 @@ def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_
     assert prediction.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
 
 
-@pytest.mark.parametrize("state_constraints, slack_weight, du_max", [("soft", 1e4, None), ("soft", 10.0, None),
-                                                                   ("soft", 10.0, 0.1), ("hard", 1e4, None)])
+@pytest.mark.parametrize("state_constraints, slack_weight, du_max, cart_bounds",
+                         [("soft", 1e4, None, (-0.6, 0.6)), ("soft", 10.0, None, (-0.6, 0.6)),
+                          ("soft", 10.0, 0.1, (-0.6, 0.6)), ("hard", 1e4, None, (-0.6, 0.6)),
+                          ("soft", 1e4, None, (-2.0, -0.6))])
 def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(state_constraints, slack_weight,
-                                                                                du_max):
+                                                                                du_max, cart_bounds):
     """Where the QP without the state rows keeps them all, its step is the full QP's; with soft
     constraints, where the QP with hard state rows is feasible and no multiplier exceeds the
-    slack weight, its step is too; elsewhere the full QP is solved. Against a controller that
+    slack weight, its step is too, and so is the step of the QP with slacks on the first steps'
+    rows alone where no later row's multiplier exceeds it; elsewhere the full QP is solved. Against a controller that
     always solves the full QP, over steps where the cart's bound binds, where the start lies past
     it (the slacks needed) and where no bound binds; at a low slack weight the hard QP's
     multipliers exceed it, and with a rate limit its rate rows bind."""
     model = MODELS["elu, nu=1"]
-    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[-0.6, -np.inf, -np.inf, -np.inf],
-                    x_max=[0.6, np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
+    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[cart_bounds[0], -np.inf, -np.inf, -np.inf],
+                    x_max=[cart_bounds[1], np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
                     state_constraints=state_constraints, slack_weight=slack_weight, du_max=du_max)
     fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
-    always_full.engine.sqp._free = always_full.engine.sqp._hard = None
-    assert (fast.engine.sqp._hard is None) == (state_constraints == "hard")
-    used = {"free": 0, "hard": 0, "full": 0, "hard refused for its multipliers": 0}
+    always_full.engine.sqp._free = always_full.engine.sqp._hard = always_full.engine.sqp._early = None
+    assert (fast.engine.sqp._hard is None) == (fast.engine.sqp._early is None) == (state_constraints == "hard")
+    used = collections.Counter()
     sqp = fast.engine.sqp
-    solve_free, solve_hard, solve_full = sqp._solve_free, sqp._solve_hard, sqp._full.solve
+    solve_full = sqp._full.solve
 
-    def counted(name, solve):
+    def counted(name):
+        solve = getattr(sqp, f"_solve_{name}")
+
         def smaller(*args):
             step, stats = solve(*args)
             used[name] += step is not None        # a step taken from the smaller QP
-            if name == "hard" and step is None and sqp._hard._buffer.stats().get("success", False):
-                used["hard refused for its multipliers"] += 1
+            used[f"{name} refused"] += step is None
+            if name == "early" and step is not None:    # a step with the first states past which bound
+                lo, hi = args[:2]
+                used["early, past the lower bound"] += bool(np.any(lo > 0))
+                used["early, past the upper bound"] += bool(np.any(hi < 0))
+            if name != "free" and step is None and getattr(sqp, f"_{name}")._buffer.stats().get("success", False):
+                used[f"{name} refused for its multipliers"] += 1
             return step, stats
-        return smaller
+        setattr(sqp, f"_solve_{name}", smaller)
 
     def full():
         used["full"] += 1
         return solve_full()
-    sqp._solve_free, sqp._solve_hard, sqp._full.solve = counted("free", solve_free), counted("hard", solve_hard), full
+    for name in ("free", "hard", "early"):
+        counted(name)
+    sqp._full.solve = full
     plant, applied = ReliftedPrediction(model, 1), []
     for x, target in (([0.0, 0.0, 2.6, 0.5], 0.0), ([0.3, 0.0, np.pi, 0.0], 0.6), ([0.9, 1.0, np.pi, 0.0], 0.6)):
         x, ref = np.array(x), np.tile([target, 0.0, np.pi, 0.0], (11, 1))
@@ -365,15 +380,16 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
             assert fast.stats.success == always_full.stats.success
             x = plant.step(x, u)
             applied.append(u[0])
-    assert used["free"] and used["full"]        # every route gave steps
     if du_max is not None:                      # the rate rows bound some applied step
         assert np.max(np.abs(np.diff(applied))) == pytest.approx(du_max, abs=1e-9)
     if state_constraints == "hard":
-        assert not used["hard"]
+        assert used["free"] and used["full"] and not used["hard"] and not used["early"]
+    elif cart_bounds[1] < 0:        # no rest meets the bound: the later rows need slacks too, but not at first
+        assert used["early, past the upper bound"] and used["early refused"] and used["full"]
     elif slack_weight < 1e3:        # the binding rows' multipliers exceed it: the soft QP solved instead
-        assert used["hard refused for its multipliers"]
+        assert used["hard refused for its multipliers"] and used["early refused for its multipliers"]
     else:
-        assert used["hard"]
+        assert used["free"] and used["hard"] and used["early, past the lower bound"]
 
 
 @pytest.mark.parametrize("route", ["C", "CasADi"])

@@ -36,7 +36,10 @@ and slacks are zero there); with soft constraints, the QP with the state rows ha
 next, whose step is taken where it is feasible and no row's multiplier exceeds ``slack_weight``,
 when it solves the soft QP with zero slacks (the linear penalty is exact there): where the plan
 rests on a bound (the cart-pole's track end) it takes the place of the soft QP at a quarter of its
-time. Rollouts and costs are kept for the plans a step asks for again (the
+time; then the QP with slacks on the first ``EARLY_SOFT_STEPS`` steps' rows only and the later rows
+hard, taken on the same test of the later rows' multipliers: where the start lies just past a
+bound (the cart at rest 1e-5 m past the track's tightened end), only the first steps need slacks,
+and it takes the place of the soft QP there. Rollouts and costs are kept for the plans a step asks for again (the
 warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
 SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
 the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.casadi_algebra``) where it
@@ -56,6 +59,7 @@ from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_libr
                          tracked_rollout)
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
+EARLY_SOFT_STEPS = 3    # a state past its bound now can only be brought back over a plan's first steps
 
 
 class _BufferedQP:
@@ -182,6 +186,25 @@ class SequentialQP:
         self._try_hard = True
         if self._hard is not None and n_rate:
             self._hard.A[:n_rate, :] = self.D
+        # and with slacks on the rows of the first EARLY_SOFT_STEPS steps only, the rest hard: where
+        # no hard row's multiplier exceeds the slack weight, its solution with zero slacks on them is
+        # the soft QP's, as for the hard QP; where a start lies past a bound (the cart at rest just
+        # past the track's tightened end) the soft QP needs slacks on the first steps alone
+        self._n_early = min(EARLY_SOFT_STEPS, N) * nc if self.n_s else 0
+        self._early = None
+        if 0 < self._n_early < N * nc:
+            n_early, n = self._n_early, N * nc
+            self._early = _BufferedQP("koopman_sqp_qp_early", solver, self.n_du + n_early, n_rate + n + n_early,
+                                      solver_options)
+            early = self._early
+            if n_rate:
+                early.A[:n_rate, :self.n_du] = self.D
+            early.A[n_rate:n_rate + n_early, self.n_du:] = -np.eye(n_early)
+            early.A[n_rate + n:, self.n_du:] = np.eye(n_early)
+            early.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(n_early)
+            early.inputs["g"][self.n_du:], early.inputs["lbx"][self.n_du:] = slack_weight, 0.0
+            early.inputs["ubx"][self.n_du:], early.inputs["uba"][n_rate + n:] = np.inf, np.inf
+        self._try_early = True
         self.linearisation = []             # (A_t, B_t) about the plan last linearised at
         self._sensitivities = None          # M of that linearisation, for the QPs that keep it
         self._rollouts, self._costs = {}, {}    # the last rollouts and costs: a step asks for each up to four times
@@ -402,6 +425,10 @@ class SequentialQP:
             step, stats = self._solve_hard(lo, hi, Gc)
             if step is not None:
                 return self._within_bounds(U + step.reshape(N, nu)), stats
+        if self._early is not None and self._try_early:
+            step, stats = self._solve_early(lo, hi, Gc)
+            if step is not None:
+                return self._within_bounds(U + step.reshape(N, nu)), stats
         try:
             x, stats = self._full.solve()
         except RuntimeError as exc:     # an ill-posed QP is a failed solve, as on the linear path
@@ -413,6 +440,8 @@ class SequentialQP:
             self._try_free = self._keeps_state_rows(step, lo, hi, Gc)
         if self._hard is not None:      # and the hard QP, where no slack is used
             self._try_hard = not np.any(x[n_du:] > 0)
+        if self._early is not None:     # and the QP of early slacks, where no later one is used
+            self._try_early = not np.any(x[n_du + self._n_early:] > 0)
         return self._within_bounds(U + step.reshape(N, nu)), stats
 
     def _within_bounds(self, U: np.ndarray) -> np.ndarray:
@@ -424,17 +453,24 @@ class SequentialQP:
         v = Gc @ step
         return bool(np.all(v <= hi) and np.all(v >= lo))
 
-    def _smaller_qp(self, qp: _BufferedQP, state_rows=None):
-        """``qp`` (the free or the hard QP) given the full QP's Hessian block of the inputs, its
-        gradient, input bounds and rate rows, and ``state_rows`` (Gc, lo, hi) as hard rows after
-        them; solved: (its solution, stats), or (None, None) where the solver failed."""
+    def _smaller_qp(self, qp: _BufferedQP, state_rows=None, soft_rows: int = 0):
+        """``qp`` (the free, the hard or the early QP) given the full QP's Hessian block of the
+        inputs, its gradient, input bounds and rate rows, and ``state_rows`` (Gc, lo, hi) as hard
+        rows after them but for the first ``soft_rows``, whose slacks (columns and lower rows set
+        when ``qp`` was built) follow the inputs; solved: (its solution, stats), or (None, None)
+        where the solver failed."""
         n_du, n_rate, inputs, full = self.n_du, self.n_rate, qp.inputs, self._full.inputs
-        qp.H[:, :] = self.H[:n_du, :n_du]
-        inputs["g"][:], inputs["lbx"][:], inputs["ubx"][:] = full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
+        qp.H[:n_du, :n_du] = self.H[:n_du, :n_du]
+        inputs["g"][:n_du], inputs["lbx"][:n_du], inputs["ubx"][:n_du] = \
+            full["g"][:n_du], full["lbx"][:n_du], full["ubx"][:n_du]
         inputs["lba"][:n_rate], inputs["uba"][:n_rate] = full["lba"][:n_rate], full["uba"][:n_rate]
         if state_rows is not None:
             Gc, lo, hi = state_rows
-            qp.A[n_rate:, :], inputs["lba"][n_rate:], inputs["uba"][n_rate:] = Gc, lo, hi
+            end = n_rate + len(Gc)
+            qp.A[n_rate:end, :n_du], inputs["lba"][n_rate:end], inputs["uba"][n_rate:end] = Gc, lo, hi
+            if soft_rows:       # the soft rows: Gc du - s <= hi above, Gc du + s >= lo in the rows after
+                inputs["lba"][n_rate:n_rate + soft_rows] = -np.inf
+                qp.A[end:, :n_du], inputs["lba"][end:] = Gc[:soft_rows], lo[:soft_rows]
         try:
             x, stats = qp.solve()
         except RuntimeError:
@@ -462,6 +498,19 @@ class SequentialQP:
         # no state row active (to a solver's rounding): the free QP would have done, try it next
         self._try_free = bool(np.all(np.abs(multipliers) <= 1e-9))
         return step, stats
+
+    def _solve_early(self, lo, hi, Gc):
+        """The step of the QP with slacks on the first steps' state rows only where it is the
+        soft QP's (every later row's multiplier at most ``slack_weight``), else (None, None)."""
+        n_early = self._n_early
+        x, stats = self._smaller_qp(self._early, (Gc, lo, hi), n_early)
+        if x is not None:
+            multipliers = self._early.multipliers[self.n_rate + n_early:self.n_rate + len(Gc)]
+        if x is None or not np.all(np.abs(multipliers) <= self.slack_weight):
+            self._try_early = False
+            return None, None
+        self._try_hard = not np.any(x[self.n_du:] > 0)      # no slack used: the hard QP would have done
+        return x[:self.n_du], stats
 
     def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, relinearise_above: float = 0.0,
               tolerance: float = 1e-10) -> tuple[np.ndarray, int, str]:
