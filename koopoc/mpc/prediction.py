@@ -286,36 +286,39 @@ static inline double exp_nonpositive(double h) {
 }
 
 /* out (nr, m) += W G for a column-major block W (nr, nc) and G (nc, m) row-major (m a multiple of
-   8): tiles of 4 rows by 8 columns of out held in registers over the sum, each entry adding in
-   order of j. GCC's and Clang's vector types make the tile eight 4-wide registers (a third faster
-   than the same loops on arrays, which the vectoriser shuffles); other compilers take the arrays. */
+   8): tiles of R rows (6, then 4, 2, 1 for the rest) by 8 columns of out held in registers over
+   the sum, each entry adding in order of j. GCC's and Clang's vector types make a tile 2 R 4-wide
+   registers (a third faster than the same loops on arrays, which the vectoriser shuffles; six rows,
+   twelve registers, keep both FMA units busy); other compilers take the arrays. */
 #if defined(__GNUC__)
 typedef double v4 __attribute__((vector_size(32)));
 static inline v4 load4(const double *p) { v4 v; memcpy(&v, p, sizeof v); return v; }
 static inline void store4(double *p, v4 v) { memcpy(p, &v, sizeof v); }
-static void tile_4x8(int nr, int nc, int m, const double *restrict W, const double *restrict G, double *restrict o) {
-    v4 a[8];
-    for (int r = 0; r < 4; ++r) { a[2 * r] = load4(o + r * m); a[2 * r + 1] = load4(o + r * m + 4); }
+static inline __attribute__((always_inline)) void tile(const int R, int nr, int nc, int m, const double *restrict W,
+                                                       const double *restrict G, double *restrict o) {
+    v4 a[12];
+    for (int r = 0; r < R; ++r) { a[2 * r] = load4(o + r * m); a[2 * r + 1] = load4(o + r * m + 4); }
     for (int j = 0; j < nc; ++j) {
         const double *g = G + j * m, *w = W + j * nr;
         v4 g0 = load4(g), g1 = load4(g + 4);
-        for (int r = 0; r < 4; ++r) {
+        for (int r = 0; r < R; ++r) {
             v4 wr = {w[r], w[r], w[r], w[r]};
             a[2 * r] += wr * g0;
             a[2 * r + 1] += wr * g1;
         }
     }
-    for (int r = 0; r < 4; ++r) { store4(o + r * m, a[2 * r]); store4(o + r * m + 4, a[2 * r + 1]); }
+    for (int r = 0; r < R; ++r) { store4(o + r * m, a[2 * r]); store4(o + r * m + 4, a[2 * r + 1]); }
 }
 #else
-static void tile_4x8(int nr, int nc, int m, const double *restrict W, const double *restrict G, double *restrict o) {
-    double acc[4][8];
-    for (int r = 0; r < 4; ++r)
+static void tile(const int R, int nr, int nc, int m, const double *restrict W, const double *restrict G,
+                 double *restrict o) {
+    double acc[6][8];
+    for (int r = 0; r < R; ++r)
         for (int q = 0; q < 8; ++q) acc[r][q] = o[r * m + q];
     for (int j = 0; j < nc; ++j)
-        for (int r = 0; r < 4; ++r)
+        for (int r = 0; r < R; ++r)
             for (int q = 0; q < 8; ++q) acc[r][q] += W[j * nr + r] * G[j * m + q];
-    for (int r = 0; r < 4; ++r)
+    for (int r = 0; r < R; ++r)
         for (int q = 0; q < 8; ++q) o[r * m + q] = acc[r][q];
 }
 #endif
@@ -323,14 +326,14 @@ static void tile_4x8(int nr, int nc, int m, const double *restrict W, const doub
 static void block_gemm(int nr, int nc, int m, const double *restrict W, const double *restrict G,
                        double *restrict out) {
     int i = 0;
+    for (; i + 6 <= nr; i += 6)
+        for (int c = 0; c < m; c += 8) tile(6, nr, nc, m, W + i, G + c, out + i * m + c);
     for (; i + 4 <= nr; i += 4)
-        for (int c = 0; c + 8 <= m; c += 8) tile_4x8(nr, nc, m, W + i, G + c, out + i * m + c);
+        for (int c = 0; c < m; c += 8) tile(4, nr, nc, m, W + i, G + c, out + i * m + c);
+    for (; i + 2 <= nr; i += 2)
+        for (int c = 0; c < m; c += 8) tile(2, nr, nc, m, W + i, G + c, out + i * m + c);
     for (; i < nr; ++i)
-        for (int c = 0; c < m; ++c) {
-            double a = out[i * m + c];
-            for (int j = 0; j < nc; ++j) a += W[j * nr + i] * G[j * m + c];
-            out[i * m + c] = a;
-        }
+        for (int c = 0; c < m; c += 8) tile(1, nr, nc, m, W + i, G + c, out + i * m + c);
 }
 
 /* activation(h) into h, its slope into s (when s is not NULL), over m values; one loop per
@@ -357,22 +360,44 @@ static void activate(int act, double *restrict h, double *restrict s, int m) {
     }
 }
 
-/* out[0..nr) += W h for a column-major block W (nr, nc), four columns a pass (a quarter of the
-   loads and stores of out; each out[i] still adds the columns in order) */
+/* out[0..nr) += W h for a column-major block W (nr, nc): runs of R 4-wide registers of out (8,
+   then 4, 2, 1, then single rows) held over the sum, each out[i] adding the columns in order */
+#if defined(__GNUC__)
+static inline __attribute__((always_inline)) void column_run(const int R, int nr, int nc, const double *restrict W,
+                                                             const double *restrict h, double *restrict o) {
+    v4 a[8];
+    for (int r = 0; r < R; ++r) a[r] = load4(o + 4 * r);
+    for (int j = 0; j < nc; ++j) {
+        const double *w = W + j * nr;
+        v4 hj = {h[j], h[j], h[j], h[j]};
+        for (int r = 0; r < R; ++r) a[r] += load4(w + 4 * r) * hj;
+    }
+    for (int r = 0; r < R; ++r) store4(o + 4 * r, a[r]);
+}
+
 static void block_product(int nr, int nc, const double *restrict W, const double *restrict h,
                           double *restrict out) {
-    int j = 0;
-    for (; j + 4 <= nc; j += 4) {
-        const double *a = W + j * nr, *b = a + nr, *c = b + nr, *d = c + nr;
-        double ha = h[j], hb = h[j + 1], hc = h[j + 2], hd = h[j + 3];
-        for (int i = 0; i < nr; ++i) out[i] = (((out[i] + a[i] * ha) + b[i] * hb) + c[i] * hc) + d[i] * hd;
+    int i = 0;
+    for (; i + 32 <= nr; i += 32) column_run(8, nr, nc, W + i, h, out + i);
+    for (; i + 16 <= nr; i += 16) column_run(4, nr, nc, W + i, h, out + i);
+    for (; i + 8 <= nr; i += 8) column_run(2, nr, nc, W + i, h, out + i);
+    for (; i + 4 <= nr; i += 4) column_run(1, nr, nc, W + i, h, out + i);
+    for (; i < nr; ++i) {
+        double a = out[i];
+        for (int j = 0; j < nc; ++j) a += W[j * nr + i] * h[j];
+        out[i] = a;
     }
-    for (; j < nc; ++j) {
+}
+#else
+static void block_product(int nr, int nc, const double *restrict W, const double *restrict h,
+                          double *restrict out) {
+    for (int j = 0; j < nc; ++j) {
         const double *a = W + j * nr;
         double ha = h[j];
         for (int i = 0; i < nr; ++i) out[i] += a[i] * ha;
     }
 }
+#endif
 
 /* the encoder's input for x: standardised encoder states, then sin and cos of the angles */
 static void features(const net_t *n, const double *x, double *f) {
@@ -471,7 +496,9 @@ void relift_tracked(const int *ip, const double *dp, const double *x0, const dou
 
 /* A (N, nx, nx) = d x+ / d x, B (N, nx, nu) = d x+ / d u at the first N rows of X with U (N, nu).
    Every step's value and tangents (one per state the encoder sees) form the columns of one
-   matrix G (width, N (1 + nt)); a layer is then one product, row by row. */
+   matrix G (width, N (1 + nt)): the N values, then each tangent's N columns (so that scaling them
+   by the activation's slope runs along a row, as in the numpy fallback); a layer is then one
+   product, row by row. */
 void relift_jacobians(const int *ip, const double *dp, const double *X, const double *U, int N, double *A,
                       double *B, double *work) {
     net_t n;
@@ -485,16 +512,16 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
         features(&n, x, f);
         for (int p = 0; p < nf; ++p) {
             G[p * m + s] = f[p];
-            for (int q = 0; q < nt; ++q) G[p * m + N + s * nt + q] = 0.0;
+            for (int q = 0; q < nt; ++q) G[p * m + N + q * N + s] = 0.0;
         }
         for (int q = 0; q < nt; ++q) {
             int i = n.tan[q];
             for (int p = 0; p < n.nenc; ++p)
-                if (n.enc[p] == i) G[p * m + N + s * nt + q] = 1.0 / n.std[i];
+                if (n.enc[p] == i) G[p * m + N + q * N + s] = 1.0 / n.std[i];
             for (int p = 0; p < n.nang; ++p)
                 if (n.ang[p] == i) {
-                    G[(n.nenc + p) * m + N + s * nt + q] = cos(x[i]);
-                    G[(n.nenc + n.nang + p) * m + N + s * nt + q] = -sin(x[i]);
+                    G[(n.nenc + p) * m + N + q * N + s] = cos(x[i]);
+                    G[(n.nenc + n.nang + p) * m + N + q * N + s] = -sin(x[i]);
                 }
         }
     }
@@ -514,8 +541,8 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
             for (int r = 0; r < wo; ++r) {
                 double *row = H + r * m;
                 activate(n.act, row, slope, N);
-                for (int s = 0; s < N; ++s)
-                    for (int q = 0; q < nt; ++q) row[N + s * nt + q] *= slope[s];
+                for (int q = 0; q < nt; ++q)
+                    for (int s = 0; s < N; ++s) row[N + q * N + s] *= slope[s];
             }
         double *swap = G; G = H; H = swap;
     }
@@ -530,8 +557,8 @@ void relift_jacobians(const int *ip, const double *dp, const double *X, const do
                 As[r * nx + c] = acc;
             }
             for (int q = 0; q < nt; ++q) {
-                double acc = G[r * m + N + s * nt + q];
-                for (int i = 0; i < nu; ++i) acc += u[i] * G[((i + 1) * nx + r) * m + N + s * nt + q];
+                double acc = G[r * m + N + q * N + s];
+                for (int i = 0; i < nu; ++i) acc += u[i] * G[((i + 1) * nx + r) * m + N + q * N + s];
                 As[r * nx + n.tan[q]] += acc;
             }
             for (int i = 0; i < nu; ++i) {
