@@ -672,10 +672,13 @@ int sqp_riccati(int N, int k, int nu, const double *A, const double *B, const do
 /* The Gauss-Newton QP's Hessian and gradient in the inputs: H[a + b ld] = R2[a n + b] +
    2 sum_t (G_t' W_t G_t)[a, b] and g[a] = 2 sum_t (G_t' W_t e_t)[a], n = N nu, for G (N, nz, n)
    the condensed sensitivities of the tracked outputs, zero from column (t + 1) nu on (the inputs
-   after t); H column-major with leading dimension ld. work: nz n doubles. */
+   after t); H column-major with leading dimension ld. work: nz n + n n doubles. Each product
+   G_t' (W_t G_t) is summed over z into a block S (c, c) along its contiguous columns (so that
+   the loop over a vectorises), each entry in the order of z, then added to H. */
 void sqp_gauss_newton(int N, int nz, int nu, const double *G, const double *W, const double *e, const double *R2,
                       int ld, double *H, double *g, double *work) {
     int n = N * nu;
+    double *S = work + nz * n;
     for (int b = 0; b < n; ++b)
         for (int a = 0; a < n; ++a) H[a + b * ld] = R2[a * n + b];
     memset(g, 0, sizeof(double) * n);
@@ -692,12 +695,19 @@ void sqp_gauss_newton(int N, int nz, int nu, const double *G, const double *W, c
                 work[z * n + b] = s;
             }
         }
-        for (int b = 0; b < c; ++b)
-            for (int a = 0; a < c; ++a) {
-                double s = 0;
-                for (int z = 0; z < nz; ++z) s += Gt[z * n + a] * work[z * n + b];
-                H[a + b * ld] += 2.0 * s;
+        memset(S, 0, sizeof(double) * c * c);
+        for (int z = 0; z < nz; ++z) {
+            const double *Gz = Gt + z * n, *wz = work + z * n;
+            for (int b = 0; b < c; ++b) {
+                double *Sb = S + b * c, v = wz[b];
+                for (int a = 0; a < c; ++a) Sb[a] += Gz[a] * v;
             }
+        }
+        for (int b = 0; b < c; ++b) {
+            double *Hb = H + b * ld;
+            const double *Sb = S + b * c;
+            for (int a = 0; a < c; ++a) Hb[a] += 2.0 * Sb[a];
+        }
     }
 }
 
@@ -912,7 +922,7 @@ def gauss_newton_terms(G, W, e, nu: int, R2, H, g, library="auto") -> bool:
     if library is None or not H.flags.f_contiguous or H.shape[0] < n or n != N * nu:
         return False
     G, W, e, R2 = (np.ascontiguousarray(a, dtype=float) for a in (G, W, e, R2))
-    work = np.empty(nz * n)
+    work = np.empty(nz * n + n * n)
     library.sqp_gauss_newton(N, nz, nu, _pointer(G), _pointer(W), _pointer(e), _pointer(R2), H.shape[0],
                              _pointer(H), _pointer(g), _pointer(work))
     return True

@@ -271,14 +271,15 @@ class SequentialQP:
                 M[t, :, t * nu:(t + 1) * nu] = B_t
         return M
 
-    def feedback_gains(self) -> list[np.ndarray]:
-        """K_t (nu, k), t = 0..N-1: the time-varying LQR of the last linearisation, with the QP's
-        output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a warm start)."""
+    def feedback_gains(self) -> np.ndarray:
+        """K (N, nu, k), K[t] for t = 0..N-1: the time-varying LQR of the last linearisation, with
+        the QP's output weights on y_{t+1} and R on u_t (the rate terms left out: it only steers a
+        warm start)."""
         A, B = _stacked(self.linearisation)
         compiled = casadi_algebra.riccati_gains(A, B, self._stage, self.R) if self.algebra == "CasADi" else \
             riccati_gains(A, B, self._stage, self.R, self._library)
         if compiled is not None:
-            return list(compiled)
+            return compiled
         K = [np.zeros((self.nu, self.k))] * self.N
         stage = self._stage
         P = stage[-1]
@@ -289,7 +290,7 @@ class SequentialQP:
             P = A_t.T @ (P @ A_t + PB @ K[t])
             if t:
                 P = 0.5 * (P + P.T) + stage[t - 1]
-        return K
+        return np.stack(K)
 
     def warm_start(self, y0, plan, plan_states, reference, u_reference, u_prev) -> np.ndarray:
         """Where the next step's iterations start: the previous ``plan`` (N, nu) and its predicted
@@ -302,7 +303,7 @@ class SequentialQP:
                 gains = self.feedback_gains()
             except np.linalg.LinAlgError:
                 return shifted
-            gains = np.stack(gains[1:] + gains[-1:])
+            gains = np.concatenate([gains[1:], gains[-1:]])
             if not np.isfinite(gains).all():
                 return shifted
             targets = plan_states[1:]
