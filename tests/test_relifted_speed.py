@@ -4,6 +4,7 @@ numpy fallback give the reference's numbers (CasADi's lift and Jacobians, step-b
 and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
 compiler builds it; the fallback is tested by taking the compiler away."""
 import collections
+import itertools
 
 import casadi as ca
 import numpy as np
@@ -52,7 +53,8 @@ def _without_network(model):
 
 def _models():
     """A one-input and a two-input model for each activation, an average of two (block-diagonal
-    later layers), and layers of odd widths above 32 (each of the C kernel's tiles of rows)."""
+    later layers), and layers of widths above 32 (with the others, each of the C kernel's tiles
+    and runs of rows)."""
     rng = np.random.default_rng(7)
     out = {f"{act}, nu={nu}": _model(_network(rng, act), rng, nu=nu) for act in ("elu", "relu", "tanh")
            for nu in (1, 2)}
@@ -63,7 +65,7 @@ def _models():
     out["average, unequal widths"] = average([_model(_network(other, widths=(8, 6), **scaling), other),
                                               _model(_network(other, **scaling), other)])
     out["one layer"] = _model(_network(other, widths=()), other)
-    out["odd widths"] = _model(_network(other, widths=(45, 39)), other)    # every tile and run of the kernel
+    out["odd widths"] = _model(_network(other, widths=(46, 53)), other)    # with the others, each kernel tile and run
     return out
 
 
@@ -325,22 +327,74 @@ def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_
     assert prediction.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
 
 
-@pytest.mark.parametrize("state_constraints, slack_weight, du_max, cart_bounds",
-                         [("soft", 1e4, None, (-0.6, 0.6)), ("soft", 10.0, None, (-0.6, 0.6)),
-                          ("soft", 10.0, 0.1, (-0.6, 0.6)), ("hard", 1e4, None, (-0.6, 0.6)),
-                          ("soft", 1e4, None, (-2.0, -0.6))])
+class _Integrator:
+    """y+ = y + u, one state and one input: its linearisation along any plan is exact."""
+    k, nu, C = 1, 1, np.eye(1)
+
+    def rollout(self, y0, U):
+        return np.concatenate([y0, y0[0] + np.cumsum(U[:, 0])])[:, None]
+
+    def jacobians_along(self, Y, U):
+        return [(np.eye(1), np.eye(1))] * len(U)
+
+
+@pytest.mark.parametrize("rate_limit", [None, 0.05])
+def test_the_early_slack_qp_is_taken_exactly_where_the_soft_qp_needs_no_later_slack(rate_limit):
+    """An integrator 0.25 past its bound, pulled further out by its reference (at every step, or
+    at the first after the early ones alone), |u| <= 0.1: the first two steps cannot meet the
+    bound, and the later ones can where the slack weight outweighs the pull. Over a sweep of slack
+    weights, past the upper and the lower bound, the QP with slacks on the first three steps alone
+    gives a step exactly where the soft QP (solved in full) has no slack after them, and that step
+    is the soft QP's."""
+    from koopoc.mpc.sqp import EARLY_SOFT_STEPS, SequentialQP
+
+    N, used = 8, collections.Counter()
+    du_max = None if rate_limit is None else np.full(1, rate_limit)
+
+    def sqp(bounds, slack_weight):
+        return SequentialQP(_Integrator(), N, np.eye(1), np.ones((N, 1, 1)), (), 0.01 * np.eye(1), None,
+                            np.full(1, -0.1), np.full(1, 0.1), du_max, np.array([0]), *bounds, True, slack_weight,
+                            "daqp", {})
+    pull_at_first_later_step = np.zeros((N, 1))
+    pull_at_first_later_step[EARLY_SOFT_STEPS] = 1.0
+    for side, pull, slack_weight in itertools.product((1.0, -1.0), (np.ones((N, 1)), pull_at_first_later_step),
+                                                      np.geomspace(0.5, 200.0, 30)):
+        bounds = (np.array([-10.0]), np.array([0.0])) if side > 0 else (np.array([0.0]), np.array([10.0]))
+        fast, full = sqp(bounds, slack_weight), sqp(bounds, slack_weight)
+        full._free = full._hard = full._early = None
+        fast._try_free = fast._try_hard = False         # straight to the early QP
+        solve_early, early = fast._solve_early, []
+        fast._solve_early = lambda *a: early.append(solve_early(*a)[0]) or (early[-1], {"success": True})
+        args = (np.array([0.25 * side]), np.zeros((N, 1)), side * pull, np.zeros((N, 1)), np.zeros(1))
+        U_full, _ = full.iterate(*args)
+        later_slacks = full._full._res[0][N + EARLY_SOFT_STEPS:2 * N]
+        U_fast, _ = fast.iterate(*args)
+        taken = early[0] is not None
+        assert taken == (not np.any(later_slacks > 1e-9)), (side, slack_weight, later_slacks)
+        np.testing.assert_allclose(U_fast, U_full, rtol=0, atol=1e-9)
+        used["taken" if taken else "refused"] += 1
+    assert used["taken"] and used["refused"], used      # the sweep crosses the weight the later rows need
+
+
+@pytest.mark.parametrize("state_constraints, slack_weight, du_max, cart_bounds, speed_bound",
+                         [("soft", 1e4, None, (-0.6, 0.6), np.inf), ("soft", 10.0, None, (-0.6, 0.6), np.inf),
+                          ("soft", 10.0, 0.1, (-0.6, 0.6), np.inf), ("hard", 1e4, None, (-0.6, 0.6), np.inf),
+                          ("soft", 1e4, None, (-2.0, -0.6), np.inf), ("soft", 1e4, None, (-0.6, 0.6), 0.5),
+                          ("soft", 10.0, 0.1, (-0.6, 0.6), 0.5)])
 def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(state_constraints, slack_weight,
-                                                                                du_max, cart_bounds):
+                                                                                du_max, cart_bounds, speed_bound):
     """Where the QP without the state rows keeps them all, its step is the full QP's; with soft
     constraints, where the QP with hard state rows is feasible and no multiplier exceeds the
     slack weight, its step is too, and so is the step of the QP with slacks on the first steps'
     rows alone where no later row's multiplier exceeds it; elsewhere the full QP is solved. Against a controller that
     always solves the full QP, over steps where the cart's bound binds, where the start lies past
-    it (the slacks needed) and where no bound binds; at a low slack weight the hard QP's
-    multipliers exceed it, and with a rate limit its rate rows bind."""
+    it (the slacks needed) and where no bound binds, also with the speed bounded too (two
+    constrained states); at a low slack weight the hard QP's multipliers exceed it, and with a
+    rate limit its rate rows bind."""
     model = MODELS["elu, nu=1"]
-    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5, x_min=[cart_bounds[0], -np.inf, -np.inf, -np.inf],
-                    x_max=[cart_bounds[1], np.inf, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
+    settings = dict(Q=[10.0, 1.0, 10.0, 1.0], R=0.01, u_min=-0.5, u_max=0.5,
+                    x_min=[cart_bounds[0], -speed_bound, -np.inf, -np.inf],
+                    x_max=[cart_bounds[1], speed_bound, np.inf, np.inf], prediction="relifted", sqp_iterations=2,
                     state_constraints=state_constraints, slack_weight=slack_weight, du_max=du_max)
     fast, always_full = kp.KoopmanMPC(model, 10, **settings), kp.KoopmanMPC(model, 10, **settings)
     always_full.engine.sqp._free = always_full.engine.sqp._hard = always_full.engine.sqp._early = None
@@ -349,6 +403,12 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
     sqp = fast.engine.sqp
     solve_full = sqp._full.solve
 
+    def solved(qp):         # the last solve succeeded (a solve that raised has no stats)
+        try:
+            return qp._buffer.stats().get("success", False)
+        except RuntimeError:
+            return False
+
     def counted(name):
         solve = getattr(sqp, f"_solve_{name}")
 
@@ -356,11 +416,11 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
             step, stats = solve(*args)
             used[name] += step is not None        # a step taken from the smaller QP
             used[f"{name} refused"] += step is None
-            if name == "early" and step is not None:    # a step with the first states past which bound
-                lo, hi = args[:2]
-                used["early, past the lower bound"] += bool(np.any(lo > 0))
-                used["early, past the upper bound"] += bool(np.any(hi < 0))
-            if name != "free" and step is None and getattr(sqp, f"_{name}")._buffer.stats().get("success", False):
+            if name == "early" and step is not None:    # a step from a plan whose first states lie past a bound
+                lo, hi = (b[:sqp._n_early] for b in args[:2])
+                used["early, first steps past the lower bound"] += bool(np.any(lo > 0))
+                used["early, first steps past the upper bound"] += bool(np.any(hi < 0))
+            if name != "free" and step is None and solved(getattr(sqp, f"_{name}")):
                 used[f"{name} refused for its multipliers"] += 1
             return step, stats
         setattr(sqp, f"_solve_{name}", smaller)
@@ -385,11 +445,11 @@ def test_the_smaller_qps_are_taken_only_where_they_give_the_full_qp_s_solution(s
     if state_constraints == "hard":
         assert used["free"] and used["full"] and not used["hard"] and not used["early"]
     elif cart_bounds[1] < 0:        # no rest meets the bound: the later rows need slacks too, but not at first
-        assert used["early, past the upper bound"] and used["early refused"] and used["full"]
+        assert used["early, first steps past the upper bound"] and used["early refused"] and used["full"]
     elif slack_weight < 1e3:        # the binding rows' multipliers exceed it: the soft QP solved instead
         assert used["hard refused for its multipliers"] and used["early refused for its multipliers"]
     else:
-        assert used["free"] and used["hard"] and used["early, past the lower bound"]
+        assert used["free"] and used["hard"] and used["early, first steps past the lower bound"]
 
 
 @pytest.mark.parametrize("route", ["C", "CasADi"])

@@ -60,6 +60,7 @@ from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_libr
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
 EARLY_SOFT_STEPS = 3    # a state past its bound now can only be brought back over a plan's first steps
+SLACK_USED = 1e-9       # a slack above this is in use (an ADMM solver's zero is inexact): only which QP is tried next
 
 
 class _BufferedQP:
@@ -280,7 +281,7 @@ class SequentialQP:
             riccati_gains(A, B, self._stage, self.R, self._library)
         if compiled is not None:
             return compiled
-        K = [np.zeros((self.nu, self.k))] * self.N
+        K = np.zeros((self.N, self.nu, self.k))
         stage = self._stage
         P = stage[-1]
         for t in reversed(range(self.N)):
@@ -290,7 +291,7 @@ class SequentialQP:
             P = A_t.T @ (P @ A_t + PB @ K[t])
             if t:
                 P = 0.5 * (P + P.T) + stage[t - 1]
-        return np.stack(K)
+        return K
 
     def warm_start(self, y0, plan, plan_states, reference, u_reference, u_prev) -> np.ndarray:
         """Where the next step's iterations start: the previous ``plan`` (N, nu) and its predicted
@@ -440,9 +441,9 @@ class SequentialQP:
         if self._free is not None:      # would the QP without state rows have done? Then try it next time
             self._try_free = self._keeps_state_rows(step, lo, hi, Gc)
         if self._hard is not None:      # and the hard QP, where no slack is used
-            self._try_hard = not np.any(x[n_du:] > 0)
+            self._try_hard = not np.any(x[n_du:] > SLACK_USED)
         if self._early is not None:     # and the QP of early slacks, where no later one is used
-            self._try_early = not np.any(x[n_du + self._n_early:] > 0)
+            self._try_early = not np.any(x[n_du + self._n_early:] > SLACK_USED)
         return self._within_bounds(U + step.reshape(N, nu)), stats
 
     def _within_bounds(self, U: np.ndarray) -> np.ndarray:
@@ -457,9 +458,10 @@ class SequentialQP:
     def _smaller_qp(self, qp: _BufferedQP, state_rows=None, soft_rows: int = 0):
         """``qp`` (the free, the hard or the early QP) given the full QP's Hessian block of the
         inputs, its gradient, input bounds and rate rows, and ``state_rows`` (Gc, lo, hi) as hard
-        rows after them but for the first ``soft_rows``, whose slacks (columns and lower rows set
-        when ``qp`` was built) follow the inputs; solved: (its solution, stats), or (None, None)
-        where the solver failed."""
+        rows after them but for the first ``soft_rows``: those keep their upper side there and
+        their lower side in the rows after all of them, each with its slack after the inputs (the
+        slacks' columns, weights and bounds set when ``qp`` was built); solved: (its solution,
+        stats), or (None, None) where the solver failed."""
         n_du, n_rate, inputs, full = self.n_du, self.n_rate, qp.inputs, self._full.inputs
         qp.H[:n_du, :n_du] = self.H[:n_du, :n_du]
         inputs["g"][:n_du], inputs["lbx"][:n_du], inputs["ubx"][:n_du] = \
@@ -489,29 +491,39 @@ class SequentialQP:
         return step, stats
 
     def _solve_hard(self, lo, hi, Gc):
-        """The step of the QP with hard state rows where it is the soft QP's (feasible, every
-        state row's multiplier at most ``slack_weight``), else (None, None)."""
-        step, stats = self._smaller_qp(self._hard, (Gc, lo, hi))
-        multipliers = self._hard.multipliers[self.n_rate:] if step is not None else None
-        if step is None or not np.all(np.abs(multipliers) <= self.slack_weight):
+        """The step of the QP with hard state rows where it is the soft QP's, else (None, None)."""
+        step, stats, _ = self._exact_penalty_step(self._hard, lo, hi, Gc, 0)
+        if step is None:
             self._try_hard = False
-            return None, None
-        # no state row active (to a solver's rounding): the free QP would have done, try it next
-        self._try_free = bool(np.all(np.abs(multipliers) <= 1e-9))
         return step, stats
 
     def _solve_early(self, lo, hi, Gc):
         """The step of the QP with slacks on the first steps' state rows only where it is the
-        soft QP's (every later row's multiplier at most ``slack_weight``), else (None, None)."""
-        n_early = self._n_early
-        x, stats = self._smaller_qp(self._early, (Gc, lo, hi), n_early)
-        if x is not None:
-            multipliers = self._early.multipliers[self.n_rate + n_early:self.n_rate + len(Gc)]
-        if x is None or not np.all(np.abs(multipliers) <= self.slack_weight):
+        soft QP's, else (None, None)."""
+        step, stats, slacks = self._exact_penalty_step(self._early, lo, hi, Gc, self._n_early)
+        if step is None:
             self._try_early = False
-            return None, None
-        self._try_hard = not np.any(x[self.n_du:] > 0)      # no slack used: the hard QP would have done
-        return x[:self.n_du], stats
+        elif not np.any(slacks > SLACK_USED):       # no slack used: the hard QP would have done
+            self._try_hard = True
+        return step, stats
+
+    def _exact_penalty_step(self, qp, lo, hi, Gc, soft_rows: int):
+        """``qp``'s step (the QP with every state row hard but the first ``soft_rows``, which keep
+        their slacks) where it solves the soft QP: solved, and no hard row's multiplier above
+        ``slack_weight`` (at zero slack the soft QP's KKT conditions then hold with the same
+        multipliers: its linear penalty is exact); else None. Returns (step, stats, the slacks).
+        Where no hard row is active either (to a solver's rounding), the free QP would have
+        done: it is tried next."""
+        x, stats = self._smaller_qp(qp, (Gc, lo, hi), soft_rows)
+        if x is None:
+            return None, None, None
+        multipliers = qp.multipliers[self.n_rate + soft_rows:self.n_rate + len(Gc)]
+        if not np.all(np.abs(multipliers) <= self.slack_weight):
+            return None, None, None
+        slacks = x[self.n_du:]
+        if not np.any(slacks > SLACK_USED):
+            self._try_free = bool(np.all(np.abs(qp.multipliers[self.n_rate:]) <= 1e-9))
+        return x[:self.n_du], stats, slacks
 
     def solve(self, y0, U, reference, u_reference, u_prev, iterations: int, relinearise_above: float = 0.0,
               tolerance: float = 1e-10) -> tuple[np.ndarray, int, str]:
