@@ -1,7 +1,7 @@
-"""The re-lifted prediction's fast paths (koopoc.mpc.prediction, koopoc.koopman.network): the
-read-out folded into the network, its layers on their dense blocks, the compiled C kernel and its
-numpy fallback give the reference's numbers (CasADi's lift and Jacobians, step-by-step Python),
-and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
+"""The re-lifted prediction's fast paths (koopoc.mpc.prediction, its C kernel koopoc.mpc.kernel,
+koopoc.koopman.network): the read-out folded into the network, its layers on their dense blocks,
+the compiled C kernel and its numpy fallback give the reference's numbers (CasADi's lift and
+Jacobians, step-by-step Python), and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
 compiler builds it; the fallback is tested by taking the compiler away."""
 import collections
 import itertools
@@ -15,7 +15,7 @@ import koopoc as kp
 from koopoc.errors import KoopocError
 from koopoc.koopman.ensemble import average
 from koopoc.koopman.network import DenseLift, ReadOutLift, dense_blocks
-from koopoc.mpc import casadi_algebra, fallback, prediction
+from koopoc.mpc import casadi_algebra, fallback, kernel, prediction
 from koopoc.mpc.prediction import NetworkReliftedPrediction, ReliftedPrediction, tracked_rollout
 from koopoc.mpc.sqp import _least_squares
 
@@ -70,8 +70,8 @@ def _models():
 
 
 MODELS = _models()
-needs_kernel = pytest.mark.skipif(prediction.kernel_library()[0] is None,
-                                  reason=f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+needs_kernel = pytest.mark.skipif(kernel.kernel_library()[0] is None,
+                                  reason=f"the C kernel does not build here: {kernel.kernel_library()[1]}")
 
 
 def _plan(model, n=12, seed=3):
@@ -215,7 +215,7 @@ def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_path
     paths["numpy"] = _mpc(model)
     monkeypatch.delenv("KOOPOC_COMPILE")
     assert not paths["numpy"].engine.sqp.dynamics.compiled and paths["numpy"].engine.sqp.algebra == "CasADi"
-    assert paths["compiled"].engine.sqp.dynamics.compiled == (prediction.kernel_library()[0] is not None)
+    assert paths["compiled"].engine.sqp.dynamics.compiled == (kernel.kernel_library()[0] is not None)
     plant = ReliftedPrediction(model, 1)
     x, ref = np.array([0.25, 0.0, 2.6, 0.5]), np.tile([0.0, 0.0, np.pi, 0.0], (11, 1))
     bounded, u_last = 0, np.zeros(model.nu)
@@ -233,13 +233,13 @@ def test_koopman_mpc_gives_the_same_inputs_on_the_compiled_numpy_and_casadi_path
 def test_without_a_compiler_the_prediction_runs_in_numpy_and_says_why(monkeypatch, caplog):
     monkeypatch.delenv("KOOPOC_COMPILE", raising=False)     # the compiler's absence, not the variable, says why
     model = MODELS["elu, nu=1"]
-    monkeypatch.setattr(prediction, "_library", None)       # build again, with no compiler to be found
+    monkeypatch.setattr(kernel, "_library", None)       # build again, with no compiler to be found
     monkeypatch.setenv("CC", "koopoc-no-such-compiler")
     before = sum(prediction.COMPILE_FALLBACKS.values())
     with caplog.at_level("WARNING", logger="koopoc.mpc.prediction"):
         fast = NetworkReliftedPrediction(model)
     assert not fast.compiled and fast.kernel is None
-    reason = prediction.kernel_library()[1]
+    reason = kernel.kernel_library()[1]
     assert "no C compiler" in reason and "koopoc-no-such-compiler" in reason
     assert reason in caplog.text
     assert sum(prediction.COMPILE_FALLBACKS.values()) == before + 1 and prediction.COMPILE_FALLBACKS[reason] >= 1
@@ -252,13 +252,13 @@ def test_a_compiler_that_fails_is_a_fallback_with_its_message(monkeypatch):
     false = __import__("shutil").which("false")
     if false is None:
         pytest.skip("no 'false' program to stand in for a failing compiler")
-    monkeypatch.setattr(prediction, "_library", None)
+    monkeypatch.setattr(kernel, "_library", None)
     monkeypatch.delenv("KOOPOC_COMPILE", raising=False)
     monkeypatch.setenv("CC", false)
-    library, reason = prediction.kernel_library()
+    library, reason = kernel.kernel_library()
     assert library is None and "failed" in reason
     monkeypatch.setenv("KOOPOC_COMPILE", "0")
-    assert prediction.kernel_library() == (None, "turned off by KOOPOC_COMPILE=0")
+    assert kernel.kernel_library() == (None, "turned off by KOOPOC_COMPILE=0")
 
 
 def test_numpy_prediction_refuses_an_unknown_compiled_option():
@@ -284,8 +284,8 @@ def test_the_condensing_and_riccati_recursion_in_c_and_in_casadi_equal_numpy_s(r
     CasADi, against its numpy code (SMALL_STATE = 0)."""
     from koopoc.mpc.sqp import SequentialQP
 
-    if route == "C" and prediction.kernel_library()[0] is None:
-        pytest.skip(f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+    if route == "C" and kernel.kernel_library()[0] is None:
+        pytest.skip(f"the C kernel does not build here: {kernel.kernel_library()[1]}")
     if route == "CasADi":
         monkeypatch.setenv("KOOPOC_COMPILE", "0")
     rng = np.random.default_rng(11)
@@ -310,7 +310,7 @@ def test_the_condensing_and_riccati_recursion_in_c_and_in_casadi_equal_numpy_s(r
     assert fast.algebra == route
     M = fast.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu)))
     K = fast.feedback_gains()
-    monkeypatch.setattr(prediction, "SMALL_STATE", 0)      # the numpy route
+    monkeypatch.setattr(kernel, "SMALL_STATE", 0)      # the numpy route
     reference = sqp()
     assert reference.algebra == "numpy"
     np.testing.assert_allclose(M, reference.sensitivities(np.zeros((N + 1, k)), np.zeros((N, nu))), rtol=0,
@@ -323,8 +323,8 @@ def test_the_condensing_and_riccati_recursion_in_c_and_in_casadi_equal_numpy_s(r
 def test_the_compiled_riccati_recursion_leaves_a_semi_definite_problem_to_least_squares():
     N, k = 4, 4
     A, B = np.tile(np.eye(k), (N, 1, 1)), np.zeros((N, k, 1))       # R + B'PB = 0 with R = 0
-    assert prediction.riccati_gains(A, B, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is None
-    assert prediction.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
+    assert kernel.riccati_gains(A, B, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is None
+    assert kernel.riccati_gains(A, B + 1.0, np.tile(np.eye(k), (N, 1, 1)), np.zeros((1, 1))) is not None
 
 
 class _Integrator:
@@ -460,8 +460,8 @@ def test_the_compiled_and_the_casadi_cost_equal_numpy_s(case, route, monkeypatch
     identity, a rollout that overflowed."""
     from koopoc.mpc.sqp import SequentialQP
 
-    if route == "C" and prediction.kernel_library()[0] is None:
-        pytest.skip(f"the C kernel does not build here: {prediction.kernel_library()[1]}")
+    if route == "C" and kernel.kernel_library()[0] is None:
+        pytest.skip(f"the C kernel does not build here: {kernel.kernel_library()[1]}")
     if route == "CasADi":
         monkeypatch.setenv("KOOPOC_COMPILE", "0")
     rng = np.random.default_rng(13)
@@ -480,7 +480,7 @@ def test_the_compiled_and_the_casadi_cost_equal_numpy_s(case, route, monkeypatch
     sqp = SequentialQP(Dynamics(), N, output, weights, (2,), R, R_delta, np.full(nu, -1.0), np.full(nu, 1.0), None,
                        np.array([0, 3]), np.array([-0.2, 0, 0, -1.0, 0]), np.array([0.3, 0, 0, 0.5, 0]),
                        "hard" not in case, 1e3, "daqp", {})
-    assert isinstance(sqp._compiled_cost, prediction.CompiledCost if route == "C" else casadi_algebra.CasadiCost)
+    assert isinstance(sqp._compiled_cost, kernel.CompiledCost if route == "C" else casadi_algebra.CasadiCost)
     Y, U = rng.normal(scale=2.0, size=(N + 1, k)), rng.normal(size=(N, nu))
     reference, u_reference, u_prev = rng.normal(size=(N, nz)), rng.normal(size=(N, nu)), rng.normal(size=nu)
     expected = sqp._numpy_cost(Y, U, reference, u_reference, u_prev)
@@ -506,7 +506,7 @@ def test_the_compiled_gauss_newton_terms_equal_numpy_s(nu):
     e, R2 = rng.normal(size=(N, nz)), np.diag(rng.uniform(0.1, 1.0, n))
     side = n + 2                    # the QP's Hessian has the slacks' rows and columns too
     H, g = np.full(side * side, np.nan).reshape(side, side, order="F"), np.full(side, np.nan)
-    assert prediction.gauss_newton_terms(G, W, e, nu, R2, H, g)
+    assert kernel.gauss_newton_terms(G, W, e, nu, R2, H, g)
     WG = W @ G
     np.testing.assert_allclose(H[:n, :n], R2 + 2 * G.reshape(-1, n).T @ WG.reshape(-1, n), rtol=1e-13, atol=1e-12)
     np.testing.assert_allclose(g[:n], 2 * WG.reshape(-1, n).T @ e.ravel(), rtol=1e-13, atol=1e-12)
@@ -622,7 +622,7 @@ def test_a_controller_built_without_the_kernel_stays_on_its_fallback(monkeypatch
         np.testing.assert_allclose(without(x, ref), with_kernel(x, ref), rtol=0, atol=1e-7)
     assert without.engine.sqp.algebra == "CasADi" and with_kernel.engine.sqp.algebra == "C"
     assert isinstance(without.engine.sqp._compiled_cost, casadi_algebra.CasadiCost)
-    assert isinstance(with_kernel.engine.sqp._compiled_cost, prediction.CompiledCost)
+    assert isinstance(with_kernel.engine.sqp._compiled_cost, kernel.CompiledCost)
     assert {"condense", "riccati_gains"} <= set(calls)
     n_calls = len(calls)
     with_kernel(x, ref)
@@ -636,10 +636,10 @@ def test_the_numpy_jacobians_along_its_own_rollouts_reuse_them_and_stay_right(na
     reference's Jacobians either way."""
     model = MODELS[name]
     fast, reference = NetworkReliftedPrediction(model, compiled=False), ReliftedPrediction(model, 12)
-    kernel, routes = fast.fallback, []
+    numpy_kernel, routes = fast.fallback, []
     for route in ("_tangents_along", "_full_batch"):
-        monkeypatch.setattr(kernel, route, (lambda f, r: lambda *a: routes.append(r) or f(*a))(getattr(kernel, route),
-                                                                                             route))
+        monkeypatch.setattr(numpy_kernel, route, (lambda f, r: lambda *a: routes.append(r) or f(*a))(
+            getattr(numpy_kernel, route), route))
     x0, U = _plan(model)
     rng = np.random.default_rng(6)
     gains = rng.normal(scale=0.5, size=(len(U), model.nu, 4))
@@ -702,11 +702,11 @@ def test_the_kernel_builds_under_the_cache_where_the_temporary_folder_cannot_loa
         return real(path, *args, **kwargs)
 
     monkeypatch.setenv("KOOPOC_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(prediction.ctypes, "CDLL", noexec_tmp)
-    library, reason = prediction._build_library()
+    monkeypatch.setattr(kernel.ctypes, "CDLL", noexec_tmp)
+    library, reason = kernel._build_library()
     assert library is not None and reason == "" and len(tried) == 2
     assert not str(tried[0]).startswith(str(tmp_path)) and str(tried[1]).startswith(str(tmp_path / "cache"))
     assert list((tmp_path / "cache").iterdir()) == []         # the private folder removed once loaded
-    monkeypatch.setattr(prediction.ctypes, "CDLL", lambda path, *a, **k: (_ for _ in ()).throw(OSError("noexec")))
-    library, reason = prediction._build_library()
+    monkeypatch.setattr(kernel.ctypes, "CDLL", lambda path, *a, **k: (_ for _ in ()).throw(OSError("noexec")))
+    library, reason = kernel._build_library()
     assert library is None and reason.count("did not load") == 2

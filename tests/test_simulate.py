@@ -333,7 +333,7 @@ def test_the_report_finds_the_path_each_controller_re_lifted_on(monkeypatch):
     from koopoc.app.run import network_path
 
     shipped = kp.load_controller("models/cartpole-controller")
-    assert network_path(shipped) == ("kernel" if kp.mpc.prediction.kernel_library()[0] is not None else "fallback")
+    assert network_path(shipped) == ("kernel" if kp.mpc.kernel.kernel_library()[0] is not None else "fallback")
     monkeypatch.setenv("KOOPOC_COMPILE", "0")
     assert network_path(kp.load_controller("models/cartpole-controller")) == "fallback"
     assert network_path(kp.NMPC(kp.plants.CartPole(dt=0.05), 5, Q=1.0, R=1.0)) is None

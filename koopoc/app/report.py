@@ -125,7 +125,7 @@ def machine_note(load_before: float | None, network_paths: set, reason: str = ""
         Where the controllers' re-lifted network predictions ran: "kernel" (the compiled C
         kernel), "fallback" (``koopoc.mpc.fallback``); empty where none re-lifted a network.
     reason : str
-        Why the kernel is not built (``koopoc.mpc.prediction.kernel_library``), for "fallback".
+        Why the kernel is not built (``koopoc.mpc.kernel.kernel_library``), for "fallback".
 
     Returns
     -------

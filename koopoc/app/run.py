@@ -18,7 +18,8 @@ from ..koopman import EDMD
 from ..mpc import NMPC, KoopmanMPC
 from ..mpc.artifact import load_controller, save_controller
 from ..mpc.lqr import relifted_cost_to_go
-from ..mpc.prediction import NetworkReliftedPrediction, kernel_library
+from ..mpc.kernel import kernel_library
+from ..mpc.prediction import NetworkReliftedPrediction
 from ..plant import Plant
 from ..plotting import TradeoffPoint, plot_tradeoff, save_figures
 from ..problem import GoalTask, Problem, SetpointTask, TrackingTask

@@ -1,4 +1,4 @@
-"""The sequence of QPs' small algebra where the C kernel of :mod:`koopoc.mpc.prediction` is not
+"""The sequence of QPs' small algebra where the C kernel of :mod:`koopoc.mpc.kernel` is not
 built (no C compiler, or ``KOOPOC_COMPILE=0``; :mod:`koopoc.mpc.fallback` runs the network then).
 
 Condensing, the warm start's Riccati recursion and the nonlinear cost run in SX Functions

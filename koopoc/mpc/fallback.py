@@ -1,4 +1,4 @@
-"""The re-lifted prediction where the C kernel of :mod:`koopoc.mpc.prediction` is not built (no C
+"""The re-lifted prediction where the C kernel of :mod:`koopoc.mpc.kernel` is not built (no C
 compiler, or ``KOOPOC_COMPILE=0``): the same computation, the same numbers to rounding
 (tests/test_relifted_speed.py).
 

@@ -40,9 +40,9 @@ time; then the QP with slacks on the first ``EARLY_SOFT_STEPS`` steps' rows only
 hard, taken on the same test of the later rows' multipliers: where the start lies just past a
 bound (the cart at rest 1e-5 m past the track's tightened end), only the first steps need slacks,
 and it takes the place of the soft QP there. Rollouts and costs are kept for the plans a step asks for again (the
-warm start's candidates, the line search's base). For few states (``koopoc.mpc.prediction.
+warm start's candidates, the line search's base). For few states (``koopoc.mpc.kernel.
 SMALL_STATE``) the condensing, the warm start's Riccati recursion and the nonlinear cost run in
-the C kernel of ``koopoc.mpc.prediction``, in CasADi Functions (``koopoc.mpc.casadi_algebra``) where it
+the C kernel of ``koopoc.mpc.kernel``, in CasADi Functions (``koopoc.mpc.casadi_algebra``) where it
 is not built, as chosen when the SequentialQP is built (``algebra``); each is tested against its
 numpy code (tests/test_relifted_speed.py), which runs for more states.
 """
@@ -54,9 +54,9 @@ import casadi as ca
 import numpy as np
 
 from .base import in_place, shift_one_step, wrap_angle
-from . import casadi_algebra, prediction
-from .prediction import (CompiledCost, condense, gauss_newton_terms, kernel_library, riccati_gains,
-                         tracked_rollout)
+from . import casadi_algebra, kernel
+from .kernel import CompiledCost, condense, gauss_newton_terms, kernel_library, riccati_gains
+from .prediction import tracked_rollout
 
 KEPT_ROLLOUTS = 3   # the tracked and the shifted start, and the plan the last step accepted
 EARLY_SOFT_STEPS = 3    # a state past its bound now can only be brought back over a plan's first steps
@@ -143,7 +143,7 @@ class SequentialQP:
     the wrap lets the prediction reach the target from either side); ``constrained`` rows of C
     carry state bounds. Everything else is in physical units, as in :class:`KoopmanMPC`.
     ``algebra`` says where the condensing and the warm start's Riccati recursion run: "C" (the
-    kernel of :mod:`koopoc.mpc.prediction`), "CasADi" (:mod:`koopoc.mpc.casadi_algebra`, where the kernel
+    kernel of :mod:`koopoc.mpc.kernel`), "CasADi" (:mod:`koopoc.mpc.casadi_algebra`, where the kernel
     is not built; each in numpy where that is faster, above its ``CONDENSE_MAX`` and
     ``RICCATI_MAX_STATES``) or "numpy" (more than ``SMALL_STATE`` states); the nonlinear cost runs in C
     wherever the kernel is built, else in CasADi up to ``SMALL_STATE`` states, else in numpy.
@@ -229,7 +229,7 @@ class SequentialQP:
         # where the small dense algebra runs, chosen once (a C kernel built later, or KOOPOC_COMPILE
         # set later, changes nothing here): the C kernel, else CasADi, numpy for many states
         self._library = kernel_library()[0]
-        small = self.k <= prediction.SMALL_STATE
+        small = self.k <= kernel.SMALL_STATE
         self.algebra = ("C" if self._library is not None else "CasADi") if small else "numpy"
         cost_terms = (weights, self.angles, R, R_delta, self.C_con, self.x_lo, self.x_hi, soft, slack_weight)
         self._compiled_cost = CompiledCost(self._library, output, *cost_terms) if self._library is not None else \
