@@ -1,10 +1,13 @@
 """The re-lifted prediction's fast paths (koopoc.mpc.prediction, its C kernel koopoc.mpc.kernel,
 koopoc.koopman.network): the read-out folded into the network, its layers on their dense blocks,
 the compiled C kernel and its numpy fallback give the reference's numbers (CasADi's lift and
-Jacobians, step-by-step Python), and Koopman MPC the same inputs on every path. Tests that need the kernel skip where no C
-compiler builds it; the fallback is tested by taking the compiler away."""
+Jacobians, step-by-step Python), and Koopman MPC the same inputs on every path. Tests that need
+the kernel skip where no C compiler builds it; the fallback is tested by taking the compiler
+away."""
 import collections
 import itertools
+import os
+import shutil
 
 import casadi as ca
 import numpy as np
@@ -511,6 +514,30 @@ def test_the_compiled_gauss_newton_terms_equal_numpy_s(nu):
     np.testing.assert_allclose(H[:n, :n], R2 + 2 * G.reshape(-1, n).T @ WG.reshape(-1, n), rtol=1e-13, atol=1e-12)
     np.testing.assert_allclose(g[:n], 2 * WG.reshape(-1, n).T @ e.ravel(), rtol=1e-13, atol=1e-12)
     assert np.all(np.isnan(H[n:, :])) and np.all(np.isnan(H[:, n:])) and np.all(np.isnan(g[n:]))   # nothing else
+
+
+@needs_kernel
+def test_the_kernel_built_portable_gives_the_vectorised_kernel_s_numbers(tmp_path):
+    """The kernel's code for compilers without GCC's vector types (KOOPOC_PORTABLE defined, the
+    arrays' loops of the row tiles and runs) against the vectorised build, on every test model:
+    rollouts, tracked rollouts and Jacobians (each entry adds in the same order on both)."""
+    from koopoc.mpc.kernel import Kernel
+
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    portable, reason, _ = kernel._compile_in(cc, str(tmp_path), defines=("KOOPOC_PORTABLE",))
+    assert portable is not None, reason
+    for name, model in MODELS.items():
+        fast = NetworkReliftedPrediction(model)
+        ours = Kernel(portable, fast.readout, fast.CB)
+        x0, U = _plan(model)
+        gains = np.random.default_rng(3).normal(scale=0.5, size=(len(U), model.nu, 4))
+        X = fast.rollout(x0, U)
+        np.testing.assert_allclose(ours.rollout(x0, U), X, rtol=0, atol=1e-12, err_msg=name)
+        bounds = (np.full(model.nu, -1.0), np.full(model.nu, 1.0), None, np.zeros(model.nu))
+        for a, b in zip(ours.tracked(x0, U, gains, X[1:], *bounds), fast.tracked_rollout(x0, U, gains, X[1:], *bounds)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
+        for a, b in zip(ours.jacobians(X, U), fast.jacobian_arrays(X, U)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
 
 
 # -- the fallback without a C compiler (koopoc.mpc.fallback) ---------------------------------------

@@ -99,8 +99,9 @@ static inline double exp_nonpositive(double h) {
    8): tiles of R rows (6, then 4, 2, 1 for the rest) by 8 columns of out held in registers over
    the sum, each entry adding in order of j. GCC's and Clang's vector types make a tile 2 R 4-wide
    registers (a third faster than the same loops on arrays, which the vectoriser shuffles; six rows,
-   twelve registers, keep both FMA units busy); other compilers take the arrays. */
-#if defined(__GNUC__)
+   twelve registers, keep both FMA units busy); other compilers take the arrays (as does any
+   build with KOOPOC_PORTABLE defined, which the tests compile to check that code too). */
+#if defined(__GNUC__) && !defined(KOOPOC_PORTABLE)
 typedef double v4 __attribute__((vector_size(32)));
 static inline v4 load4(const double *p) { v4 v; memcpy(&v, p, sizeof v); return v; }
 static inline void store4(double *p, v4 v) { memcpy(p, &v, sizeof v); }
@@ -172,7 +173,7 @@ static void activate(int act, double *restrict h, double *restrict s, int m) {
 
 /* out[0..nr) += W h for a column-major block W (nr, nc): runs of R 4-wide registers of out (8,
    then 4, 2, 1, then single rows) held over the sum, each out[i] adding the columns in order */
-#if defined(__GNUC__)
+#if defined(__GNUC__) && !defined(KOOPOC_PORTABLE)
 static inline __attribute__((always_inline)) void column_run(const int R, int nr, int nc, const double *restrict W,
                                                              const double *restrict h, double *restrict o) {
     v4 a[8];
@@ -616,17 +617,18 @@ def _build_library():
     return None, "; ".join(reasons)
 
 
-def _compile_in(cc: str, folder: str):
+def _compile_in(cc: str, folder: str, defines=()):
     """(library or None, reason, whether it compiled: a failure then was the load's alone) for the
-    kernel compiled in ``folder``."""
+    kernel compiled in ``folder``, with the preprocessor ``defines`` (names) set."""
     source, library = os.path.join(folder, "relift.c"), os.path.join(folder, "relift.so")
     with open(source, "w") as f:
         f.write(KERNEL_SOURCE)
     reason = ""
     for flags in (["-O3", "-march=native"], ["-O3"]):     # -march=native is not every compiler's
         try:
-            done = subprocess.run([cc, *flags, "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC",
-                                   source, "-o", library, "-lm"], capture_output=True, text=True, timeout=120)
+            done = subprocess.run([cc, *flags, *(f"-D{name}" for name in defines), "-fno-math-errno",
+                                   "-fno-trapping-math", "-shared", "-fPIC", source, "-o", library, "-lm"],
+                                  capture_output=True, text=True, timeout=120)
         except (OSError, subprocess.SubprocessError) as exc:
             return None, f"{cc} did not run ({exc})", False
         if done.returncode == 0:
