@@ -100,6 +100,16 @@ def weight_matrix(W, n: int, field: str) -> np.ndarray:
     return W
 
 
+def exact_shape(value, field: str, shape: tuple) -> np.ndarray:
+    """``value`` as floats of exactly ``shape``, else an ArgumentError naming ``field``: the
+    re-lifted kernel's arguments and its numpy fallback's, where numpy would broadcast a wrong
+    shape into a buffer (or a scalar bound over the inputs)."""
+    value = np.asarray(value, dtype=float)
+    if value.shape != shape:
+        raise ArgumentError(f"{field}: expected shape {shape}, got {value.shape}")
+    return value
+
+
 def in_place(function: ca.Function):
     """``function`` evaluated in place through CasADi's buffer API (numpy <-> DM conversion costs
     about 20 us an argument): (the buffer, its ``evaluate``, the numpy arrays bound to the

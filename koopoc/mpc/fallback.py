@@ -30,17 +30,8 @@ import math
 import numpy as np
 
 from ..blas import one_blas_thread
-from ..errors import ArgumentError
 from ..koopman.network import ReadOutLift
-
-
-def _shaped(name: str, value, shape: tuple) -> np.ndarray:
-    """``value`` as floats of exactly ``shape``, refused as the C kernel refuses it (its message):
-    numpy would broadcast a wrong shape into the buffers, or a scalar bound over the inputs."""
-    value = np.asarray(value, dtype=float)
-    if value.shape != shape:
-        raise ArgumentError(f"{name}: expected shape {shape}, got {value.shape}")
-    return value
+from .base import exact_shape
 
 
 def _apply_blocks(layer, source: np.ndarray, out: np.ndarray) -> None:
@@ -195,7 +186,7 @@ class NumpyKernel:
         U : ndarray, shape (N, nu)
         """
         N = len(U)
-        x0, U = _shaped("x0", x0, (self.nx,)), _shaped("U", U, (N, self.nu))
+        x0, U = exact_shape(x0, "x0", (self.nx,)), exact_shape(U, "U", (N, self.nu))
         weights = np.hstack([np.ones((N, 1)), U])       # x+ = [1, u] (z_0; z_1 + C B e_1; ...)
         record = self._record(N)
         record.states[0] = x0
@@ -223,11 +214,12 @@ class NumpyKernel:
         u_prev : ndarray, shape (nu,)
         """
         n, nx, nu = len(U), self.nx, self.nu
-        x0, U, gains = _shaped("x0", x0, (nx,)), _shaped("U", U, (n, nu)), _shaped("gains", gains, (n, nu, nx))
-        targets = _shaped("targets", np.asarray(targets)[:n], (n, nx))
-        u_min, u_max, u_last = (_shaped(name, v, (nu,)) for name, v in (("u_min", u_min), ("u_max", u_max),
+        x0, U = exact_shape(x0, "x0", (nx,)), exact_shape(U, "U", (n, nu))
+        gains = exact_shape(gains, "gains", (n, nu, nx))
+        targets = exact_shape(np.asarray(targets)[:n], "targets", (n, nx))
+        u_min, u_max, u_last = (exact_shape(v, name, (nu,)) for name, v in (("u_min", u_min), ("u_max", u_max),
                                                                           ("u_prev", u_prev)))
-        du = None if du_max is None else _shaped("du_max", du_max, (nu,))
+        du = None if du_max is None else exact_shape(du_max, "du_max", (nu,))
         weights = np.ones((n, nu + 1))
         tracked = weights[:, 1:]
         record = self._record(n)
@@ -314,7 +306,7 @@ class NumpyKernel:
             The inputs.
         """
         N, nx, nu = len(U), self.nx, self.nu
-        X, U = _shaped("X", np.asarray(X)[:N], (N, nx)), _shaped("U", U, (N, nu))
+        X, U = exact_shape(np.asarray(X)[:N], "X", (N, nx)), exact_shape(U, "U", (N, nu))
         readout, nt = self.readout, len(self.readout.tangent_states)
         record = next((r for r in self._records.values() if r.N == N and r.done
                        and np.array_equal(r.states[:N], X)), None)

@@ -21,8 +21,8 @@ import tempfile
 
 import numpy as np
 
-from ..errors import ArgumentError
 from ..resources import cache_dir
+from .base import exact_shape
 
 # -- the C kernel ------------------------------------------------------------------------------
 # One source for every network: the layout (integers) and numbers (doubles) of a folded network
@@ -798,10 +798,7 @@ class Kernel:
         slots = self._slots_for(N)
         for name, value in values.items():
             target = slots.arrays[name]
-            value = np.asarray(value, dtype=float)
-            if value.shape != target.shape:       # named as the caller passed it
-                raise ArgumentError(f"{_FIELDS.get(name, name)}: expected shape {target.shape}, got {value.shape}")
-            target[...] = value
+            target[...] = exact_shape(value, _FIELDS.get(name, name), target.shape)     # named as the caller passed it
         return slots
 
     def rollout(self, x0, U) -> np.ndarray:
