@@ -182,29 +182,15 @@ class SequentialQP:
         # multiplier exceeds the slack's linear weight, its step with zero slacks solves the soft
         # QP's KKT conditions (the linear penalty is exact there), at half the variables and a
         # third of the rows (0.1 against 0.4 ms at the cart-pole's track end, where the free QP fails)
-        self._hard = _BufferedQP("koopman_sqp_qp_hard", solver, self.n_du, n_rate + N * nc, solver_options) \
-            if self.n_s else None
+        self._hard = self._exact_penalty_qp("koopman_sqp_qp_hard", 0, solver, solver_options) if self.n_s else None
         self._try_hard = True
-        if self._hard is not None and n_rate:
-            self._hard.A[:n_rate, :] = self.D
         # and with slacks on the rows of the first EARLY_SOFT_STEPS steps only, the rest hard: where
         # no hard row's multiplier exceeds the slack weight, its solution with zero slacks on them is
         # the soft QP's, as for the hard QP; where a start lies past a bound (the cart at rest just
         # past the track's tightened end) the soft QP needs slacks on the first steps alone
         self._n_early = min(EARLY_SOFT_STEPS, N) * nc if self.n_s else 0
-        self._early = None
-        if 0 < self._n_early < N * nc:
-            n_early, n = self._n_early, N * nc
-            self._early = _BufferedQP("koopman_sqp_qp_early", solver, self.n_du + n_early, n_rate + n + n_early,
-                                      solver_options)
-            early = self._early
-            if n_rate:
-                early.A[:n_rate, :self.n_du] = self.D
-            early.A[n_rate:n_rate + n_early, self.n_du:] = -np.eye(n_early)
-            early.A[n_rate + n:, self.n_du:] = np.eye(n_early)
-            early.H[self.n_du:, self.n_du:] = 2 * slack_weight * np.eye(n_early)
-            early.inputs["g"][self.n_du:], early.inputs["lbx"][self.n_du:] = slack_weight, 0.0
-            early.inputs["ubx"][self.n_du:], early.inputs["uba"][n_rate + n:] = np.inf, np.inf
+        self._early = self._exact_penalty_qp("koopman_sqp_qp_early", self._n_early, solver, solver_options) \
+            if 0 < self._n_early < N * nc else None
         self._try_early = True
         self.linearisation = []             # (A_t, B_t) about the plan last linearised at
         self._sensitivities = None          # M of that linearisation, for the QPs that keep it
@@ -454,6 +440,20 @@ class SequentialQP:
     def _keeps_state_rows(self, step, lo, hi, Gc) -> bool:
         v = Gc @ step
         return bool(np.all(v <= hi) and np.all(v >= lo))
+
+    def _exact_penalty_qp(self, name: str, soft_rows: int, solver: str, solver_options: dict) -> _BufferedQP:
+        """The QP in the inputs with every state row hard but the first ``soft_rows``, each of those
+        with a slack after the inputs (weighted as the soft QP's): its rows the rate rows, every
+        state row (a soft one's upper side), then the soft rows' lower sides (:meth:`_smaller_qp`
+        fills the rest each call)."""
+        n_du, n_rate, n = self.n_du, self.n_rate, self.N * len(self.constrained)
+        qp = _BufferedQP(name, solver, n_du + soft_rows, n_rate + n + soft_rows, solver_options)
+        qp.A[:n_rate, :n_du] = self.D[:n_rate]
+        qp.A[n_rate:n_rate + soft_rows, n_du:], qp.A[n_rate + n:, n_du:] = -np.eye(soft_rows), np.eye(soft_rows)
+        qp.H[n_du:, n_du:] = 2 * self.slack_weight * np.eye(soft_rows)
+        qp.inputs["g"][n_du:], qp.inputs["lbx"][n_du:], qp.inputs["ubx"][n_du:] = self.slack_weight, 0.0, np.inf
+        qp.inputs["uba"][n_rate + n:] = np.inf
+        return qp
 
     def _smaller_qp(self, qp: _BufferedQP, state_rows=None, soft_rows: int = 0):
         """``qp`` (the free, the hard or the early QP) given the full QP's Hessian block of the
