@@ -135,7 +135,7 @@ def main() -> None:
     problem = load_problem("cartpole")
     plant, m = problem.plant_at(1), problem.mpc
     iterations, horizons = args.iterations or [m.sqp_iterations], args.horizon or [m.horizon]
-    relinearise = args.relinearise_above or [m.sqp_relinearise_above]
+    relinearise, tolerances = args.relinearise_above or [m.sqp_relinearise_above], args.tolerance or [m.sqp_tolerance]
     for name, values in (("--iterations", iterations), ("--horizon", horizons)):
         if any(v < 1 for v in values):
             parser.error(f"{name}: expected positive integers, got {values}")
@@ -161,7 +161,6 @@ def main() -> None:
     print(f"{len(cases)} cases, {problem.task.duration:g} s each on the true plant, abs(F) <= 2, abs(x) <= 1; "
           f"lifts {', '.join(map(str, folders))}; {load_text()}")
     results = {}
-    tolerances = args.tolerance or [m.sqp_tolerance]
     for k, lin, tol, N, path in itertools.product(iterations, relinearise, tolerances, horizons, args.path):
         mpc_spec = dataclasses.replace(m, sqp_iterations=k, sqp_relinearise_above=lin, sqp_tolerance=tol, horizon=N)
         controller = build(dataclasses.replace(problem, mpc=mpc_spec), plant, bilinear, path)
