@@ -48,12 +48,13 @@ problem = kp.Problem(
     model=kp.ModelSpec(
         deep={"num_real": 30, "num_complex_pairs": 30, "widths": (80, 80), "include_state": True,
               "activation": "elu", "ignorable": ("x",), "periodic_angles": True, "stable": False},
-        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads: the
-        # settings the shipped models were trained with, which are no longer the defaults (issue
-        # 21); the upright pole is a growing mode, which stable=False lets the lift have
+        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads,
+        # extend_runs: the settings the shipped models were trained with, which are no longer the
+        # defaults (issue 21); the upright pole is a growing mode, which stable=False lets the lift
+        # have
         training={"num_shifts": 10, "num_shifts_middle": 10, "epochs": 400, "patience": 40, "time_limit": None,
                   "a4": 0.0, "select": "loss", "refit": False, "window_stride": 1, "min_epoch_batches": 0,
-                  "threads": None},
+                  "threads": None, "extend_runs": None},
         shipped={1: "models/cartpole"},
         bilinear_refit=True,
         ensemble_seeds=(1, 2),

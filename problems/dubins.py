@@ -28,11 +28,13 @@ problem = kp.Problem(
     data=kp.DataSpec(kp.data.dubins_bezier, params={"n_traj": 70, "n_points": 1000}, seed=0,
                      points_param="n_points"),
     model=kp.ModelSpec(
-        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads: the
-        # settings the shipped models were trained with, which are no longer the defaults (issue 21)
+        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads,
+        # extend_runs: the settings the shipped models were trained with, which are no longer the
+        # defaults (issue 21)
         deep={"num_real": 10, "num_complex_pairs": 10, "widths": (80, 80), "include_state": True, "stable": False},
         training={"num_shifts": 7, "num_shifts_middle": 7, "epochs": 60, "time_limit": None, "a4": 0.0,
-                  "select": "loss", "refit": False, "window_stride": 1, "min_epoch_batches": 0, "threads": None},
+                  "select": "loss", "refit": False, "window_stride": 1, "min_epoch_batches": 0, "threads": None,
+                  "extend_runs": None},
         refit=True,
         shipped={1: "models/dubins", 5: "models/dubins-x5"},
         controllers={1: ("car-feature EDMD, bilinear", "models/dubins-controller"),

@@ -65,7 +65,9 @@ problem = kp.Problem(
                      seed=0),
     model=kp.ModelSpec(
         deep={"num_real": 4, "num_complex_pairs": 4, "widths": (32, 32), "include_state": True, "activation": "elu"},
-        training={"num_shifts": 20, "num_shifts_middle": 20, "epochs": 60, "patience": 15, "time_limit": 240.0},
+        # extend_runs=None: the setting the shipped model was trained with, no longer the default
+        training={"num_shifts": 20, "num_shifts_middle": 20, "epochs": 60, "patience": 15, "time_limit": 240.0,
+                  "extend_runs": None},
         # no least-squares refit: on this data it made the model's test loss 1000 times worse
         # (1.1e-2 -> 14, one-step MAE 1.1e-3 -> 6.7e-2)
         shipped={1: "models/mountaincar"},

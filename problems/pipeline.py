@@ -20,12 +20,13 @@ problem = kp.PipelineProblem(
         inputs=tuple(s.setpoint for s in STATIONS),
         dt=60.0, hours=14 * 24.0, seed=0, days=(10, 2, 2)),
     model=kp.ModelSpec(
-        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads: the
-        # settings the shipped models were trained with, which are no longer the defaults (issue 21)
+        # stable, time_limit, a4, select, refit, window_stride, min_epoch_batches, threads,
+        # extend_runs: the settings the shipped models were trained with, which are no longer the
+        # defaults (issue 21)
         deep=dict(num_real=10, num_complex_pairs=5, widths=(64, 64), seed=0, stable=False),
         training=dict(epochs=300, num_shifts=30, num_shifts_middle=30, batch_size=128, lr=1e-3, patience=30,
                       time_limit=None, a4=0.0, select="loss", refit=False, window_stride=1, min_epoch_batches=0,
-                      threads=None),
+                      threads=None, extend_runs=None),
         refit=True,
         shipped={1: "models/pipeline"}),
     # pressure_margin: three times the shipped model's largest one-step RMS discharge error on the

@@ -28,7 +28,8 @@ from tqdm.auto import tqdm
 
 from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
 from ..errors import ArgumentError, KoopocError, TrainingError, check_choice, check_positive
-from .losses import TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
+from ..data.joins import extend_runs, median_step
+from .losses import MAX_ROLLOUT_HORIZON, TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
 from .losses import rollout_horizon as _rollout_horizon
 from .refit import free_spectral_radius
 from .refit import refit as least_squares_refit
@@ -157,6 +158,23 @@ class TrainOptions:
         data with ``lin_scale=0.1``: 0.65 at 300 steps at weight 1, 0.66 at weight 10.
     relift_extend : int, optional
         The steps L_relift continues the rollout past the window; default half the window.
+    extend_runs : float or None
+        Train and validate on runs this many times longer than the longest training run
+        (default 2; at most :data:`koopoc.koopman.evaluate.MAX_ROLLOUT_HORIZON` steps), made by
+        joining the recorded runs where their states meet (:func:`koopoc.data.extend_runs`,
+        the training runs among themselves, the validation runs among themselves), so that the
+        rollout trained (L_roll) and the rollout error that selects the model see past the
+        recorded length; None (or 1) trains on the runs as recorded. Training takes the runs
+        that reach the length with every join within ``join_tolerance``, validation every run
+        as far as its joins reach; this is done when at least half the training runs and one
+        validation run reach the length, otherwise the runs as recorded are used
+        (``fit_info["extended"]`` says which, and why). The scaling and the refit's least
+        squares take the recorded runs. Measured on a forced Van der Pol oscillator (1,000 runs
+        of 200 steps, :doc:`/learning`): 300-step error 0.38 against 0.80 on the recorded runs
+        (RBF EDMD 0.44).
+    join_tolerance : float, optional
+        The largest join distance (states divided by the training data's std); default the
+        training data's median sampling step (:func:`koopoc.data.median_step`).
     partial_windows : bool
         Also train on the windows that run past their trajectory's end, cut there: starts every
         ``window_stride`` steps while max(Sp, T) steps remain, L_roll over the steps that exist
@@ -218,6 +236,8 @@ class TrainOptions:
     a5: float = 0.0
     relift_extend: int | None = None
     partial_windows: bool = False
+    extend_runs: float | None = 2.0
+    join_tolerance: float | None = None
 
     def __post_init__(self):
         for field in ("epochs", "batch_size", "patience", "num_shifts_middle"):
@@ -238,6 +258,14 @@ class TrainOptions:
         e = self.relift_extend
         if e is not None and (not isinstance(e, (int, np.integer)) or isinstance(e, bool) or e < 0):
             raise ArgumentError(f"relift_extend: expected an integer >= 0 or None, got {e!r}")
+        f = self.extend_runs
+        if f is not None and (isinstance(f, bool) or not isinstance(f, (int, float, np.number)) or not np.isfinite(f)
+                              or f < 1):
+            raise ArgumentError(f"extend_runs: expected None or a finite factor >= 1, got {f!r}")
+        t = self.join_tolerance
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float, np.number)) or not np.isfinite(t)
+                              or t < 0):
+            raise ArgumentError(f"join_tolerance: expected None or a finite distance >= 0, got {t!r}")
         if not isinstance(self.partial_windows, (bool, np.bool_)):
             raise ArgumentError(f"partial_windows: expected True or False, got {self.partial_windows!r}")
         if not (self.refit in (True, False) or self.refit == "auto"):
@@ -352,7 +380,8 @@ class Trainer:
         seed = model.config["seed"] if o.seed is None else o.seed
         rollout_shifts, recon_epochs = o.rollout_shifts, o.recon_epochs
         t0 = time.perf_counter()
-        judged = val if val is not None else train
+        recorded = train
+        train, judged, extended = self._extended(train, val)
         try:
             horizon = _rollout_horizon(judged, o.rollout_horizon)
         except KoopocError as exc:
@@ -360,11 +389,13 @@ class Trainer:
         if o.a4 == 0:
             rollout_shifts = 0
         elif rollout_shifts is None:
-            shortest = min(int(np.min(d.lengths)) for d in (train, judged))
+            # extended validation runs reach as far as their joins do: the training runs set R
+            sets = (train,) if extended and extended["used"] else (train, judged)
+            shortest = min(int(np.min(d.lengths)) for d in sets)
             rollout_shifts = max(1, min(horizon, shortest))
         steps = max(o.num_shifts, o.num_shifts_middle, rollout_shifts)
         stride = max(1, steps // 10) if o.window_stride is None else int(o.window_stride)
-        net = model.prepare(train)
+        net = model.prepare(recorded)
         weights = dict(num_shifts=o.num_shifts, num_shifts_middle=o.num_shifts_middle, a1=o.a1, a2=o.a2, a3=o.a3,
                        rollout_shifts=int(rollout_shifts), a4=o.a4)
         if o.lin_scale is not None:     # the consistency options enter fit_info only when set
@@ -515,13 +546,43 @@ class Trainer:
                           **weights, **({"partial_windows": True} if o.partial_windows else {}),
                           "batch_size": o.batch_size, "lr": o.lr, "lr_schedule": o.lr_schedule,
                           "recon_epochs": recon_epochs, "grad_clip": o.grad_clip, "seed": seed, "device": o.device,
-                          "threads": o.threads}
+                          "threads": o.threads, "extended": extended}
         logger.info("DeepKoopman: %d epochs (%s), best epoch %d by %s, val loss %.3e, rollout error %.3e (H=%d)",
                     len(history), reason, best_epoch, o.select, model.fit_info["best_val"] or math.nan,
                     model.fit_info["best_val_rollout"] or math.nan, validate.horizon)
         if o.refit is not False:
-            self._refit(model, train, judged, validate.horizon, t0)
+            self._refit(model, recorded, judged, validate.horizon, t0)
         return model
+
+    def _extended(self, train, val):
+        """(training runs, validation runs, fit_info["extended"]): the runs extended by joins
+        where the ``extend_runs`` option and the data allow, else the recorded ones."""
+        o = self.options
+        judged = val if val is not None else train
+        if o.extend_runs is None or o.extend_runs == 1:
+            return train, judged, None
+        longest = int(np.max(train.lengths))
+        steps = min(int(math.ceil(o.extend_runs * longest)), MAX_ROLLOUT_HORIZON)
+        info = {"used": False, "steps": steps}
+        if steps <= longest:
+            return train, judged, {**info, "why": f"the training runs are {longest} steps long, the longest "
+                                                  f"rollout is {MAX_ROLLOUT_HORIZON}"}
+        tolerance = median_step(train) if o.join_tolerance is None else float(o.join_tolerance)
+        made = {"train": extend_runs(train, steps, tolerance=tolerance)}
+        if val is not None:
+            made["val"] = extend_runs(val, steps, tolerance=tolerance)
+        info.update({name: joined.summary() for name, joined in made.items()})
+        need = {"train": (made["train"].runs + 1) // 2, "val": 1}
+        short = [f"{j.reached} of {j.runs} {name} runs" for name, j in made.items() if j.reached < need[name]]
+        if short:
+            info["why"] = (f"{' and '.join(short)} reach {steps} steps with joins within {tolerance:.3g} "
+                           f"(needed: half the training runs and one validation run)")
+            logger.info("DeepKoopman: runs not extended: %s", info["why"])
+            return train, judged, info
+        info["used"] = True
+        logger.info("DeepKoopman: runs extended to %d steps by joins (%s)", steps,
+                    ", ".join(f"{name}: {j.reached} of {j.runs} runs, {j.joins} joins" for name, j in made.items()))
+        return made["train"].full(), (made["val"].data if val is not None else made["train"].full()), info
 
 
     def _refit(self, model, train, judged, horizon: int, t0: float) -> None:
