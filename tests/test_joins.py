@@ -4,6 +4,7 @@ import pytest
 
 import koopoc as kp
 import koopoc.koopman.train  # noqa: F401 (kp.koopman.train below)
+from koopoc.app.cards import training_record
 
 
 def cut(x, u, length, every, dt=0.1):
@@ -106,6 +107,8 @@ def test_training_on_extended_runs_trains_and_selects_past_the_recorded_length()
     extended_val = kp.data.extend_runs(val, 200, tolerance=kp.data.median_step(train)).data
     error = kp.koopman.evaluate.rollout_error(model.to_lifted(), extended_val, 200)["mse"]
     assert info["best_val_rollout"] == pytest.approx(error, rel=1e-4)
+    # a model card says how its training runs were extended
+    assert training_record(1.0, info)["extended"] == info["extended"]
 
 
 def test_runs_that_cannot_be_joined_train_as_recorded_and_say_why():

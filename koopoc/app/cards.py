@@ -47,8 +47,12 @@ def shifts(training: dict) -> tuple[int, int]:
 
 
 def training_record(wall_time_s, fit_info: dict) -> dict:
-    """A card's ``training`` entry: the wall time, then the scalar items of the fit's record."""
-    return {"wall_time_s": wall_time_s, **{k: v for k, v in fit_info.items() if isinstance(v, (int, float, str))}}
+    """A card's ``training`` entry: the wall time, then the scalar items of the fit's record and
+    whether (and how) its runs were extended by joins (``extended``)."""
+    record = {"wall_time_s": wall_time_s, **{k: v for k, v in fit_info.items() if isinstance(v, (int, float, str))}}
+    if isinstance(fit_info.get("extended"), dict):
+        record["extended"] = fit_info["extended"]
+    return record
 
 
 def problem_card(folder, problem, multiple: int, splits, *, settings: dict, training: dict, command: str,

@@ -23,9 +23,9 @@ __all__ = ["Joined", "extend_runs", "median_step"]
 
 @dataclasses.dataclass(frozen=True)
 class Joined:
-    """What :func:`extend_runs` made.
+    """What :func:`extend_runs` made (its fields, read-only).
 
-    Attributes
+    Parameters
     ----------
     data : Trajectories
         Every run, in the data's order, extended as far as joins within the tolerance allowed,
