@@ -124,3 +124,9 @@ def test_runs_that_cannot_be_joined_train_as_recorded_and_say_why():
     assert unjoined.fit_info["rollout_horizon"] == 30
     for a, b in zip(recorded.net.state_dict().values(), unjoined.net.state_dict().values()):
         assert bool((a == b).all())
+    # runs already as long as the longest rollout are not extended
+    x, u = long_run(1000)
+    long = kp.Trajectories([x, x[::-1].copy()], [u, u[::-1].copy()], dt=0.1)
+    model = tiny().fit(long, epochs=1, min_epoch_batches=0, a4=0, select="loss", refit=False)
+    assert model.fit_info["extended"] == {"used": False, "steps": 1000, "why": "the training runs are already "
+                                          "1000 steps long, at least the longest rollout (1000 steps)"}

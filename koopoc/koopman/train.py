@@ -170,8 +170,8 @@ class TrainOptions:
         validation run reach the length, otherwise the runs as recorded are used
         (``fit_info["extended"]`` says which, and why). The scaling and the refit's least
         squares take the recorded runs. Measured on a forced Van der Pol oscillator (1,000 runs
-        of 200 steps, :doc:`/learning`): 300-step error 0.38 against 0.80 on the recorded runs
-        (RBF EDMD 0.44).
+        of 200 steps, :doc:`/learning`): 300-step error 0.39-0.40 over four seeds against 0.80
+        on the recorded runs (RBF EDMD 0.44).
     join_tolerance : float, optional
         The largest join distance (states divided by the training data's std); default the
         training data's median sampling step (:func:`koopoc.data.median_step`).
@@ -565,8 +565,8 @@ class Trainer:
         steps = min(int(math.ceil(o.extend_runs * longest)), MAX_ROLLOUT_HORIZON)
         info = {"used": False, "steps": steps}
         if steps <= longest:
-            return train, judged, {**info, "why": f"the training runs are {longest} steps long, the longest "
-                                                  f"rollout is {MAX_ROLLOUT_HORIZON}"}
+            return train, judged, {**info, "why": f"the training runs are already {longest} steps long, at least "
+                                                  f"the longest rollout ({MAX_ROLLOUT_HORIZON} steps)"}
         tolerance = median_step(train) if o.join_tolerance is None else float(o.join_tolerance)
         made = {"train": extend_runs(train, steps, tolerance=tolerance)}
         if val is not None:
