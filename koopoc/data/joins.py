@@ -18,7 +18,11 @@ from scipy.spatial import cKDTree
 from ..errors import ArgumentError, check_positive
 from .trajectories import Trajectories
 
-__all__ = ["Joined", "extend_runs", "median_step"]
+__all__ = ["Joined", "extend_runs", "median_step", "MAX_JOINS"]
+
+#: The most joins one extended run is made of (each adds at least half a run; the bound keeps the
+#: cost of data of many very short runs in hand).
+MAX_JOINS = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,7 +33,7 @@ class Joined:
     ----------
     data : Trajectories
         Every run, in the data's order, extended as far as joins within the tolerance allowed,
-        at most to ``steps`` (a run already that long is cut to it).
+        at most to ``steps`` (a run already that long is kept as recorded).
     steps : int
         The length asked for.
     tolerance : float
@@ -44,7 +48,7 @@ class Joined:
         Their largest distance (0 when there were none).
     """
 
-    data: Trajectories | None
+    data: Trajectories
     steps: int
     tolerance: float
     reached: int
@@ -63,18 +67,25 @@ class Joined:
                 "joins": self.joins, "largest_join": self.largest_join}
 
 
-def _standardised(data: Trajectories) -> list[np.ndarray]:
-    std = data.scaling().x_std
-    return [np.asarray(x) / std for x in data.x_list]
+def _standardised(data: Trajectories, scale) -> list[np.ndarray]:
+    if scale is None:
+        scale = data.scaling().x_std
+    else:
+        scale = np.asarray(scale, dtype=float).reshape(-1)
+        if scale.shape != (data.nx,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+            raise ArgumentError(f"scale: expected {data.nx} finite positive numbers (one per state), got {scale}")
+    return [np.asarray(x) / scale for x in data.x_list]
 
 
-def median_step(data: Trajectories) -> float:
+def median_step(data: Trajectories, scale=None) -> float:
     """The median distance between consecutive states, each state divided by the data's std.
 
     Parameters
     ----------
     data : Trajectories
         Runs with at least one transition.
+    scale : array_like (nx,), optional
+        The divisor of each state instead of the data's std.
 
     Returns
     -------
@@ -82,24 +93,26 @@ def median_step(data: Trajectories) -> float:
         The median of ``||(x[k+1] - x[k]) / std||`` over every transition: :func:`extend_runs`'s
         default tolerance.
     """
-    steps = [np.linalg.norm(np.diff(x, axis=0), axis=1) for x in _standardised(data) if len(x) > 1]
+    steps = [np.linalg.norm(np.diff(x, axis=0), axis=1) for x in _standardised(data, scale) if len(x) > 1]
     if not steps:
         raise ArgumentError("data: expected a trajectory with at least one step, got none")
     return float(np.median(np.concatenate(steps)))
 
 
-def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = None) -> Joined:
+def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = None, scale=None) -> Joined:
     """Each run extended to ``steps`` steps by joining it to the recorded continuations of others.
 
     From a run's last state the nearest state of another run is found among the states that
     have at least half of their run still ahead (each join adds at least half a run); if it is
     within ``tolerance``, the other run's inputs from that state on and its states after it are
     appended, and so on until the run is ``steps`` long. A run already in the chain is not joined
-    again, so nothing is replayed. Distances are Euclidean in states divided by the data's
-    standard deviation per channel (:meth:`Trajectories.scaling`), angles as recorded (a joined
-    run is continuous in the recorded coordinates). A run that meets no state within
-    ``tolerance`` before it is ``steps`` long ends there. Of equally near states, the one with
-    the most steps ahead is taken. Deterministic (the same data give the same runs).
+    again, so nothing is replayed, and a run is made of at most :data:`MAX_JOINS` joins.
+    Distances are Euclidean in states divided by the data's standard deviation per channel
+    (:meth:`Trajectories.scaling`, or ``scale``), angles as recorded (a joined run is continuous
+    in the recorded coordinates). A run that meets no state within ``tolerance`` before it is
+    ``steps`` long ends there; a run longer than ``steps`` is kept as recorded. Of equally near
+    states, the one with the most steps ahead is taken. Deterministic (the same data give the
+    same runs).
 
     Parameters
     ----------
@@ -108,8 +121,11 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
     steps : int
         The length of the extended runs (transitions).
     tolerance : float, optional
-        The largest join distance; default :func:`median_step` of ``data``, so that a join moves
-        the state by less than the median sampling step does.
+        The largest join distance (inclusive); default :func:`median_step` of ``data`` (in the
+        same units), so that a join moves the state by no more than the median sampling step does.
+    scale : array_like (nx,), optional
+        The divisor of each state in the distances instead of the data's std (a validation set
+        joined in the training data's units).
 
     Returns
     -------
@@ -136,12 +152,12 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
         raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     check_positive(steps, "steps", integer=True)
     if tolerance is None:
-        tolerance = median_step(data)
+        tolerance = median_step(data, scale)
     elif isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.number)) \
             or not math.isfinite(tolerance) or tolerance < 0:
         raise ArgumentError(f"tolerance: expected None or a finite distance >= 0, got {tolerance!r}")
     xs, us = data.x_list, data.u_list
-    scaled = _standardised(data)
+    scaled = _standardised(data, scale)
     # the states with at least half of their run ahead: (run, step) of each
     run_of = np.array([j for j, u in enumerate(us) if len(u) for _ in range(len(u) // 2 + 1)], dtype=int)
     step_of = np.array([m for u in us if len(u) for m in range(len(u) // 2 + 1)], dtype=int)
@@ -151,7 +167,7 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
     for i in range(len(xs)):
         parts_x, parts_u, used, length, distances = [xs[i]], [us[i]], {i}, len(us[i]), []
         last = scaled[i][-1]
-        while length < steps and tree is not None:
+        while length < steps and tree is not None and len(distances) < MAX_JOINS:
             near = _nearest_unused(tree, last, float(tolerance), run_of, ahead, used)
             if near is None:
                 break
@@ -163,8 +179,9 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
             distances.append(distance)
             length += len(us[j]) - m
             last = scaled[j][-1]
-        out_x.append(np.concatenate(parts_x)[:steps + 1])
-        out_u.append(np.concatenate(parts_u)[:steps])
+        keep = max(steps, len(us[i]))
+        out_x.append(np.concatenate(parts_x)[:keep + 1])
+        out_u.append(np.concatenate(parts_u)[:keep])
         joins += len(distances)
         largest = max([largest, *distances])
         reached += length >= steps
@@ -174,13 +191,17 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
 def _nearest_unused(tree, point, tolerance, run_of, ahead, used):
     """(distance, index) of the pool's nearest state within ``tolerance`` whose run is not in
     ``used`` (of equally near ones, the one with the most steps ahead); None if there is none."""
+    # the tree's bound is strict (and compares squares): query a little past the tolerance, then keep
+    # the distances within it
+    bound = tolerance * (1 + 1e-9) + 1e-150
     k = 16
     while True:
         k = min(k, tree.n)
-        distance, index = tree.query(point, k=k, distance_upper_bound=tolerance)
+        distance, index = tree.query(point, k=k, distance_upper_bound=bound)
         distance, index = np.atleast_1d(distance), np.atleast_1d(index)
         found = np.isfinite(distance)
-        free = [(float(d), int(n)) for d, n in zip(distance[found], index[found]) if int(run_of[n]) not in used]
+        free = [(float(d), int(n)) for d, n in zip(distance[found], index[found])
+                if d <= tolerance and int(run_of[n]) not in used]
         nearest = [(d, n) for d, n in free if d == free[0][0]] if free else []
         if nearest and (len(nearest) < len(free) or not found.all() or k == tree.n):
             return max(nearest, key=lambda dn: (ahead[dn[1]], -dn[1]))

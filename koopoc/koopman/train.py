@@ -165,16 +165,20 @@ class TrainOptions:
         the training runs among themselves, the validation runs among themselves), so that the
         rollout trained (L_roll) and the rollout error that selects the model see past the
         recorded length; None (or 1) trains on the runs as recorded. Training takes the runs
-        that reach the length with every join within ``join_tolerance``, validation every run
-        as far as its joins reach; this is done when at least half the training runs and one
-        validation run reach the length, otherwise the runs as recorded are used
-        (``fit_info["extended"]`` says which, and why). The scaling and the refit's least
-        squares take the recorded runs. Measured on a forced Van der Pol oscillator (1,000 runs
+        that reach the length with every join within ``join_tolerance``, the validation rollout
+        error every validation run as far as its joins reach, and the validation loss (eq.
+        3.26 and L_roll, which drives the learning-rate schedule) the validation runs that reach
+        the length; this is done when at least half the training runs and one validation run
+        reach it, otherwise the runs as recorded are used (``fit_info["extended"]`` says which,
+        and why). Not done where nothing runs past the recorded length: ``a4=0``, or
+        ``rollout_shifts`` or ``rollout_horizon`` given no longer than the training runs. The
+        scaling and the refit's least squares take the recorded runs. Measured on a forced Van der Pol oscillator (1,000 runs
         of 200 steps, :doc:`/learning`): 300-step error 0.39-0.40 over four seeds against 0.80
         on the recorded runs (RBF EDMD 0.44).
     join_tolerance : float, optional
-        The largest join distance (states divided by the training data's std); default the
-        training data's median sampling step (:func:`koopoc.data.median_step`).
+        The largest join distance, inclusive, in states divided by the training data's std (for
+        the validation runs' joins too); default the training data's median sampling step
+        (:func:`koopoc.data.median_step`).
     partial_windows : bool
         Also train on the windows that run past their trajectory's end, cut there: starts every
         ``window_stride`` steps while max(Sp, T) steps remain, L_roll over the steps that exist
@@ -565,12 +569,19 @@ class Trainer:
         steps = min(int(math.ceil(o.extend_runs * longest)), MAX_ROLLOUT_HORIZON)
         info = {"used": False, "steps": steps}
         if steps <= longest:
-            return train, judged, {**info, "why": f"the training runs are already {longest} steps long, at least "
-                                                  f"the longest rollout ({MAX_ROLLOUT_HORIZON} steps)"}
+            why = (f"the training runs are already {longest} steps long, at least the longest rollout "
+                   f"({MAX_ROLLOUT_HORIZON} steps)" if longest >= MAX_ROLLOUT_HORIZON else
+                   f"extend_runs={o.extend_runs} gives {steps} steps, no longer than the training runs' {longest}")
+            return train, judged, {**info, "why": why}
+        if o.a4 == 0 or any(v is not None and v <= longest for v in (o.rollout_shifts, o.rollout_horizon)):
+            return train, judged, {**info, "why": f"nothing is trained or judged past the recorded {longest} "
+                                                  f"steps (a4={o.a4}, rollout_shifts={o.rollout_shifts}, "
+                                                  f"rollout_horizon={o.rollout_horizon})"}
+        scale = train.scaling().x_std      # one set of units for both sets' joins and the tolerance
         tolerance = median_step(train) if o.join_tolerance is None else float(o.join_tolerance)
-        made = {"train": extend_runs(train, steps, tolerance=tolerance)}
+        made = {"train": extend_runs(train, steps, tolerance=tolerance, scale=scale)}
         if val is not None:
-            made["val"] = extend_runs(val, steps, tolerance=tolerance)
+            made["val"] = extend_runs(val, steps, tolerance=tolerance, scale=scale)
         info.update({name: joined.summary() for name, joined in made.items()})
         need = {"train": (made["train"].runs + 1) // 2, "val": 1}
         short = [f"{j.reached} of {j.runs} {name} runs" for name, j in made.items() if j.reached < need[name]]
