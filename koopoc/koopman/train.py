@@ -172,9 +172,9 @@ class TrainOptions:
         reach it, otherwise the runs as recorded are used (``fit_info["extended"]`` says which,
         and why). Not done where nothing runs past the recorded length: ``a4=0``, or
         ``rollout_shifts`` or ``rollout_horizon`` given no longer than the training runs. The
-        scaling and the refit's least squares take the recorded runs. Measured on a forced Van der Pol oscillator (1,000 runs
-        of 200 steps, :doc:`/learning`): 300-step error 0.39-0.40 over four seeds against 0.80
-        on the recorded runs (RBF EDMD 0.44).
+        scaling and the refit's least squares take the recorded runs. Measured on a forced Van
+        der Pol oscillator (1,000 runs of 200 steps, :doc:`/learning`): 300-step error 0.39-0.40
+        over four seeds against 0.80 on the recorded runs (RBF EDMD 0.44).
     join_tolerance : float, optional
         The largest join distance, inclusive, in states divided by the training data's std (for
         the validation runs' joins too); default the training data's median sampling step
