@@ -113,6 +113,15 @@ def check_positive(value, field: str, *, integer: bool = False) -> None:
         raise ArgumentError(f"{field}: expected {kind}, got {value!r}")
 
 
+def check_optional_number(value, field: str, minimum: float, noun: str = "number") -> None:
+    """Raise unless ``value`` is None or a finite number >= ``minimum`` (the message names the
+    quantity as ``noun``: "expected None or a finite distance >= 0")."""
+    ok = value is None or (isinstance(value, (int, float, np.number)) and not isinstance(value, (bool, np.bool_))
+                           and bool(np.isfinite(value)) and value >= minimum)
+    if not ok:
+        raise ArgumentError(f"{field}: expected None or a finite {noun} >= {minimum:g}, got {value!r}")
+
+
 def as_names(given, n: int, prefix: str | None, field: str) -> tuple[str, ...]:
     """``n`` names (distinct unless ``prefix`` is None, as for units); None gives defaults."""
     if given is None:

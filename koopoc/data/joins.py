@@ -10,12 +10,11 @@ tolerance.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import ArgumentError, check_positive
+from ..errors import ArgumentError, check_optional_number, check_positive
 from .trajectories import Trajectories
 
 __all__ = ["Joined", "extend_runs", "median_step", "MAX_JOINS"]
@@ -27,7 +26,7 @@ MAX_JOINS = 16
 
 @dataclasses.dataclass(frozen=True)
 class Joined:
-    """What :func:`extend_runs` made (its fields, read-only).
+    """What :func:`extend_runs` made (read-only).
 
     Parameters
     ----------
@@ -38,10 +37,6 @@ class Joined:
         The length asked for.
     tolerance : float
         The largest join distance allowed (standardised states, see :func:`extend_runs`).
-    reached : int
-        How many runs reached ``steps``.
-    runs : int
-        How many runs there were.
     joins : int
         The joins made.
     largest_join : float
@@ -51,10 +46,18 @@ class Joined:
     data: Trajectories
     steps: int
     tolerance: float
-    reached: int
-    runs: int
     joins: int
     largest_join: float
+
+    @property
+    def reached(self) -> int:
+        """How many runs reached ``steps``."""
+        return int(np.sum(self.data.lengths >= self.steps))
+
+    @property
+    def runs(self) -> int:
+        """How many runs there are."""
+        return self.data.n_traj
 
     def full(self) -> Trajectories | None:
         """The runs that reached ``steps`` (None when none did)."""
@@ -151,19 +154,18 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
     if not isinstance(data, Trajectories):
         raise ArgumentError(f"data: expected koopoc Trajectories, got {type(data).__name__}")
     check_positive(steps, "steps", integer=True)
+    check_optional_number(tolerance, "tolerance", 0, "distance")
     if tolerance is None:
         tolerance = median_step(data, scale)
-    elif isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.number)) \
-            or not math.isfinite(tolerance) or tolerance < 0:
-        raise ArgumentError(f"tolerance: expected None or a finite distance >= 0, got {tolerance!r}")
     xs, us = data.x_list, data.u_list
     scaled = _standardised(data, scale)
     # the states with at least half of their run ahead: (run, step) of each
-    run_of = np.array([j for j, u in enumerate(us) if len(u) for _ in range(len(u) // 2 + 1)], dtype=int)
-    step_of = np.array([m for u in us if len(u) for m in range(len(u) // 2 + 1)], dtype=int)
-    ahead = np.array([len(us[j]) - m for j, m in zip(run_of, step_of)], dtype=int)
+    lengths = np.asarray(data.lengths, dtype=int)
+    run_of = np.repeat(np.arange(len(us)), np.where(lengths > 0, lengths // 2 + 1, 0))
+    step_of = np.concatenate([np.arange(n // 2 + 1) for n in lengths if n > 0] or [np.zeros(0, dtype=int)])
+    ahead = lengths[run_of] - step_of
     tree = cKDTree(np.stack([scaled[j][m] for j, m in zip(run_of, step_of)])) if len(run_of) else None
-    out_x, out_u, joins, largest, reached = [], [], 0, 0.0, 0
+    out_x, out_u, joins, largest = [], [], 0, 0.0
     for i in range(len(xs)):
         parts_x, parts_u, used, length, distances = [xs[i]], [us[i]], {i}, len(us[i]), []
         last = scaled[i][-1]
@@ -184,8 +186,7 @@ def extend_runs(data: Trajectories, steps: int, *, tolerance: float | None = Non
         out_u.append(np.concatenate(parts_u)[:keep])
         joins += len(distances)
         largest = max([largest, *distances])
-        reached += length >= steps
-    return Joined(data._like(out_x, out_u), int(steps), float(tolerance), reached, len(xs), joins, largest)
+    return Joined(data._like(out_x, out_u), int(steps), float(tolerance), joins, largest)
 
 
 def _nearest_unused(tree, point, tolerance, run_of, ahead, used):

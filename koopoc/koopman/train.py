@@ -27,7 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..defaults import NUM_SHIFTS, NUM_SHIFTS_MIDDLE
-from ..errors import ArgumentError, KoopocError, TrainingError, check_choice, check_positive
+from ..errors import ArgumentError, KoopocError, TrainingError, check_choice, check_optional_number, check_positive
 from ..data.joins import extend_runs, median_step
 from .losses import MAX_ROLLOUT_HORIZON, TERMS, evaluate_losses, koopman_losses, rollout_mse, rollout_windows
 from .losses import rollout_horizon as _rollout_horizon
@@ -255,21 +255,12 @@ class TrainOptions:
         r = self.rollout_shifts
         if r is not None and (not isinstance(r, (int, np.integer)) or isinstance(r, bool) or r < 0):
             raise ArgumentError(f"rollout_shifts: expected an integer >= 0 or None, got {r!r}")
-        c = self.lin_scale
-        if c is not None and (not isinstance(c, (int, float, np.number)) or isinstance(c, bool) or not np.isfinite(c)
-                              or c < 0):
-            raise ArgumentError(f"lin_scale: expected None or a finite number >= 0, got {c!r}")
+        check_optional_number(self.lin_scale, "lin_scale", 0)
         e = self.relift_extend
         if e is not None and (not isinstance(e, (int, np.integer)) or isinstance(e, bool) or e < 0):
             raise ArgumentError(f"relift_extend: expected an integer >= 0 or None, got {e!r}")
-        f = self.extend_runs
-        if f is not None and (isinstance(f, bool) or not isinstance(f, (int, float, np.number)) or not np.isfinite(f)
-                              or f < 1):
-            raise ArgumentError(f"extend_runs: expected None or a finite factor >= 1, got {f!r}")
-        t = self.join_tolerance
-        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float, np.number)) or not np.isfinite(t)
-                              or t < 0):
-            raise ArgumentError(f"join_tolerance: expected None or a finite distance >= 0, got {t!r}")
+        check_optional_number(self.extend_runs, "extend_runs", 1, "factor")
+        check_optional_number(self.join_tolerance, "join_tolerance", 0, "distance")
         if not isinstance(self.partial_windows, (bool, np.bool_)):
             raise ArgumentError(f"partial_windows: expected True or False, got {self.partial_windows!r}")
         if not (self.refit in (True, False) or self.refit == "auto"):
